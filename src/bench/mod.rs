@@ -1,0 +1,3 @@
+//! Benchmarks behind `hobble bench`: each measures one hot path against this machine's own ceiling.
+
+pub mod sim;

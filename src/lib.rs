@@ -1,0 +1,10 @@
+//! hobble keeps a damaged quadruped walking by model-based RL: a probabilistic-ensemble dynamics
+//! model that sees the motors' damage vector, and a CEM model-predictive planner.
+//!
+//! Layers, dependencies pointing downward: `cli` -> `bench`, `report` -> `sim`.
+//! See ARCHITECTURE.md.
+
+pub mod bench;
+pub mod cli;
+pub mod report;
+pub mod sim;

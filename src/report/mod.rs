@@ -1,0 +1,3 @@
+//! Plots and written reports (PNG via plotters). Turns recorded results into figures; runs nothing.
+
+pub mod plot;

@@ -1,0 +1,303 @@
+//! Motor damage: which motors are broken and how, the spec syntax used everywhere
+//! (`none`, `3`, `3:dead,5:locked,1:weak=0.5`), and the damage-case sets shipped in `configs/`.
+
+use std::collections::BTreeMap;
+use std::fmt;
+use std::path::Path;
+use std::str::FromStr;
+
+use serde::{Deserialize, Serialize};
+
+/// Number of motors (= actuated joints) of the quadruped.
+pub const NUM_MOTORS: usize = 8;
+
+/// Motor names in actuator order; the damage vector uses the same order.
+pub const MOTOR_NAMES: [&str; NUM_MOTORS] =
+    ["fl_hip", "fl_knee", "fr_hip", "fr_knee", "hl_hip", "hl_knee", "hr_hip", "hr_knee"];
+
+/// How one motor is broken.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum MotorFault {
+    /// Delivers no torque whatever the command; the joint swings freely (the paper's failing motor).
+    Dead,
+    /// Blocked: the joint is held at the angle it had when the fault began, and the motor gives no torque.
+    Locked,
+    /// Delivers only the given fraction, in (0, 1), of the commanded torque.
+    Weak(f64),
+}
+
+impl MotorFault {
+    /// The motor's entry in the damage vector: 1 = healthy, 0 = dead or locked, k for weak(k).
+    pub fn health(self) -> f64 {
+        match self {
+            MotorFault::Dead | MotorFault::Locked => 0.0,
+            MotorFault::Weak(k) => k,
+        }
+    }
+
+    /// Fraction of the commanded torque the motor still delivers.
+    pub fn torque_scale(self) -> f64 {
+        self.health()
+    }
+}
+
+impl fmt::Display for MotorFault {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            MotorFault::Dead => write!(f, "dead"),
+            MotorFault::Locked => write!(f, "locked"),
+            MotorFault::Weak(k) => write!(f, "weak={k}"),
+        }
+    }
+}
+
+/// Why a damage spec was rejected.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum DamageSpecError {
+    #[error("damage spec is empty (use `none` for a healthy robot)")]
+    Empty,
+    #[error("motor index `{0}` in damage spec is not a number (expected 0..{NUM_MOTORS})")]
+    BadIndex(String),
+    #[error("unknown motor index {0}: the quadruped has motors 0..{max} ({names})", max = NUM_MOTORS - 1, names = MOTOR_NAMES.join(", "))]
+    UnknownMotor(usize),
+    #[error("unknown fault mode `{mode}` for motor {motor} (expected dead, locked or weak=K)")]
+    UnknownMode { motor: usize, mode: String },
+    #[error("weak factor `{value}` for motor {motor} must be a number strictly between 0 and 1")]
+    BadWeakFactor { motor: usize, value: String },
+    #[error("motor {0} appears more than once in the damage spec")]
+    Duplicate(usize),
+}
+
+/// The damage state of the whole robot: a fault for some motors, the others healthy.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Damage {
+    faults: BTreeMap<usize, MotorFault>,
+}
+
+impl Damage {
+    /// A healthy robot.
+    pub fn none() -> Self {
+        Self::default()
+    }
+
+    /// The given motors dead, the others healthy.
+    pub fn dead(motors: &[usize]) -> Result<Self, DamageSpecError> {
+        let mut damage = Self::none();
+        for &motor in motors {
+            damage.set(motor, Some(MotorFault::Dead))?;
+        }
+        Ok(damage)
+    }
+
+    /// Sets (`Some`) or heals (`None`) one motor's fault.
+    pub fn set(&mut self, motor: usize, fault: Option<MotorFault>) -> Result<(), DamageSpecError> {
+        if motor >= NUM_MOTORS {
+            return Err(DamageSpecError::UnknownMotor(motor));
+        }
+        if let Some(MotorFault::Weak(k)) = fault {
+            if !(k > 0.0 && k < 1.0) {
+                return Err(DamageSpecError::BadWeakFactor { motor, value: k.to_string() });
+            }
+        }
+        match fault {
+            Some(fault) => self.faults.insert(motor, fault),
+            None => self.faults.remove(&motor),
+        };
+        Ok(())
+    }
+
+    pub fn fault(&self, motor: usize) -> Option<MotorFault> {
+        self.faults.get(&motor).copied()
+    }
+
+    pub fn is_healthy(&self) -> bool {
+        self.faults.is_empty()
+    }
+
+    /// The broken motors and their faults, by motor index.
+    pub fn faults(&self) -> impl Iterator<Item = (usize, MotorFault)> + '_ {
+        self.faults.iter().map(|(&m, &f)| (m, f))
+    }
+
+    /// The paper's damage vector: 1 = healthy, 0 = damaged (weak(k) gives k).
+    pub fn health_vector(&self) -> [f64; NUM_MOTORS] {
+        let mut health = [1.0; NUM_MOTORS];
+        for (motor, fault) in self.faults() {
+            health[motor] = fault.health();
+        }
+        health
+    }
+}
+
+impl fmt::Display for Damage {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        if self.faults.is_empty() {
+            return write!(f, "none");
+        }
+        let parts: Vec<String> = self.faults().map(|(m, fault)| format!("{m}:{fault}")).collect();
+        write!(f, "{}", parts.join(","))
+    }
+}
+
+impl FromStr for Damage {
+    type Err = DamageSpecError;
+
+    fn from_str(spec: &str) -> Result<Self, Self::Err> {
+        let spec = spec.trim();
+        if spec.is_empty() {
+            return Err(DamageSpecError::Empty);
+        }
+        if spec.eq_ignore_ascii_case("none") || spec.eq_ignore_ascii_case("healthy") {
+            return Ok(Damage::none());
+        }
+        let mut damage = Damage::none();
+        for item in spec.split(',') {
+            let item = item.trim();
+            let (index, mode) = match item.split_once(':') {
+                Some((index, mode)) => (index.trim(), Some(mode.trim())),
+                None => (item, None),
+            };
+            let motor: usize = index.parse().map_err(|_| DamageSpecError::BadIndex(index.to_string()))?;
+            if motor >= NUM_MOTORS {
+                return Err(DamageSpecError::UnknownMotor(motor));
+            }
+            let fault = match mode {
+                None => MotorFault::Dead,
+                Some(mode) => parse_mode(motor, mode)?,
+            };
+            if damage.faults.contains_key(&motor) {
+                return Err(DamageSpecError::Duplicate(motor));
+            }
+            damage.set(motor, Some(fault))?;
+        }
+        Ok(damage)
+    }
+}
+
+fn parse_mode(motor: usize, mode: &str) -> Result<MotorFault, DamageSpecError> {
+    let lower = mode.to_ascii_lowercase();
+    if lower == "dead" {
+        return Ok(MotorFault::Dead);
+    }
+    if lower == "locked" || lower == "lock" {
+        return Ok(MotorFault::Locked);
+    }
+    if let Some(value) = lower.strip_prefix("weak=") {
+        let k: f64 = value
+            .trim()
+            .parse()
+            .map_err(|_| DamageSpecError::BadWeakFactor { motor, value: value.to_string() })?;
+        if !(k > 0.0 && k < 1.0) {
+            return Err(DamageSpecError::BadWeakFactor { motor, value: value.to_string() });
+        }
+        return Ok(MotorFault::Weak(k));
+    }
+    Err(DamageSpecError::UnknownMode { motor, mode: mode.to_string() })
+}
+
+impl Serialize for Damage {
+    fn serialize<S: serde::Serializer>(&self, serializer: S) -> Result<S::Ok, S::Error> {
+        serializer.serialize_str(&self.to_string())
+    }
+}
+
+impl<'de> Deserialize<'de> for Damage {
+    fn deserialize<D: serde::Deserializer<'de>>(deserializer: D) -> Result<Self, D::Error> {
+        let spec = String::deserialize(deserializer)?;
+        spec.parse().map_err(serde::de::Error::custom)
+    }
+}
+
+/// The damage cases of an experiment: what the model is trained on, and the unseen cases it is
+/// evaluated on (the paper trains on some single motors and tests on other motors and on pairs).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DamageSets {
+    /// Damages drawn for the data-collecting robots.
+    pub train: Vec<Damage>,
+    /// Unseen single-motor damages.
+    pub test_single: Vec<Damage>,
+    /// Unseen multi-motor damages.
+    pub test_pair: Vec<Damage>,
+}
+
+/// Why a damage-set file could not be used.
+#[derive(Debug, thiserror::Error)]
+pub enum DamageSetsError {
+    #[error("cannot read damage sets from {path}: {source}")]
+    Read { path: String, source: std::io::Error },
+    #[error("invalid damage sets in {path}: {message}")]
+    Invalid { path: String, message: String },
+}
+
+impl DamageSets {
+    pub fn load(path: &Path) -> Result<Self, DamageSetsError> {
+        let text = std::fs::read_to_string(path)
+            .map_err(|source| DamageSetsError::Read { path: path.display().to_string(), source })?;
+        Self::from_toml(&text).map_err(|message| DamageSetsError::Invalid { path: path.display().to_string(), message })
+    }
+
+    /// Parses and checks: no empty set, and no test case that also appears in the training set.
+    pub fn from_toml(text: &str) -> Result<Self, String> {
+        let sets: DamageSets = toml::from_str(text).map_err(|e| e.to_string())?;
+        if sets.train.is_empty() {
+            return Err("`train` must list at least one damage".into());
+        }
+        for (name, cases) in [("test_single", &sets.test_single), ("test_pair", &sets.test_pair)] {
+            if let Some(seen) = cases.iter().find(|case| sets.train.contains(case)) {
+                return Err(format!("`{name}` case `{seen}` is also in `train`: test damages must be unseen"));
+            }
+        }
+        Ok(sets)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn parses_every_mode_and_round_trips() {
+        let damage: Damage = "3:dead, 5:locked,1:weak=0.5,7".parse().unwrap();
+        assert_eq!(damage.fault(3), Some(MotorFault::Dead));
+        assert_eq!(damage.fault(5), Some(MotorFault::Locked));
+        assert_eq!(damage.fault(1), Some(MotorFault::Weak(0.5)));
+        assert_eq!(damage.fault(7), Some(MotorFault::Dead));
+        assert_eq!(damage.fault(0), None);
+        assert_eq!(damage.health_vector(), [1.0, 0.5, 1.0, 0.0, 1.0, 0.0, 1.0, 0.0]);
+        let again: Damage = damage.to_string().parse().unwrap();
+        assert_eq!(again, damage);
+        assert_eq!("none".parse::<Damage>().unwrap(), Damage::none());
+        assert_eq!(Damage::none().health_vector(), [1.0; NUM_MOTORS]);
+    }
+
+    #[test]
+    fn rejects_bad_specs_with_the_reason() {
+        assert_eq!("8".parse::<Damage>(), Err(DamageSpecError::UnknownMotor(8)));
+        assert_eq!("x:dead".parse::<Damage>(), Err(DamageSpecError::BadIndex("x".into())));
+        assert_eq!("-1".parse::<Damage>(), Err(DamageSpecError::BadIndex("-1".into())));
+        assert!(matches!("2:broken".parse::<Damage>(), Err(DamageSpecError::UnknownMode { motor: 2, .. })));
+        assert!(matches!("2:weak=1.5".parse::<Damage>(), Err(DamageSpecError::BadWeakFactor { motor: 2, .. })));
+        assert!(matches!("2:weak=abc".parse::<Damage>(), Err(DamageSpecError::BadWeakFactor { .. })));
+        assert!(matches!("2:weak=NaN".parse::<Damage>(), Err(DamageSpecError::BadWeakFactor { .. })));
+        assert_eq!("2,2:locked".parse::<Damage>(), Err(DamageSpecError::Duplicate(2)));
+        assert_eq!("".parse::<Damage>(), Err(DamageSpecError::Empty));
+        let message = "12".parse::<Damage>().unwrap_err().to_string();
+        assert!(message.contains("unknown motor index 12"), "{message}");
+    }
+
+    #[test]
+    fn shipped_damage_sets_load_and_keep_test_cases_unseen() {
+        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("configs/damage_sets.toml");
+        let sets = DamageSets::load(&path).unwrap();
+        assert!(!sets.train.is_empty() && !sets.test_single.is_empty() && !sets.test_pair.is_empty());
+        assert!(sets.test_pair.iter().all(|d| d.faults().count() == 2));
+
+        let overlapping = "train = [\"7\"]\ntest_single = [\"7\"]\ntest_pair = []\n";
+        assert!(DamageSets::from_toml(overlapping).unwrap_err().contains("unseen"));
+        let unknown_motor = "train = [\"9\"]\ntest_single = []\ntest_pair = []\n";
+        assert!(DamageSets::from_toml(unknown_motor).unwrap_err().contains("unknown motor index 9"));
+        let unknown_key = "train = [\"1\"]\ntest_single = []\ntest_pair = []\nextra = 1\n";
+        assert!(DamageSets::from_toml(unknown_key).unwrap_err().contains("extra"));
+    }
+}

@@ -1,0 +1,601 @@
+//! The quadruped environment: MuJoCo physics, a joint-target servo at physics rate, motor damage,
+//! and the paper's observation and reward.
+//!
+//! An action is 8 numbers in [-1, 1], one joint target per motor: `target = stand + scale * a`, so
+//! the zero action holds the stand pose. Each physics step a PD servo turns the target into a motor
+//! torque (as a motor driver would), the motor's damage scales that torque (dead/locked: 0,
+//! weak(k): k), and MuJoCo integrates. A control step is `frame_skip` physics steps.
+
+use std::path::{Path, PathBuf};
+
+use mujoco_rs::prelude::*;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+use super::damage::{Damage, MotorFault, MOTOR_NAMES, NUM_MOTORS};
+use super::observation::{Observation, STATE_DIM};
+
+/// The quadruped MJCF shipped with hobble, compiled into the binary so that it always loads.
+pub const EMBEDDED_QUADRUPED_XML: &str = include_str!("../../assets/quadruped.xml");
+
+/// Environment settings. Defaults match `assets/quadruped.xml`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct EnvConfig {
+    /// MJCF file to load; `None` uses the quadruped compiled into hobble.
+    pub asset: Option<PathBuf>,
+    /// Physics steps per control step (timestep 0.004 s x 10 = 0.04 s control period).
+    pub frame_skip: usize,
+    /// Servo stiffness, N m per rad of target error.
+    pub servo_kp: f64,
+    /// Servo damping, N m s per rad.
+    pub servo_kd: f64,
+    /// Joint targets for the zero action (the stand pose), rad, motor order.
+    pub stand_pose: [f64; NUM_MOTORS],
+    /// Joint-target change for an action of +-1, rad.
+    pub action_scale: [f64; NUM_MOTORS],
+    /// Half-width of the uniform noise added to the stand pose's joint angles at reset, rad.
+    pub reset_joint_noise: f64,
+    /// Half-width of the uniform noise on the initial joint and torso velocities.
+    pub reset_velocity_noise: f64,
+    /// The episode ends when the torso centre drops below this height, m.
+    pub min_torso_height: f64,
+    /// The episode ends when the torso tilts more than this from upright, rad.
+    pub max_tilt: f64,
+}
+
+impl Default for EnvConfig {
+    fn default() -> Self {
+        Self {
+            asset: None,
+            frame_skip: 10,
+            servo_kp: 30.0,
+            servo_kd: 0.8,
+            stand_pose: [0.6, -1.2, 0.6, -1.2, 0.6, -1.2, 0.6, -1.2],
+            action_scale: [0.7, 0.7, 0.7, 0.7, 0.7, 0.7, 0.7, 0.7],
+            reset_joint_noise: 0.05,
+            reset_velocity_noise: 0.05,
+            min_torso_height: 0.12,
+            max_tilt: 1.3,
+        }
+    }
+}
+
+/// Why the environment refused to load or to step.
+#[derive(Debug, thiserror::Error)]
+pub enum SimError {
+    #[error("asset file {0} does not exist")]
+    AssetMissing(PathBuf),
+    #[error("MuJoCo could not load {source_name}: {message}")]
+    AssetInvalid { source_name: String, message: String },
+    #[error("{source_name} does not describe hobble's quadruped: {message}")]
+    AssetMismatch { source_name: String, message: String },
+    #[error("action has {got} values, expected {NUM_MOTORS} (one per motor)")]
+    ActionLength { got: usize },
+    #[error("action value for motor {motor} ({name}) is {value}: actions must be finite", name = MOTOR_NAMES[*motor])]
+    ActionNotFinite { motor: usize, value: f64 },
+    #[error("invalid environment config: {0}")]
+    Config(String),
+}
+
+/// Why an episode ended.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Termination {
+    /// The torso dropped below `min_torso_height`.
+    Fell,
+    /// The torso tilted beyond `max_tilt`.
+    Flipped,
+    /// The physics produced non-finite numbers.
+    Diverged,
+}
+
+/// Side information of one control step.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct StepInfo {
+    /// Simulation time after the step, s.
+    pub time: f64,
+    /// Action values clamped into [-1, 1] in this step.
+    pub clamped_actions: usize,
+    /// Set when `done` is true.
+    pub termination: Option<Termination>,
+}
+
+/// What [`QuadrupedEnv::step`] returns.
+#[derive(Debug, Clone, PartialEq)]
+pub struct StepResult {
+    pub observation: Observation,
+    /// Torso x velocity averaged over the control period (x displacement / period), m/s.
+    pub reward: f64,
+    pub done: bool,
+    pub info: StepInfo,
+}
+
+/// Indices of one motor's joint in MuJoCo's arrays.
+#[derive(Debug, Clone, Copy)]
+struct MotorSlots {
+    qpos: usize,
+    dof: usize,
+    lock_constraint: usize,
+    gear: f64,
+}
+
+pub struct QuadrupedEnv {
+    data: MjData<Box<MjModel>>,
+    config: EnvConfig,
+    motors: [MotorSlots; NUM_MOTORS],
+    damage: Damage,
+    rng: ChaCha8Rng,
+    clamped_total: u64,
+    steps: u64,
+    /// When `Some`, every physics step's motor commands (MuJoCo ctrl) are appended here.
+    motor_command_log: Option<Vec<[f64; NUM_MOTORS]>>,
+}
+
+impl QuadrupedEnv {
+    pub fn new(config: EnvConfig) -> Result<Self, SimError> {
+        validate_config(&config)?;
+        let (model, source_name) = load_model(config.asset.as_deref())?;
+        let motors = locate_motors(&model, &source_name)?;
+        let data = MjData::new(Box::new(model));
+        let mut env = Self {
+            data,
+            config,
+            motors,
+            damage: Damage::none(),
+            rng: ChaCha8Rng::seed_from_u64(0),
+            clamped_total: 0,
+            steps: 0,
+            motor_command_log: None,
+        };
+        env.reset(0);
+        Ok(env)
+    }
+
+    pub fn config(&self) -> &EnvConfig {
+        &self.config
+    }
+
+    /// Seconds of simulated time per control step.
+    pub fn control_period(&self) -> f64 {
+        self.data.model().opt().timestep * self.config.frame_skip as f64
+    }
+
+    pub fn physics_timestep(&self) -> f64 {
+        self.data.model().opt().timestep
+    }
+
+    pub fn damage(&self) -> &Damage {
+        &self.damage
+    }
+
+    /// Action values clamped into range since the environment was made.
+    pub fn clamped_actions_total(&self) -> u64 {
+        self.clamped_total
+    }
+
+    /// Control steps since the last reset.
+    pub fn steps(&self) -> u64 {
+        self.steps
+    }
+
+    /// Starts an episode from the stand pose with a small seeded perturbation. The damage persists
+    /// across resets (a broken motor stays broken); locked joints are held at their reset angle.
+    pub fn reset(&mut self, seed: u64) -> Observation {
+        self.rng = ChaCha8Rng::seed_from_u64(seed);
+        self.data.reset_keyframe(0).expect("asset validated to have the stand keyframe");
+        let joint_noise = self.config.reset_joint_noise;
+        let velocity_noise = self.config.reset_velocity_noise;
+        for motor in 0..NUM_MOTORS {
+            let slots = self.motors[motor];
+            let offset = self.rng.gen_range(-1.0..=1.0) * joint_noise;
+            self.data.qpos_mut()[slots.qpos] = self.config.stand_pose[motor] + offset;
+            self.data.qvel_mut()[slots.dof] = self.rng.gen_range(-1.0..=1.0) * velocity_noise;
+        }
+        for dof in 0..6 {
+            self.data.qvel_mut()[dof] = self.rng.gen_range(-1.0..=1.0) * velocity_noise;
+        }
+        self.steps = 0;
+        let damage = std::mem::take(&mut self.damage);
+        self.apply_locks(&Damage::none(), &damage);
+        self.damage = damage;
+        self.data.forward();
+        self.observe()
+    }
+
+    /// Changes the damage, also mid-episode. A newly locked joint is held at its current angle.
+    pub fn set_damage(&mut self, damage: Damage) {
+        let previous = std::mem::replace(&mut self.damage, damage);
+        let current = self.damage.clone();
+        self.apply_locks(&previous, &current);
+    }
+
+    fn apply_locks(&mut self, previous: &Damage, current: &Damage) {
+        for motor in 0..NUM_MOTORS {
+            let was_locked = previous.fault(motor) == Some(MotorFault::Locked);
+            let is_locked = current.fault(motor) == Some(MotorFault::Locked);
+            let slots = self.motors[motor];
+            if is_locked && !was_locked {
+                let angle = self.data.qpos()[slots.qpos];
+                let reference = self.data.model().qpos0()[slots.qpos];
+                // SAFETY: only the numeric offset of a joint equality constraint changes; no size,
+                // index or address table of the model is touched.
+                unsafe { self.data.model_mut().eq_data_mut()[slots.lock_constraint][0] = angle - reference };
+                self.data.eq_active_mut()[slots.lock_constraint] = true;
+            } else if was_locked && !is_locked {
+                self.data.eq_active_mut()[slots.lock_constraint] = false;
+            }
+        }
+    }
+
+    /// Applies one action for one control period. Out-of-range values are clamped and counted;
+    /// a wrong length or a non-finite value is an error and the simulation is left untouched.
+    pub fn step(&mut self, action: &[f64]) -> Result<StepResult, SimError> {
+        if action.len() != NUM_MOTORS {
+            return Err(SimError::ActionLength { got: action.len() });
+        }
+        if let Some((motor, &value)) = action.iter().enumerate().find(|(_, v)| !v.is_finite()) {
+            return Err(SimError::ActionNotFinite { motor, value });
+        }
+        let mut clamped_actions = 0;
+        let mut targets = [0.0; NUM_MOTORS];
+        for motor in 0..NUM_MOTORS {
+            let a = action[motor];
+            let clamped = a.clamp(-1.0, 1.0);
+            if clamped != a {
+                clamped_actions += 1;
+            }
+            targets[motor] = self.config.stand_pose[motor] + self.config.action_scale[motor] * clamped;
+        }
+        self.clamped_total += clamped_actions as u64;
+
+        let torque_scale = self.torque_scales();
+        let x_before = self.data.qpos()[0];
+        for _ in 0..self.config.frame_skip {
+            self.apply_servo(&targets, &torque_scale);
+            self.data.step();
+        }
+        self.steps += 1;
+
+        let observation = self.observe();
+        let reward = (observation.state[0] - x_before) / self.control_period();
+        let termination = self.termination(&observation);
+        Ok(StepResult {
+            observation,
+            reward,
+            done: termination.is_some(),
+            info: StepInfo { time: self.data.time(), clamped_actions, termination },
+        })
+    }
+
+    fn torque_scales(&self) -> [f64; NUM_MOTORS] {
+        let mut scale = [1.0; NUM_MOTORS];
+        for (motor, fault) in self.damage.faults() {
+            scale[motor] = fault.torque_scale();
+        }
+        scale
+    }
+
+    fn apply_servo(&mut self, targets: &[f64; NUM_MOTORS], torque_scale: &[f64; NUM_MOTORS]) {
+        let (kp, kd) = (self.config.servo_kp, self.config.servo_kd);
+        let mut ctrl = [0.0; NUM_MOTORS];
+        {
+            let qpos = self.data.qpos();
+            let qvel = self.data.qvel();
+            for motor in 0..NUM_MOTORS {
+                let slots = self.motors[motor];
+                let torque = kp * (targets[motor] - qpos[slots.qpos]) - kd * qvel[slots.dof];
+                // The motor saturates at its peak torque first; damage then scales what it delivers.
+                ctrl[motor] = (torque / slots.gear).clamp(-1.0, 1.0) * torque_scale[motor];
+            }
+        }
+        self.data.ctrl_mut().copy_from_slice(&ctrl);
+        if let Some(log) = self.motor_command_log.as_mut() {
+            log.push(ctrl);
+        }
+    }
+
+    /// Starts (or stops) recording the motor commands of every physics step, so that the physics
+    /// can be replayed without the environment (see `hobble bench sim`).
+    pub fn record_motor_commands(&mut self, on: bool) {
+        self.motor_command_log = on.then(Vec::new);
+    }
+
+    /// The motor commands recorded since `record_motor_commands(true)`.
+    pub fn take_motor_command_log(&mut self) -> Vec<[f64; NUM_MOTORS]> {
+        self.motor_command_log.as_mut().map(std::mem::take).unwrap_or_default()
+    }
+
+    /// MuJoCo's full position and velocity vectors (free joint first), for replay and checks.
+    pub fn physics_state(&self) -> (Vec<f64>, Vec<f64>) {
+        (self.data.qpos().to_vec(), self.data.qvel().to_vec())
+    }
+
+    /// The current observation. Reads only MuJoCo's state (qpos, qvel), never derived quantities,
+    /// so it is valid straight after `step()` without a `forward()`.
+    pub fn observe(&self) -> Observation {
+        let qpos = self.data.qpos();
+        let qvel = self.data.qvel();
+        let mut state = [0.0; STATE_DIM];
+        state[0..7].copy_from_slice(&qpos[0..7]);
+        state[7..10].copy_from_slice(&qvel[0..3]);
+        for motor in 0..NUM_MOTORS {
+            let slots = self.motors[motor];
+            state[10 + motor] = qpos[slots.qpos];
+            state[18 + motor] = qvel[slots.dof];
+        }
+        Observation { state, damage: self.damage.health_vector() }
+    }
+
+    /// The torque each motor put on its joint during the last physics step, N m (MuJoCo's
+    /// `qfrc_actuator` at the joint's degree of freedom).
+    pub fn motor_torques(&self) -> [f64; NUM_MOTORS] {
+        let force = self.data.qfrc_actuator();
+        std::array::from_fn(|motor| force[self.motors[motor].dof])
+    }
+
+    fn termination(&self, observation: &Observation) -> Option<Termination> {
+        if observation.state.iter().any(|v| !v.is_finite()) {
+            return Some(Termination::Diverged);
+        }
+        if observation.tilt() > self.config.max_tilt {
+            return Some(Termination::Flipped);
+        }
+        if observation.state[2] < self.config.min_torso_height {
+            return Some(Termination::Fell);
+        }
+        None
+    }
+}
+
+fn validate_config(config: &EnvConfig) -> Result<(), SimError> {
+    if config.frame_skip == 0 {
+        return Err(SimError::Config("frame_skip must be at least 1".into()));
+    }
+    let finite = [config.servo_kp, config.servo_kd, config.reset_joint_noise, config.reset_velocity_noise]
+        .iter()
+        .chain(config.stand_pose.iter())
+        .chain(config.action_scale.iter())
+        .all(|v| v.is_finite());
+    if !finite || config.servo_kp < 0.0 || config.servo_kd < 0.0 {
+        return Err(SimError::Config("servo gains, poses and noise must be finite, gains non-negative".into()));
+    }
+    Ok(())
+}
+
+fn load_model(asset: Option<&Path>) -> Result<(MjModel, String), SimError> {
+    match asset {
+        None => {
+            let name = "the embedded assets/quadruped.xml".to_string();
+            MjModel::from_xml_string(EMBEDDED_QUADRUPED_XML)
+                .map(|m| (m, name.clone()))
+                .map_err(|e| SimError::AssetInvalid { source_name: name, message: e.to_string() })
+        }
+        Some(path) => {
+            if !path.is_file() {
+                return Err(SimError::AssetMissing(path.to_path_buf()));
+            }
+            let name = path.display().to_string();
+            MjModel::from_xml(path)
+                .map(|m| (m, name.clone()))
+                .map_err(|e| SimError::AssetInvalid { source_name: name, message: e.to_string() })
+        }
+    }
+}
+
+/// Finds each motor's joint, actuator and lock constraint by name, and checks the structure the
+/// environment relies on (a free-floating torso first, one hinge and one motor per motor name).
+fn locate_motors(model: &MjModel, source_name: &str) -> Result<[MotorSlots; NUM_MOTORS], SimError> {
+    let mismatch = |message: String| SimError::AssetMismatch { source_name: source_name.to_string(), message };
+    if model.nu() as usize != NUM_MOTORS {
+        return Err(mismatch(format!("it has {} actuators, hobble's quadruped has {NUM_MOTORS}", model.nu())));
+    }
+    if model.nq() as usize != 7 + NUM_MOTORS || model.nv() as usize != 6 + NUM_MOTORS {
+        return Err(mismatch(format!(
+            "expected a free joint plus {NUM_MOTORS} hinges (nq 15, nv 14), found nq {} nv {}",
+            model.nq(),
+            model.nv()
+        )));
+    }
+    if model.nkey() < 1 {
+        return Err(mismatch("it has no `stand` keyframe".into()));
+    }
+    let mut slots = Vec::with_capacity(NUM_MOTORS);
+    for (motor, name) in MOTOR_NAMES.iter().enumerate() {
+        let joint = model
+            .name_to_id(MjtObjBase::mjOBJ_JOINT, name)
+            .ok_or_else(|| mismatch(format!("no joint named `{name}`")))?;
+        let actuator = model
+            .name_to_id(MjtObjBase::mjOBJ_ACTUATOR, name)
+            .ok_or_else(|| mismatch(format!("no actuator named `{name}`")))?;
+        if actuator != motor {
+            return Err(mismatch(format!("actuator `{name}` is number {actuator}, expected {motor}")));
+        }
+        let lock_name = format!("lock_{name}");
+        let lock_constraint = model
+            .name_to_id(MjtObjBase::mjOBJ_EQUALITY, &lock_name)
+            .ok_or_else(|| mismatch(format!("no equality constraint named `{lock_name}`")))?;
+        let gear = model.actuator_gear()[actuator][0];
+        if !(gear.is_finite() && gear > 0.0) {
+            return Err(mismatch(format!("actuator `{name}` has gear {gear}, expected a positive torque scale")));
+        }
+        slots.push(MotorSlots {
+            qpos: model.jnt_qposadr()[joint] as usize,
+            dof: model.jnt_dofadr()[joint] as usize,
+            lock_constraint,
+            gear,
+        });
+    }
+    Ok(slots.try_into().expect("one slot per motor"))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::sim::observation::{JOINT_POS, STATE_DIM};
+
+    fn env() -> QuadrupedEnv {
+        QuadrupedEnv::new(EnvConfig::default()).unwrap()
+    }
+
+    fn random_actions(seed: u64, steps: usize) -> Vec<[f64; NUM_MOTORS]> {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        (0..steps).map(|_| std::array::from_fn(|_| rng.gen_range(-1.0..=1.0))).collect()
+    }
+
+    #[test]
+    fn loads_with_eight_motors_and_the_documented_observation() {
+        let mut env = env();
+        let obs = env.reset(1);
+        assert_eq!(env.data.model().nu(), 8);
+        assert_eq!(obs.state.len(), STATE_DIM);
+        assert_eq!(obs.state.len(), 26);
+        assert_eq!(obs.damage, [1.0; NUM_MOTORS]);
+        assert!((env.control_period() - 0.04).abs() < 1e-12);
+        // Standing upright near the stand pose.
+        assert!(obs.tilt() < 0.1 && obs.state[2] > 0.3);
+        for (angle, stand) in obs.joint_angles().iter().zip(env.config.stand_pose) {
+            assert!((angle - stand).abs() <= 0.05 + 1e-12);
+        }
+    }
+
+    #[test]
+    fn zero_action_stands_still() {
+        let mut env = env();
+        env.reset(3);
+        let mut last = None;
+        for _ in 0..100 {
+            let r = env.step(&[0.0; NUM_MOTORS]).unwrap();
+            assert!(!r.done, "robot fell while standing: {:?}", r.info.termination);
+            last = Some(r.observation);
+        }
+        let obs = last.unwrap();
+        assert!(obs.state[0].abs() < 0.05 && obs.state[1].abs() < 0.05, "drifted: {:?}", &obs.state[0..3]);
+    }
+
+    #[test]
+    fn dead_motor_delivers_exactly_zero_torque() {
+        let mut env = env();
+        env.reset(4);
+        env.set_damage("3".parse().unwrap());
+        assert_eq!(env.observe().damage[3], 0.0);
+        let mut other_torque = 0.0;
+        for action in random_actions(5, 50) {
+            // Drive the dead motor hard: its command must not matter.
+            let mut action = action;
+            action[3] = 1.0;
+            env.step(&action).unwrap();
+            let torques = env.motor_torques();
+            assert_eq!(torques[3], 0.0, "dead motor 3 delivered torque");
+            assert_eq!(env.data.actuator_force()[3], 0.0);
+            other_torque += torques[2].abs();
+        }
+        assert!(other_torque > 1.0, "healthy motors should deliver torque, got {other_torque}");
+    }
+
+    #[test]
+    fn weak_motor_delivers_its_fraction() {
+        let mut healthy = env();
+        let mut weak = env();
+        healthy.reset(6);
+        weak.reset(6);
+        weak.set_damage("0:weak=0.25".parse().unwrap());
+        let action = [1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0];
+        healthy.step(&action).unwrap();
+        weak.step(&action).unwrap();
+        // The very first physics step starts from the same state, so only the torque differs; later
+        // steps diverge, so compare the saturated torque bound instead.
+        let gear = weak.motors[0].gear;
+        assert!(weak.motor_torques()[0].abs() <= 0.25 * gear + 1e-9);
+        assert!(healthy.motor_torques()[0].abs() > 0.25 * gear);
+    }
+
+    #[test]
+    fn locked_joint_keeps_its_angle() {
+        let mut env = env();
+        env.reset(7);
+        for action in random_actions(8, 10) {
+            env.step(&action).unwrap();
+        }
+        env.set_damage("5:locked".parse().unwrap());
+        let locked_angle = env.observe().state[JOINT_POS][5];
+        let mut worst = 0.0f64;
+        for action in random_actions(9, 100) {
+            let r = env.step(&action).unwrap();
+            worst = worst.max((r.observation.state[JOINT_POS][5] - locked_angle).abs());
+            assert_eq!(env.motor_torques()[5], 0.0);
+        }
+        assert!(worst < 0.02, "locked joint moved {worst} rad");
+        // Healing releases it.
+        env.set_damage(Damage::none());
+        let mut moved = 0.0f64;
+        for action in random_actions(10, 30) {
+            let r = env.step(&action).unwrap();
+            moved = moved.max((r.observation.state[JOINT_POS][5] - locked_angle).abs());
+        }
+        assert!(moved > 0.05, "healed joint should move again, moved {moved}");
+    }
+
+    #[test]
+    fn same_seed_same_trajectory_and_damage_changes_it() {
+        let run = |damage: &str| {
+            let mut env = env();
+            env.set_damage(damage.parse().unwrap());
+            env.reset(11);
+            random_actions(12, 60).iter().map(|a| env.step(a).unwrap().observation.state).collect::<Vec<_>>()
+        };
+        let a = run("none");
+        let b = run("none");
+        assert_eq!(a, b, "same seed and actions must give the identical trajectory");
+        let damaged = run("2");
+        let gap: f64 = a.last().unwrap().iter().zip(damaged.last().unwrap()).map(|(x, y)| (x - y).abs()).sum();
+        assert!(gap > 0.1, "a dead motor should change the trajectory, gap {gap}");
+        let mut env = env();
+        let first = env.reset(1);
+        let other = env.reset(2);
+        assert_ne!(first.state, other.state, "different seeds perturb differently");
+    }
+
+    #[test]
+    fn bad_actions_are_errors_and_out_of_range_is_clamped() {
+        let mut env = env();
+        env.reset(0);
+        let before = env.observe();
+        assert!(matches!(env.step(&[0.0; 7]), Err(SimError::ActionLength { got: 7 })));
+        let mut nan = [0.0; NUM_MOTORS];
+        nan[4] = f64::NAN;
+        let err = env.step(&nan).unwrap_err();
+        assert!(matches!(err, SimError::ActionNotFinite { motor: 4, .. }));
+        assert!(err.to_string().contains("hl_hip"), "{err}");
+        nan[4] = f64::INFINITY;
+        assert!(env.step(&nan).is_err());
+        assert_eq!(env.observe(), before, "a rejected action must not advance the simulation");
+        let r = env.step(&[2.0, -3.0, 0.5, 0.0, 0.0, 0.0, 0.0, 1.0]).unwrap();
+        assert_eq!(r.info.clamped_actions, 2);
+        assert_eq!(env.clamped_actions_total(), 2);
+    }
+
+    #[test]
+    fn missing_or_invalid_assets_are_clear_errors() {
+        let missing = EnvConfig { asset: Some("/nonexistent/robot.xml".into()), ..EnvConfig::default() };
+        let err = QuadrupedEnv::new(missing).err().unwrap();
+        assert!(matches!(err, SimError::AssetMissing(_)), "{err}");
+        assert!(err.to_string().contains("/nonexistent/robot.xml"));
+
+        let dir = tempfile::tempdir().unwrap();
+        let broken = dir.path().join("broken.xml");
+        std::fs::write(&broken, "<mujoco><worldbody><body></mujoco>").unwrap();
+        let err = QuadrupedEnv::new(EnvConfig { asset: Some(broken), ..EnvConfig::default() }).err().unwrap();
+        assert!(matches!(err, SimError::AssetInvalid { .. }), "{err}");
+
+        let other = dir.path().join("other.xml");
+        std::fs::write(&other, "<mujoco><worldbody><body><freejoint/><geom size='0.1'/></body></worldbody></mujoco>").unwrap();
+        let err = QuadrupedEnv::new(EnvConfig { asset: Some(other), ..EnvConfig::default() }).err().unwrap();
+        assert!(matches!(err, SimError::AssetMismatch { .. }), "{err}");
+        assert!(err.to_string().contains("actuators"), "{err}");
+
+        let bad = EnvConfig { frame_skip: 0, ..EnvConfig::default() };
+        assert!(matches!(QuadrupedEnv::new(bad), Err(SimError::Config(_))));
+    }
+}
