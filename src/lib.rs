@@ -6,5 +6,7 @@
 
 pub mod bench;
 pub mod cli;
+pub mod model;
+pub mod plan;
 pub mod report;
 pub mod sim;

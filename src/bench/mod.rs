@@ -1,3 +1,5 @@
 //! Benchmarks behind `hobble bench`: each measures one hot path against this machine's own ceiling.
 
+pub mod model;
+pub mod plan;
 pub mod sim;

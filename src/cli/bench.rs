@@ -20,6 +20,30 @@ pub enum BenchTarget {
         #[arg(long, default_value_t = 5)]
         repeats: usize,
     },
+    /// Dynamics-model training steps/s, inference GFLOP/s, and the machine's GEMM ceiling.
+    Model {
+        /// Print one JSON object instead of a table.
+        #[arg(long)]
+        json: bool,
+        /// Rows per ensemble member in the inference pass (200 candidates x 20 particles / 5 members = 800).
+        #[arg(long, default_value_t = 800)]
+        rows: usize,
+        /// Timed repetitions; the best is reported.
+        #[arg(long, default_value_t = 20)]
+        repeats: usize,
+    },
+    /// CEM replan time and throughput at the paper and realtime-cpu presets.
+    Plan {
+        /// Print one JSON object per preset (one per line) instead of a table.
+        #[arg(long)]
+        json: bool,
+        /// Presets to measure.
+        #[arg(long, value_delimiter = ',', default_value = "paper,realtime-cpu")]
+        presets: Vec<String>,
+        /// Replans timed per preset (the realtime preset runs 20x as many).
+        #[arg(long, default_value_t = 5)]
+        replans: usize,
+    },
 }
 
 pub fn run(args: BenchArgs) -> Result<()> {
@@ -34,6 +58,38 @@ pub fn run(args: BenchArgs) -> Result<()> {
                 println!("  raw mj_step      {:>10.0} physics steps/s (same model, same commands)", report.raw_mj_steps_per_s);
                 println!("  overhead         {:>10.1} % of raw", 100.0 * report.overhead_fraction);
                 println!("  real-time factor {:>10.0} x", report.realtime_factor);
+            }
+            Ok(())
+        }
+        BenchTarget::Model { json, rows, repeats } => {
+            let r = crate::bench::model::run(rows, repeats)?;
+            if json {
+                println!("{}", serde_json::to_string(&r)?);
+            } else {
+                println!("hobble bench model ({} members x {} rows, hidden {:?}, input {}, {} threads)", r.members, r.rows_per_member, r.hidden, r.input_dim, r.threads);
+                println!("  training (batch 256/member)  {:>8.1} steps/s (M = 1), {:>8.1} steps/s (M = {})", r.train_steps_per_s, r.train_steps_per_s_future, r.future_steps);
+                println!("  inference, fast path         {:>8.0} rows/s = {:>6.1} GFLOP/s", r.infer_rows_per_s, r.infer_gflops);
+                println!("  inference, burn (Flex)       {:>8.1} GFLOP/s", r.burn_infer_gflops);
+                println!("  GEMM ceiling, same shapes    {:>8.1} GFLOP/s   (1024^3: {:.1} GFLOP/s)", r.ceiling_gflops, r.gemm_1024_gflops);
+                println!("  fast path / ceiling          {:>8.1} %", 100.0 * r.infer_fraction_of_ceiling);
+            }
+            Ok(())
+        }
+        BenchTarget::Plan { json, presets, replans } => {
+            for preset in presets {
+                let count = if preset == "realtime-cpu" { 20 * replans } else { replans };
+                let r = crate::bench::plan::run(&preset, count)?;
+                if json {
+                    println!("{}", serde_json::to_string(&r)?);
+                } else {
+                    println!(
+                        "hobble bench plan --preset {}: {} candidates x {} particles x horizon {} x {} iterations",
+                        r.preset, r.candidates, r.particles, r.horizon, r.iterations
+                    );
+                    println!("  replan            {:>8.1} ms median, {:.1} ms best, over {} replans (control period {} ms)", r.replan_ms, r.replan_ms_best, r.replans, r.control_period_ms);
+                    println!("  model rows        {:>8.0} rows/s = {:.1} GFLOP/s", r.rows_per_s, r.gflops);
+                    println!("  GEMM ceiling      {:>8.1} GFLOP/s  -> {:.1} % inside the CEM loop", r.ceiling_gflops, 100.0 * r.fraction_of_ceiling);
+                }
             }
             Ok(())
         }

@@ -1,0 +1,168 @@
+//! Model speed: (a) ensemble gradient steps/s at batch 256 per member, (b) inference rows/s and
+//! GFLOP/s at the planning shape (B members x 800 rows through the whole MLP) on the fast path and,
+//! for comparison, through burn, and (c) this machine's fp32 GEMM ceiling on the same layer shapes
+//! through the `gemm` crate with its AVX-512 kernels and threads, taking the best of two ways of
+//! using it (one threaded GEMM per member and layer, or single-threaded GEMMs over row blocks spread
+//! on all cores, which is how the fast path runs).
+
+use std::time::Instant;
+
+use anyhow::{Context, Result};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rayon::prelude::*;
+use serde::Serialize;
+
+use crate::model::ensemble::NetShape;
+use crate::model::fast::{matmul, matmul_with, BLOCK_ROWS};
+use crate::model::{train, DynamicsModel, FastEnsemble, ModelConfig, ReplayBuffer, StateLayout};
+
+#[derive(Debug, Clone, Serialize)]
+pub struct ModelBenchReport {
+    pub members: usize,
+    pub rows_per_member: usize,
+    pub hidden: Vec<usize>,
+    pub input_dim: usize,
+    pub flops_per_row: f64,
+    /// Gradient steps/s, one-step loss (M = 1), batch 256 per member.
+    pub train_steps_per_s: f64,
+    /// Gradient steps/s with the future-trajectory loss at the configured default M.
+    pub train_steps_per_s_future: f64,
+    pub future_steps: usize,
+    /// Fast-path inference: model rows (one member, one row) per second.
+    pub infer_rows_per_s: f64,
+    pub infer_gflops: f64,
+    /// The same pass through burn (Flex backend).
+    pub burn_infer_gflops: f64,
+    /// Best measured GEMM throughput on the same layer shapes.
+    pub ceiling_gflops: f64,
+    /// infer_gflops / ceiling_gflops.
+    pub infer_fraction_of_ceiling: f64,
+    /// GEMM throughput on a square 1024^3 product (the machine's large-matrix peak).
+    pub gemm_1024_gflops: f64,
+    pub threads: usize,
+}
+
+fn best_of<F: FnMut()>(repeats: usize, mut f: F) -> f64 {
+    f();
+    (0..repeats)
+        .map(|_| {
+            let began = Instant::now();
+            f();
+            began.elapsed().as_secs_f64()
+        })
+        .fold(f64::INFINITY, f64::min)
+}
+
+/// Random quadruped-shaped transitions, enough for full batches.
+fn synthetic_replay(transitions: usize) -> ReplayBuffer {
+    let layout = StateLayout::quadruped();
+    let mut rng = ChaCha8Rng::seed_from_u64(0);
+    let mut replay = ReplayBuffer::new(layout.state_dim, layout.action_dim, layout.context_dim);
+    let mut state: Vec<f32> = (0..layout.state_dim).map(|_| rng.gen_range(-1.0..1.0)).collect();
+    for t in 0..transitions {
+        let action: Vec<f32> = (0..layout.action_dim).map(|_| rng.gen_range(-1.0..1.0)).collect();
+        let next: Vec<f32> = state.iter().map(|s| s * 0.9 + rng.gen_range(-0.1..0.1)).collect();
+        replay.push((t / 500) as u64, &state, &action, &next, &[1.0; 8]).expect("finite synthetic data");
+        state = next;
+    }
+    replay
+}
+
+pub fn run(rows_per_member: usize, repeats: usize) -> Result<ModelBenchReport> {
+    let config = ModelConfig::default();
+    let layout = StateLayout::quadruped();
+    let shape: NetShape = DynamicsModel::net_shape(&config, &layout);
+    let members = shape.members;
+    let threads = rayon::current_num_threads();
+
+    // (a) training.
+    let replay = synthetic_replay(4000);
+    let train_steps = 20;
+    let one_step = DynamicsModel::new(ModelConfig { future_steps: 1, ..config.clone() }, layout.clone())?;
+    let train_steps_per_s = train::gradient_step_rate(&one_step, &replay, train_steps).context("timing one-step training")?;
+    let future = DynamicsModel::new(config.clone(), layout.clone())?;
+    let train_steps_per_s_future = train::gradient_step_rate(&future, &replay, train_steps / 4).context("timing M-step training")?;
+
+    // (b) inference at the planning shape.
+    let fast = FastEnsemble::from_model(&future);
+    let mut rng = ChaCha8Rng::seed_from_u64(1);
+    let inputs: Vec<f32> = (0..members * rows_per_member * shape.input_dim).map(|_| rng.gen_range(-1.0..1.0)).collect();
+    let out_width = shape.layer_dims().last().expect("layers").1;
+    let mut outputs = vec![0.0; members * rows_per_member * out_width];
+    let fast_seconds = best_of(repeats, || fast.forward(&inputs, rows_per_member, &mut outputs).expect("shapes match"));
+    let total_rows = (members * rows_per_member) as f64;
+    let flops = total_rows * shape.flops_per_row();
+
+    let burn_seconds = {
+        use burn::prelude::*;
+        let device = crate::model::dynamics::cpu_device();
+        let x = Tensor::<3>::from_data(TensorData::new(inputs.clone(), [members, rows_per_member, shape.input_dim]), &device);
+        best_of(repeats.min(5), || {
+            let (mean, logvar) = future.net.forward(x.clone());
+            let _ = mean.into_data();
+            let _ = logvar.map(|lv| lv.into_data());
+        })
+    };
+
+    // (c) the GEMM ceiling on the same layer shapes.
+    let ceiling_gflops = gemm_ceiling_gflops(&shape, rows_per_member, repeats);
+
+    let n = 1024;
+    let a: Vec<f32> = (0..n * n).map(|_| rng.gen_range(-1.0..1.0)).collect();
+    let mut c = vec![0.0f32; n * n];
+    let square = best_of(repeats.min(5), || matmul_with(n, n, n, &a, &a, &mut c, gemm::Parallelism::Rayon(threads)));
+
+    let infer_gflops = flops / fast_seconds / 1e9;
+    Ok(ModelBenchReport {
+        members,
+        rows_per_member,
+        hidden: shape.hidden.clone(),
+        input_dim: shape.input_dim,
+        flops_per_row: shape.flops_per_row(),
+        train_steps_per_s,
+        train_steps_per_s_future,
+        future_steps: config.future_steps,
+        infer_rows_per_s: total_rows / fast_seconds,
+        infer_gflops,
+        burn_infer_gflops: flops / burn_seconds / 1e9,
+        ceiling_gflops,
+        infer_fraction_of_ceiling: infer_gflops / ceiling_gflops,
+        gemm_1024_gflops: 2.0 * (n * n * n) as f64 / square / 1e9,
+        threads,
+    })
+}
+
+/// The best fp32 GEMM throughput this machine gives on the network's layer shapes for
+/// `rows_per_member` rows per member: the better of one threaded GEMM per member and layer, and
+/// single-threaded GEMMs over row blocks spread on all cores.
+pub fn gemm_ceiling_gflops(shape: &NetShape, rows_per_member: usize, repeats: usize) -> f64 {
+    let members = shape.members;
+    let threads = rayon::current_num_threads();
+    let mut rng = ChaCha8Rng::seed_from_u64(2);
+    let flops = (members * rows_per_member) as f64 * shape.flops_per_row();
+    let dims = shape.layer_dims();
+    let weights: Vec<Vec<f32>> = dims.iter().map(|&(i, o)| (0..i * o).map(|_| rng.gen_range(-0.1..0.1)).collect()).collect();
+    let widest = dims.iter().map(|&(i, o)| i.max(o)).max().unwrap_or(0);
+    let block = BLOCK_ROWS.min(rows_per_member);
+    let activations: Vec<f32> = (0..rows_per_member.max(block) * widest).map(|_| rng.gen_range(-1.0..1.0)).collect();
+    let mut scratch = vec![0.0f32; rows_per_member * widest];
+    let threaded = best_of(repeats, || {
+        for _ in 0..members {
+            for (l, &(i, o)) in dims.iter().enumerate() {
+                matmul_with(rows_per_member, o, i, &activations, &weights[l], &mut scratch, gemm::Parallelism::Rayon(threads));
+            }
+        }
+    });
+    let blocks: Vec<usize> = (0..members * rows_per_member.div_ceil(block)).collect();
+    let blocked = best_of(repeats, || {
+        blocks.par_iter().for_each(|_| {
+            let mut out = vec![0.0f32; block * widest];
+            for (l, &(i, o)) in dims.iter().enumerate() {
+                matmul(block, o, i, &activations, &weights[l], &mut out);
+            }
+        });
+    });
+    let blocked_flops = (blocks.len() * block) as f64 * shape.flops_per_row();
+    (flops / threaded).max(blocked_flops / blocked) / 1e9
+}

@@ -1,0 +1,76 @@
+//! Planner speed at the `paper` and `realtime-cpu` presets with the paper's 5 x 4x200 ensemble on
+//! the quadruped: ms per replan, model rows/s, and the share of the machine's GEMM ceiling (on the
+//! same layer shapes at the preset's rows per member) reached inside the whole CEM loop.
+
+use std::time::Instant;
+
+use anyhow::Result;
+use serde::Serialize;
+
+use super::model::gemm_ceiling_gflops;
+use crate::model::{DynamicsModel, FastEnsemble, ModelConfig, StateLayout};
+use crate::plan::{CemPlanner, EnsembleParticles, PlannerConfig, RewardSpec};
+
+#[derive(Debug, Clone, Serialize)]
+pub struct PlanBenchReport {
+    pub preset: String,
+    pub candidates: usize,
+    pub particles: usize,
+    pub horizon: usize,
+    pub iterations: usize,
+    /// Median wall time of one replan.
+    pub replan_ms: f64,
+    pub replan_ms_best: f64,
+    pub replans: usize,
+    /// Model rows (one member, one particle, one step) per second inside the CEM loop.
+    pub rows_per_s: f64,
+    pub gflops: f64,
+    pub ceiling_gflops: f64,
+    pub fraction_of_ceiling: f64,
+    /// The control period the realtime preset must fit, ms.
+    pub control_period_ms: f64,
+}
+
+pub fn run(preset: &str, replans: usize) -> Result<PlanBenchReport> {
+    let config = PlannerConfig::preset(preset).ok_or_else(|| anyhow::anyhow!("unknown preset `{preset}` (paper, realtime-cpu)"))?;
+    let model = DynamicsModel::new(ModelConfig::default(), StateLayout::quadruped())?;
+    let shape = DynamicsModel::net_shape(&model.config, &model.layout);
+    let particles = EnsembleParticles::new(FastEnsemble::from_model(&model));
+    let reward = RewardSpec::default().compile(0.04).map_err(anyhow::Error::msg)?;
+    let mut planner = CemPlanner::new(config.clone(), 8, shape.members)?;
+    let mut state = vec![0.0f32; 26];
+    state[2] = 0.35;
+    state[3] = 1.0;
+    state[10..18].copy_from_slice(&[0.6, -1.2, 0.6, -1.2, 0.6, -1.2, 0.6, -1.2]);
+    let context = vec![1.0f32; 8];
+    planner.plan(&particles, &reward, &state, &context)?; // warm-up
+    let mut times = Vec::new();
+    let mut rows = 0;
+    for _ in 0..replans.max(1) {
+        let began = Instant::now();
+        let plan = planner.plan(&particles, &reward, &state, &context)?;
+        times.push(began.elapsed().as_secs_f64());
+        rows += plan.model_rows;
+    }
+    let total: f64 = times.iter().sum();
+    times.sort_by(f64::total_cmp);
+    let rows_per_s = rows as f64 / total;
+    let gflops = rows_per_s * shape.flops_per_row() / 1e9;
+    let rows_per_member = config.candidates * config.particles / shape.members;
+    let ceiling_gflops = gemm_ceiling_gflops(&shape, rows_per_member, 10);
+    Ok(PlanBenchReport {
+        preset: preset.to_string(),
+        candidates: config.candidates,
+        particles: config.particles,
+        horizon: config.horizon,
+        iterations: config.iterations,
+        replan_ms: 1e3 * times[times.len() / 2],
+        replan_ms_best: 1e3 * times[0],
+        replans: times.len(),
+        rows_per_s,
+        gflops,
+        ceiling_gflops,
+        fraction_of_ceiling: gflops / ceiling_gflops,
+        control_period_ms: 40.0,
+    })
+}

@@ -1,0 +1,36 @@
+//! The dynamics model: a probabilistic ensemble of Gaussian MLPs (PETS) predicting the change of
+//! the state from (state, damage vector, action), trained with the paper's future-trajectory
+//! enhancement; plus the Vanilla DM baseline. Pure math: no bus code, file I/O only for
+//! checkpoints.
+//!
+//! - [`config`]: settings with the paper's defaults;
+//! - [`layout`]: which state numbers feed the model and how a prediction becomes a state;
+//! - [`replay`]: experience grouped in segments of constant episode and damage;
+//! - [`ensemble`]: the burn network (batched [B, in, out] weights);
+//! - [`train`]: the NLL / M-step loss, bootstrap, Adam, early stopping;
+//! - [`dynamics`]: the trained artifact and its reference prediction;
+//! - [`fast`]: the gemm-based inference path the planner uses;
+//! - [`checkpoint`]: safetensors save / load.
+
+pub mod checkpoint;
+pub mod config;
+pub mod dynamics;
+pub mod ensemble;
+pub mod error;
+pub mod fast;
+pub mod layout;
+pub mod normalizer;
+pub mod replay;
+pub mod train;
+
+pub use config::{ModelConfig, ModelKind};
+pub use dynamics::{DynamicsModel, Prediction};
+pub use error::ModelError;
+pub use fast::FastEnsemble;
+pub use layout::StateLayout;
+pub use normalizer::Normalizer;
+pub use replay::{ReplayBuffer, ReplayError, Segment};
+pub use train::{fit, TrainReport};
+
+#[cfg(test)]
+mod tests;

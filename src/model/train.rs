@@ -1,0 +1,404 @@
+//! Training: Gaussian NLL (Eq. 1) with future-trajectory enhancement (Eq. 2), bootstrap members,
+//! Adam, per-layer weight decay, log-variance bound penalty, validation split and early stopping.
+//!
+//! A training sample is a window of M consecutive recorded transitions. From the window's first
+//! recorded state the model rolls forward M steps on its own predicted means with the recorded
+//! actions; the loss averages, over the M steps, the NLL of each recorded next state given the
+//! model's predicted state before it. Gradients flow through the whole rollout. M = 1 is the
+//! ordinary one-step loss. Like PETS, the objective is mean-over-batch-and-dimensions, summed over
+//! members, of `(target - mean)^2 / var + log var` in normalised target units.
+
+use std::time::Instant;
+
+use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer};
+use burn::prelude::*;
+use rand::seq::SliceRandom;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+use super::config::ModelConfig;
+use super::dynamics::{cpu_device, DynamicsModel};
+use super::ensemble::EnsembleNet;
+use super::error::ModelError;
+use super::layout::StateLayout;
+use super::normalizer::Normalizer;
+use super::replay::{ReplayBuffer, WindowStart};
+
+/// Transitions per validation chunk: the split holds out whole chunks, and windows never straddle
+/// two chunks, so no validation transition is ever part of a training window.
+const CHUNK_STEPS: usize = 50;
+/// Windows per validation forward pass.
+const EVAL_BATCH: usize = 1024;
+
+/// What one `fit` did.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TrainReport {
+    pub epochs_run: usize,
+    /// Epoch (1-based) whose weights were kept.
+    pub best_epoch: usize,
+    /// Training objective per epoch (mean over batches).
+    pub train_loss: Vec<f64>,
+    /// Validation M-step objective per epoch (mean over members); empty without validation data.
+    pub validation_loss: Vec<f64>,
+    /// One-step Gaussian NLL per target dimension on the validation data with the kept weights
+    /// (mean over members; for the deterministic model, with unit variance).
+    pub validation_nll: Option<f64>,
+    /// One-step mean squared error of the mean prediction in normalised target units.
+    pub validation_mse: Option<f64>,
+    pub train_windows: usize,
+    pub validation_windows: usize,
+    pub gradient_steps: usize,
+    pub wall_seconds: f64,
+}
+
+/// Constants of the loss, as tensors on the training device.
+struct LossContext {
+    kept: Tensor<1, Int>,
+    input_mean: Tensor<3>,
+    input_std: Tensor<3>,
+    target_mean: Tensor<3>,
+    target_std: Tensor<3>,
+    quaternion: Option<usize>,
+    state_dim: usize,
+}
+
+/// A batch of windows as tensors: states[i] and actions[i] are [B, N, .] for step i.
+struct WindowBatch {
+    states: Vec<Tensor<3>>,
+    actions: Vec<Tensor<3>>,
+    context: Option<Tensor<3>>,
+}
+
+impl LossContext {
+    fn new(layout: &StateLayout, input_norm: &Normalizer, target_norm: &Normalizer, device: &Device) -> Self {
+        let row = |v: &[f32]| Tensor::<3>::from_data(TensorData::new(v.to_vec(), [1, 1, v.len()]), device);
+        let kept: Vec<i64> = layout.kept_inputs().iter().map(|&i| i as i64).collect();
+        let n = kept.len();
+        Self {
+            kept: Tensor::<1, Int>::from_data(TensorData::new(kept, [n]), device),
+            input_mean: row(&input_norm.mean),
+            input_std: row(&input_norm.std),
+            target_mean: row(&target_norm.mean),
+            target_std: row(&target_norm.std),
+            quaternion: layout.quaternion,
+            state_dim: layout.state_dim,
+        }
+    }
+
+    fn renormalise(&self, state: Tensor<3>) -> Tensor<3> {
+        let Some(q) = self.quaternion else { return state };
+        let quat = state.clone().narrow(2, q, 4);
+        let norm = quat.clone().square().sum_dim(2).sqrt() + 1e-8;
+        let mut parts = Vec::new();
+        if q > 0 {
+            parts.push(state.clone().narrow(2, 0, q));
+        }
+        parts.push(quat / norm);
+        if q + 4 < self.state_dim {
+            parts.push(state.narrow(2, q + 4, self.state_dim - q - 4));
+        }
+        Tensor::cat(parts, 2)
+    }
+
+    /// Mean over steps of per-step (mean over rows and dims, summed over members) loss; returns the
+    /// total and, for reporting, the first step's squared error and log-variance terms.
+    fn rollout_loss(&self, net: &EnsembleNet, batch: &WindowBatch) -> (Tensor<1>, Tensor<1>, Option<Tensor<1>>) {
+        let members = net.members() as f64;
+        let steps = batch.actions.len();
+        let mut predicted = batch.states[0].clone();
+        let mut total: Option<Tensor<1>> = None;
+        let mut first_sq = None;
+        let mut first_lv = None;
+        for i in 0..steps {
+            let mut features = vec![predicted.clone().select(2, self.kept.clone())];
+            if let Some(context) = &batch.context {
+                features.push(context.clone());
+            }
+            features.push(batch.actions[i].clone());
+            let x = (Tensor::cat(features, 2) - self.input_mean.clone()) / self.input_std.clone();
+            let (mean, logvar) = net.forward(x);
+            let target = (batch.states[i + 1].clone() - predicted.clone() - self.target_mean.clone()) / self.target_std.clone();
+            let squared = (target - mean.clone()).square();
+            let step_loss = match &logvar {
+                Some(lv) => (squared.clone() * lv.clone().neg().exp() + lv.clone()).mean(),
+                None => squared.clone().mean(),
+            }
+            .mul_scalar(members);
+            if i == 0 {
+                first_sq = Some(squared.mean());
+                first_lv = logvar.map(|lv| lv.mean());
+            }
+            total = Some(match total {
+                Some(t) => t + step_loss,
+                None => step_loss,
+            });
+            predicted = self.renormalise(predicted + mean * self.target_std.clone() + self.target_mean.clone());
+        }
+        let total = total.expect("at least one step").div_scalar(steps as f64);
+        (total, first_sq.expect("at least one step"), first_lv)
+    }
+}
+
+/// Gathers windows into tensors. `picks[b]` lists the windows member b trains on in this batch.
+fn gather(replay: &ReplayBuffer, picks: &[&[WindowStart]], steps: usize, use_context: bool, device: &Device) -> WindowBatch {
+    let b = picks.len();
+    let n = picks[0].len();
+    let (s, a, c) = (replay.state_dim, replay.action_dim, replay.context_dim);
+    let mut states: Vec<Vec<f32>> = (0..=steps).map(|_| Vec::with_capacity(b * n * s)).collect();
+    let mut actions: Vec<Vec<f32>> = (0..steps).map(|_| Vec::with_capacity(b * n * a)).collect();
+    let mut context = Vec::with_capacity(if use_context { b * n * c } else { 0 });
+    for member in picks {
+        for w in member.iter() {
+            for (i, buffer) in states.iter_mut().enumerate() {
+                buffer.extend_from_slice(replay.state(w.segment, w.step + i));
+            }
+            for (i, buffer) in actions.iter_mut().enumerate() {
+                buffer.extend_from_slice(replay.action(w.segment, w.step + i));
+            }
+            if use_context {
+                context.extend_from_slice(replay.context(w.segment));
+            }
+        }
+    }
+    let tensor = |v: Vec<f32>, width: usize| Tensor::<3>::from_data(TensorData::new(v, [b, n, width]), device);
+    WindowBatch {
+        states: states.into_iter().map(|v| tensor(v, s)).collect(),
+        actions: actions.into_iter().map(|v| tensor(v, a)).collect(),
+        context: use_context.then(|| tensor(context, c)),
+    }
+}
+
+/// Normalisers over every recorded transition: inputs (kept state, damage if used, action) and
+/// one-step state changes.
+fn fit_normalizers(model: &DynamicsModel, replay: &ReplayBuffer) -> (Normalizer, Normalizer) {
+    let layout = &model.layout;
+    let kept = layout.kept_inputs();
+    let width = model.input_dim();
+    let mut inputs = Vec::with_capacity(replay.len() * width);
+    let mut deltas = Vec::with_capacity(replay.len() * layout.state_dim);
+    let mut row = vec![0.0; width];
+    for (index, segment) in replay.segments().iter().enumerate() {
+        for step in 0..segment.len(replay.action_dim) {
+            let state = replay.state(index, step);
+            let next = replay.state(index, step + 1);
+            let context = model.config.use_damage.then(|| replay.context(index));
+            layout.write_input(&kept, state, context, replay.action(index, step), &mut row);
+            inputs.extend_from_slice(&row);
+            deltas.extend(next.iter().zip(state).map(|(n, s)| n - s));
+        }
+    }
+    (Normalizer::fit(&inputs, width), Normalizer::fit(&deltas, layout.state_dim))
+}
+
+/// Splits M-step windows into training and validation by whole chunks of `CHUNK_STEPS`.
+fn split_windows(windows: Vec<WindowStart>, steps: usize, fraction: f64, rng: &mut ChaCha8Rng) -> (Vec<WindowStart>, Vec<WindowStart>) {
+    let chunk_of = |w: &WindowStart| (w.segment, w.step / CHUNK_STEPS);
+    let mut chunks: Vec<(usize, usize)> = windows.iter().map(chunk_of).collect();
+    chunks.dedup();
+    let validation_chunks = ((chunks.len() as f64) * fraction).round() as usize;
+    if fraction <= 0.0 || chunks.len() < 2 || validation_chunks == 0 {
+        return (windows, Vec::new());
+    }
+    chunks.shuffle(rng);
+    let held_out: std::collections::HashSet<_> = chunks[..validation_chunks.min(chunks.len() - 1)].iter().copied().collect();
+    let mut train = Vec::new();
+    let mut validation = Vec::new();
+    for w in windows {
+        let first = chunk_of(&w);
+        let last = (w.segment, (w.step + steps - 1) / CHUNK_STEPS);
+        if first != last {
+            continue;
+        }
+        if held_out.contains(&first) {
+            validation.push(w);
+        } else {
+            train.push(w);
+        }
+    }
+    (train, validation)
+}
+
+/// Validation objective (mean over members) of `net` over `windows`, each member seeing every window.
+fn evaluate(net: &EnsembleNet, ctx: &LossContext, replay: &ReplayBuffer, windows: &[WindowStart], steps: usize, use_context: bool) -> (f64, f64, Option<f64>) {
+    let device = cpu_device();
+    let members = net.members();
+    let (mut loss_sum, mut sq_sum, mut lv_sum, mut count) = (0.0, 0.0, 0.0, 0.0);
+    for chunk in windows.chunks(EVAL_BATCH) {
+        let picks: Vec<&[WindowStart]> = (0..members).map(|_| chunk).collect();
+        let batch = gather(replay, &picks, steps, use_context, &device);
+        let (loss, sq, lv) = ctx.rollout_loss(net, &batch);
+        let weight = chunk.len() as f64;
+        loss_sum += scalar(&loss) / members as f64 * weight;
+        sq_sum += scalar(&sq) * weight;
+        if let Some(lv) = lv {
+            lv_sum += scalar(&lv) * weight;
+        }
+        count += weight;
+    }
+    let lv_mean = net.probabilistic().then_some(lv_sum / count);
+    (loss_sum / count, sq_sum / count, lv_mean)
+}
+
+fn scalar(t: &Tensor<1>) -> f64 {
+    t.to_data().convert::<f64>().try_to_vec::<f64>().expect("float scalar")[0]
+}
+
+/// One gradient step on the windows `picks[b]` for each member b; returns the updated network and
+/// the batch's fit loss (before weight decay and bound penalty).
+fn train_step(
+    net: EnsembleNet,
+    optimizer: &mut ModuleOptimizer,
+    ctx: &LossContext,
+    config: &ModelConfig,
+    replay: &ReplayBuffer,
+    picks: &[&[WindowStart]],
+    device: &Device,
+) -> (EnsembleNet, f64) {
+    let batch = gather(replay, picks, config.future_steps, config.use_damage, device);
+    let (fit_loss, _, _) = ctx.rollout_loss(&net, &batch);
+    let mut loss = fit_loss.clone() + net.weight_decay_loss(&config.weight_decay);
+    if let Some(spread) = net.logvar_bound_spread() {
+        loss = loss + spread.mul_scalar(config.logvar_bound_penalty);
+    }
+    let value = scalar(&fit_loss);
+    let grads = GradientsParams::from_grads(loss.backward(), &net);
+    (optimizer.step(config.learning_rate, net, grads), value)
+}
+
+/// Gradient steps per second at the model's batch size and M (for `hobble bench model`): batches
+/// are gathered and stepped exactly as in `fit`.
+pub fn gradient_step_rate(model: &DynamicsModel, replay: &ReplayBuffer, steps: usize) -> Result<f64, ModelError> {
+    let config = model.config.clone();
+    let windows = replay.windows(config.future_steps);
+    if windows.len() < config.batch_size {
+        return Err(ModelError::NotEnoughData { windows: windows.len(), steps: config.future_steps, needed: config.batch_size });
+    }
+    let device = cpu_device().autodiff();
+    let (input_norm, target_norm) = fit_normalizers(model, replay);
+    let ctx = LossContext::new(&model.layout, &input_norm, &target_norm, &device);
+    let mut net = model.net.clone().to_device(&device).train();
+    let mut optimizer = AdamConfig::new().init();
+    let picks_for = |k: usize| -> Vec<&[WindowStart]> {
+        (0..config.members())
+            .map(|b| {
+                let start = ((k * config.members() + b) * config.batch_size) % (windows.len() - config.batch_size + 1);
+                &windows[start..start + config.batch_size]
+            })
+            .collect()
+    };
+    (net, _) = train_step(net, &mut optimizer, &ctx, &config, replay, &picks_for(0), &device);
+    let began = Instant::now();
+    for k in 1..=steps.max(1) {
+        (net, _) = train_step(net, &mut optimizer, &ctx, &config, replay, &picks_for(k), &device);
+    }
+    Ok(steps.max(1) as f64 / began.elapsed().as_secs_f64())
+}
+
+/// Trains `model` on everything in `replay`, continuing from its current weights; refits the
+/// normalisers first. Keeps the weights of the best validation epoch.
+pub fn fit(model: &mut DynamicsModel, replay: &ReplayBuffer) -> Result<TrainReport, ModelError> {
+    let began = Instant::now();
+    let config = model.config.clone();
+    let layout = model.layout.clone();
+    if (replay.state_dim, replay.action_dim) != (layout.state_dim, layout.action_dim)
+        || (config.use_damage && replay.context_dim != layout.context_dim)
+    {
+        return Err(ModelError::Dimension { what: "replay state/action/context", got: replay.state_dim, expected: layout.state_dim });
+    }
+    let steps = config.future_steps;
+    let mut rng = ChaCha8Rng::seed_from_u64(config.seed ^ (model.fits.wrapping_mul(0x9e37_79b9_7f4a_7c15)));
+    let windows = replay.windows(steps);
+    let (train, validation) = split_windows(windows, steps, config.validation_fraction, &mut rng);
+    if train.len() < 2 {
+        return Err(ModelError::NotEnoughData { windows: train.len(), steps, needed: 2 });
+    }
+
+    let (input_norm, target_norm) = fit_normalizers(model, replay);
+    let train_device = cpu_device().autodiff();
+    let ctx = LossContext::new(&layout, &input_norm, &target_norm, &train_device);
+    let eval_ctx = LossContext::new(&layout, &input_norm, &target_norm, &cpu_device());
+
+    let members = config.members();
+    // Each member trains on its own bootstrap resample (with replacement); the vanilla model on the data itself.
+    let bootstraps: Vec<Vec<WindowStart>> = (0..members)
+        .map(|_| {
+            if config.probabilistic() {
+                (0..train.len()).map(|_| train[rng.gen_range(0..train.len())]).collect()
+            } else {
+                train.clone()
+            }
+        })
+        .collect();
+
+    let mut net = model.net.clone().to_device(&train_device).train();
+    let mut optimizer = AdamConfig::new().init();
+    let mut report = TrainReport {
+        epochs_run: 0,
+        best_epoch: 0,
+        train_loss: Vec::new(),
+        validation_loss: Vec::new(),
+        validation_nll: None,
+        validation_mse: None,
+        train_windows: train.len(),
+        validation_windows: validation.len(),
+        gradient_steps: 0,
+        wall_seconds: 0.0,
+    };
+    let mut best: Option<(f64, EnsembleNet)> = None;
+    let mut since_best = 0;
+    let batch_size = config.batch_size.min(train.len());
+    let mut orders = bootstraps;
+    for epoch in 1..=config.epochs {
+        for order in orders.iter_mut() {
+            order.shuffle(&mut rng);
+        }
+        let (mut epoch_loss, mut batches) = (0.0, 0);
+        for start in (0..train.len()).step_by(batch_size) {
+            let end = (start + batch_size).min(train.len());
+            let picks: Vec<&[WindowStart]> = orders.iter().map(|o| &o[start..end]).collect();
+            let value;
+            (net, value) = train_step(net, &mut optimizer, &ctx, &config, replay, &picks, &train_device);
+            if !value.is_finite() {
+                return Err(ModelError::Diverged(format!("loss became {value} in epoch {epoch}")));
+            }
+            epoch_loss += value;
+            batches += 1;
+            report.gradient_steps += 1;
+        }
+        report.epochs_run = epoch;
+        report.train_loss.push(epoch_loss / batches as f64);
+        let score = if validation.is_empty() {
+            epoch_loss / batches as f64
+        } else {
+            let (loss, _, _) = evaluate(&net.valid(), &eval_ctx, replay, &validation, steps, config.use_damage);
+            report.validation_loss.push(loss);
+            loss
+        };
+        if best.as_ref().is_none_or(|(b, _)| score < *b) {
+            best = Some((score, net.clone()));
+            report.best_epoch = epoch;
+            since_best = 0;
+        } else {
+            since_best += 1;
+            if config.patience > 0 && since_best >= config.patience {
+                break;
+            }
+        }
+    }
+    let (_, best_net) = best.expect("at least one epoch ran");
+    model.net = best_net.valid();
+    model.input_norm = input_norm;
+    model.target_norm = target_norm;
+    model.fits += 1;
+    if !validation.is_empty() {
+        // One-step scores on the first transition of every validation window. For the Gaussian
+        // model the objective is E[sq / var + log var] per dimension, so the NLL per dimension is
+        // half of it plus 0.5 log 2 pi; for the deterministic model the variance is taken as 1.
+        let (loss, mse, _) = evaluate(&model.net, &eval_ctx, replay, &validation, 1, config.use_damage);
+        report.validation_mse = Some(mse);
+        report.validation_nll = Some(0.5 * (loss + (2.0 * std::f64::consts::PI).ln()));
+    }
+    report.wall_seconds = began.elapsed().as_secs_f64();
+    Ok(report)
+}

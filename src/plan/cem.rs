@@ -1,0 +1,318 @@
+//! Model-predictive control by the Cross-Entropy Method over action sequences, each candidate
+//! scored by Monte-Carlo particles (the paper's Eq. 4: mean over particles of the summed reward).
+//!
+//! Particles are bound to ensemble members (TS-inf: particle p uses member p mod B for the whole
+//! horizon; TS1 reshuffles the binding every step). All candidates x particles go through the
+//! model together, one horizon step at a time. Candidates come from a normal truncated at 2 std
+//! whose variance is capped by the distance to the action bounds (PETS); elites refit the mean and
+//! variance with momentum; the first action of the final mean is executed and the mean, shifted
+//! one step, warm-starts the next plan.
+
+use std::time::Instant;
+
+use rand::seq::SliceRandom;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rand_distr::{Distribution, StandardNormal};
+use serde::{Deserialize, Serialize};
+
+use super::particles::ParticleModel;
+use super::reward::Reward;
+use crate::model::ModelError;
+
+/// How particles are bound to ensemble members.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Propagation {
+    /// Each particle keeps its member for the whole horizon (the paper's choice).
+    TsInf,
+    /// Members are reshuffled among a candidate's particles every step.
+    Ts1,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct PlannerConfig {
+    /// Steps planned ahead (H).
+    pub horizon: usize,
+    /// Action sequences sampled per iteration (N).
+    pub candidates: usize,
+    /// Particles per candidate (P); a multiple of the ensemble size.
+    pub particles: usize,
+    /// CEM iterations per plan (I).
+    pub iterations: usize,
+    /// Share of candidates kept as elites.
+    pub elite_fraction: f64,
+    /// Momentum: new = alpha * old + (1 - alpha) * elite statistic.
+    pub alpha: f64,
+    /// Standard deviation of the first iteration's sampling distribution.
+    pub initial_std: f64,
+    /// Stop iterating once every std falls below this.
+    pub min_std: f64,
+    pub propagation: Propagation,
+    /// Sample each member's predicted Gaussian (true, PETS) or propagate means only.
+    pub sample_noise: bool,
+    /// Start each plan from the previous plan's mean shifted by one step.
+    pub warm_start: bool,
+    pub seed: u64,
+}
+
+impl Default for PlannerConfig {
+    fn default() -> Self {
+        Self::paper()
+    }
+}
+
+impl PlannerConfig {
+    /// The paper's Table I: 200 candidates, 20 particles, horizon 30, 5 iterations.
+    pub fn paper() -> Self {
+        Self {
+            horizon: 30,
+            candidates: 200,
+            particles: 20,
+            iterations: 5,
+            elite_fraction: 0.2,
+            alpha: 0.1,
+            initial_std: 0.5,
+            min_std: 0.01,
+            propagation: Propagation::TsInf,
+            sample_noise: true,
+            warm_start: true,
+            seed: 0,
+        }
+    }
+
+    /// Sized so that one replan fits in a 0.04 s control period on this repository's 2-core
+    /// reference machine with the paper's 5 x 4x200 ensemble (see BENCHMARKS.md for the numbers).
+    pub fn realtime_cpu() -> Self {
+        Self { horizon: 10, candidates: 100, particles: 5, iterations: 2, ..Self::paper() }
+    }
+
+    pub fn preset(name: &str) -> Option<Self> {
+        match name {
+            "paper" => Some(Self::paper()),
+            "realtime-cpu" => Some(Self::realtime_cpu()),
+            _ => None,
+        }
+    }
+
+    pub fn elites(&self) -> usize {
+        ((self.candidates as f64 * self.elite_fraction).round() as usize).clamp(1, self.candidates)
+    }
+
+    /// Model rows (one member, one particle, one step) per plan at the full iteration budget.
+    pub fn rows_per_plan(&self) -> usize {
+        self.candidates * self.particles * self.horizon * self.iterations
+    }
+
+    /// Checks the config against an ensemble of `members`; the error names the key.
+    pub fn validate(&self, members: usize) -> Result<(), String> {
+        for (key, value) in [("horizon", self.horizon), ("candidates", self.candidates), ("particles", self.particles), ("iterations", self.iterations)] {
+            if value == 0 {
+                return Err(format!("`{key}` must be at least 1"));
+            }
+        }
+        if members == 0 || self.particles % members != 0 {
+            return Err(format!("`particles` ({}) must be a multiple of the ensemble size ({members})", self.particles));
+        }
+        if !(self.elite_fraction > 0.0 && self.elite_fraction <= 1.0) {
+            return Err("`elite_fraction` must be in (0, 1]".into());
+        }
+        if !(0.0..1.0).contains(&self.alpha) {
+            return Err("`alpha` must be in [0, 1)".into());
+        }
+        if !(self.initial_std.is_finite() && self.initial_std > 0.0) || !(self.min_std.is_finite() && self.min_std >= 0.0) {
+            return Err("`initial_std` must be positive and `min_std` non-negative".into());
+        }
+        Ok(())
+    }
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum PlanError {
+    #[error("invalid planner config: {0}")]
+    Config(String),
+    #[error("state has {got} values, the model expects {expected}")]
+    StateDimension { got: usize, expected: usize },
+    #[error("state contains a non-finite value at index {0}")]
+    StateNotFinite(usize),
+    #[error(transparent)]
+    Model(#[from] ModelError),
+}
+
+/// The outcome of one plan.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Plan {
+    /// The action to execute now: the first step of the final mean.
+    pub action: Vec<f32>,
+    /// The whole final mean sequence, [H, A].
+    pub sequence: Vec<f32>,
+    pub iterations: usize,
+    /// Mean score of the elites after each iteration.
+    pub elite_scores: Vec<f32>,
+    /// Best candidate score seen.
+    pub best_score: f32,
+    /// Candidates whose score was NaN or infinite (treated as -infinity).
+    pub invalid_scores: usize,
+    /// Model rows evaluated.
+    pub model_rows: usize,
+    pub seconds: f64,
+}
+
+pub struct CemPlanner {
+    config: PlannerConfig,
+    action_dim: usize,
+    mean: Vec<f32>,
+    rng: ChaCha8Rng,
+}
+
+impl CemPlanner {
+    pub fn new(config: PlannerConfig, action_dim: usize, members: usize) -> Result<Self, PlanError> {
+        config.validate(members).map_err(PlanError::Config)?;
+        let rng = ChaCha8Rng::seed_from_u64(config.seed);
+        Ok(Self { mean: vec![0.0; config.horizon * action_dim], config, action_dim, rng })
+    }
+
+    pub fn config(&self) -> &PlannerConfig {
+        &self.config
+    }
+
+    /// Forgets the warm start (e.g. at the start of an episode).
+    pub fn reset(&mut self) {
+        self.mean.iter_mut().for_each(|m| *m = 0.0);
+    }
+
+    /// Plans from `state` with the damage vector `context`.
+    pub fn plan(&mut self, model: &dyn ParticleModel, reward: &dyn Reward, state: &[f32], context: &[f32]) -> Result<Plan, PlanError> {
+        let began = Instant::now();
+        let cfg = self.config.clone();
+        cfg.validate(model.members()).map_err(PlanError::Config)?;
+        let (s_dim, a_dim) = (model.state_dim(), self.action_dim);
+        if state.len() != s_dim {
+            return Err(PlanError::StateDimension { got: state.len(), expected: s_dim });
+        }
+        if let Some(i) = state.iter().position(|v| !v.is_finite()) {
+            return Err(PlanError::StateNotFinite(i));
+        }
+        if !cfg.warm_start {
+            self.reset();
+        }
+        let (n, p, h, b) = (cfg.candidates, cfg.particles, cfg.horizon, model.members());
+        let per_member = n * p / b;
+        let rows = n * p;
+        let seq_len = h * a_dim;
+        let mut mean = self.mean.clone();
+        let mut var = vec![(cfg.initial_std * cfg.initial_std) as f32; seq_len];
+        let elites = cfg.elites();
+
+        let mut candidates = vec![0.0f32; n * seq_len];
+        let mut scores = vec![0.0f32; n];
+        let mut returns = vec![0.0f32; rows];
+        let mut states = vec![0.0f32; rows * s_dim];
+        let mut next = vec![0.0f32; rows * s_dim];
+        let mut actions = vec![0.0f32; rows * a_dim];
+        let mut rewards = vec![0.0f32; rows];
+        // Row r holds a particle of candidate `candidate_of[r]`: member-major, then candidate, then slot.
+        let slots = p / b;
+        let candidate_of: Vec<usize> = (0..rows).map(|r| (r % per_member) / slots).collect();
+        let mut plan = Plan { action: Vec::new(), sequence: Vec::new(), iterations: 0, elite_scores: Vec::new(), best_score: f32::NEG_INFINITY, invalid_scores: 0, model_rows: 0, seconds: 0.0 };
+        let mut order: Vec<usize> = (0..n).collect();
+        let mut permutation: Vec<usize> = (0..p).collect();
+
+        for _ in 0..cfg.iterations {
+            // Sample candidates from the truncated normal, variance capped by the bounds.
+            for (j, (m, v)) in mean.iter().zip(&var).enumerate() {
+                let to_bound = (m + 1.0).min(1.0 - m).max(0.0);
+                let sd = v.min((to_bound / 2.0).powi(2)).sqrt();
+                for c in 0..n {
+                    let z = loop {
+                        let z: f32 = StandardNormal.sample(&mut self.rng);
+                        if z.abs() <= 2.0 {
+                            break z;
+                        }
+                    };
+                    candidates[c * seq_len + j] = (m + sd * z).clamp(-1.0, 1.0);
+                }
+            }
+
+            // Roll every candidate's particles through the model.
+            for row in states.chunks_exact_mut(s_dim) {
+                row.copy_from_slice(state);
+            }
+            returns.iter_mut().for_each(|r| *r = 0.0);
+            for t in 0..h {
+                for (r, a) in actions.chunks_exact_mut(a_dim).enumerate() {
+                    let c = candidate_of[r];
+                    a.copy_from_slice(&candidates[c * seq_len + t * a_dim..c * seq_len + (t + 1) * a_dim]);
+                }
+                let seed = cfg.sample_noise.then(|| self.rng.gen::<u64>());
+                model.propagate(context, &states, &actions, per_member, &mut next, seed)?;
+                rewards.iter_mut().for_each(|r| *r = 0.0);
+                reward.accumulate(&states, &actions, &next, &mut rewards);
+                returns.iter_mut().zip(&rewards).for_each(|(total, r)| *total += r);
+                std::mem::swap(&mut states, &mut next);
+                if cfg.propagation == Propagation::Ts1 && t + 1 < h {
+                    self.reshuffle_members(&mut states, &mut next, n, p, b, s_dim, &mut permutation);
+                }
+                plan.model_rows += rows;
+            }
+
+            // Score = mean over particles of the summed reward; non-finite scores never win.
+            scores.iter_mut().for_each(|s| *s = 0.0);
+            for (r, total) in returns.iter().enumerate() {
+                scores[candidate_of[r]] += total / p as f32;
+            }
+            for s in scores.iter_mut() {
+                if !s.is_finite() {
+                    *s = f32::NEG_INFINITY;
+                    plan.invalid_scores += 1;
+                }
+            }
+            order.sort_unstable_by(|&x, &y| scores[y].total_cmp(&scores[x]));
+            let valid = order.iter().take(elites).filter(|&&c| scores[c].is_finite()).count();
+            plan.iterations += 1;
+            if valid == 0 {
+                plan.elite_scores.push(f32::NEG_INFINITY);
+                continue;
+            }
+            plan.best_score = plan.best_score.max(scores[order[0]]);
+            let elite = &order[..valid];
+            plan.elite_scores.push(elite.iter().map(|&c| scores[c]).sum::<f32>() / valid as f32);
+            let alpha = cfg.alpha as f32;
+            for j in 0..seq_len {
+                let mu = elite.iter().map(|&c| candidates[c * seq_len + j]).sum::<f32>() / valid as f32;
+                let v = elite.iter().map(|&c| (candidates[c * seq_len + j] - mu).powi(2)).sum::<f32>() / valid as f32;
+                mean[j] = alpha * mean[j] + (1.0 - alpha) * mu;
+                var[j] = alpha * var[j] + (1.0 - alpha) * v;
+            }
+            if var.iter().all(|v| v.sqrt() < cfg.min_std as f32) {
+                break;
+            }
+        }
+
+        plan.action = mean[..a_dim].to_vec();
+        plan.sequence = mean.clone();
+        // Warm start: shift by one step, the new last step at the centre of the range.
+        self.mean[..seq_len - a_dim].copy_from_slice(&mean[a_dim..]);
+        self.mean[seq_len - a_dim..].iter_mut().for_each(|m| *m = 0.0);
+        plan.seconds = began.elapsed().as_secs_f64();
+        Ok(plan)
+    }
+
+    /// TS1: moves each candidate's particles to a random permutation of its slots, so that each
+    /// particle meets a random member at the next step.
+    #[allow(clippy::too_many_arguments)]
+    fn reshuffle_members(&mut self, states: &mut Vec<f32>, scratch: &mut Vec<f32>, n: usize, p: usize, b: usize, s_dim: usize, permutation: &mut [usize]) {
+        let slots = p / b;
+        let per_member = n * slots;
+        let row_of = |c: usize, k: usize| (k / slots) * per_member + c * slots + k % slots;
+        for c in 0..n {
+            permutation.shuffle(&mut self.rng);
+            for (k, &to) in permutation.iter().enumerate() {
+                let (from, to) = (row_of(c, k), row_of(c, to));
+                scratch[to * s_dim..(to + 1) * s_dim].copy_from_slice(&states[from * s_dim..(from + 1) * s_dim]);
+            }
+        }
+        std::mem::swap(states, scratch);
+    }
+}

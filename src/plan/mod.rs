@@ -1,0 +1,20 @@
+//! Planning: CEM model-predictive control over a particle model, with rewards as data. Pure math:
+//! no bus or file code, so the experiment runner and the planner service share it.
+//!
+//! - [`particles`]: the seam to the model ("advance a batch of particles one step");
+//! - [`reward`]: reward specs and their compiled, batched form;
+//! - [`cem`]: the Cross-Entropy Method planner (TS-inf / TS1 particles, warm start);
+//! - [`mpc`]: the planner as a `sim::Policy`.
+
+pub mod cem;
+pub mod mpc;
+pub mod particles;
+pub mod reward;
+
+pub use cem::{CemPlanner, Plan, PlanError, PlannerConfig, Propagation};
+pub use mpc::MpcPolicy;
+pub use particles::{EnsembleParticles, ParticleModel};
+pub use reward::{Objective, QuadrupedReward, Reward, RewardSpec};
+
+#[cfg(test)]
+mod tests;

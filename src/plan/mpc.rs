@@ -1,0 +1,71 @@
+//! The planner as a [`Policy`]: replan from every observation and execute the first action.
+
+use std::sync::Arc;
+
+use super::cem::{CemPlanner, Plan, PlanError, PlannerConfig};
+use super::particles::ParticleModel;
+use super::reward::{QuadrupedReward, RewardSpec};
+use crate::sim::{Observation, Policy, NUM_MOTORS};
+
+/// Model-predictive control with CEM. The model sees the damage vector from each observation;
+/// the reward can be swapped between two plans.
+pub struct MpcPolicy {
+    planner: CemPlanner,
+    model: Arc<dyn ParticleModel + Send>,
+    reward: QuadrupedReward,
+    control_period: f64,
+    /// The last plan's statistics.
+    pub last_plan: Option<Plan>,
+    /// Plans that failed (the robot then holds the stand pose for that step).
+    pub failed_plans: u64,
+}
+
+impl MpcPolicy {
+    pub fn new(config: PlannerConfig, model: Arc<dyn ParticleModel + Send>, reward: &RewardSpec, control_period: f64) -> Result<Self, PlanError> {
+        let planner = CemPlanner::new(config, model.action_dim(), model.members())?;
+        let reward = reward.compile(control_period).map_err(PlanError::Config)?;
+        Ok(Self { planner, model, reward, control_period, last_plan: None, failed_plans: 0 })
+    }
+
+    /// Takes effect at the next plan. The warm start is dropped: it was optimised for the old
+    /// reward and would only slow the search for the new one.
+    pub fn set_reward(&mut self, spec: &RewardSpec) -> Result<(), PlanError> {
+        self.reward = spec.compile(self.control_period).map_err(PlanError::Config)?;
+        self.planner.reset();
+        Ok(())
+    }
+
+    /// Replaces the model (e.g. after retraining); the warm start is kept.
+    pub fn set_model(&mut self, model: Arc<dyn ParticleModel + Send>) -> Result<(), PlanError> {
+        self.planner.config().validate(model.members()).map_err(PlanError::Config)?;
+        self.model = model;
+        Ok(())
+    }
+
+    pub fn plan(&mut self, observation: &Observation) -> Result<Plan, PlanError> {
+        let state: Vec<f32> = observation.state.iter().map(|&v| v as f32).collect();
+        let context: Vec<f32> = observation.damage.iter().map(|&v| v as f32).collect();
+        self.planner.plan(self.model.as_ref(), &self.reward, &state, &context)
+    }
+}
+
+impl Policy for MpcPolicy {
+    fn act(&mut self, observation: &Observation, _step: u64) -> [f64; NUM_MOTORS] {
+        match self.plan(observation) {
+            Ok(plan) => {
+                let action = std::array::from_fn(|i| plan.action[i] as f64);
+                self.last_plan = Some(plan);
+                action
+            }
+            Err(error) => {
+                self.failed_plans += 1;
+                tracing::warn!(%error, "planning failed; holding the stand pose for this step");
+                [0.0; NUM_MOTORS]
+            }
+        }
+    }
+
+    fn reset(&mut self, _seed: u64) {
+        self.planner.reset();
+    }
+}

@@ -1,0 +1,121 @@
+//! The planner's one view of a dynamics model: "advance a batch of particles one step".
+
+use rand::SeedableRng;
+use rand_distr::{Distribution, StandardNormal};
+use rand_xoshiro::Xoshiro256PlusPlus;
+use rayon::prelude::*;
+use std::sync::Mutex;
+
+use crate::model::{FastEnsemble, ModelError};
+
+/// Rows per chunk of parallel noise sampling; each chunk has its own RNG stream seeded from the
+/// call's seed and the chunk index, so results do not depend on the number of threads.
+const NOISE_CHUNK_ROWS: usize = 256;
+
+/// A model the planner can roll particles through. Rows are grouped by ensemble member: rows
+/// `[b * n, (b + 1) * n)` go through member `b`.
+pub trait ParticleModel: Sync {
+    fn state_dim(&self) -> usize;
+    fn action_dim(&self) -> usize;
+    /// Ensemble members; particles are bound to members.
+    fn members(&self) -> usize;
+    /// Writes the next state of every row into `next`. `context` is the damage vector, the same
+    /// for every row. With `noise_seed`, the next state is sampled from each member's predicted
+    /// Gaussian (aleatoric noise, as PETS); without, it is the predicted mean. Non-finite inputs
+    /// are not an error here: they propagate, and the planner scores them as invalid.
+    fn propagate(
+        &self,
+        context: &[f32],
+        states: &[f32],
+        actions: &[f32],
+        rows_per_member: usize,
+        next: &mut [f32],
+        noise_seed: Option<u64>,
+    ) -> Result<(), ModelError>;
+}
+
+/// [`FastEnsemble`] as a particle model.
+pub struct EnsembleParticles {
+    model: FastEnsemble,
+    buffers: Mutex<(Vec<f32>, Vec<f32>, Vec<f32>)>,
+}
+
+impl EnsembleParticles {
+    pub fn new(model: FastEnsemble) -> Self {
+        Self { model, buffers: Mutex::new((Vec::new(), Vec::new(), Vec::new())) }
+    }
+
+    pub fn model(&self) -> &FastEnsemble {
+        &self.model
+    }
+}
+
+impl ParticleModel for EnsembleParticles {
+    fn state_dim(&self) -> usize {
+        self.model.layout().state_dim
+    }
+
+    fn action_dim(&self) -> usize {
+        self.model.layout().action_dim
+    }
+
+    fn members(&self) -> usize {
+        self.model.members()
+    }
+
+    fn propagate(
+        &self,
+        context: &[f32],
+        states: &[f32],
+        actions: &[f32],
+        rows_per_member: usize,
+        next: &mut [f32],
+        noise_seed: Option<u64>,
+    ) -> Result<(), ModelError> {
+        let layout = self.model.layout();
+        let (s, a, c) = (layout.state_dim, layout.action_dim, layout.context_dim);
+        let rows = self.model.members() * rows_per_member;
+        if states.len() != rows * s || next.len() != rows * s {
+            return Err(ModelError::Dimension { what: "particle states", got: states.len(), expected: rows * s });
+        }
+        if actions.len() != rows * a {
+            return Err(ModelError::Dimension { what: "particle actions", got: actions.len(), expected: rows * a });
+        }
+        if self.model.uses_context() && context.len() != c {
+            return Err(ModelError::Dimension { what: "damage vector", got: context.len(), expected: c });
+        }
+        let mut guard = self.buffers.lock().unwrap_or_else(|poisoned| poisoned.into_inner());
+        let (inputs, outputs, contexts) = &mut *guard;
+        let width_in = self.model.input_dim();
+        let width_out = if self.model.probabilistic() { 2 * s } else { s };
+        inputs.resize(rows * width_in, 0.0);
+        outputs.resize(rows * width_out, 0.0);
+        if self.model.uses_context() {
+            contexts.clear();
+            (0..rows).for_each(|_| contexts.extend_from_slice(context));
+        }
+        self.model.write_inputs(states, contexts, actions, rows, inputs);
+        self.model.forward(inputs, rows_per_member, outputs)?;
+        let sample = noise_seed.filter(|_| self.model.probabilistic());
+        let outputs = &*outputs;
+        next.par_chunks_mut(NOISE_CHUNK_ROWS * s).enumerate().for_each(|(chunk, next_chunk)| {
+            let mut rng = sample.map(|seed| Xoshiro256PlusPlus::seed_from_u64(seed ^ (chunk as u64).wrapping_mul(0x9e37_79b9_7f4a_7c15)));
+            let first = chunk * NOISE_CHUNK_ROWS;
+            for (k, out_state) in next_chunk.chunks_exact_mut(s).enumerate() {
+                let r = first + k;
+                let out = &outputs[r * width_out..(r + 1) * width_out];
+                let state = &states[r * s..(r + 1) * s];
+                for j in 0..s {
+                    let mut delta = out[j];
+                    if let Some(rng) = rng.as_mut() {
+                        let z: f32 = StandardNormal.sample(rng);
+                        delta += (0.5 * out[s + j]).exp() * z;
+                    }
+                    out_state[j] = state[j] + delta;
+                }
+                layout.renormalise(out_state);
+            }
+        });
+        Ok(())
+    }
+}

@@ -1,0 +1,194 @@
+//! Rewards are data: a [`RewardSpec`] (serde, swappable between two plans) is compiled into a
+//! [`Reward`] that scores a batch of predicted transitions.
+
+use serde::{Deserialize, Serialize};
+
+use crate::sim::observation::{JOINT_POS, QUAT};
+
+/// Scores predicted transitions. Implementations must be pure functions of their inputs.
+pub trait Reward: Sync {
+    /// `states`, `next_states`: [rows, S]; `actions`: [rows, A]; adds each row's reward to `out`.
+    fn accumulate(&self, states: &[f32], actions: &[f32], next_states: &[f32], out: &mut [f32]);
+}
+
+/// What the robot should do.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
+pub enum Objective {
+    /// Torso velocity along world +x, m/s (the paper's reward).
+    ForwardVelocity,
+    /// Torso velocity along a commanded heading, degrees counter-clockwise from +x.
+    HeadingVelocity { heading_deg: f64 },
+    /// Hold a speed along a heading: reward = -(v - speed)^2.
+    TargetSpeed { speed: f64, heading_deg: f64 },
+}
+
+/// A reward: one objective plus optional penalties. Defaults: forward velocity, no penalties.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct RewardSpec {
+    pub objective: Objective,
+    /// Weight of the control effort penalty, times the sum of squared actions.
+    pub control_cost: f64,
+    /// Weight of the tilt penalty, times (1 - cos tilt) of the torso.
+    pub tilt_cost: f64,
+    /// Torso height to hold, m; penalised as height_cost * (z - height)^2 when set.
+    pub height_target: Option<f64>,
+    pub height_cost: f64,
+}
+
+impl Default for RewardSpec {
+    fn default() -> Self {
+        Self { objective: Objective::ForwardVelocity, control_cost: 0.0, tilt_cost: 0.0, height_target: None, height_cost: 0.0 }
+    }
+}
+
+impl RewardSpec {
+    /// Velocity along a heading (the `hobble reward --heading` shortcut).
+    pub fn heading(heading_deg: f64) -> Self {
+        Self { objective: Objective::HeadingVelocity { heading_deg }, ..Self::default() }
+    }
+
+    pub fn validate(&self) -> Result<(), String> {
+        let finite = |name: &str, v: f64| if v.is_finite() { Ok(()) } else { Err(format!("`{name}` must be finite")) };
+        match &self.objective {
+            Objective::ForwardVelocity => {}
+            Objective::HeadingVelocity { heading_deg } => finite("heading_deg", *heading_deg)?,
+            Objective::TargetSpeed { speed, heading_deg } => {
+                finite("speed", *speed)?;
+                finite("heading_deg", *heading_deg)?;
+            }
+        }
+        for (name, weight) in [("control_cost", self.control_cost), ("tilt_cost", self.tilt_cost), ("height_cost", self.height_cost)] {
+            finite(name, weight)?;
+            if weight < 0.0 {
+                return Err(format!("`{name}` must not be negative"));
+            }
+        }
+        if let Some(h) = self.height_target {
+            finite("height_target", h)?;
+        }
+        Ok(())
+    }
+
+    /// The reward for hobble's quadruped state layout and a control period of `dt` seconds.
+    pub fn compile(&self, dt: f64) -> Result<QuadrupedReward, String> {
+        self.validate()?;
+        if !(dt.is_finite() && dt > 0.0) {
+            return Err("the control period must be positive".into());
+        }
+        let (direction, target) = match self.objective {
+            Objective::ForwardVelocity => ((1.0, 0.0), None),
+            Objective::HeadingVelocity { heading_deg } => (unit(heading_deg), None),
+            Objective::TargetSpeed { speed, heading_deg } => (unit(heading_deg), Some(speed as f32)),
+        };
+        Ok(QuadrupedReward {
+            direction: (direction.0 as f32, direction.1 as f32),
+            target_speed: target,
+            inverse_dt: (1.0 / dt) as f32,
+            control_cost: self.control_cost as f32,
+            tilt_cost: self.tilt_cost as f32,
+            height: self.height_target.map(|h| (h as f32, self.height_cost as f32)),
+        })
+    }
+}
+
+fn unit(heading_deg: f64) -> (f64, f64) {
+    let h = heading_deg.to_radians();
+    (h.cos(), h.sin())
+}
+
+/// A compiled [`RewardSpec`] for the quadruped's 26-float state.
+#[derive(Debug, Clone, PartialEq)]
+pub struct QuadrupedReward {
+    direction: (f32, f32),
+    target_speed: Option<f32>,
+    inverse_dt: f32,
+    control_cost: f32,
+    tilt_cost: f32,
+    height: Option<(f32, f32)>,
+}
+
+const STATE_DIM: usize = crate::sim::STATE_DIM;
+const _: () = assert!(JOINT_POS.start == 10 && QUAT.start == 3);
+
+impl Reward for QuadrupedReward {
+    fn accumulate(&self, states: &[f32], actions: &[f32], next_states: &[f32], out: &mut [f32]) {
+        let action_dim = actions.len() / out.len().max(1);
+        for (r, reward) in out.iter_mut().enumerate() {
+            let s = &states[r * STATE_DIM..(r + 1) * STATE_DIM];
+            let n = &next_states[r * STATE_DIM..(r + 1) * STATE_DIM];
+            // Mean velocity over the control period, as the environment's own reward.
+            let speed = ((n[0] - s[0]) * self.direction.0 + (n[1] - s[1]) * self.direction.1) * self.inverse_dt;
+            let mut value = match self.target_speed {
+                None => speed,
+                Some(target) => -(speed - target).powi(2),
+            };
+            if self.control_cost > 0.0 {
+                let a = &actions[r * action_dim..(r + 1) * action_dim];
+                value -= self.control_cost * a.iter().map(|v| v * v).sum::<f32>();
+            }
+            if self.tilt_cost > 0.0 {
+                // cos(tilt) = world-z component of the torso's up axis = 1 - 2 (qx^2 + qy^2).
+                let q = &n[QUAT];
+                let norm2 = q.iter().map(|v| v * v).sum::<f32>().max(1e-12);
+                let cos_tilt = 1.0 - 2.0 * (q[1] * q[1] + q[2] * q[2]) / norm2;
+                value -= self.tilt_cost * (1.0 - cos_tilt);
+            }
+            if let Some((height, weight)) = self.height {
+                value -= weight * (n[2] - height).powi(2);
+            }
+            *reward += value;
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn state(x: f32, y: f32, z: f32, quat: [f32; 4]) -> Vec<f32> {
+        let mut s = vec![0.0; STATE_DIM];
+        s[0] = x;
+        s[1] = y;
+        s[2] = z;
+        s[3..7].copy_from_slice(&quat);
+        s
+    }
+
+    #[test]
+    fn objectives_score_motion_along_their_heading() {
+        let upright = [1.0, 0.0, 0.0, 0.0];
+        let before = state(0.0, 0.0, 0.35, upright);
+        let after = state(0.04, 0.0, 0.35, upright); // 1 m/s along +x over 0.04 s
+        let action = vec![0.0; 8];
+        let score = |spec: RewardSpec| {
+            let mut out = [0.0];
+            spec.compile(0.04).unwrap().accumulate(&before, &action, &after, &mut out);
+            out[0]
+        };
+        assert!((score(RewardSpec::default()) - 1.0).abs() < 1e-5);
+        assert!((score(RewardSpec::heading(180.0)) + 1.0).abs() < 1e-5);
+        assert!(score(RewardSpec::heading(90.0)).abs() < 1e-5);
+        let hold = RewardSpec { objective: Objective::TargetSpeed { speed: 0.5, heading_deg: 0.0 }, ..RewardSpec::default() };
+        assert!((score(hold) + 0.25).abs() < 1e-5);
+
+        let tilted = state(0.04, 0.0, 0.35, [0.9238795, 0.3826834, 0.0, 0.0]); // rolled 45 degrees
+        let penalised = RewardSpec { tilt_cost: 1.0, ..RewardSpec::default() };
+        let mut out = [0.0];
+        penalised.compile(0.04).unwrap().accumulate(&before, &action, &tilted, &mut out);
+        assert!((out[0] - (1.0 - (1.0 - std::f32::consts::FRAC_1_SQRT_2))).abs() < 1e-4);
+    }
+
+    #[test]
+    fn specs_round_trip_through_toml_and_reject_bad_values() {
+        let spec = RewardSpec { objective: Objective::HeadingVelocity { heading_deg: 90.0 }, control_cost: 0.01, ..RewardSpec::default() };
+        let text = toml::to_string(&spec).unwrap();
+        assert_eq!(toml::from_str::<RewardSpec>(&text).unwrap(), spec);
+        let bad = RewardSpec { control_cost: -1.0, ..RewardSpec::default() };
+        assert!(bad.compile(0.04).unwrap_err().contains("control_cost"));
+        let nan = RewardSpec::heading(f64::NAN);
+        assert!(nan.compile(0.04).unwrap_err().contains("heading_deg"));
+        assert!(toml::from_str::<RewardSpec>("speed_bonus = 3").is_err());
+    }
+}

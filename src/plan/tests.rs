@@ -1,0 +1,233 @@
+//! The planner on models whose optimum is known in closed form, and on the real simulator.
+
+use std::sync::Arc;
+
+use super::*;
+use crate::model::ModelError;
+
+/// A quadruped-shaped point mass: action components 0 and 1 are the torso's x and y velocity for
+/// the step (m/s); nothing else moves. Optionally returns NaN when action 0 exceeds a threshold.
+struct ToyWalker {
+    members: usize,
+    dt: f32,
+    nan_above: Option<f32>,
+}
+
+impl ParticleModel for ToyWalker {
+    fn state_dim(&self) -> usize {
+        26
+    }
+    fn action_dim(&self) -> usize {
+        8
+    }
+    fn members(&self) -> usize {
+        self.members
+    }
+    fn propagate(&self, _: &[f32], states: &[f32], actions: &[f32], _: usize, next: &mut [f32], _: Option<u64>) -> Result<(), ModelError> {
+        next.copy_from_slice(states);
+        for (n, a) in next.chunks_exact_mut(26).zip(actions.chunks_exact(8)) {
+            n[0] += self.dt * a[0];
+            n[1] += self.dt * a[1];
+            if self.nan_above.is_some_and(|limit| a[0] > limit) {
+                n[0] = f32::NAN;
+            }
+        }
+        Ok(())
+    }
+}
+
+/// A double integrator, state [x, v], one action: v' = v + dt a, x' = x + dt v'.
+struct DoubleIntegrator {
+    dt: f32,
+}
+
+impl ParticleModel for DoubleIntegrator {
+    fn state_dim(&self) -> usize {
+        2
+    }
+    fn action_dim(&self) -> usize {
+        1
+    }
+    fn members(&self) -> usize {
+        2
+    }
+    fn propagate(&self, _: &[f32], states: &[f32], actions: &[f32], _: usize, next: &mut [f32], _: Option<u64>) -> Result<(), ModelError> {
+        for ((n, s), a) in next.chunks_exact_mut(2).zip(states.chunks_exact(2)).zip(actions) {
+            n[1] = s[1] + self.dt * a;
+            n[0] = s[0] + self.dt * n[1];
+        }
+        Ok(())
+    }
+}
+
+/// Reward = x velocity over the step.
+struct Velocity {
+    dt: f32,
+}
+
+impl Reward for Velocity {
+    fn accumulate(&self, states: &[f32], _: &[f32], next: &[f32], out: &mut [f32]) {
+        for (r, o) in out.iter_mut().enumerate() {
+            *o += (next[2 * r] - states[2 * r]) / self.dt;
+        }
+    }
+}
+
+fn small(horizon: usize, iterations: usize, seed: u64) -> PlannerConfig {
+    PlannerConfig { horizon, candidates: 100, particles: 2, iterations, seed, ..PlannerConfig::paper() }
+}
+
+/// Summed reward of always pushing with a = 1 from rest: sum over t of (t + 1) dt.
+fn analytic_optimum(horizon: usize, dt: f32) -> f32 {
+    (1..=horizon).map(|t| t as f32 * dt).sum()
+}
+
+#[test]
+fn reaches_the_analytic_optimum_of_a_double_integrator() {
+    let model = DoubleIntegrator { dt: 0.1 };
+    let reward = Velocity { dt: 0.1 };
+    let mut planner = CemPlanner::new(small(10, 15, 1), 1, 2).unwrap();
+    let plan = planner.plan(&model, &reward, &[0.0, 0.0], &[]).unwrap();
+    let optimum = analytic_optimum(10, 0.1);
+    // The optimum (full thrust throughout) sits on the action bound, which CEM approaches only
+    // asymptotically: PETS's variance cap shrinks the search as the mean nears a bound.
+    assert!(plan.best_score > 0.8 * optimum, "best {} vs optimum {optimum}", plan.best_score);
+    assert!(plan.action[0] > 0.7, "first action {} should push near full thrust", plan.action[0]);
+    assert_eq!(plan.invalid_scores, 0);
+    assert_eq!(plan.model_rows, 100 * 2 * 10 * plan.iterations);
+}
+
+#[test]
+fn warm_start_converges_in_fewer_iterations_and_seeds_repeat() {
+    let model = DoubleIntegrator { dt: 0.1 };
+    let reward = Velocity { dt: 0.1 };
+    let optimum = analytic_optimum(10, 0.1);
+    // Iterations until the elites' mean score is within 20% of the optimum from that state.
+    let first_good = |plan: &Plan, v: f32| plan.elite_scores.iter().position(|s| *s > 0.8 * (optimum + 10.0 * v)).map(|i| i + 1).unwrap_or(usize::MAX);
+
+    let mut warm = CemPlanner::new(small(10, 12, 2), 1, 2).unwrap();
+    warm.plan(&model, &reward, &[0.0, 0.0], &[]).unwrap();
+    // One step later (pushed at full thrust), plan again from the warm start ...
+    let warm_plan = warm.plan(&model, &reward, &[0.01, 0.1], &[]).unwrap();
+    // ... and from scratch.
+    let mut cold = CemPlanner::new(PlannerConfig { warm_start: false, ..small(10, 12, 2) }, 1, 2).unwrap();
+    let cold_plan = cold.plan(&model, &reward, &[0.01, 0.1], &[]).unwrap();
+    let (w, c) = (first_good(&warm_plan, 0.1), first_good(&cold_plan, 0.1));
+    assert!(c < usize::MAX, "the cold start never got within 20%: {:?}", cold_plan.elite_scores);
+    assert!(w < c, "warm start took {w} iterations, cold {c} (elite scores {:?} vs {:?})", warm_plan.elite_scores, cold_plan.elite_scores);
+
+    let again = CemPlanner::new(small(10, 5, 2), 1, 2).unwrap().plan(&model, &reward, &[0.0, 0.0], &[]).unwrap();
+    let first = CemPlanner::new(small(10, 5, 2), 1, 2).unwrap().plan(&model, &reward, &[0.0, 0.0], &[]).unwrap();
+    assert_eq!(again.sequence, first.sequence, "same seed, same plan");
+}
+
+#[test]
+fn changing_the_reward_spec_between_plans_reverses_the_motion() {
+    use crate::sim::{Observation, Policy};
+    let model: Arc<dyn ParticleModel + Send> = Arc::new(ToyWalker { members: 2, dt: 0.04, nan_above: None });
+    let mut mpc = MpcPolicy::new(small(8, 10, 3), model, &RewardSpec::heading(0.0), 0.04).unwrap();
+    let mut observation = Observation { state: [0.0; 26], damage: [1.0; 8] };
+    observation.state[2] = 0.35;
+    observation.state[3] = 1.0;
+    let forward = mpc.act(&observation, 0);
+    mpc.set_reward(&RewardSpec::heading(180.0)).unwrap();
+    let backward = mpc.act(&observation, 1);
+    mpc.set_reward(&RewardSpec::heading(90.0)).unwrap();
+    let left = mpc.act(&observation, 2);
+    assert!(forward[0] > 0.5, "+x heading: x command {}", forward[0]);
+    assert!(backward[0] < -0.5, "-x heading: x command {}", backward[0]);
+    assert!(left[1] > 0.5 && left[0].abs() < 0.5, "+y heading: commands {:?}", &left[..2]);
+    assert_eq!(mpc.failed_plans, 0);
+}
+
+#[test]
+fn actions_that_make_the_model_return_nan_are_never_chosen() {
+    let model = ToyWalker { members: 2, dt: 0.04, nan_above: Some(0.3) };
+    let mut state = vec![0.0f32; 26];
+    state[3] = 1.0;
+    let forward = RewardSpec::default().compile(0.04).unwrap();
+    for propagation in [Propagation::TsInf, Propagation::Ts1] {
+        let mut planner = CemPlanner::new(PlannerConfig { propagation, ..small(6, 8, 4) }, 8, 2).unwrap();
+        for _ in 0..3 {
+            let plan = planner.plan(&model, &forward, &state, &[1.0; 8]).unwrap();
+            assert!(plan.invalid_scores > 0, "the sampler should have tried the forbidden region");
+            assert!(plan.action[0] <= 0.3, "chose {} where the model returns NaN", plan.action[0]);
+            assert!(plan.sequence.iter().step_by(8).all(|a| *a <= 0.3));
+            assert!(plan.best_score.is_finite());
+            // It still pushes as hard as the model allows.
+            assert!(plan.action[0] > 0.05, "first action {}", plan.action[0]);
+        }
+    }
+}
+
+#[test]
+fn bad_configs_and_states_are_clear_errors() {
+    let err = CemPlanner::new(PlannerConfig { particles: 7, ..PlannerConfig::paper() }, 8, 5).err().unwrap();
+    assert!(err.to_string().contains("multiple of the ensemble size"), "{err}");
+    let err = CemPlanner::new(PlannerConfig { horizon: 0, ..PlannerConfig::paper() }, 8, 5).err().unwrap();
+    assert!(err.to_string().contains("horizon"), "{err}");
+    let model = DoubleIntegrator { dt: 0.1 };
+    let mut planner = CemPlanner::new(small(5, 1, 0), 1, 2).unwrap();
+    assert!(matches!(planner.plan(&model, &Velocity { dt: 0.1 }, &[0.0], &[]), Err(PlanError::StateDimension { got: 1, expected: 2 })));
+    assert!(matches!(planner.plan(&model, &Velocity { dt: 0.1 }, &[f32::NAN, 0.0], &[]), Err(PlanError::StateNotFinite(0))));
+    assert!(PlannerConfig::preset("realtime-cpu").is_some() && PlannerConfig::preset("fast").is_none());
+}
+
+/// The whole loop on the real simulator, at a small budget: random-action data, two rounds of
+/// planning and retraining, then the healthy robot must walk forward clearly more than random.
+#[test]
+fn learned_model_plus_cem_walks_the_real_quadruped_forward() {
+    use crate::model::{fit, DynamicsModel, FastEnsemble, ModelConfig, ReplayBuffer, StateLayout};
+    use crate::sim::{rollout, EnvConfig, Policy, QuadrupedEnv, RandomPolicy};
+
+    let layout = StateLayout::quadruped();
+    let mut env = QuadrupedEnv::new(EnvConfig::default()).unwrap();
+    let dt = env.control_period();
+    let mut replay = ReplayBuffer::new(layout.state_dim, layout.action_dim, layout.context_dim);
+    let mut episode = 0u64;
+    let mut record = |env: &mut QuadrupedEnv, policy: &mut dyn Policy, steps: u64, replay: &mut ReplayBuffer| {
+        let mut obs = env.reset(episode);
+        policy.reset(episode);
+        let mut distance = 0.0;
+        for t in 0..steps {
+            let action = policy.act(&obs, t);
+            let result = env.step(&action).unwrap();
+            let f = |v: &[f64]| v.iter().map(|&x| x as f32).collect::<Vec<f32>>();
+            replay.push(episode, &f(&obs.state), &f(&action), &f(&result.observation.state), &f(&obs.damage)).unwrap();
+            distance = result.observation.state[0] - 0.0;
+            obs = result.observation;
+            if result.done {
+                break;
+            }
+        }
+        episode += 1;
+        distance
+    };
+    for seed in 0..12 {
+        record(&mut env, &mut RandomPolicy::new(seed), 200, &mut replay);
+    }
+    let config = ModelConfig {
+        ensemble_size: 2,
+        hidden: vec![200, 200],
+        weight_decay: vec![2.5e-5, 5e-5, 1e-4],
+        future_steps: 1,
+        epochs: 30,
+        patience: 0,
+        batch_size: 128,
+        seed: 1,
+        ..ModelConfig::default()
+    };
+    let mut model = DynamicsModel::new(config, layout).unwrap();
+    let planner = PlannerConfig { horizon: 15, candidates: 200, particles: 2, iterations: 5, seed: 2, ..PlannerConfig::paper() };
+    let mut walked = 0.0;
+    for round in 0..3 {
+        fit(&mut model, &replay).unwrap();
+        let particles: Arc<dyn ParticleModel + Send> = Arc::new(EnsembleParticles::new(FastEnsemble::from_model(&model)));
+        let mut mpc = MpcPolicy::new(planner.clone(), particles, &RewardSpec::default(), dt).unwrap();
+        walked = record(&mut env, &mut mpc, 100, &mut replay);
+        eprintln!("round {round}: MPC walked {walked:.2} m in 100 steps ({} transitions)", replay.len());
+    }
+    let random = rollout(&mut env, &mut RandomPolicy::new(99), 100, 99).unwrap().summary.distance_x;
+    eprintln!("random actions: {random:.2} m");
+    assert!(walked > 0.5 && walked > random + 0.5, "MPC walked {walked:.2} m, random {random:.2} m");
+}
