@@ -4,8 +4,10 @@
 //! Layers, dependencies pointing downward: `cli` -> `bench`, `report` -> `sim`.
 //! See ARCHITECTURE.md.
 
+pub mod atomic_file;
 pub mod bench;
 pub mod cli;
+pub mod experiment;
 pub mod model;
 pub mod plan;
 pub mod report;

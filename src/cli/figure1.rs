@@ -2,7 +2,8 @@ use std::path::PathBuf;
 
 use anyhow::{Context, Result};
 
-use super::{write_atomic, EnvArgs};
+use super::EnvArgs;
+use crate::atomic_file::write as write_atomic;
 use crate::report::plot::{plot_ground_paths, PathSeries};
 use crate::sim::{rollout, Damage, QuadrupedEnv, RolloutSummary, TrotGait, MOTOR_NAMES, NUM_MOTORS};
 

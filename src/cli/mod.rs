@@ -4,6 +4,7 @@
 mod bench;
 mod figure1;
 mod rollout;
+mod train;
 
 use std::path::PathBuf;
 
@@ -27,6 +28,12 @@ pub enum Command {
     Figure1(figure1::Figure1Args),
     /// Measure a hot path against this machine's ceiling.
     Bench(bench::BenchArgs),
+    /// Algorithm 1: collect with damaged robots, retrain, evaluate on training and unseen damages.
+    Train(train::TrainArgs),
+    /// Every method x seed of a config, each a training run.
+    Experiment(train::ExperimentArgs),
+    /// Curves, trajectories, t-tests and summary.md for an experiment folder.
+    Report(train::ReportArgs),
 }
 
 pub fn run(cli: Cli) -> Result<()> {
@@ -34,6 +41,9 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Rollout(args) => rollout::run(args),
         Command::Figure1(args) => figure1::run(args),
         Command::Bench(args) => bench::run(args),
+        Command::Train(args) => train::run_train(args),
+        Command::Experiment(args) => train::run_experiment(args),
+        Command::Report(args) => train::run_report(args),
     }
 }
 
@@ -62,15 +72,4 @@ impl EnvArgs {
         }
         Ok(config)
     }
-}
-
-/// Writes `bytes` to `path` atomically (temp file + rename), so a reader never sees half a file.
-pub(crate) fn write_atomic(path: &std::path::Path, bytes: &[u8]) -> Result<()> {
-    let tmp = path.with_extension(format!(
-        "{}.part",
-        path.extension().and_then(|e| e.to_str()).unwrap_or("tmp")
-    ));
-    std::fs::write(&tmp, bytes).with_context(|| format!("writing {}", tmp.display()))?;
-    std::fs::rename(&tmp, path).with_context(|| format!("renaming {} to {}", tmp.display(), path.display()))?;
-    Ok(())
 }

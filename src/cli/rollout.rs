@@ -2,7 +2,8 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result};
 
-use super::{write_atomic, EnvArgs};
+use super::EnvArgs;
+use crate::atomic_file::write as write_atomic;
 use crate::sim::{rollout, Damage, Policy, QuadrupedEnv, RandomPolicy, Trajectory, TrotGait, NUM_MOTORS};
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]

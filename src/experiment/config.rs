@@ -1,0 +1,216 @@
+//! The experiment config: one TOML file describes a training run (Algorithm 1) and the comparison
+//! of methods over seeds. Unknown keys are errors; every section has documented defaults.
+
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+
+use super::method::Method;
+use crate::model::ModelConfig;
+use crate::plan::{PlannerConfig, RewardSpec};
+use crate::sim::{Damage, DamageSets, EnvConfig};
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct RunConfig {
+    /// Algorithm 1 iterations (the paper: 20). Iteration 0 collects with random actions.
+    pub iterations: usize,
+    /// Robots collecting data per iteration, each with a damage drawn from the training set
+    /// (the paper's parallel environments).
+    pub robots: usize,
+    /// Control steps per collection episode (the paper: 1000).
+    pub path_length: u64,
+    /// Control steps per evaluation episode.
+    pub eval_path_length: u64,
+    /// Evaluate every this many iterations (and always after the last).
+    pub eval_every: usize,
+    /// How many damages of each set to evaluate on (first ones in file order); 0 = all.
+    pub eval_cases_per_split: usize,
+    /// Seed of the run; `experiment` overrides it per seed.
+    pub seed: u64,
+}
+
+impl Default for RunConfig {
+    fn default() -> Self {
+        Self { iterations: 20, robots: 1, path_length: 1000, eval_path_length: 1000, eval_every: 1, eval_cases_per_split: 0, seed: 0 }
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ExperimentSection {
+    /// Methods compared by `hobble experiment`.
+    pub methods: Vec<Method>,
+    /// Seeds per method (the paper: 3).
+    pub seeds: Vec<u64>,
+}
+
+impl Default for ExperimentSection {
+    fn default() -> Self {
+        Self { methods: Method::all().to_vec(), seeds: vec![0, 1, 2] }
+    }
+}
+
+/// Where damage cases come from: the path of a damage-set file (relative to the config file), or
+/// inline `train` / `test_single` / `test_pair` lists.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(transparent)]
+pub struct DamageSource(toml::Value);
+
+impl DamageSource {
+    fn load(&self, base: &Path) -> Result<DamageSets, String> {
+        match &self.0 {
+            toml::Value::String(file) => {
+                let file = PathBuf::from(file);
+                let path = if file.is_absolute() { file } else { base.join(file) };
+                DamageSets::load(&path).map_err(|e| format!("`damage`: {e}"))
+            }
+            toml::Value::Table(table) => {
+                let text = toml::to_string(table).map_err(|e| e.to_string())?;
+                DamageSets::from_toml(&text).map_err(|e| format!("`damage`: {e}"))
+            }
+            other => Err(format!("`damage` must be a file name or a table, not {}", other.type_str())),
+        }
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ExperimentConfig {
+    /// The method a plain `hobble train` runs.
+    #[serde(default = "default_method")]
+    pub method: Method,
+    #[serde(default)]
+    pub run: RunConfig,
+    #[serde(default)]
+    pub experiment: ExperimentSection,
+    /// Model settings before the method adjusts them (see `Method::model_config`).
+    #[serde(default)]
+    pub model: ModelConfig,
+    /// Planner preset name (`paper`, `realtime-cpu`) applied before the `[planner]` keys.
+    #[serde(default)]
+    pub planner_preset: Option<String>,
+    #[serde(default)]
+    pub planner: Option<toml::Table>,
+    #[serde(default)]
+    pub reward: RewardSpec,
+    #[serde(default)]
+    pub env: EnvConfig,
+    pub damage: DamageSource,
+}
+
+fn default_method() -> Method {
+    Method::Proposed
+}
+
+/// A config with everything resolved: damage sets loaded, planner preset applied.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ResolvedConfig {
+    pub method: Method,
+    pub run: RunConfig,
+    pub experiment: ExperimentSection,
+    /// The `[model]` section as written; the method adjusts it (see [`ResolvedConfig::model_config`]).
+    pub model: ModelConfig,
+    pub planner: PlannerConfig,
+    pub reward: RewardSpec,
+    pub env: EnvConfig,
+    pub damage: DamageSets,
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum ConfigError {
+    #[error("cannot read config {path}: {source}")]
+    Read { path: String, source: std::io::Error },
+    #[error("invalid config {path}: {message}")]
+    Invalid { path: String, message: String },
+}
+
+impl ExperimentConfig {
+    pub fn load(path: &Path) -> Result<ResolvedConfig, ConfigError> {
+        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read { path: path.display().to_string(), source })?;
+        let invalid = |message: String| ConfigError::Invalid { path: path.display().to_string(), message };
+        let config: ExperimentConfig = toml::from_str(&text).map_err(|e| invalid(e.to_string()))?;
+        config.resolve(path.parent().unwrap_or(Path::new("."))).map_err(invalid)
+    }
+
+    /// Loads damage sets, applies the planner preset and the method, and checks every section.
+    pub fn resolve(&self, base: &Path) -> Result<ResolvedConfig, String> {
+        let damage = self.damage.load(base)?;
+        let mut planner = match &self.planner_preset {
+            None => PlannerConfig::paper(),
+            Some(name) => PlannerConfig::preset(name).ok_or_else(|| format!("`planner_preset`: unknown preset `{name}` (paper, realtime-cpu)"))?,
+        };
+        if let Some(overrides) = &self.planner {
+            let mut table = toml::Table::try_from(&planner).map_err(|e| e.to_string())?;
+            for (key, value) in overrides {
+                table.insert(key.clone(), value.clone());
+            }
+            planner = table.try_into().map_err(|e: toml::de::Error| format!("`planner`: {}", e.message()))?;
+        }
+        let resolved = ResolvedConfig {
+            method: self.method,
+            run: self.run.clone(),
+            experiment: self.experiment.clone(),
+            model: self.model.clone(),
+            planner,
+            reward: self.reward.clone(),
+            env: self.env.clone(),
+            damage,
+        };
+        resolved.validate()?;
+        Ok(resolved)
+    }
+}
+
+impl ResolvedConfig {
+    pub fn validate(&self) -> Result<(), String> {
+        let r = &self.run;
+        for (key, value) in [("run.iterations", r.iterations), ("run.robots", r.robots), ("run.eval_every", r.eval_every)] {
+            if value == 0 {
+                return Err(format!("`{key}` must be at least 1"));
+            }
+        }
+        if r.path_length == 0 || r.eval_path_length == 0 {
+            return Err("`run.path_length` and `run.eval_path_length` must be at least 1".into());
+        }
+        if self.experiment.methods.is_empty() || self.experiment.seeds.is_empty() {
+            return Err("`experiment.methods` and `experiment.seeds` must not be empty".into());
+        }
+        self.model.validate().map_err(|e| format!("`model`: {e}"))?;
+        for method in std::iter::once(&self.method).chain(&self.experiment.methods) {
+            let members = method.model_config(&self.model).members();
+            self.planner.validate(members).map_err(|e| format!("`planner` with method {method}: {e}"))?;
+        }
+        self.reward.validate().map_err(|e| format!("`reward`: {e}"))?;
+        Ok(())
+    }
+
+    /// The model config the run's method trains.
+    pub fn model_config(&self) -> ModelConfig {
+        let mut config = self.method.model_config(&self.model);
+        config.seed = self.run.seed;
+        config
+    }
+
+    /// The same config for another method and seed.
+    pub fn for_run(&self, method: Method, seed: u64) -> ResolvedConfig {
+        let mut config = self.clone();
+        config.method = method;
+        config.planner.seed = seed;
+        config.run.seed = seed;
+        config
+    }
+
+    /// The evaluation cases: (split name, damage), training cases first.
+    pub fn eval_cases(&self) -> Vec<(&'static str, Damage)> {
+        let take = |cases: &[Damage]| -> Vec<Damage> {
+            let n = if self.run.eval_cases_per_split == 0 { cases.len() } else { self.run.eval_cases_per_split.min(cases.len()) };
+            cases[..n].to_vec()
+        };
+        let mut out = Vec::new();
+        out.extend(take(&self.damage.train).into_iter().map(|d| ("train", d)));
+        out.extend(take(&self.damage.test_single).into_iter().map(|d| ("test_single", d)));
+        out.extend(take(&self.damage.test_pair).into_iter().map(|d| ("test_pair", d)));
+        out
+    }
+}

@@ -1,0 +1,155 @@
+//! What a run writes and reads back: the metrics table, the replay snapshot (for `--resume`) and
+//! the run's progress marker. Every file is written atomically.
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+
+use anyhow::{bail, Context, Result};
+use safetensors::tensor::{Dtype, SafeTensors, TensorView};
+use serde::{Deserialize, Serialize};
+
+use crate::atomic_file;
+use crate::model::ReplayBuffer;
+
+/// One evaluation episode of one iteration: a row of `metrics.csv`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct MetricRow {
+    pub iteration: usize,
+    /// `train`, `test_single` or `test_pair`.
+    pub split: String,
+    pub damage: String,
+    pub seed: u64,
+    pub episode_reward: f64,
+    pub distance_x: f64,
+    pub lateral_drift: f64,
+    pub fell: bool,
+    pub model_validation_nll: Option<f64>,
+    /// Wall seconds of the whole iteration (collection + training + evaluation).
+    pub wall_seconds: f64,
+}
+
+/// Marks how far a run got; written last in each iteration.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Progress {
+    pub completed_iterations: usize,
+    pub iterations: usize,
+    pub transitions: usize,
+}
+
+pub struct RunFiles {
+    pub dir: PathBuf,
+}
+
+impl RunFiles {
+    pub fn new(dir: &Path) -> Result<Self> {
+        std::fs::create_dir_all(dir.join("checkpoints")).with_context(|| format!("creating {}", dir.display()))?;
+        Ok(Self { dir: dir.to_path_buf() })
+    }
+
+    pub fn metrics(&self) -> PathBuf {
+        self.dir.join("metrics.csv")
+    }
+    pub fn progress(&self) -> PathBuf {
+        self.dir.join("progress.json")
+    }
+    pub fn replay(&self) -> PathBuf {
+        self.dir.join("replay.safetensors")
+    }
+    pub fn model(&self) -> PathBuf {
+        self.dir.join("model.safetensors")
+    }
+    pub fn config(&self) -> PathBuf {
+        self.dir.join("config.resolved.toml")
+    }
+    pub fn checkpoint(&self, iteration: usize) -> PathBuf {
+        self.dir.join("checkpoints").join(format!("iter-{iteration:03}.safetensors"))
+    }
+    pub fn trajectories(&self, iteration: usize) -> PathBuf {
+        self.dir.join("trajectories").join(format!("iter-{iteration:03}"))
+    }
+
+    pub fn read_progress(&self) -> Result<Option<Progress>> {
+        let path = self.progress();
+        if !path.exists() {
+            return Ok(None);
+        }
+        let text = std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
+        Ok(Some(serde_json::from_str(&text).with_context(|| format!("parsing {}", path.display()))?))
+    }
+
+    pub fn write_progress(&self, progress: &Progress) -> Result<()> {
+        atomic_file::write(&self.progress(), serde_json::to_string_pretty(progress)?.as_bytes())
+    }
+}
+
+pub fn write_metrics(path: &Path, rows: &[MetricRow]) -> Result<()> {
+    let mut csv = csv::Writer::from_writer(Vec::new());
+    for row in rows {
+        csv.serialize(row)?;
+    }
+    atomic_file::write(path, &csv.into_inner()?)
+}
+
+pub fn read_metrics(path: &Path) -> Result<Vec<MetricRow>> {
+    let mut reader = csv::Reader::from_path(path).with_context(|| format!("reading {}", path.display()))?;
+    reader.deserialize().map(|row| row.with_context(|| format!("parsing {}", path.display()))).collect()
+}
+
+fn f32_bytes(values: &[f32]) -> Vec<u8> {
+    values.iter().flat_map(|v| v.to_le_bytes()).collect()
+}
+
+/// Saves the replay set as safetensors: per segment `{i}.states`, `{i}.actions`, `{i}.context`,
+/// the episode ids and dimensions in the metadata.
+pub fn save_replay(path: &Path, replay: &ReplayBuffer) -> Result<()> {
+    let mut buffers: Vec<(String, Vec<usize>, Vec<u8>)> = Vec::new();
+    let mut episodes = Vec::new();
+    for (i, segment) in replay.segments().iter().enumerate() {
+        let n = segment.len(replay.action_dim);
+        buffers.push((format!("{i}.states"), vec![n + 1, replay.state_dim], f32_bytes(&segment.states)));
+        buffers.push((format!("{i}.actions"), vec![n, replay.action_dim], f32_bytes(&segment.actions)));
+        buffers.push((format!("{i}.context"), vec![replay.context_dim], f32_bytes(&segment.context)));
+        episodes.push(segment.episode);
+    }
+    let views: Vec<(String, TensorView<'_>)> = buffers
+        .iter()
+        .map(|(name, shape, data)| Ok((name.clone(), TensorView::new(Dtype::F32, shape.clone(), data)?)))
+        .collect::<Result<_, safetensors::SafeTensorError>>()?;
+    let mut metadata = HashMap::new();
+    metadata.insert("format".into(), "hobble-replay".into());
+    metadata.insert("dims".into(), serde_json::to_string(&[replay.state_dim, replay.action_dim, replay.context_dim])?);
+    metadata.insert("episodes".into(), serde_json::to_string(&episodes)?);
+    atomic_file::write(path, &safetensors::serialize(views, Some(metadata))?)
+}
+
+/// Loads the first `limit` transitions of a replay snapshot.
+pub fn load_replay(path: &Path, limit: usize) -> Result<ReplayBuffer> {
+    let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
+    let (_, header) = SafeTensors::read_metadata(&bytes).with_context(|| format!("{} is not a replay snapshot", path.display()))?;
+    let meta = header.metadata().clone().unwrap_or_default();
+    if meta.get("format").map(String::as_str) != Some("hobble-replay") {
+        bail!("{} is not a hobble replay snapshot", path.display());
+    }
+    let dims: [usize; 3] = serde_json::from_str(meta.get("dims").map(String::as_str).unwrap_or("null"))?;
+    let episodes: Vec<u64> = serde_json::from_str(meta.get("episodes").map(String::as_str).unwrap_or("null"))?;
+    let tensors = SafeTensors::deserialize(&bytes)?;
+    let read = |name: String| -> Result<Vec<f32>> {
+        let view = tensors.tensor(&name).with_context(|| format!("{}: tensor {name} missing", path.display()))?;
+        Ok(view.data().chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect())
+    };
+    let mut replay = ReplayBuffer::new(dims[0], dims[1], dims[2]);
+    for (i, &episode) in episodes.iter().enumerate() {
+        let states = read(format!("{i}.states"))?;
+        let actions = read(format!("{i}.actions"))?;
+        let context = read(format!("{i}.context"))?;
+        let (s, a) = (dims[0], dims[1]);
+        for t in 0..actions.len() / a {
+            if replay.len() == limit {
+                return Ok(replay);
+            }
+            // Re-pushing reproduces the segmentation: segments only ever split where `push` splits.
+            replay.push(episode, &states[t * s..(t + 1) * s], &actions[t * a..(t + 1) * a], &states[(t + 1) * s..(t + 2) * s], &context)?;
+        }
+    }
+    Ok(replay)
+}

@@ -1,0 +1,206 @@
+//! Algorithm 1 in process: each iteration, robots with damages drawn from the training set collect
+//! an episode (random actions in iteration 0, the CEM planner after), the model retrains on all
+//! data, and the planner with the current model is evaluated on training and unseen damages.
+//!
+//! Every random choice derives from (seed, iteration, robot or case), so an iteration does the same
+//! whether it follows its predecessor in the same process or in a resumed one.
+
+use std::ops::ControlFlow;
+use std::path::Path;
+use std::time::Instant;
+
+use anyhow::{bail, Context, Result};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+use super::config::ResolvedConfig;
+use super::store::{self, MetricRow, Progress, RunFiles};
+use crate::atomic_file;
+use crate::model::{ReplayBuffer, StateLayout};
+use crate::plan::MpcPolicy;
+use crate::sim::{Damage, Policy, QuadrupedEnv, RandomPolicy, TrajectoryPoint};
+
+/// Reported after each finished iteration.
+#[derive(Debug, Clone)]
+pub struct IterationReport {
+    pub iteration: usize,
+    pub iterations: usize,
+    pub transitions: usize,
+    /// Mean evaluation reward per split, when this iteration evaluated.
+    pub split_rewards: Vec<(String, f64)>,
+    pub seconds: f64,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct RunSummary {
+    /// Iterations complete when the call returned.
+    pub iterations: usize,
+    pub transitions: usize,
+    pub resumed_from: Option<usize>,
+}
+
+fn mix(seed: u64, a: u64, b: u64) -> u64 {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed ^ a.wrapping_mul(0x9e37_79b9_7f4a_7c15) ^ b.wrapping_mul(0xc2b2_ae3d_27d4_eb4f));
+    rng.gen()
+}
+
+/// Runs (or, with `resume`, continues) a training run into `out`. After each iteration (whose files
+/// are then complete) `on_iteration` may return `Break` to stop the run there.
+pub fn train(config: &ResolvedConfig, out: &Path, resume: bool, on_iteration: &mut dyn FnMut(&IterationReport) -> ControlFlow<()>) -> Result<RunSummary> {
+    config.validate().map_err(anyhow::Error::msg)?;
+    let files = RunFiles::new(out)?;
+    let resolved_toml = toml::to_string(config).context("serialising the resolved config")?;
+    let layout = StateLayout::quadruped();
+    let mut learner = config.method.learner(config.model_config(), layout.clone())?;
+    let mut replay = ReplayBuffer::new(layout.state_dim, layout.action_dim, layout.context_dim);
+    let mut rows: Vec<MetricRow> = Vec::new();
+    let mut start = 0;
+    let mut resumed_from = None;
+    match (resume, files.read_progress()?) {
+        (true, Some(progress)) => {
+            let previous = std::fs::read_to_string(files.config()).context("reading the run's resolved config")?;
+            if previous != resolved_toml {
+                bail!("cannot resume {}: its config differs from this one (see {})", out.display(), files.config().display());
+            }
+            // Files newer than the progress marker (a crash between the writes) are rolled back:
+            // the replay to the marker's transition count, the model to that iteration's checkpoint.
+            replay = store::load_replay(&files.replay(), progress.transitions)?;
+            if progress.completed_iterations > 0 {
+                learner.load(&files.checkpoint(progress.completed_iterations - 1))?;
+            }
+            rows = store::read_metrics(&files.metrics())?;
+            rows.retain(|r| r.iteration < progress.completed_iterations);
+            start = progress.completed_iterations;
+            resumed_from = Some(start);
+        }
+        (false, Some(_)) => bail!("{} already holds a run; pass --resume to continue it or choose another folder", out.display()),
+        _ => atomic_file::write(&files.config(), resolved_toml.as_bytes())?,
+    }
+
+    let mut env = QuadrupedEnv::new(config.env.clone())?;
+    let dt = env.control_period();
+    let seed = config.run.seed;
+    let eval_cases = config.eval_cases();
+    for iteration in start..config.run.iterations {
+        let began = Instant::now();
+        // Collect.
+        for robot in 0..config.run.robots {
+            let episode = (iteration * config.run.robots + robot) as u64;
+            let pick = mix(seed, episode, 1) as usize % config.damage.train.len();
+            env.set_damage(config.damage.train[pick].clone());
+            let episode_seed = mix(seed, episode, 2);
+            if iteration == 0 {
+                run_episode(&mut env, &mut RandomPolicy::new(episode_seed), config.run.path_length, episode_seed, Some((&mut replay, episode)))?;
+            } else {
+                let mut planner = config.planner.clone();
+                planner.seed = mix(seed, episode, 3);
+                let mut mpc = MpcPolicy::new(planner, learner.particles(), &config.reward, dt)?;
+                run_episode(&mut env, &mut mpc, config.run.path_length, episode_seed, Some((&mut replay, episode)))?;
+            }
+        }
+        // Retrain on everything.
+        let fit = learner.fit(&replay).with_context(|| format!("retraining in iteration {iteration}"))?;
+        // Evaluate.
+        let last = iteration + 1 == config.run.iterations;
+        let mut new_rows = Vec::new();
+        let mut trajectories = Vec::new();
+        if last || (iteration + 1) % config.run.eval_every == 0 {
+            for (case, (split, damage)) in eval_cases.iter().enumerate() {
+                env.set_damage(damage.clone());
+                let mut planner = config.planner.clone();
+                planner.seed = mix(seed, 1_000_000 + iteration as u64, case as u64);
+                let mut mpc = MpcPolicy::new(planner, learner.particles(), &config.reward, dt)?;
+                let eval_seed = mix(seed, 2_000_000, case as u64);
+                let (points, total_reward, fell) = run_episode(&mut env, &mut mpc, config.run.eval_path_length, eval_seed, None)?;
+                let (first, end) = (points[0], points[points.len() - 1]);
+                new_rows.push(MetricRow {
+                    iteration,
+                    split: split.to_string(),
+                    damage: damage.to_string(),
+                    seed,
+                    episode_reward: total_reward,
+                    distance_x: end.x - first.x,
+                    lateral_drift: end.y - first.y,
+                    fell,
+                    model_validation_nll: fit.validation_nll,
+                    wall_seconds: 0.0,
+                });
+                trajectories.push((split.to_string(), damage.clone(), points));
+            }
+        }
+        let seconds = began.elapsed().as_secs_f64();
+        new_rows.iter_mut().for_each(|r| r.wall_seconds = seconds);
+        rows.extend(new_rows.iter().cloned());
+
+        // Persist: artefacts first, the progress marker last.
+        learner.save(&files.checkpoint(iteration))?;
+        learner.save(&files.model())?;
+        store::save_replay(&files.replay(), &replay)?;
+        store::write_metrics(&files.metrics(), &rows)?;
+        if !trajectories.is_empty() {
+            let dir = files.trajectories(iteration);
+            std::fs::create_dir_all(&dir)?;
+            for (split, damage, points) in &trajectories {
+                let mut csv = csv::Writer::from_writer(Vec::new());
+                for p in points {
+                    csv.serialize(p)?;
+                }
+                atomic_file::write(&dir.join(trajectory_file_name(split, damage)), &csv.into_inner()?)?;
+            }
+        }
+        files.write_progress(&Progress { completed_iterations: iteration + 1, iterations: config.run.iterations, transitions: replay.len() })?;
+
+        let mut split_rewards = Vec::new();
+        for split in ["train", "test_single", "test_pair"] {
+            let values: Vec<f64> = new_rows.iter().filter(|r| r.split == split).map(|r| r.episode_reward).collect();
+            if !values.is_empty() {
+                split_rewards.push((split.to_string(), values.iter().sum::<f64>() / values.len() as f64));
+            }
+        }
+        let report = IterationReport { iteration, iterations: config.run.iterations, transitions: replay.len(), split_rewards, seconds };
+        if on_iteration(&report).is_break() {
+            return Ok(RunSummary { iterations: iteration + 1, transitions: replay.len(), resumed_from });
+        }
+    }
+    Ok(RunSummary { iterations: config.run.iterations, transitions: replay.len(), resumed_from })
+}
+
+/// One episode of `policy` from a seeded reset, optionally recorded into `replay`. Returns the
+/// torso path, the summed reward and whether the robot fell.
+fn run_episode(
+    env: &mut QuadrupedEnv,
+    policy: &mut dyn Policy,
+    steps: u64,
+    seed: u64,
+    mut record: Option<(&mut ReplayBuffer, u64)>,
+) -> Result<(Vec<TrajectoryPoint>, f64, bool)> {
+    let mut observation = env.reset(seed);
+    policy.reset(seed);
+    let f32s = |v: &[f64]| v.iter().map(|&x| x as f32).collect::<Vec<f32>>();
+    let s = &observation.state;
+    let mut points = vec![TrajectoryPoint { t: 0.0, x: s[0], y: s[1], z: s[2], reward: 0.0 }];
+    let mut total = 0.0;
+    let mut fell = false;
+    for step in 0..steps {
+        let action = policy.act(&observation, step);
+        let result = env.step(&action)?;
+        if let Some((replay, episode)) = record.as_mut() {
+            replay.push(*episode, &f32s(&observation.state), &f32s(&action), &f32s(&result.observation.state), &f32s(&observation.damage))?;
+        }
+        total += result.reward;
+        let n = &result.observation.state;
+        points.push(TrajectoryPoint { t: result.info.time, x: n[0], y: n[1], z: n[2], reward: result.reward });
+        observation = result.observation;
+        if result.done {
+            fell = true;
+            break;
+        }
+    }
+    Ok((points, total, fell))
+}
+
+/// A damage's evaluation-file name stem, as `train` writes it.
+pub fn trajectory_file_name(split: &str, damage: &Damage) -> String {
+    format!("{split}-{}.csv", damage.to_string().replace([',', ':', '='], "_"))
+}
