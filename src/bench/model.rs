@@ -14,7 +14,7 @@ use rayon::prelude::*;
 use serde::Serialize;
 
 use crate::model::ensemble::NetShape;
-use crate::model::fast::{matmul, matmul_with, BLOCK_ROWS};
+use crate::model::fast::{block_rows, matmul, matmul_with};
 use crate::model::{train, DynamicsModel, FastEnsemble, ModelConfig, ReplayBuffer, StateLayout};
 
 #[derive(Debug, Clone, Serialize)]
@@ -144,7 +144,7 @@ pub fn gemm_ceiling_gflops(shape: &NetShape, rows_per_member: usize, repeats: us
     let dims = shape.layer_dims();
     let weights: Vec<Vec<f32>> = dims.iter().map(|&(i, o)| (0..i * o).map(|_| rng.gen_range(-0.1..0.1)).collect()).collect();
     let widest = dims.iter().map(|&(i, o)| i.max(o)).max().unwrap_or(0);
-    let block = BLOCK_ROWS.min(rows_per_member);
+    let block = block_rows(rows_per_member, members);
     let activations: Vec<f32> = (0..rows_per_member.max(block) * widest).map(|_| rng.gen_range(-1.0..1.0)).collect();
     let mut scratch = vec![0.0f32; rows_per_member * widest];
     let threaded = best_of(repeats, || {

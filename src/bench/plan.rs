@@ -24,9 +24,14 @@ pub struct PlanBenchReport {
     pub replans: usize,
     /// Model rows (one member, one particle, one step) per second inside the CEM loop.
     pub rows_per_s: f64,
+    /// Over all timed replans (mean throughput).
     pub gflops: f64,
+    /// In the fastest replan, comparable with the best-of ceiling below.
+    pub gflops_best_replan: f64,
+    /// Best of 10 GEMM passes on the same layer shapes.
     pub ceiling_gflops: f64,
     pub fraction_of_ceiling: f64,
+    pub fraction_of_ceiling_best_replan: f64,
     /// The control period the realtime preset must fit, ms.
     pub control_period_ms: f64,
 }
@@ -56,6 +61,8 @@ pub fn run(preset: &str, replans: usize) -> Result<PlanBenchReport> {
     times.sort_by(f64::total_cmp);
     let rows_per_s = rows as f64 / total;
     let gflops = rows_per_s * shape.flops_per_row() / 1e9;
+    let rows_per_plan = rows as f64 / times.len() as f64;
+    let gflops_best_replan = rows_per_plan / times[0] * shape.flops_per_row() / 1e9;
     let rows_per_member = config.candidates * config.particles / shape.members;
     let ceiling_gflops = gemm_ceiling_gflops(&shape, rows_per_member, 10);
     Ok(PlanBenchReport {
@@ -69,8 +76,10 @@ pub fn run(preset: &str, replans: usize) -> Result<PlanBenchReport> {
         replans: times.len(),
         rows_per_s,
         gflops,
+        gflops_best_replan,
         ceiling_gflops,
         fraction_of_ceiling: gflops / ceiling_gflops,
+        fraction_of_ceiling_best_replan: gflops_best_replan / ceiling_gflops,
         control_period_ms: 40.0,
     })
 }

@@ -88,7 +88,13 @@ pub fn run(args: BenchArgs) -> Result<()> {
                     );
                     println!("  replan            {:>8.1} ms median, {:.1} ms best, over {} replans (control period {} ms)", r.replan_ms, r.replan_ms_best, r.replans, r.control_period_ms);
                     println!("  model rows        {:>8.0} rows/s = {:.1} GFLOP/s", r.rows_per_s, r.gflops);
-                    println!("  GEMM ceiling      {:>8.1} GFLOP/s  -> {:.1} % inside the CEM loop", r.ceiling_gflops, 100.0 * r.fraction_of_ceiling);
+                    println!("  fastest replan    {:>8.1} GFLOP/s", r.gflops_best_replan);
+                    println!(
+                        "  GEMM ceiling      {:>8.1} GFLOP/s  -> {:.1} % inside the CEM loop ({:.1} % in the fastest replan)",
+                        r.ceiling_gflops,
+                        100.0 * r.fraction_of_ceiling,
+                        100.0 * r.fraction_of_ceiling_best_replan
+                    );
                 }
             }
             Ok(())

@@ -19,8 +19,18 @@ use super::ensemble::tensor_values;
 use super::error::ModelError;
 use super::layout::StateLayout;
 
-/// Rows of one member that one task pushes through the network.
-pub const BLOCK_ROWS: usize = 200;
+/// Most rows of one member that one task pushes through the network: large blocks amortise
+/// gemm's packing of the weights, which it repeats for every call.
+pub const MAX_BLOCK_ROWS: usize = 400;
+
+/// Rows per task for `rows` rows per member: at most `MAX_BLOCK_ROWS`, small enough that every
+/// core gets about three tasks to balance the load, and equal within a member.
+pub fn block_rows(rows: usize, members: usize) -> usize {
+    let threads = rayon::current_num_threads().max(1);
+    let per_task = (rows * members).div_ceil(threads * 3).clamp(1, MAX_BLOCK_ROWS);
+    let blocks = rows.div_ceil(per_task).max(1);
+    rows.div_ceil(blocks).max(1)
+}
 
 #[derive(Debug, Clone)]
 struct Layer {
@@ -171,10 +181,11 @@ impl FastEnsemble {
         // Tasks: (member, first row, row count), each owning its slice of the output.
         let mut tasks = Vec::new();
         let mut rest = outputs;
+        let block = block_rows(rows, self.members);
         for member in 0..self.members {
             let mut start = 0;
             while start < rows {
-                let count = BLOCK_ROWS.min(rows - start);
+                let count = block.min(rows - start);
                 let (head, tail) = std::mem::take(&mut rest).split_at_mut(count * width_out);
                 tasks.push((member, start, count, head));
                 rest = tail;
@@ -240,20 +251,18 @@ impl FastEnsemble {
         }
     }
 
-    /// Builds raw inputs for [B, rows] (state, context, action) triples.
+    /// Builds raw inputs for [B, rows] (state, context, action) triples, on all cores.
     pub fn write_inputs(&self, states: &[f32], contexts: &[f32], actions: &[f32], total_rows: usize, inputs: &mut [f32]) {
+        const CHUNK_ROWS: usize = 512;
         let l = &self.layout;
         let width = self.input_dim();
-        for r in 0..total_rows {
-            let context = self.use_context.then(|| &contexts[r * l.context_dim..(r + 1) * l.context_dim]);
-            l.write_input(
-                &self.kept,
-                &states[r * l.state_dim..(r + 1) * l.state_dim],
-                context,
-                &actions[r * l.action_dim..(r + 1) * l.action_dim],
-                &mut inputs[r * width..(r + 1) * width],
-            );
-        }
+        inputs[..total_rows * width].par_chunks_mut(CHUNK_ROWS * width).enumerate().for_each(|(chunk, out)| {
+            for (k, row) in out.chunks_exact_mut(width).enumerate() {
+                let r = chunk * CHUNK_ROWS + k;
+                let context = self.use_context.then(|| &contexts[r * l.context_dim..(r + 1) * l.context_dim]);
+                l.write_input(&self.kept, &states[r * l.state_dim..(r + 1) * l.state_dim], context, &actions[r * l.action_dim..(r + 1) * l.action_dim], row);
+            }
+        });
     }
 
     /// Same contract as [`DynamicsModel::predict`], on the fast path.
@@ -320,7 +329,7 @@ fn add_bias(rows: &mut [f32], bias: &[f32]) {
 /// e^x to within a few f32 ulps, written so that the compiler vectorises it: 2^n by exponent
 /// bits, e^f on [-ln2/2, ln2/2] by its degree-6 Taylor polynomial (truncation error < 2e-7).
 #[inline(always)]
-fn fast_exp(x: f32) -> f32 {
+pub fn fast_exp(x: f32) -> f32 {
     const LOG2E: f32 = std::f32::consts::LOG2_E;
     const ROUND: f32 = 12_582_912.0; // 1.5 * 2^23: adding and subtracting rounds to an integer
     // Cody-Waite reduction: ln 2 split in a part exact in f32 and a remainder, so that f is

@@ -6,6 +6,7 @@ use rand_xoshiro::Xoshiro256PlusPlus;
 use rayon::prelude::*;
 use std::sync::Mutex;
 
+use crate::model::fast::fast_exp;
 use crate::model::{FastEnsemble, ModelError};
 
 /// Rows per chunk of parallel noise sampling; each chunk has its own RNG stream seeded from the
@@ -109,7 +110,7 @@ impl ParticleModel for EnsembleParticles {
                     let mut delta = out[j];
                     if let Some(rng) = rng.as_mut() {
                         let z: f32 = StandardNormal.sample(rng);
-                        delta += (0.5 * out[s + j]).exp() * z;
+                        delta += fast_exp(0.5 * out[s + j]) * z;
                     }
                     out_state[j] = state[j] + delta;
                 }
