@@ -19,7 +19,7 @@ use super::store::{self, MetricRow, Progress, RunFiles};
 use crate::atomic_file;
 use crate::model::{ReplayBuffer, StateLayout};
 use crate::plan::MpcPolicy;
-use crate::sim::{Damage, Policy, QuadrupedEnv, RandomPolicy, TrajectoryPoint};
+use crate::sim::{rollout, rollout_observed, Damage, Policy, QuadrupedEnv, RandomPolicy};
 
 /// Reported after each finished iteration.
 #[derive(Debug, Clone)]
@@ -91,12 +91,12 @@ pub fn train(config: &ResolvedConfig, out: &Path, resume: bool, on_iteration: &m
             env.set_damage(config.damage.train[pick].clone());
             let episode_seed = mix(seed, episode, 2);
             if iteration == 0 {
-                run_episode(&mut env, &mut RandomPolicy::new(episode_seed), config.run.path_length, episode_seed, Some((&mut replay, episode)))?;
+                collect_episode(&mut env, &mut RandomPolicy::new(episode_seed), config.run.path_length, episode_seed, &mut replay, episode)?;
             } else {
                 let mut planner = config.planner.clone();
                 planner.seed = mix(seed, episode, 3);
                 let mut mpc = MpcPolicy::new(planner, learner.particles(), &config.reward, dt)?;
-                run_episode(&mut env, &mut mpc, config.run.path_length, episode_seed, Some((&mut replay, episode)))?;
+                collect_episode(&mut env, &mut mpc, config.run.path_length, episode_seed, &mut replay, episode)?;
             }
         }
         // Retrain on everything.
@@ -112,21 +112,21 @@ pub fn train(config: &ResolvedConfig, out: &Path, resume: bool, on_iteration: &m
                 planner.seed = mix(seed, 1_000_000 + iteration as u64, case as u64);
                 let mut mpc = MpcPolicy::new(planner, learner.particles(), &config.reward, dt)?;
                 let eval_seed = mix(seed, 2_000_000, case as u64);
-                let (points, total_reward, fell) = run_episode(&mut env, &mut mpc, config.run.eval_path_length, eval_seed, None)?;
-                let (first, end) = (points[0], points[points.len() - 1]);
+                let trajectory = rollout(&mut env, &mut mpc, config.run.eval_path_length, eval_seed)?;
+                let summary = &trajectory.summary;
                 new_rows.push(MetricRow {
                     iteration,
                     split: split.to_string(),
                     damage: damage.to_string(),
                     seed,
-                    episode_reward: total_reward,
-                    distance_x: end.x - first.x,
-                    lateral_drift: end.y - first.y,
-                    fell,
+                    episode_reward: summary.total_reward,
+                    distance_x: summary.distance_x,
+                    lateral_drift: summary.lateral_drift,
+                    fell: summary.fell,
                     model_validation_nll: fit.validation_nll,
                     wall_seconds: 0.0,
                 });
-                trajectories.push((split.to_string(), damage.clone(), points));
+                trajectories.push((split.to_string(), damage.clone(), trajectory.points));
             }
         }
         let seconds = began.elapsed().as_secs_f64();
@@ -166,38 +166,16 @@ pub fn train(config: &ResolvedConfig, out: &Path, resume: bool, on_iteration: &m
     Ok(RunSummary { iterations: config.run.iterations, transitions: replay.len(), resumed_from })
 }
 
-/// One episode of `policy` from a seeded reset, optionally recorded into `replay`. Returns the
-/// torso path, the summed reward and whether the robot fell.
-fn run_episode(
-    env: &mut QuadrupedEnv,
-    policy: &mut dyn Policy,
-    steps: u64,
-    seed: u64,
-    mut record: Option<(&mut ReplayBuffer, u64)>,
-) -> Result<(Vec<TrajectoryPoint>, f64, bool)> {
-    let mut observation = env.reset(seed);
-    policy.reset(seed);
+/// One episode of `policy` from a seeded reset, recorded into `replay` as episode `episode`.
+fn collect_episode(env: &mut QuadrupedEnv, policy: &mut dyn Policy, steps: u64, seed: u64, replay: &mut ReplayBuffer, episode: u64) -> Result<()> {
     let f32s = |v: &[f64]| v.iter().map(|&x| x as f32).collect::<Vec<f32>>();
-    let s = &observation.state;
-    let mut points = vec![TrajectoryPoint { t: 0.0, x: s[0], y: s[1], z: s[2], reward: 0.0 }];
-    let mut total = 0.0;
-    let mut fell = false;
-    for step in 0..steps {
-        let action = policy.act(&observation, step);
-        let result = env.step(&action)?;
-        if let Some((replay, episode)) = record.as_mut() {
-            replay.push(*episode, &f32s(&observation.state), &f32s(&action), &f32s(&result.observation.state), &f32s(&observation.damage))?;
+    let mut pushed = Ok(());
+    rollout_observed(env, policy, steps, seed, &mut |observation, action, result| {
+        if pushed.is_ok() {
+            pushed = replay.push(episode, &f32s(&observation.state), &f32s(action), &f32s(&result.observation.state), &f32s(&observation.damage));
         }
-        total += result.reward;
-        let n = &result.observation.state;
-        points.push(TrajectoryPoint { t: result.info.time, x: n[0], y: n[1], z: n[2], reward: result.reward });
-        observation = result.observation;
-        if result.done {
-            fell = true;
-            break;
-        }
-    }
-    Ok((points, total, fell))
+    })?;
+    Ok(pushed?)
 }
 
 /// A damage's evaluation-file name stem, as `train` writes it.

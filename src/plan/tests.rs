@@ -178,7 +178,7 @@ fn bad_configs_and_states_are_clear_errors() {
 #[test]
 fn learned_model_plus_cem_walks_the_real_quadruped_forward() {
     use crate::model::{fit, DynamicsModel, FastEnsemble, ModelConfig, ReplayBuffer, StateLayout};
-    use crate::sim::{rollout, EnvConfig, Policy, QuadrupedEnv, RandomPolicy};
+    use crate::sim::{rollout, rollout_observed, EnvConfig, Policy, QuadrupedEnv, RandomPolicy};
 
     let layout = StateLayout::quadruped();
     let mut env = QuadrupedEnv::new(EnvConfig::default()).unwrap();
@@ -186,22 +186,13 @@ fn learned_model_plus_cem_walks_the_real_quadruped_forward() {
     let mut replay = ReplayBuffer::new(layout.state_dim, layout.action_dim, layout.context_dim);
     let mut episode = 0u64;
     let mut record = |env: &mut QuadrupedEnv, policy: &mut dyn Policy, steps: u64, replay: &mut ReplayBuffer| {
-        let mut obs = env.reset(episode);
-        policy.reset(episode);
-        let mut distance = 0.0;
-        for t in 0..steps {
-            let action = policy.act(&obs, t);
-            let result = env.step(&action).unwrap();
-            let f = |v: &[f64]| v.iter().map(|&x| x as f32).collect::<Vec<f32>>();
-            replay.push(episode, &f(&obs.state), &f(&action), &f(&result.observation.state), &f(&obs.damage)).unwrap();
-            distance = result.observation.state[0] - 0.0;
-            obs = result.observation;
-            if result.done {
-                break;
-            }
-        }
+        let f = |v: &[f64]| v.iter().map(|&x| x as f32).collect::<Vec<f32>>();
+        let trajectory = rollout_observed(env, policy, steps, episode, &mut |obs, action, result| {
+            replay.push(episode, &f(&obs.state), &f(action), &f(&result.observation.state), &f(&obs.damage)).unwrap();
+        })
+        .unwrap();
         episode += 1;
-        distance
+        trajectory.summary.distance_x
     };
     for seed in 0..12 {
         record(&mut env, &mut RandomPolicy::new(seed), 200, &mut replay);

@@ -11,4 +11,4 @@ pub use damage::{Damage, DamageSets, MotorFault, MOTOR_NAMES, NUM_MOTORS};
 pub use env::{EnvConfig, QuadrupedEnv, SimError, StepInfo, StepResult, Termination};
 pub use observation::{Observation, STATE_DIM};
 pub use policy::{Policy, RandomPolicy, TrotGait};
-pub use rollout::{rollout, RolloutSummary, Trajectory, TrajectoryPoint};
+pub use rollout::{rollout, rollout_observed, RolloutSummary, Trajectory, TrajectoryPoint};

@@ -2,7 +2,9 @@
 
 use serde::{Deserialize, Serialize};
 
-use super::env::{QuadrupedEnv, SimError, Termination};
+use super::damage::NUM_MOTORS;
+use super::env::{QuadrupedEnv, SimError, StepResult, Termination};
+use super::observation::Observation;
 use super::policy::Policy;
 
 /// One control step of a recorded episode.
@@ -47,6 +49,18 @@ pub struct Trajectory {
 /// Resets `env` with `seed` (keeping its damage) and runs `policy` for up to `steps` control steps,
 /// stopping early when the episode is done.
 pub fn rollout(env: &mut QuadrupedEnv, policy: &mut dyn Policy, steps: u64, seed: u64) -> Result<Trajectory, SimError> {
+    rollout_observed(env, policy, steps, seed, &mut |_, _, _| {})
+}
+
+/// As [`rollout`], calling `on_step(observation, action, result)` after every control step (to
+/// record transitions, for instance).
+pub fn rollout_observed(
+    env: &mut QuadrupedEnv,
+    policy: &mut dyn Policy,
+    steps: u64,
+    seed: u64,
+    on_step: &mut dyn FnMut(&Observation, &[f64; NUM_MOTORS], &StepResult),
+) -> Result<Trajectory, SimError> {
     let mut observation = env.reset(seed);
     policy.reset(seed);
     let start = observation.clone();
@@ -57,6 +71,7 @@ pub fn rollout(env: &mut QuadrupedEnv, policy: &mut dyn Policy, steps: u64, seed
     for step in 0..steps {
         let action = policy.act(&observation, step);
         let result = env.step(&action)?;
+        on_step(&observation, &action, &result);
         total_reward += result.reward;
         let s = &result.observation.state;
         points.push(TrajectoryPoint { t: result.info.time, x: s[0], y: s[1], z: s[2], reward: result.reward });
