@@ -77,31 +77,9 @@ impl DynamicsModel {
     /// Builds the model input rows for `rows` (state, context, action) triples laid out back to back.
     pub fn inputs(&self, states: &[f32], contexts: &[f32], actions: &[f32], rows: usize) -> Result<Vec<f32>, ModelError> {
         let l = &self.layout;
-        let expect = |what: &'static str, got: usize, width: usize| {
-            if got != rows * width {
-                Err(ModelError::Dimension { what, got, expected: rows * width })
-            } else {
-                Ok(())
-            }
-        };
-        expect("states", states.len(), l.state_dim)?;
-        expect("actions", actions.len(), l.action_dim)?;
-        if self.config.use_damage {
-            expect("damage vectors", contexts.len(), l.context_dim)?;
-        }
-        let kept = l.kept_inputs();
-        let width = self.input_dim();
-        let mut out = vec![0.0; rows * width];
-        for r in 0..rows {
-            let context = self.config.use_damage.then(|| &contexts[r * l.context_dim..(r + 1) * l.context_dim]);
-            l.write_input(
-                &kept,
-                &states[r * l.state_dim..(r + 1) * l.state_dim],
-                context,
-                &actions[r * l.action_dim..(r + 1) * l.action_dim],
-                &mut out[r * width..(r + 1) * width],
-            );
-        }
+        l.check_rows(states, contexts, actions, rows, self.config.use_damage)?;
+        let mut out = vec![0.0; rows * self.input_dim()];
+        l.write_input_rows(&l.kept_inputs(), self.config.use_damage, states, contexts, actions, 0, &mut out);
         Ok(out)
     }
 

@@ -257,11 +257,7 @@ impl FastEnsemble {
         let l = &self.layout;
         let width = self.input_dim();
         inputs[..total_rows * width].par_chunks_mut(CHUNK_ROWS * width).enumerate().for_each(|(chunk, out)| {
-            for (k, row) in out.chunks_exact_mut(width).enumerate() {
-                let r = chunk * CHUNK_ROWS + k;
-                let context = self.use_context.then(|| &contexts[r * l.context_dim..(r + 1) * l.context_dim]);
-                l.write_input(&self.kept, &states[r * l.state_dim..(r + 1) * l.state_dim], context, &actions[r * l.action_dim..(r + 1) * l.action_dim], row);
-            }
+            l.write_input_rows(&self.kept, self.use_context, states, contexts, actions, chunk * CHUNK_ROWS, out);
         });
     }
 
@@ -269,15 +265,7 @@ impl FastEnsemble {
     pub fn predict(&self, states: &[f32], contexts: &[f32], actions: &[f32], rows: usize) -> Result<Prediction, ModelError> {
         let total = self.members * rows;
         let l = &self.layout;
-        if states.len() != total * l.state_dim {
-            return Err(ModelError::Dimension { what: "states", got: states.len(), expected: total * l.state_dim });
-        }
-        if actions.len() != total * l.action_dim {
-            return Err(ModelError::Dimension { what: "actions", got: actions.len(), expected: total * l.action_dim });
-        }
-        if self.use_context && contexts.len() != total * l.context_dim {
-            return Err(ModelError::Dimension { what: "damage vectors", got: contexts.len(), expected: total * l.context_dim });
-        }
+        l.check_rows(states, contexts, actions, total, self.use_context)?;
         let mut inputs = vec![0.0; total * self.input_dim()];
         self.write_inputs(states, contexts, actions, total, &mut inputs);
         if let Some(index) = inputs.iter().position(|v| !v.is_finite()) {

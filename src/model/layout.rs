@@ -8,6 +8,8 @@
 
 use serde::{Deserialize, Serialize};
 
+use super::error::ModelError;
+
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct StateLayout {
@@ -75,6 +77,33 @@ impl StateLayout {
             k += context.len();
         }
         out[k..k + action.len()].copy_from_slice(action);
+    }
+
+    /// Checks that `rows` (state, context, action) triples are laid out back to back; the context
+    /// only when `use_context`.
+    pub fn check_rows(&self, states: &[f32], contexts: &[f32], actions: &[f32], rows: usize, use_context: bool) -> Result<(), ModelError> {
+        let expect = |what: &'static str, got: usize, width: usize| {
+            if got != rows * width { Err(ModelError::Dimension { what, got, expected: rows * width }) } else { Ok(()) }
+        };
+        expect("states", states.len(), self.state_dim)?;
+        expect("actions", actions.len(), self.action_dim)?;
+        if use_context {
+            expect("damage vectors", contexts.len(), self.context_dim)?;
+        }
+        Ok(())
+    }
+
+    /// Writes the model inputs of rows `first..` (as many as `out` holds) of triples laid out back
+    /// to back; `kept` is [`Self::kept_inputs`].
+    #[allow(clippy::too_many_arguments)]
+    pub fn write_input_rows(&self, kept: &[usize], use_context: bool, states: &[f32], contexts: &[f32], actions: &[f32], first: usize, out: &mut [f32]) {
+        let width = kept.len() + if use_context { self.context_dim } else { 0 } + self.action_dim;
+        let (s, a, c) = (self.state_dim, self.action_dim, self.context_dim);
+        for (k, row) in out.chunks_exact_mut(width).enumerate() {
+            let r = first + k;
+            let context = use_context.then(|| &contexts[r * c..(r + 1) * c]);
+            self.write_input(kept, &states[r * s..(r + 1) * s], context, &actions[r * a..(r + 1) * a], row);
+        }
     }
 
     /// Renormalises the quaternion slot of a state in place (no-op without one).
