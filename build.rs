@@ -1,6 +1,16 @@
-//! Links the binaries and test binaries against the libmujoco that `deploy/setup` unpacked, with an
-//! rpath so that they run without LD_LIBRARY_PATH.
+//! 1. Links the binaries and test binaries against the libmujoco that `deploy/setup` unpacked, with
+//!    an rpath so that they run without LD_LIBRARY_PATH.
+//! 2. Compiles the wire schema in proto/ with protox (pure Rust, no system protoc) into prost types.
 use std::path::Path;
+
+const PROTO_FILES: [&str; 6] = [
+    "proto/hobble/v1/common.proto",
+    "proto/hobble/v1/fault.proto",
+    "proto/hobble/v1/model.proto",
+    "proto/hobble/v1/reward.proto",
+    "proto/hobble/v1/robot.proto",
+    "proto/hobble/v1/stats.proto",
+];
 
 fn main() {
     println!("cargo::rerun-if-changed=build.rs");
@@ -14,4 +24,12 @@ fn main() {
         }
         println!("cargo::rustc-link-arg=-Wl,-rpath,{dir}");
     }
+
+    for file in PROTO_FILES {
+        println!("cargo::rerun-if-changed={file}");
+    }
+    let descriptors = protox::compile(PROTO_FILES, ["proto"]).unwrap_or_else(|e| panic!("proto/ does not compile: {e}"));
+    prost_build::Config::new()
+        .compile_fds(descriptors)
+        .unwrap_or_else(|e| panic!("generating Rust types from proto/ failed: {e}"));
 }

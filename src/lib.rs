@@ -6,9 +6,11 @@
 
 pub mod atomic_file;
 pub mod bench;
+pub mod bus;
 pub mod cli;
 pub mod experiment;
 pub mod model;
 pub mod plan;
 pub mod report;
+pub mod services;
 pub mod sim;

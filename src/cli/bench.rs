@@ -44,10 +44,49 @@ pub enum BenchTarget {
         #[arg(long, default_value_t = 5)]
         replans: usize,
     },
+    /// The three services on loopback: state->action latency, jitter, real-time factor,
+    /// lockstep speed, model-update turnaround.
+    Services {
+        /// Print one JSON object instead of a table.
+        #[arg(long)]
+        json: bool,
+        /// Seconds measured in the real-time and in the lockstep phase.
+        #[arg(long, default_value_t = 20.0)]
+        seconds: f64,
+        /// Transitions fed to the model-server before it must retrain.
+        #[arg(long, default_value_t = 1000)]
+        transitions: usize,
+        /// Model the services plan with.
+        #[arg(long, default_value = "assets/models/quadruped-pe.safetensors")]
+        checkpoint: std::path::PathBuf,
+    },
 }
 
 pub fn run(args: BenchArgs) -> Result<()> {
     match args.target {
+        BenchTarget::Services { json, seconds, transitions, checkpoint } => {
+            let binary = std::env::current_exe()?;
+            let r = crate::bench::services::run(&binary, &checkpoint, seconds, transitions)?;
+            if json {
+                println!("{}", serde_json::to_string(&r)?);
+            } else {
+                let ms = |v: f64| format!("{v:.1} ms");
+                println!("hobble bench services ({} s per phase, control period {} ms, loopback zenoh)", r.seconds, r.control_period_ms);
+                println!("  state -> action       p50 {:>9}  p99 {:>9}  ({} states answered)", ms(r.state_to_action_ms_p50), ms(r.state_to_action_ms_p99), r.latency_samples);
+                println!("  state -> fresh plan   p50 {:>9}  p99 {:>9}  (first action planned from that state)", ms(r.state_to_fresh_action_ms_p50), ms(r.state_to_fresh_action_ms_p99));
+                println!("  action interval error p50 {:>9}  p99 {:>9}  (at the probe)", ms(r.action_interval_jitter_ms_p50), ms(r.action_interval_jitter_ms_p99));
+                println!("  control period error  p50 {:>9}  p99 {:>9}  (the planner's own clock)", ms(r.control_jitter_ms_p50), ms(r.control_jitter_ms_p99));
+                println!("  plan                  p50 {:>9}  p99 {:>9}  ({} plans, {} deadline misses)", ms(r.plan_ms_p50), ms(r.plan_ms_p99), r.plans, r.deadline_misses);
+                println!("  actions               {:.1} /s", r.actions_per_s);
+                println!("  sim real-time factor  {:.3} (realtime clock)", r.sim_realtime_factor);
+                println!("  lockstep              {:.1} steps/s = {:.2}x real time (sim waits for each action)", r.lockstep_steps_per_s, r.lockstep_realtime_factor);
+                match r.model_update_turnaround_s {
+                    Some(s) => println!("  model update          {:.1} s from the last of {} transitions to the new version (retrain {:.1} s)", s, r.turnaround_transitions, r.retrain_s),
+                    None => println!("  model update          none: the retrained model was not better (retrain {:.1} s on {} transitions)", r.retrain_s, r.turnaround_transitions),
+                }
+            }
+            Ok(())
+        }
         BenchTarget::Sim { json, steps, repeats } => {
             let report = crate::bench::sim::run(steps, repeats)?;
             if json {

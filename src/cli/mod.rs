@@ -4,6 +4,7 @@
 mod bench;
 mod figure1;
 mod rollout;
+mod services;
 mod train;
 
 use std::path::PathBuf;
@@ -34,6 +35,18 @@ pub enum Command {
     Experiment(train::ExperimentArgs),
     /// Curves, trajectories, t-tests and summary.md for an experiment folder.
     Report(train::ReportArgs),
+    /// Service: one simulated robot on the bus (states, transitions, damage events, faults).
+    Sim(services::SimArgs),
+    /// Service: CEM planning and a fixed-rate control loop for one robot.
+    Planner(services::PlannerArgs),
+    /// Service: replay set, background retraining, model updates.
+    ModelServer(services::ModelServerArgs),
+    /// Inject (or heal) a motor fault on a running robot and print the sim's reply.
+    Fault(services::FaultArgs),
+    /// Change a running robot's reward (heading, speed, penalties).
+    Reward(services::RewardArgs),
+    /// Live view of every robot and service on the bus.
+    Monitor(services::MonitorArgs),
 }
 
 pub fn run(cli: Cli) -> Result<()> {
@@ -44,6 +57,12 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Train(args) => train::run_train(args),
         Command::Experiment(args) => train::run_experiment(args),
         Command::Report(args) => train::run_report(args),
+        Command::Sim(args) => services::run_sim(args),
+        Command::Planner(args) => services::run_planner(args),
+        Command::ModelServer(args) => services::run_model_server(args),
+        Command::Fault(args) => services::run_fault(args),
+        Command::Reward(args) => services::run_reward(args),
+        Command::Monitor(args) => services::run_monitor(args),
     }
 }
 

@@ -136,17 +136,7 @@ impl ExperimentConfig {
     /// Loads damage sets, applies the planner preset and the method, and checks every section.
     pub fn resolve(&self, base: &Path) -> Result<ResolvedConfig, String> {
         let damage = self.damage.load(base)?;
-        let mut planner = match &self.planner_preset {
-            None => PlannerConfig::paper(),
-            Some(name) => PlannerConfig::preset(name).ok_or_else(|| format!("`planner_preset`: unknown preset `{name}` (paper, realtime-cpu)"))?,
-        };
-        if let Some(overrides) = &self.planner {
-            let mut table = toml::Table::try_from(&planner).map_err(|e| e.to_string())?;
-            for (key, value) in overrides {
-                table.insert(key.clone(), value.clone());
-            }
-            planner = table.try_into().map_err(|e: toml::de::Error| format!("`planner`: {}", e.message()))?;
-        }
+        let planner = PlannerConfig::resolve(self.planner_preset.as_deref(), self.planner.as_ref())?;
         let resolved = ResolvedConfig {
             method: self.method,
             run: self.run.clone(),

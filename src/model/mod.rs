@@ -17,6 +17,7 @@ pub mod config;
 pub mod dynamics;
 pub mod ensemble;
 pub mod error;
+pub mod evaluate;
 pub mod fast;
 pub mod layout;
 pub mod normalizer;
@@ -30,7 +31,7 @@ pub use fast::FastEnsemble;
 pub use layout::StateLayout;
 pub use normalizer::Normalizer;
 pub use replay::{ReplayBuffer, ReplayError, Segment};
-pub use train::{fit, TrainReport};
+pub use train::{fine_tune, fit, TrainReport};
 
 #[cfg(test)]
 mod tests;

@@ -298,6 +298,17 @@ pub fn gradient_step_rate(model: &DynamicsModel, replay: &ReplayBuffer, steps: u
 /// Trains `model` on everything in `replay`, continuing from its current weights; refits the
 /// normalisers first. Keeps the weights of the best validation epoch.
 pub fn fit(model: &mut DynamicsModel, replay: &ReplayBuffer) -> Result<TrainReport, ModelError> {
+    fit_with(model, replay, true)
+}
+
+/// Like [`fit`], but keeps the model's normalisers: for fine-tuning a trained model on a little
+/// new data (the model-server), where refitted statistics would shift every input the weights
+/// were trained on.
+pub fn fine_tune(model: &mut DynamicsModel, replay: &ReplayBuffer) -> Result<TrainReport, ModelError> {
+    fit_with(model, replay, false)
+}
+
+fn fit_with(model: &mut DynamicsModel, replay: &ReplayBuffer, refit_normalizers: bool) -> Result<TrainReport, ModelError> {
     let began = Instant::now();
     let config = model.config.clone();
     let layout = model.layout.clone();
@@ -314,7 +325,7 @@ pub fn fit(model: &mut DynamicsModel, replay: &ReplayBuffer) -> Result<TrainRepo
         return Err(ModelError::NotEnoughData { windows: train.len(), steps, needed: 2 });
     }
 
-    let (input_norm, target_norm) = fit_normalizers(model, replay);
+    let (input_norm, target_norm) = if refit_normalizers { fit_normalizers(model, replay) } else { (model.input_norm.clone(), model.target_norm.clone()) };
     let train_device = cpu_device().autodiff();
     let ctx = LossContext::new(&layout, &input_norm, &target_norm, &train_device);
     let eval_ctx = LossContext::new(&layout, &input_norm, &target_norm, &cpu_device());

@@ -96,6 +96,22 @@ impl PlannerConfig {
         }
     }
 
+    /// A preset (default `paper`) with some of its keys replaced; the keys are checked.
+    pub fn resolve(preset: Option<&str>, overrides: Option<&toml::Table>) -> Result<Self, String> {
+        let mut planner = match preset {
+            None => Self::paper(),
+            Some(name) => Self::preset(name).ok_or_else(|| format!("`planner_preset`: unknown preset `{name}` (paper, realtime-cpu)"))?,
+        };
+        if let Some(overrides) = overrides {
+            let mut table = toml::Table::try_from(&planner).map_err(|e| e.to_string())?;
+            for (key, value) in overrides {
+                table.insert(key.clone(), value.clone());
+            }
+            planner = table.try_into().map_err(|e: toml::de::Error| format!("`planner`: {}", e.message()))?;
+        }
+        Ok(planner)
+    }
+
     pub fn elites(&self) -> usize {
         ((self.candidates as f64 * self.elite_fraction).round() as usize).clamp(1, self.candidates)
     }
@@ -180,6 +196,16 @@ impl CemPlanner {
     /// Forgets the warm start (e.g. at the start of an episode).
     pub fn reset(&mut self) {
         self.mean.iter_mut().for_each(|m| *m = 0.0);
+    }
+
+    /// Shifts the warm start by `steps` control steps beyond the one `plan` already shifts: for a
+    /// plan that starts later than one step after the previous one (asynchronous planning).
+    pub fn advance_warm_start(&mut self, steps: usize) {
+        let a = self.action_dim;
+        let len = self.mean.len();
+        let shift = (steps * a).min(len);
+        self.mean.copy_within(shift.., 0);
+        self.mean[len - shift..].iter_mut().for_each(|m| *m = 0.0);
     }
 
     /// Plans from `state` with the damage vector `context`.

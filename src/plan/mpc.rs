@@ -42,6 +42,11 @@ impl MpcPolicy {
         Ok(())
     }
 
+    /// See [`CemPlanner::advance_warm_start`].
+    pub fn advance_warm_start(&mut self, steps: usize) {
+        self.planner.advance_warm_start(steps);
+    }
+
     pub fn plan(&mut self, observation: &Observation) -> Result<Plan, PlanError> {
         let state: Vec<f32> = observation.state.iter().map(|&v| v as f32).collect();
         let context: Vec<f32> = observation.damage.iter().map(|&v| v as f32).collect();

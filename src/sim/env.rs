@@ -249,11 +249,24 @@ impl QuadrupedEnv {
             targets[motor] = self.config.stand_pose[motor] + self.config.action_scale[motor] * clamped;
         }
         self.clamped_total += clamped_actions as u64;
+        Ok(self.advance(Some(&targets), clamped_actions))
+    }
 
+    /// One control period with every motor unpowered (zero torque): the safe action of a robot
+    /// whose controller went silent.
+    pub fn step_unpowered(&mut self) -> StepResult {
+        self.advance(None, 0)
+    }
+
+    /// Servoes to `targets` (or applies no torque) for one control period.
+    fn advance(&mut self, targets: Option<&[f64; NUM_MOTORS]>, clamped_actions: usize) -> StepResult {
         let torque_scale = self.torque_scales();
         let x_before = self.data.qpos()[0];
         for _ in 0..self.config.frame_skip {
-            self.apply_servo(&targets, &torque_scale);
+            match targets {
+                Some(targets) => self.apply_servo(targets, &torque_scale),
+                None => self.data.ctrl_mut().iter_mut().for_each(|c| *c = 0.0),
+            }
             self.data.step();
         }
         self.steps += 1;
@@ -261,12 +274,7 @@ impl QuadrupedEnv {
         let observation = self.observe();
         let reward = (observation.state[0] - x_before) / self.control_period();
         let termination = self.termination(&observation);
-        Ok(StepResult {
-            observation,
-            reward,
-            done: termination.is_some(),
-            info: StepInfo { time: self.data.time(), clamped_actions, termination },
-        })
+        StepResult { observation, reward, done: termination.is_some(), info: StepInfo { time: self.data.time(), clamped_actions, termination } }
     }
 
     fn torque_scales(&self) -> [f64; NUM_MOTORS] {

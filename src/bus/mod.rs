@@ -1,0 +1,27 @@
+//! The message bus: hobble's wire schema (`proto/hobble/v1`, compiled by build.rs), the zenoh key
+//! expressions, the checks that turn bytes from the bus into trusted values, per-service counters,
+//! and opening a zenoh session. No simulation, model or planning logic lives here.
+//!
+//! - [`keys`]: every key expression, in one place (ARCHITECTURE.md lists them);
+//! - [`codec`]: decode + validate (schema version, dimensions, finiteness, motor indices) and the
+//!   conversions between messages and hobble's own types;
+//! - [`stats`]: counters, gauges and latency percentiles a service publishes as `ServiceStats`;
+//! - [`session`]: zenoh configuration (deploy/zenoh.json5 plus endpoint overrides) and peer checks.
+
+pub mod codec;
+pub mod keys;
+pub mod session;
+pub mod stats;
+
+/// Types generated from `proto/hobble/v1/*.proto` (package `hobble.v1`).
+#[allow(clippy::all)]
+pub mod proto {
+    include!(concat!(env!("OUT_DIR"), "/hobble.v1.rs"));
+}
+
+/// The `Header.schema_version` this build writes and accepts.
+pub const SCHEMA_VERSION: u32 = proto::SchemaVersion::Current as u32;
+
+pub use codec::{decode, BusError, Stamper};
+pub use session::BusConfig;
+pub use stats::{Percentiles, ServiceStats};

@@ -1,0 +1,299 @@
+//! The service subcommands (sim, planner, model-server) and the operator tools (fault, reward,
+//! monitor). Each reads configs/services.toml (or defaults) and applies its flags on top.
+
+use std::path::PathBuf;
+use std::time::Duration;
+
+use anyhow::{anyhow, bail, Result};
+
+use crate::bus::codec::FaultChange;
+use crate::bus::BusConfig;
+use crate::plan::RewardSpec;
+use crate::plan::reward::Objective;
+use crate::services::config::ServicesConfig;
+use crate::services::sim::Clock;
+use crate::services::{self, client, monitor};
+use crate::sim::{MotorFault, MOTOR_NAMES};
+
+/// Where to meet the bus (replaces the config file's `[bus]` keys that are given).
+#[derive(Debug, Clone, clap::Args)]
+pub struct BusArgs {
+    /// Services config (TOML: [bus], [sim], [planner], [model_server]); defaults without it.
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// zenoh json5 config (default: deploy/zenoh.json5 as compiled in).
+    #[arg(long)]
+    pub zenoh_config: Option<PathBuf>,
+    /// Endpoint to listen on, e.g. tcp/127.0.0.1:7448 (repeatable).
+    #[arg(long)]
+    pub listen: Vec<String>,
+    /// Endpoint to connect to (repeatable).
+    #[arg(long)]
+    pub connect: Vec<String>,
+}
+
+impl BusArgs {
+    fn load(&self) -> Result<(ServicesConfig, BusConfig)> {
+        let config = ServicesConfig::load(self.config.as_deref())?;
+        let mut bus = config.bus.clone();
+        if self.zenoh_config.is_some() {
+            bus.zenoh_config = self.zenoh_config.clone();
+        }
+        if !self.listen.is_empty() {
+            bus.listen = self.listen.clone();
+        }
+        if !self.connect.is_empty() {
+            bus.connect = self.connect.clone();
+        }
+        Ok((config, bus))
+    }
+}
+
+#[derive(Debug, Clone, Copy, clap::ValueEnum)]
+pub enum ClockArg {
+    Realtime,
+    Lockstep,
+}
+
+impl From<ClockArg> for Clock {
+    fn from(c: ClockArg) -> Self {
+        match c {
+            ClockArg::Realtime => Clock::Realtime,
+            ClockArg::Lockstep => Clock::Lockstep,
+        }
+    }
+}
+
+#[derive(Debug, clap::Args)]
+pub struct SimArgs {
+    #[command(flatten)]
+    pub bus: BusArgs,
+    #[arg(long)]
+    pub robot: Option<String>,
+    #[arg(long, value_enum)]
+    pub clock: Option<ClockArg>,
+    /// Damage at start (`none`, `3`, `3:dead,5:locked,1:weak=0.5`).
+    #[arg(long)]
+    pub damage: Option<String>,
+    #[arg(long)]
+    pub seed: Option<u64>,
+}
+
+pub fn run_sim(args: SimArgs) -> Result<()> {
+    let (config, bus) = args.bus.load()?;
+    let mut sim = config.sim;
+    if let Some(robot) = args.robot {
+        sim.robot = robot;
+    }
+    if let Some(clock) = args.clock {
+        sim.clock = clock.into();
+    }
+    if let Some(damage) = args.damage {
+        sim.initial_damage = damage;
+    }
+    if let Some(seed) = args.seed {
+        sim.seed = seed;
+    }
+    services::sim::run(sim, bus)
+}
+
+#[derive(Debug, clap::Args)]
+pub struct PlannerArgs {
+    #[command(flatten)]
+    pub bus: BusArgs,
+    #[arg(long)]
+    pub robot: Option<String>,
+    #[arg(long, value_enum)]
+    pub clock: Option<ClockArg>,
+    /// CEM preset: realtime-cpu, paper.
+    #[arg(long)]
+    pub preset: Option<String>,
+    /// Plan with this checkpoint instead of asking the model-server.
+    #[arg(long)]
+    pub checkpoint: Option<PathBuf>,
+    /// Make every plan this much slower (tests of the control loop's decoupling).
+    #[arg(long)]
+    pub plan_delay_ms: Option<u64>,
+}
+
+pub fn run_planner(args: PlannerArgs) -> Result<()> {
+    let (config, bus) = args.bus.load()?;
+    let mut planner = config.planner;
+    if let Some(robot) = args.robot {
+        planner.robot = robot;
+    }
+    if let Some(clock) = args.clock {
+        planner.clock = clock.into();
+    }
+    if let Some(preset) = args.preset {
+        planner.preset = preset;
+    }
+    if args.checkpoint.is_some() {
+        planner.checkpoint = args.checkpoint;
+    }
+    if let Some(delay) = args.plan_delay_ms {
+        planner.plan_delay_ms = delay;
+    }
+    services::planner::run(planner, bus)
+}
+
+#[derive(Debug, clap::Args)]
+pub struct ModelServerArgs {
+    #[command(flatten)]
+    pub bus: BusArgs,
+    /// Replay segments and served models go here.
+    #[arg(long)]
+    pub data_dir: Option<PathBuf>,
+    /// Model to serve before the first retrain.
+    #[arg(long)]
+    pub checkpoint: Option<PathBuf>,
+    /// Retrain after this many new transitions.
+    #[arg(long)]
+    pub retrain_every: Option<usize>,
+    /// Minimum transitions before the first retrain.
+    #[arg(long)]
+    pub min_transitions: Option<usize>,
+    /// Epochs per retrain.
+    #[arg(long)]
+    pub epochs: Option<usize>,
+}
+
+pub fn run_model_server(args: ModelServerArgs) -> Result<()> {
+    let (config, bus) = args.bus.load()?;
+    let mut server = config.model_server;
+    if let Some(dir) = args.data_dir {
+        server.data_dir = dir;
+    }
+    if args.checkpoint.is_some() {
+        server.initial_checkpoint = args.checkpoint;
+    }
+    if let Some(n) = args.retrain_every {
+        server.retrain_every_transitions = n;
+    }
+    if let Some(n) = args.min_transitions {
+        server.min_transitions = n;
+    }
+    if let Some(n) = args.epochs {
+        server.epochs = n;
+    }
+    services::model_server::run(server, bus)
+}
+
+#[derive(Debug, Clone, Copy, clap::ValueEnum)]
+pub enum FaultModeArg {
+    Dead,
+    Locked,
+    Weak,
+}
+
+#[derive(Debug, clap::Args)]
+pub struct FaultArgs {
+    #[command(flatten)]
+    pub bus: BusArgs,
+    #[arg(long, default_value = "r0")]
+    pub robot: String,
+    /// Motor index 0..7 or name (fl_hip, fl_knee, fr_hip, fr_knee, hl_hip, hl_knee, hr_hip, hr_knee).
+    #[arg(long)]
+    pub motor: Option<String>,
+    #[arg(long, value_enum)]
+    pub mode: Option<FaultModeArg>,
+    /// Torque fraction kept by a weak motor, in (0, 1).
+    #[arg(long)]
+    pub factor: Option<f64>,
+    /// Repair the motor (every motor without --motor).
+    #[arg(long, conflicts_with = "mode")]
+    pub heal: bool,
+    #[arg(long, default_value_t = 5.0)]
+    pub timeout_s: f64,
+}
+
+/// A motor given as an index or a name. Range checks stay with the sim, which answers them.
+fn motor_of(text: &str) -> Result<usize> {
+    if let Ok(index) = text.parse::<usize>() {
+        return Ok(index);
+    }
+    MOTOR_NAMES.iter().position(|n| *n == text).ok_or_else(|| anyhow!("unknown motor `{text}`: use 0..7 or one of {}", MOTOR_NAMES.join(", ")))
+}
+
+pub fn run_fault(args: FaultArgs) -> Result<()> {
+    let (_, bus) = args.bus.load()?;
+    let motor = args.motor.as_deref().map(motor_of).transpose()?;
+    let change = if args.heal {
+        FaultChange::Heal { motor }
+    } else {
+        let motor = motor.ok_or_else(|| anyhow!("--motor is required (or --heal)"))?;
+        let fault = match args.mode.ok_or_else(|| anyhow!("--mode dead|locked|weak is required (or --heal)"))? {
+            FaultModeArg::Dead => MotorFault::Dead,
+            FaultModeArg::Locked => MotorFault::Locked,
+            FaultModeArg::Weak => MotorFault::Weak(args.factor.ok_or_else(|| anyhow!("--mode weak needs --factor in (0, 1)"))?),
+        };
+        FaultChange::Break { motor, fault }
+    };
+    let timeout = Duration::from_secs_f64(args.timeout_s);
+    let reply = services::runtime()?.block_on(client::inject_fault(&bus, &args.robot, change, timeout))?;
+    if !reply.accepted {
+        bail!("robot {} refused the fault command: {}", args.robot, reply.error);
+    }
+    let damage: Vec<String> = reply.damage.iter().map(|v| format!("{v}")).collect();
+    println!("robot {} accepted; damage vector (1 = healthy) now [{}]", reply.robot_id, damage.join(", "));
+    Ok(())
+}
+
+#[derive(Debug, clap::Args)]
+pub struct RewardArgs {
+    #[command(flatten)]
+    pub bus: BusArgs,
+    #[arg(long, default_value = "r0")]
+    pub robot: String,
+    /// Walk along this heading, degrees counter-clockwise from +x.
+    #[arg(long)]
+    pub heading: Option<f64>,
+    /// Hold this speed (m/s) along --heading (default 0°) instead of maximising it.
+    #[arg(long)]
+    pub speed: Option<f64>,
+    #[arg(long, default_value_t = 0.0)]
+    pub control_cost: f64,
+    /// Penalty weight times (1 - cos tilt).
+    #[arg(long, default_value_t = 1.0)]
+    pub tilt_cost: f64,
+    /// Torso height to hold, m (penalised as height_cost * (z - height)^2).
+    #[arg(long, default_value_t = 0.3)]
+    pub height_target: f64,
+    #[arg(long, default_value_t = 20.0)]
+    pub height_cost: f64,
+    #[arg(long, default_value_t = 5.0)]
+    pub timeout_s: f64,
+}
+
+pub fn run_reward(args: RewardArgs) -> Result<()> {
+    let (_, bus) = args.bus.load()?;
+    let objective = match (args.speed, args.heading) {
+        (Some(speed), heading) => Objective::TargetSpeed { speed, heading_deg: heading.unwrap_or(0.0) },
+        (None, Some(heading_deg)) => Objective::HeadingVelocity { heading_deg },
+        (None, None) => Objective::ForwardVelocity,
+    };
+    let spec = RewardSpec { objective, control_cost: args.control_cost, tilt_cost: args.tilt_cost, height_target: Some(args.height_target), height_cost: args.height_cost };
+    services::runtime()?.block_on(client::set_reward(&bus, &args.robot, &spec, Duration::from_secs_f64(args.timeout_s)))?;
+    println!("robot {}: reward set to {:?}", args.robot, spec);
+    Ok(())
+}
+
+#[derive(Debug, clap::Args)]
+pub struct MonitorArgs {
+    #[command(flatten)]
+    pub bus: BusArgs,
+    #[arg(long, default_value_t = 500)]
+    pub refresh_ms: u64,
+    /// Stop after this many seconds (default: run until Ctrl-C).
+    #[arg(long)]
+    pub for_s: Option<f64>,
+    /// Print one view after another instead of redrawing the screen.
+    #[arg(long)]
+    pub plain: bool,
+}
+
+pub fn run_monitor(args: MonitorArgs) -> Result<()> {
+    let (_, bus) = args.bus.load()?;
+    let duration = args.for_s.map(Duration::from_secs_f64);
+    services::runtime()?.block_on(monitor::run(&bus, Duration::from_millis(args.refresh_ms.max(50)), duration, args.plain))
+}

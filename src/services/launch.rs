@@ -1,0 +1,183 @@
+//! Starting services as child processes on free loopback ports, and a [`Probe`] that watches the
+//! bus: what the integration tests and `hobble bench services` do (deploy/up starts the same
+//! processes in shell, on fixed ports).
+
+use std::collections::BTreeMap;
+use std::fs::File;
+use std::net::TcpListener;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::sync::{Arc, Mutex, MutexGuard};
+use std::time::{Duration, Instant};
+
+use anyhow::{anyhow, bail, Context, Result};
+
+use crate::bus::{decode, keys, proto, BusConfig};
+
+/// One slot per service: model-server, sim, planner.
+pub const SLOTS: usize = 3;
+pub const MODEL_SERVER: usize = 0;
+pub const SIM: usize = 1;
+pub const PLANNER: usize = 2;
+
+/// Free loopback ports, one per slot, found by binding port 0.
+#[derive(Debug, Clone)]
+pub struct Ports(pub [u16; SLOTS]);
+
+impl Ports {
+    pub fn free() -> Result<Self> {
+        let listeners = (0..SLOTS).map(|_| TcpListener::bind("127.0.0.1:0")).collect::<std::io::Result<Vec<_>>>().context("finding free ports")?;
+        let mut ports = [0; SLOTS];
+        for (port, listener) in ports.iter_mut().zip(&listeners) {
+            *port = listener.local_addr()?.port();
+        }
+        Ok(Ports(ports))
+    }
+
+    pub fn endpoint(&self, slot: usize) -> String {
+        format!("tcp/127.0.0.1:{}", self.0[slot])
+    }
+
+    pub fn all(&self) -> Vec<String> {
+        (0..SLOTS).map(|i| self.endpoint(i)).collect()
+    }
+
+    /// For a tool or probe that only connects.
+    pub fn client(&self) -> BusConfig {
+        BusConfig { zenoh_config: None, listen: Vec::new(), connect: self.all() }
+    }
+}
+
+/// A child process, killed when dropped; its stderr goes to a log file.
+pub struct ServiceProcess {
+    pub name: String,
+    pub log: PathBuf,
+    child: Child,
+}
+
+impl ServiceProcess {
+    /// Starts `binary args... --listen <slot> --connect <every slot>`.
+    pub fn spawn(binary: &Path, name: &str, ports: &Ports, slot: usize, log_dir: &Path, args: &[&str]) -> Result<Self> {
+        let log = log_dir.join(format!("{name}.log"));
+        let out = File::create(&log).with_context(|| format!("creating {}", log.display()))?;
+        let mut command = Command::new(binary);
+        command.args(args).arg("--listen").arg(ports.endpoint(slot));
+        for endpoint in ports.all() {
+            command.arg("--connect").arg(endpoint);
+        }
+        command.env("RUST_BACKTRACE", "0").env("RUST_LOG", "info,zenoh=warn").stdin(Stdio::null()).stdout(Stdio::null()).stderr(out);
+        let child = command.spawn().with_context(|| format!("starting {name} ({})", binary.display()))?;
+        Ok(Self { name: name.into(), log, child })
+    }
+
+    /// An error with the log's tail if the process has exited.
+    pub fn check_running(&mut self) -> Result<()> {
+        if let Some(status) = self.child.try_wait()? {
+            let log = std::fs::read_to_string(&self.log).unwrap_or_default();
+            let tail: Vec<&str> = log.lines().rev().take(30).collect::<Vec<_>>().into_iter().rev().collect();
+            bail!("{} exited ({status}); log tail:\n{}", self.name, tail.join("\n"));
+        }
+        Ok(())
+    }
+
+    pub fn log_text(&self) -> String {
+        std::fs::read_to_string(&self.log).unwrap_or_default()
+    }
+}
+
+impl Drop for ServiceProcess {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+/// What a [`Probe`] saw, with arrival times.
+#[derive(Debug, Default)]
+pub struct Seen {
+    pub states: Vec<(Instant, proto::State)>,
+    pub actions: Vec<(Instant, proto::Action)>,
+    pub damage: Vec<proto::DamageEvent>,
+    /// Newest ServiceStats per instance.
+    pub stats: BTreeMap<String, proto::ServiceStats>,
+    /// (arrival, version, validation) of every ModelUpdate (checkpoints are not kept).
+    pub updates: Vec<(Instant, u64, Option<proto::ValidationMetrics>)>,
+}
+
+impl Seen {
+    pub fn states_since(&self, since: Instant) -> impl Iterator<Item = &proto::State> {
+        self.states.iter().filter(move |(t, _)| *t >= since).map(|(_, s)| s)
+    }
+
+    pub fn actions_since(&self, since: Instant) -> impl Iterator<Item = &proto::Action> {
+        self.actions.iter().filter(move |(t, _)| *t >= since).map(|(_, a)| a)
+    }
+
+    /// Forward progress (x) summed within episodes: a fall resets the robot to the origin.
+    pub fn progress_since(&self, since: Instant) -> f64 {
+        let states: Vec<&proto::State> = self.states_since(since).collect();
+        states.windows(2).filter(|w| w[0].episode == w[1].episode && w[0].position.len() == 3 && w[1].position.len() == 3).map(|w| w[1].position[0] - w[0].position[0]).sum()
+    }
+}
+
+/// A bus session that records states, actions, damage events, stats and model updates.
+pub struct Probe {
+    pub session: zenoh::Session,
+    seen: Arc<Mutex<Seen>>,
+    _subscribers: Vec<zenoh::pubsub::Subscriber<()>>,
+}
+
+impl Probe {
+    pub async fn open(bus: &BusConfig) -> Result<Self> {
+        let session = bus.open().await?;
+        let seen = Arc::new(Mutex::new(Seen::default()));
+        type Handler = fn(&mut Seen, &str, &[u8]);
+        let handlers: [(&str, Handler); 5] = [
+            (keys::ALL_STATES, |s, _, b| s.states.extend(decode(b).ok().map(|m| (Instant::now(), m)))),
+            (keys::ALL_ACTIONS, |s, _, b| s.actions.extend(decode(b).ok().map(|m| (Instant::now(), m)))),
+            (keys::ALL_DAMAGE, |s, _, b| s.damage.extend(decode(b).ok())),
+            (keys::ALL_STATS, |s, k, b| {
+                if let (Ok(m), Some(instance)) = (decode::<proto::ServiceStats>(b), keys::robot_of(k)) {
+                    s.stats.insert(instance.to_string(), m);
+                }
+            }),
+            (keys::MODEL_UPDATE, |s, _, b| {
+                if let Ok(m) = decode::<proto::ModelUpdate>(b) {
+                    s.updates.push((Instant::now(), m.version, m.validation));
+                }
+            }),
+        ];
+        let mut subscribers = Vec::new();
+        for (pattern, handler) in handlers {
+            let seen = seen.clone();
+            let subscriber = session
+                .declare_subscriber(pattern)
+                .callback(move |sample| handler(&mut seen.lock().unwrap_or_else(|p| p.into_inner()), sample.key_expr().as_str(), &sample.payload().to_bytes()))
+                .await
+                .map_err(|e| anyhow!("probe subscribing to {pattern}: {e}"))?;
+            subscribers.push(subscriber);
+        }
+        Ok(Self { session, seen, _subscribers: subscribers })
+    }
+
+    pub fn seen(&self) -> MutexGuard<'_, Seen> {
+        self.seen.lock().unwrap_or_else(|p| p.into_inner())
+    }
+
+    /// Polls until `check` holds; an error names `what` and carries the services' logs if it
+    /// does not within `timeout` or a service exits.
+    pub async fn wait_for(&self, what: &str, timeout: Duration, services: &mut [&mut ServiceProcess], check: impl Fn(&Seen) -> bool) -> Result<()> {
+        let deadline = Instant::now() + timeout;
+        while !check(&self.seen()) {
+            for s in services.iter_mut() {
+                s.check_running()?;
+            }
+            if Instant::now() > deadline {
+                let logs: Vec<String> = services.iter().map(|s| format!("--- {}:\n{}", s.name, s.log_text())).collect();
+                bail!("timed out after {timeout:?} waiting for {what}\n{}", logs.join("\n"));
+            }
+            tokio::time::sleep(Duration::from_millis(100)).await;
+        }
+        Ok(())
+    }
+}

@@ -1,0 +1,335 @@
+//! `hobble model-server`: keeps the replay set of every robot, retrains the ensemble in the
+//! background and publishes a new model when it predicts held-out transitions better than the one
+//! in service.
+//!
+//! Ingestion never waits for training: the subscriber appends to the [`ReplayStore`] under a short
+//! lock; the training thread works on a snapshot. Versions are strictly increasing and survive a
+//! restart (`<data_dir>/model/current.json`).
+
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use anyhow::{anyhow, Context, Result};
+use prost::Message;
+use serde::{Deserialize, Serialize};
+use zenoh::Wait;
+
+use super::replay_store::{replay_buffers, ReplayStore};
+use super::{announce, runtime, shutdown_signal};
+use crate::atomic_file;
+use crate::bus::codec::transition_of;
+use crate::bus::{decode, keys, proto, BusConfig, ServiceStats, Stamper};
+use crate::model::evaluate::{delta_scale, holdout_error};
+use crate::model::{checkpoint, fine_tune, fit, DynamicsModel, ModelConfig, StateLayout};
+
+/// `[model_server]` in configs/services.toml.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ModelServerConfig {
+    /// Replay segments go to `<data_dir>/replay`, the model in service to `<data_dir>/model`.
+    pub data_dir: PathBuf,
+    /// The model to serve before the first retrain (ignored once `<data_dir>/model` has one).
+    pub initial_checkpoint: Option<PathBuf>,
+    /// The model to start from without any checkpoint (untrained).
+    pub model: ModelConfig,
+    /// Transitions kept (memory and disk); the oldest segments go first.
+    pub capacity: usize,
+    /// Transitions per segment file.
+    pub segment_records: usize,
+    /// Retrain after this many new transitions ...
+    pub retrain_every_transitions: usize,
+    /// ... or after this many seconds, if anything new arrived.
+    pub retrain_every_s: f64,
+    /// No training below this many transitions.
+    pub min_transitions: usize,
+    /// One 50-step chunk in this many is held out to compare the new model with the old.
+    pub holdout_every: u64,
+    /// Epochs per retrain (replaces the checkpoint's setting; online retrains start from the
+    /// weights in service, so few are needed).
+    pub epochs: usize,
+    /// Threads for training: leave cores to the sim and the planner.
+    pub train_threads: usize,
+}
+
+impl Default for ModelServerConfig {
+    fn default() -> Self {
+        Self {
+            data_dir: "runs/model-server".into(),
+            initial_checkpoint: Some("assets/models/quadruped-pe.safetensors".into()),
+            model: ModelConfig::default(),
+            capacity: 100_000,
+            segment_records: 2_000,
+            retrain_every_transitions: 2_000,
+            retrain_every_s: 300.0,
+            min_transitions: 500,
+            holdout_every: 5,
+            epochs: 5,
+            train_threads: 1,
+        }
+    }
+}
+
+impl ModelServerConfig {
+    fn validate(&self) -> Result<()> {
+        let positive = [
+            ("capacity", self.capacity),
+            ("segment_records", self.segment_records),
+            ("retrain_every_transitions", self.retrain_every_transitions),
+            ("epochs", self.epochs),
+            ("train_threads", self.train_threads),
+        ];
+        for (key, value) in positive {
+            if value == 0 {
+                return Err(anyhow!("[model_server] {key} must be positive"));
+            }
+        }
+        if self.holdout_every < 2 {
+            return Err(anyhow!("[model_server] holdout_every must be at least 2"));
+        }
+        if !(self.retrain_every_s.is_finite() && self.retrain_every_s > 0.0) {
+            return Err(anyhow!("[model_server] retrain_every_s must be positive"));
+        }
+        self.model.validate().map_err(|e| anyhow!("[model_server] model: {e}"))
+    }
+}
+
+/// The model in service: what `hobble/model/latest` answers.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+struct ServedRecord {
+    version: u64,
+    holdout_mse: Option<f64>,
+    /// File name of the checkpoint in `<data_dir>/model`.
+    checkpoint: String,
+}
+
+struct Served {
+    model: DynamicsModel,
+    update: proto::ModelUpdate,
+}
+
+struct Server {
+    config: ModelServerConfig,
+    store: Mutex<ReplayStore>,
+    served: Mutex<Served>,
+    stats: Arc<ServiceStats>,
+    /// Transitions received since the last retrain began.
+    new_transitions: Mutex<(usize, Instant)>,
+    stop: AtomicBool,
+}
+
+fn model_dir(config: &ModelServerConfig) -> PathBuf {
+    config.data_dir.join("model")
+}
+
+/// The model to serve at start: the one this server last published, else the initial
+/// checkpoint, else an untrained one (version 0: planners wait for version 1).
+fn initial_model(config: &ModelServerConfig) -> Result<(DynamicsModel, ServedRecord)> {
+    let dir = model_dir(config);
+    let record_path = dir.join("current.json");
+    if record_path.exists() {
+        let record: ServedRecord = serde_json::from_slice(&std::fs::read(&record_path)?).with_context(|| format!("reading {}", record_path.display()))?;
+        let model = checkpoint::load(&dir.join(&record.checkpoint)).context("loading the model this server last published")?;
+        return Ok((model, record));
+    }
+    match &config.initial_checkpoint {
+        Some(path) => {
+            let model = checkpoint::load(path).with_context(|| format!("[model_server] initial_checkpoint {}", path.display()))?;
+            Ok((model, ServedRecord { version: 1, holdout_mse: None, checkpoint: String::new() }))
+        }
+        None => Ok((DynamicsModel::new(config.model.clone(), StateLayout::quadruped())?, ServedRecord { version: 0, holdout_mse: None, checkpoint: String::new() })),
+    }
+}
+
+fn update_message(stamper: &mut Stamper, model: &DynamicsModel, version: u64, validation: Option<proto::ValidationMetrics>, transitions: u64, train_seconds: f64) -> Result<proto::ModelUpdate> {
+    Ok(proto::ModelUpdate { header: Some(stamper.header()), version, checkpoint: checkpoint::to_bytes(model)?, validation, transitions, train_seconds })
+}
+
+pub fn run(config: ModelServerConfig, bus: BusConfig) -> Result<()> {
+    config.validate()?;
+    let (model, record) = initial_model(&config)?;
+    let (store, recovery) = ReplayStore::open(&config.data_dir.join("replay"), config.segment_records, config.capacity)?;
+    tracing::info!(
+        segments = recovery.segments,
+        transitions = recovery.records,
+        cut_bytes = recovery.truncated_bytes,
+        invalid = recovery.invalid_records,
+        version = record.version,
+        "replay set and model loaded"
+    );
+    runtime()?.block_on(serve(config, bus, model, record, store))
+}
+
+async fn serve(config: ModelServerConfig, bus: BusConfig, model: DynamicsModel, record: ServedRecord, store: ReplayStore) -> Result<()> {
+    let session = bus.open().await?;
+    let stats = Arc::new(ServiceStats::new("model-server", "model-server", ""));
+    let mut stamper = Stamper::new("model-server");
+    let update = update_message(&mut stamper, &model, record.version, None, store.len() as u64, 0.0)?;
+    stats.set("model_version", record.version as f64);
+    stats.set("replay_transitions", store.len() as f64);
+    let server = Arc::new(Server {
+        config,
+        store: Mutex::new(store),
+        served: Mutex::new(Served { model, update }),
+        stats: stats.clone(),
+        new_transitions: Mutex::new((0, Instant::now())),
+        stop: AtomicBool::new(false),
+    });
+
+    let _transitions = {
+        let server = server.clone();
+        session
+            .declare_subscriber(keys::ALL_TRANSITIONS)
+            .callback(move |sample| {
+                let key = sample.key_expr().as_str();
+                let checked = decode::<proto::Transition>(&sample.payload().to_bytes()).and_then(|m| {
+                    let t = transition_of(&m)?;
+                    if keys::robot_of(key) != Some(t.robot.as_str()) {
+                        return Err(crate::bus::BusError::WrongRobot { got: t.robot.clone(), expected: keys::robot_of(key).unwrap_or("?").into() });
+                    }
+                    Ok((m, t))
+                });
+                match checked {
+                    Ok((message, transition)) => server.ingest(&message, transition),
+                    Err(e) => server.stats.reject(key, &e),
+                }
+            })
+            .await
+            .map_err(|e| anyhow!("subscribing to {}: {e}", keys::ALL_TRANSITIONS))?
+    };
+    let latest = session.declare_queryable(keys::MODEL_LATEST).await.map_err(|e| anyhow!("declaring {}: {e}", keys::MODEL_LATEST))?;
+    {
+        let server = server.clone();
+        tokio::spawn(async move {
+            while let Ok(query) = latest.recv_async().await {
+                let bytes = server.served.lock().unwrap_or_else(|p| p.into_inner()).update.encode_to_vec();
+                server.stats.incr("latest_queries");
+                if let Err(e) = query.reply(keys::MODEL_LATEST, bytes).await {
+                    tracing::warn!(error = %e, "could not answer a model query");
+                }
+            }
+        });
+    }
+    let publisher = session.declare_publisher(keys::MODEL_UPDATE).congestion_control(zenoh::qos::CongestionControl::Block).await.map_err(|e| anyhow!("declaring {}: {e}", keys::MODEL_UPDATE))?;
+    let _token = announce(&session, stats.clone(), Duration::from_secs(1)).await?;
+    tracing::info!(version = server.served.lock().unwrap_or_else(|p| p.into_inner()).update.version, "model-server running");
+
+    let trainer = {
+        let server = server.clone();
+        std::thread::Builder::new().name("training".into()).spawn(move || server.training_loop(&publisher, stamper))?
+    };
+    let trainer_done = tokio::task::spawn_blocking(move || trainer.join());
+    tokio::pin!(trainer_done);
+    tokio::select! {
+        _ = shutdown_signal() => {}
+        result = &mut trainer_done => {
+            result.map_err(|e| anyhow!("training thread: {e}"))?.map_err(|_| anyhow!("the training thread panicked"))??;
+        }
+    }
+    server.stop.store(true, Ordering::Relaxed);
+    session.close().await.map_err(|e| anyhow!("closing the session: {e}"))?;
+    Ok(())
+}
+
+impl Server {
+    fn ingest(&self, message: &proto::Transition, transition: crate::bus::codec::CheckedTransition) {
+        let mut store = self.store.lock().unwrap_or_else(|p| p.into_inner());
+        match store.append(message, transition) {
+            Ok(()) => self.stats.incr("transitions_stored"),
+            Err(e) => {
+                // Still in memory; the disk problem is loud, not silent.
+                self.stats.incr("store_errors");
+                tracing::error!(error = %format!("{e:#}"), "could not write a transition to disk");
+            }
+        }
+        self.stats.set("replay_transitions", store.len() as f64);
+        self.new_transitions.lock().unwrap_or_else(|p| p.into_inner()).0 += 1;
+    }
+
+    fn due(&self) -> bool {
+        let (new, since) = *self.new_transitions.lock().unwrap_or_else(|p| p.into_inner());
+        let enough = self.store.lock().unwrap_or_else(|p| p.into_inner()).len() >= self.config.min_transitions;
+        enough && (new >= self.config.retrain_every_transitions || (new > 0 && since.elapsed().as_secs_f64() >= self.config.retrain_every_s))
+    }
+
+    fn training_loop(&self, publisher: &zenoh::pubsub::Publisher<'static>, mut stamper: Stamper) -> Result<()> {
+        let pool = rayon::ThreadPoolBuilder::new().num_threads(self.config.train_threads).thread_name(|i| format!("train-{i}")).build()?;
+        while !self.stop.load(Ordering::Relaxed) {
+            if !self.due() {
+                std::thread::sleep(Duration::from_millis(200));
+                continue;
+            }
+            *self.new_transitions.lock().unwrap_or_else(|p| p.into_inner()) = (0, Instant::now());
+            match pool.install(|| self.retrain(&mut stamper)) {
+                Ok(Some(update)) => {
+                    let version = update.version;
+                    match publisher.put(update.encode_to_vec()).wait() {
+                        Ok(()) => self.stats.incr("updates_published"),
+                        Err(e) => tracing::warn!(error = %e, version, "publishing a model update failed"),
+                    }
+                }
+                Ok(None) => {}
+                Err(e) => {
+                    self.stats.incr("retrain_errors");
+                    tracing::error!(error = %format!("{e:#}"), "retraining failed; the model in service stays");
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// One retrain: fit a copy of the served model on the training chunks, compare both on the
+    /// held-out chunks, and serve the new one if it is better.
+    fn retrain(&self, stamper: &mut Stamper) -> Result<Option<proto::ModelUpdate>> {
+        let began = Instant::now();
+        let snapshot = self.store.lock().unwrap_or_else(|p| p.into_inner()).snapshot();
+        let (train, holdout) = replay_buffers(&snapshot, self.config.holdout_every);
+        if holdout.is_empty() {
+            tracing::info!("no held-out chunk yet: waiting for more data before retraining");
+            return Ok(None);
+        }
+        let (mut candidate, version) = {
+            let served = self.served.lock().unwrap_or_else(|p| p.into_inner());
+            (served.model.clone(), served.update.version)
+        };
+        candidate.config.epochs = self.config.epochs;
+        // A trained model keeps its input statistics; an untrained one (version 0) gets them from the data.
+        let report = if version == 0 { fit(&mut candidate, &train) } else { fine_tune(&mut candidate, &train) }.context("fitting")?;
+        let scale = delta_scale(&holdout);
+        let served_model = self.served.lock().unwrap_or_else(|p| p.into_inner()).model.clone();
+        let before = holdout_error(&served_model, &holdout, &scale)?;
+        let after = holdout_error(&candidate, &holdout, &scale)?;
+        let seconds = began.elapsed().as_secs_f64();
+        self.stats.incr("retrains");
+        self.stats.set("last_retrain_s", seconds);
+        self.stats.set("holdout_mse", after.mse);
+        tracing::info!(train = train.len(), holdout = holdout.len(), epochs = report.epochs_run, mse_before = before.mse, mse_after = after.mse, seconds, "retrained");
+        if !(after.mse < before.mse) {
+            self.stats.incr("updates_rejected");
+            tracing::info!(version, "the retrained model is not better on held-out data: version {version} stays");
+            return Ok(None);
+        }
+        let version = version + 1;
+        let validation = proto::ValidationMetrics { mse: after.mse, nll: after.nll, previous_mse: before.mse, samples: after.samples as u64 };
+        let update = update_message(stamper, &candidate, version, Some(validation), snapshot.len() as u64, seconds)?;
+        self.persist(&candidate, &ServedRecord { version, holdout_mse: Some(after.mse), checkpoint: format!("model-v{version:06}.safetensors") })?;
+        *self.served.lock().unwrap_or_else(|p| p.into_inner()) = Served { model: candidate, update: update.clone() };
+        self.stats.set("model_version", version as f64);
+        Ok(Some(update))
+    }
+
+    /// The versioned checkpoint first, then the record naming it (each written atomically): a
+    /// crash between the two serves the old version again, never a record without its model.
+    fn persist(&self, model: &DynamicsModel, record: &ServedRecord) -> Result<()> {
+        let dir = model_dir(&self.config);
+        std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
+        atomic_file::write(&dir.join(&record.checkpoint), &checkpoint::to_bytes(model)?)?;
+        let previous: Option<ServedRecord> = std::fs::read(dir.join("current.json")).ok().and_then(|b| serde_json::from_slice(&b).ok());
+        atomic_file::write(&dir.join("current.json"), &serde_json::to_vec_pretty(record)?)?;
+        if let Some(previous) = previous.filter(|p| !p.checkpoint.is_empty() && p.checkpoint != record.checkpoint) {
+            let _ = std::fs::remove_file(dir.join(previous.checkpoint));
+        }
+        Ok(())
+    }
+}

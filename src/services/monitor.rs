@@ -1,0 +1,202 @@
+//! `hobble monitor`: a live terminal view of every robot and service on the bus.
+
+use std::collections::{BTreeMap, VecDeque};
+use std::fmt::Write as _;
+use std::io::Write;
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use anyhow::{anyhow, Result};
+
+use crate::bus::codec::{damage_of, observation_of};
+use crate::bus::{decode, keys, proto, BusConfig};
+use crate::sim::{Damage, Observation};
+
+/// Window over which the action rate is measured.
+const RATE_WINDOW: Duration = Duration::from_secs(2);
+
+fn lock(state: &Mutex<MonitorState>) -> std::sync::MutexGuard<'_, MonitorState> {
+    state.lock().unwrap_or_else(|p| p.into_inner())
+}
+
+#[derive(Debug, Default)]
+struct RobotView {
+    state: Option<(Observation, u64, Instant)>,
+    damage: Damage,
+    actions: VecDeque<Instant>,
+    model_version: Option<u64>,
+}
+
+#[derive(Debug, Default)]
+struct ServiceView {
+    alive: bool,
+    stats: Option<proto::ServiceStats>,
+}
+
+/// Everything the monitor has seen; rendering is a pure function of it.
+#[derive(Debug, Default)]
+pub struct MonitorState {
+    robots: BTreeMap<String, RobotView>,
+    services: BTreeMap<String, ServiceView>,
+    rejected: u64,
+}
+
+impl MonitorState {
+    fn robot(&mut self, key: &str) -> Option<&mut RobotView> {
+        let robot = keys::robot_of(key)?;
+        Some(self.robots.entry(robot.to_string()).or_default())
+    }
+
+    fn on_state(&mut self, key: &str, bytes: &[u8]) {
+        let parsed = decode::<proto::State>(bytes).and_then(|m| Ok((observation_of(&m)?, m.episode)));
+        match (parsed, self.robot(key)) {
+            (Ok((observation, episode)), Some(view)) => view.state = Some((observation, episode, Instant::now())),
+            _ => self.rejected += 1,
+        }
+    }
+
+    fn on_damage(&mut self, key: &str, bytes: &[u8]) {
+        match (decode::<proto::DamageEvent>(bytes).and_then(|m| damage_of(&m)), self.robot(key)) {
+            (Ok(damage), Some(view)) => view.damage = damage,
+            _ => self.rejected += 1,
+        }
+    }
+
+    fn on_action(&mut self, key: &str, bytes: &[u8]) {
+        match (decode::<proto::Action>(bytes), self.robot(key)) {
+            (Ok(action), Some(view)) => {
+                let now = Instant::now();
+                view.actions.push_back(now);
+                while view.actions.front().is_some_and(|t| now.duration_since(*t) > RATE_WINDOW) {
+                    view.actions.pop_front();
+                }
+                view.model_version = Some(action.model_version);
+            }
+            _ => self.rejected += 1,
+        }
+    }
+
+    fn on_stats(&mut self, key: &str, bytes: &[u8]) {
+        match (decode::<proto::ServiceStats>(bytes), keys::robot_of(key)) {
+            (Ok(stats), Some(instance)) => self.services.entry(instance.to_string()).or_default().stats = Some(stats),
+            _ => self.rejected += 1,
+        }
+    }
+
+    fn on_liveliness(&mut self, key: &str, alive: bool) {
+        if let Some(instance) = keys::robot_of(key) {
+            self.services.entry(instance.to_string()).or_default().alive = alive;
+        }
+    }
+
+    fn planner_stats(&self, robot: &str) -> Option<&proto::ServiceStats> {
+        self.services.get(&format!("planner-{robot}")).and_then(|s| s.stats.as_ref())
+    }
+
+    pub fn render(&self, now: Instant) -> String {
+        let mut out = String::new();
+        let _ = writeln!(out, "hobble monitor   (robots on the bus: {})", self.robots.len());
+        let _ = writeln!(
+            out,
+            "{:<6} {:>8} {:>8} {:>7} {:>8} {:>6} {:>8} {:>8} {:>8} {:>7} {:>6}  damage",
+            "robot", "x m", "y m", "v m/s", "heading", "age s", "act Hz", "plan p50", "plan p99", "misses", "model"
+        );
+        for (robot, view) in &self.robots {
+            let (x, y, v, heading, age) = match &view.state {
+                Some((obs, _, at)) => {
+                    let p = obs.position();
+                    let vel = obs.linear_velocity();
+                    (format!("{:.2}", p.x), format!("{:.2}", p.y), format!("{:.2}", vel.x.hypot(vel.y)), format!("{:.0}°", obs.heading().to_degrees()), format!("{:.1}", now.duration_since(*at).as_secs_f64()))
+                }
+                None => ("-".into(), "-".into(), "-".into(), "-".into(), "-".into()),
+            };
+            let recent = view.actions.iter().filter(|t| now.duration_since(**t) <= RATE_WINDOW).count();
+            let rate = recent as f64 / RATE_WINDOW.as_secs_f64();
+            let planner = self.planner_stats(robot);
+            let gauge = |name: &str| planner.and_then(|s| s.gauges.get(name)).map_or("-".to_string(), |v| format!("{v:.1}ms"));
+            let misses = planner.and_then(|s| s.counters.get("deadline_misses")).map_or("-".to_string(), |v| v.to_string());
+            let model = view.model_version.map_or("-".to_string(), |v| format!("v{v}"));
+            let damage = if view.damage.is_healthy() { "healthy".to_string() } else { view.damage.to_string() };
+            let _ = writeln!(
+                out,
+                "{robot:<6} {x:>8} {y:>8} {v:>7} {heading:>8} {age:>6} {rate:>8.1} {:>8} {:>8} {misses:>7} {model:>6}  {damage}",
+                gauge("plan_ms_p50"),
+                gauge("plan_ms_p99")
+            );
+        }
+        let _ = writeln!(out);
+        let services: Vec<String> = self
+            .services
+            .iter()
+            .map(|(name, s)| {
+                let errors: u64 = s.stats.as_ref().map_or(0, |st| st.errors.values().sum());
+                format!("{name} {}{}", if s.alive { "up" } else { "DOWN" }, if errors > 0 { format!(" ({errors} bad msgs)") } else { String::new() })
+            })
+            .collect();
+        let _ = writeln!(out, "services: {}", if services.is_empty() { "none seen yet".into() } else { services.join(" | ") });
+        if let Some(server) = self.services.get("model-server").and_then(|s| s.stats.as_ref()) {
+            let g = |k: &str| server.gauges.get(k).copied().unwrap_or(0.0);
+            let _ = writeln!(out, "model-server: version {} | replay {} transitions | retrains {} | last retrain {:.1}s", g("model_version"), g("replay_transitions"), server.counters.get("retrains").copied().unwrap_or(0), g("last_retrain_s"));
+        }
+        if self.rejected > 0 {
+            let _ = writeln!(out, "monitor: {} undecodable messages ignored", self.rejected);
+        }
+        out
+    }
+}
+
+/// Runs until Ctrl-C, or for `duration` (then prints the last view once more and returns).
+/// `plain` prints views one after another instead of redrawing the screen.
+pub async fn run(bus: &BusConfig, refresh: Duration, duration: Option<Duration>, plain: bool) -> Result<()> {
+    let session = bus.open().await?;
+    let state = Arc::new(Mutex::new(MonitorState::default()));
+    let mut subscribers = Vec::new();
+    for (pattern, handler) in [
+        (keys::ALL_STATES, MonitorState::on_state as fn(&mut MonitorState, &str, &[u8])),
+        (keys::ALL_DAMAGE, MonitorState::on_damage),
+        (keys::ALL_ACTIONS, MonitorState::on_action),
+        (keys::ALL_STATS, MonitorState::on_stats),
+    ] {
+        let state = state.clone();
+        let subscriber = session
+            .declare_subscriber(pattern)
+            .callback(move |sample| handler(&mut lock(&state), sample.key_expr().as_str(), &sample.payload().to_bytes()))
+            .await
+            .map_err(|e| anyhow!("subscribing to {pattern}: {e}"))?;
+        subscribers.push(subscriber);
+    }
+    let liveliness = {
+        let state = state.clone();
+        session
+            .liveliness()
+            .declare_subscriber(keys::ALL_ALIVE)
+            .history(true)
+            .callback(move |sample| lock(&state).on_liveliness(sample.key_expr().as_str(), sample.kind() == zenoh::sample::SampleKind::Put))
+            .await
+            .map_err(|e| anyhow!("watching liveliness: {e}"))?
+    };
+    let began = Instant::now();
+    let mut tick = tokio::time::interval(refresh);
+    let mut stdout = std::io::stdout();
+    loop {
+        tokio::select! {
+            _ = tick.tick() => {}
+            _ = tokio::signal::ctrl_c() => break,
+        }
+        let view = lock(&state).render(Instant::now());
+        if plain {
+            let _ = writeln!(stdout, "{view}");
+        } else {
+            // Clear the screen and home the cursor, then draw.
+            let _ = write!(stdout, "\x1b[2J\x1b[H{view}\n(Ctrl-C to quit)\n");
+        }
+        let _ = stdout.flush();
+        if duration.is_some_and(|d| began.elapsed() >= d) {
+            break;
+        }
+    }
+    drop(liveliness);
+    drop(subscribers);
+    session.close().await.map_err(|e| anyhow!("{e}"))?;
+    Ok(())
+}

@@ -1,0 +1,609 @@
+//! `hobble sim`: one simulated robot on the bus. [`SimCore`] is the bus-free part (physics,
+//! watchdog, episodes, faults); [`run`] wires it to zenoh: State every control step, Transitions
+//! for the model-server, a DamageEvent on every change, the fault queryable.
+
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::mpsc::{Receiver, RecvTimeoutError};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use anyhow::{anyhow, Context, Result};
+use prost::Message;
+use serde::{Deserialize, Serialize};
+use zenoh::qos::CongestionControl;
+use zenoh::Wait;
+
+use super::{announce, runtime, shutdown_signal};
+use crate::bus::codec::{check_robot, commands_of, fault_of, motor_statuses, state_message, FaultChange, StateMeta};
+use crate::bus::{decode, keys, proto, BusConfig, BusError, ServiceStats, Stamper};
+use crate::sim::{Damage, EnvConfig, Observation, QuadrupedEnv, SimError, NUM_MOTORS};
+
+/// How simulated time advances.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Clock {
+    /// One control step per control period of wall time.
+    Realtime,
+    /// A step only when the action answering the current state has arrived (or the watchdog
+    /// fires): reproducible runs, as fast as the planner answers.
+    Lockstep,
+}
+
+/// What the robot does when no action arrived for `watchdog_ms`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum SafeAction {
+    /// Servo to the stand pose (action 0).
+    Stand,
+    /// All motors off.
+    ZeroTorque,
+}
+
+/// `[sim]` in configs/services.toml.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct SimServiceConfig {
+    /// Robot id: the `<robot>` of its keys.
+    pub robot: String,
+    pub clock: Clock,
+    /// Without an action for this long the sim applies `safe_action` (and says so).
+    pub watchdog_ms: u64,
+    pub safe_action: SafeAction,
+    /// Damage at start, in the spec syntax (`none`, `3`, `3:dead,5:locked,1:weak=0.5`).
+    pub initial_damage: String,
+    /// Episode length in control steps (0: episodes end only when the robot falls).
+    pub episode_steps: u64,
+    /// Publish Transitions for the model-server.
+    pub publish_transitions: bool,
+    /// Seeds the reset noise of episode k with seed + k.
+    pub seed: u64,
+    pub env: EnvConfig,
+}
+
+impl Default for SimServiceConfig {
+    fn default() -> Self {
+        Self {
+            robot: "r0".into(),
+            clock: Clock::Realtime,
+            watchdog_ms: 250,
+            safe_action: SafeAction::Stand,
+            initial_damage: "none".into(),
+            episode_steps: 0,
+            publish_transitions: true,
+            seed: 0,
+            env: EnvConfig::default(),
+        }
+    }
+}
+
+/// The newest action the planner sent.
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct PendingAction {
+    commands: [f64; NUM_MOTORS],
+    state_sequence: u64,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum WatchdogChange {
+    /// Actions stopped: the safe action is applied from now on.
+    Tripped,
+    /// Actions are back.
+    Recovered,
+}
+
+/// One control step, as the bus side publishes it.
+#[derive(Debug, Clone, PartialEq)]
+pub struct StepRecord {
+    pub state: Observation,
+    pub state_meta: StateMeta,
+    pub state_sequence: u64,
+    pub action: [f64; NUM_MOTORS],
+    /// The action came from the watchdog.
+    pub safe: bool,
+    /// The state after the step (the terminal state when the episode ended).
+    pub next: Observation,
+    pub next_meta: StateMeta,
+    pub watchdog: Option<WatchdogChange>,
+    /// The episode ended and a new one began; the new current state is its first.
+    pub reset: bool,
+}
+
+/// The simulator side of a sim service, free of bus code.
+pub struct SimCore {
+    env: QuadrupedEnv,
+    config: SimServiceConfig,
+    observation: Observation,
+    sequence: u64,
+    episode: u64,
+    episode_step: u64,
+    pending: Option<PendingAction>,
+    last_action_at: Option<Instant>,
+    watchdog_tripped: bool,
+}
+
+impl SimCore {
+    pub fn new(config: SimServiceConfig) -> Result<Self> {
+        keys::validate_name("robot id", &config.robot).map_err(|e| anyhow!("[sim] robot: {e}"))?;
+        if config.watchdog_ms == 0 {
+            return Err(anyhow!("[sim] watchdog_ms must be positive"));
+        }
+        let damage: Damage = config.initial_damage.parse().map_err(|e| anyhow!("[sim] initial_damage `{}`: {e}", config.initial_damage))?;
+        let mut env = QuadrupedEnv::new(config.env.clone()).context("[sim] env")?;
+        env.set_damage(damage);
+        let observation = env.reset(config.seed);
+        Ok(Self { env, config, observation, sequence: 0, episode: 0, episode_step: 0, pending: None, last_action_at: None, watchdog_tripped: true })
+    }
+
+    pub fn config(&self) -> &SimServiceConfig {
+        &self.config
+    }
+
+    pub fn control_period(&self) -> Duration {
+        Duration::from_secs_f64(self.env.control_period())
+    }
+
+    pub fn watchdog(&self) -> Duration {
+        Duration::from_millis(self.config.watchdog_ms)
+    }
+
+    pub fn observation(&self) -> &Observation {
+        &self.observation
+    }
+
+    /// `header.sequence` of the current state.
+    pub fn sequence(&self) -> u64 {
+        self.sequence
+    }
+
+    pub fn damage(&self) -> &Damage {
+        self.env.damage()
+    }
+
+    pub fn meta(&self) -> StateMeta {
+        StateMeta { sim_time_s: self.sequence as f64 * self.env.control_period(), episode: self.episode, episode_step: self.episode_step, fallen: false }
+    }
+
+    /// Takes an action from the planner. Refused: one that answers a state not yet published.
+    /// An action answering an older state than the one held is stale and ignored (`Ok(false)`).
+    pub fn offer_action(&mut self, commands: [f64; NUM_MOTORS], state_sequence: u64, now: Instant) -> Result<bool, BusError> {
+        if state_sequence > self.sequence {
+            return Err(BusError::Invalid(format!("action answers state {state_sequence}, but the newest state is {}", self.sequence)));
+        }
+        if self.pending.is_some_and(|p| p.state_sequence > state_sequence) {
+            return Ok(false);
+        }
+        self.pending = Some(PendingAction { commands, state_sequence });
+        self.last_action_at = Some(now);
+        Ok(true)
+    }
+
+    /// Lockstep: whether the action for the current state is here.
+    pub fn has_action_for_current_state(&self) -> bool {
+        self.pending.is_some_and(|p| p.state_sequence == self.sequence)
+    }
+
+    fn actions_silent(&self, now: Instant) -> bool {
+        self.last_action_at.is_none_or(|t| now.duration_since(t) > self.watchdog())
+    }
+
+    /// Advances one control step with the newest action, or the safe action when the planner
+    /// has been silent for longer than the watchdog.
+    pub fn step(&mut self, now: Instant) -> Result<StepRecord, SimError> {
+        let silent = self.actions_silent(now);
+        let watchdog = match (silent, self.watchdog_tripped) {
+            (true, false) => Some(WatchdogChange::Tripped),
+            (false, true) if self.last_action_at.is_some() => Some(WatchdogChange::Recovered),
+            _ => None,
+        };
+        if watchdog.is_some() {
+            self.watchdog_tripped = silent;
+        }
+        let (action, result) = match (silent, self.pending) {
+            (false, Some(pending)) => (pending.commands, self.env.step(&pending.commands)?),
+            _ => match self.config.safe_action {
+                SafeAction::Stand => ([0.0; NUM_MOTORS], self.env.step(&[0.0; NUM_MOTORS])?),
+                SafeAction::ZeroTorque => ([0.0; NUM_MOTORS], self.env.step_unpowered()),
+            },
+        };
+        let state = std::mem::replace(&mut self.observation, result.observation.clone());
+        let state_meta = self.meta();
+        let state_sequence = self.sequence;
+        self.sequence += 1;
+        self.episode_step += 1;
+        let ended = result.done || (self.config.episode_steps > 0 && self.episode_step >= self.config.episode_steps);
+        let next_meta = StateMeta { fallen: result.done, ..self.meta() };
+        if ended {
+            self.episode += 1;
+            self.episode_step = 0;
+            self.observation = self.env.reset(self.config.seed.wrapping_add(self.episode));
+        }
+        Ok(StepRecord { state, state_meta, state_sequence, action, safe: silent, next: result.observation, next_meta, watchdog, reset: ended })
+    }
+
+    /// Applies a fault or heal at once (also mid-step-period); returns the damage after it.
+    pub fn apply_fault(&mut self, change: FaultChange) -> Damage {
+        let damage = change.apply(self.env.damage());
+        self.env.set_damage(damage.clone());
+        self.observation.damage = damage.health_vector();
+        damage
+    }
+}
+
+/// What the bus side hands the physics thread.
+enum SimInput {
+    Action { commands: [f64; NUM_MOTORS], state_sequence: u64, received: Instant },
+    Fault { change: FaultChange, sequence: u64, reply: Option<tokio::sync::oneshot::Sender<proto::FaultReply>> },
+}
+
+struct Publishers {
+    state: zenoh::pubsub::Publisher<'static>,
+    damage: zenoh::pubsub::Publisher<'static>,
+    transition: Option<zenoh::pubsub::Publisher<'static>>,
+}
+
+/// Runs a sim service until SIGINT / SIGTERM.
+pub fn run(config: SimServiceConfig, bus: BusConfig) -> Result<()> {
+    let core = SimCore::new(config)?;
+    runtime()?.block_on(serve(core, bus))
+}
+
+async fn serve(core: SimCore, bus: BusConfig) -> Result<()> {
+    let robot = core.config().robot.clone();
+    let instance = format!("sim-{robot}");
+    let session = bus.open().await?;
+    let stats = Arc::new(ServiceStats::new("sim", &instance, &robot));
+    let (inputs, input_rx) = std::sync::mpsc::channel::<SimInput>();
+
+    let action_key = keys::action(&robot);
+    let _action_subscriber = {
+        let (inputs, stats, robot, key) = (inputs.clone(), stats.clone(), robot.clone(), action_key.clone());
+        session
+            .declare_subscriber(&action_key)
+            .callback(move |sample| {
+                let checked = decode::<proto::Action>(&sample.payload().to_bytes()).and_then(|a| {
+                    check_robot(&a.robot_id, &robot)?;
+                    Ok((commands_of(&a)?, a.state_sequence))
+                });
+                match checked {
+                    Ok((commands, state_sequence)) => {
+                        stats.incr("actions_received");
+                        let _ = inputs.send(SimInput::Action { commands, state_sequence, received: Instant::now() });
+                    }
+                    Err(e) => stats.reject(&key, &e),
+                }
+            })
+            .await
+            .map_err(|e| anyhow!("subscribing to {action_key}: {e}"))?
+    };
+
+    let fault_key = keys::fault(&robot);
+    // Tools that can only publish put a FaultCommand on the key: applied, errors only logged.
+    let _fault_subscriber = {
+        let (inputs, stats, robot, key) = (inputs.clone(), stats.clone(), robot.clone(), fault_key.clone());
+        session
+            .declare_subscriber(&fault_key)
+            .callback(move |sample| match parse_fault(&sample.payload().to_bytes(), &robot) {
+                Ok((change, sequence)) => {
+                    let _ = inputs.send(SimInput::Fault { change, sequence, reply: None });
+                }
+                Err((e, _)) => stats.reject(&key, &e),
+            })
+            .await
+            .map_err(|e| anyhow!("subscribing to {fault_key}: {e}"))?
+    };
+    let fault_queryable = session.declare_queryable(&fault_key).await.map_err(|e| anyhow!("declaring the queryable {fault_key}: {e}"))?;
+    {
+        let (inputs, stats, robot, key) = (inputs.clone(), stats.clone(), robot.clone(), fault_key.clone());
+        tokio::spawn(async move {
+            let mut stamper = Stamper::new(format!("sim-{robot}"));
+            while let Ok(query) = fault_queryable.recv_async().await {
+                let bytes = query.payload().map(|p| p.to_bytes().into_owned()).unwrap_or_default();
+                let reply = match parse_fault(&bytes, &robot) {
+                    Ok((change, sequence)) => {
+                        let (tx, rx) = tokio::sync::oneshot::channel();
+                        let _ = inputs.send(SimInput::Fault { change, sequence, reply: Some(tx) });
+                        match rx.await {
+                            Ok(reply) => reply,
+                            Err(_) => refusal(&mut stamper, &robot, 0, "the sim is shutting down"),
+                        }
+                    }
+                    Err((e, sequence)) => {
+                        stats.reject(&key, &e);
+                        refusal(&mut stamper, &robot, sequence, &e.to_string())
+                    }
+                };
+                if let Err(e) = query.reply(query.key_expr().clone(), reply.encode_to_vec()).await {
+                    tracing::warn!(error = %e, "could not send a fault reply");
+                }
+            }
+        });
+    }
+
+    // States: express (no batching) and droppable, the newest is what matters. Damage events and
+    // transitions block instead of being dropped when the link is congested: nothing recorded is lost.
+    let declare = |key: String, lossless: bool| {
+        let session = session.clone();
+        async move {
+            let builder = session.declare_publisher(key.clone());
+            let builder = if lossless { builder.congestion_control(CongestionControl::Block) } else { builder.express(true) };
+            builder.await.map_err(|e| anyhow!("declaring the publisher {key}: {e}"))
+        }
+    };
+    let publishers = Publishers {
+        state: declare(keys::state(&robot), false).await?,
+        damage: declare(keys::damage(&robot), true).await?,
+        transition: if core.config().publish_transitions { Some(declare(keys::transition(&robot), true).await?) } else { None },
+    };
+    let _token = announce(&session, stats.clone(), Duration::from_secs(1)).await?;
+    tracing::info!(robot, clock = ?core.config().clock, damage = %core.damage(), "sim running");
+
+    let stop = Arc::new(AtomicBool::new(false));
+    let physics = {
+        let (stop, stats) = (stop.clone(), stats.clone());
+        std::thread::Builder::new().name("physics".into()).spawn(move || physics_loop(core, input_rx, publishers, stats, stop))?
+    };
+    drop(inputs);
+    let mut physics_done = tokio::task::spawn_blocking(move || physics.join());
+    tokio::select! {
+        _ = shutdown_signal() => {
+            stop.store(true, Ordering::Relaxed);
+            let _ = (&mut physics_done).await;
+        }
+        result = &mut physics_done => {
+            let result = result.map_err(|e| anyhow!("physics thread: {e}"))?.map_err(|_| anyhow!("the physics thread panicked"))?;
+            result?;
+        }
+    }
+    session.close().await.map_err(|e| anyhow!("closing the session: {e}"))?;
+    Ok(())
+}
+
+/// Decodes a FaultCommand for `robot`; on error also returns the command's sequence if known.
+fn parse_fault(bytes: &[u8], robot: &str) -> Result<(FaultChange, u64), (BusError, u64)> {
+    let command = decode::<proto::FaultCommand>(bytes).map_err(|e| (e, 0))?;
+    let sequence = command.header.as_ref().map_or(0, |h| h.sequence);
+    if !command.robot_id.is_empty() {
+        check_robot(&command.robot_id, robot).map_err(|e| (e, sequence))?;
+    }
+    fault_of(&command).map(|c| (c, sequence)).map_err(|e| (e, sequence))
+}
+
+fn refusal(stamper: &mut Stamper, robot: &str, command_sequence: u64, error: &str) -> proto::FaultReply {
+    proto::FaultReply { header: Some(stamper.header()), robot_id: robot.into(), accepted: false, error: error.into(), damage: Vec::new(), command_sequence }
+}
+
+struct PhysicsLoop {
+    core: SimCore,
+    publishers: Publishers,
+    stats: Arc<ServiceStats>,
+    states: Stamper,
+    damage_events: Stamper,
+    transitions: Stamper,
+    replies: Stamper,
+    started: Instant,
+}
+
+fn physics_loop(core: SimCore, inputs: Receiver<SimInput>, publishers: Publishers, stats: Arc<ServiceStats>, stop: Arc<AtomicBool>) -> Result<()> {
+    let robot = core.config().robot.clone();
+    let instance = format!("sim-{robot}");
+    let mut sim = PhysicsLoop {
+        core,
+        publishers,
+        stats,
+        states: Stamper::new(instance.clone()),
+        damage_events: Stamper::new(instance.clone()),
+        transitions: Stamper::new(instance.clone()),
+        replies: Stamper::new(instance),
+        started: Instant::now(),
+    };
+    sim.publish_damage("startup");
+    sim.publish_state();
+    let period = sim.core.control_period();
+    let lockstep = sim.core.config().clock == Clock::Lockstep;
+    let mut next_tick = Instant::now() + period;
+    // Lockstep: when the current state went out; the watchdog counts from there.
+    let mut published_at = Instant::now();
+    while !stop.load(Ordering::Relaxed) {
+        let now = Instant::now();
+        let due = if lockstep {
+            sim.core.has_action_for_current_state() || now.duration_since(published_at) > sim.core.watchdog()
+        } else {
+            now >= next_tick
+        };
+        if due {
+            sim.step(now)?;
+            published_at = Instant::now();
+            if !lockstep {
+                next_tick += period;
+                if now > next_tick + period {
+                    // Fell behind by more than a period (e.g. the machine stalled): resynchronise
+                    // instead of bursting steps.
+                    sim.stats.incr("overruns");
+                    next_tick = now + period;
+                }
+            }
+            continue;
+        }
+        let wait = if lockstep { (published_at + sim.core.watchdog()).saturating_duration_since(now) } else { next_tick.saturating_duration_since(now) };
+        match inputs.recv_timeout(wait) {
+            Ok(input) => sim.handle(input),
+            Err(RecvTimeoutError::Timeout) => {}
+            Err(RecvTimeoutError::Disconnected) => break,
+        }
+    }
+    Ok(())
+}
+
+impl PhysicsLoop {
+    fn handle(&mut self, input: SimInput) {
+        match input {
+            SimInput::Action { commands, state_sequence, received } => match self.core.offer_action(commands, state_sequence, received) {
+                Ok(true) => {}
+                Ok(false) => self.stats.incr("actions_stale"),
+                Err(e) => self.stats.reject(&keys::action(&self.core.config().robot), &e),
+            },
+            SimInput::Fault { change, sequence, reply } => {
+                let damage = self.core.apply_fault(change);
+                self.stats.incr("faults_applied");
+                tracing::info!(damage = %damage, "damage changed by a fault command");
+                let cause = if matches!(change, FaultChange::Heal { .. }) { "heal" } else { "fault command" };
+                self.publish_damage(cause);
+                if let Some(reply) = reply {
+                    let message = proto::FaultReply {
+                        header: Some(self.replies.header()),
+                        robot_id: self.core.config().robot.clone(),
+                        accepted: true,
+                        error: String::new(),
+                        damage: damage.health_vector().to_vec(),
+                        command_sequence: sequence,
+                    };
+                    let _ = reply.send(message);
+                }
+            }
+        }
+    }
+
+    fn step(&mut self, now: Instant) -> Result<()> {
+        let record = self.core.step(now).context("stepping the simulation")?;
+        let stats = self.stats.clone();
+        stats.incr("steps");
+        if record.safe {
+            stats.incr("safe_steps");
+        }
+        match record.watchdog {
+            Some(WatchdogChange::Tripped) => {
+                stats.incr("watchdog_trips");
+                tracing::warn!(watchdog_ms = self.core.config().watchdog_ms, safe_action = ?self.core.config().safe_action, "no action in time: applying the safe action");
+            }
+            Some(WatchdogChange::Recovered) => tracing::info!("actions are back"),
+            None => {}
+        }
+        // A zero-torque step is no sample of the action space (action 0 means "servo to the stand
+        // pose"): it would teach the model a wrong consequence, so it is not recorded.
+        let recordable = !(record.safe && self.core.config().safe_action == SafeAction::ZeroTorque);
+        if let Some(publisher) = self.publishers.transition.as_ref().filter(|_| recordable) {
+            let robot = &self.core.config().robot;
+            let state = state_message(self.transitions.header_at(record.state_sequence), robot, &record.state, record.state_meta);
+            let next = state_message(self.transitions.header_at(record.state_sequence + 1), robot, &record.next, record.next_meta);
+            let message = proto::Transition {
+                header: Some(self.transitions.header_at(record.state_sequence)),
+                robot_id: robot.clone(),
+                state: Some(state),
+                action: record.action.to_vec(),
+                next_state: Some(next),
+                safe_action: record.safe,
+            };
+            if let Err(e) = publisher.put(message.encode_to_vec()).wait() {
+                tracing::warn!(error = %e, "publishing a transition failed");
+            }
+        }
+        if record.reset {
+            stats.incr("episodes");
+            tracing::info!(fallen = record.next_meta.fallen, episode = self.core.meta().episode, "episode ended; robot reset");
+        }
+        self.publish_state();
+        let sim_time = self.core.meta().sim_time_s;
+        stats.set("sim_time_s", sim_time);
+        stats.set("real_time_factor", sim_time / self.started.elapsed().as_secs_f64().max(1e-9));
+        stats.set("episode", self.core.meta().episode as f64);
+        Ok(())
+    }
+
+    fn publish_state(&mut self) {
+        let message = state_message(self.states.header_at(self.core.sequence()), &self.core.config().robot, self.core.observation(), self.core.meta());
+        if let Err(e) = self.publishers.state.put(message.encode_to_vec()).wait() {
+            tracing::warn!(error = %e, "publishing a state failed");
+        }
+    }
+
+    fn publish_damage(&mut self, cause: &str) {
+        let damage = self.core.damage();
+        let message = proto::DamageEvent {
+            header: Some(self.damage_events.header()),
+            robot_id: self.core.config().robot.clone(),
+            damage: damage.health_vector().to_vec(),
+            faults: motor_statuses(damage),
+            cause: cause.into(),
+            state_sequence: self.core.sequence(),
+        };
+        if let Err(e) = self.publishers.damage.put(message.encode_to_vec()).wait() {
+            tracing::warn!(error = %e, "publishing a damage event failed");
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::sim::MotorFault;
+
+    fn core(clock: Clock) -> SimCore {
+        SimCore::new(SimServiceConfig { clock, watchdog_ms: 100, ..SimServiceConfig::default() }).unwrap()
+    }
+
+    #[test]
+    fn the_watchdog_applies_the_safe_action_and_recovers() {
+        let mut sim = core(Clock::Realtime);
+        let t0 = Instant::now();
+        // No action yet: safe from the start, without a "tripped" event (nothing was lost).
+        let first = sim.step(t0).unwrap();
+        assert!(first.safe && first.watchdog.is_none());
+        let push = [0.8; NUM_MOTORS];
+        assert!(sim.offer_action(push, sim.sequence(), t0).unwrap());
+        let acting = sim.step(t0 + Duration::from_millis(40)).unwrap();
+        assert_eq!((acting.safe, acting.action, acting.watchdog), (false, push, Some(WatchdogChange::Recovered)));
+        // Held while within the watchdog, then the stand pose.
+        assert_eq!(sim.step(t0 + Duration::from_millis(80)).unwrap().action, push);
+        let tripped = sim.step(t0 + Duration::from_millis(300)).unwrap();
+        assert_eq!((tripped.safe, tripped.action, tripped.watchdog), (true, [0.0; NUM_MOTORS], Some(WatchdogChange::Tripped)));
+        assert!(sim.step(t0 + Duration::from_millis(340)).unwrap().watchdog.is_none());
+    }
+
+    #[test]
+    fn the_zero_torque_safe_action_really_switches_the_motors_off() {
+        let mut sim = SimCore::new(SimServiceConfig { safe_action: SafeAction::ZeroTorque, ..SimServiceConfig::default() }).unwrap();
+        let now = Instant::now();
+        sim.offer_action([0.9; NUM_MOTORS], 0, now).unwrap();
+        assert!(!sim.step(now).unwrap().safe);
+        assert!(sim.env.motor_torques().iter().any(|t| t.abs() > 0.1), "the servo pushes while actions arrive");
+        let silent = sim.step(now + Duration::from_secs(1)).unwrap();
+        assert!(silent.safe);
+        assert_eq!(sim.env.motor_torques(), [0.0; NUM_MOTORS]);
+    }
+
+    #[test]
+    fn actions_for_future_states_are_refused_and_stale_ones_ignored() {
+        let mut sim = core(Clock::Lockstep);
+        let now = Instant::now();
+        assert!(sim.offer_action([0.1; NUM_MOTORS], 5, now).is_err());
+        sim.step(now).unwrap();
+        sim.step(now).unwrap();
+        assert!(!sim.has_action_for_current_state());
+        assert!(sim.offer_action([0.1; NUM_MOTORS], 2, now).unwrap());
+        assert!(sim.has_action_for_current_state());
+        assert!(!sim.offer_action([0.2; NUM_MOTORS], 1, now).unwrap());
+    }
+
+    #[test]
+    fn a_fault_changes_the_published_damage_at_once() {
+        let mut sim = core(Clock::Realtime);
+        let damage = sim.apply_fault(FaultChange::Break { motor: 3, fault: MotorFault::Dead });
+        assert_eq!(damage.fault(3), Some(MotorFault::Dead));
+        assert_eq!(sim.observation().damage[3], 0.0);
+        let record = sim.step(Instant::now()).unwrap();
+        assert_eq!(record.state.damage[3], 0.0);
+        assert_eq!(record.next.damage[3], 0.0);
+        assert!(sim.apply_fault(FaultChange::Heal { motor: None }).is_healthy());
+    }
+
+    #[test]
+    fn episodes_restart_after_their_length() {
+        let mut sim = SimCore::new(SimServiceConfig { episode_steps: 3, ..SimServiceConfig::default() }).unwrap();
+        let now = Instant::now();
+        let records: Vec<StepRecord> = (0..4).map(|_| sim.step(now).unwrap()).collect();
+        assert_eq!(records.iter().map(|r| r.reset).collect::<Vec<_>>(), [false, false, true, false]);
+        assert_eq!(records[2].next_meta.episode, 0);
+        assert_eq!(records[3].state_meta.episode, 1);
+        assert_eq!(sim.sequence(), 4);
+    }
+}

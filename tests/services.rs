@@ -1,0 +1,231 @@
+//! The services as real processes on a loopback zenoh bus, each test on its own free ports.
+//! They share the machine's cores, so they run one at a time (SERIAL).
+
+use std::path::Path;
+use std::sync::Mutex;
+use std::time::{Duration, Instant};
+
+use hobble::bus::codec::{observation_of, FaultChange};
+use hobble::bus::{decode, keys, proto, Stamper};
+use hobble::services::client;
+use hobble::services::launch::{Ports, Probe, Seen, ServiceProcess, MODEL_SERVER, PLANNER, SIM};
+use hobble::sim::MotorFault;
+use prost::Message;
+
+static SERIAL: Mutex<()> = Mutex::new(());
+
+const CHECKPOINT: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/assets/models/quadruped-pe.safetensors");
+/// The sim's control rate.
+const RATE_HZ: f64 = 25.0;
+
+fn spawn(name: &str, ports: &Ports, slot: usize, dir: &Path, args: &[&str]) -> ServiceProcess {
+    ServiceProcess::spawn(Path::new(env!("CARGO_BIN_EXE_hobble")), name, ports, slot, dir, args).unwrap()
+}
+
+/// model-server (serving the shipped checkpoint, never retraining), sim r0, planner r0.
+fn three_services(ports: &Ports, dir: &Path) -> [ServiceProcess; 3] {
+    let data = dir.join("model-server");
+    [
+        spawn("model-server", ports, MODEL_SERVER, dir, &["model-server", "--data-dir", data.to_str().unwrap(), "--checkpoint", CHECKPOINT, "--min-transitions", "1000000"]),
+        spawn("sim", ports, SIM, dir, &["sim", "--robot", "r0"]),
+        spawn("planner", ports, PLANNER, dir, &["planner", "--robot", "r0"]),
+    ]
+}
+
+fn runtime() -> tokio::runtime::Runtime {
+    tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().unwrap()
+}
+
+#[test]
+fn end_to_end_states_flow_actions_answer_and_a_fault_is_survived() {
+    let _serial = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
+    let dir = tempfile::tempdir().unwrap();
+    let ports = Ports::free().unwrap();
+    let [mut server, mut sim, mut planner] = three_services(&ports, dir.path());
+    runtime().block_on(async {
+        let probe = Probe::open(&ports.client()).await.unwrap();
+        // The planner gets its model from the model-server's queryable, then answers states.
+        probe.wait_for("actions from the planner", Duration::from_secs(60), &mut [&mut server, &mut sim, &mut planner], |s| s.actions.len() >= 10).await.unwrap();
+
+        let window = Instant::now();
+        tokio::time::sleep(Duration::from_secs(3)).await;
+        let healthy = {
+            let seen = probe.seen();
+            let (states, actions) = (seen.states_since(window).count(), seen.actions_since(window).count());
+            let expected = 3.0 * RATE_HZ;
+            assert!(states as f64 >= 0.8 * expected, "{states} states in 3 s, expected ~{expected}");
+            assert!(actions as f64 >= 0.8 * expected, "{actions} actions in 3 s, expected ~{expected}");
+            let newest = seen.states.last().unwrap().1.header.as_ref().unwrap().sequence;
+            let answered = seen.actions.last().unwrap().1.state_sequence;
+            assert!(newest - answered <= 2, "actions answer state {answered}, the newest is {newest}");
+            assert!(seen.actions.iter().all(|(_, a)| a.model_version == 1 && a.commands.len() == 8));
+            assert!(observation_of(&seen.states.last().unwrap().1).is_ok());
+            seen.progress_since(window)
+        };
+        assert!(healthy > 0.1, "the healthy robot made {healthy:.2} m of progress in 3 s");
+
+        // A dead motor, injected through the queryable: a reply, then a DamageEvent.
+        // fr_knee: not among the training damages (configs/damage_sets.toml) of the shipped model.
+        let motor = 3;
+        let reply = client::inject_fault(&ports.client(), "r0", FaultChange::Break { motor, fault: MotorFault::Dead }, Duration::from_secs(5)).await.unwrap();
+        assert!(reply.accepted, "fault refused: {}", reply.error);
+        assert_eq!(reply.damage[motor], 0.0);
+        probe
+            .wait_for("the damage event", Duration::from_secs(5), &mut [&mut sim], |s| s.damage.iter().any(|d| d.damage[motor] == 0.0 && d.cause == "fault command"))
+            .await
+            .unwrap();
+        let after_fault = Instant::now();
+        tokio::time::sleep(Duration::from_secs(8)).await;
+        let seen = probe.seen();
+        assert!(seen.states_since(after_fault).all(|s| s.damage[motor] == 0.0), "states after the fault must carry the damage");
+        let progress = seen.progress_since(after_fault);
+        println!("progress: healthy {healthy:.2} m in 3 s, with motor {motor} dead {progress:.2} m in 8 s");
+        assert!(progress > 0.2, "with motor {motor} dead the robot made only {progress:.2} m in 8 s");
+        drop(seen);
+        for s in [&mut server, &mut sim, &mut planner] {
+            s.check_running().unwrap();
+        }
+    });
+}
+
+fn garbage(seed: &mut u64, len: usize) -> Vec<u8> {
+    (0..len)
+        .map(|_| {
+            *seed = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            (*seed >> 56) as u8
+        })
+        .collect()
+}
+
+#[test]
+fn garbage_on_every_topic_is_counted_and_every_service_lives_on() {
+    let _serial = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
+    let dir = tempfile::tempdir().unwrap();
+    let ports = Ports::free().unwrap();
+    let [mut server, mut sim, mut planner] = three_services(&ports, dir.path());
+    runtime().block_on(async {
+        let probe = Probe::open(&ports.client()).await.unwrap();
+        probe.wait_for("actions from the planner", Duration::from_secs(60), &mut [&mut server, &mut sim, &mut planner], |s| s.actions.len() >= 5).await.unwrap();
+
+        let topics = [keys::state("r0"), keys::action("r0"), keys::damage("r0"), keys::fault("r0"), keys::reward("r0"), keys::transition("r0"), keys::MODEL_UPDATE.to_string()];
+        let mut seed = 11;
+        for key in &topics {
+            for len in [0, 1, 7, 64, 300] {
+                probe.session.put(key, garbage(&mut seed, len)).await.unwrap();
+            }
+        }
+        // Well-formed but wrong: a NaN command, an old schema version, an unknown motor.
+        let mut stamper = Stamper::new("test");
+        let nan = proto::Action { header: Some(stamper.header()), robot_id: "r0".into(), commands: vec![f64::NAN; 8], ..Default::default() };
+        probe.session.put(keys::action("r0"), nan.encode_to_vec()).await.unwrap();
+        let mut old = proto::RewardSpec { header: Some(stamper.header()), robot_id: "r0".into(), objective: 1, ..Default::default() };
+        old.header.as_mut().unwrap().schema_version = 0;
+        probe.session.put(keys::reward("r0"), old.encode_to_vec()).await.unwrap();
+        let reply = client::inject_fault(&ports.client(), "r0", FaultChange::Break { motor: 9, fault: MotorFault::Dead }, Duration::from_secs(5)).await.unwrap();
+        assert!(!reply.accepted && reply.error.contains("unknown motor 9"), "reply: {reply:?}");
+        // Garbage as a query gets an error reply too.
+        let replies = probe.session.get(keys::fault("r0")).payload(vec![0xff, 0x01, 0x02]).timeout(Duration::from_secs(5)).await.unwrap();
+        let answer: proto::FaultReply = decode(&replies.recv_async().await.unwrap().result().unwrap().payload().to_bytes()).unwrap();
+        assert!(!answer.accepted && answer.error.contains("malformed"), "reply: {answer:?}");
+
+        // Every service counts what it dropped, per topic, and keeps working.
+        let counted = |s: &Seen, instance: &str, topic: &str| s.stats.get(instance).is_some_and(|st| st.errors.iter().any(|(k, v)| k.starts_with(topic) && *v > 0));
+        probe
+            .wait_for("error counts in every service's stats", Duration::from_secs(10), &mut [&mut server, &mut sim, &mut planner], |s| {
+                counted(s, "sim-r0", &keys::action("r0"))
+                    && counted(s, "sim-r0", &keys::fault("r0"))
+                    && counted(s, "planner-r0", &keys::state("r0"))
+                    && counted(s, "planner-r0", &keys::damage("r0"))
+                    && counted(s, "planner-r0", &keys::reward("r0"))
+                    && counted(s, "planner-r0", keys::MODEL_UPDATE)
+                    && counted(s, "model-server", &keys::transition("r0"))
+            })
+            .await
+            .unwrap();
+        {
+            let seen = probe.seen();
+            assert!(seen.stats["planner-r0"].errors.contains_key(&format!("{}/schema_version", keys::reward("r0"))));
+            assert!(seen.stats["sim-r0"].errors.contains_key(&format!("{}/not_finite", keys::action("r0"))));
+        }
+        let after = Instant::now();
+        tokio::time::sleep(Duration::from_secs(2)).await;
+        let seen = probe.seen();
+        let (states, actions) = (seen.states_since(after).count(), seen.actions_since(after).count());
+        assert!(states >= 35 && actions >= 35, "after the garbage: {states} states, {actions} actions in 2 s");
+        drop(seen);
+        for s in [&mut server, &mut sim, &mut planner] {
+            s.check_running().unwrap();
+        }
+    });
+}
+
+#[test]
+fn a_slow_planner_does_not_slow_the_control_loop() {
+    let _serial = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
+    let dir = tempfile::tempdir().unwrap();
+    let ports = Ports::free().unwrap();
+    let mut sim = spawn("sim", &ports, SIM, dir.path(), &["sim", "--robot", "r0"]);
+    // 300 ms per plan: 7.5 control periods.
+    let mut planner = spawn("planner", &ports, PLANNER, dir.path(), &["planner", "--robot", "r0", "--checkpoint", CHECKPOINT, "--plan-delay-ms", "300"]);
+    runtime().block_on(async {
+        let probe = Probe::open(&ports.client()).await.unwrap();
+        probe.wait_for("actions from the planner", Duration::from_secs(60), &mut [&mut sim, &mut planner], |s| s.actions.len() >= 5).await.unwrap();
+        let window = Instant::now();
+        tokio::time::sleep(Duration::from_secs(3)).await;
+        let seen = probe.seen();
+        let actions: Vec<&proto::Action> = seen.actions_since(window).collect();
+        assert!(actions.len() as f64 >= 0.8 * 3.0 * RATE_HZ, "{} actions in 3 s with a 300 ms planner", actions.len());
+        // Most actions come from plans several steps old: the control loop walks along them.
+        let deep = actions.iter().filter(|a| a.state_sequence >= a.plan_state_sequence + 3).count();
+        assert!(deep * 2 > actions.len(), "only {deep} of {} actions were taken deep into an older plan", actions.len());
+        let stats = &seen.stats["planner-r0"];
+        assert!(stats.counters.get("deadline_misses").copied().unwrap_or(0) > 0, "misses must be counted: {:?}", stats.counters);
+        drop(seen);
+        sim.check_running().unwrap();
+        planner.check_running().unwrap();
+    });
+}
+
+#[test]
+fn the_model_server_retrains_online_the_planner_swaps_and_a_restart_loses_nothing() {
+    let _serial = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("model-server");
+    let ports = Ports::free().unwrap();
+    let server_args = ["model-server", "--data-dir", data.to_str().unwrap(), "--checkpoint", CHECKPOINT, "--retrain-every", "250", "--min-transitions", "250", "--epochs", "3"];
+    let mut server = spawn("model-server", &ports, MODEL_SERVER, dir.path(), &server_args);
+    let mut sim = spawn("sim", &ports, SIM, dir.path(), &["sim", "--robot", "r0"]);
+    let mut planner = spawn("planner", &ports, PLANNER, dir.path(), &["planner", "--robot", "r0"]);
+    runtime().block_on(async {
+        let probe = Probe::open(&ports.client()).await.unwrap();
+        // 250 transitions take 10 s at 25 Hz; then a fine-tune, a held-out check, a publish, a swap.
+        probe
+            .wait_for("actions planned with a retrained model", Duration::from_secs(120), &mut [&mut server, &mut sim, &mut planner], |s| s.actions.last().is_some_and(|(_, a)| a.model_version >= 2))
+            .await
+            .unwrap();
+        // Stats go out once a second: wait for ones that count the update.
+        let server_version = |s: &Seen| s.stats.get("model-server").map_or(0.0, |st| st.gauges.get("model_version").copied().unwrap_or(0.0));
+        probe.wait_for("the model-server's stats to show the update", Duration::from_secs(10), &mut [&mut server], |s| server_version(s) >= 2.0).await.unwrap();
+        let (version, stored) = {
+            let seen = probe.seen();
+            let update = seen.updates.first().expect("the planner's new version came as a ModelUpdate");
+            let validation = update.2.expect("an update carries its validation");
+            assert!(validation.mse < validation.previous_mse, "published although not better: {validation:?}");
+            let stats = &seen.stats["model-server"];
+            (stats.gauges["model_version"], stats.gauges["replay_transitions"])
+        };
+        assert!(version >= 2.0 && stored >= 250.0);
+
+        // A hard kill, then a restart on the same folder: every stored transition and the version are back.
+        drop(server);
+        probe.seen().stats.remove("model-server");
+        let mut server = spawn("model-server-2", &ports, MODEL_SERVER, dir.path(), &server_args);
+        probe.wait_for("the restarted model-server's stats", Duration::from_secs(60), &mut [&mut server], |s| s.stats.contains_key("model-server")).await.unwrap();
+        let seen = probe.seen();
+        let stats = &seen.stats["model-server"];
+        assert!(stats.gauges["replay_transitions"] >= stored, "{} transitions after the restart, {stored} stored before", stats.gauges["replay_transitions"]);
+        assert!(stats.gauges["model_version"] >= version, "version {} after the restart, {version} before", stats.gauges["model_version"]);
+        drop(seen);
+        server.check_running().unwrap();
+    });
+}
