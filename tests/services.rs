@@ -57,7 +57,8 @@ fn end_to_end_states_flow_actions_answer_and_a_fault_is_survived() {
             assert!(actions as f64 >= 0.8 * expected, "{actions} actions in 3 s, expected ~{expected}");
             let newest = seen.states.last().unwrap().1.header.as_ref().unwrap().sequence;
             let answered = seen.actions.last().unwrap().1.state_sequence;
-            assert!(newest - answered <= 2, "actions answer state {answered}, the newest is {newest}");
+            // Either may arrive first at the probe: they come from different processes.
+            assert!(newest.abs_diff(answered) <= 2, "actions answer state {answered}, the newest is {newest}");
             assert!(seen.actions.iter().all(|(_, a)| a.model_version == 1 && a.commands.len() == 8));
             assert!(observation_of(&seen.states.last().unwrap().1).is_ok());
             seen.progress_since(window)
@@ -65,8 +66,8 @@ fn end_to_end_states_flow_actions_answer_and_a_fault_is_survived() {
         assert!(healthy > 0.1, "the healthy robot made {healthy:.2} m of progress in 3 s");
 
         // A dead motor, injected through the queryable: a reply, then a DamageEvent.
-        // fr_knee: not among the training damages (configs/damage_sets.toml) of the shipped model.
-        let motor = 3;
+        // hr_hip: not among the training damages (configs/damage_sets.toml) of the shipped model.
+        let motor = 6;
         let reply = client::inject_fault(&ports.client(), "r0", FaultChange::Break { motor, fault: MotorFault::Dead }, Duration::from_secs(5)).await.unwrap();
         assert!(reply.accepted, "fault refused: {}", reply.error);
         assert_eq!(reply.damage[motor], 0.0);
@@ -75,12 +76,14 @@ fn end_to_end_states_flow_actions_answer_and_a_fault_is_survived() {
             .await
             .unwrap();
         let after_fault = Instant::now();
-        tokio::time::sleep(Duration::from_secs(8)).await;
+        tokio::time::sleep(Duration::from_secs(12)).await;
         let seen = probe.seen();
         assert!(seen.states_since(after_fault).all(|s| s.damage[motor] == 0.0), "states after the fault must carry the damage");
         let progress = seen.progress_since(after_fault);
-        println!("progress: healthy {healthy:.2} m in 3 s, with motor {motor} dead {progress:.2} m in 8 s");
-        assert!(progress > 0.2, "with motor {motor} dead the robot made only {progress:.2} m in 8 s");
+        println!("progress: healthy {healthy:.2} m in 3 s, with motor {motor} dead {progress:.2} m in 12 s");
+        // Left on the open-loop gait, this damage turns the robot off its course (docs/figure1.png);
+        // the planner keeps it walking forward (4.6-5.1 m in 4 runs; the healthy robot ~5 m).
+        assert!(progress > 1.0, "with motor {motor} dead the robot made only {progress:.2} m in 12 s");
         drop(seen);
         for s in [&mut server, &mut sim, &mut planner] {
             s.check_running().unwrap();

@@ -290,10 +290,13 @@ pub struct MonitorArgs {
     /// Print one view after another instead of redrawing the screen.
     #[arg(long)]
     pub plain: bool,
+    /// Also show every service's counters, gauges and dropped-message counts.
+    #[arg(long)]
+    pub stats: bool,
 }
 
 pub fn run_monitor(args: MonitorArgs) -> Result<()> {
     let (_, bus) = args.bus.load()?;
     let duration = args.for_s.map(Duration::from_secs_f64);
-    services::runtime()?.block_on(monitor::run(&bus, Duration::from_millis(args.refresh_ms.max(50)), duration, args.plain))
+    services::runtime()?.block_on(monitor::run(&bus, Duration::from_millis(args.refresh_ms.max(50)), duration, args.plain, args.stats))
 }

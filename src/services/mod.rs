@@ -30,6 +30,27 @@ pub fn runtime() -> Result<tokio::runtime::Runtime> {
     tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().context("starting the tokio runtime")
 }
 
+/// Runs `work` on a named OS thread (physics, planning, training: not on the async runtime). The
+/// receiver resolves with its result, also when it panicked. Dropping the receiver does not wait
+/// for the thread: a process that stops mid-training exits without finishing the fit.
+pub fn spawn_worker(name: &str, work: impl FnOnce() -> Result<()> + Send + 'static) -> Result<tokio::sync::oneshot::Receiver<Result<()>>> {
+    let (done, receiver) = tokio::sync::oneshot::channel();
+    let thread_name = name.to_string();
+    std::thread::Builder::new()
+        .name(thread_name.clone())
+        .spawn(move || {
+            let result = std::panic::catch_unwind(std::panic::AssertUnwindSafe(work)).unwrap_or_else(|_| Err(anyhow!("the {thread_name} thread panicked")));
+            let _ = done.send(result);
+        })
+        .with_context(|| format!("starting the {name} thread"))?;
+    Ok(receiver)
+}
+
+/// What a worker's receiver gives: its own result, or an error if it vanished without one.
+pub fn worker_result(received: Result<Result<()>, tokio::sync::oneshot::error::RecvError>, name: &str) -> Result<()> {
+    received.map_err(|_| anyhow!("the {name} thread ended without a result"))?
+}
+
 /// Resolves when the process is asked to stop (SIGINT or SIGTERM).
 pub async fn shutdown_signal() {
     use tokio::signal::unix::{signal, SignalKind};

@@ -17,7 +17,7 @@ use serde::{Deserialize, Serialize};
 use zenoh::Wait;
 
 use super::replay_store::{replay_buffers, ReplayStore};
-use super::{announce, runtime, shutdown_signal};
+use super::{announce, runtime, shutdown_signal, spawn_worker, worker_result};
 use crate::atomic_file;
 use crate::bus::codec::transition_of;
 use crate::bus::{decode, keys, proto, BusConfig, ServiceStats, Stamper};
@@ -215,18 +215,16 @@ async fn serve(config: ModelServerConfig, bus: BusConfig, model: DynamicsModel, 
     let _token = announce(&session, stats.clone(), Duration::from_secs(1)).await?;
     tracing::info!(version = server.served.lock().unwrap_or_else(|p| p.into_inner()).update.version, "model-server running");
 
-    let trainer = {
+    let mut trainer = {
         let server = server.clone();
-        std::thread::Builder::new().name("training".into()).spawn(move || server.training_loop(&publisher, stamper))?
+        spawn_worker("training", move || server.training_loop(&publisher, stamper))?
     };
-    let trainer_done = tokio::task::spawn_blocking(move || trainer.join());
-    tokio::pin!(trainer_done);
     tokio::select! {
         _ = shutdown_signal() => {}
-        result = &mut trainer_done => {
-            result.map_err(|e| anyhow!("training thread: {e}"))?.map_err(|_| anyhow!("the training thread panicked"))??;
-        }
+        result = &mut trainer => worker_result(result, "training")?,
     }
+    // A fit in progress is abandoned: the served model and every stored transition are on disk.
+    drop(trainer);
     server.stop.store(true, Ordering::Relaxed);
     session.close().await.map_err(|e| anyhow!("closing the session: {e}"))?;
     Ok(())

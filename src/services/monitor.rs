@@ -93,6 +93,27 @@ impl MonitorState {
         self.services.get(&format!("planner-{robot}")).and_then(|s| s.stats.as_ref())
     }
 
+    /// Every service's counters, gauges and error counts, one block per service.
+    pub fn render_stats(&self) -> String {
+        let mut out = String::new();
+        for (name, service) in &self.services {
+            let Some(stats) = &service.stats else { continue };
+            let mut counters: Vec<_> = stats.counters.iter().collect();
+            counters.sort();
+            let mut gauges: Vec<_> = stats.gauges.iter().collect();
+            gauges.sort_by(|a, b| a.0.cmp(b.0));
+            let mut errors: Vec<_> = stats.errors.iter().collect();
+            errors.sort();
+            let _ = writeln!(out, "{name} (up {:.0} s)", stats.uptime_s);
+            let _ = writeln!(out, "  counters: {}", counters.iter().map(|(k, v)| format!("{k}={v}")).collect::<Vec<_>>().join(" "));
+            let _ = writeln!(out, "  gauges:   {}", gauges.iter().map(|(k, v)| format!("{k}={v:.2}")).collect::<Vec<_>>().join(" "));
+            if !errors.is_empty() {
+                let _ = writeln!(out, "  dropped:  {}", errors.iter().map(|(k, v)| format!("{k}={v}")).collect::<Vec<_>>().join(" "));
+            }
+        }
+        out
+    }
+
     pub fn render(&self, now: Instant) -> String {
         let mut out = String::new();
         let _ = writeln!(out, "hobble monitor   (robots on the bus: {})", self.robots.len());
@@ -110,8 +131,10 @@ impl MonitorState {
                 }
                 None => ("-".into(), "-".into(), "-".into(), "-".into(), "-".into()),
             };
-            let recent = view.actions.iter().filter(|t| now.duration_since(**t) <= RATE_WINDOW).count();
-            let rate = recent as f64 / RATE_WINDOW.as_secs_f64();
+            let recent: Vec<&Instant> = view.actions.iter().filter(|t| now.duration_since(**t) <= RATE_WINDOW).collect();
+            // Over the window, or over what the monitor has seen of it so far.
+            let span = recent.first().map_or(RATE_WINDOW, |first| now.duration_since(**first).max(Duration::from_millis(200)).min(RATE_WINDOW));
+            let rate = recent.len() as f64 / span.as_secs_f64();
             let planner = self.planner_stats(robot);
             let gauge = |name: &str| planner.and_then(|s| s.gauges.get(name)).map_or("-".to_string(), |v| format!("{v:.1}ms"));
             let misses = planner.and_then(|s| s.counters.get("deadline_misses")).map_or("-".to_string(), |v| v.to_string());
@@ -146,8 +169,9 @@ impl MonitorState {
 }
 
 /// Runs until Ctrl-C, or for `duration` (then prints the last view once more and returns).
-/// `plain` prints views one after another instead of redrawing the screen.
-pub async fn run(bus: &BusConfig, refresh: Duration, duration: Option<Duration>, plain: bool) -> Result<()> {
+/// `plain` prints views one after another instead of redrawing the screen; `with_stats` adds
+/// every service's counters and gauges.
+pub async fn run(bus: &BusConfig, refresh: Duration, duration: Option<Duration>, plain: bool, with_stats: bool) -> Result<()> {
     let session = bus.open().await?;
     let state = Arc::new(Mutex::new(MonitorState::default()));
     let mut subscribers = Vec::new();
@@ -183,7 +207,15 @@ pub async fn run(bus: &BusConfig, refresh: Duration, duration: Option<Duration>,
             _ = tick.tick() => {}
             _ = tokio::signal::ctrl_c() => break,
         }
-        let view = lock(&state).render(Instant::now());
+        let view = {
+            let state = lock(&state);
+            let mut view = state.render(Instant::now());
+            if with_stats {
+                view.push('\n');
+                view.push_str(&state.render_stats());
+            }
+            view
+        };
         if plain {
             let _ = writeln!(stdout, "{view}");
         } else {

@@ -19,7 +19,7 @@ use zenoh::Wait;
 
 use super::mailbox::Mailbox;
 use super::sim::Clock;
-use super::{announce, runtime, shutdown_signal};
+use super::{announce, runtime, shutdown_signal, spawn_worker, worker_result};
 use crate::bus::codec::{check_robot, damage_of, observation_of, reward_spec_of};
 use crate::bus::{decode, keys, proto, BusConfig, BusError, Percentiles, ServiceStats, Stamper};
 use crate::model::{checkpoint, DynamicsModel, FastEnsemble, StateLayout};
@@ -337,18 +337,15 @@ async fn serve(config: PlannerServiceConfig, bus: BusConfig, initial: Option<Ver
     }
 
     tracing::info!(robot, preset = config.preset, clock = ?config.clock, control_hz = config.control_hz, "planner running");
-    let planning = {
+    let mut planning = {
         let (shared, publisher) = (shared.clone(), action_publisher.clone());
-        std::thread::Builder::new().name("planning".into()).spawn(move || planning_loop(&shared, &publisher))?
+        spawn_worker("planning", move || planning_loop(&shared, &publisher))?
     };
     let control = (config.clock == Clock::Realtime).then(|| tokio::spawn(control_loop(shared.clone(), action_publisher.clone())));
-
-    let planning_done = tokio::task::spawn_blocking(move || planning.join());
-    tokio::pin!(planning_done);
     tokio::select! {
         _ = shutdown_signal() => {}
-        result = &mut planning_done => {
-            result.map_err(|e| anyhow!("planning thread: {e}"))?.map_err(|_| anyhow!("the planning thread panicked"))??;
+        result = &mut planning => {
+            worker_result(result, "planning")?;
             return Err(anyhow!("the planning thread stopped"));
         }
     }
@@ -356,7 +353,8 @@ async fn serve(config: PlannerServiceConfig, bus: BusConfig, initial: Option<Ver
     if let Some(control) = control {
         control.abort();
     }
-    let _ = planning_done.await;
+    // Not waiting for a plan in progress (a paper-preset plan takes ~1 s): nothing of it is kept.
+    drop(planning);
     session.close().await.map_err(|e| anyhow!("closing the session: {e}"))?;
     Ok(())
 }

@@ -13,7 +13,7 @@ use serde::{Deserialize, Serialize};
 use zenoh::qos::CongestionControl;
 use zenoh::Wait;
 
-use super::{announce, runtime, shutdown_signal};
+use super::{announce, runtime, shutdown_signal, spawn_worker, worker_result};
 use crate::bus::codec::{check_robot, commands_of, fault_of, motor_statuses, state_message, FaultChange, StateMeta};
 use crate::bus::{decode, keys, proto, BusConfig, BusError, ServiceStats, Stamper};
 use crate::sim::{Damage, EnvConfig, Observation, QuadrupedEnv, SimError, NUM_MOTORS};
@@ -338,21 +338,18 @@ async fn serve(core: SimCore, bus: BusConfig) -> Result<()> {
     tracing::info!(robot, clock = ?core.config().clock, damage = %core.damage(), "sim running");
 
     let stop = Arc::new(AtomicBool::new(false));
-    let physics = {
+    let mut physics = {
         let (stop, stats) = (stop.clone(), stats.clone());
-        std::thread::Builder::new().name("physics".into()).spawn(move || physics_loop(core, input_rx, publishers, stats, stop))?
+        spawn_worker("physics", move || physics_loop(core, input_rx, publishers, stats, stop))?
     };
     drop(inputs);
-    let mut physics_done = tokio::task::spawn_blocking(move || physics.join());
     tokio::select! {
         _ = shutdown_signal() => {
             stop.store(true, Ordering::Relaxed);
-            let _ = (&mut physics_done).await;
+            // The loop checks the flag every step: this is quick.
+            worker_result((&mut physics).await, "physics")?;
         }
-        result = &mut physics_done => {
-            let result = result.map_err(|e| anyhow!("physics thread: {e}"))?.map_err(|_| anyhow!("the physics thread panicked"))?;
-            result?;
-        }
+        result = &mut physics => worker_result(result, "physics")?,
     }
     session.close().await.map_err(|e| anyhow!("closing the session: {e}"))?;
     Ok(())
