@@ -32,6 +32,13 @@ fn three_services(ports: &Ports, dir: &Path) -> [ServiceProcess; 3] {
     ]
 }
 
+/// A probe on the bus, returned once the planner has sent `actions` actions.
+async fn probe_once_acting(ports: &Ports, services: &mut [&mut ServiceProcess], actions: usize) -> Probe {
+    let probe = Probe::open(&ports.client()).await.unwrap();
+    probe.wait_for("actions from the planner", Duration::from_secs(60), services, |s| s.actions.len() >= actions).await.unwrap();
+    probe
+}
+
 fn runtime() -> tokio::runtime::Runtime {
     tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().unwrap()
 }
@@ -43,9 +50,8 @@ fn end_to_end_states_flow_actions_answer_and_a_fault_is_survived() {
     let ports = Ports::free().unwrap();
     let [mut server, mut sim, mut planner] = three_services(&ports, dir.path());
     runtime().block_on(async {
-        let probe = Probe::open(&ports.client()).await.unwrap();
         // The planner gets its model from the model-server's queryable, then answers states.
-        probe.wait_for("actions from the planner", Duration::from_secs(60), &mut [&mut server, &mut sim, &mut planner], |s| s.actions.len() >= 10).await.unwrap();
+        let probe = probe_once_acting(&ports, &mut [&mut server, &mut sim, &mut planner], 10).await;
 
         let window = Instant::now();
         tokio::time::sleep(Duration::from_secs(3)).await;
@@ -107,8 +113,7 @@ fn garbage_on_every_topic_is_counted_and_every_service_lives_on() {
     let ports = Ports::free().unwrap();
     let [mut server, mut sim, mut planner] = three_services(&ports, dir.path());
     runtime().block_on(async {
-        let probe = Probe::open(&ports.client()).await.unwrap();
-        probe.wait_for("actions from the planner", Duration::from_secs(60), &mut [&mut server, &mut sim, &mut planner], |s| s.actions.len() >= 5).await.unwrap();
+        let probe = probe_once_acting(&ports, &mut [&mut server, &mut sim, &mut planner], 5).await;
 
         let topics = [keys::state("r0"), keys::action("r0"), keys::damage("r0"), keys::fault("r0"), keys::reward("r0"), keys::transition("r0"), keys::MODEL_UPDATE.to_string()];
         let mut seed = 11;
@@ -171,8 +176,7 @@ fn a_slow_planner_does_not_slow_the_control_loop() {
     // 300 ms per plan: 7.5 control periods.
     let mut planner = spawn("planner", &ports, PLANNER, dir.path(), &["planner", "--robot", "r0", "--checkpoint", CHECKPOINT, "--plan-delay-ms", "300"]);
     runtime().block_on(async {
-        let probe = Probe::open(&ports.client()).await.unwrap();
-        probe.wait_for("actions from the planner", Duration::from_secs(60), &mut [&mut sim, &mut planner], |s| s.actions.len() >= 5).await.unwrap();
+        let probe = probe_once_acting(&ports, &mut [&mut sim, &mut planner], 5).await;
         let window = Instant::now();
         tokio::time::sleep(Duration::from_secs(3)).await;
         let seen = probe.seen();
