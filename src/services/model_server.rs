@@ -291,12 +291,12 @@ impl Server {
             let served = self.served.lock().unwrap_or_else(|p| p.into_inner());
             (served.model.clone(), served.update.version)
         };
+        // The served model's score, taken from its copy before that copy trains.
+        let scale = delta_scale(&holdout);
+        let before = holdout_error(&candidate, &holdout, &scale)?;
         candidate.config.epochs = self.config.epochs;
         // A trained model keeps its input statistics; an untrained one (version 0) gets them from the data.
         let report = if version == 0 { fit(&mut candidate, &train) } else { fine_tune(&mut candidate, &train) }.context("fitting")?;
-        let scale = delta_scale(&holdout);
-        let served_model = self.served.lock().unwrap_or_else(|p| p.into_inner()).model.clone();
-        let before = holdout_error(&served_model, &holdout, &scale)?;
         let after = holdout_error(&candidate, &holdout, &scale)?;
         let seconds = began.elapsed().as_secs_f64();
         self.stats.incr("retrains");

@@ -451,23 +451,28 @@ fn planning_loop(shared: &Shared, publisher: &zenoh::pubsub::Publisher<'static>)
         let current = CurrentPlan { state_sequence: state.sequence, episode: state.episode, actions: actions_of(&plan.sequence), model_version };
         if lockstep {
             let decision = control_decision(&current, state.sequence);
-            publish_action(shared, publisher, &mut stamper, &current, state.sequence, decision.commands);
+            count_published(shared, publisher.put(action_message(shared, &mut stamper, &current, state.sequence, decision.commands)).wait());
         }
         shared.plans.put(current);
     }
     Ok(())
 }
 
-fn publish_action(shared: &Shared, publisher: &zenoh::pubsub::Publisher<'static>, stamper: &mut Stamper, plan: &CurrentPlan, state_sequence: u64, commands: [f64; NUM_MOTORS]) {
-    let message = proto::Action {
+/// The Action for `state_sequence` taken from `plan`.
+fn action_message(shared: &Shared, stamper: &mut Stamper, plan: &CurrentPlan, state_sequence: u64, commands: [f64; NUM_MOTORS]) -> Vec<u8> {
+    proto::Action {
         header: Some(stamper.header()),
         robot_id: shared.config.robot.clone(),
         state_sequence,
         commands: commands.to_vec(),
         model_version: plan.model_version,
         plan_state_sequence: plan.state_sequence,
-    };
-    match publisher.put(message.encode_to_vec()).wait() {
+    }
+    .encode_to_vec()
+}
+
+fn count_published(shared: &Shared, result: zenoh::Result<()>) {
+    match result {
         Ok(()) => shared.stats.incr("actions_published"),
         Err(e) => tracing::warn!(error = %e, "publishing an action failed"),
     }
@@ -520,18 +525,8 @@ async fn control_loop(shared: Arc<Shared>, publisher: Arc<zenoh::pubsub::Publish
         if decision.beyond_horizon {
             shared.stats.incr("ticks_beyond_horizon");
         }
-        let message = proto::Action {
-            header: Some(stamper.header()),
-            robot_id: shared.config.robot.clone(),
-            state_sequence: state.sequence,
-            commands: decision.commands.to_vec(),
-            model_version: plan.model_version,
-            plan_state_sequence: plan.state_sequence,
-        };
-        match publisher.put(message.encode_to_vec()).await {
-            Ok(()) => shared.stats.incr("actions_published"),
-            Err(e) => tracing::warn!(error = %e, "publishing an action failed"),
-        }
+        let message = action_message(&shared, &mut stamper, &plan, state.sequence, decision.commands);
+        count_published(&shared, publisher.put(message).await);
     }
 }
 
