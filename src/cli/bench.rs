@@ -44,6 +44,19 @@ pub enum BenchTarget {
         #[arg(long, default_value_t = 5)]
         replans: usize,
     },
+    /// GrBAL's adaptation and ReBAL's recurrent step inside the control loop, with the replans
+    /// they serve.
+    Baselines {
+        /// Print one JSON object per preset (one per line) instead of a table.
+        #[arg(long)]
+        json: bool,
+        /// Presets to measure.
+        #[arg(long, value_delimiter = ',', default_value = "realtime-cpu,paper")]
+        presets: Vec<String>,
+        /// Timed replans per preset (steps and adaptations: 20x as many).
+        #[arg(long, default_value_t = 10)]
+        repeats: usize,
+    },
     /// The three services on loopback: state->action latency, jitter, real-time factor,
     /// lockstep speed, model-update turnaround.
     Services {
@@ -111,6 +124,33 @@ pub fn run(args: BenchArgs) -> Result<()> {
                 println!("  inference, burn (Flex)       {:>8.1} GFLOP/s", r.burn_infer_gflops);
                 println!("  GEMM ceiling, same shapes    {:>8.1} GFLOP/s   (1024^3: {:.1} GFLOP/s)", r.ceiling_gflops, r.gemm_1024_gflops);
                 println!("  fast path / ceiling          {:>8.1} %", 100.0 * r.infer_fraction_of_ceiling);
+            }
+            Ok(())
+        }
+        BenchTarget::Baselines { json, presets, repeats } => {
+            for preset in presets {
+                let r = crate::bench::baselines::run(&preset, repeats)?;
+                if json {
+                    println!("{}", serde_json::to_string(&r)?);
+                    continue;
+                }
+                println!("hobble bench baselines --presets {} ({} threads, control period {} ms)", r.preset, r.threads, r.control_period_ms);
+                println!(
+                    "  GrBAL adaptation   {:>8.3} ms per control step ({} SGD step(s) on K = {} transitions, MLP {:?}: {:.1} GFLOP/s)",
+                    r.grbal_adapt_ms, r.inner_steps, r.adaptation_window, r.grbal_hidden, r.grbal_adapt_gflops
+                );
+                println!("  GrBAL replan       {:>8.1} ms median with the adapted model", r.grbal_replan_ms);
+                println!(
+                    "  ReBAL step         {:>8.3} ms for {} rows (LSTM {}: {:.1} GFLOP/s; GEMM ceiling {:.1} -> {:.1} %)",
+                    r.rebal_step_ms,
+                    r.rebal_rows,
+                    r.rebal_units,
+                    r.rebal_step_gflops,
+                    r.rebal_ceiling_gflops,
+                    100.0 * r.rebal_fraction_of_ceiling
+                );
+                println!("  ReBAL observe      {:>8.3} ms per real transition (1 row)", r.rebal_observe_ms);
+                println!("  ReBAL replan       {:>8.1} ms median", r.rebal_replan_ms);
             }
             Ok(())
         }

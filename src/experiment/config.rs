@@ -6,6 +6,8 @@ use std::path::{Path, PathBuf};
 use serde::{Deserialize, Serialize};
 
 use super::method::Method;
+use crate::model::grbal::GrbalConfig;
+use crate::model::rebal::RebalConfig;
 use crate::model::ModelConfig;
 use crate::plan::{PlannerConfig, RewardSpec};
 use crate::sim::{Damage, DamageSets, EnvConfig};
@@ -87,6 +89,12 @@ pub struct ExperimentConfig {
     /// Model settings before the method adjusts them (see `Method::model_config`).
     #[serde(default)]
     pub model: ModelConfig,
+    /// GrBAL's meta-learning settings (its MLP's shape comes from `[model]`).
+    #[serde(default)]
+    pub grbal: GrbalConfig,
+    /// ReBAL's recurrent model and its training.
+    #[serde(default)]
+    pub rebal: RebalConfig,
     /// Planner preset name (`paper`, `realtime-cpu`) applied before the `[planner]` keys.
     #[serde(default)]
     pub planner_preset: Option<String>,
@@ -111,6 +119,8 @@ pub struct ResolvedConfig {
     pub experiment: ExperimentSection,
     /// The `[model]` section as written; the method adjusts it (see [`ResolvedConfig::model_config`]).
     pub model: ModelConfig,
+    pub grbal: GrbalConfig,
+    pub rebal: RebalConfig,
     pub planner: PlannerConfig,
     pub reward: RewardSpec,
     pub env: EnvConfig,
@@ -142,6 +152,8 @@ impl ExperimentConfig {
             run: self.run.clone(),
             experiment: self.experiment.clone(),
             model: self.model.clone(),
+            grbal: self.grbal.clone(),
+            rebal: self.rebal.clone(),
             planner,
             reward: self.reward.clone(),
             env: self.env.clone(),
@@ -167,6 +179,8 @@ impl ResolvedConfig {
             return Err("`experiment.methods` and `experiment.seeds` must not be empty".into());
         }
         self.model.validate().map_err(|e| format!("`model`: {e}"))?;
+        self.grbal.validate().map_err(|e| format!("`grbal`: {e}"))?;
+        self.rebal.validate().map_err(|e| format!("`rebal`: {e}"))?;
         for method in std::iter::once(&self.method).chain(&self.experiment.methods) {
             let members = method.model_config(&self.model).members();
             self.planner.validate(members).map_err(|e| format!("`planner` with method {method}: {e}"))?;

@@ -8,8 +8,10 @@ use std::sync::Arc;
 
 use serde::{Deserialize, Serialize};
 
+use crate::model::grbal::{self, GrbalAdapter, GrbalConfig};
+use crate::model::rebal::{self, FastRecurrent, RebalConfig, RecurrentModel};
 use crate::model::{checkpoint, fit, DynamicsModel, FastEnsemble, ModelConfig, ModelError, ModelKind, ReplayBuffer, StateLayout};
-use crate::plan::{EnsembleParticles, ParticleModel};
+use crate::plan::{EnsembleParticles, EpisodeModel, GrbalEpisode, RebalEpisode, RecurrentParticles, StaticModel};
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
@@ -23,11 +25,17 @@ pub enum Method {
     /// Baseline: one deterministic MLP trained on one-step MSE (it sees the damage vector, so the
     /// comparison isolates the probabilistic ensemble and the future-trajectory loss).
     VanillaDm,
+    /// Baseline: a deterministic MLP meta-trained with MAML, adapted by SGD on the episode's last
+    /// K transitions before every plan (no damage vector).
+    Grbal,
+    /// Baseline: an LSTM dynamics model whose hidden state runs along the episode (no damage
+    /// vector).
+    Rebal,
 }
 
 impl Method {
-    pub fn all() -> [Method; 4] {
-        [Method::Proposed, Method::NoFuture, Method::NoDamageInfo, Method::VanillaDm]
+    pub fn all() -> [Method; 6] {
+        [Method::Proposed, Method::NoFuture, Method::NoDamageInfo, Method::VanillaDm, Method::Grbal, Method::Rebal]
     }
 
     pub fn name(self) -> &'static str {
@@ -36,10 +44,13 @@ impl Method {
             Method::NoFuture => "no-future",
             Method::NoDamageInfo => "no-damage-info",
             Method::VanillaDm => "vanilla-dm",
+            Method::Grbal => "grbal",
+            Method::Rebal => "rebal",
         }
     }
 
-    /// The model config this method trains, derived from the experiment's `[model]` section.
+    /// The model config this method trains, derived from the experiment's `[model]` section
+    /// (ReBAL's LSTM is configured by `[rebal]` alone; this is then only its seed's carrier).
     pub fn model_config(self, base: &ModelConfig) -> ModelConfig {
         let mut config = base.clone();
         match self {
@@ -61,13 +72,31 @@ impl Method {
                 config.use_damage = true;
                 config.future_steps = 1;
             }
+            Method::Grbal => config = GrbalConfig::model_config(&config),
+            Method::Rebal => {
+                config.kind = ModelKind::Vanilla;
+                config.use_damage = false;
+            }
         }
         config
     }
 
-    /// A fresh learner for this method.
-    pub fn learner(self, config: ModelConfig, layout: StateLayout) -> Result<Box<dyn Learner>, ModelError> {
-        Ok(Box::new(EnsembleLearner { model: DynamicsModel::new(config, layout)? }))
+    /// A fresh learner for this method. `model` comes from [`Method::model_config`]; GrBAL and
+    /// ReBAL take their own settings from `grbal` / `rebal`.
+    pub fn learner(self, model: ModelConfig, grbal: &GrbalConfig, rebal: &RebalConfig, layout: StateLayout) -> Result<Box<dyn Learner>, ModelError> {
+        Ok(match self {
+            Method::Grbal => {
+                grbal.validate().map_err(ModelError::Config)?;
+                Box::new(GrbalLearner { model: DynamicsModel::new(model, layout)?, config: grbal.clone() })
+            }
+            Method::Rebal => {
+                let config = RebalConfig { seed: model.seed, ..rebal.clone() };
+                Box::new(RebalLearner { model: RecurrentModel::new(config, layout)? })
+            }
+            Method::Proposed | Method::NoFuture | Method::NoDamageInfo | Method::VanillaDm => {
+                Box::new(EnsembleLearner { model: DynamicsModel::new(model, layout)? })
+            }
+        })
     }
 }
 
@@ -99,10 +128,14 @@ pub struct FitSummary {
 /// A method's model side: trained on the replay set, consulted by the planner.
 pub trait Learner: Send {
     fn fit(&mut self, replay: &ReplayBuffer) -> Result<FitSummary, ModelError>;
-    /// The model as the planner sees it, with the current weights.
-    fn particles(&self) -> Arc<dyn ParticleModel + Send>;
+    /// The model as the planner sees it over one episode, with the current weights.
+    fn episode_model(&self) -> Box<dyn EpisodeModel>;
     fn save(&self, path: &Path) -> Result<(), ModelError>;
     fn load(&mut self, path: &Path) -> Result<(), ModelError>;
+}
+
+fn config_mismatch(path: &Path) -> ModelError {
+    ModelError::Checkpoint { path: path.display().to_string(), message: "its model config differs from this run's".into() }
 }
 
 /// The ensemble-based methods (proposed, ablations, Vanilla DM): `model::fit` + the fast path.
@@ -121,8 +154,8 @@ impl Learner for EnsembleLearner {
         })
     }
 
-    fn particles(&self) -> Arc<dyn ParticleModel + Send> {
-        Arc::new(EnsembleParticles::new(FastEnsemble::from_model(&self.model)))
+    fn episode_model(&self) -> Box<dyn EpisodeModel> {
+        Box::new(StaticModel(Arc::new(EnsembleParticles::new(FastEnsemble::from_model(&self.model)))))
     }
 
     fn save(&self, path: &Path) -> Result<(), ModelError> {
@@ -130,12 +163,71 @@ impl Learner for EnsembleLearner {
     }
 
     fn load(&mut self, path: &Path) -> Result<(), ModelError> {
-        let loaded = checkpoint::load(path)?;
+        self.model = load_matching(&self.model, path)?;
+        Ok(())
+    }
+}
+
+fn load_matching(current: &DynamicsModel, path: &Path) -> Result<DynamicsModel, ModelError> {
+    let loaded = checkpoint::load(path)?;
+    if loaded.config != current.config || loaded.layout != current.layout {
+        return Err(config_mismatch(path));
+    }
+    Ok(loaded)
+}
+
+/// GrBAL: MAML meta-training; at run time SGD on the episode's last K transitions.
+struct GrbalLearner {
+    model: DynamicsModel,
+    config: GrbalConfig,
+}
+
+impl Learner for GrbalLearner {
+    fn fit(&mut self, replay: &ReplayBuffer) -> Result<FitSummary, ModelError> {
+        let report = grbal::meta_fit(&mut self.model, &self.config, replay)?;
+        if let (Some(before), Some(adapted)) = (report.validation_mse_before, report.validation_mse_adapted) {
+            tracing::info!(before, adapted, epochs = report.epochs_run, "GrBAL validation one-step MSE (normalised) before and after adapting on K steps");
+        }
+        Ok(FitSummary { validation_nll: None, validation_mse: report.validation_mse_adapted, epochs: report.epochs_run, seconds: report.wall_seconds })
+    }
+
+    fn episode_model(&self) -> Box<dyn EpisodeModel> {
+        Box::new(GrbalEpisode::new(Arc::new(GrbalAdapter::new(&self.model, &self.config)), self.config.adaptation_window))
+    }
+
+    fn save(&self, path: &Path) -> Result<(), ModelError> {
+        checkpoint::save(&self.model, path)
+    }
+
+    fn load(&mut self, path: &Path) -> Result<(), ModelError> {
+        self.model = load_matching(&self.model, path)?;
+        Ok(())
+    }
+}
+
+/// ReBAL: truncated BPTT; at run time the LSTM state runs along the episode.
+struct RebalLearner {
+    model: RecurrentModel,
+}
+
+impl Learner for RebalLearner {
+    fn fit(&mut self, replay: &ReplayBuffer) -> Result<FitSummary, ModelError> {
+        let report = rebal::fit(&mut self.model, replay)?;
+        Ok(FitSummary { validation_nll: None, validation_mse: report.validation_mse, epochs: report.epochs_run, seconds: report.wall_seconds })
+    }
+
+    fn episode_model(&self) -> Box<dyn EpisodeModel> {
+        Box::new(RebalEpisode::new(Arc::new(RecurrentParticles(FastRecurrent::from_model(&self.model)))))
+    }
+
+    fn save(&self, path: &Path) -> Result<(), ModelError> {
+        self.model.save(path)
+    }
+
+    fn load(&mut self, path: &Path) -> Result<(), ModelError> {
+        let loaded = RecurrentModel::load(path)?;
         if loaded.config != self.model.config || loaded.layout != self.model.layout {
-            return Err(ModelError::Checkpoint {
-                path: path.display().to_string(),
-                message: "its model config differs from this run's".into(),
-            });
+            return Err(config_mismatch(path));
         }
         self.model = loaded;
         Ok(())

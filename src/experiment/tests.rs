@@ -34,6 +34,7 @@ fn smoke_config_runs_train_experiment_and_report() {
 
     let exp = dir.path().join("experiment");
     run_comparison(&config, &exp, &mut |_, _, _| {}).unwrap();
+    assert_eq!(config.experiment.methods, Method::all(), "the smoke test covers every method");
     for method in Method::all() {
         for seed in [0, 1, 2] {
             let rows = read_metrics(&run_dir(&exp, method, seed).join("metrics.csv")).unwrap();
@@ -41,16 +42,16 @@ fn smoke_config_runs_train_experiment_and_report() {
         }
     }
     let report = crate::report::experiment::write_report(&exp).unwrap();
-    for file in ["reward_curves_train.png", "reward_curves_test.png", "trajectories_proposed.png", "trajectories_vanilla-dm.png"] {
+    for file in ["reward_curves_train.png", "reward_curves_test.png", "trajectories_proposed.png", "trajectories_vanilla-dm.png", "trajectories_grbal.png", "trajectories_rebal.png"] {
         let bytes = std::fs::read(exp.join(file)).unwrap();
         assert_eq!(&bytes[1..4], b"PNG", "{file}");
     }
     let summary = std::fs::read_to_string(exp.join("summary.md")).unwrap();
     assert!(summary.contains("unseen / training") && summary.contains("Welch"));
-    assert_eq!(report.t_tests.len(), 3, "proposed vs the three others");
+    assert_eq!(report.t_tests.len(), 5, "proposed vs the five others");
     assert!(report.t_tests.iter().all(|t| (0.0..=1.0).contains(&t.p_value)));
     let curves = std::fs::read_to_string(exp.join("curves.csv")).unwrap();
-    assert_eq!(curves.lines().count(), 1 + 4 * 2 * 2, "header + methods x splits x iterations");
+    assert_eq!(curves.lines().count(), 1 + 6 * 2 * 2, "header + methods x splits x iterations");
     let _: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(exp.join("report.json")).unwrap()).unwrap();
 }
 
@@ -117,6 +118,9 @@ fn invalid_configs_name_the_problem() {
         ("method.toml", format!("method = \"magic\"\n{inline}"), "magic"),
         ("preset.toml", format!("planner_preset = \"turbo\"\n{inline}"), "turbo"),
         ("planner_key.toml", format!("[planner]\nhorizn = 3\n{inline}"), "horizn"),
+        ("grbal_key.toml", format!("[grbal]\nadaption_window = 3\n{inline}"), "adaption_window"),
+        ("grbal_steps.toml", format!("[grbal]\nadaptation_window = 0\n{inline}"), "`grbal`: `adaptation_window` must be at least 1"),
+        ("rebal_lr.toml", format!("[rebal]\nlearning_rate = -1.0\n{inline}"), "`rebal`: `learning_rate`"),
     ];
     for (name, text, expected) in cases {
         let err = ExperimentConfig::load(&write(name, &text)).unwrap_err().to_string();
@@ -124,7 +128,7 @@ fn invalid_configs_name_the_problem() {
     }
     let err = ExperimentConfig::load(&dir.path().join("missing.toml")).unwrap_err().to_string();
     assert!(err.contains("missing.toml"), "{err}");
-    for name in ["paper.toml", "quick.toml", "smoke.toml"] {
+    for name in ["paper.toml", "quick.toml", "quick-grbal-lr.toml", "smoke.toml"] {
         ExperimentConfig::load(&config_path(name)).unwrap_or_else(|e| panic!("shipped {name}: {e}"));
     }
 }

@@ -52,7 +52,7 @@ pub fn train(config: &ResolvedConfig, out: &Path, resume: bool, on_iteration: &m
     let files = RunFiles::new(out)?;
     let resolved_toml = toml::to_string(config).context("serialising the resolved config")?;
     let layout = StateLayout::quadruped();
-    let mut learner = config.method.learner(config.model_config(), layout.clone())?;
+    let mut learner = config.method.learner(config.model_config(), &config.grbal, &config.rebal, layout.clone())?;
     let mut replay = ReplayBuffer::new(layout.state_dim, layout.action_dim, layout.context_dim);
     let mut rows: Vec<MetricRow> = Vec::new();
     let mut start = 0;
@@ -95,7 +95,7 @@ pub fn train(config: &ResolvedConfig, out: &Path, resume: bool, on_iteration: &m
             } else {
                 let mut planner = config.planner.clone();
                 planner.seed = mix(seed, episode, 3);
-                let mut mpc = MpcPolicy::new(planner, learner.particles(), &config.reward, dt)?;
+                let mut mpc = MpcPolicy::adaptive(planner, learner.episode_model(), &config.reward, dt)?;
                 collect_episode(&mut env, &mut mpc, config.run.path_length, episode_seed, &mut replay, episode)?;
             }
         }
@@ -110,7 +110,7 @@ pub fn train(config: &ResolvedConfig, out: &Path, resume: bool, on_iteration: &m
                 env.set_damage(damage.clone());
                 let mut planner = config.planner.clone();
                 planner.seed = mix(seed, 1_000_000 + iteration as u64, case as u64);
-                let mut mpc = MpcPolicy::new(planner, learner.particles(), &config.reward, dt)?;
+                let mut mpc = MpcPolicy::adaptive(planner, learner.episode_model(), &config.reward, dt)?;
                 let eval_seed = mix(seed, 2_000_000, case as u64);
                 let trajectory = rollout(&mut env, &mut mpc, config.run.eval_path_length, eval_seed)?;
                 let summary = &trajectory.summary;

@@ -31,20 +31,93 @@ fn bytes_of(values: &[f32]) -> Vec<u8> {
     values.iter().flat_map(|v| v.to_le_bytes()).collect()
 }
 
+/// Serialises named f32 tensors (name, shape, values) with a metadata header.
+pub(crate) fn serialize_f32(tensors: &[(String, Vec<usize>, Vec<f32>)], metadata: HashMap<String, String>) -> Result<Vec<u8>, String> {
+    let bytes: Vec<Vec<u8>> = tensors.iter().map(|(_, _, v)| bytes_of(v)).collect();
+    let views: Vec<(String, TensorView<'_>)> = tensors
+        .iter()
+        .zip(&bytes)
+        .map(|((name, shape, _), data)| Ok((name.clone(), TensorView::new(Dtype::F32, shape.clone(), data).map_err(|e| e.to_string())?)))
+        .collect::<Result<_, String>>()?;
+    safetensors::serialize(views, Some(metadata)).map_err(|e| e.to_string())
+}
+
+/// Reads f32 tensor `name`, checking its shape and that every value is finite.
+pub(crate) fn read_f32(tensors: &SafeTensors<'_>, name: &str, shape: &[usize]) -> Result<Vec<f32>, String> {
+    let view = tensors.tensor(name).map_err(|_| format!("tensor `{name}` is missing"))?;
+    if view.dtype() != Dtype::F32 {
+        return Err(format!("tensor `{name}` is {:?}, expected F32", view.dtype()));
+    }
+    if view.shape() != shape {
+        return Err(format!("tensor `{name}` has shape {:?}, the config implies {shape:?}", view.shape()));
+    }
+    let values: Vec<f32> = view.data().chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect();
+    if let Some(i) = values.iter().position(|v| !v.is_finite()) {
+        return Err(format!("tensor `{name}` has a non-finite value at {i}"));
+    }
+    Ok(values)
+}
+
+/// The metadata header every hobble checkpoint carries: format, version, config (JSON), layout
+/// (JSON) and the number of completed fits.
+pub(crate) fn header(format: &str, version: u32, config: &impl serde::Serialize, layout: &StateLayout, fits: u64) -> Result<HashMap<String, String>, String> {
+    let mut metadata = HashMap::new();
+    metadata.insert("format".to_string(), format.to_string());
+    metadata.insert("format_version".to_string(), version.to_string());
+    metadata.insert("config".to_string(), serde_json::to_string(config).map_err(|e| e.to_string())?);
+    metadata.insert("layout".to_string(), serde_json::to_string(layout).map_err(|e| e.to_string())?);
+    metadata.insert("fits".to_string(), fits.to_string());
+    Ok(metadata)
+}
+
+/// Reads [`header`] back, checking format and version: (config, layout, fits).
+pub(crate) fn read_header<C: serde::de::DeserializeOwned>(bytes: &[u8], format: &str, version: u32) -> Result<(C, StateLayout, u64), String> {
+    let meta = read_metadata(bytes, format, version)?;
+    let field = |key: &str| meta.get(key).cloned().ok_or_else(|| format!("metadata lacks `{key}`"));
+    let config: C = serde_json::from_str(&field("config")?).map_err(|e| format!("config: {e}"))?;
+    let layout: StateLayout = serde_json::from_str(&field("layout")?).map_err(|e| format!("layout: {e}"))?;
+    let fits: u64 = field("fits")?.parse().map_err(|_| "fits is not a number".to_string())?;
+    layout.validate().map_err(|e| format!("layout: {e}"))?;
+    Ok((config, layout, fits))
+}
+
+/// Reads the metadata header of a safetensors file and checks its `format` and `format_version`.
+fn read_metadata(bytes: &[u8], format: &str, version: u32) -> Result<HashMap<String, String>, String> {
+    let (_, header) = SafeTensors::read_metadata(bytes).map_err(|e| format!("not a safetensors file: {e}"))?;
+    let meta = header.metadata().clone().ok_or_else(|| "no metadata header".to_string())?;
+    let found = meta.get("format").cloned().ok_or_else(|| "metadata lacks `format`".to_string())?;
+    if found != format {
+        return Err(format!("format is `{found}`, expected `{format}`"));
+    }
+    let found: u32 = meta.get("format_version").and_then(|v| v.parse().ok()).ok_or_else(|| "format_version is missing or not a number".to_string())?;
+    if found != version {
+        return Err(format!("format version {found}; this hobble reads version {version}"));
+    }
+    Ok(meta)
+}
+
+/// Writes `bytes` to `path` through a temp file and a rename, so a reader never sees half a file.
+pub(crate) fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), ModelError> {
+    let tmp = path.with_extension("safetensors.part");
+    let io = |source| ModelError::Io { path: path.display().to_string(), source };
+    std::fs::write(&tmp, bytes).map_err(io)?;
+    std::fs::rename(&tmp, path).map_err(io)
+}
+
 /// Serialises the model to safetensors bytes.
 pub fn to_bytes(model: &DynamicsModel) -> Result<Vec<u8>, ModelError> {
     let fail = |message: String| ModelError::Checkpoint { path: "<memory>".into(), message };
-    let mut tensors: Vec<(String, Vec<usize>, Vec<u8>)> = Vec::new();
+    let mut tensors: Vec<(String, Vec<usize>, Vec<f32>)> = Vec::new();
     for (l, (w, b)) in model.net.weights.iter().zip(&model.net.biases).enumerate() {
         let (values, dims) = tensor_values(&w.val());
-        tensors.push((format!("layers.{l}.weight"), dims.to_vec(), bytes_of(&values)));
+        tensors.push((format!("layers.{l}.weight"), dims.to_vec(), values));
         let (values, dims) = tensor_values(&b.val());
-        tensors.push((format!("layers.{l}.bias"), vec![dims[0], dims[2]], bytes_of(&values)));
+        tensors.push((format!("layers.{l}.bias"), vec![dims[0], dims[2]], values));
     }
     if let (Some(max), Some(min)) = (&model.net.max_logvar, &model.net.min_logvar) {
         for (name, p) in [("max_logvar", max), ("min_logvar", min)] {
             let (values, _) = tensor_values(&p.val());
-            tensors.push((name.into(), vec![values.len()], bytes_of(&values)));
+            tensors.push((name.into(), vec![values.len()], values));
         }
     }
     for (name, values) in [
@@ -53,28 +126,15 @@ pub fn to_bytes(model: &DynamicsModel) -> Result<Vec<u8>, ModelError> {
         ("target_norm.mean", &model.target_norm.mean),
         ("target_norm.std", &model.target_norm.std),
     ] {
-        tensors.push((name.into(), vec![values.len()], bytes_of(values)));
+        tensors.push((name.into(), vec![values.len()], values.clone()));
     }
-    let views: Vec<(String, TensorView<'_>)> = tensors
-        .iter()
-        .map(|(name, shape, data)| Ok((name.clone(), TensorView::new(Dtype::F32, shape.clone(), data).map_err(|e| fail(e.to_string()))?)))
-        .collect::<Result<_, ModelError>>()?;
-    let mut metadata = HashMap::new();
-    metadata.insert("format".to_string(), FORMAT.to_string());
-    metadata.insert("format_version".to_string(), FORMAT_VERSION.to_string());
-    metadata.insert("config".to_string(), serde_json::to_string(&model.config).map_err(|e| fail(e.to_string()))?);
-    metadata.insert("layout".to_string(), serde_json::to_string(&model.layout).map_err(|e| fail(e.to_string()))?);
-    metadata.insert("fits".to_string(), model.fits.to_string());
-    safetensors::serialize(views, Some(metadata)).map_err(|e| fail(e.to_string()))
+    let metadata = header(FORMAT, FORMAT_VERSION, &model.config, &model.layout, model.fits).map_err(fail)?;
+    serialize_f32(&tensors, metadata).map_err(fail)
 }
 
 /// Writes the checkpoint atomically (temp file + rename).
 pub fn save(model: &DynamicsModel, path: &Path) -> Result<(), ModelError> {
-    let bytes = to_bytes(model)?;
-    let tmp = path.with_extension("safetensors.part");
-    let io = |source| ModelError::Io { path: path.display().to_string(), source };
-    std::fs::write(&tmp, bytes).map_err(io)?;
-    std::fs::rename(&tmp, path).map_err(io)
+    write_atomic(path, &to_bytes(model)?)
 }
 
 pub fn load(path: &Path) -> Result<DynamicsModel, ModelError> {
@@ -87,36 +147,10 @@ pub fn load(path: &Path) -> Result<DynamicsModel, ModelError> {
 
 pub fn from_bytes(bytes: &[u8]) -> Result<DynamicsModel, ModelError> {
     let fail = |message: String| ModelError::Checkpoint { path: "<memory>".into(), message };
-    let (_, header) = SafeTensors::read_metadata(bytes).map_err(|e| fail(format!("not a safetensors file: {e}")))?;
-    let meta = header.metadata().clone().ok_or_else(|| fail("no metadata header".into()))?;
-    let field = |key: &str| meta.get(key).cloned().ok_or_else(|| fail(format!("metadata lacks `{key}`")));
-    if field("format")? != FORMAT {
-        return Err(fail(format!("format is `{}`, expected `{FORMAT}`", field("format")?)));
-    }
-    let version: u32 = field("format_version")?.parse().map_err(|_| fail("format_version is not a number".into()))?;
-    if version != FORMAT_VERSION {
-        return Err(fail(format!("format version {version}; this hobble reads version {FORMAT_VERSION}")));
-    }
-    let config: ModelConfig = serde_json::from_str(&field("config")?).map_err(|e| fail(format!("config: {e}")))?;
-    let layout: StateLayout = serde_json::from_str(&field("layout")?).map_err(|e| fail(format!("layout: {e}")))?;
-    let fits: u64 = field("fits")?.parse().map_err(|_| fail("fits is not a number".into()))?;
+    let (config, layout, fits): (ModelConfig, StateLayout, u64) = read_header(bytes, FORMAT, FORMAT_VERSION).map_err(fail)?;
     config.validate().map_err(|e| fail(format!("config: {e}")))?;
-    layout.validate().map_err(|e| fail(format!("layout: {e}")))?;
     let tensors = SafeTensors::deserialize(bytes).map_err(|e| fail(e.to_string()))?;
-    let read = |name: &str, shape: &[usize]| -> Result<Vec<f32>, ModelError> {
-        let view = tensors.tensor(name).map_err(|_| fail(format!("tensor `{name}` is missing")))?;
-        if view.dtype() != Dtype::F32 {
-            return Err(fail(format!("tensor `{name}` is {:?}, expected F32", view.dtype())));
-        }
-        if view.shape() != shape {
-            return Err(fail(format!("tensor `{name}` has shape {:?}, the config implies {shape:?}", view.shape())));
-        }
-        let values: Vec<f32> = view.data().chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect();
-        if let Some(i) = values.iter().position(|v| !v.is_finite()) {
-            return Err(fail(format!("tensor `{name}` has a non-finite value at {i}")));
-        }
-        Ok(values)
-    };
+    let read = |name: &str, shape: &[usize]| read_f32(&tensors, name, shape).map_err(fail);
     let shape = DynamicsModel::net_shape(&config, &layout);
     let device = cpu_device();
     let mut weights = Vec::new();

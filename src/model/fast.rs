@@ -18,6 +18,7 @@ use super::dynamics::{DynamicsModel, Prediction};
 use super::ensemble::tensor_values;
 use super::error::ModelError;
 use super::layout::StateLayout;
+use super::normalizer::Normalizer;
 
 /// Most rows of one member that one task pushes through the network: large blocks amortise
 /// gemm's packing of the weights, which it repeats for every call.
@@ -32,15 +33,25 @@ pub fn block_rows(rows: usize, members: usize) -> usize {
     rows.div_ceil(blocks).max(1)
 }
 
-#[derive(Debug, Clone)]
-struct Layer {
-    input: usize,
-    output: usize,
-    /// [B][input][output] row-major.
-    weights: Vec<f32>,
-    /// [B][output].
-    biases: Vec<f32>,
+/// One layer of [`PlainNet`]: [B][input][output] row-major weights, [B][output] biases.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PlainLayer {
+    pub input: usize,
+    pub output: usize,
+    pub weights: Vec<f32>,
+    pub biases: Vec<f32>,
 }
+
+/// An ensemble network's weights as plain arrays, in normalised units (as trained).
+#[derive(Debug, Clone, PartialEq)]
+pub struct PlainNet {
+    pub members: usize,
+    pub layers: Vec<PlainLayer>,
+    pub output_dim: usize,
+    /// Learned log-variance bounds (max, min) of a probabilistic network.
+    pub bounds: Option<(Vec<f32>, Vec<f32>)>,
+}
+
 
 /// Per-column constants of the log-variance repeated over `TILE_ROWS` rows, so that a run of
 /// consecutive rows is processed as flat, equal-length slices.
@@ -58,7 +69,7 @@ const TILE_ROWS: usize = 8;
 #[derive(Debug, Clone)]
 pub struct FastEnsemble {
     members: usize,
-    layers: Vec<Layer>,
+    layers: Vec<PlainLayer>,
     /// Width of the predicted mean (= state dimension).
     output_dim: usize,
     /// Bounds of the log-variance and the shift into real units, tiled; `None` for a
@@ -72,21 +83,32 @@ pub struct FastEnsemble {
 impl FastEnsemble {
     pub fn from_model(model: &DynamicsModel) -> Self {
         let net = &model.net;
-        let members = net.members();
-        let mut layers: Vec<Layer> = net
+        let layers = net
             .weights
             .iter()
             .zip(&net.biases)
             .map(|(w, b)| {
                 let (weights, dims) = tensor_values(&w.val());
                 let (biases, _) = tensor_values(&b.val());
-                Layer { input: dims[1], output: dims[2], weights, biases }
+                PlainLayer { input: dims[1], output: dims[2], weights, biases }
             })
             .collect();
+        let bounds = match (&net.max_logvar, &net.min_logvar) {
+            (Some(max), Some(min)) => Some((tensor_values(&max.val()).0, tensor_values(&min.val()).0)),
+            _ => None,
+        };
+        let parts = PlainNet { members: net.members(), layers, output_dim: net.output_dim, bounds };
+        Self::from_plain(parts, &model.input_norm, &model.target_norm, &model.layout, model.config.use_damage)
+    }
+
+    /// From weights in normalised units (as trained): folds the normalisers in.
+    pub fn from_plain(net: PlainNet, input_norm: &Normalizer, target_norm: &Normalizer, layout: &StateLayout, use_context: bool) -> Self {
+        let members = net.members;
+        let mut layers = net.layers;
         // Fold input normalisation into the first layer.
         {
             let first = &mut layers[0];
-            let (mean, std) = (&model.input_norm.mean, &model.input_norm.std);
+            let (mean, std) = (&input_norm.mean, &input_norm.std);
             for m in 0..members {
                 let w = &mut first.weights[m * first.input * first.output..(m + 1) * first.input * first.output];
                 let b = &mut first.biases[m * first.output..(m + 1) * first.output];
@@ -103,7 +125,7 @@ impl FastEnsemble {
         let d = net.output_dim;
         {
             let last = layers.last_mut().expect("at least one layer");
-            let (mean, std) = (&model.target_norm.mean, &model.target_norm.std);
+            let (mean, std) = (&target_norm.mean, &target_norm.std);
             for m in 0..members {
                 for i in 0..last.input {
                     let row = &mut last.weights[(m * last.input + i) * last.output..(m * last.input + i + 1) * last.output];
@@ -118,24 +140,9 @@ impl FastEnsemble {
             }
         }
         let tile = |v: &[f32]| -> Vec<f32> { (0..TILE_ROWS).flat_map(|_| v.iter().copied()).collect() };
-        let shift: Vec<f32> = model.target_norm.std.iter().map(|s| 2.0 * s.ln()).collect();
-        let tiled_bounds = match (&net.max_logvar, &net.min_logvar) {
-            (Some(max), Some(min)) => Some(TiledBounds {
-                max: tile(&tensor_values(&max.val()).0),
-                min: tile(&tensor_values(&min.val()).0),
-                shift: tile(&shift),
-            }),
-            _ => None,
-        };
-        Self {
-            members,
-            layers,
-            output_dim: d,
-            tiled_bounds,
-            kept: model.layout.kept_inputs(),
-            layout: model.layout.clone(),
-            use_context: model.config.use_damage,
-        }
+        let shift: Vec<f32> = target_norm.std.iter().map(|s| 2.0 * s.ln()).collect();
+        let tiled_bounds = net.bounds.map(|(max, min)| TiledBounds { max: tile(&max), min: tile(&min), shift: tile(&shift) });
+        Self { members, layers, output_dim: d, tiled_bounds, kept: layout.kept_inputs(), layout: layout.clone(), use_context }
     }
 
     pub fn members(&self) -> usize {

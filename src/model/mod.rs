@@ -10,7 +10,9 @@
 //! - [`train`]: the NLL / M-step loss, bootstrap, Adam, early stopping;
 //! - [`dynamics`]: the trained artifact and its reference prediction;
 //! - [`fast`]: the gemm-based inference path the planner uses;
-//! - [`checkpoint`]: safetensors save / load.
+//! - [`checkpoint`]: safetensors save / load;
+//! - [`grbal`]: the GrBAL baseline (MAML meta-training, run-time SGD adaptation);
+//! - [`rebal`]: the ReBAL baseline (LSTM dynamics, truncated BPTT, plain-array cell).
 
 pub mod checkpoint;
 pub mod config;
@@ -19,8 +21,10 @@ pub mod ensemble;
 pub mod error;
 pub mod evaluate;
 pub mod fast;
+pub mod grbal;
 pub mod layout;
 pub mod normalizer;
+pub mod rebal;
 pub mod replay;
 pub mod train;
 
@@ -33,5 +37,7 @@ pub use normalizer::Normalizer;
 pub use replay::{ReplayBuffer, ReplayError, Segment};
 pub use train::{fine_tune, fit, TrainReport};
 
+#[cfg(test)]
+mod adaptive_tests;
 #[cfg(test)]
 mod tests;

@@ -52,6 +52,44 @@ pub struct TrainReport {
     pub wall_seconds: f64,
 }
 
+/// Keeps the weights of the best-scoring epoch and says when `patience` epochs in a row (0: never)
+/// brought no improvement.
+pub(crate) struct EarlyStopping<T> {
+    best: Option<(f64, T)>,
+    best_epoch: usize,
+    since_best: usize,
+    patience: usize,
+}
+
+impl<T> EarlyStopping<T> {
+    pub(crate) fn new(patience: usize) -> Self {
+        Self { best: None, best_epoch: 0, since_best: 0, patience }
+    }
+
+    /// Records an epoch's score (lower is better); `weights` is called only for a new best.
+    /// Returns true when training should stop.
+    pub(crate) fn should_stop(&mut self, epoch: usize, score: f64, weights: impl FnOnce() -> T) -> bool {
+        if self.best.as_ref().is_none_or(|(b, _)| score < *b) {
+            self.best = Some((score, weights()));
+            self.best_epoch = epoch;
+            self.since_best = 0;
+            false
+        } else {
+            self.since_best += 1;
+            self.patience > 0 && self.since_best >= self.patience
+        }
+    }
+
+    pub(crate) fn best_epoch(&self) -> usize {
+        self.best_epoch
+    }
+
+    /// The best epoch's weights (at least one epoch must have been recorded).
+    pub(crate) fn into_best(self) -> T {
+        self.best.expect("at least one epoch ran").1
+    }
+}
+
 /// Constants of the loss, as tensors on the training device.
 struct LossContext {
     kept: Tensor<1, Int>,
@@ -172,9 +210,14 @@ fn gather(replay: &ReplayBuffer, picks: &[&[WindowStart]], steps: usize, use_con
 /// Normalisers over every recorded transition: inputs (kept state, damage if used, action) and
 /// one-step state changes.
 fn fit_normalizers(model: &DynamicsModel, replay: &ReplayBuffer) -> (Normalizer, Normalizer) {
-    let layout = &model.layout;
+    fit_input_target_normalizers(&model.layout, model.config.use_damage, replay)
+}
+
+/// Normalisers over every recorded transition for a model of `layout` that sees the context or
+/// not: inputs (kept state, damage if used, action) and one-step state changes.
+pub(crate) fn fit_input_target_normalizers(layout: &StateLayout, use_context: bool, replay: &ReplayBuffer) -> (Normalizer, Normalizer) {
     let kept = layout.kept_inputs();
-    let width = model.input_dim();
+    let width = layout.input_dim(use_context);
     let mut inputs = Vec::with_capacity(replay.len() * width);
     let mut deltas = Vec::with_capacity(replay.len() * layout.state_dim);
     let mut row = vec![0.0; width];
@@ -182,7 +225,7 @@ fn fit_normalizers(model: &DynamicsModel, replay: &ReplayBuffer) -> (Normalizer,
         for step in 0..segment.len(replay.action_dim) {
             let state = replay.state(index, step);
             let next = replay.state(index, step + 1);
-            let context = model.config.use_damage.then(|| replay.context(index));
+            let context = use_context.then(|| replay.context(index));
             layout.write_input(&kept, state, context, replay.action(index, step), &mut row);
             inputs.extend_from_slice(&row);
             deltas.extend(next.iter().zip(state).map(|(n, s)| n - s));
@@ -191,8 +234,22 @@ fn fit_normalizers(model: &DynamicsModel, replay: &ReplayBuffer) -> (Normalizer,
     (Normalizer::fit(&inputs, width), Normalizer::fit(&deltas, layout.state_dim))
 }
 
+/// Appends the normalised model inputs (to `out.0`) and targets (to `out.1`) of the transitions
+/// `steps` of a segment, for a model without the context (GrBAL, ReBAL).
+pub(crate) fn normalised_rows(layout: &StateLayout, norms: (&Normalizer, &Normalizer), replay: &ReplayBuffer, segment: usize, steps: std::ops::Range<usize>, out: &mut (Vec<f32>, Vec<f32>)) {
+    let kept = layout.kept_inputs();
+    let mut row = vec![0.0; layout.input_dim(false)];
+    let (x, y) = out;
+    for i in steps {
+        let (state, next) = (replay.state(segment, i), replay.state(segment, i + 1));
+        layout.write_input(&kept, state, None, replay.action(segment, i), &mut row);
+        x.extend(row.iter().zip(&norms.0.mean).zip(&norms.0.std).map(|((v, m), s)| (v - m) / s));
+        y.extend((0..layout.state_dim).map(|j| (next[j] - state[j] - norms.1.mean[j]) / norms.1.std[j]));
+    }
+}
+
 /// Splits M-step windows into training and validation by whole chunks of `CHUNK_STEPS`.
-fn split_windows(windows: Vec<WindowStart>, steps: usize, fraction: f64, rng: &mut ChaCha8Rng) -> (Vec<WindowStart>, Vec<WindowStart>) {
+pub(crate) fn split_windows(windows: Vec<WindowStart>, steps: usize, fraction: f64, rng: &mut ChaCha8Rng) -> (Vec<WindowStart>, Vec<WindowStart>) {
     let chunk_of = |w: &WindowStart| (w.segment, w.step / CHUNK_STEPS);
     let mut chunks: Vec<(usize, usize)> = windows.iter().map(chunk_of).collect();
     chunks.dedup();
@@ -240,7 +297,7 @@ fn evaluate(net: &EnsembleNet, ctx: &LossContext, replay: &ReplayBuffer, windows
     (loss_sum / count, sq_sum / count, lv_mean)
 }
 
-fn scalar(t: &Tensor<1>) -> f64 {
+pub(crate) fn scalar(t: &Tensor<1>) -> f64 {
     t.to_data().convert::<f64>().try_to_vec::<f64>().expect("float scalar")[0]
 }
 
@@ -356,8 +413,7 @@ fn fit_with(model: &mut DynamicsModel, replay: &ReplayBuffer, refit_normalizers:
         gradient_steps: 0,
         wall_seconds: 0.0,
     };
-    let mut best: Option<(f64, EnsembleNet)> = None;
-    let mut since_best = 0;
+    let mut stopping = EarlyStopping::new(config.patience);
     let batch_size = config.batch_size.min(train.len());
     let mut orders = bootstraps;
     for epoch in 1..=config.epochs {
@@ -386,19 +442,12 @@ fn fit_with(model: &mut DynamicsModel, replay: &ReplayBuffer, refit_normalizers:
             report.validation_loss.push(loss);
             loss
         };
-        if best.as_ref().is_none_or(|(b, _)| score < *b) {
-            best = Some((score, net.clone()));
-            report.best_epoch = epoch;
-            since_best = 0;
-        } else {
-            since_best += 1;
-            if config.patience > 0 && since_best >= config.patience {
-                break;
-            }
+        if stopping.should_stop(epoch, score, || net.clone()) {
+            break;
         }
     }
-    let (_, best_net) = best.expect("at least one epoch ran");
-    model.net = best_net.valid();
+    report.best_epoch = stopping.best_epoch();
+    model.net = stopping.into_best().valid();
     model.input_norm = input_norm;
     model.target_norm = target_norm;
     model.fits += 1;

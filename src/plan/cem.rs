@@ -208,22 +208,35 @@ impl CemPlanner {
         self.mean[len - shift..].iter_mut().for_each(|m| *m = 0.0);
     }
 
-    /// Plans from `state` with the damage vector `context`.
+    /// Plans from `state` with the damage vector `context`, for a feed-forward model.
     pub fn plan(&mut self, model: &dyn ParticleModel, reward: &dyn Reward, state: &[f32], context: &[f32]) -> Result<Plan, PlanError> {
+        self.plan_from(model, reward, state, &[], context)
+    }
+
+    /// Plans from `state` with the damage vector `context`; every particle starts from the
+    /// recurrent state `latent` (length `model.latent_dim()`, empty for a feed-forward model).
+    pub fn plan_from(&mut self, model: &dyn ParticleModel, reward: &dyn Reward, state: &[f32], latent: &[f32], context: &[f32]) -> Result<Plan, PlanError> {
         let began = Instant::now();
         let cfg = self.config.clone();
         cfg.validate(model.members()).map_err(PlanError::Config)?;
-        let (s_dim, a_dim) = (model.state_dim(), self.action_dim);
+        let (s_dim, a_dim, l_dim) = (model.state_dim(), self.action_dim, model.latent_dim());
         if state.len() != s_dim {
             return Err(PlanError::StateDimension { got: state.len(), expected: s_dim });
         }
         if let Some(i) = state.iter().position(|v| !v.is_finite()) {
             return Err(PlanError::StateNotFinite(i));
         }
+        if latent.len() != l_dim {
+            return Err(PlanError::Model(ModelError::Dimension { what: "recurrent state", got: latent.len(), expected: l_dim }));
+        }
         if !cfg.warm_start {
             self.reset();
         }
-        let (n, p, h, b) = (cfg.candidates, cfg.particles, cfg.horizon, model.members());
+        let (n, h, b) = (cfg.candidates, cfg.horizon, model.members());
+        // Without noise, TS-inf particles bound to one member follow the same path: one of them
+        // stands for all (the score, a mean over particles, is unchanged).
+        let identical = cfg.propagation == Propagation::TsInf && !(cfg.sample_noise && model.stochastic());
+        let p = if identical { b } else { cfg.particles };
         let per_member = n * p / b;
         let rows = n * p;
         let seq_len = h * a_dim;
@@ -236,6 +249,8 @@ impl CemPlanner {
         let mut returns = vec![0.0f32; rows];
         let mut states = vec![0.0f32; rows * s_dim];
         let mut next = vec![0.0f32; rows * s_dim];
+        let mut latents = vec![0.0f32; rows * l_dim];
+        let mut next_latents = vec![0.0f32; rows * l_dim];
         let mut actions = vec![0.0f32; rows * a_dim];
         let mut rewards = vec![0.0f32; rows];
         // Row r holds a particle of candidate `candidate_of[r]`: member-major, then candidate, then slot.
@@ -265,6 +280,11 @@ impl CemPlanner {
             for row in states.chunks_exact_mut(s_dim) {
                 row.copy_from_slice(state);
             }
+            if l_dim > 0 {
+                for row in latents.chunks_exact_mut(l_dim) {
+                    row.copy_from_slice(latent);
+                }
+            }
             returns.iter_mut().for_each(|r| *r = 0.0);
             for t in 0..h {
                 for (r, a) in actions.chunks_exact_mut(a_dim).enumerate() {
@@ -272,13 +292,21 @@ impl CemPlanner {
                     a.copy_from_slice(&candidates[c * seq_len + t * a_dim..c * seq_len + (t + 1) * a_dim]);
                 }
                 let seed = cfg.sample_noise.then(|| self.rng.gen::<u64>());
-                model.propagate(context, &states, &actions, per_member, &mut next, seed)?;
+                model.propagate(context, &states, &latents, &actions, per_member, &mut next, &mut next_latents, seed)?;
                 rewards.iter_mut().for_each(|r| *r = 0.0);
                 reward.accumulate(&states, &actions, &next, &mut rewards);
                 returns.iter_mut().zip(&rewards).for_each(|(total, r)| *total += r);
                 std::mem::swap(&mut states, &mut next);
+                std::mem::swap(&mut latents, &mut next_latents);
                 if cfg.propagation == Propagation::Ts1 && t + 1 < h {
-                    self.reshuffle_members(&mut states, &mut next, n, p, b, s_dim, &mut permutation);
+                    let draws: Vec<Vec<usize>> = (0..n)
+                        .map(|_| {
+                            permutation.shuffle(&mut self.rng);
+                            permutation.clone()
+                        })
+                        .collect();
+                    reshuffle_members(&mut states, &mut next, &draws, n, p, b, s_dim);
+                    reshuffle_members(&mut latents, &mut next_latents, &draws, n, p, b, l_dim);
                 }
                 plan.model_rows += rows;
             }
@@ -325,20 +353,22 @@ impl CemPlanner {
         Ok(plan)
     }
 
-    /// TS1: moves each candidate's particles to a random permutation of its slots, so that each
-    /// particle meets a random member at the next step.
-    #[allow(clippy::too_many_arguments)]
-    fn reshuffle_members(&mut self, states: &mut Vec<f32>, scratch: &mut Vec<f32>, n: usize, p: usize, b: usize, s_dim: usize, permutation: &mut [usize]) {
-        let slots = p / b;
-        let per_member = n * slots;
-        let row_of = |c: usize, k: usize| (k / slots) * per_member + c * slots + k % slots;
-        for c in 0..n {
-            permutation.shuffle(&mut self.rng);
-            for (k, &to) in permutation.iter().enumerate() {
-                let (from, to) = (row_of(c, k), row_of(c, to));
-                scratch[to * s_dim..(to + 1) * s_dim].copy_from_slice(&states[from * s_dim..(from + 1) * s_dim]);
-            }
-        }
-        std::mem::swap(states, scratch);
+}
+
+/// TS1: moves each candidate's particles to a permutation of its slots (`draws[c]`), so that each
+/// particle meets a random member at the next step. `width` floats per row.
+fn reshuffle_members(rows: &mut Vec<f32>, scratch: &mut Vec<f32>, draws: &[Vec<usize>], n: usize, p: usize, b: usize, width: usize) {
+    if width == 0 {
+        return;
     }
+    let slots = p / b;
+    let per_member = n * slots;
+    let row_of = |c: usize, k: usize| (k / slots) * per_member + c * slots + k % slots;
+    for (c, permutation) in draws.iter().enumerate() {
+        for (k, &to) in permutation.iter().enumerate() {
+            let (from, to) = (row_of(c, k), row_of(c, to));
+            scratch[to * width..(to + 1) * width].copy_from_slice(&rows[from * width..(from + 1) * width]);
+        }
+    }
+    std::mem::swap(rows, scratch);
 }

@@ -2,15 +2,18 @@
 //! no bus or file code, so the experiment runner and the planner service share it.
 //!
 //! - [`particles`]: the seam to the model ("advance a batch of particles one step");
+//! - [`adaptive`]: models that adapt along an episode (GrBAL, ReBAL) behind one trait;
 //! - [`reward`]: reward specs and their compiled, batched form;
 //! - [`cem`]: the Cross-Entropy Method planner (TS-inf / TS1 particles, warm start);
 //! - [`mpc`]: the planner as a `sim::Policy`.
 
+pub mod adaptive;
 pub mod cem;
 pub mod mpc;
 pub mod particles;
 pub mod reward;
 
+pub use adaptive::{EpisodeModel, GrbalEpisode, RebalEpisode, RecurrentParticles, StaticModel};
 pub use cem::{CemPlanner, Plan, PlanError, PlannerConfig, Propagation};
 pub use mpc::MpcPolicy;
 pub use particles::{EnsembleParticles, ParticleModel};

@@ -2,16 +2,21 @@
 
 use std::sync::Arc;
 
+use super::adaptive::{EpisodeModel, StaticModel};
 use super::cem::{CemPlanner, Plan, PlanError, PlannerConfig};
 use super::particles::ParticleModel;
 use super::reward::{QuadrupedReward, RewardSpec};
 use crate::sim::{Observation, Policy, NUM_MOTORS};
 
-/// Model-predictive control with CEM. The model sees the damage vector from each observation;
-/// the reward can be swapped between two plans.
+/// Model-predictive control with CEM. The model sees the damage vector from each observation
+/// and, as a [`Policy`], every transition of the episode (an adaptive model adapts on them); the
+/// reward can be swapped between two plans.
 pub struct MpcPolicy {
     planner: CemPlanner,
-    model: Arc<dyn ParticleModel + Send>,
+    model: Box<dyn EpisodeModel>,
+    /// The last acted-on state and the action returned for it, until the next observation
+    /// completes the transition.
+    pending: Option<(Vec<f32>, Vec<f32>)>,
     reward: QuadrupedReward,
     control_period: f64,
     /// The last plan's statistics.
@@ -22,9 +27,18 @@ pub struct MpcPolicy {
 
 impl MpcPolicy {
     pub fn new(config: PlannerConfig, model: Arc<dyn ParticleModel + Send>, reward: &RewardSpec, control_period: f64) -> Result<Self, PlanError> {
-        let planner = CemPlanner::new(config, model.action_dim(), model.members())?;
+        Self::adaptive(config, Box::new(StaticModel(model)), reward, control_period)
+    }
+
+    /// With a model that adapts along the episode.
+    pub fn adaptive(config: PlannerConfig, mut model: Box<dyn EpisodeModel>, reward: &RewardSpec, control_period: f64) -> Result<Self, PlanError> {
+        let (action_dim, members) = {
+            let (particles, _) = model.current()?;
+            (particles.action_dim(), particles.members())
+        };
+        let planner = CemPlanner::new(config, action_dim, members)?;
         let reward = reward.compile(control_period).map_err(PlanError::Config)?;
-        Ok(Self { planner, model, reward, control_period, last_plan: None, failed_plans: 0 })
+        Ok(Self { planner, model, pending: None, reward, control_period, last_plan: None, failed_plans: 0 })
     }
 
     /// Takes effect at the next plan. The warm start is dropped: it was optimised for the old
@@ -38,7 +52,7 @@ impl MpcPolicy {
     /// Replaces the model (e.g. after retraining); the warm start is kept.
     pub fn set_model(&mut self, model: Arc<dyn ParticleModel + Send>) -> Result<(), PlanError> {
         self.planner.config().validate(model.members()).map_err(PlanError::Config)?;
-        self.model = model;
+        self.model = Box::new(StaticModel(model));
         Ok(())
     }
 
@@ -50,13 +64,25 @@ impl MpcPolicy {
     pub fn plan(&mut self, observation: &Observation) -> Result<Plan, PlanError> {
         let state: Vec<f32> = observation.state.iter().map(|&v| v as f32).collect();
         let context: Vec<f32> = observation.damage.iter().map(|&v| v as f32).collect();
-        self.planner.plan(self.model.as_ref(), &self.reward, &state, &context)
+        let (model, latent) = self.model.current()?;
+        self.planner.plan_from(model, &self.reward, &state, latent, &context)
+    }
+
+    /// Tells the model the transition that ends in `observation` (when the policy acted before).
+    fn observe(&mut self, observation: &Observation) {
+        if let Some((state, action)) = self.pending.take() {
+            let next: Vec<f32> = observation.state.iter().map(|&v| v as f32).collect();
+            if let Err(error) = self.model.observe(&state, &action, &next) {
+                tracing::warn!(%error, "the model could not take in the last transition");
+            }
+        }
     }
 }
 
 impl Policy for MpcPolicy {
     fn act(&mut self, observation: &Observation, _step: u64) -> [f64; NUM_MOTORS] {
-        match self.plan(observation) {
+        self.observe(observation);
+        let action = match self.plan(observation) {
             Ok(plan) => {
                 let action = std::array::from_fn(|i| plan.action[i] as f64);
                 self.last_plan = Some(plan);
@@ -67,10 +93,15 @@ impl Policy for MpcPolicy {
                 tracing::warn!(%error, "planning failed; holding the stand pose for this step");
                 [0.0; NUM_MOTORS]
             }
-        }
+        };
+        let state = observation.state.iter().map(|&v| v as f32).collect();
+        self.pending = Some((state, action.iter().map(|&v| v as f32).collect()));
+        action
     }
 
     fn reset(&mut self, _seed: u64) {
         self.planner.reset();
+        self.pending = None;
+        self.model.reset();
     }
 }

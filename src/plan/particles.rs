@@ -20,17 +20,32 @@ pub trait ParticleModel: Sync {
     fn action_dim(&self) -> usize;
     /// Ensemble members; particles are bound to members.
     fn members(&self) -> usize;
-    /// Writes the next state of every row into `next`. `context` is the damage vector, the same
-    /// for every row. With `noise_seed`, the next state is sampled from each member's predicted
-    /// Gaussian (aleatoric noise, as PETS); without, it is the predicted mean. Non-finite inputs
-    /// are not an error here: they propagate, and the planner scores them as invalid.
+    /// Floats of recurrent state each row carries besides the state (0 for a feed-forward model):
+    /// the planner starts every particle from the same recurrent state and carries it along.
+    fn latent_dim(&self) -> usize {
+        0
+    }
+    /// Whether a `noise_seed` makes rows of the same member differ. When it does not, particles
+    /// bound to one member are identical and the planner evaluates each only once.
+    fn stochastic(&self) -> bool {
+        true
+    }
+    /// Writes the next state of every row into `next` and its next recurrent state into
+    /// `next_latent` (both empty for a feed-forward model). `context` is the damage vector, the
+    /// same for every row. With `noise_seed`, the next state is sampled from each member's
+    /// predicted Gaussian (aleatoric noise, as PETS); without, it is the predicted mean.
+    /// Non-finite inputs are not an error here: they propagate, and the planner scores them as
+    /// invalid.
+    #[allow(clippy::too_many_arguments)]
     fn propagate(
         &self,
         context: &[f32],
         states: &[f32],
+        latent: &[f32],
         actions: &[f32],
         rows_per_member: usize,
         next: &mut [f32],
+        next_latent: &mut [f32],
         noise_seed: Option<u64>,
     ) -> Result<(), ModelError>;
 }
@@ -64,13 +79,19 @@ impl ParticleModel for EnsembleParticles {
         self.model.members()
     }
 
+    fn stochastic(&self) -> bool {
+        self.model.probabilistic()
+    }
+
     fn propagate(
         &self,
         context: &[f32],
         states: &[f32],
+        _latent: &[f32],
         actions: &[f32],
         rows_per_member: usize,
         next: &mut [f32],
+        _next_latent: &mut [f32],
         noise_seed: Option<u64>,
     ) -> Result<(), ModelError> {
         let layout = self.model.layout();

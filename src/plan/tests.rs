@@ -23,7 +23,7 @@ impl ParticleModel for ToyWalker {
     fn members(&self) -> usize {
         self.members
     }
-    fn propagate(&self, _: &[f32], states: &[f32], actions: &[f32], _: usize, next: &mut [f32], _: Option<u64>) -> Result<(), ModelError> {
+    fn propagate(&self, _: &[f32], states: &[f32], _: &[f32], actions: &[f32], _: usize, next: &mut [f32], _: &mut [f32], _: Option<u64>) -> Result<(), ModelError> {
         next.copy_from_slice(states);
         for (n, a) in next.chunks_exact_mut(26).zip(actions.chunks_exact(8)) {
             n[0] += self.dt * a[0];
@@ -51,7 +51,7 @@ impl ParticleModel for DoubleIntegrator {
     fn members(&self) -> usize {
         2
     }
-    fn propagate(&self, _: &[f32], states: &[f32], actions: &[f32], _: usize, next: &mut [f32], _: Option<u64>) -> Result<(), ModelError> {
+    fn propagate(&self, _: &[f32], states: &[f32], _: &[f32], actions: &[f32], _: usize, next: &mut [f32], _: &mut [f32], _: Option<u64>) -> Result<(), ModelError> {
         for ((n, s), a) in next.chunks_exact_mut(2).zip(states.chunks_exact(2)).zip(actions) {
             n[1] = s[1] + self.dt * a;
             n[0] = s[0] + self.dt * n[1];
@@ -221,4 +221,129 @@ fn learned_model_plus_cem_walks_the_real_quadruped_forward() {
     let random = rollout(&mut env, &mut RandomPolicy::new(99), 100, 99).unwrap().summary.distance_x;
     eprintln!("random actions: {random:.2} m");
     assert!(walked > 0.5 && walked > random + 0.5, "MPC walked {walked:.2} m, random {random:.2} m");
+}
+
+/// The double integrator's position moved by `gain * a` per step, where the gain is each row's
+/// recurrent state (carried unchanged): the plan must follow the recurrent state it is given.
+struct GainFromLatent {
+    dt: f32,
+}
+
+impl ParticleModel for GainFromLatent {
+    fn state_dim(&self) -> usize {
+        2
+    }
+    fn action_dim(&self) -> usize {
+        1
+    }
+    fn members(&self) -> usize {
+        1
+    }
+    fn latent_dim(&self) -> usize {
+        1
+    }
+    fn stochastic(&self) -> bool {
+        false
+    }
+    fn propagate(&self, _: &[f32], states: &[f32], latent: &[f32], actions: &[f32], _: usize, next: &mut [f32], next_latent: &mut [f32], _: Option<u64>) -> Result<(), ModelError> {
+        for (((n, s), a), gain) in next.chunks_exact_mut(2).zip(states.chunks_exact(2)).zip(actions).zip(latent) {
+            n[0] = s[0] + self.dt * gain * a;
+            n[1] = 0.0;
+        }
+        next_latent.copy_from_slice(latent);
+        Ok(())
+    }
+}
+
+#[test]
+fn every_particle_starts_from_the_given_recurrent_state() {
+    let model = GainFromLatent { dt: 0.1 };
+    let reward = Velocity { dt: 0.1 };
+    let config = PlannerConfig { particles: 4, ..small(6, 4, 5) };
+    let forward = CemPlanner::new(config.clone(), 1, 1).unwrap().plan_from(&model, &reward, &[0.0, 0.0], &[1.0], &[]).unwrap();
+    let reverse = CemPlanner::new(config.clone(), 1, 1).unwrap().plan_from(&model, &reward, &[0.0, 0.0], &[-1.0], &[]).unwrap();
+    assert!(forward.action[0] > 0.5 && reverse.action[0] < -0.5, "{} / {}", forward.action[0], reverse.action[0]);
+    // A deterministic single-member model: one particle per candidate stands for all four.
+    assert_eq!(forward.model_rows, 100 * 6 * forward.iterations);
+    let wrong = CemPlanner::new(config, 1, 1).unwrap().plan_from(&model, &reward, &[0.0, 0.0], &[], &[]);
+    assert!(wrong.unwrap_err().to_string().contains("recurrent state"));
+}
+
+/// [`DoubleIntegrator`] that may declare itself deterministic.
+struct DeclaredIntegrator {
+    stochastic: bool,
+}
+
+impl ParticleModel for DeclaredIntegrator {
+    fn state_dim(&self) -> usize {
+        2
+    }
+    fn action_dim(&self) -> usize {
+        1
+    }
+    fn members(&self) -> usize {
+        2
+    }
+    fn stochastic(&self) -> bool {
+        self.stochastic
+    }
+    fn propagate(&self, c: &[f32], s: &[f32], l: &[f32], a: &[f32], rows: usize, n: &mut [f32], nl: &mut [f32], seed: Option<u64>) -> Result<(), ModelError> {
+        DoubleIntegrator { dt: 0.1 }.propagate(c, s, l, a, rows, n, nl, seed)
+    }
+}
+
+#[test]
+fn identical_particles_are_evaluated_once_with_the_same_plan() {
+    let reward = Velocity { dt: 0.1 };
+    let config = PlannerConfig { particles: 6, ..small(8, 3, 9) };
+    let all = CemPlanner::new(config.clone(), 1, 2).unwrap().plan(&DeclaredIntegrator { stochastic: true }, &reward, &[0.0, 0.0], &[]).unwrap();
+    let once = CemPlanner::new(config, 1, 2).unwrap().plan(&DeclaredIntegrator { stochastic: false }, &reward, &[0.0, 0.0], &[]).unwrap();
+    assert_eq!(all.model_rows, 3 * once.model_rows, "6 particles on 2 members are 2 distinct paths");
+    for (a, b) in all.sequence.iter().zip(&once.sequence) {
+        assert!((a - b).abs() < 1e-5, "{:?} vs {:?}", all.sequence, once.sequence);
+    }
+}
+
+/// Records what the policy tells it.
+struct Recorder {
+    inner: StaticModel,
+    seen: Arc<std::sync::Mutex<Vec<(f32, f32, f32)>>>,
+}
+
+impl EpisodeModel for Recorder {
+    fn reset(&mut self) {
+        self.seen.lock().unwrap().clear();
+    }
+    fn observe(&mut self, state: &[f32], action: &[f32], next: &[f32]) -> Result<(), ModelError> {
+        self.seen.lock().unwrap().push((state[0], action[0], next[0]));
+        Ok(())
+    }
+    fn current(&mut self) -> Result<(&dyn ParticleModel, &[f32]), ModelError> {
+        self.inner.current()
+    }
+}
+
+#[test]
+fn the_policy_tells_an_episode_model_every_transition_and_the_start_of_each_episode() {
+    use crate::sim::{Observation, Policy};
+    let seen = Arc::new(std::sync::Mutex::new(Vec::new()));
+    let inner = StaticModel(Arc::new(ToyWalker { members: 2, dt: 0.04, nan_above: None }));
+    let mut mpc = MpcPolicy::adaptive(small(4, 2, 3), Box::new(Recorder { inner, seen: seen.clone() }), &RewardSpec::default(), 0.04).unwrap();
+    let mut observation = Observation { state: [0.0; 26], damage: [1.0; 8] };
+    observation.state[3] = 1.0;
+    let mut actions = Vec::new();
+    for step in 0..5 {
+        observation.state[0] = step as f64;
+        actions.push(mpc.act(&observation, step)[0] as f32);
+    }
+    let transitions = seen.lock().unwrap().clone();
+    assert_eq!(transitions.len(), 4, "the first observation ends no transition");
+    for (k, (state, action, next)) in transitions.iter().enumerate() {
+        assert_eq!((*state, *next), (k as f32, k as f32 + 1.0));
+        assert_eq!(*action, actions[k], "the executed action of step {k}");
+    }
+    mpc.reset(1);
+    assert!(seen.lock().unwrap().is_empty(), "reset starts a new episode");
+    mpc.act(&observation, 0);
+    assert!(seen.lock().unwrap().is_empty(), "no transition across episodes");
 }
