@@ -199,15 +199,26 @@ fn the_fast_recurrent_cell_matches_burns() {
     let mut model = RecurrentModel::new(config, layout()).unwrap();
     rebal::fit(&mut model, &train).unwrap();
     let fast = FastRecurrent::from_model(&model);
-    // Burn's per-step errors along segment 0 against the fast path's, in normalised units.
-    let burn = &model.episode_errors(&train)[0];
+    let device = cpu_device();
+    let (mut h, mut c) = (Tensor::<2>::zeros([1, 8], &device), Tensor::<2>::zeros([1, 8], &device));
     let mut latent = vec![0.0; fast.latent_dim()];
-    for (t, burn_error) in burn.iter().enumerate().take(20) {
-        let (s, a, next) = rows(&train, 0, t, 1);
-        let (mut predicted, mut next_latent) = (vec![0.0; 2], vec![0.0; fast.latent_dim()]);
-        fast.step(&s, &latent, &a, 1, &mut predicted, &mut next_latent).unwrap();
-        let fast_error = (0..2).map(|j| (((predicted[j] - next[j]) / model.target_norm.std[j]) as f64).powi(2)).sum::<f64>() / 2.0;
-        assert!((fast_error - burn_error).abs() < 1e-4 * (1.0 + burn_error), "step {t}: fast {fast_error} vs burn {burn_error}");
+    let values = |t: Tensor<2>| t.to_data().convert::<f32>().try_to_vec::<f32>().unwrap();
+    for t in 0..20 {
+        let (s, a, _) = rows(&train, 0, t, 1);
+        // burn: normalised input -> normalised change.
+        let x: Vec<f32> = s.iter().chain(&a).zip(&model.input_norm.mean).zip(&model.input_norm.std).map(|((v, m), sd)| (v - m) / sd).collect();
+        let prediction;
+        (prediction, h, c) = model.net.step(Tensor::<2>::from_data(TensorData::new(x, [1, 3]), &device), h, c);
+        let burn_next: Vec<f32> = values(prediction).iter().enumerate().map(|(j, v)| s[j] + v * model.target_norm.std[j] + model.target_norm.mean[j]).collect();
+        let (mut fast_next, mut next_latent) = (vec![0.0; 2], vec![0.0; fast.latent_dim()]);
+        fast.step(&s, &latent, &a, 1, &mut fast_next, &mut next_latent).unwrap();
+        for j in 0..2 {
+            assert!((fast_next[j] - burn_next[j]).abs() < 1e-4 * (1.0 + burn_next[j].abs()), "step {t}: fast {fast_next:?} vs burn {burn_next:?}");
+        }
+        let burn_latent: Vec<f32> = values(h.clone()).into_iter().chain(values(c.clone())).collect();
+        for (f, b) in next_latent.iter().zip(&burn_latent) {
+            assert!((f - b).abs() < 1e-4, "step {t}: recurrent state {next_latent:?} vs {burn_latent:?}");
+        }
         latent = next_latent;
     }
 }

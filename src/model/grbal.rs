@@ -220,7 +220,6 @@ struct MetaBatch {
     eval_y: Tensor<3>,
 }
 
-
 fn gather(layout: &StateLayout, norms: (&Normalizer, &Normalizer), replay: &ReplayBuffer, windows: &[WindowStart], k: usize, m: usize, device: &Device) -> MetaBatch {
     let t = windows.len();
     let (width, d) = (layout.input_dim(false), layout.state_dim);
@@ -234,8 +233,8 @@ fn gather(layout: &StateLayout, norms: (&Normalizer, &Normalizer), replay: &Repl
     MetaBatch { adapt_x: tensor(ax, k, width), adapt_y: tensor(ay, k, d), eval_x: tensor(ex, m, width), eval_y: tensor(ey, m, d) }
 }
 
-/// Mean one-step MSE (normalised units) on the last M steps of each window, (with the meta
-/// weights, after adapting on the window's first K steps).
+/// Mean one-step MSE (normalised units) on the last M steps of each window: with the meta
+/// weights as they are, and after adapting them on the window's first K steps.
 pub fn adaptation_errors(model: &DynamicsModel, config: &GrbalConfig, replay: &ReplayBuffer, windows: &[WindowStart]) -> (f64, f64) {
     let device = cpu_device();
     let params = params_of(&model.net);

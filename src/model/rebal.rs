@@ -232,22 +232,25 @@ impl RecurrentModel {
     }
 
     /// Per-step squared error (normalised units, mean over dimensions) along every segment of
-    /// `replay`, the hidden state carried from the segment's start: `errors[s][t]`.
+    /// `replay`, the hidden state carried from the segment's start, on the fast path the planner
+    /// uses: `errors[s][t]`.
     pub fn episode_errors(&self, replay: &ReplayBuffer) -> Vec<Vec<f64>> {
-        let device = cpu_device();
-        let (width, d, units) = (self.layout.input_dim(false), self.layout.state_dim, self.config.hidden_units);
+        let fast = FastRecurrent::from_model(self);
+        let (s, a, l) = (self.layout.state_dim, self.layout.action_dim, fast.latent_dim());
         let mut out = Vec::new();
-        for segment in 0..replay.segments().len() {
-            let (x, y) = self.segment_rows(replay, segment);
-            let steps = x.len() / width;
-            let (mut h, mut c) = (Tensor::<2>::zeros([1, units], &device), Tensor::<2>::zeros([1, units], &device));
+        for (segment, seg) in replay.segments().iter().enumerate() {
+            let steps = seg.len(a);
+            let (mut latent, mut next_latent, mut predicted) = (vec![0.0; l], vec![0.0; l], vec![0.0; s]);
             let mut errors = Vec::with_capacity(steps);
             for t in 0..steps {
-                let xt = Tensor::<2>::from_data(TensorData::new(x[t * width..(t + 1) * width].to_vec(), [1, width]), &device);
-                let prediction;
-                (prediction, h, c) = self.net.step(xt, h, c);
-                let predicted = prediction.to_data().convert::<f32>().try_to_vec::<f32>().expect("float tensor");
-                errors.push(predicted.iter().zip(&y[t * d..(t + 1) * d]).map(|(p, t)| ((p - t) as f64).powi(2)).sum::<f64>() / d as f64);
+                let (state, next) = (replay.state(segment, t), replay.state(segment, t + 1));
+                if fast.step(state, &latent, replay.action(segment, t), 1, &mut predicted, &mut next_latent).is_err() {
+                    errors.push(f64::INFINITY);
+                    continue;
+                }
+                std::mem::swap(&mut latent, &mut next_latent);
+                let error = (0..s).map(|j| (((predicted[j] - next[j]) / self.target_norm.std[j]) as f64).powi(2)).sum::<f64>() / s as f64;
+                errors.push(error);
             }
             out.push(errors);
         }
@@ -348,16 +351,23 @@ pub fn fit(model: &mut RecurrentModel, replay: &ReplayBuffer) -> Result<Recurren
     let mut report = RecurrentReport { epochs_run: 0, gradient_steps: 0, train_sequences: 0, validation_mse: None, wall_seconds: 0.0 };
     let mut stopping = EarlyStopping::new(config.patience);
     for epoch in 1..=config.epochs {
-        // Sequences (segment, first step) at this epoch's offset.
-        let offset = rng.gen_range(0..window);
-        let mut starts: Vec<(usize, usize)> = Vec::new();
-        for (s, (x, _)) in rows.iter().enumerate() {
-            let len = train_len(x.len() / width);
-            let mut first = offset;
-            while first + steps <= len {
-                starts.push((s, first));
-                first += steps;
+        // Sequences (segment, first step) at this epoch's offset (or at 0, when segments are too
+        // short for the offset).
+        let sequences_from = |offset: usize| -> Vec<(usize, usize)> {
+            let mut starts = Vec::new();
+            for (s, (x, _)) in rows.iter().enumerate() {
+                let len = train_len(x.len() / width);
+                let mut first = offset;
+                while first + steps <= len {
+                    starts.push((s, first));
+                    first += steps;
+                }
             }
+            starts
+        };
+        let mut starts = sequences_from(rng.gen_range(0..window));
+        if starts.is_empty() {
+            starts = sequences_from(0);
         }
         if starts.is_empty() {
             return Err(ModelError::NotEnoughData { windows: 0, steps, needed: 1 });
