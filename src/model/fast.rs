@@ -15,7 +15,7 @@
 use rayon::prelude::*;
 
 use super::dynamics::{DynamicsModel, Prediction};
-use super::ensemble::tensor_values;
+use super::ensemble::{tensor_values, EnsembleNet};
 use super::error::ModelError;
 use super::layout::StateLayout;
 use super::normalizer::Normalizer;
@@ -52,6 +52,27 @@ pub struct PlainNet {
     pub bounds: Option<(Vec<f32>, Vec<f32>)>,
 }
 
+impl PlainNet {
+    /// The burn network's weights read back into plain arrays.
+    pub fn of(net: &EnsembleNet) -> Self {
+        let layers = net
+            .weights
+            .iter()
+            .zip(&net.biases)
+            .map(|(w, b)| {
+                let (weights, dims) = tensor_values(&w.val());
+                let (biases, _) = tensor_values(&b.val());
+                PlainLayer { input: dims[1], output: dims[2], weights, biases }
+            })
+            .collect();
+        let bounds = match (&net.max_logvar, &net.min_logvar) {
+            (Some(max), Some(min)) => Some((tensor_values(&max.val()).0, tensor_values(&min.val()).0)),
+            _ => None,
+        };
+        Self { members: net.members(), layers, output_dim: net.output_dim, bounds }
+    }
+}
+
 
 /// Per-column constants of the log-variance repeated over `TILE_ROWS` rows, so that a run of
 /// consecutive rows is processed as flat, equal-length slices.
@@ -82,23 +103,7 @@ pub struct FastEnsemble {
 
 impl FastEnsemble {
     pub fn from_model(model: &DynamicsModel) -> Self {
-        let net = &model.net;
-        let layers = net
-            .weights
-            .iter()
-            .zip(&net.biases)
-            .map(|(w, b)| {
-                let (weights, dims) = tensor_values(&w.val());
-                let (biases, _) = tensor_values(&b.val());
-                PlainLayer { input: dims[1], output: dims[2], weights, biases }
-            })
-            .collect();
-        let bounds = match (&net.max_logvar, &net.min_logvar) {
-            (Some(max), Some(min)) => Some((tensor_values(&max.val()).0, tensor_values(&min.val()).0)),
-            _ => None,
-        };
-        let parts = PlainNet { members: net.members(), layers, output_dim: net.output_dim, bounds };
-        Self::from_plain(parts, &model.input_norm, &model.target_norm, &model.layout, model.config.use_damage)
+        Self::from_plain(PlainNet::of(&model.net), &model.input_norm, &model.target_norm, &model.layout, model.config.use_damage)
     }
 
     /// From weights in normalised units (as trained): folds the normalisers in.

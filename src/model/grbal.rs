@@ -29,9 +29,9 @@ use serde::{Deserialize, Serialize};
 
 use super::config::{ModelConfig, ModelKind};
 use super::dynamics::{cpu_device, DynamicsModel};
-use super::ensemble::{swish, tensor_values};
+use super::ensemble::swish;
 use super::error::ModelError;
-use super::fast::{matmul, FastEnsemble, PlainLayer, PlainNet};
+use super::fast::{matmul, FastEnsemble, PlainNet};
 use super::layout::StateLayout;
 use super::normalizer::Normalizer;
 use super::replay::{ReplayBuffer, WindowStart};
@@ -337,18 +337,8 @@ pub struct GrbalAdapter {
 
 impl GrbalAdapter {
     pub fn new(model: &DynamicsModel, config: &GrbalConfig) -> Self {
-        let layers = model
-            .net
-            .weights
-            .iter()
-            .zip(&model.net.biases)
-            .map(|(w, b)| {
-                let (weights, dims) = tensor_values(&w.val());
-                PlainLayer { input: dims[1], output: dims[2], weights, biases: tensor_values(&b.val()).0 }
-            })
-            .collect();
         Self {
-            meta: PlainNet { members: 1, layers, output_dim: model.layout.state_dim, bounds: None },
+            meta: PlainNet::of(&model.net),
             input_norm: model.input_norm.clone(),
             target_norm: model.target_norm.clone(),
             kept: model.layout.kept_inputs(),

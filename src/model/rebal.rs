@@ -263,9 +263,7 @@ impl RecurrentModel {
 
     pub fn to_bytes(&self) -> Result<Vec<u8>, ModelError> {
         let fail = |message: String| ModelError::Checkpoint { path: "<memory>".into(), message };
-        let values2 = |t: &Param<Tensor<2>>| -> (Vec<usize>, Vec<f32>) {
-            (t.dims().to_vec(), t.val().to_data().convert::<f32>().try_to_vec::<f32>().expect("float tensor"))
-        };
+        let values2 = |t: &Param<Tensor<2>>| (t.dims().to_vec(), param_values(t));
         let mut tensors = Vec::new();
         for (name, p) in [("lstm.input_weight", &self.net.input_weight), ("lstm.hidden_weight", &self.net.hidden_weight), ("lstm.bias", &self.net.gate_bias)] {
             let (shape, v) = values2(p);
@@ -442,6 +440,11 @@ fn validation_error(model: &RecurrentModel, replay: &ReplayBuffer, train_len: &d
     sum / count.max(1) as f64
 }
 
+/// A matrix parameter's values, row-major.
+fn param_values(t: &Param<Tensor<2>>) -> Vec<f32> {
+    t.val().to_data().convert::<f32>().try_to_vec::<f32>().expect("float tensor")
+}
+
 #[inline]
 fn sigmoid_f32(x: f32) -> f32 {
     1.0 / (1.0 + fast_exp(-x))
@@ -475,9 +478,8 @@ pub struct FastRecurrent {
 
 impl FastRecurrent {
     pub fn from_model(model: &RecurrentModel) -> Self {
-        let values = |t: &Param<Tensor<2>>| t.val().to_data().convert::<f32>().try_to_vec::<f32>().expect("float tensor");
-        let mut gate_weights = values(&model.net.input_weight);
-        gate_weights.extend(values(&model.net.hidden_weight));
+        let mut gate_weights = param_values(&model.net.input_weight);
+        gate_weights.extend(param_values(&model.net.hidden_weight));
         let head = model
             .net
             .head_weights
@@ -485,14 +487,14 @@ impl FastRecurrent {
             .zip(&model.net.head_biases)
             .map(|(w, b)| {
                 let dims = w.dims();
-                (dims[0], dims[1], values(w), values(b))
+                (dims[0], dims[1], param_values(w), param_values(b))
             })
             .collect();
         Self {
             input_dim: model.layout.input_dim(false),
             units: model.config.hidden_units,
             gate_weights,
-            gate_bias: values(&model.net.gate_bias),
+            gate_bias: param_values(&model.net.gate_bias),
             head,
             input_norm: model.input_norm.clone(),
             target_norm: model.target_norm.clone(),

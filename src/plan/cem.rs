@@ -259,6 +259,8 @@ impl CemPlanner {
         let mut plan = Plan { action: Vec::new(), sequence: Vec::new(), iterations: 0, elite_scores: Vec::new(), best_score: f32::NEG_INFINITY, invalid_scores: 0, model_rows: 0, seconds: 0.0 };
         let mut order: Vec<usize> = (0..n).collect();
         let mut permutation: Vec<usize> = (0..p).collect();
+        // TS1: each candidate's permutation of its particle slots for the next step, back to back.
+        let mut draws: Vec<usize> = Vec::with_capacity(if cfg.propagation == Propagation::Ts1 { n * p } else { 0 });
 
         for _ in 0..cfg.iterations {
             // Sample candidates from the truncated normal, variance capped by the bounds.
@@ -299,12 +301,11 @@ impl CemPlanner {
                 std::mem::swap(&mut states, &mut next);
                 std::mem::swap(&mut latents, &mut next_latents);
                 if cfg.propagation == Propagation::Ts1 && t + 1 < h {
-                    let draws: Vec<Vec<usize>> = (0..n)
-                        .map(|_| {
-                            permutation.shuffle(&mut self.rng);
-                            permutation.clone()
-                        })
-                        .collect();
+                    draws.clear();
+                    for _ in 0..n {
+                        permutation.shuffle(&mut self.rng);
+                        draws.extend_from_slice(&permutation);
+                    }
                     reshuffle_members(&mut states, &mut next, &draws, n, p, b, s_dim);
                     reshuffle_members(&mut latents, &mut next_latents, &draws, n, p, b, l_dim);
                 }
@@ -355,16 +356,17 @@ impl CemPlanner {
 
 }
 
-/// TS1: moves each candidate's particles to a permutation of its slots (`draws[c]`), so that each
-/// particle meets a random member at the next step. `width` floats per row.
-fn reshuffle_members(rows: &mut Vec<f32>, scratch: &mut Vec<f32>, draws: &[Vec<usize>], n: usize, p: usize, b: usize, width: usize) {
+/// TS1: moves each candidate's particles to a permutation of its slots (candidate c's is
+/// `draws[c * p..(c + 1) * p]`), so that each particle meets a random member at the next step.
+/// `width` floats per row.
+fn reshuffle_members(rows: &mut Vec<f32>, scratch: &mut Vec<f32>, draws: &[usize], n: usize, p: usize, b: usize, width: usize) {
     if width == 0 {
         return;
     }
     let slots = p / b;
     let per_member = n * slots;
     let row_of = |c: usize, k: usize| (k / slots) * per_member + c * slots + k % slots;
-    for (c, permutation) in draws.iter().enumerate() {
+    for (c, permutation) in draws.chunks_exact(p).enumerate() {
         for (k, &to) in permutation.iter().enumerate() {
             let (from, to) = (row_of(c, k), row_of(c, to));
             scratch[to * width..(to + 1) * width].copy_from_slice(&rows[from * width..(from + 1) * width]);
