@@ -8,6 +8,7 @@ pub mod atomic_file;
 pub mod bench;
 pub mod bus;
 pub mod cli;
+pub mod evaluate;
 pub mod experiment;
 pub mod model;
 pub mod plan;

@@ -17,6 +17,12 @@ static SERIAL: Mutex<()> = Mutex::new(());
 const CHECKPOINT: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/assets/models/quadruped-pe.safetensors");
 /// The sim's control rate.
 const RATE_HZ: f64 = 25.0;
+/// Healthy, then with a dead motor: seconds watched, and the distance along +x before the first
+/// fall that the robot must cover in that time.
+const HEALTHY_S: u64 = 20;
+const MIN_HEALTHY_M: f64 = 5.0;
+const DAMAGED_S: u64 = 20;
+const MIN_DAMAGED_M: f64 = 2.0;
 
 fn spawn(name: &str, ports: &Ports, slot: usize, dir: &Path, args: &[&str]) -> ServiceProcess {
     ServiceProcess::spawn(Path::new(env!("CARGO_BIN_EXE_hobble")), name, ports, slot, dir, args).unwrap()
@@ -54,22 +60,26 @@ fn end_to_end_states_flow_actions_answer_and_a_fault_is_survived() {
         let probe = probe_once_acting(&ports, &mut [&mut server, &mut sim, &mut planner], 10).await;
 
         let window = Instant::now();
-        tokio::time::sleep(Duration::from_secs(3)).await;
+        tokio::time::sleep(Duration::from_secs(HEALTHY_S)).await;
         let healthy = {
             let seen = probe.seen();
             let (states, actions) = (seen.states_since(window).count(), seen.actions_since(window).count());
-            let expected = 3.0 * RATE_HZ;
-            assert!(states as f64 >= 0.8 * expected, "{states} states in 3 s, expected ~{expected}");
-            assert!(actions as f64 >= 0.8 * expected, "{actions} actions in 3 s, expected ~{expected}");
+            let expected = HEALTHY_S as f64 * RATE_HZ;
+            assert!(states as f64 >= 0.8 * expected, "{states} states in {HEALTHY_S} s, expected ~{expected}");
+            assert!(actions as f64 >= 0.8 * expected, "{actions} actions in {HEALTHY_S} s, expected ~{expected}");
             let newest = seen.states.last().unwrap().1.header.as_ref().unwrap().sequence;
             let answered = seen.actions.last().unwrap().1.state_sequence;
             // Either may arrive first at the probe: they come from different processes.
             assert!(newest.abs_diff(answered) <= 2, "actions answer state {answered}, the newest is {newest}");
             assert!(seen.actions.iter().all(|(_, a)| a.model_version == 1 && a.commands.len() == 8));
             assert!(observation_of(&seen.states.last().unwrap().1).is_ok());
-            seen.progress_since(window)
+            seen.walk_since(window)
         };
-        assert!(healthy > 0.1, "the healthy robot made {healthy:.2} m of progress in 3 s");
+        println!("healthy, {HEALTHY_S} s: {healthy:?}");
+        // Measured per episode: a fall resets the robot, and the distance of a lunge that ends in
+        // a fall does not count as walking.
+        assert_eq!(healthy.falls, 0, "the healthy robot fell: {healthy:?}");
+        assert!(healthy.distance_before_first_fall_m > MIN_HEALTHY_M, "the healthy robot walked {:.2} m in {HEALTHY_S} s", healthy.distance_before_first_fall_m);
 
         // A dead motor, injected through the queryable: a reply, then a DamageEvent.
         // hr_hip: not among the training damages (configs/damage_sets.toml) of the shipped model.
@@ -82,14 +92,19 @@ fn end_to_end_states_flow_actions_answer_and_a_fault_is_survived() {
             .await
             .unwrap();
         let after_fault = Instant::now();
-        tokio::time::sleep(Duration::from_secs(12)).await;
+        tokio::time::sleep(Duration::from_secs(DAMAGED_S)).await;
         let seen = probe.seen();
         assert!(seen.states_since(after_fault).all(|s| s.damage[motor] == 0.0), "states after the fault must carry the damage");
-        let progress = seen.progress_since(after_fault);
-        println!("progress: healthy {healthy:.2} m in 3 s, with motor {motor} dead {progress:.2} m in 12 s");
-        // Left on the open-loop gait, this damage turns the robot off its course (docs/figure1.png);
-        // the planner keeps it walking forward (4.6-5.1 m in 4 runs; the healthy robot ~5 m).
-        assert!(progress > 1.0, "with motor {motor} dead the robot made only {progress:.2} m in 12 s");
+        let damaged = seen.walk_since(after_fault);
+        println!("motor {motor} dead, {DAMAGED_S} s: {damaged:?}");
+        // Left on the open-loop gait, this damage turns the robot in circles (-3.4 m along +x
+        // in 60 s, `hobble evaluate --controller gait`); the planner keeps it walking forward.
+        assert!(damaged.falls <= 1, "with motor {motor} dead the robot fell {} times in {DAMAGED_S} s", damaged.falls);
+        assert!(
+            damaged.distance_before_first_fall_m > MIN_DAMAGED_M,
+            "with motor {motor} dead the robot walked {:.2} m along +x before its first fall ({DAMAGED_S} s)",
+            damaged.distance_before_first_fall_m
+        );
         drop(seen);
         for s in [&mut server, &mut sim, &mut planner] {
             s.check_running().unwrap();
@@ -217,7 +232,9 @@ fn the_model_server_retrains_online_the_planner_swaps_and_a_restart_loses_nothin
             let seen = probe.seen();
             let update = seen.updates.first().expect("the planner's new version came as a ModelUpdate");
             let validation = update.2.expect("an update carries its validation");
-            assert!(validation.mse < validation.previous_mse, "published although not better: {validation:?}");
+            // Judged over the walking planner's horizon on held-out data.
+            assert_eq!(validation.rollout_horizon, 15, "{validation:?}");
+            assert!(validation.rollout_mse < validation.previous_rollout_mse, "published although not better: {validation:?}");
             let stats = &seen.stats["model-server"];
             (stats.gauges["model_version"], stats.gauges["replay_transitions"])
         };

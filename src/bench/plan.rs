@@ -1,4 +1,4 @@
-//! Planner speed at the `paper` and `realtime-cpu` presets with the paper's 5 x 4x200 ensemble on
+//! Planner speed at the `paper`, `realtime-cpu` and `walking` presets with the paper's 5 x 4x200 ensemble on
 //! the quadruped: ms per replan, model rows/s, and the share of the machine's GEMM ceiling (on the
 //! same layer shapes at the preset's rows per member) reached inside the whole CEM loop.
 
@@ -37,7 +37,7 @@ pub struct PlanBenchReport {
 }
 
 pub fn run(preset: &str, replans: usize) -> Result<PlanBenchReport> {
-    let config = PlannerConfig::preset(preset).ok_or_else(|| anyhow::anyhow!("unknown preset `{preset}` (paper, realtime-cpu)"))?;
+    let config = PlannerConfig::preset(preset).ok_or_else(|| anyhow::anyhow!("unknown preset `{preset}` ({})", PlannerConfig::PRESETS.join(", ")))?;
     let model = DynamicsModel::new(ModelConfig::default(), StateLayout::quadruped())?;
     let shape = DynamicsModel::net_shape(&model.config, &model.layout);
     let particles = EnsembleParticles::new(FastEnsemble::from_model(&model));

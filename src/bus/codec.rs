@@ -331,6 +331,10 @@ pub fn reward_message(header: proto::Header, robot: &str, spec: &RewardSpec) -> 
         tilt_cost: spec.tilt_cost,
         height_target: spec.height_target,
         height_cost: spec.height_cost,
+        heading_cost: spec.heading_cost,
+        fall_penalty: spec.fall_penalty,
+        fall_height: Some(spec.fall_height),
+        fall_tilt_deg: Some(spec.fall_tilt_deg),
     }
 }
 
@@ -341,12 +345,17 @@ pub fn reward_spec_of(message: &proto::RewardSpec) -> Result<RewardSpec, BusErro
         Ok(proto::Objective::TargetSpeed) => Objective::TargetSpeed { speed: message.speed, heading_deg: message.heading_deg },
         _ => return Err(BusError::Invalid(format!("unknown or unset reward objective {}", message.objective))),
     };
+    let defaults = RewardSpec::default();
     let spec = RewardSpec {
         objective,
         control_cost: message.control_cost,
         tilt_cost: message.tilt_cost,
         height_target: message.height_target,
         height_cost: message.height_cost,
+        heading_cost: message.heading_cost,
+        fall_penalty: message.fall_penalty,
+        fall_height: message.fall_height.unwrap_or(defaults.fall_height),
+        fall_tilt_deg: message.fall_tilt_deg.unwrap_or(defaults.fall_tilt_deg),
     };
     spec.validate().map_err(BusError::Invalid)?;
     Ok(spec)

@@ -32,15 +32,15 @@ pub enum BenchTarget {
         #[arg(long, default_value_t = 20)]
         repeats: usize,
     },
-    /// CEM replan time and throughput at the paper and realtime-cpu presets.
+    /// CEM replan time and throughput at the paper, realtime-cpu and walking presets.
     Plan {
         /// Print one JSON object per preset (one per line) instead of a table.
         #[arg(long)]
         json: bool,
         /// Presets to measure.
-        #[arg(long, value_delimiter = ',', default_value = "paper,realtime-cpu")]
+        #[arg(long, value_delimiter = ',', default_value = "paper,realtime-cpu,walking")]
         presets: Vec<String>,
-        /// Replans timed per preset (the realtime preset runs 20x as many).
+        /// Replans timed per preset (the real-time presets run 20x as many).
         #[arg(long, default_value_t = 5)]
         replans: usize,
     },
@@ -156,7 +156,7 @@ pub fn run(args: BenchArgs) -> Result<()> {
         }
         BenchTarget::Plan { json, presets, replans } => {
             for preset in presets {
-                let count = if preset == "realtime-cpu" { 20 * replans } else { replans };
+                let count = if preset == "paper" { replans } else { 20 * replans };
                 let r = crate::bench::plan::run(&preset, count)?;
                 if json {
                     println!("{}", serde_json::to_string(&r)?);

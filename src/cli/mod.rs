@@ -2,6 +2,7 @@
 //! arguments here and calls into the library; nothing below this layer reads argv or prints.
 
 mod bench;
+mod evaluate;
 mod figure1;
 mod rollout;
 mod services;
@@ -23,6 +24,9 @@ pub struct Cli {
 
 #[derive(Debug, Subcommand)]
 pub enum Command {
+    /// Measure walking: a controller on damage cases x seeds, falls and distance per episode,
+    /// the open-loop trot beside it (episodes.csv, summary.json, paths.png, a table).
+    Evaluate(evaluate::EvaluateArgs),
     /// Run one episode with a fixed controller and write trajectory.csv + summary.json.
     Rollout(rollout::RolloutArgs),
     /// Reproduce the paper's Fig. 1: the open-loop gait, healthy and with each single dead motor.
@@ -51,6 +55,7 @@ pub enum Command {
 
 pub fn run(cli: Cli) -> Result<()> {
     match cli.command {
+        Command::Evaluate(args) => evaluate::run(args),
         Command::Rollout(args) => rollout::run(args),
         Command::Figure1(args) => figure1::run(args),
         Command::Bench(args) => bench::run(args),

@@ -251,16 +251,24 @@ pub struct RewardArgs {
     /// Hold this speed (m/s) along --heading (default 0°) instead of maximising it.
     #[arg(long)]
     pub speed: Option<f64>,
-    #[arg(long, default_value_t = 0.0)]
-    pub control_cost: f64,
+    /// Penalty weights and fall limits; each left out keeps the walking recipe's value
+    /// (`RewardSpec::walking`, documented in configs/services.toml).
+    #[arg(long)]
+    pub control_cost: Option<f64>,
     /// Penalty weight times (1 - cos tilt).
-    #[arg(long, default_value_t = 1.0)]
-    pub tilt_cost: f64,
+    #[arg(long)]
+    pub tilt_cost: Option<f64>,
     /// Torso height to hold, m (penalised as height_cost * (z - height)^2).
-    #[arg(long, default_value_t = 0.3)]
-    pub height_target: f64,
-    #[arg(long, default_value_t = 20.0)]
-    pub height_cost: f64,
+    #[arg(long)]
+    pub height_target: Option<f64>,
+    #[arg(long)]
+    pub height_cost: Option<f64>,
+    /// Penalty weight times (1 - cos(yaw - heading)).
+    #[arg(long)]
+    pub heading_cost: Option<f64>,
+    /// Charged once per predicted fall in the planner's rollouts (0: off).
+    #[arg(long)]
+    pub fall_penalty: Option<f64>,
     #[arg(long, default_value_t = 5.0)]
     pub timeout_s: f64,
 }
@@ -272,7 +280,13 @@ pub fn run_reward(args: RewardArgs) -> Result<()> {
         (None, Some(heading_deg)) => Objective::HeadingVelocity { heading_deg },
         (None, None) => Objective::ForwardVelocity,
     };
-    let spec = RewardSpec { objective, control_cost: args.control_cost, tilt_cost: args.tilt_cost, height_target: Some(args.height_target), height_cost: args.height_cost };
+    let mut spec = RewardSpec::walking(objective);
+    spec.control_cost = args.control_cost.unwrap_or(spec.control_cost);
+    spec.tilt_cost = args.tilt_cost.unwrap_or(spec.tilt_cost);
+    spec.height_target = args.height_target.or(spec.height_target);
+    spec.height_cost = args.height_cost.unwrap_or(spec.height_cost);
+    spec.heading_cost = args.heading_cost.unwrap_or(spec.heading_cost);
+    spec.fall_penalty = args.fall_penalty.unwrap_or(spec.fall_penalty);
     services::runtime()?.block_on(client::set_reward(&bus, &args.robot, &spec, Duration::from_secs_f64(args.timeout_s)))?;
     println!("robot {}: reward set to {:?}", args.robot, spec);
     Ok(())

@@ -30,11 +30,36 @@ pub struct RunConfig {
     pub eval_cases_per_split: usize,
     /// Seed of the run; `experiment` overrides it per seed.
     pub seed: u64,
+    /// What collects iteration 0's data, before there is a model.
+    pub exploration: Exploration,
+    /// `noisy_trot`: the noise's standard deviation, action units.
+    pub exploration_std: f64,
+}
+
+/// Iteration 0's data collection.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Exploration {
+    /// Uniform random actions (the paper's Algorithm 1).
+    Random,
+    /// The trot plus smooth noise (`sim::NoisyTrot`, correlation 0.8): data around a gait that
+    /// walks, for the walking recipe.
+    NoisyTrot,
 }
 
 impl Default for RunConfig {
     fn default() -> Self {
-        Self { iterations: 20, robots: 1, path_length: 1000, eval_path_length: 1000, eval_every: 1, eval_cases_per_split: 0, seed: 0 }
+        Self {
+            iterations: 20,
+            robots: 1,
+            path_length: 1000,
+            eval_path_length: 1000,
+            eval_every: 1,
+            eval_cases_per_split: 0,
+            seed: 0,
+            exploration: Exploration::Random,
+            exploration_std: 0.3,
+        }
     }
 }
 
@@ -171,6 +196,9 @@ impl ResolvedConfig {
             if value == 0 {
                 return Err(format!("`{key}` must be at least 1"));
             }
+        }
+        if !(r.exploration_std.is_finite() && r.exploration_std >= 0.0) {
+            return Err("`run.exploration_std` must be finite and non-negative".into());
         }
         if r.path_length == 0 || r.eval_path_length == 0 {
             return Err("`run.path_length` and `run.eval_path_length` must be at least 1".into());

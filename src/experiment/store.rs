@@ -19,11 +19,29 @@ pub struct MetricRow {
     pub split: String,
     pub damage: String,
     pub seed: u64,
+    /// The environment's reward (x velocity) summed until the first fall, where the paper's
+    /// episodes end (its curves).
     pub episode_reward: f64,
+    /// Progress along x before the first fall, m.
     pub distance_x: f64,
+    /// The first segment's displacement across the heading, m.
     pub lateral_drift: f64,
+    /// The robot fell at least once (the episode goes on after a reset, as `hobble evaluate`).
     pub fell: bool,
     pub model_validation_nll: Option<f64>,
+    /// `hobble evaluate`'s per-episode walking metrics (absent in runs made before them).
+    #[serde(default)]
+    pub falls: Option<u32>,
+    #[serde(default)]
+    pub falls_per_minute: Option<f64>,
+    #[serde(default)]
+    pub time_to_first_fall_s: Option<f64>,
+    #[serde(default)]
+    pub distance_before_first_fall_m: Option<f64>,
+    #[serde(default)]
+    pub mean_speed_m_s: Option<f64>,
+    #[serde(default)]
+    pub heading_drift_deg: Option<f64>,
     /// Wall seconds of the whole iteration (collection + training + evaluation).
     pub wall_seconds: f64,
 }

@@ -14,12 +14,13 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
-use super::config::ResolvedConfig;
+use super::config::{Exploration, ResolvedConfig};
 use super::store::{self, MetricRow, Progress, RunFiles};
 use crate::atomic_file;
 use crate::model::{ReplayBuffer, StateLayout};
 use crate::plan::MpcPolicy;
-use crate::sim::{rollout, rollout_observed, Damage, Policy, QuadrupedEnv, RandomPolicy};
+use crate::evaluate::run_episode;
+use crate::sim::{rollout_observed, Damage, NoisyTrot, Policy, QuadrupedEnv, RandomPolicy, TrotGait};
 
 /// Reported after each finished iteration.
 #[derive(Debug, Clone)]
@@ -91,7 +92,11 @@ pub fn train(config: &ResolvedConfig, out: &Path, resume: bool, on_iteration: &m
             env.set_damage(config.damage.train[pick].clone());
             let episode_seed = mix(seed, episode, 2);
             if iteration == 0 {
-                collect_episode(&mut env, &mut RandomPolicy::new(episode_seed), config.run.path_length, episode_seed, &mut replay, episode)?;
+                let mut explorer: Box<dyn Policy> = match config.run.exploration {
+                    Exploration::Random => Box::new(RandomPolicy::new(episode_seed)),
+                    Exploration::NoisyTrot => Box::new(NoisyTrot::new(TrotGait { control_period: dt, ..TrotGait::default() }, config.run.exploration_std, 0.8, episode_seed)),
+                };
+                collect_episode(&mut env, explorer.as_mut(), config.run.path_length, episode_seed, &mut replay, episode)?;
             } else {
                 let mut planner = config.planner.clone();
                 planner.seed = mix(seed, episode, 3);
@@ -112,21 +117,29 @@ pub fn train(config: &ResolvedConfig, out: &Path, resume: bool, on_iteration: &m
                 planner.seed = mix(seed, 1_000_000 + iteration as u64, case as u64);
                 let mut mpc = MpcPolicy::adaptive(planner, learner.episode_model(), &config.reward, dt)?;
                 let eval_seed = mix(seed, 2_000_000, case as u64);
-                let trajectory = rollout(&mut env, &mut mpc, config.run.eval_path_length, eval_seed)?;
-                let summary = &trajectory.summary;
+                // Measured as `hobble evaluate` measures: a fall resets the robot and the
+                // episode goes on.
+                let seconds = config.run.eval_path_length as f64 * dt;
+                let (walk, points) = run_episode(&mut env, &mut mpc, seconds, eval_seed, config.reward.heading_deg())?;
                 new_rows.push(MetricRow {
                     iteration,
                     split: split.to_string(),
                     damage: damage.to_string(),
                     seed,
-                    episode_reward: summary.total_reward,
-                    distance_x: summary.distance_x,
-                    lateral_drift: summary.lateral_drift,
-                    fell: summary.fell,
+                    episode_reward: walk.distance_before_first_fall_m / dt,
+                    distance_x: walk.distance_before_first_fall_m,
+                    lateral_drift: walk.lateral_drift_m,
+                    fell: walk.falls > 0,
                     model_validation_nll: fit.validation_nll,
                     wall_seconds: 0.0,
+                    falls: Some(walk.falls),
+                    falls_per_minute: Some(walk.falls_per_minute),
+                    time_to_first_fall_s: walk.time_to_first_fall_s,
+                    distance_before_first_fall_m: Some(walk.distance_before_first_fall_m),
+                    mean_speed_m_s: Some(walk.mean_speed_m_s),
+                    heading_drift_deg: Some(walk.heading_drift_deg),
                 });
-                trajectories.push((split.to_string(), damage.clone(), trajectory.points));
+                trajectories.push((split.to_string(), damage.clone(), points));
             }
         }
         let seconds = began.elapsed().as_secs_f64();

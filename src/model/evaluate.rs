@@ -87,3 +87,63 @@ pub fn holdout_error(model: &DynamicsModel, replay: &ReplayBuffer, scale: &[f32]
     let cells = (samples * s) as f64;
     Ok(HoldoutError { mse: squared / cells, nll: nll / cells, samples })
 }
+
+/// Open-loop errors of each member over `horizon` steps of held-out data, in units of `scale`:
+/// what the planner's TS-inf particles live on. A model can be better one step ahead and worse
+/// over a plan's horizon (its errors compound), and the horizon is what decides whether the
+/// robot walks.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RolloutError {
+    /// Mean squared error per state dimension, over every step of every window and member.
+    pub mse: f64,
+    /// Mean squared error at the last step of the horizon only.
+    pub final_mse: f64,
+    pub windows: usize,
+    pub horizon: usize,
+}
+
+/// Rolls every member from the true state of each window (non-overlapping windows of `horizon`
+/// steps inside the held-out segments) through the recorded actions on its own predicted means,
+/// and scores the predicted states against the recorded ones.
+pub fn rollout_error(model: &DynamicsModel, replay: &ReplayBuffer, scale: &[f32], horizon: usize) -> Result<RolloutError, ModelError> {
+    let s = replay.state_dim;
+    if scale.len() != s {
+        return Err(ModelError::Dimension { what: "error scale", got: scale.len(), expected: s });
+    }
+    let horizon = horizon.max(1);
+    let windows: Vec<_> = replay.windows(horizon).into_iter().filter(|w| w.step % horizon == 0).collect();
+    if windows.is_empty() {
+        return Err(ModelError::NotEnoughData { windows: 0, steps: horizon, needed: 1 });
+    }
+    let fast = FastEnsemble::from_model(model);
+    let members = fast.members();
+    let (mut squared, mut final_squared) = (0.0f64, 0.0f64);
+    for batch in windows.chunks(BATCH) {
+        let n = batch.len();
+        let per_row = |pick: &dyn Fn(usize) -> Vec<f32>| -> Vec<f32> { (0..members).flat_map(|_| (0..n).flat_map(|i| pick(i))).collect() };
+        let contexts = per_row(&|i| replay.context(batch[i].segment).to_vec());
+        let mut states = per_row(&|i| replay.state(batch[i].segment, batch[i].step).to_vec());
+        for k in 0..horizon {
+            let actions = per_row(&|i| replay.action(batch[i].segment, batch[i].step + k).to_vec());
+            states = match fast.predict(&states, &contexts, &actions, n) {
+                Ok(prediction) => prediction.mean_next,
+                // A rollout that leaves the finite numbers is as wrong as it gets.
+                Err(ModelError::NotFinite { .. }) => return Ok(RolloutError { mse: f64::INFINITY, final_mse: f64::INFINITY, windows: windows.len(), horizon }),
+                Err(e) => return Err(e),
+            };
+            for b in 0..members {
+                for (i, w) in batch.iter().enumerate() {
+                    let truth = replay.state(w.segment, w.step + k + 1);
+                    let predicted = &states[(b * n + i) * s..(b * n + i + 1) * s];
+                    let error: f64 = predicted.iter().zip(truth).zip(scale).map(|((p, t), u)| (((p - t) / u) as f64).powi(2)).sum();
+                    squared += error;
+                    if k + 1 == horizon {
+                        final_squared += error;
+                    }
+                }
+            }
+        }
+    }
+    let cells = (windows.len() * members * s) as f64;
+    Ok(RolloutError { mse: squared / (cells * horizon as f64), final_mse: final_squared / cells, windows: windows.len(), horizon })
+}

@@ -7,6 +7,14 @@
 //! whose variance is capped by the distance to the action bounds (PETS); elites refit the mean and
 //! variance with momentum; the first action of the final mean is executed and the mean, shifted
 //! one step, warm-starts the next plan.
+//!
+//! Two additions to PETS, both off in the paper's preset:
+//! - an **action prior**: candidates are residuals around a feed-forward sequence the caller
+//!   supplies (the open-loop trot at the plan's phase: a trajectory generator, as the paper's
+//!   refs [18, 19] use on real quadrupeds). The search then starts from a gait that walks instead
+//!   of from the stand pose, and the model only has to tell which corrections help.
+//! - **termination**: a particle whose predicted state the reward calls terminal (a fall) takes a
+//!   penalty once and earns nothing afterwards, as mbrl-lib's termination functions do.
 
 use std::time::Instant;
 
@@ -19,6 +27,18 @@ use serde::{Deserialize, Serialize};
 use super::particles::ParticleModel;
 use super::reward::Reward;
 use crate::model::ModelError;
+
+/// What the sampled action sequences are relative to.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum ActionPrior {
+    /// Candidates are the joint targets themselves (PETS, the paper).
+    #[default]
+    None,
+    /// Candidates are residuals added to the open-loop trot (`sim::TrotGait` defaults) at each
+    /// planned step's phase; the executed action is their sum, clamped to [-1, 1].
+    Trot,
+}
 
 /// How particles are bound to ensemble members.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -54,6 +74,13 @@ pub struct PlannerConfig {
     pub sample_noise: bool,
     /// Start each plan from the previous plan's mean shifted by one step.
     pub warm_start: bool,
+    /// Plan joint targets (`none`) or residuals around the trot (`trot`).
+    pub prior: ActionPrior,
+    /// Subtracted from a candidate's score: this times the sum of its squared residuals over the
+    /// horizon (the sampled values themselves: residuals with a prior, actions without). Keeps
+    /// the plan at the prior unless the model predicts a clear gain, so that the search does not
+    /// chase the model's errors.
+    pub residual_cost: f64,
     pub seed: u64,
 }
 
@@ -78,6 +105,8 @@ impl PlannerConfig {
             propagation: Propagation::TsInf,
             sample_noise: true,
             warm_start: true,
+            prior: ActionPrior::None,
+            residual_cost: 0.0,
             seed: 0,
         }
     }
@@ -88,10 +117,19 @@ impl PlannerConfig {
         Self { horizon: 10, candidates: 100, particles: 5, iterations: 2, ..Self::paper() }
     }
 
+    /// The services' walking recipe: residuals around the trot, a 0.6 s horizon, sized like
+    /// `realtime-cpu` to plan inside the 40 ms control period on 2 cores (BENCHMARKS.md).
+    pub fn walking() -> Self {
+        Self { horizon: 15, candidates: 100, particles: 5, iterations: 2, initial_std: 0.15, prior: ActionPrior::Trot, ..Self::paper() }
+    }
+
+    pub const PRESETS: [&'static str; 3] = ["paper", "realtime-cpu", "walking"];
+
     pub fn preset(name: &str) -> Option<Self> {
         match name {
             "paper" => Some(Self::paper()),
             "realtime-cpu" => Some(Self::realtime_cpu()),
+            "walking" => Some(Self::walking()),
             _ => None,
         }
     }
@@ -100,7 +138,7 @@ impl PlannerConfig {
     pub fn resolve(preset: Option<&str>, overrides: Option<&toml::Table>) -> Result<Self, String> {
         let mut planner = match preset {
             None => Self::paper(),
-            Some(name) => Self::preset(name).ok_or_else(|| format!("`planner_preset`: unknown preset `{name}` (paper, realtime-cpu)"))?,
+            Some(name) => Self::preset(name).ok_or_else(|| format!("`planner_preset`: unknown preset `{name}` ({})", Self::PRESETS.join(", ")))?,
         };
         if let Some(overrides) = overrides {
             let mut table = toml::Table::try_from(&planner).map_err(|e| e.to_string())?;
@@ -140,6 +178,9 @@ impl PlannerConfig {
         if !(self.initial_std.is_finite() && self.initial_std > 0.0) || !(self.min_std.is_finite() && self.min_std >= 0.0) {
             return Err("`initial_std` must be positive and `min_std` non-negative".into());
         }
+        if !(self.residual_cost.is_finite() && self.residual_cost >= 0.0) {
+            return Err("`residual_cost` must be finite and non-negative".into());
+        }
         Ok(())
     }
 }
@@ -152,6 +193,8 @@ pub enum PlanError {
     StateDimension { got: usize, expected: usize },
     #[error("state contains a non-finite value at index {0}")]
     StateNotFinite(usize),
+    #[error("action prior has {got} values, expected {expected} (horizon x action size) or none")]
+    PriorLength { got: usize, expected: usize },
     #[error(transparent)]
     Model(#[from] ModelError),
 }
@@ -216,6 +259,15 @@ impl CemPlanner {
     /// Plans from `state` with the damage vector `context`; every particle starts from the
     /// recurrent state `latent` (length `model.latent_dim()`, empty for a feed-forward model).
     pub fn plan_from(&mut self, model: &dyn ParticleModel, reward: &dyn Reward, state: &[f32], latent: &[f32], context: &[f32]) -> Result<Plan, PlanError> {
+        self.plan_around(model, reward, state, latent, context, &[])
+    }
+
+    /// As [`Self::plan_from`], with candidates taken as residuals around `prior` ([H, A], the
+    /// feed-forward actions of the planned steps; empty: no prior). The mean, the warm start and
+    /// the sampling distribution live in residual space; the actions the model sees, and those the
+    /// plan returns, are `clamp(prior + residual, -1, 1)`.
+    #[allow(clippy::too_many_arguments)]
+    pub fn plan_around(&mut self, model: &dyn ParticleModel, reward: &dyn Reward, state: &[f32], latent: &[f32], context: &[f32], prior: &[f32]) -> Result<Plan, PlanError> {
         let began = Instant::now();
         let cfg = self.config.clone();
         cfg.validate(model.members()).map_err(PlanError::Config)?;
@@ -229,10 +281,15 @@ impl CemPlanner {
         if latent.len() != l_dim {
             return Err(PlanError::Model(ModelError::Dimension { what: "recurrent state", got: latent.len(), expected: l_dim }));
         }
+        if !prior.is_empty() && prior.len() != cfg.horizon * self.action_dim {
+            return Err(PlanError::PriorLength { got: prior.len(), expected: cfg.horizon * self.action_dim });
+        }
         if !cfg.warm_start {
             self.reset();
         }
         let (n, h, b) = (cfg.candidates, cfg.horizon, model.members());
+        // Residual j may range over [-1 - prior_j, 1 - prior_j]: the executed action's bounds.
+        let prior_at = |j: usize| prior.get(j).copied().unwrap_or(0.0);
         // Without noise, TS-inf particles bound to one member follow the same path: one of them
         // stands for all (the score, a mean over particles, is unchanged).
         let identical = cfg.propagation == Propagation::TsInf && !(cfg.sample_noise && model.stochastic());
@@ -253,6 +310,10 @@ impl CemPlanner {
         let mut next_latents = vec![0.0f32; rows * l_dim];
         let mut actions = vec![0.0f32; rows * a_dim];
         let mut rewards = vec![0.0f32; rows];
+        // 1 while a particle has not fallen (f32 so that TS1 can move it with the states).
+        let mut alive = vec![1.0f32; rows];
+        let mut next_alive = vec![1.0f32; rows];
+        let penalty = reward.termination_penalty();
         // Row r holds a particle of candidate `candidate_of[r]`: member-major, then candidate, then slot.
         let slots = p / b;
         let candidate_of: Vec<usize> = (0..rows).map(|r| (r % per_member) / slots).collect();
@@ -265,7 +326,8 @@ impl CemPlanner {
         for _ in 0..cfg.iterations {
             // Sample candidates from the truncated normal, variance capped by the bounds.
             for (j, (m, v)) in mean.iter().zip(&var).enumerate() {
-                let to_bound = (m + 1.0).min(1.0 - m).max(0.0);
+                let (low, high) = (-1.0 - prior_at(j), 1.0 - prior_at(j));
+                let to_bound = (m - low).min(high - m).max(0.0);
                 let sd = v.min((to_bound / 2.0).powi(2)).sqrt();
                 for c in 0..n {
                     let z = loop {
@@ -274,7 +336,7 @@ impl CemPlanner {
                             break z;
                         }
                     };
-                    candidates[c * seq_len + j] = (m + sd * z).clamp(-1.0, 1.0);
+                    candidates[c * seq_len + j] = (m + sd * z).clamp(low, high);
                 }
             }
 
@@ -288,16 +350,30 @@ impl CemPlanner {
                 }
             }
             returns.iter_mut().for_each(|r| *r = 0.0);
+            alive.iter_mut().for_each(|a| *a = 1.0);
             for t in 0..h {
+                let step_prior = prior.get(t * a_dim..(t + 1) * a_dim);
                 for (r, a) in actions.chunks_exact_mut(a_dim).enumerate() {
                     let c = candidate_of[r];
                     a.copy_from_slice(&candidates[c * seq_len + t * a_dim..c * seq_len + (t + 1) * a_dim]);
+                    if let Some(step_prior) = step_prior {
+                        a.iter_mut().zip(step_prior).for_each(|(a, p)| *a = (*a + p).clamp(-1.0, 1.0));
+                    }
                 }
                 let seed = cfg.sample_noise.then(|| self.rng.gen::<u64>());
                 model.propagate(context, &states, &latents, &actions, per_member, &mut next, &mut next_latents, seed)?;
                 rewards.iter_mut().for_each(|r| *r = 0.0);
                 reward.accumulate(&states, &actions, &next, &mut rewards);
-                returns.iter_mut().zip(&rewards).for_each(|(total, r)| *total += r);
+                for (r, ((total, gained), alive)) in returns.iter_mut().zip(&rewards).zip(alive.iter_mut()).enumerate() {
+                    if *alive == 0.0 {
+                        continue;
+                    }
+                    *total += gained;
+                    if reward.terminal(&next[r * s_dim..(r + 1) * s_dim]) {
+                        *total -= penalty;
+                        *alive = 0.0;
+                    }
+                }
                 std::mem::swap(&mut states, &mut next);
                 std::mem::swap(&mut latents, &mut next_latents);
                 if cfg.propagation == Propagation::Ts1 && t + 1 < h {
@@ -308,6 +384,7 @@ impl CemPlanner {
                     }
                     reshuffle_members(&mut states, &mut next, &draws, n, p, b, s_dim);
                     reshuffle_members(&mut latents, &mut next_latents, &draws, n, p, b, l_dim);
+                    reshuffle_members(&mut alive, &mut next_alive, &draws, n, p, b, 1);
                 }
                 plan.model_rows += rows;
             }
@@ -316,6 +393,12 @@ impl CemPlanner {
             scores.iter_mut().for_each(|s| *s = 0.0);
             for (r, total) in returns.iter().enumerate() {
                 scores[candidate_of[r]] += total / p as f32;
+            }
+            if cfg.residual_cost > 0.0 {
+                let weight = cfg.residual_cost as f32;
+                for (score, candidate) in scores.iter_mut().zip(candidates.chunks_exact(seq_len)) {
+                    *score -= weight * candidate.iter().map(|r| r * r).sum::<f32>();
+                }
             }
             for s in scores.iter_mut() {
                 if !s.is_finite() {
@@ -345,8 +428,8 @@ impl CemPlanner {
             }
         }
 
-        plan.action = mean[..a_dim].to_vec();
-        plan.sequence = mean.clone();
+        plan.sequence = mean.iter().enumerate().map(|(j, m)| (m + prior_at(j)).clamp(-1.0, 1.0)).collect();
+        plan.action = plan.sequence[..a_dim].to_vec();
         // Warm start: shift by one step, the new last step at the centre of the range.
         self.mean[..seq_len - a_dim].copy_from_slice(&mean[a_dim..]);
         self.mean[seq_len - a_dim..].iter_mut().for_each(|m| *m = 0.0);

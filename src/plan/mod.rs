@@ -14,7 +14,7 @@ pub mod particles;
 pub mod reward;
 
 pub use adaptive::{EpisodeModel, GrbalEpisode, RebalEpisode, RecurrentParticles, StaticModel};
-pub use cem::{CemPlanner, Plan, PlanError, PlannerConfig, Propagation};
+pub use cem::{ActionPrior, CemPlanner, Plan, PlanError, PlannerConfig, Propagation};
 pub use mpc::MpcPolicy;
 pub use particles::{EnsembleParticles, ParticleModel};
 pub use reward::{Objective, QuadrupedReward, Reward, RewardSpec};

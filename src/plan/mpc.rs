@@ -3,10 +3,10 @@
 use std::sync::Arc;
 
 use super::adaptive::{EpisodeModel, StaticModel};
-use super::cem::{CemPlanner, Plan, PlanError, PlannerConfig};
+use super::cem::{ActionPrior, CemPlanner, Plan, PlanError, PlannerConfig};
 use super::particles::ParticleModel;
 use super::reward::{QuadrupedReward, RewardSpec};
-use crate::sim::{Observation, Policy, NUM_MOTORS};
+use crate::sim::{Observation, Policy, TrotGait, NUM_MOTORS};
 
 /// Model-predictive control with CEM. The model sees the damage vector from each observation
 /// and, as a [`Policy`], every transition of the episode (an adaptive model adapts on them); the
@@ -19,6 +19,10 @@ pub struct MpcPolicy {
     pending: Option<(Vec<f32>, Vec<f32>)>,
     reward: QuadrupedReward,
     control_period: f64,
+    /// The feed-forward gait the candidates are residuals around (`prior = "trot"`).
+    gait: Option<TrotGait>,
+    /// The prior of the plan being made, [H, A] (reused buffer).
+    prior: Vec<f32>,
     /// The last plan's statistics.
     pub last_plan: Option<Plan>,
     /// Plans that failed (the robot then holds the stand pose for that step).
@@ -36,9 +40,10 @@ impl MpcPolicy {
             let (particles, _) = model.current()?;
             (particles.action_dim(), particles.members())
         };
+        let gait = (config.prior == ActionPrior::Trot).then(|| TrotGait { control_period, ..TrotGait::default() });
         let planner = CemPlanner::new(config, action_dim, members)?;
         let reward = reward.compile(control_period).map_err(PlanError::Config)?;
-        Ok(Self { planner, model, pending: None, reward, control_period, last_plan: None, failed_plans: 0 })
+        Ok(Self { planner, model, pending: None, reward, control_period, gait, prior: Vec::new(), last_plan: None, failed_plans: 0 })
     }
 
     /// Takes effect at the next plan. The warm start is dropped: it was optimised for the old
@@ -61,11 +66,19 @@ impl MpcPolicy {
         self.planner.advance_warm_start(steps);
     }
 
-    pub fn plan(&mut self, observation: &Observation) -> Result<Plan, PlanError> {
+    /// Plans from `observation`, made `step` control steps into the episode (the gait prior's
+    /// phase).
+    pub fn plan(&mut self, observation: &Observation, step: u64) -> Result<Plan, PlanError> {
         let state: Vec<f32> = observation.state.iter().map(|&v| v as f32).collect();
         let context: Vec<f32> = observation.damage.iter().map(|&v| v as f32).collect();
+        self.prior.clear();
+        if let Some(gait) = &self.gait {
+            for k in 0..self.planner.config().horizon as u64 {
+                self.prior.extend(gait.action_at(step + k).iter().map(|&a| a as f32));
+            }
+        }
         let (model, latent) = self.model.current()?;
-        self.planner.plan_from(model, &self.reward, &state, latent, &context)
+        self.planner.plan_around(model, &self.reward, &state, latent, &context, &self.prior)
     }
 
     /// Tells the model the transition that ends in `observation` (when the policy acted before).
@@ -80,9 +93,9 @@ impl MpcPolicy {
 }
 
 impl Policy for MpcPolicy {
-    fn act(&mut self, observation: &Observation, _step: u64) -> [f64; NUM_MOTORS] {
+    fn act(&mut self, observation: &Observation, step: u64) -> [f64; NUM_MOTORS] {
         self.observe(observation);
-        let action = match self.plan(observation) {
+        let action = match self.plan(observation, step) {
             Ok(plan) => {
                 let action = std::array::from_fn(|i| plan.action[i] as f64);
                 self.last_plan = Some(plan);

@@ -9,6 +9,16 @@ use crate::sim::observation::{JOINT_POS, QUAT};
 pub trait Reward: Sync {
     /// `states`, `next_states`: [rows, S]; `actions`: [rows, A]; adds each row's reward to `out`.
     fn accumulate(&self, states: &[f32], actions: &[f32], next_states: &[f32], out: &mut [f32]);
+
+    /// Whether a predicted state ends the episode (the robot fell). The planner then charges
+    /// [`Self::termination_penalty`] once and counts no later reward of that particle.
+    fn terminal(&self, _next_state: &[f32]) -> bool {
+        false
+    }
+
+    fn termination_penalty(&self) -> f32 {
+        0.0
+    }
 }
 
 /// What the robot should do.
@@ -23,7 +33,8 @@ pub enum Objective {
     TargetSpeed { speed: f64, heading_deg: f64 },
 }
 
-/// A reward: one objective plus optional penalties. Defaults: forward velocity, no penalties.
+/// A reward: one objective plus optional penalties. Defaults: forward velocity, no penalties, no
+/// termination (the paper's reward).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct RewardSpec {
@@ -35,15 +46,41 @@ pub struct RewardSpec {
     /// Torso height to hold, m; penalised as height_cost * (z - height)^2 when set.
     pub height_target: Option<f64>,
     pub height_cost: f64,
+    /// Weight of the heading penalty, times (1 - cos(yaw - objective heading)): keeps the torso
+    /// pointing where it should walk (a dead motor turns the trot off course).
+    pub heading_cost: f64,
+    /// Charged once when a predicted state is a fall (below `fall_height` or tilted beyond
+    /// `fall_tilt_deg`); that particle earns nothing afterwards. 0: falls are not predicted.
+    pub fall_penalty: f64,
+    /// Torso height below which a predicted state is a fall, m (the sim resets at 0.12).
+    pub fall_height: f64,
+    /// Tilt beyond which a predicted state is a fall, degrees (the sim resets at 74.5).
+    pub fall_tilt_deg: f64,
 }
 
 impl Default for RewardSpec {
     fn default() -> Self {
-        Self { objective: Objective::ForwardVelocity, control_cost: 0.0, tilt_cost: 0.0, height_target: None, height_cost: 0.0 }
+        Self {
+            objective: Objective::ForwardVelocity,
+            control_cost: 0.0,
+            tilt_cost: 0.0,
+            height_target: None,
+            height_cost: 0.0,
+            heading_cost: 0.0,
+            fall_penalty: 0.0,
+            fall_height: 0.15,
+            fall_tilt_deg: 45.0,
+        }
     }
 }
 
 impl RewardSpec {
+    /// The walking recipe (the services' default, `hobble evaluate`'s and the shipped model's):
+    /// `objective` plus an upright posture, the commanded heading, and predicted falls charged.
+    pub fn walking(objective: Objective) -> Self {
+        Self { objective, tilt_cost: 1.0, height_target: Some(0.3), height_cost: 20.0, heading_cost: 10.0, fall_penalty: 20.0, ..Self::default() }
+    }
+
     /// Velocity along a heading (the `hobble reward --heading` shortcut).
     pub fn heading(heading_deg: f64) -> Self {
         Self { objective: Objective::HeadingVelocity { heading_deg }, ..Self::default() }
@@ -59,7 +96,14 @@ impl RewardSpec {
                 finite("heading_deg", *heading_deg)?;
             }
         }
-        for (name, weight) in [("control_cost", self.control_cost), ("tilt_cost", self.tilt_cost), ("height_cost", self.height_cost)] {
+        for (name, weight) in [
+            ("control_cost", self.control_cost),
+            ("tilt_cost", self.tilt_cost),
+            ("height_cost", self.height_cost),
+            ("heading_cost", self.heading_cost),
+            ("fall_penalty", self.fall_penalty),
+            ("fall_height", self.fall_height),
+        ] {
             finite(name, weight)?;
             if weight < 0.0 {
                 return Err(format!("`{name}` must not be negative"));
@@ -68,7 +112,18 @@ impl RewardSpec {
         if let Some(h) = self.height_target {
             finite("height_target", h)?;
         }
+        if !(self.fall_tilt_deg > 0.0 && self.fall_tilt_deg <= 180.0) {
+            return Err("`fall_tilt_deg` must lie in (0, 180]".into());
+        }
         Ok(())
+    }
+
+    /// The commanded heading, degrees counter-clockwise from +x.
+    pub fn heading_deg(&self) -> f64 {
+        match self.objective {
+            Objective::ForwardVelocity => 0.0,
+            Objective::HeadingVelocity { heading_deg } | Objective::TargetSpeed { heading_deg, .. } => heading_deg,
+        }
     }
 
     /// The reward for hobble's quadruped state layout and a control period of `dt` seconds.
@@ -89,6 +144,10 @@ impl RewardSpec {
             control_cost: self.control_cost as f32,
             tilt_cost: self.tilt_cost as f32,
             height: self.height_target.map(|h| (h as f32, self.height_cost as f32)),
+            heading_cost: self.heading_cost as f32,
+            fall_penalty: self.fall_penalty as f32,
+            fall_height: self.fall_height as f32,
+            fall_cos_tilt: self.fall_tilt_deg.to_radians().cos() as f32,
         })
     }
 }
@@ -107,6 +166,25 @@ pub struct QuadrupedReward {
     control_cost: f32,
     tilt_cost: f32,
     height: Option<(f32, f32)>,
+    heading_cost: f32,
+    fall_penalty: f32,
+    fall_height: f32,
+    /// cos of the fall tilt: a state whose cos(tilt) is below this has fallen.
+    fall_cos_tilt: f32,
+}
+
+/// cos(tilt) of a (possibly off-norm) predicted quaternion w, x, y, z: the world-z component of
+/// the torso's up axis, 1 - 2 (qx^2 + qy^2) / |q|^2.
+fn cos_tilt(q: &[f32]) -> f32 {
+    let norm2 = q.iter().map(|v| v * v).sum::<f32>().max(1e-12);
+    1.0 - 2.0 * (q[1] * q[1] + q[2] * q[2]) / norm2
+}
+
+/// The torso's heading direction (cos yaw, sin yaw), unnormalised: the ground-plane projection of
+/// its forward axis.
+fn forward_axis(q: &[f32]) -> (f32, f32) {
+    let (w, x, y, z) = (q[0], q[1], q[2], q[3]);
+    (1.0 - 2.0 * (y * y + z * z), 2.0 * (x * y + w * z))
 }
 
 const STATE_DIM: usize = crate::sim::STATE_DIM;
@@ -129,17 +207,27 @@ impl Reward for QuadrupedReward {
                 value -= self.control_cost * a.iter().map(|v| v * v).sum::<f32>();
             }
             if self.tilt_cost > 0.0 {
-                // cos(tilt) = world-z component of the torso's up axis = 1 - 2 (qx^2 + qy^2).
-                let q = &n[QUAT];
-                let norm2 = q.iter().map(|v| v * v).sum::<f32>().max(1e-12);
-                let cos_tilt = 1.0 - 2.0 * (q[1] * q[1] + q[2] * q[2]) / norm2;
-                value -= self.tilt_cost * (1.0 - cos_tilt);
+                value -= self.tilt_cost * (1.0 - cos_tilt(&n[QUAT]));
+            }
+            if self.heading_cost > 0.0 {
+                let (fx, fy) = forward_axis(&n[QUAT]);
+                let length = (fx * fx + fy * fy).sqrt().max(1e-6);
+                let cos_error = (fx * self.direction.0 + fy * self.direction.1) / length;
+                value -= self.heading_cost * (1.0 - cos_error);
             }
             if let Some((height, weight)) = self.height {
                 value -= weight * (n[2] - height).powi(2);
             }
             *reward += value;
         }
+    }
+
+    fn terminal(&self, next_state: &[f32]) -> bool {
+        self.fall_penalty > 0.0 && (next_state[2] < self.fall_height || cos_tilt(&next_state[QUAT]) < self.fall_cos_tilt || !next_state[2].is_finite())
+    }
+
+    fn termination_penalty(&self) -> f32 {
+        self.fall_penalty
     }
 }
 

@@ -347,3 +347,134 @@ fn the_policy_tells_an_episode_model_every_transition_and_the_start_of_each_epis
     mpc.act(&observation, 0);
     assert!(seen.lock().unwrap().is_empty(), "no transition across episodes");
 }
+
+/// [`ToyWalker`] whose torso drops to the ground (a fall) when action 0 exceeds `fall_above`.
+struct FallingWalker {
+    fall_above: f32,
+}
+
+impl ParticleModel for FallingWalker {
+    fn state_dim(&self) -> usize {
+        26
+    }
+    fn action_dim(&self) -> usize {
+        8
+    }
+    fn members(&self) -> usize {
+        2
+    }
+    fn propagate(&self, c: &[f32], s: &[f32], l: &[f32], a: &[f32], rows: usize, n: &mut [f32], nl: &mut [f32], seed: Option<u64>) -> Result<(), ModelError> {
+        ToyWalker { members: 2, dt: 0.04, nan_above: None }.propagate(c, s, l, a, rows, n, nl, seed)?;
+        for (next, action) in n.chunks_exact_mut(26).zip(a.chunks_exact(8)) {
+            if action[0] > self.fall_above {
+                next[2] = 0.05;
+            }
+        }
+        Ok(())
+    }
+}
+
+fn upright_state() -> Vec<f32> {
+    let mut state = vec![0.0f32; 26];
+    state[2] = 0.3;
+    state[3] = 1.0;
+    state
+}
+
+#[test]
+fn predicted_falls_are_charged_once_and_end_the_particle() {
+    let model = FallingWalker { fall_above: 0.4 };
+    let state = upright_state();
+    let plan_with = |fall_penalty: f64, propagation: Propagation| {
+        let reward = RewardSpec { fall_penalty, ..RewardSpec::default() }.compile(0.04).unwrap();
+        let mut planner = CemPlanner::new(PlannerConfig { propagation, ..small(6, 8, 4) }, 8, 2).unwrap();
+        planner.plan(&model, &reward, &state, &[1.0; 8]).unwrap()
+    };
+    for propagation in [Propagation::TsInf, Propagation::Ts1] {
+        // Without fall awareness the fastest push wins although the model says it falls ...
+        let blind = plan_with(0.0, propagation);
+        assert!(blind.action[0] > 0.5, "{propagation:?}: blind planner pushed only {}", blind.action[0]);
+        // ... with it, the planner pushes as hard as it can without falling.
+        let aware = plan_with(10.0, propagation);
+        assert!(aware.action[0] <= 0.4 && aware.action[0] > 0.1, "{propagation:?}: fall-aware first action {}", aware.action[0]);
+        assert!(aware.sequence.iter().step_by(8).all(|a| *a <= 0.4), "{propagation:?}: {:?}", aware.sequence);
+        // A fall costs the penalty once, not once per later step: the best return is bounded
+        // below by one penalty plus what was earned before.
+        assert!(aware.best_score > 0.0);
+    }
+    let reward = RewardSpec { fall_penalty: 10.0, ..RewardSpec::default() }.compile(0.04).unwrap();
+    let mut fallen = state.clone();
+    fallen[2] = 0.1;
+    assert!(reward.terminal(&fallen) && !reward.terminal(&state));
+    let mut tilted = state.clone();
+    tilted[3..7].copy_from_slice(&[0.9, 0.3826834, 0.0, 0.0]); // rolled ~46 degrees (off-norm)
+    assert!(reward.terminal(&tilted), "beyond 45 degrees is a fall");
+    tilted[3] = 0.95; // ~44 degrees
+    assert!(!reward.terminal(&tilted), "within 45 degrees is upright");
+    let off = RewardSpec::default().compile(0.04).unwrap();
+    assert!(!off.terminal(&fallen), "no penalty: no termination");
+}
+
+#[test]
+fn a_prior_centres_the_search_and_the_plan_returns_prior_plus_residual() {
+    // The reward wants action 0 at 0.7; the search is too narrow to get there from 0 alone.
+    let model = ToyWalker { members: 2, dt: 0.04, nan_above: None };
+    let reward = RewardSpec { objective: Objective::TargetSpeed { speed: 0.7, heading_deg: 0.0 }, ..RewardSpec::default() }.compile(0.04).unwrap();
+    let config = PlannerConfig { initial_std: 0.02, ..small(5, 4, 6) };
+    let state = upright_state();
+    let bare = CemPlanner::new(config.clone(), 8, 2).unwrap().plan(&model, &reward, &state, &[1.0; 8]).unwrap();
+    assert!(bare.action[0].abs() < 0.15, "without a prior the narrow search stays near 0: {}", bare.action[0]);
+    let mut prior = vec![0.0f32; 5 * 8];
+    prior.iter_mut().step_by(8).for_each(|p| *p = 0.7);
+    prior[1] = 0.95; // action 1 of step 0, near the bound: prior + residual is clamped to [-1, 1]
+    let mut planner = CemPlanner::new(config.clone(), 8, 2).unwrap();
+    let around = planner.plan_around(&model, &reward, &state, &[], &[1.0; 8], &prior).unwrap();
+    assert!((around.action[0] - 0.7).abs() < 0.05, "with the prior the plan sits at it: {}", around.action[0]);
+    assert!(around.sequence.iter().all(|a| (-1.0..=1.0).contains(a)));
+    assert!((around.action[1] - 0.95).abs() < 0.06, "action 1 follows its prior: {}", around.action[1]);
+    // The warm start keeps the residual, not the sum: the next plan around a new prior is centred on it.
+    prior.iter_mut().step_by(8).for_each(|p| *p = 0.5);
+    let next = planner.plan_around(&model, &reward, &state, &[], &[1.0; 8], &prior).unwrap();
+    assert!(next.action[0] > 0.45 && next.action[0] < 0.75, "{}", next.action[0]);
+    let wrong = CemPlanner::new(config, 8, 2).unwrap().plan_around(&model, &reward, &state, &[], &[1.0; 8], &[0.0; 7]);
+    assert!(matches!(wrong, Err(PlanError::PriorLength { got: 7, expected: 40 })));
+}
+
+#[test]
+fn the_walking_preset_plans_around_the_trot() {
+    use crate::sim::{Observation, Policy, TrotGait};
+    // A model in which actions do nothing: every candidate scores the same, so the executed
+    // action is the trot's own (up to the residual mean's noise).
+    struct Inert;
+    impl ParticleModel for Inert {
+        fn state_dim(&self) -> usize {
+            26
+        }
+        fn action_dim(&self) -> usize {
+            8
+        }
+        fn members(&self) -> usize {
+            5
+        }
+        fn propagate(&self, _: &[f32], s: &[f32], _: &[f32], _: &[f32], _: usize, n: &mut [f32], _: &mut [f32], _: Option<u64>) -> Result<(), ModelError> {
+            n.copy_from_slice(s);
+            Ok(())
+        }
+    }
+    let walking = PlannerConfig::preset("walking").unwrap();
+    assert_eq!(walking.prior, ActionPrior::Trot);
+    // Every candidate an elite, one iteration: the residual mean is the candidates' sample mean,
+    // within ~0.03 of zero; the trot's own swing is 0.3-0.35.
+    let config = PlannerConfig { iterations: 1, elite_fraction: 1.0, ..walking };
+    let mut observation = Observation { state: [0.0; 26], damage: [1.0; 8] };
+    observation.state[2] = 0.3;
+    observation.state[3] = 1.0;
+    let gait = TrotGait::default();
+    for step in [0, 3, 10] {
+        let mut mpc = MpcPolicy::new(config.clone(), Arc::new(Inert), &RewardSpec::walking(Objective::ForwardVelocity), 0.04).unwrap();
+        let action = mpc.act(&observation, step);
+        let trot = gait.action_at(step);
+        let gap = action.iter().zip(trot).map(|(a, t)| (a - t).abs()).fold(0.0, f64::max);
+        assert!(gap < 0.12, "step {step}: {action:?} vs the trot {trot:?}");
+    }
+}

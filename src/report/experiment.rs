@@ -206,9 +206,10 @@ pub fn write_report(dir: &Path) -> Result<Report> {
     let mut md = String::new();
     writeln!(md, "# Experiment summary\n")?;
     writeln!(md, "Runs: {} ({} methods). Regenerate with `hobble report {}`.\n", runs.len(), methods.len(), dir.display())?;
-    writeln!(md, "## Distance walked by the final model (m, mean over seeds)\n")?;
-    writeln!(md, "| method | damage split | damage | distance x | lateral drift | fell (runs) |")?;
-    writeln!(md, "|---|---|---|---|---|---|")?;
+    writeln!(md, "## Walking with the final model (mean over seeds)\n")?;
+    writeln!(md, "Distance is along +x before the first fall; falls per minute count the resets of the whole episode (runs made before these metrics show `-`).\n")?;
+    writeln!(md, "| method | damage split | damage | distance before 1st fall m | falls/min | first fall s (runs that fell) | lateral drift m | fell (runs) |")?;
+    writeln!(md, "|---|---|---|---|---|---|---|---|")?;
     let mut ratios = Vec::new();
     for &method in &methods {
         let mut by_case: BTreeMap<(String, String), Vec<&MetricRow>> = BTreeMap::new();
@@ -223,7 +224,13 @@ pub fn write_report(dir: &Path) -> Result<Report> {
             let d = rows.iter().map(|r| r.distance_x).sum::<f64>() / rows.len() as f64;
             let y = rows.iter().map(|r| r.lateral_drift).sum::<f64>() / rows.len() as f64;
             let fell = rows.iter().filter(|r| r.fell).count();
-            writeln!(md, "| {method} | {split} | {damage} | {d:.2} | {y:.2} | {fell}/{} |", rows.len())?;
+            let mean_of = |values: Vec<Option<f64>>| -> String {
+                let known: Vec<f64> = values.into_iter().flatten().collect();
+                if known.is_empty() { "-".into() } else { format!("{:.1}", known.iter().sum::<f64>() / known.len() as f64) }
+            };
+            let falls = mean_of(rows.iter().map(|r| r.falls_per_minute).collect());
+            let first_fall = mean_of(rows.iter().map(|r| r.time_to_first_fall_s).collect());
+            writeln!(md, "| {method} | {split} | {damage} | {d:.2} | {falls} | {first_fall} | {y:.2} | {fell}/{} |", rows.len())?;
             split_distance.entry(if split == "train" { "train".into() } else { "unseen".into() }).or_default().push(d);
         }
         let avg = |k: &str| split_distance.get(k).map(|v| v.iter().sum::<f64>() / v.len() as f64);

@@ -113,10 +113,10 @@ impl Seen {
         self.actions.iter().filter(move |(t, _)| *t >= since).map(|(_, a)| a)
     }
 
-    /// Forward progress (x) summed within episodes: a fall resets the robot to the origin.
-    pub fn progress_since(&self, since: Instant) -> f64 {
-        let states: Vec<&proto::State> = self.states_since(since).collect();
-        states.windows(2).filter(|w| w[0].episode == w[1].episode && w[0].position.len() == 3 && w[1].position.len() == 3).map(|w| w[1].position[0] - w[0].position[0]).sum()
+    /// The walk since `since`, measured per episode along +x (falls, distance before the first
+    /// fall, drift), as `hobble evaluate` measures it.
+    pub fn walk_since(&self, since: Instant) -> crate::evaluate::WalkMetrics {
+        crate::services::walk::walk_of(self.states_since(since), 0.0)
     }
 }
 

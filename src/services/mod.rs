@@ -15,6 +15,7 @@ pub mod monitor;
 pub mod planner;
 pub mod replay_store;
 pub mod sim;
+pub mod walk;
 
 use std::sync::Arc;
 use std::time::Duration;

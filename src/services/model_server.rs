@@ -21,7 +21,7 @@ use super::{announce, runtime, shutdown_signal, spawn_worker, worker_result};
 use crate::atomic_file;
 use crate::bus::codec::transition_of;
 use crate::bus::{decode, keys, proto, BusConfig, ServiceStats, Stamper};
-use crate::model::evaluate::{delta_scale, holdout_error};
+use crate::model::evaluate::{delta_scale, holdout_error, rollout_error};
 use crate::model::{checkpoint, fine_tune, fit, DynamicsModel, ModelConfig, StateLayout};
 
 /// `[model_server]` in configs/services.toml.
@@ -51,6 +51,9 @@ pub struct ModelServerConfig {
     pub epochs: usize,
     /// Threads for training: leave cores to the sim and the planner.
     pub train_threads: usize,
+    /// Steps of the open-loop rollout error that judges a retrained model (the walking
+    /// planner's horizon): it is published only when that error beats the served model's.
+    pub judge_horizon: usize,
 }
 
 impl Default for ModelServerConfig {
@@ -67,6 +70,7 @@ impl Default for ModelServerConfig {
             holdout_every: 5,
             epochs: 5,
             train_threads: 1,
+            judge_horizon: 15,
         }
     }
 }
@@ -79,6 +83,7 @@ impl ModelServerConfig {
             ("retrain_every_transitions", self.retrain_every_transitions),
             ("epochs", self.epochs),
             ("train_threads", self.train_threads),
+            ("judge_horizon", self.judge_horizon),
         ];
         for (key, value) in positive {
             if value == 0 {
@@ -293,23 +298,43 @@ impl Server {
         };
         // The served model's score, taken from its copy before that copy trains.
         let scale = delta_scale(&holdout);
+        let horizon = self.config.judge_horizon;
         let before = holdout_error(&candidate, &holdout, &scale)?;
+        // The judge needs held-out segments at least one horizon long; shorter ones judge one step.
+        let rollout_before = rollout_error(&candidate, &holdout, &scale, horizon).ok();
         candidate.config.epochs = self.config.epochs;
         // A trained model keeps its input statistics; an untrained one (version 0) gets them from the data.
         let report = if version == 0 { fit(&mut candidate, &train) } else { fine_tune(&mut candidate, &train) }.context("fitting")?;
         let after = holdout_error(&candidate, &holdout, &scale)?;
+        let rollout_after = rollout_before.and_then(|_| rollout_error(&candidate, &holdout, &scale, horizon).ok());
         let seconds = began.elapsed().as_secs_f64();
         self.stats.incr("retrains");
         self.stats.set("last_retrain_s", seconds);
         self.stats.set("holdout_mse", after.mse);
-        tracing::info!(train = train.len(), holdout = holdout.len(), epochs = report.epochs_run, mse_before = before.mse, mse_after = after.mse, seconds, "retrained");
-        if !(after.mse < before.mse) {
+        let (judged_before, judged_after) = match (rollout_before, rollout_after) {
+            (Some(b), Some(a)) => (b.mse, a.mse),
+            _ => (before.mse, after.mse),
+        };
+        self.stats.set("holdout_rollout_mse", judged_after);
+        tracing::info!(
+            train = train.len(), holdout = holdout.len(), epochs = report.epochs_run, mse_before = before.mse, mse_after = after.mse,
+            rollout_mse_before = judged_before, rollout_mse_after = judged_after, horizon, seconds, "retrained"
+        );
+        if !(judged_after < judged_before) {
             self.stats.incr("updates_rejected");
-            tracing::info!(version, "the retrained model is not better on held-out data: version {version} stays");
+            tracing::info!(version, "the retrained model does not predict the held-out data better over the horizon: version {version} stays");
             return Ok(None);
         }
         let version = version + 1;
-        let validation = proto::ValidationMetrics { mse: after.mse, nll: after.nll, previous_mse: before.mse, samples: after.samples as u64 };
+        let validation = proto::ValidationMetrics {
+            mse: after.mse,
+            nll: after.nll,
+            previous_mse: before.mse,
+            samples: after.samples as u64,
+            rollout_mse: rollout_after.map_or(0.0, |r| r.mse),
+            previous_rollout_mse: rollout_before.map_or(0.0, |r| r.mse),
+            rollout_horizon: rollout_after.map_or(0, |r| r.horizon as u32),
+        };
         let update = update_message(stamper, &candidate, version, Some(validation), snapshot.len() as u64, seconds)?;
         self.persist(&candidate, &ServedRecord { version, holdout_mse: Some(after.mse), checkpoint: format!("model-v{version:06}.safetensors") })?;
         *self.served.lock().unwrap_or_else(|p| p.into_inner()) = Served { model: candidate, update: update.clone() };

@@ -8,9 +8,10 @@ use std::time::{Duration, Instant};
 
 use anyhow::{anyhow, Result};
 
+use super::walk::StateWalk;
 use crate::bus::codec::{damage_of, observation_of};
 use crate::bus::{decode, keys, proto, BusConfig};
-use crate::sim::{Damage, Observation};
+use crate::sim::{Damage, Observation, MOTOR_NAMES, NUM_MOTORS};
 
 /// Window over which the action rate is measured.
 const RATE_WINDOW: Duration = Duration::from_secs(2);
@@ -22,7 +23,10 @@ fn lock(state: &Mutex<MonitorState>) -> std::sync::MutexGuard<'_, MonitorState> 
 #[derive(Debug, Default)]
 struct RobotView {
     state: Option<(Observation, u64, Instant)>,
+    /// The last DamageEvent's damage (it names the modes; the states carry only the vector).
     damage: Damage,
+    /// Falls and the current episode's distance along +x, from the states.
+    walk: StateWalk,
     actions: VecDeque<Instant>,
     model_version: Option<u64>,
 }
@@ -48,9 +52,12 @@ impl MonitorState {
     }
 
     fn on_state(&mut self, key: &str, bytes: &[u8]) {
-        let parsed = decode::<proto::State>(bytes).and_then(|m| Ok((observation_of(&m)?, m.episode)));
+        let parsed = decode::<proto::State>(bytes).and_then(|m| Ok((observation_of(&m)?, m)));
         match (parsed, self.robot(key)) {
-            (Ok((observation, episode)), Some(view)) => view.state = Some((observation, episode, Instant::now())),
+            (Ok((observation, message)), Some(view)) => {
+                view.walk.observe(&message);
+                view.state = Some((observation, message.episode, Instant::now()));
+            }
             _ => self.rejected += 1,
         }
     }
@@ -119,8 +126,8 @@ impl MonitorState {
         let _ = writeln!(out, "hobble monitor   (robots on the bus: {})", self.robots.len());
         let _ = writeln!(
             out,
-            "{:<6} {:>8} {:>8} {:>7} {:>8} {:>6} {:>8} {:>8} {:>8} {:>7} {:>6}  damage",
-            "robot", "x m", "y m", "v m/s", "heading", "age s", "act Hz", "plan p50", "plan p99", "misses", "model"
+            "{:<6} {:>8} {:>8} {:>7} {:>8} {:>8} {:>9} {:>6} {:>8} {:>8} {:>8} {:>7} {:>6}  damage",
+            "robot", "x m", "y m", "v m/s", "heading", "ep +x m", "falls/min", "age s", "act Hz", "plan p50", "plan p99", "misses", "model"
         );
         for (robot, view) in &self.robots {
             let (x, y, v, heading, age) = match &view.state {
@@ -139,10 +146,16 @@ impl MonitorState {
             let gauge = |name: &str| planner.and_then(|s| s.gauges.get(name)).map_or("-".to_string(), |v| format!("{v:.1}ms"));
             let misses = planner.and_then(|s| s.counters.get("deadline_misses")).map_or("-".to_string(), |v| v.to_string());
             let model = view.model_version.map_or("-".to_string(), |v| format!("v{v}"));
-            let damage = if view.damage.is_healthy() { "healthy".to_string() } else { view.damage.to_string() };
+            let damage = view.state.as_ref().map_or_else(|| damage_label(&view.damage, None), |(obs, _, _)| damage_label(&view.damage, Some(&obs.damage)));
+            let walk = view.walk.metrics();
+            let (episode_distance, falls) = if view.state.is_some() {
+                (format!("{:.2}", view.walk.episode_distance()), format!("{:.1}", walk.falls_per_minute))
+            } else {
+                ("-".into(), "-".into())
+            };
             let _ = writeln!(
                 out,
-                "{robot:<6} {x:>8} {y:>8} {v:>7} {heading:>8} {age:>6} {rate:>8.1} {:>8} {:>8} {misses:>7} {model:>6}  {damage}",
+                "{robot:<6} {x:>8} {y:>8} {v:>7} {heading:>8} {episode_distance:>8} {falls:>9} {age:>6} {rate:>8.1} {:>8} {:>8} {misses:>7} {model:>6}  {damage}",
                 gauge("plan_ms_p50"),
                 gauge("plan_ms_p99")
             );
@@ -165,6 +178,25 @@ impl MonitorState {
             let _ = writeln!(out, "monitor: {} undecodable messages ignored", self.rejected);
         }
         out
+    }
+}
+
+/// What the robot's damage is. The states' vector is the truth (a monitor started after a fault
+/// has seen no DamageEvent); the last DamageEvent names the modes when it agrees with it.
+fn damage_label(event: &Damage, vector: Option<&[f64; NUM_MOTORS]>) -> String {
+    let Some(vector) = vector.filter(|v| **v != event.health_vector()) else {
+        return if event.is_healthy() { "healthy".into() } else { event.to_string() };
+    };
+    let faults: Vec<String> = vector
+        .iter()
+        .enumerate()
+        .filter(|(_, &h)| h < 1.0)
+        .map(|(motor, &h)| if h == 0.0 { format!("{motor}:off ({})", MOTOR_NAMES[motor]) } else { format!("{motor}:weak={h} ({})", MOTOR_NAMES[motor]) })
+        .collect();
+    if faults.is_empty() {
+        "healthy".into()
+    } else {
+        faults.join(",")
     }
 }
 

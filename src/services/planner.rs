@@ -31,7 +31,8 @@ use crate::sim::{Observation, Policy, NUM_MOTORS};
 #[serde(default, deny_unknown_fields)]
 pub struct PlannerServiceConfig {
     pub robot: String,
-    /// CEM preset (`realtime-cpu`: ~20 ms per plan on 2 cores; `paper`: ~0.9 s).
+    /// CEM preset (`walking`: residuals around the trot, inside the 40 ms period on 2 cores;
+    /// `realtime-cpu`: joint targets, ~20 ms; `paper`: ~0.9 s).
     pub preset: String,
     /// Keys of the preset to replace (candidates, particles, horizon, iterations, ...).
     pub overrides: Option<toml::Table>,
@@ -53,21 +54,15 @@ pub struct PlannerServiceConfig {
     pub control_phase_ms: f64,
 }
 
-/// The services' reward: `objective` plus the tilt and height penalties that keep the short-horizon
-/// planner from diving forward (configs/shipped-model.toml trains with the same).
-pub fn walking_reward(objective: Objective) -> RewardSpec {
-    RewardSpec { objective, control_cost: 0.0, tilt_cost: 1.0, height_target: Some(0.3), height_cost: 20.0 }
-}
-
 impl Default for PlannerServiceConfig {
     fn default() -> Self {
         Self {
             robot: "r0".into(),
-            preset: "realtime-cpu".into(),
+            preset: "walking".into(),
             overrides: None,
             control_hz: 25.0,
             clock: Clock::Realtime,
-            reward: walking_reward(Objective::ForwardVelocity),
+            reward: RewardSpec::walking(Objective::ForwardVelocity),
             checkpoint: None,
             model_query_period_s: 1.0,
             plan_delay_ms: 0,
@@ -103,6 +98,8 @@ impl PlannerServiceConfig {
 pub struct ReceivedState {
     pub sequence: u64,
     pub episode: u64,
+    /// Control steps since the episode began (the gait prior's phase).
+    pub episode_step: u64,
     pub observation: Observation,
     pub arrived: Instant,
 }
@@ -243,7 +240,7 @@ async fn serve(config: PlannerServiceConfig, bus: BusConfig, initial: Option<Ver
                 let observation = observation_of(&message)?;
                 let sequence = message.header.as_ref().map_or(0, |h| h.sequence);
                 shared.stats.incr("states_received");
-                shared.states.put(ReceivedState { sequence, episode: message.episode, observation, arrived: Instant::now() });
+                shared.states.put(ReceivedState { sequence, episode: message.episode, episode_step: message.episode_step, observation, arrived: Instant::now() });
                 Ok(())
             }),
         )
@@ -424,7 +421,7 @@ fn planning_loop(shared: &Shared, publisher: &zenoh::pubsub::Publisher<'static>)
         if shared.config.plan_delay_ms > 0 {
             std::thread::sleep(Duration::from_millis(shared.config.plan_delay_ms));
         }
-        let plan = match policy.plan(&state.observation) {
+        let plan = match policy.plan(&state.observation, state.episode_step) {
             Ok(plan) => plan,
             Err(e) => {
                 shared.stats.incr("plan_errors");

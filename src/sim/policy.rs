@@ -72,6 +72,47 @@ impl Policy for TrotGait {
     }
 }
 
+/// The trot plus smooth Gaussian noise on every joint target (an AR(1) process, colored noise as
+/// in iCEM): exploration around a gait that walks, so that a model trained on it sees walking,
+/// turning and stumbling under each damage, not only a robot flailing on the spot.
+#[derive(Debug, Clone)]
+pub struct NoisyTrot {
+    gait: TrotGait,
+    /// Stationary standard deviation of the noise, in action units.
+    std: f64,
+    /// Correlation of the noise from one control step to the next, in [0, 1).
+    correlation: f64,
+    noise: [f64; NUM_MOTORS],
+    rng: ChaCha8Rng,
+}
+
+impl NoisyTrot {
+    pub fn new(gait: TrotGait, std: f64, correlation: f64, seed: u64) -> Self {
+        Self { gait, std, correlation: correlation.clamp(0.0, 0.999), noise: [0.0; NUM_MOTORS], rng: ChaCha8Rng::seed_from_u64(seed) }
+    }
+}
+
+impl Policy for NoisyTrot {
+    fn act(&mut self, _observation: &Observation, step: u64) -> [f64; NUM_MOTORS] {
+        let innovation = (1.0 - self.correlation * self.correlation).sqrt() * self.std;
+        let trot = self.gait.action_at(step);
+        std::array::from_fn(|i| {
+            let z: f64 = rand_distr::Distribution::sample(&rand_distr::StandardNormal, &mut self.rng);
+            self.noise[i] = self.correlation * self.noise[i] + innovation * z;
+            (trot[i] + self.noise[i]).clamp(-1.0, 1.0)
+        })
+    }
+
+    fn reset(&mut self, seed: u64) {
+        self.rng = ChaCha8Rng::seed_from_u64(seed ^ 0x7e07_a01c);
+        // Start from the stationary distribution.
+        for n in &mut self.noise {
+            let z: f64 = rand_distr::Distribution::sample(&rand_distr::StandardNormal, &mut self.rng);
+            *n = self.std * z;
+        }
+    }
+}
+
 /// Independent uniform actions in [-1, 1], seeded per episode.
 #[derive(Debug, Clone)]
 pub struct RandomPolicy {

@@ -1,0 +1,143 @@
+use std::path::PathBuf;
+
+use anyhow::{Context, Result};
+
+use crate::evaluate::{summarise, table, ControllerKind, EvaluateSpec, Evaluation, EvaluationSummary};
+use crate::sim::Damage;
+
+#[derive(Debug, clap::Args)]
+pub struct EvaluateArgs {
+    /// Evaluation spec (TOML, keys of `EvaluateSpec`, e.g. configs/evaluate-walking.toml); the
+    /// flags below replace its keys.
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    #[arg(long, value_enum)]
+    pub controller: Option<ControllerKind>,
+    /// Model checkpoint (safetensors) for the mpc controller.
+    #[arg(long, conflicts_with = "run")]
+    pub checkpoint: Option<PathBuf>,
+    /// A training run's folder: its method's model at --iteration (default: the last).
+    #[arg(long)]
+    pub run: Option<PathBuf>,
+    #[arg(long, requires = "run")]
+    pub iteration: Option<usize>,
+    /// Planner preset: walking, realtime-cpu, paper.
+    #[arg(long)]
+    pub preset: Option<String>,
+    /// Planner key to replace, as TOML: `--planner horizon=20 --planner prior='"none"'`.
+    #[arg(long = "planner", value_name = "KEY=VALUE")]
+    pub planner: Vec<String>,
+    /// Reward spec (TOML file with `RewardSpec` keys) instead of the walking recipe.
+    #[arg(long)]
+    pub reward: Option<PathBuf>,
+    /// Damage cases separated by `;`: `none;3;0,5;3:locked`.
+    #[arg(long)]
+    pub damage: Option<String>,
+    /// Add every case of these splits of --damage-sets (comma list: train,test_single,test_pair).
+    #[arg(long)]
+    pub splits: Option<String>,
+    #[arg(long)]
+    pub damage_sets: Option<PathBuf>,
+    /// Seeds: a count (`5` = 0..4) or a comma list (`0,3,7`).
+    #[arg(long)]
+    pub seeds: Option<String>,
+    /// Episode length, s.
+    #[arg(long)]
+    pub seconds: Option<f64>,
+    /// Do not run the open-loop trot beside the controller.
+    #[arg(long)]
+    pub no_gait: bool,
+    /// Output folder: episodes.csv, summary.json, paths.png.
+    #[arg(long)]
+    pub out: PathBuf,
+}
+
+fn seeds_of(text: &str) -> Result<Vec<u64>> {
+    if text.contains(',') {
+        return text.split(',').map(|s| s.trim().parse::<u64>().with_context(|| format!("seed `{s}` is not a number"))).collect();
+    }
+    let count: u64 = text.trim().parse().with_context(|| format!("--seeds `{text}`: a count or a comma list"))?;
+    Ok((0..count).collect())
+}
+
+pub fn spec_of(args: &EvaluateArgs) -> Result<EvaluateSpec> {
+    let mut spec = match &args.config {
+        Some(path) => EvaluateSpec::load(path)?,
+        None => EvaluateSpec::default(),
+    };
+    if let Some(controller) = args.controller {
+        spec.controller = controller;
+    }
+    if let Some(path) = &args.checkpoint {
+        spec.checkpoint = Some(path.clone());
+        spec.run = None;
+    }
+    if let Some(dir) = &args.run {
+        spec.run = Some(dir.clone());
+        spec.checkpoint = None;
+        spec.iteration = args.iteration;
+    }
+    if let Some(preset) = &args.preset {
+        spec.planner_preset = preset.clone();
+    }
+    for assignment in &args.planner {
+        let (key, value) = assignment.split_once('=').with_context(|| format!("--planner `{assignment}`: expected KEY=VALUE"))?;
+        let value: toml::Value = format!("v = {value}").parse::<toml::Table>().with_context(|| format!("--planner {key}: `{value}` is not a TOML value"))?.remove("v").expect("parsed");
+        spec.planner.get_or_insert_with(toml::Table::new).insert(key.trim().to_string(), value);
+    }
+    if let Some(path) = &args.reward {
+        let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+        spec.reward = toml::from_str(&text).with_context(|| format!("invalid reward spec {}", path.display()))?;
+    }
+    if let Some(cases) = &args.damage {
+        spec.damage = cases.split(';').map(|c| c.trim().parse::<Damage>().map_err(anyhow::Error::from)).collect::<Result<_>>()?;
+    }
+    if let Some(splits) = &args.splits {
+        spec.splits = splits.split(',').map(|s| s.trim().to_string()).collect();
+    }
+    if let Some(path) = &args.damage_sets {
+        spec.damage_sets = path.clone();
+    }
+    if let Some(seeds) = &args.seeds {
+        spec.seeds = seeds_of(seeds)?;
+    }
+    if let Some(seconds) = args.seconds {
+        spec.seconds = seconds;
+    }
+    if args.no_gait {
+        spec.with_gait = false;
+    }
+    Ok(spec)
+}
+
+pub fn run(args: EvaluateArgs) -> Result<()> {
+    let spec = spec_of(&args)?;
+    let evaluation = Evaluation::new(spec)?;
+    let total = evaluation.controllers().len() * evaluation.cases.len() * evaluation.spec.seeds.len();
+    let mut done = 0;
+    let records = evaluation.run(&mut |record| {
+        done += 1;
+        let m = &record.metrics;
+        tracing::info!(
+            controller = record.controller,
+            damage = record.damage,
+            seed = record.seed,
+            falls = m.falls,
+            distance_before_first_fall_m = format!("{:.2}", m.distance_before_first_fall_m),
+            speed_m_s = format!("{:.3}", m.mean_speed_m_s),
+            heading_drift_deg = format!("{:.1}", m.heading_drift_deg),
+            wall_s = format!("{:.1}", record.wall_seconds),
+            "episode {done}/{total}"
+        );
+    })?;
+    let summary = EvaluationSummary {
+        model: evaluation.model.as_ref().map(|(_, label)| label.clone()),
+        cases: summarise(&records),
+        spec: evaluation.spec.clone(),
+        episodes: records,
+    };
+    crate::evaluate::summary::write(&args.out, &summary)?;
+    println!("{}", table(&summary.cases));
+    println!("written to {} (episodes.csv, summary.json, paths.png)", args.out.display());
+    Ok(())
+}

@@ -1,0 +1,15 @@
+//! The yardstick of walking: `hobble evaluate` runs a controller on damage cases x seeds in
+//! process and measures every episode the same way the services' tests and the monitor do.
+//!
+//! - [`metrics`]: per-episode walking metrics from a stream of poses (falls, time to first fall,
+//!   distance before the first fall and in total, speed, heading and lateral drift);
+//! - [`runner`]: the evaluation spec, the controllers (`mpc`, `gait`, `stand`) and the episodes;
+//! - [`summary`]: statistics over seeds, CSV/JSON/PNG and the printed table.
+
+pub mod metrics;
+pub mod runner;
+pub mod summary;
+
+pub use metrics::{Pose, WalkMetrics, WalkTracker};
+pub use runner::{run_episode, ControllerKind, EpisodeRecord, EvaluateSpec, Evaluation};
+pub use summary::{summarise, table, CaseSummary, EvaluationSummary, Spread};

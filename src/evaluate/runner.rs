@@ -1,0 +1,355 @@
+//! `hobble evaluate`'s runs: a controller on damage cases x seeds, episodes of a fixed length in
+//! which a fallen robot is reset and goes on (as in the services), measured by [`WalkTracker`].
+//! In process, no bus; every random choice derives from (seed, case), so a run reproduces.
+
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use anyhow::{bail, Context, Result};
+use serde::{Deserialize, Serialize};
+
+use super::metrics::{Pose, WalkMetrics, WalkTracker};
+use crate::experiment::store::RunFiles;
+use crate::experiment::{Learner, Method, ResolvedConfig};
+use crate::model::{checkpoint, FastEnsemble};
+use crate::plan::{EnsembleParticles, EpisodeModel, MpcPolicy, Objective, PlannerConfig, RewardSpec, StaticModel};
+use crate::sim::{Damage, DamageSets, EnvConfig, Observation, Policy, QuadrupedEnv, TrajectoryPoint, TrotGait, NUM_MOTORS};
+
+/// Which controller drives the robot.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "snake_case")]
+pub enum ControllerKind {
+    /// CEM model-predictive control with a learned model.
+    Mpc,
+    /// The open-loop trot (`TrotGait` defaults): what doing nothing smart gives.
+    Gait,
+    /// The zero action: hold the stand pose.
+    Stand,
+}
+
+impl ControllerKind {
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Mpc => "mpc",
+            Self::Gait => "gait",
+            Self::Stand => "stand",
+        }
+    }
+}
+
+/// An evaluation, as a TOML file (configs/evaluate-*.toml) or flags. Paths are relative to the
+/// working directory. Every key has a default.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct EvaluateSpec {
+    pub controller: ControllerKind,
+    /// The model: a checkpoint file ...
+    pub checkpoint: Option<PathBuf>,
+    /// ... or a training run's folder (its method's model is loaded from `iteration`'s
+    /// checkpoint; default: its last completed iteration).
+    pub run: Option<PathBuf>,
+    pub iteration: Option<usize>,
+    /// Planner preset (`walking`, `realtime-cpu`, `paper`) ...
+    pub planner_preset: String,
+    /// ... with these keys replaced.
+    pub planner: Option<toml::Table>,
+    /// Default: the walking recipe (`RewardSpec::walking`, forward along +x).
+    pub reward: RewardSpec,
+    /// Damage cases in the spec syntax (`none`, `3`, `0,5`, `3:locked`) ...
+    pub damage: Vec<Damage>,
+    /// ... and/or every case of these splits (`train`, `test_single`, `test_pair`) of
+    /// `damage_sets`.
+    pub splits: Vec<String>,
+    pub damage_sets: PathBuf,
+    /// One episode per (case, seed).
+    pub seeds: Vec<u64>,
+    /// Episode length, s of simulated time.
+    pub seconds: f64,
+    /// Also run the open-loop trot on the same cases and seeds (always on in `hobble evaluate`
+    /// for another controller; the flag exists for the trot's own run).
+    pub with_gait: bool,
+    pub env: EnvConfig,
+}
+
+impl Default for EvaluateSpec {
+    fn default() -> Self {
+        Self {
+            controller: ControllerKind::Mpc,
+            checkpoint: None,
+            run: None,
+            iteration: None,
+            planner_preset: "walking".into(),
+            planner: None,
+            reward: RewardSpec::walking(Objective::ForwardVelocity),
+            damage: Vec::new(),
+            splits: Vec::new(),
+            damage_sets: "configs/damage_sets.toml".into(),
+            seeds: vec![0, 1, 2, 3, 4],
+            seconds: 60.0,
+            with_gait: true,
+            env: EnvConfig::default(),
+        }
+    }
+}
+
+/// One damage case: its label and which split it belongs to (`custom` when listed by hand).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Case {
+    pub damage: Damage,
+    pub split: String,
+}
+
+impl EvaluateSpec {
+    pub fn load(path: &Path) -> Result<Self> {
+        let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+        toml::from_str(&text).with_context(|| format!("invalid evaluation spec {}", path.display()))
+    }
+
+    pub fn planner_config(&self) -> Result<PlannerConfig> {
+        PlannerConfig::resolve(Some(&self.planner_preset), self.planner.as_ref()).map_err(anyhow::Error::msg)
+    }
+
+    /// The cases: `damage` first, then the splits' (training cases are labelled `train`); a case
+    /// listed twice is run once. No case at all means the healthy robot.
+    pub fn cases(&self) -> Result<Vec<Case>> {
+        let mut cases: Vec<Case> = Vec::new();
+        // The sets label the cases (train / test_single / test_pair) whenever the file is there.
+        let sets = if self.splits.is_empty() && !self.damage_sets.is_file() { None } else { Some(DamageSets::load(&self.damage_sets)?) };
+        let split_of = |damage: &Damage| -> String {
+            let Some(sets) = &sets else { return "custom".into() };
+            for (name, list) in [("train", &sets.train), ("test_single", &sets.test_single), ("test_pair", &sets.test_pair)] {
+                if list.contains(damage) {
+                    return name.into();
+                }
+            }
+            "custom".into()
+        };
+        let mut push = |damage: Damage, split: String| {
+            if !cases.iter().any(|c| c.damage == damage) {
+                cases.push(Case { damage, split });
+            }
+        };
+        for damage in &self.damage {
+            push(damage.clone(), split_of(damage));
+        }
+        if let Some(sets) = &sets {
+            for split in &self.splits {
+                let list = match split.as_str() {
+                    "train" => &sets.train,
+                    "test_single" => &sets.test_single,
+                    "test_pair" => &sets.test_pair,
+                    other => bail!("unknown split `{other}` (train, test_single, test_pair)"),
+                };
+                for damage in list {
+                    push(damage.clone(), split.clone());
+                }
+            }
+        }
+        if cases.is_empty() {
+            cases.push(Case { damage: Damage::none(), split: "custom".into() });
+        }
+        Ok(cases)
+    }
+
+    pub fn validate(&self) -> Result<()> {
+        if !(self.seconds.is_finite() && self.seconds > 0.0) {
+            bail!("`seconds` must be positive, got {}", self.seconds);
+        }
+        if self.seeds.is_empty() {
+            bail!("`seeds` must list at least one seed");
+        }
+        self.reward.validate().map_err(|e| anyhow::anyhow!("`reward`: {e}"))?;
+        self.planner_config()?;
+        if self.controller == ControllerKind::Mpc && self.checkpoint.is_none() == self.run.is_none() {
+            bail!("the mpc controller needs exactly one of `checkpoint` and `run`");
+        }
+        Ok(())
+    }
+}
+
+/// Makes the model for one episode (fresh adaptive state each time).
+pub type ModelFactory = Box<dyn Fn() -> Box<dyn EpisodeModel>>;
+
+/// Loads the model an evaluation plans with, and says what it is.
+pub fn load_model(spec: &EvaluateSpec) -> Result<(ModelFactory, String)> {
+    if let Some(path) = &spec.checkpoint {
+        let model = checkpoint::load(path).with_context(|| format!("loading checkpoint {}", path.display()))?;
+        let particles: Arc<dyn crate::plan::ParticleModel + Send> = Arc::new(EnsembleParticles::new(FastEnsemble::from_model(&model)));
+        return Ok((Box::new(move || Box::new(StaticModel(particles.clone())) as Box<dyn EpisodeModel>), path.display().to_string()));
+    }
+    let Some(dir) = &spec.run else { bail!("no model: give a checkpoint or a run folder") };
+    if !dir.is_dir() {
+        bail!("run folder {} does not exist", dir.display());
+    }
+    let files = RunFiles::new(dir)?;
+    let text = std::fs::read_to_string(files.config()).with_context(|| format!("reading {}", files.config().display()))?;
+    let config: ResolvedConfig = toml::from_str(&text).with_context(|| format!("parsing {}", files.config().display()))?;
+    let iteration = match spec.iteration {
+        Some(i) => i,
+        None => {
+            let progress = files.read_progress()?.with_context(|| format!("{} holds no finished iteration", dir.display()))?;
+            progress.completed_iterations.checked_sub(1).with_context(|| format!("{} holds no finished iteration", dir.display()))?
+        }
+    };
+    let method: Method = config.method;
+    let mut learner = method.learner(config.model_config(), &config.grbal, &config.rebal, crate::model::StateLayout::quadruped())?;
+    let path = files.checkpoint(iteration);
+    learner.load(&path).with_context(|| format!("loading {}", path.display()))?;
+    let learner: Arc<std::sync::Mutex<Box<dyn Learner>>> = Arc::new(std::sync::Mutex::new(learner));
+    let label = format!("{} ({method}, iteration {iteration})", dir.display());
+    Ok((Box::new(move || learner.lock().unwrap_or_else(|p| p.into_inner()).episode_model()), label))
+}
+
+/// One episode's outcome.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EpisodeRecord {
+    pub controller: String,
+    pub damage: String,
+    pub split: String,
+    pub seed: u64,
+    #[serde(flatten)]
+    pub metrics: WalkMetrics,
+    /// Plans that failed (the robot held the stand pose for that step).
+    pub failed_plans: u64,
+    /// Wall seconds the episode took.
+    pub wall_seconds: f64,
+    /// The torso's path until the first fall, one point per control step.
+    #[serde(skip)]
+    pub path: Vec<TrajectoryPoint>,
+}
+
+struct Stand;
+
+impl Policy for Stand {
+    fn act(&mut self, _: &Observation, _: u64) -> [f64; NUM_MOTORS] {
+        [0.0; NUM_MOTORS]
+    }
+}
+
+pub fn splitmix(seed: u64, salt: u64) -> u64 {
+    let mut z = seed ^ salt.wrapping_mul(0x9e37_79b9_7f4a_7c15);
+    z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+    z ^ (z >> 31)
+}
+
+/// Runs `policy` for `seconds` on `env` (already damaged): a fall resets the robot and the
+/// episode goes on. `act` gets the steps since the last reset, as the gait prior's phase.
+/// Returns the metrics and the path until the first fall.
+pub fn run_episode(env: &mut QuadrupedEnv, policy: &mut dyn Policy, seconds: f64, seed: u64, heading_deg: f64) -> Result<(WalkMetrics, Vec<TrajectoryPoint>)> {
+    let dt = env.control_period();
+    let steps = (seconds / dt).round() as u64;
+    let mut tracker = WalkTracker::new(heading_deg);
+    let mut resets = 0u64;
+    let mut observation = env.reset(seed);
+    policy.reset(seed);
+    let pose = |o: &Observation| Pose { x: o.state[0], y: o.state[1], yaw: o.heading() };
+    tracker.observe(0.0, pose(&observation), false);
+    let point = |t: f64, o: &Observation, reward: f64| TrajectoryPoint { t, x: o.state[0], y: o.state[1], z: o.state[2], reward };
+    let mut path = vec![point(0.0, &observation, 0.0)];
+    let mut since_reset = 0u64;
+    for step in 1..=steps {
+        let action = policy.act(&observation, since_reset);
+        let result = env.step(&action)?;
+        tracker.clamped(result.info.clamped_actions as u64);
+        let t = step as f64 * dt;
+        tracker.observe(t, pose(&result.observation), result.done);
+        // Up to and with the first fall.
+        if tracker.falls() == 0 || (result.done && tracker.falls() == 1) {
+            path.push(point(t, &result.observation, result.reward));
+        }
+        if result.done {
+            resets += 1;
+            let reset_seed = splitmix(seed, resets);
+            observation = env.reset(reset_seed);
+            policy.reset(reset_seed);
+            since_reset = 0;
+            tracker.observe(t, pose(&observation), false);
+        } else {
+            observation = result.observation;
+            since_reset += 1;
+        }
+    }
+    Ok((tracker.metrics(), path))
+}
+
+/// Everything an evaluation needs, loaded once.
+pub struct Evaluation {
+    pub spec: EvaluateSpec,
+    pub cases: Vec<Case>,
+    pub model: Option<(ModelFactory, String)>,
+    pub planner: PlannerConfig,
+}
+
+impl Evaluation {
+    pub fn new(spec: EvaluateSpec) -> Result<Self> {
+        spec.validate()?;
+        let cases = spec.cases()?;
+        let planner = spec.planner_config()?;
+        let model = if spec.controller == ControllerKind::Mpc { Some(load_model(&spec)?) } else { None };
+        Ok(Self { spec, cases, model, planner })
+    }
+
+    /// The controllers run: the chosen one, then the trot beside it.
+    pub fn controllers(&self) -> Vec<ControllerKind> {
+        let mut out = vec![self.spec.controller];
+        if self.spec.with_gait && self.spec.controller != ControllerKind::Gait {
+            out.push(ControllerKind::Gait);
+        }
+        out
+    }
+
+    /// Runs one episode of `controller` on case `case` with `seed`.
+    pub fn episode(&self, controller: ControllerKind, case: usize, seed: u64) -> Result<EpisodeRecord> {
+        let began = std::time::Instant::now();
+        let Case { damage, split } = &self.cases[case];
+        let mut env = QuadrupedEnv::new(self.spec.env.clone())?;
+        env.set_damage(damage.clone());
+        let dt = env.control_period();
+        let episode_seed = splitmix(seed, 1 + case as u64);
+        let heading = self.spec.reward.heading_deg();
+        let (metrics, path, failed_plans) = match controller {
+            ControllerKind::Mpc => {
+                let (factory, _) = self.model.as_ref().context("no model loaded for the mpc controller")?;
+                let mut planner = self.planner.clone();
+                planner.seed = splitmix(episode_seed, 7);
+                let mut policy = MpcPolicy::adaptive(planner, factory(), &self.spec.reward, dt)?;
+                let (metrics, path) = run_episode(&mut env, &mut policy, self.spec.seconds, episode_seed, heading)?;
+                (metrics, path, policy.failed_plans)
+            }
+            ControllerKind::Gait => {
+                let (metrics, path) = run_episode(&mut env, &mut TrotGait { control_period: dt, ..TrotGait::default() }, self.spec.seconds, episode_seed, heading)?;
+                (metrics, path, 0)
+            }
+            ControllerKind::Stand => {
+                let (metrics, path) = run_episode(&mut env, &mut Stand, self.spec.seconds, episode_seed, heading)?;
+                (metrics, path, 0)
+            }
+        };
+        Ok(EpisodeRecord {
+            controller: controller.name().into(),
+            damage: damage.to_string(),
+            split: split.clone(),
+            seed,
+            metrics,
+            failed_plans,
+            wall_seconds: began.elapsed().as_secs_f64(),
+            path,
+        })
+    }
+
+    /// Every controller x case x seed, in that order; `on_episode` sees each as it finishes.
+    pub fn run(&self, on_episode: &mut dyn FnMut(&EpisodeRecord)) -> Result<Vec<EpisodeRecord>> {
+        let mut records = Vec::new();
+        for controller in self.controllers() {
+            for case in 0..self.cases.len() {
+                for &seed in &self.spec.seeds {
+                    let record = self.episode(controller, case, seed)?;
+                    on_episode(&record);
+                    records.push(record);
+                }
+            }
+        }
+        Ok(records)
+    }
+}

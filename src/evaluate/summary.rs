@@ -1,0 +1,196 @@
+//! What `hobble evaluate` writes: `episodes.csv` (one row per episode), `summary.json` (the spec,
+//! per-case statistics over seeds, every episode) and `paths.png`; and the table it prints.
+
+use std::path::Path;
+
+use anyhow::{Context, Result};
+use serde::{Deserialize, Serialize};
+
+use super::runner::{EpisodeRecord, EvaluateSpec};
+use crate::atomic_file;
+use crate::report::plot::{plot_ground_panels, PathSeries};
+
+/// Mean, standard deviation (n - 1), min and max of one metric over seeds.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct Spread {
+    pub mean: f64,
+    pub sd: f64,
+    pub min: f64,
+    pub max: f64,
+}
+
+impl Spread {
+    pub fn of(values: &[f64]) -> Self {
+        let n = values.len().max(1) as f64;
+        let mean = values.iter().sum::<f64>() / n;
+        let sd = if values.len() > 1 { (values.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / (n - 1.0)).sqrt() } else { 0.0 };
+        let min = values.iter().copied().fold(f64::INFINITY, f64::min);
+        let max = values.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+        Self { mean, sd, min, max }
+    }
+}
+
+/// One controller on one damage case, over its seeds.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct CaseSummary {
+    pub controller: String,
+    pub damage: String,
+    pub split: String,
+    pub episodes: usize,
+    /// Episodes in which the robot never fell.
+    pub episodes_without_fall: usize,
+    pub falls_per_minute: Spread,
+    /// Censored at the episode length for episodes without a fall.
+    pub time_to_first_fall_s: Spread,
+    pub distance_before_first_fall_m: Spread,
+    pub distance_total_m: Spread,
+    pub mean_speed_m_s: Spread,
+    pub heading_drift_deg: Spread,
+    pub abs_heading_drift_deg_per_min: Spread,
+    pub lateral_drift_m: Spread,
+    pub clamped_actions: Spread,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct EvaluationSummary {
+    pub spec: EvaluateSpec,
+    pub model: Option<String>,
+    pub cases: Vec<CaseSummary>,
+    pub episodes: Vec<EpisodeRecord>,
+}
+
+pub fn summarise(records: &[EpisodeRecord]) -> Vec<CaseSummary> {
+    // Grouped by (controller, damage), in the order the records came.
+    let mut groups: Vec<((&str, &str), Vec<&EpisodeRecord>)> = Vec::new();
+    for record in records {
+        let key = (record.controller.as_str(), record.damage.as_str());
+        match groups.iter_mut().find(|(k, _)| *k == key) {
+            Some((_, episodes)) => episodes.push(record),
+            None => groups.push((key, vec![record])),
+        }
+    }
+    groups
+        .into_iter()
+        .map(|(_, episodes)| {
+            let spread = |f: &dyn Fn(&EpisodeRecord) -> f64| Spread::of(&episodes.iter().map(|e| f(e)).collect::<Vec<_>>());
+            let first = episodes[0];
+            CaseSummary {
+                controller: first.controller.clone(),
+                damage: first.damage.clone(),
+                split: first.split.clone(),
+                episodes: episodes.len(),
+                episodes_without_fall: episodes.iter().filter(|e| e.metrics.falls == 0).count(),
+                falls_per_minute: spread(&|e| e.metrics.falls_per_minute),
+                time_to_first_fall_s: spread(&|e| e.metrics.time_to_first_fall_s.unwrap_or(e.metrics.seconds)),
+                distance_before_first_fall_m: spread(&|e| e.metrics.distance_before_first_fall_m),
+                distance_total_m: spread(&|e| e.metrics.distance_total_m),
+                mean_speed_m_s: spread(&|e| e.metrics.mean_speed_m_s),
+                heading_drift_deg: spread(&|e| e.metrics.heading_drift_deg),
+                abs_heading_drift_deg_per_min: spread(&|e| e.metrics.heading_drift_deg_per_min),
+                lateral_drift_m: spread(&|e| e.metrics.lateral_drift_m),
+                clamped_actions: spread(&|e| e.metrics.clamped_actions as f64),
+            }
+        })
+        .collect()
+}
+
+/// A Markdown table: one row per controller and case, mean ± sd over seeds (min-max for falls).
+pub fn table(cases: &[CaseSummary]) -> String {
+    let mut out = String::from(
+        "| controller | damage | split | no-fall eps | falls/min | first fall s | dist. before 1st fall m | speed m/s | heading drift ° | |drift| °/min | lateral m |\n|---|---|---|---|---|---|---|---|---|---|---|\n",
+    );
+    let pm = |s: &Spread, digits: usize| format!("{:.*} ± {:.*}", digits, s.mean, digits, s.sd);
+    for c in cases {
+        out.push_str(&format!(
+            "| {} | {} | {} | {}/{} | {:.1} ({:.1}-{:.1}) | {} | {} | {} | {} | {} | {} |\n",
+            c.controller,
+            c.damage,
+            c.split,
+            c.episodes_without_fall,
+            c.episodes,
+            c.falls_per_minute.mean,
+            c.falls_per_minute.min,
+            c.falls_per_minute.max,
+            pm(&c.time_to_first_fall_s, 1),
+            pm(&c.distance_before_first_fall_m, 2),
+            pm(&c.mean_speed_m_s, 3),
+            pm(&c.heading_drift_deg, 1),
+            pm(&c.abs_heading_drift_deg_per_min, 1),
+            pm(&c.lateral_drift_m, 2),
+        ));
+    }
+    out
+}
+
+/// Writes episodes.csv, summary.json and paths.png into `dir`.
+pub fn write(dir: &Path, summary: &EvaluationSummary) -> Result<()> {
+    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    let mut csv = csv::Writer::from_writer(Vec::new());
+    for record in &summary.episodes {
+        let m = &record.metrics;
+        csv.serialize(EpisodeRow {
+            controller: &record.controller,
+            damage: &record.damage,
+            split: &record.split,
+            seed: record.seed,
+            seconds: m.seconds,
+            falls: m.falls,
+            falls_per_minute: m.falls_per_minute,
+            time_to_first_fall_s: m.time_to_first_fall_s,
+            distance_before_first_fall_m: m.distance_before_first_fall_m,
+            distance_total_m: m.distance_total_m,
+            mean_speed_m_s: m.mean_speed_m_s,
+            heading_drift_deg: m.heading_drift_deg,
+            heading_drift_deg_per_min: m.heading_drift_deg_per_min,
+            lateral_drift_m: m.lateral_drift_m,
+            clamped_actions: m.clamped_actions,
+            failed_plans: record.failed_plans,
+            wall_seconds: record.wall_seconds,
+        })?;
+    }
+    atomic_file::write(&dir.join("episodes.csv"), &csv.into_inner()?)?;
+    atomic_file::write(&dir.join("summary.json"), serde_json::to_string_pretty(summary)?.as_bytes())?;
+    plot_paths(&dir.join("paths.png"), summary)?;
+    Ok(())
+}
+
+#[derive(Serialize)]
+struct EpisodeRow<'a> {
+    controller: &'a str,
+    damage: &'a str,
+    split: &'a str,
+    seed: u64,
+    seconds: f64,
+    falls: u32,
+    falls_per_minute: f64,
+    time_to_first_fall_s: Option<f64>,
+    distance_before_first_fall_m: f64,
+    distance_total_m: f64,
+    mean_speed_m_s: f64,
+    heading_drift_deg: f64,
+    heading_drift_deg_per_min: f64,
+    lateral_drift_m: f64,
+    clamped_actions: u64,
+    failed_plans: u64,
+    wall_seconds: f64,
+}
+
+/// One panel per controller: each case's path up to its first fall, for the first seed.
+fn plot_paths(path: &Path, summary: &EvaluationSummary) -> Result<()> {
+    let Some(&seed) = summary.spec.seeds.first() else { return Ok(()) };
+    let mut panels: Vec<(String, Vec<PathSeries>)> = Vec::new();
+    for record in summary.episodes.iter().filter(|r| r.seed == seed) {
+        let title = format!("{} (seed {seed}, until the first fall)", record.controller);
+        let panel = match panels.iter_mut().position(|(t, _)| *t == title) {
+            Some(i) => &mut panels[i].1,
+            None => {
+                panels.push((title, Vec::new()));
+                &mut panels.last_mut().expect("just pushed").1
+            }
+        };
+        let fell = record.metrics.time_to_first_fall_s.map_or(String::new(), |t| format!(", fell at {t:.1} s"));
+        panel.push(PathSeries { label: format!("{}{fell}", record.damage), points: record.path.iter().map(|p| (p.x, p.y)).collect(), emphasised: record.damage == "none" });
+    }
+    let width = 700 * panels.len().max(1) as u32;
+    plot_ground_panels(path, &panels, (width, 700)).with_context(|| format!("drawing {}", path.display()))
+}
