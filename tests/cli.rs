@@ -64,3 +64,49 @@ fn bad_input_is_refused_with_a_clear_message() {
     assert!(!output.status.success());
     assert!(String::from_utf8_lossy(&output.stderr).contains("frame_skp"));
 }
+
+#[test]
+fn evaluate_measures_each_episode_writes_its_files_and_report_redraws_them() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("eval");
+    // The shipped model on the healthy robot and one unseen dead motor, 4 s, 2 seeds: the trot
+    // runs beside it on the same cases.
+    let checkpoint = concat!(env!("CARGO_MANIFEST_DIR"), "/assets/models/quadruped-pe.safetensors");
+    let damage_sets = concat!(env!("CARGO_MANIFEST_DIR"), "/configs/damage_sets.toml");
+    let output = hobble()
+        .args(["evaluate", "--checkpoint", checkpoint, "--damage-sets", damage_sets, "--damage", "none;6", "--seeds", "2", "--seconds", "4", "--out"])
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(output.status.success(), "{}", String::from_utf8_lossy(&output.stderr));
+    let stdout = String::from_utf8_lossy(&output.stdout);
+    assert!(stdout.contains("| mpc | none | train |") && stdout.contains("| gait | 6:dead | test_single |"), "{stdout}");
+    let episodes = std::fs::read_to_string(out.join("episodes.csv")).unwrap();
+    let header = episodes.lines().next().unwrap();
+    for column in ["falls", "falls_per_minute", "time_to_first_fall_s", "distance_before_first_fall_m", "distance_total_m", "mean_speed_m_s", "heading_drift_deg", "lateral_drift_m", "clamped_actions"] {
+        assert!(header.split(',').any(|c| c == column), "episodes.csv lacks {column}: {header}");
+    }
+    assert_eq!(episodes.lines().count(), 1 + 2 * 2 * 2, "controllers x cases x seeds");
+    let summary: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
+    let cases = summary["cases"].as_array().unwrap();
+    assert_eq!(cases.len(), 4);
+    let healthy_trot = cases.iter().find(|c| c["controller"] == "gait" && c["damage"] == "none").unwrap();
+    // The trot walks ~0.48 m/s and never falls when healthy (60 s episodes: 29 m).
+    assert_eq!(healthy_trot["episodes_without_fall"], 2);
+    assert!(healthy_trot["distance_before_first_fall_m"]["mean"].as_f64().unwrap() > 1.4, "{healthy_trot}");
+    assert_eq!(&std::fs::read(out.join("paths.png")).unwrap()[1..4], b"PNG");
+
+    // `hobble report` redraws the table and the paths from the written files alone.
+    std::fs::remove_file(out.join("paths.png")).unwrap();
+    std::fs::remove_file(out.join("table.md")).unwrap();
+    let report = hobble().arg("report").arg(&out).output().unwrap();
+    assert!(report.status.success(), "{}", String::from_utf8_lossy(&report.stderr));
+    assert!(std::fs::read_to_string(out.join("table.md")).unwrap().contains("| gait | 6:dead |"));
+    assert_eq!(&std::fs::read(out.join("paths.png")).unwrap()[1..4], b"PNG");
+
+    // Bad input: an unknown split, an mpc run without a model.
+    let output = hobble().args(["evaluate", "--controller", "gait", "--splits", "holdout", "--damage-sets", damage_sets, "--out"]).arg(&out).output().unwrap();
+    assert!(!output.status.success() && String::from_utf8_lossy(&output.stderr).contains("unknown split `holdout`"));
+    let output = hobble().args(["evaluate", "--out"]).arg(&out).output().unwrap();
+    assert!(!output.status.success() && String::from_utf8_lossy(&output.stderr).contains("exactly one of `checkpoint` and `run`"));
+}

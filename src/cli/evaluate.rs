@@ -2,7 +2,9 @@ use std::path::PathBuf;
 
 use anyhow::{Context, Result};
 
-use crate::evaluate::{summarise, table, ControllerKind, EvaluateSpec, Evaluation, EvaluationSummary};
+use crate::evaluate::{
+    summarise, table, ControllerKind, EvaluateSpec, Evaluation, EvaluationSummary,
+};
 use crate::sim::Damage;
 
 #[derive(Debug, clap::Args)]
@@ -54,9 +56,19 @@ pub struct EvaluateArgs {
 
 fn seeds_of(text: &str) -> Result<Vec<u64>> {
     if text.contains(',') {
-        return text.split(',').map(|s| s.trim().parse::<u64>().with_context(|| format!("seed `{s}` is not a number"))).collect();
+        return text
+            .split(',')
+            .map(|s| {
+                s.trim()
+                    .parse::<u64>()
+                    .with_context(|| format!("seed `{s}` is not a number"))
+            })
+            .collect();
     }
-    let count: u64 = text.trim().parse().with_context(|| format!("--seeds `{text}`: a count or a comma list"))?;
+    let count: u64 = text
+        .trim()
+        .parse()
+        .with_context(|| format!("--seeds `{text}`: a count or a comma list"))?;
     Ok((0..count).collect())
 }
 
@@ -81,16 +93,29 @@ pub fn spec_of(args: &EvaluateArgs) -> Result<EvaluateSpec> {
         spec.planner_preset = preset.clone();
     }
     for assignment in &args.planner {
-        let (key, value) = assignment.split_once('=').with_context(|| format!("--planner `{assignment}`: expected KEY=VALUE"))?;
-        let value: toml::Value = format!("v = {value}").parse::<toml::Table>().with_context(|| format!("--planner {key}: `{value}` is not a TOML value"))?.remove("v").expect("parsed");
-        spec.planner.get_or_insert_with(toml::Table::new).insert(key.trim().to_string(), value);
+        let (key, value) = assignment
+            .split_once('=')
+            .with_context(|| format!("--planner `{assignment}`: expected KEY=VALUE"))?;
+        let value: toml::Value = format!("v = {value}")
+            .parse::<toml::Table>()
+            .with_context(|| format!("--planner {key}: `{value}` is not a TOML value"))?
+            .remove("v")
+            .expect("parsed");
+        spec.planner
+            .get_or_insert_with(toml::Table::new)
+            .insert(key.trim().to_string(), value);
     }
     if let Some(path) = &args.reward {
-        let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
-        spec.reward = toml::from_str(&text).with_context(|| format!("invalid reward spec {}", path.display()))?;
+        let text =
+            std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+        spec.reward = toml::from_str(&text)
+            .with_context(|| format!("invalid reward spec {}", path.display()))?;
     }
     if let Some(cases) = &args.damage {
-        spec.damage = cases.split(';').map(|c| c.trim().parse::<Damage>().map_err(anyhow::Error::from)).collect::<Result<_>>()?;
+        spec.damage = cases
+            .split(';')
+            .map(|c| c.trim().parse::<Damage>().map_err(anyhow::Error::from))
+            .collect::<Result<_>>()?;
     }
     if let Some(splits) = &args.splits {
         spec.splits = splits.split(',').map(|s| s.trim().to_string()).collect();
@@ -113,7 +138,8 @@ pub fn spec_of(args: &EvaluateArgs) -> Result<EvaluateSpec> {
 pub fn run(args: EvaluateArgs) -> Result<()> {
     let spec = spec_of(&args)?;
     let evaluation = Evaluation::new(spec)?;
-    let total = evaluation.controllers().len() * evaluation.cases.len() * evaluation.spec.seeds.len();
+    let total =
+        evaluation.controllers().len() * evaluation.cases.len() * evaluation.spec.seeds.len();
     let mut done = 0;
     let records = evaluation.run(&mut |record| {
         done += 1;
@@ -138,6 +164,9 @@ pub fn run(args: EvaluateArgs) -> Result<()> {
     };
     crate::evaluate::summary::write(&args.out, &summary)?;
     println!("{}", table(&summary.cases));
-    println!("written to {} (episodes.csv, summary.json, paths.png)", args.out.display());
+    println!(
+        "written to {} (episodes.csv, summary.json, paths.png)",
+        args.out.display()
+    );
     Ok(())
 }

@@ -35,7 +35,7 @@ pub struct ExperimentArgs {
 
 #[derive(Debug, clap::Args)]
 pub struct ReportArgs {
-    /// A folder written by `hobble experiment`.
+    /// A folder written by `hobble experiment` or `hobble evaluate`.
     pub dir: PathBuf,
 }
 
@@ -93,8 +93,12 @@ pub fn run_experiment(args: ExperimentArgs) -> Result<()> {
 }
 
 pub fn run_report(args: ReportArgs) -> Result<()> {
-    let report = crate::report::experiment::write_report(&args.dir)?;
-    for file in &report.files {
+    let files = if crate::evaluate::summary::is_evaluation(&args.dir) {
+        crate::evaluate::summary::redraw(&args.dir)?
+    } else {
+        crate::report::experiment::write_report(&args.dir)?.files
+    };
+    for file in &files {
         println!("{}", args.dir.join(file).display());
     }
     Ok(())

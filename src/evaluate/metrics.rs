@@ -106,7 +106,14 @@ impl WalkTracker {
         let began = *self.started_at.get_or_insert(t);
         self.now = t;
         match &mut self.segment {
-            None => self.segment = Some(Segment { start: pose, started_at: t, latest: pose, unwrapped_yaw: pose.yaw }),
+            None => {
+                self.segment = Some(Segment {
+                    start: pose,
+                    started_at: t,
+                    latest: pose,
+                    unwrapped_yaw: pose.yaw,
+                })
+            }
             Some(segment) => {
                 segment.unwrapped_yaw += wrap(pose.yaw - segment.latest.yaw);
                 segment.latest = pose;
@@ -115,7 +122,11 @@ impl WalkTracker {
         if fallen {
             self.falls += 1;
             self.first_fall.get_or_insert(t - began);
-            let figures = self.segment.take().map(|segment| self.figures(&segment)).unwrap_or_default();
+            let figures = self
+                .segment
+                .take()
+                .map(|segment| self.figures(&segment))
+                .unwrap_or_default();
             self.finished_distance += figures.distance;
             self.first_segment.get_or_insert(figures);
         }
@@ -139,17 +150,22 @@ impl WalkTracker {
 
     /// Progress along the heading of the segment under way, m (0 right after a reset).
     pub fn segment_distance(&self) -> f64 {
-        self.segment.map_or(0.0, |segment| self.figures(&segment).distance)
+        self.segment
+            .map_or(0.0, |segment| self.figures(&segment).distance)
     }
 
     fn figures(&self, segment: &Segment) -> SegmentFigures {
-        let (dx, dy) = (segment.latest.x - segment.start.x, segment.latest.y - segment.start.y);
+        let (dx, dy) = (
+            segment.latest.x - segment.start.x,
+            segment.latest.y - segment.start.y,
+        );
         // Heading error from the commanded heading: the start's error (wrapped) plus the turn
         // made since (unwrapped).
         let start_error = wrap(segment.start.yaw - self.heading);
         SegmentFigures {
             distance: dx * self.direction.0 + dy * self.direction.1,
-            heading_drift_deg: (start_error + segment.unwrapped_yaw - segment.start.yaw).to_degrees(),
+            heading_drift_deg: (start_error + segment.unwrapped_yaw - segment.start.yaw)
+                .to_degrees(),
             lateral: -dx * self.direction.1 + dy * self.direction.0,
             seconds: self.now - segment.started_at,
         }
@@ -182,7 +198,11 @@ mod tests {
     use super::*;
 
     fn pose(x: f64, y: f64, yaw_deg: f64) -> Pose {
-        Pose { x, y, yaw: yaw_deg.to_radians() }
+        Pose {
+            x,
+            y,
+            yaw: yaw_deg.to_radians(),
+        }
     }
 
     #[test]
@@ -195,7 +215,10 @@ mod tests {
         let m = tracker.metrics();
         assert_eq!((m.falls, m.time_to_first_fall_s), (0, None));
         assert!((m.seconds - 10.0).abs() < 1e-9);
-        assert!((m.distance_before_first_fall_m - 4.0).abs() < 1e-9 && (m.distance_total_m - 4.0).abs() < 1e-9);
+        assert!(
+            (m.distance_before_first_fall_m - 4.0).abs() < 1e-9
+                && (m.distance_total_m - 4.0).abs() < 1e-9
+        );
         assert!((m.mean_speed_m_s - 0.4).abs() < 1e-9);
         assert!((m.heading_drift_deg - 5.0).abs() < 1e-9);
         assert!((m.heading_drift_deg_per_min - 30.0).abs() < 1e-9);
@@ -231,7 +254,10 @@ mod tests {
         }
         let m = tracker.metrics();
         assert!((m.distance_before_first_fall_m - 1.0).abs() < 1e-9);
-        assert!((m.lateral_drift_m + 0.2).abs() < 1e-9, "moving +x is to the right of +y: {m:?}");
+        assert!(
+            (m.lateral_drift_m + 0.2).abs() < 1e-9,
+            "moving +x is to the right of +y: {m:?}"
+        );
         assert!((m.heading_drift_deg - 540.0).abs() < 1e-6, "{m:?}");
     }
 }

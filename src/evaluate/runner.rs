@@ -12,8 +12,13 @@ use super::metrics::{Pose, WalkMetrics, WalkTracker};
 use crate::experiment::store::RunFiles;
 use crate::experiment::{Learner, Method, ResolvedConfig};
 use crate::model::{checkpoint, FastEnsemble};
-use crate::plan::{EnsembleParticles, EpisodeModel, MpcPolicy, Objective, PlannerConfig, RewardSpec, StaticModel};
-use crate::sim::{Damage, DamageSets, EnvConfig, Observation, Policy, QuadrupedEnv, TrajectoryPoint, TrotGait, NUM_MOTORS};
+use crate::plan::{
+    EnsembleParticles, EpisodeModel, MpcPolicy, Objective, PlannerConfig, RewardSpec, StaticModel,
+};
+use crate::sim::{
+    Damage, DamageSets, EnvConfig, Observation, Policy, QuadrupedEnv, TrajectoryPoint, TrotGait,
+    NUM_MOTORS,
+};
 
 /// Which controller drives the robot.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
@@ -101,12 +106,14 @@ pub struct Case {
 
 impl EvaluateSpec {
     pub fn load(path: &Path) -> Result<Self> {
-        let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+        let text =
+            std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
         toml::from_str(&text).with_context(|| format!("invalid evaluation spec {}", path.display()))
     }
 
     pub fn planner_config(&self) -> Result<PlannerConfig> {
-        PlannerConfig::resolve(Some(&self.planner_preset), self.planner.as_ref()).map_err(anyhow::Error::msg)
+        PlannerConfig::resolve(Some(&self.planner_preset), self.planner.as_ref())
+            .map_err(anyhow::Error::msg)
     }
 
     /// The cases: `damage` first, then the splits' (training cases are labelled `train`); a case
@@ -114,10 +121,20 @@ impl EvaluateSpec {
     pub fn cases(&self) -> Result<Vec<Case>> {
         let mut cases: Vec<Case> = Vec::new();
         // The sets label the cases (train / test_single / test_pair) whenever the file is there.
-        let sets = if self.splits.is_empty() && !self.damage_sets.is_file() { None } else { Some(DamageSets::load(&self.damage_sets)?) };
+        let sets = if self.splits.is_empty() && !self.damage_sets.is_file() {
+            None
+        } else {
+            Some(DamageSets::load(&self.damage_sets)?)
+        };
         let split_of = |damage: &Damage| -> String {
-            let Some(sets) = &sets else { return "custom".into() };
-            for (name, list) in [("train", &sets.train), ("test_single", &sets.test_single), ("test_pair", &sets.test_pair)] {
+            let Some(sets) = &sets else {
+                return "custom".into();
+            };
+            for (name, list) in [
+                ("train", &sets.train),
+                ("test_single", &sets.test_single),
+                ("test_pair", &sets.test_pair),
+            ] {
                 if list.contains(damage) {
                     return name.into();
                 }
@@ -146,7 +163,10 @@ impl EvaluateSpec {
             }
         }
         if cases.is_empty() {
-            cases.push(Case { damage: Damage::none(), split: "custom".into() });
+            cases.push(Case {
+                damage: Damage::none(),
+                split: "custom".into(),
+            });
         }
         Ok(cases)
     }
@@ -158,9 +178,12 @@ impl EvaluateSpec {
         if self.seeds.is_empty() {
             bail!("`seeds` must list at least one seed");
         }
-        self.reward.validate().map_err(|e| anyhow::anyhow!("`reward`: {e}"))?;
+        self.reward
+            .validate()
+            .map_err(|e| anyhow::anyhow!("`reward`: {e}"))?;
         self.planner_config()?;
-        if self.controller == ControllerKind::Mpc && self.checkpoint.is_none() == self.run.is_none() {
+        if self.controller == ControllerKind::Mpc && self.checkpoint.is_none() == self.run.is_none()
+        {
             bail!("the mpc controller needs exactly one of `checkpoint` and `run`");
         }
         Ok(())
@@ -173,31 +196,60 @@ pub type ModelFactory = Box<dyn Fn() -> Box<dyn EpisodeModel>>;
 /// Loads the model an evaluation plans with, and says what it is.
 pub fn load_model(spec: &EvaluateSpec) -> Result<(ModelFactory, String)> {
     if let Some(path) = &spec.checkpoint {
-        let model = checkpoint::load(path).with_context(|| format!("loading checkpoint {}", path.display()))?;
-        let particles: Arc<dyn crate::plan::ParticleModel + Send> = Arc::new(EnsembleParticles::new(FastEnsemble::from_model(&model)));
-        return Ok((Box::new(move || Box::new(StaticModel(particles.clone())) as Box<dyn EpisodeModel>), path.display().to_string()));
+        let model = checkpoint::load(path)
+            .with_context(|| format!("loading checkpoint {}", path.display()))?;
+        let particles: Arc<dyn crate::plan::ParticleModel + Send> =
+            Arc::new(EnsembleParticles::new(FastEnsemble::from_model(&model)));
+        return Ok((
+            Box::new(move || Box::new(StaticModel(particles.clone())) as Box<dyn EpisodeModel>),
+            path.display().to_string(),
+        ));
     }
-    let Some(dir) = &spec.run else { bail!("no model: give a checkpoint or a run folder") };
+    let Some(dir) = &spec.run else {
+        bail!("no model: give a checkpoint or a run folder")
+    };
     if !dir.is_dir() {
         bail!("run folder {} does not exist", dir.display());
     }
     let files = RunFiles::new(dir)?;
-    let text = std::fs::read_to_string(files.config()).with_context(|| format!("reading {}", files.config().display()))?;
-    let config: ResolvedConfig = toml::from_str(&text).with_context(|| format!("parsing {}", files.config().display()))?;
+    let text = std::fs::read_to_string(files.config())
+        .with_context(|| format!("reading {}", files.config().display()))?;
+    let config: ResolvedConfig =
+        toml::from_str(&text).with_context(|| format!("parsing {}", files.config().display()))?;
     let iteration = match spec.iteration {
         Some(i) => i,
         None => {
-            let progress = files.read_progress()?.with_context(|| format!("{} holds no finished iteration", dir.display()))?;
-            progress.completed_iterations.checked_sub(1).with_context(|| format!("{} holds no finished iteration", dir.display()))?
+            let progress = files
+                .read_progress()?
+                .with_context(|| format!("{} holds no finished iteration", dir.display()))?;
+            progress
+                .completed_iterations
+                .checked_sub(1)
+                .with_context(|| format!("{} holds no finished iteration", dir.display()))?
         }
     };
     let method: Method = config.method;
-    let mut learner = method.learner(config.model_config(), &config.grbal, &config.rebal, crate::model::StateLayout::quadruped())?;
+    let mut learner = method.learner(
+        config.model_config(),
+        &config.grbal,
+        &config.rebal,
+        crate::model::StateLayout::quadruped(),
+    )?;
     let path = files.checkpoint(iteration);
-    learner.load(&path).with_context(|| format!("loading {}", path.display()))?;
+    learner
+        .load(&path)
+        .with_context(|| format!("loading {}", path.display()))?;
     let learner: Arc<std::sync::Mutex<Box<dyn Learner>>> = Arc::new(std::sync::Mutex::new(learner));
     let label = format!("{} ({method}, iteration {iteration})", dir.display());
-    Ok((Box::new(move || learner.lock().unwrap_or_else(|p| p.into_inner()).episode_model()), label))
+    Ok((
+        Box::new(move || {
+            learner
+                .lock()
+                .unwrap_or_else(|p| p.into_inner())
+                .episode_model()
+        }),
+        label,
+    ))
 }
 
 /// One episode's outcome.
@@ -236,16 +288,32 @@ pub fn splitmix(seed: u64, salt: u64) -> u64 {
 /// Runs `policy` for `seconds` on `env` (already damaged): a fall resets the robot and the
 /// episode goes on. `act` gets the steps since the last reset, as the gait prior's phase.
 /// Returns the metrics and the path until the first fall.
-pub fn run_episode(env: &mut QuadrupedEnv, policy: &mut dyn Policy, seconds: f64, seed: u64, heading_deg: f64) -> Result<(WalkMetrics, Vec<TrajectoryPoint>)> {
+pub fn run_episode(
+    env: &mut QuadrupedEnv,
+    policy: &mut dyn Policy,
+    seconds: f64,
+    seed: u64,
+    heading_deg: f64,
+) -> Result<(WalkMetrics, Vec<TrajectoryPoint>)> {
     let dt = env.control_period();
     let steps = (seconds / dt).round() as u64;
     let mut tracker = WalkTracker::new(heading_deg);
     let mut resets = 0u64;
     let mut observation = env.reset(seed);
     policy.reset(seed);
-    let pose = |o: &Observation| Pose { x: o.state[0], y: o.state[1], yaw: o.heading() };
+    let pose = |o: &Observation| Pose {
+        x: o.state[0],
+        y: o.state[1],
+        yaw: o.heading(),
+    };
     tracker.observe(0.0, pose(&observation), false);
-    let point = |t: f64, o: &Observation, reward: f64| TrajectoryPoint { t, x: o.state[0], y: o.state[1], z: o.state[2], reward };
+    let point = |t: f64, o: &Observation, reward: f64| TrajectoryPoint {
+        t,
+        x: o.state[0],
+        y: o.state[1],
+        z: o.state[2],
+        reward,
+    };
     let mut path = vec![point(0.0, &observation, 0.0)];
     let mut since_reset = 0u64;
     for step in 1..=steps {
@@ -286,8 +354,17 @@ impl Evaluation {
         spec.validate()?;
         let cases = spec.cases()?;
         let planner = spec.planner_config()?;
-        let model = if spec.controller == ControllerKind::Mpc { Some(load_model(&spec)?) } else { None };
-        Ok(Self { spec, cases, model, planner })
+        let model = if spec.controller == ControllerKind::Mpc {
+            Some(load_model(&spec)?)
+        } else {
+            None
+        };
+        Ok(Self {
+            spec,
+            cases,
+            model,
+            planner,
+        })
     }
 
     /// The controllers run: the chosen one, then the trot beside it.
@@ -300,7 +377,12 @@ impl Evaluation {
     }
 
     /// Runs one episode of `controller` on case `case` with `seed`.
-    pub fn episode(&self, controller: ControllerKind, case: usize, seed: u64) -> Result<EpisodeRecord> {
+    pub fn episode(
+        &self,
+        controller: ControllerKind,
+        case: usize,
+        seed: u64,
+    ) -> Result<EpisodeRecord> {
         let began = std::time::Instant::now();
         let Case { damage, split } = &self.cases[case];
         let mut env = QuadrupedEnv::new(self.spec.env.clone())?;
@@ -310,19 +392,43 @@ impl Evaluation {
         let heading = self.spec.reward.heading_deg();
         let (metrics, path, failed_plans) = match controller {
             ControllerKind::Mpc => {
-                let (factory, _) = self.model.as_ref().context("no model loaded for the mpc controller")?;
+                let (factory, _) = self
+                    .model
+                    .as_ref()
+                    .context("no model loaded for the mpc controller")?;
                 let mut planner = self.planner.clone();
                 planner.seed = splitmix(episode_seed, 7);
                 let mut policy = MpcPolicy::adaptive(planner, factory(), &self.spec.reward, dt)?;
-                let (metrics, path) = run_episode(&mut env, &mut policy, self.spec.seconds, episode_seed, heading)?;
+                let (metrics, path) = run_episode(
+                    &mut env,
+                    &mut policy,
+                    self.spec.seconds,
+                    episode_seed,
+                    heading,
+                )?;
                 (metrics, path, policy.failed_plans)
             }
             ControllerKind::Gait => {
-                let (metrics, path) = run_episode(&mut env, &mut TrotGait { control_period: dt, ..TrotGait::default() }, self.spec.seconds, episode_seed, heading)?;
+                let (metrics, path) = run_episode(
+                    &mut env,
+                    &mut TrotGait {
+                        control_period: dt,
+                        ..TrotGait::default()
+                    },
+                    self.spec.seconds,
+                    episode_seed,
+                    heading,
+                )?;
                 (metrics, path, 0)
             }
             ControllerKind::Stand => {
-                let (metrics, path) = run_episode(&mut env, &mut Stand, self.spec.seconds, episode_seed, heading)?;
+                let (metrics, path) = run_episode(
+                    &mut env,
+                    &mut Stand,
+                    self.spec.seconds,
+                    episode_seed,
+                    heading,
+                )?;
                 (metrics, path, 0)
             }
         };

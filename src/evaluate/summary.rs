@@ -9,6 +9,7 @@ use serde::{Deserialize, Serialize};
 use super::runner::{EpisodeRecord, EvaluateSpec};
 use crate::atomic_file;
 use crate::report::plot::{plot_ground_panels, PathSeries};
+use crate::sim::TrajectoryPoint;
 
 /// Mean, standard deviation (n - 1), min and max of one metric over seeds.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -23,7 +24,11 @@ impl Spread {
     pub fn of(values: &[f64]) -> Self {
         let n = values.len().max(1) as f64;
         let mean = values.iter().sum::<f64>() / n;
-        let sd = if values.len() > 1 { (values.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / (n - 1.0)).sqrt() } else { 0.0 };
+        let sd = if values.len() > 1 {
+            (values.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / (n - 1.0)).sqrt()
+        } else {
+            0.0
+        };
         let min = values.iter().copied().fold(f64::INFINITY, f64::min);
         let max = values.iter().copied().fold(f64::NEG_INFINITY, f64::max);
         Self { mean, sd, min, max }
@@ -72,7 +77,9 @@ pub fn summarise(records: &[EpisodeRecord]) -> Vec<CaseSummary> {
     groups
         .into_iter()
         .map(|(_, episodes)| {
-            let spread = |f: &dyn Fn(&EpisodeRecord) -> f64| Spread::of(&episodes.iter().map(|e| f(e)).collect::<Vec<_>>());
+            let spread = |f: &dyn Fn(&EpisodeRecord) -> f64| {
+                Spread::of(&episodes.iter().map(|e| f(e)).collect::<Vec<_>>())
+            };
             let first = episodes[0];
             CaseSummary {
                 controller: first.controller.clone(),
@@ -81,7 +88,9 @@ pub fn summarise(records: &[EpisodeRecord]) -> Vec<CaseSummary> {
                 episodes: episodes.len(),
                 episodes_without_fall: episodes.iter().filter(|e| e.metrics.falls == 0).count(),
                 falls_per_minute: spread(&|e| e.metrics.falls_per_minute),
-                time_to_first_fall_s: spread(&|e| e.metrics.time_to_first_fall_s.unwrap_or(e.metrics.seconds)),
+                time_to_first_fall_s: spread(&|e| {
+                    e.metrics.time_to_first_fall_s.unwrap_or(e.metrics.seconds)
+                }),
                 distance_before_first_fall_m: spread(&|e| e.metrics.distance_before_first_fall_m),
                 distance_total_m: spread(&|e| e.metrics.distance_total_m),
                 mean_speed_m_s: spread(&|e| e.metrics.mean_speed_m_s),
@@ -122,9 +131,10 @@ pub fn table(cases: &[CaseSummary]) -> String {
     out
 }
 
-/// Writes episodes.csv, summary.json and paths.png into `dir`.
+/// Writes episodes.csv, summary.json, table.md, paths.csv and paths.png into `dir`.
 pub fn write(dir: &Path, summary: &EvaluationSummary) -> Result<()> {
     std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    write_paths(&dir.join("paths.csv"), summary)?;
     let mut csv = csv::Writer::from_writer(Vec::new());
     for record in &summary.episodes {
         let m = &record.metrics;
@@ -149,9 +159,103 @@ pub fn write(dir: &Path, summary: &EvaluationSummary) -> Result<()> {
         })?;
     }
     atomic_file::write(&dir.join("episodes.csv"), &csv.into_inner()?)?;
-    atomic_file::write(&dir.join("summary.json"), serde_json::to_string_pretty(summary)?.as_bytes())?;
+    atomic_file::write(
+        &dir.join("summary.json"),
+        serde_json::to_string_pretty(summary)?.as_bytes(),
+    )?;
+    atomic_file::write(&dir.join("table.md"), table(&summary.cases).as_bytes())?;
     plot_paths(&dir.join("paths.png"), summary)?;
     Ok(())
+}
+
+/// Whether `dir` holds an evaluation (its summary.json is one).
+pub fn is_evaluation(dir: &Path) -> bool {
+    dir.join("episodes.csv").is_file() && read_summary(dir).is_ok()
+}
+
+fn read_summary(dir: &Path) -> Result<EvaluationSummary> {
+    let path = dir.join("summary.json");
+    let text =
+        std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
+    serde_json::from_str(&text)
+        .with_context(|| format!("{} is not an evaluation summary", path.display()))
+}
+
+/// `hobble report DIR` on an evaluation: the statistics and table.md again from summary.json's
+/// episodes, and paths.png from paths.csv (folders written before paths.csv keep their PNG).
+/// Returns the files written.
+pub fn redraw(dir: &Path) -> Result<Vec<String>> {
+    let mut summary = read_summary(dir)?;
+    summary.cases = summarise(&summary.episodes);
+    let mut written = vec!["summary.json".to_string(), "table.md".to_string()];
+    atomic_file::write(
+        &dir.join("summary.json"),
+        serde_json::to_string_pretty(&summary)?.as_bytes(),
+    )?;
+    atomic_file::write(&dir.join("table.md"), table(&summary.cases).as_bytes())?;
+    let paths = dir.join("paths.csv");
+    if paths.is_file() {
+        let mut reader = csv::Reader::from_path(&paths)
+            .with_context(|| format!("reading {}", paths.display()))?;
+        for row in reader.deserialize::<PathRow>() {
+            let row = row.with_context(|| format!("parsing {}", paths.display()))?;
+            if let Some(record) = summary.episodes.iter_mut().find(|e| {
+                e.controller == row.controller && e.damage == row.damage && e.seed == row.seed
+            }) {
+                record.path.push(TrajectoryPoint {
+                    t: row.t,
+                    x: row.x,
+                    y: row.y,
+                    z: row.z,
+                    reward: 0.0,
+                });
+            }
+        }
+        plot_paths(&dir.join("paths.png"), &summary)?;
+        written.push("paths.png".into());
+    }
+    Ok(written)
+}
+
+#[derive(Serialize, Deserialize)]
+struct PathRow {
+    controller: String,
+    damage: String,
+    seed: u64,
+    t: f64,
+    x: f64,
+    y: f64,
+    z: f64,
+}
+
+/// The first seed's paths until the first fall, every 5th control step (0.2 s), for paths.png.
+fn write_paths(path: &Path, summary: &EvaluationSummary) -> Result<()> {
+    let mut csv = csv::Writer::from_writer(Vec::new());
+    let first_seed = summary.spec.seeds.first().copied();
+    for record in summary
+        .episodes
+        .iter()
+        .filter(|r| Some(r.seed) == first_seed)
+    {
+        let last = record.path.len().saturating_sub(1);
+        for (_, p) in record
+            .path
+            .iter()
+            .enumerate()
+            .filter(|(i, _)| i % 5 == 0 || *i == last)
+        {
+            csv.serialize(PathRow {
+                controller: record.controller.clone(),
+                damage: record.damage.clone(),
+                seed: record.seed,
+                t: p.t,
+                x: p.x,
+                y: p.y,
+                z: p.z,
+            })?;
+        }
+    }
+    atomic_file::write(path, &csv.into_inner()?)
 }
 
 #[derive(Serialize)]
@@ -177,7 +281,9 @@ struct EpisodeRow<'a> {
 
 /// One panel per controller: each case's path up to its first fall, for the first seed.
 fn plot_paths(path: &Path, summary: &EvaluationSummary) -> Result<()> {
-    let Some(&seed) = summary.spec.seeds.first() else { return Ok(()) };
+    let Some(&seed) = summary.spec.seeds.first() else {
+        return Ok(());
+    };
     let mut panels: Vec<(String, Vec<PathSeries>)> = Vec::new();
     for record in summary.episodes.iter().filter(|r| r.seed == seed) {
         let title = format!("{} (seed {seed}, until the first fall)", record.controller);
@@ -188,9 +294,17 @@ fn plot_paths(path: &Path, summary: &EvaluationSummary) -> Result<()> {
                 &mut panels.last_mut().expect("just pushed").1
             }
         };
-        let fell = record.metrics.time_to_first_fall_s.map_or(String::new(), |t| format!(", fell at {t:.1} s"));
-        panel.push(PathSeries { label: format!("{}{fell}", record.damage), points: record.path.iter().map(|p| (p.x, p.y)).collect(), emphasised: record.damage == "none" });
+        let fell = record
+            .metrics
+            .time_to_first_fall_s
+            .map_or(String::new(), |t| format!(", fell at {t:.1} s"));
+        panel.push(PathSeries {
+            label: format!("{}{fell}", record.damage),
+            points: record.path.iter().map(|p| (p.x, p.y)).collect(),
+            emphasised: record.damage == "none",
+        });
     }
     let width = 700 * panels.len().max(1) as u32;
-    plot_ground_panels(path, &panels, (width, 700)).with_context(|| format!("drawing {}", path.display()))
+    plot_ground_panels(path, &panels, (width, 700))
+        .with_context(|| format!("drawing {}", path.display()))
 }

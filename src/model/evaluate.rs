@@ -120,7 +120,7 @@ pub fn rollout_error(model: &DynamicsModel, replay: &ReplayBuffer, scale: &[f32]
     let (mut squared, mut final_squared) = (0.0f64, 0.0f64);
     for batch in windows.chunks(BATCH) {
         let n = batch.len();
-        let per_row = |pick: &dyn Fn(usize) -> Vec<f32>| -> Vec<f32> { (0..members).flat_map(|_| (0..n).flat_map(|i| pick(i))).collect() };
+        let per_row = |pick: &dyn Fn(usize) -> Vec<f32>| -> Vec<f32> { (0..members).flat_map(|_| (0..n).flat_map(pick)).collect() };
         let contexts = per_row(&|i| replay.context(batch[i].segment).to_vec());
         let mut states = per_row(&|i| replay.state(batch[i].segment, batch[i].step).to_vec());
         for k in 0..horizon {

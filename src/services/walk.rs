@@ -16,19 +16,28 @@ pub struct StateWalk {
 
 impl StateWalk {
     pub fn new(heading_deg: f64) -> Self {
-        Self { tracker: WalkTracker::new(heading_deg), last: None }
+        Self {
+            tracker: WalkTracker::new(heading_deg),
+            last: None,
+        }
     }
 
     /// Takes in the next State (in publication order); a malformed one is skipped.
     pub fn observe(&mut self, state: &proto::State) {
-        let Ok(observation) = observation_of(state) else { return };
+        let Ok(observation) = observation_of(state) else {
+            return;
+        };
         if let Some((episode, fallen)) = self.last {
             if episode != state.episode && !fallen {
                 // The fall itself was not seen: end the segment where it was last seen.
                 self.tracker.end_segment_as_fall();
             }
         }
-        let pose = Pose { x: observation.state[0], y: observation.state[1], yaw: observation.heading() };
+        let pose = Pose {
+            x: observation.state[0],
+            y: observation.state[1],
+            yaw: observation.heading(),
+        };
         self.tracker.observe(state.sim_time_s, pose, state.fallen);
         self.last = Some((state.episode, state.fallen));
     }
@@ -51,7 +60,10 @@ impl Default for StateWalk {
 }
 
 /// The walk of a sequence of States.
-pub fn walk_of<'a>(states: impl IntoIterator<Item = &'a proto::State>, heading_deg: f64) -> WalkMetrics {
+pub fn walk_of<'a>(
+    states: impl IntoIterator<Item = &'a proto::State>,
+    heading_deg: f64,
+) -> WalkMetrics {
     let mut walk = StateWalk::new(heading_deg);
     states.into_iter().for_each(|s| walk.observe(s));
     walk.metrics()
