@@ -478,3 +478,20 @@ fn the_walking_preset_plans_around_the_trot() {
         assert!(gap < 0.12, "step {step}: {action:?} vs the trot {trot:?}");
     }
 }
+
+#[test]
+fn a_residual_cost_holds_the_plan_at_its_prior() {
+    // The reward wants action 0 at 0.7; a high enough residual cost keeps it at the prior (0).
+    let model = ToyWalker { members: 2, dt: 0.04, nan_above: None };
+    let reward = RewardSpec { objective: Objective::TargetSpeed { speed: 0.7, heading_deg: 0.0 }, ..RewardSpec::default() }.compile(0.04).unwrap();
+    let state = upright_state();
+    let plan = |residual_cost: f64| {
+        let config = PlannerConfig { residual_cost, ..small(5, 8, 7) };
+        CemPlanner::new(config, 8, 2).unwrap().plan_around(&model, &reward, &state, &[], &[1.0; 8], &[0.0; 40]).unwrap()
+    };
+    let free = plan(0.0);
+    let held = plan(10.0);
+    assert!(free.action[0] > 0.4, "without a residual cost the plan moves towards 0.7: {}", free.action[0]);
+    assert!(held.action[0].abs() < 0.15, "a residual cost of 10 holds it near the prior: {}", held.action[0]);
+    assert!(PlannerConfig { residual_cost: -1.0, ..PlannerConfig::paper() }.validate(5).unwrap_err().contains("residual_cost"));
+}
