@@ -10,6 +10,7 @@ pub mod bus;
 pub mod cli;
 pub mod evaluate;
 pub mod experiment;
+pub mod identify;
 pub mod model;
 pub mod plan;
 pub mod report;

@@ -110,3 +110,31 @@ fn evaluate_measures_each_episode_writes_its_files_and_report_redraws_them() {
     let output = hobble().args(["evaluate", "--out"]).arg(&out).output().unwrap();
     assert!(!output.status.success() && String::from_utf8_lossy(&output.stderr).contains("exactly one of `checkpoint` and `run`"));
 }
+
+#[test]
+fn evaluate_with_the_estimated_damage_names_a_training_damage_and_records_when() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("identify");
+    let checkpoint = concat!(env!("CARGO_MANIFEST_DIR"), "/assets/models/quadruped-pe.safetensors");
+    let output = hobble()
+        .args(["evaluate", "--checkpoint", checkpoint, "--damage", "2;none", "--seeds", "1", "--seconds", "3", "--no-gait", "--damage-source", "estimated", "--out"])
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(output.status.success(), "{}", String::from_utf8_lossy(&output.stderr));
+    let summary: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
+    assert_eq!(summary["spec"]["damage_source"], "estimated");
+    let episodes = summary["episodes"].as_array().unwrap();
+    let by_damage = |d: &str| episodes.iter().find(|e| e["damage"] == d).unwrap()["identification"].clone();
+    // Motor 2 dead is a training damage: named within 1 s (0.28 s measured in 20 s episodes).
+    let dead = by_damage("2:dead");
+    assert!(dead["correct_after_s"].as_f64().is_some_and(|t| t <= 1.0), "{dead}");
+    assert_eq!(dead["final_estimate"], "2:dead");
+    // Healthy: no false alarm.
+    let healthy = by_damage("none");
+    assert_eq!(healthy["changes"], 0, "{healthy}");
+    assert_eq!(healthy["final_estimate"], "none");
+    // The estimator needs the ensemble it scores with: a run folder alone is refused.
+    let output = hobble().args(["evaluate", "--run", "runs/none", "--damage-source", "estimated", "--out"]).arg(dir.path().join("x")).output().unwrap();
+    assert!(!output.status.success() && String::from_utf8_lossy(&output.stderr).contains("needs a `checkpoint`"), "{}", String::from_utf8_lossy(&output.stderr));
+}

@@ -211,7 +211,9 @@ fn the_model_server_retrains_online_the_planner_swaps_and_a_restart_loses_nothin
     let dir = tempfile::tempdir().unwrap();
     let data = dir.path().join("model-server");
     let ports = Ports::free().unwrap();
-    let server_args = ["model-server", "--data-dir", data.to_str().unwrap(), "--checkpoint", CHECKPOINT, "--retrain-every", "250", "--min-transitions", "250", "--epochs", "3"];
+    // The rollout judge: cheap, and it publishes here, which is what the swap and restart need;
+    // the walk judge (the services' default) has its own test below.
+    let server_args = ["model-server", "--data-dir", data.to_str().unwrap(), "--checkpoint", CHECKPOINT, "--retrain-every", "250", "--min-transitions", "250", "--epochs", "3", "--judge", "rollout"];
     let mut server = spawn("model-server", &ports, MODEL_SERVER, dir.path(), &server_args);
     let mut sim = spawn("sim", &ports, SIM, dir.path(), &["sim", "--robot", "r0"]);
     let mut planner = spawn("planner", &ports, PLANNER, dir.path(), &["planner", "--robot", "r0"]);
@@ -228,7 +230,7 @@ fn the_model_server_retrains_online_the_planner_swaps_and_a_restart_loses_nothin
         let (version, stored) = {
             let seen = probe.seen();
             let update = seen.updates.first().expect("the planner's new version came as a ModelUpdate");
-            let validation = update.2.expect("an update carries its validation");
+            let validation = update.2.clone().expect("an update carries its validation");
             // Judged over the walking planner's horizon on held-out data.
             assert_eq!(validation.rollout_horizon, 15, "{validation:?}");
             assert!(validation.rollout_mse < validation.previous_rollout_mse, "published although not better: {validation:?}");
@@ -248,5 +250,49 @@ fn the_model_server_retrains_online_the_planner_swaps_and_a_restart_loses_nothin
         assert!(stats.gauges["model_version"] >= version, "version {} after the restart, {version} before", stats.gauges["model_version"]);
         drop(seen);
         server.check_running().unwrap();
+    });
+}
+
+#[test]
+fn the_walk_judge_publishes_a_retrained_model_only_if_it_walks_as_well() {
+    let _serial = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("model-server");
+    let ports = Ports::free().unwrap();
+    let server_args = ["model-server", "--data-dir", data.to_str().unwrap(), "--checkpoint", CHECKPOINT, "--retrain-every", "250", "--min-transitions", "250", "--epochs", "3", "--judge", "walk", "--judge-seconds", "3"];
+    let mut server = spawn("model-server", &ports, MODEL_SERVER, dir.path(), &server_args);
+    let mut sim = spawn("sim", &ports, SIM, dir.path(), &["sim", "--robot", "r0", "--damage", "6"]);
+    let mut planner = spawn("planner", &ports, PLANNER, dir.path(), &["planner", "--robot", "r0"]);
+    runtime().block_on(async {
+        let probe = Probe::open(&ports.client()).await.unwrap();
+        let counter = |s: &Seen, name: &str| s.stats.get("model-server").map_or(0, |st| st.counters.get(name).copied().unwrap_or(0));
+        let gauge = |s: &Seen, name: &str| s.stats.get("model-server").and_then(|st| st.gauges.get(name).copied());
+        // 250 transitions (10 s), a fine-tune, then both models walk 2 x 3 s under motor 6 dead,
+        // and the verdict: published (version 2) or rejected.
+        let decided = |s: &Seen| counter(s, "updates_rejected") >= 1 || gauge(s, "model_version").unwrap_or(0.0) >= 2.0;
+        probe
+            .wait_for("a judged retrain in the model-server's stats", Duration::from_secs(150), &mut [&mut server, &mut sim, &mut planner], |s| {
+                decided(s) && gauge(s, "candidate_walk_score").is_some() && gauge(s, "served_walk_score").is_some()
+            })
+            .await
+            .unwrap();
+        let seen = probe.seen();
+        let (served, candidate) = (gauge(&seen, "served_walk_score").unwrap(), gauge(&seen, "candidate_walk_score").unwrap());
+        let version = gauge(&seen, "model_version").unwrap();
+        println!("walk judge under 6:dead: served {served:.2} m, retrained {candidate:.2} m, version {version}");
+        if candidate >= served {
+            assert!(version >= 2.0, "a model that walks as well ({candidate:.2} >= {served:.2}) must be published");
+        } else {
+            assert_eq!(version, 1.0, "a model that walks worse ({candidate:.2} < {served:.2}) was published");
+        }
+        // The update says what it was judged on.
+        if let Some((_, _, Some(validation))) = seen.updates.first() {
+            assert_eq!(validation.walk_damage, "6:dead", "{validation:?}");
+            assert!(validation.walk_score.unwrap() >= validation.previous_walk_score.unwrap(), "{validation:?}");
+        }
+        drop(seen);
+        for s in [&mut server, &mut sim, &mut planner] {
+            s.check_running().unwrap();
+        }
     });
 }

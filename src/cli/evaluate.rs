@@ -49,6 +49,9 @@ pub struct EvaluateArgs {
     /// Do not run the open-loop trot beside the controller.
     #[arg(long)]
     pub no_gait: bool,
+    /// The damage vector the model sees: the sim's truth, the estimator's, or none.
+    #[arg(long, value_enum)]
+    pub damage_source: Option<crate::plan::DamageSource>,
     /// Output folder: episodes.csv, summary.json, paths.png.
     #[arg(long)]
     pub out: PathBuf,
@@ -132,6 +135,9 @@ pub fn spec_of(args: &EvaluateArgs) -> Result<EvaluateSpec> {
     if args.no_gait {
         spec.with_gait = false;
     }
+    if let Some(source) = args.damage_source {
+        spec.damage_source = source;
+    }
     Ok(spec)
 }
 
@@ -155,6 +161,17 @@ pub fn run(args: EvaluateArgs) -> Result<()> {
             wall_s = format!("{:.1}", record.wall_seconds),
             "episode {done}/{total}"
         );
+        if let Some(id) = &record.identification {
+            tracing::info!(
+                correct_after_s = ?id.correct_after_s,
+                correct_share = format!("{:.2}", id.correct_share),
+                motors_correct_after_s = ?id.motors_correct_after_s,
+                motors_correct_share = format!("{:.2}", id.motors_correct_share),
+                final_estimate = id.final_estimate,
+                changes = id.changes,
+                "damage estimate"
+            );
+        }
     })?;
     let summary = EvaluationSummary {
         model: evaluation.model.as_ref().map(|(_, label)| label.clone()),

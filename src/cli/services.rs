@@ -156,6 +156,15 @@ pub struct ModelServerArgs {
     /// Epochs per retrain.
     #[arg(long)]
     pub epochs: Option<usize>,
+    /// What a retrained model must beat to be published.
+    #[arg(long, value_enum)]
+    pub judge: Option<services::model_server::Judge>,
+    /// Seconds per episode of the walk judge.
+    #[arg(long)]
+    pub judge_seconds: Option<f64>,
+    /// Keep every retrained model in <data-dir>/model/candidates.
+    #[arg(long)]
+    pub keep_candidates: bool,
 }
 
 pub fn run_model_server(args: ModelServerArgs) -> Result<()> {
@@ -176,6 +185,13 @@ pub fn run_model_server(args: ModelServerArgs) -> Result<()> {
     if let Some(n) = args.epochs {
         server.epochs = n;
     }
+    if let Some(judge) = args.judge {
+        server.judge = judge;
+    }
+    if let Some(seconds) = args.judge_seconds {
+        server.walk_judge.seconds = seconds;
+    }
+    server.keep_candidates |= args.keep_candidates;
     services::model_server::run(server, bus)
 }
 

@@ -4,12 +4,15 @@
 //! - [`metrics`]: per-episode walking metrics from a stream of poses (falls, time to first fall,
 //!   distance before the first fall and in total, speed, heading and lateral drift);
 //! - [`runner`]: the evaluation spec, the controllers (`mpc`, `gait`, `stand`) and the episodes;
-//! - [`summary`]: statistics over seeds, CSV/JSON/PNG and the printed table.
+//! - [`summary`]: statistics over seeds, CSV/JSON/PNG and the printed table;
+//! - [`judge`]: which of two models walks better under a damage (the model-server's gate).
 
+pub mod judge;
 pub mod metrics;
 pub mod runner;
 pub mod summary;
 
+pub use judge::{walk_score, WalkJudgeConfig, WalkScore};
 pub use metrics::{Pose, WalkMetrics, WalkTracker};
 pub use runner::{run_episode, ControllerKind, EpisodeRecord, EvaluateSpec, Evaluation};
 pub use summary::{summarise, table, CaseSummary, EvaluationSummary, Spread};

@@ -11,9 +11,11 @@ use serde::{Deserialize, Serialize};
 use super::metrics::{Pose, WalkMetrics, WalkTracker};
 use crate::experiment::store::RunFiles;
 use crate::experiment::{Learner, Method, ResolvedConfig};
+use crate::identify::IdentifyConfig;
 use crate::model::{checkpoint, FastEnsemble};
 use crate::plan::{
-    EnsembleParticles, EpisodeModel, MpcPolicy, Objective, PlannerConfig, RewardSpec, StaticModel,
+    DamageSource, EnsembleParticles, EpisodeModel, MpcPolicy, Objective, PlannerConfig, RewardSpec,
+    StaticModel,
 };
 use crate::sim::{
     Damage, DamageSets, EnvConfig, Observation, Policy, QuadrupedEnv, TrajectoryPoint, TrotGait,
@@ -74,6 +76,11 @@ pub struct EvaluateSpec {
     /// for another controller; the flag exists for the trot's own run).
     pub with_gait: bool,
     pub env: EnvConfig,
+    /// The damage vector the model is conditioned on: the sim's truth (`true`, the paper), the
+    /// estimator's (`estimated`, needs `checkpoint`) or none (always healthy).
+    pub damage_source: DamageSource,
+    /// The estimator, for `damage_source = "estimated"`.
+    pub identify: IdentifyConfig,
 }
 
 impl Default for EvaluateSpec {
@@ -93,6 +100,8 @@ impl Default for EvaluateSpec {
             seconds: 60.0,
             with_gait: true,
             env: EnvConfig::default(),
+            damage_source: DamageSource::True,
+            identify: IdentifyConfig::default(),
         }
     }
 }
@@ -186,6 +195,12 @@ impl EvaluateSpec {
         {
             bail!("the mpc controller needs exactly one of `checkpoint` and `run`");
         }
+        if self.damage_source == DamageSource::Estimated && self.checkpoint.is_none() {
+            bail!("`damage_source = \"estimated\"` needs a `checkpoint` (the ensemble the estimator scores with)");
+        }
+        self.identify
+            .validate()
+            .map_err(|e| anyhow::anyhow!("`identify`: {e}"))?;
         Ok(())
     }
 }
@@ -265,9 +280,87 @@ pub struct EpisodeRecord {
     pub failed_plans: u64,
     /// Wall seconds the episode took.
     pub wall_seconds: f64,
+    /// With `damage_source = "estimated"`: how the estimate did against the truth.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub identification: Option<IdentificationRecord>,
     /// The torso's path until the first fall, one point per control step.
     #[serde(skip)]
     pub path: Vec<TrajectoryPoint>,
+}
+
+/// The damage estimator over one episode (the case's damage is present from the start).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct IdentificationRecord {
+    /// First time the held estimate equalled the true damage vector, s; `None`: never.
+    pub correct_after_s: Option<f64>,
+    /// Share of control steps at which it did.
+    pub correct_share: f64,
+    /// The same for naming the right motors, whatever their level (e.g. weak=0.3 for a dead one).
+    pub motors_correct_after_s: Option<f64>,
+    pub motors_correct_share: f64,
+    /// The held estimate at the end, spec syntax (0 read as dead).
+    pub final_estimate: String,
+    /// Changes of the held estimate.
+    pub changes: u64,
+}
+
+/// Watches an estimating [`MpcPolicy`] step by step against the truth.
+struct Identified<'a> {
+    policy: &'a mut MpcPolicy,
+    truth: [f32; NUM_MOTORS],
+    dt: f64,
+    steps: u64,
+    correct_steps: u64,
+    first_correct: Option<f64>,
+    motor_steps: u64,
+    first_motors: Option<f64>,
+    changes: u64,
+}
+
+impl Policy for Identified<'_> {
+    fn act(&mut self, observation: &Observation, step: u64) -> [f64; NUM_MOTORS] {
+        let action = self.policy.act(observation, step);
+        self.steps += 1;
+        if let Some(estimate) = &self.policy.last_estimate {
+            self.changes += estimate.changed as u64;
+            let t = self.steps as f64 * self.dt;
+            if estimate.vector == self.truth {
+                self.correct_steps += 1;
+                self.first_correct.get_or_insert(t);
+            }
+            let broken = |v: &[f32; NUM_MOTORS]| v.map(|h| h < 1.0);
+            if broken(&estimate.vector) == broken(&self.truth) {
+                self.motor_steps += 1;
+                self.first_motors.get_or_insert(t);
+            }
+        }
+        action
+    }
+
+    fn reset(&mut self, seed: u64) {
+        self.policy.reset(seed);
+    }
+}
+
+impl Identified<'_> {
+    fn record(&self) -> IdentificationRecord {
+        let held = self
+            .policy
+            .last_estimate
+            .as_ref()
+            .map_or([1.0; NUM_MOTORS], |e| e.vector);
+        let steps = self.steps.max(1) as f64;
+        // Candidate levels are f32: round them back to what the config said (0.3, not 0.30000001).
+        let held = held.map(|h| (h as f64 * 1e4).round() / 1e4);
+        IdentificationRecord {
+            correct_after_s: self.first_correct,
+            correct_share: self.correct_steps as f64 / steps,
+            motors_correct_after_s: self.first_motors,
+            motors_correct_share: self.motor_steps as f64 / steps,
+            final_estimate: Damage::from_health_vector(&held).to_string(),
+            changes: self.changes,
+        }
+    }
 }
 
 struct Stand;
@@ -347,6 +440,8 @@ pub struct Evaluation {
     pub cases: Vec<Case>,
     pub model: Option<(ModelFactory, String)>,
     pub planner: PlannerConfig,
+    /// The ensemble the damage estimator scores with (`damage_source = "estimated"`).
+    estimator_model: Option<Arc<FastEnsemble>>,
 }
 
 impl Evaluation {
@@ -359,11 +454,20 @@ impl Evaluation {
         } else {
             None
         };
+        let estimator_model = match (&spec.damage_source, &spec.checkpoint) {
+            (DamageSource::Estimated, Some(path)) => {
+                let model = checkpoint::load(path)
+                    .with_context(|| format!("loading checkpoint {}", path.display()))?;
+                Some(Arc::new(FastEnsemble::from_model(&model)))
+            }
+            _ => None,
+        };
         Ok(Self {
             spec,
             cases,
             model,
             planner,
+            estimator_model,
         })
     }
 
@@ -390,6 +494,7 @@ impl Evaluation {
         let dt = env.control_period();
         let episode_seed = splitmix(seed, 1 + case as u64);
         let heading = self.spec.reward.heading_deg();
+        let mut identification = None;
         let (metrics, path, failed_plans) = match controller {
             ControllerKind::Mpc => {
                 let (factory, _) = self
@@ -399,13 +504,42 @@ impl Evaluation {
                 let mut planner = self.planner.clone();
                 planner.seed = splitmix(episode_seed, 7);
                 let mut policy = MpcPolicy::adaptive(planner, factory(), &self.spec.reward, dt)?;
-                let (metrics, path) = run_episode(
-                    &mut env,
-                    &mut policy,
-                    self.spec.seconds,
-                    episode_seed,
-                    heading,
+                policy.set_damage_source(
+                    self.spec.damage_source,
+                    self.estimator_model
+                        .clone()
+                        .map(|m| (m, self.spec.identify.clone())),
                 )?;
+                let (metrics, path) = if self.spec.damage_source == DamageSource::Estimated {
+                    let mut watched = Identified {
+                        policy: &mut policy,
+                        truth: damage.health_vector().map(|h| h as f32),
+                        dt,
+                        steps: 0,
+                        correct_steps: 0,
+                        first_correct: None,
+                        motor_steps: 0,
+                        first_motors: None,
+                        changes: 0,
+                    };
+                    let out = run_episode(
+                        &mut env,
+                        &mut watched,
+                        self.spec.seconds,
+                        episode_seed,
+                        heading,
+                    )?;
+                    identification = Some(watched.record());
+                    out
+                } else {
+                    run_episode(
+                        &mut env,
+                        &mut policy,
+                        self.spec.seconds,
+                        episode_seed,
+                        heading,
+                    )?
+                };
                 (metrics, path, policy.failed_plans)
             }
             ControllerKind::Gait => {
@@ -440,6 +574,7 @@ impl Evaluation {
             metrics,
             failed_plans,
             wall_seconds: began.elapsed().as_secs_f64(),
+            identification,
             path,
         })
     }

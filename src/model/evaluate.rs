@@ -47,6 +47,9 @@ fn for_each_transition(replay: &ReplayBuffer, mut visit: impl FnMut(&[f32], &[f3
     }
 }
 
+/// One recorded transition: state, context, action, next state.
+type Row = (Vec<f32>, Vec<f32>, Vec<f32>, Vec<f32>);
+
 pub fn holdout_error(model: &DynamicsModel, replay: &ReplayBuffer, scale: &[f32]) -> Result<HoldoutError, ModelError> {
     let s = replay.state_dim;
     if scale.len() != s {
@@ -54,12 +57,12 @@ pub fn holdout_error(model: &DynamicsModel, replay: &ReplayBuffer, scale: &[f32]
     }
     let fast = FastEnsemble::from_model(model);
     let members = fast.members();
-    let mut rows: Vec<(Vec<f32>, Vec<f32>, Vec<f32>, Vec<f32>)> = Vec::new();
+    let mut rows: Vec<Row> = Vec::new();
     for_each_transition(replay, |state, context, action, next| rows.push((state.to_vec(), context.to_vec(), action.to_vec(), next.to_vec())));
     let (mut squared, mut nll, mut samples) = (0.0f64, 0.0f64, 0usize);
     for batch in rows.chunks(BATCH) {
         let n = batch.len();
-        let replicate = |pick: &dyn Fn(&(Vec<f32>, Vec<f32>, Vec<f32>, Vec<f32>)) -> &Vec<f32>| -> Vec<f32> {
+        let replicate = |pick: &dyn Fn(&Row) -> &Vec<f32>| -> Vec<f32> {
             (0..members).flat_map(|_| batch.iter().flat_map(|row| pick(row).iter().copied())).collect()
         };
         let states = replicate(&|r| &r.0);

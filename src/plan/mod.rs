@@ -15,7 +15,7 @@ pub mod reward;
 
 pub use adaptive::{EpisodeModel, GrbalEpisode, RebalEpisode, RecurrentParticles, StaticModel};
 pub use cem::{ActionPrior, CemPlanner, Plan, PlanError, PlannerConfig, Propagation};
-pub use mpc::MpcPolicy;
+pub use mpc::{DamageSource, MpcPolicy};
 pub use particles::{EnsembleParticles, ParticleModel};
 pub use reward::{Objective, QuadrupedReward, Reward, RewardSpec};
 

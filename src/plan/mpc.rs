@@ -2,11 +2,34 @@
 
 use std::sync::Arc;
 
+use serde::{Deserialize, Serialize};
+
 use super::adaptive::{EpisodeModel, StaticModel};
 use super::cem::{ActionPrior, CemPlanner, Plan, PlanError, PlannerConfig};
 use super::particles::ParticleModel;
 use super::reward::{QuadrupedReward, RewardSpec};
+use crate::identify::{DamageEstimate, DamageEstimator, IdentifyConfig};
+use crate::model::FastEnsemble;
 use crate::sim::{Observation, Policy, TrotGait, NUM_MOTORS};
+
+/// Where the damage vector the model is conditioned on comes from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "snake_case")]
+pub enum DamageSource {
+    /// The simulator's truth, from each observation (the paper).
+    #[default]
+    True,
+    /// The damage estimator's (`identify`), from the transitions alone.
+    Estimated,
+    /// Always healthy: the model is told nothing.
+    None,
+}
+
+/// The estimator and the model it scores transitions with.
+struct Identification {
+    estimator: DamageEstimator,
+    model: Arc<FastEnsemble>,
+}
 
 /// Model-predictive control with CEM. The model sees the damage vector from each observation
 /// and, as a [`Policy`], every transition of the episode (an adaptive model adapts on them); the
@@ -27,6 +50,10 @@ pub struct MpcPolicy {
     pub last_plan: Option<Plan>,
     /// Plans that failed (the robot then holds the stand pose for that step).
     pub failed_plans: u64,
+    damage_source: DamageSource,
+    identification: Option<Identification>,
+    /// The estimator's latest estimate (`DamageSource::Estimated`).
+    pub last_estimate: Option<DamageEstimate>,
 }
 
 impl MpcPolicy {
@@ -43,7 +70,35 @@ impl MpcPolicy {
         let gait = (config.prior == ActionPrior::Trot).then(|| TrotGait { control_period, ..TrotGait::default() });
         let planner = CemPlanner::new(config, action_dim, members)?;
         let reward = reward.compile(control_period).map_err(PlanError::Config)?;
-        Ok(Self { planner, model, pending: None, reward, control_period, gait, prior: Vec::new(), last_plan: None, failed_plans: 0 })
+        Ok(Self {
+            planner,
+            model,
+            pending: None,
+            reward,
+            control_period,
+            gait,
+            prior: Vec::new(),
+            last_plan: None,
+            failed_plans: 0,
+            damage_source: DamageSource::True,
+            identification: None,
+            last_estimate: None,
+        })
+    }
+
+    /// Conditions the model on `source`. `Estimated` needs the probabilistic ensemble the
+    /// estimator scores transitions with (usually the one planned with) and starts at healthy.
+    pub fn set_damage_source(&mut self, source: DamageSource, estimator: Option<(Arc<FastEnsemble>, IdentifyConfig)>) -> Result<(), PlanError> {
+        self.identification = match (source, estimator) {
+            (DamageSource::Estimated, Some((model, config))) => {
+                Some(Identification { estimator: DamageEstimator::new(config, [1.0; NUM_MOTORS]).map_err(PlanError::Config)?, model })
+            }
+            (DamageSource::Estimated, None) => return Err(PlanError::Config("`damage_source = \"estimated\"` needs an ensemble for the estimator".into())),
+            _ => None,
+        };
+        self.damage_source = source;
+        self.last_estimate = None;
+        Ok(())
     }
 
     /// Takes effect at the next plan. The warm start is dropped: it was optimised for the old
@@ -70,7 +125,11 @@ impl MpcPolicy {
     /// phase).
     pub fn plan(&mut self, observation: &Observation, step: u64) -> Result<Plan, PlanError> {
         let state: Vec<f32> = observation.state.iter().map(|&v| v as f32).collect();
-        let context: Vec<f32> = observation.damage.iter().map(|&v| v as f32).collect();
+        let context: Vec<f32> = match self.damage_source {
+            DamageSource::True => observation.damage.iter().map(|&v| v as f32).collect(),
+            DamageSource::Estimated => self.last_estimate.as_ref().map_or(vec![1.0; NUM_MOTORS], |e| e.vector.to_vec()),
+            DamageSource::None => vec![1.0; NUM_MOTORS],
+        };
         self.prior.clear();
         if let Some(gait) = &self.gait {
             for k in 0..self.planner.config().horizon as u64 {
@@ -87,6 +146,12 @@ impl MpcPolicy {
             let next: Vec<f32> = observation.state.iter().map(|&v| v as f32).collect();
             if let Err(error) = self.model.observe(&state, &action, &next) {
                 tracing::warn!(%error, "the model could not take in the last transition");
+            }
+            if let Some(id) = &mut self.identification {
+                match id.estimator.observe(id.model.as_ref(), &state, &action, &next) {
+                    Ok(estimate) => self.last_estimate = Some(estimate),
+                    Err(error) => tracing::warn!(%error, "the damage estimator could not take in the last transition"),
+                }
             }
         }
     }
@@ -116,5 +181,10 @@ impl Policy for MpcPolicy {
         self.planner.reset();
         self.pending = None;
         self.model.reset();
+        // A reset (after a fall) stands the robot up, it does not repair it: the estimate is kept,
+        // only the window is forgotten (no transition spans the reset).
+        if let Some(id) = &mut self.identification {
+            id.estimator.forget_window();
+        }
     }
 }

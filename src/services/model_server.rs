@@ -1,6 +1,8 @@
 //! `hobble model-server`: keeps the replay set of every robot, retrains the ensemble in the
-//! background and publishes a new model when it predicts held-out transitions better than the one
-//! in service.
+//! background and publishes a new model when it walks at least as well as the one in service
+//! (`judge = "walk"`: short in-process MPC episodes of both under the damage the stream shows), or,
+//! with `judge = "rollout"`, when it predicts the held-out transitions better over the planner's
+//! horizon.
 //!
 //! Ingestion never waits for training: the subscriber appends to the [`ReplayStore`] under a short
 //! lock; the training thread works on a snapshot. Versions are strictly increasing and survive a
@@ -22,7 +24,20 @@ use crate::atomic_file;
 use crate::bus::codec::transition_of;
 use crate::bus::{decode, keys, proto, BusConfig, ServiceStats, Stamper};
 use crate::model::evaluate::{delta_scale, holdout_error, rollout_error};
+use crate::evaluate::{walk_score, WalkJudgeConfig, WalkScore};
 use crate::model::{checkpoint, fine_tune, fit, DynamicsModel, ModelConfig, StateLayout};
+use crate::sim::{Damage, NUM_MOTORS};
+
+/// What decides whether a retrained model replaces the one in service.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "snake_case")]
+pub enum Judge {
+    /// It walks at least as well under the stream's current damage (`[model_server.walk_judge]`).
+    Walk,
+    /// Its open-loop error over `judge_horizon` held-out steps beats the served model's. Cheap,
+    /// but a better predictor can walk worse (results/adaptation-rollout-judge).
+    Rollout,
+}
 
 /// `[model_server]` in configs/services.toml.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -51,9 +66,16 @@ pub struct ModelServerConfig {
     pub epochs: usize,
     /// Threads for training: leave cores to the sim and the planner.
     pub train_threads: usize,
-    /// Steps of the open-loop rollout error that judges a retrained model (the walking
-    /// planner's horizon): it is published only when that error beats the served model's.
+    /// Steps of the held-out open-loop rollout error (the walking planner's horizon): reported
+    /// with every update, and the publishing rule under `judge = "rollout"`.
     pub judge_horizon: usize,
+    /// What a retrained model must beat to be published.
+    pub judge: Judge,
+    /// How `judge = "walk"` walks both models.
+    pub walk_judge: WalkJudgeConfig,
+    /// Keep every retrained model, published or not, in `<data_dir>/model/candidates`
+    /// (for `deploy/adapt`, which walks the rejected ones too).
+    pub keep_candidates: bool,
 }
 
 impl Default for ModelServerConfig {
@@ -71,6 +93,9 @@ impl Default for ModelServerConfig {
             epochs: 5,
             train_threads: 1,
             judge_horizon: 15,
+            judge: Judge::Walk,
+            walk_judge: WalkJudgeConfig::default(),
+            keep_candidates: false,
         }
     }
 }
@@ -96,6 +121,7 @@ impl ModelServerConfig {
         if !(self.retrain_every_s.is_finite() && self.retrain_every_s > 0.0) {
             return Err(anyhow!("[model_server] retrain_every_s must be positive"));
         }
+        self.walk_judge.validate().map_err(|e| anyhow!("[model_server.walk_judge] {e}"))?;
         self.model.validate().map_err(|e| anyhow!("[model_server] model: {e}"))
     }
 }
@@ -121,6 +147,12 @@ struct Server {
     stats: Arc<ServiceStats>,
     /// Transitions received since the last retrain began.
     new_transitions: Mutex<(usize, Instant)>,
+    /// The damage vector of the latest transition: what the walk judge walks under.
+    latest_damage: Mutex<Option<[f64; NUM_MOTORS]>>,
+    /// The served model's walk under a damage vector, until either changes: (version, damage, score).
+    served_walk: Mutex<Option<(u64, [f64; NUM_MOTORS], WalkScore)>>,
+    /// Retrains done, published or not (names the kept candidates).
+    attempts: Mutex<u64>,
     stop: AtomicBool,
 }
 
@@ -179,6 +211,9 @@ async fn serve(config: ModelServerConfig, bus: BusConfig, model: DynamicsModel, 
         served: Mutex::new(Served { model, update }),
         stats: stats.clone(),
         new_transitions: Mutex::new((0, Instant::now())),
+        latest_damage: Mutex::new(None),
+        served_walk: Mutex::new(None),
+        attempts: Mutex::new(0),
         stop: AtomicBool::new(false),
     });
 
@@ -237,6 +272,7 @@ async fn serve(config: ModelServerConfig, bus: BusConfig, model: DynamicsModel, 
 
 impl Server {
     fn ingest(&self, message: &proto::Transition, transition: crate::bus::codec::CheckedTransition) {
+        let damage = transition.next.damage;
         let mut store = self.store.lock().unwrap_or_else(|p| p.into_inner());
         match store.append(message, transition) {
             Ok(()) => self.stats.incr("transitions_stored"),
@@ -247,6 +283,8 @@ impl Server {
             }
         }
         self.stats.set("replay_transitions", store.len() as f64);
+        drop(store);
+        *self.latest_damage.lock().unwrap_or_else(|p| p.into_inner()) = Some(damage);
         self.new_transitions.lock().unwrap_or_else(|p| p.into_inner()).0 += 1;
     }
 
@@ -282,8 +320,9 @@ impl Server {
         Ok(())
     }
 
-    /// One retrain: fit a copy of the served model on the training chunks, compare both on the
-    /// held-out chunks, and serve the new one if it is better.
+    /// One retrain: fit a copy of the served model on the training chunks, judge both (walking
+    /// under the stream's damage, or predicting the held-out chunks), and serve the new one if it
+    /// is at least as good.
     fn retrain(&self, stamper: &mut Stamper) -> Result<Option<proto::ModelUpdate>> {
         let began = Instant::now();
         let snapshot = self.store.lock().unwrap_or_else(|p| p.into_inner()).snapshot();
@@ -296,33 +335,68 @@ impl Server {
             let served = self.served.lock().unwrap_or_else(|p| p.into_inner());
             (served.model.clone(), served.update.version)
         };
-        // The served model's score, taken from its copy before that copy trains.
+        // The served model's scores, taken from its copy before that copy trains.
         let scale = delta_scale(&holdout);
         let horizon = self.config.judge_horizon;
         let before = holdout_error(&candidate, &holdout, &scale)?;
         // The judge needs held-out segments at least one horizon long; shorter ones judge one step.
         let rollout_before = rollout_error(&candidate, &holdout, &scale, horizon).ok();
+        let damage = self.latest_damage.lock().unwrap_or_else(|p| p.into_inner()).unwrap_or([1.0; NUM_MOTORS]);
+        // An untrained model (version 0) has nothing to defend: any trained one replaces it.
+        let walk_before = match (self.config.judge, version) {
+            (Judge::Walk, 1..) => Some(self.served_walk(&candidate, version, damage)?),
+            _ => None,
+        };
         candidate.config.epochs = self.config.epochs;
         // A trained model keeps its input statistics; an untrained one (version 0) gets them from the data.
         let report = if version == 0 { fit(&mut candidate, &train) } else { fine_tune(&mut candidate, &train) }.context("fitting")?;
         let after = holdout_error(&candidate, &holdout, &scale)?;
         let rollout_after = rollout_before.and_then(|_| rollout_error(&candidate, &holdout, &scale, horizon).ok());
-        let seconds = began.elapsed().as_secs_f64();
-        self.stats.incr("retrains");
-        self.stats.set("last_retrain_s", seconds);
-        self.stats.set("holdout_mse", after.mse);
+        let attempt = {
+            let mut attempts = self.attempts.lock().unwrap_or_else(|p| p.into_inner());
+            *attempts += 1;
+            *attempts
+        };
+        if self.config.keep_candidates {
+            let dir = model_dir(&self.config).join("candidates");
+            std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
+            atomic_file::write(&dir.join(format!("retrain-{attempt:04}.safetensors")), &checkpoint::to_bytes(&candidate)?)?;
+        }
         let (judged_before, judged_after) = match (rollout_before, rollout_after) {
             (Some(b), Some(a)) => (b.mse, a.mse),
             _ => (before.mse, after.mse),
         };
+        let walk_after = match walk_before {
+            Some(_) => Some(walk_score(&candidate, &Damage::from_health_vector(&damage), &self.config.walk_judge).context("walking the retrained model")?),
+            None => None,
+        };
+        let seconds = began.elapsed().as_secs_f64();
+        self.stats.incr("retrains");
+        self.stats.set("last_retrain_s", seconds);
+        self.stats.set("holdout_mse", after.mse);
         self.stats.set("holdout_rollout_mse", judged_after);
+        if let Some(walk) = &walk_after {
+            self.stats.set("candidate_walk_score", walk.score);
+        }
+        let damage_spec = Damage::from_health_vector(&damage).to_string();
         tracing::info!(
-            train = train.len(), holdout = holdout.len(), epochs = report.epochs_run, mse_before = before.mse, mse_after = after.mse,
-            rollout_mse_before = judged_before, rollout_mse_after = judged_after, horizon, seconds, "retrained"
+            attempt, train = train.len(), holdout = holdout.len(), epochs = report.epochs_run, mse_before = before.mse, mse_after = after.mse,
+            rollout_mse_before = judged_before, rollout_mse_after = judged_after, horizon,
+            walk_before = walk_before.as_ref().map(|w| w.score), walk_after = walk_after.as_ref().map(|w| w.score),
+            falls_before = walk_before.as_ref().map(|w| w.falls), falls_after = walk_after.as_ref().map(|w| w.falls),
+            damage = %damage_spec, seconds, "retrained"
         );
-        if !(judged_after < judged_before) {
+        let accepted = match (&walk_before, &walk_after) {
+            (Some(served), Some(candidate)) => candidate.at_least(served),
+            _ if self.config.judge == Judge::Walk => true,
+            _ => judged_after < judged_before,
+        };
+        if !accepted {
             self.stats.incr("updates_rejected");
-            tracing::info!(version, "the retrained model does not predict the held-out data better over the horizon: version {version} stays");
+            match self.config.judge {
+                Judge::Walk => tracing::info!(version, damage = %damage_spec, "the retrained model walks worse than the served one: version {version} stays"),
+                Judge::Rollout => tracing::info!(version, "the retrained model does not predict the held-out data better over the horizon: version {version} stays"),
+            }
             return Ok(None);
         }
         let version = version + 1;
@@ -334,12 +408,31 @@ impl Server {
             rollout_mse: rollout_after.map_or(0.0, |r| r.mse),
             previous_rollout_mse: rollout_before.map_or(0.0, |r| r.mse),
             rollout_horizon: rollout_after.map_or(0, |r| r.horizon as u32),
+            walk_score: walk_after.as_ref().map(|w| w.score),
+            previous_walk_score: walk_before.as_ref().map(|w| w.score),
+            walk_damage: walk_after.as_ref().map(|_| damage_spec.clone()).unwrap_or_default(),
         };
         let update = update_message(stamper, &candidate, version, Some(validation), snapshot.len() as u64, seconds)?;
         self.persist(&candidate, &ServedRecord { version, holdout_mse: Some(after.mse), checkpoint: format!("model-v{version:06}.safetensors") })?;
+        if let Some(walk) = walk_after {
+            *self.served_walk.lock().unwrap_or_else(|p| p.into_inner()) = Some((version, damage, walk));
+        }
         *self.served.lock().unwrap_or_else(|p| p.into_inner()) = Served { model: candidate, update: update.clone() };
         self.stats.set("model_version", version as f64);
         Ok(Some(update))
+    }
+
+    /// The served model's walk under `damage`, measured once per (version, damage).
+    fn served_walk(&self, served: &DynamicsModel, version: u64, damage: [f64; NUM_MOTORS]) -> Result<WalkScore> {
+        if let Some((v, d, score)) = self.served_walk.lock().unwrap_or_else(|p| p.into_inner()).as_ref() {
+            if *v == version && *d == damage {
+                return Ok(score.clone());
+            }
+        }
+        let score = walk_score(served, &Damage::from_health_vector(&damage), &self.config.walk_judge).context("walking the served model")?;
+        self.stats.set("served_walk_score", score.score);
+        *self.served_walk.lock().unwrap_or_else(|p| p.into_inner()) = Some((version, damage, score.clone()));
+        Ok(score)
     }
 
     /// The versioned checkpoint first, then the record naming it (each written atomically): a

@@ -127,6 +127,23 @@ impl Damage {
         }
         health
     }
+
+    /// The damage a damage vector stands for, as far as it can tell: 0 is read as a dead motor
+    /// (a locked one also reads 0), a value in (0, 1) as weak, anything else as healthy.
+    pub fn from_health_vector(health: &[f64; NUM_MOTORS]) -> Self {
+        let mut damage = Self::none();
+        for (motor, &h) in health.iter().enumerate() {
+            let fault = if h <= 0.0 {
+                Some(MotorFault::Dead)
+            } else if h < 1.0 {
+                Some(MotorFault::Weak(h))
+            } else {
+                None
+            };
+            damage.faults.extend(fault.map(|f| (motor, f)));
+        }
+        damage
+    }
 }
 
 impl fmt::Display for Damage {
@@ -263,6 +280,9 @@ mod tests {
         assert_eq!(damage.fault(5), Some(MotorFault::Locked));
         assert_eq!(damage.fault(1), Some(MotorFault::Weak(0.5)));
         assert_eq!(damage.fault(7), Some(MotorFault::Dead));
+        let read = Damage::from_health_vector(&Damage::from_str("3,5:weak=0.5").unwrap().health_vector());
+        assert_eq!(read.to_string(), "3:dead,5:weak=0.5");
+        assert!(Damage::from_health_vector(&[1.0; NUM_MOTORS]).is_healthy());
         assert_eq!(damage.fault(0), None);
         assert_eq!(damage.health_vector(), [1.0, 0.5, 1.0, 0.0, 1.0, 0.0, 1.0, 0.0]);
         let again: Damage = damage.to_string().parse().unwrap();

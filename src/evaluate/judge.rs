@@ -1,0 +1,191 @@
+//! Which of two models walks better: short in-process MPC episodes of each, on the same damage
+//! and the same seeds, scored by the walking metrics. The model-server publishes a retrained
+//! model only when it walks at least as well as the one in service (issue 12: a model that
+//! predicts the replay better can still walk worse, results/adaptation).
+
+use std::sync::Arc;
+
+use anyhow::{Context, Result};
+use serde::{Deserialize, Serialize};
+
+use super::metrics::WalkMetrics;
+use super::runner::{run_episode, splitmix};
+use crate::model::{DynamicsModel, FastEnsemble};
+use crate::plan::{EnsembleParticles, MpcPolicy, Objective, PlannerConfig, RewardSpec};
+use crate::sim::{Damage, EnvConfig, QuadrupedEnv};
+
+/// `[model_server.walk_judge]`: how a candidate model's walking is measured. The planner and the
+/// reward should be the planner service's, so that the judge measures the walk it will serve.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct WalkJudgeConfig {
+    /// Seconds per judging episode (a fall resets the robot and the episode goes on).
+    pub seconds: f64,
+    /// One episode per seed for each model; both models see the same seeds.
+    pub seeds: Vec<u64>,
+    /// Planner preset (`PlannerConfig::PRESETS`) ...
+    pub planner_preset: String,
+    /// ... with these keys replaced.
+    pub planner: Option<toml::Table>,
+    pub reward: RewardSpec,
+    /// Metres of progress one fall costs in the score.
+    pub fall_cost_m: f64,
+}
+
+impl Default for WalkJudgeConfig {
+    fn default() -> Self {
+        Self {
+            seconds: 10.0,
+            seeds: vec![0, 1],
+            planner_preset: "walking".into(),
+            planner: None,
+            reward: RewardSpec::walking(Objective::ForwardVelocity),
+            fall_cost_m: 2.0,
+        }
+    }
+}
+
+impl WalkJudgeConfig {
+    pub fn validate(&self) -> Result<(), String> {
+        if !(self.seconds.is_finite() && self.seconds > 0.0) {
+            return Err("`seconds` must be positive".into());
+        }
+        if self.seeds.is_empty() {
+            return Err("`seeds` must name at least one seed".into());
+        }
+        if !(self.fall_cost_m.is_finite() && self.fall_cost_m >= 0.0) {
+            return Err("`fall_cost_m` must be finite and non-negative".into());
+        }
+        self.reward.validate()?;
+        self.planner_config().map(|_| ())
+    }
+
+    pub fn planner_config(&self) -> Result<PlannerConfig, String> {
+        PlannerConfig::resolve(Some(&self.planner_preset), self.planner.as_ref())
+    }
+}
+
+/// A model's walk under one damage, over the judge's seeds.
+#[derive(Debug, Clone, PartialEq)]
+pub struct WalkScore {
+    /// Mean over seeds of the progress along the heading (all segments) minus `fall_cost_m` per
+    /// fall, m. Higher is better.
+    pub score: f64,
+    /// Mean falls per episode.
+    pub falls: f64,
+    /// Mean progress along the heading, m.
+    pub distance_m: f64,
+    pub episodes: Vec<WalkMetrics>,
+}
+
+impl WalkScore {
+    /// At least as good as `other`: the model-server's publishing rule.
+    pub fn at_least(&self, other: &WalkScore) -> bool {
+        self.score >= other.score
+    }
+}
+
+/// Walks `model` under `damage` for the judge's episodes. Deterministic for a given model.
+pub fn walk_score(
+    model: &DynamicsModel,
+    damage: &Damage,
+    config: &WalkJudgeConfig,
+) -> Result<WalkScore> {
+    config
+        .validate()
+        .map_err(|e| anyhow::anyhow!("walk judge: {e}"))?;
+    let planner = config
+        .planner_config()
+        .map_err(|e| anyhow::anyhow!("walk judge: {e}"))?;
+    let particles: Arc<dyn crate::plan::ParticleModel + Send> =
+        Arc::new(EnsembleParticles::new(FastEnsemble::from_model(model)));
+    let mut episodes = Vec::with_capacity(config.seeds.len());
+    for &seed in &config.seeds {
+        let mut env =
+            QuadrupedEnv::new(EnvConfig::default()).context("walk judge: making the sim")?;
+        env.set_damage(damage.clone());
+        let episode_seed = splitmix(seed, 0x6a75_6467);
+        let mut planner = planner.clone();
+        planner.seed = splitmix(episode_seed, 7);
+        let mut policy = MpcPolicy::new(
+            planner,
+            particles.clone(),
+            &config.reward,
+            env.control_period(),
+        )?;
+        let (metrics, _) = run_episode(
+            &mut env,
+            &mut policy,
+            config.seconds,
+            episode_seed,
+            config.reward.heading_deg(),
+        )?;
+        episodes.push(metrics);
+    }
+    let n = episodes.len() as f64;
+    let falls = episodes.iter().map(|m| m.falls as f64).sum::<f64>() / n;
+    let distance_m = episodes.iter().map(|m| m.distance_total_m).sum::<f64>() / n;
+    Ok(WalkScore {
+        score: distance_m - config.fall_cost_m * falls,
+        falls,
+        distance_m,
+        episodes,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::model::{ModelConfig, StateLayout};
+
+    #[test]
+    fn a_model_that_walks_beats_an_untrained_one() {
+        let shipped = crate::model::checkpoint::load(std::path::Path::new(
+            "assets/models/quadruped-pe.safetensors",
+        ))
+        .unwrap();
+        let untrained = DynamicsModel::new(
+            ModelConfig {
+                hidden: vec![16],
+                weight_decay: vec![0.0; 2],
+                ensemble_size: 5,
+                ..ModelConfig::default()
+            },
+            StateLayout::quadruped(),
+        )
+        .unwrap();
+        let config = WalkJudgeConfig {
+            seconds: 4.0,
+            seeds: vec![0],
+            ..WalkJudgeConfig::default()
+        };
+        let healthy = Damage::none();
+        let walks = walk_score(&shipped, &healthy, &config).unwrap();
+        let blind = walk_score(&untrained, &healthy, &config).unwrap();
+        assert!(
+            walks.falls == 0.0 && walks.distance_m > 1.5,
+            "the shipped model walks: {walks:?}"
+        );
+        assert!(
+            walks.at_least(&blind) && !blind.at_least(&walks),
+            "shipped {walks:?} vs untrained {blind:?}"
+        );
+        // Same model, same seeds: the same score (the rule compares like with like).
+        assert_eq!(
+            walk_score(&shipped, &healthy, &config).unwrap().score,
+            walks.score
+        );
+        assert!(WalkJudgeConfig {
+            seeds: vec![],
+            ..config.clone()
+        }
+        .validate()
+        .is_err());
+        assert!(WalkJudgeConfig {
+            seconds: f64::NAN,
+            ..config
+        }
+        .validate()
+        .is_err());
+    }
+}

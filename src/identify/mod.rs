@@ -1,0 +1,550 @@
+//! Which motors are broken, from the transitions alone (issue 14): the damage vector under which
+//! the damage-conditioned ensemble best explains the last window of (state, action, next state).
+//!
+//! - A fixed candidate set of damage vectors (healthy, each motor at 0, each motor weak, pairs).
+//!   A dead and a locked motor both read 0 in the damage vector, so the estimate names the motor,
+//!   not the mode.
+//! - Each new transition is scored once under every candidate (the ensemble as an equal-weight
+//!   Gaussian mixture over its members); the window's log-likelihood is the sum over its
+//!   transitions, and the posterior over candidates is its softmax after a prior that charges
+//!   each damaged motor `damage_prior_nats` (the simpler diagnosis wins ties).
+//! - A generalised likelihood-ratio test guards the estimate: it changes only when the window's
+//!   best candidate explains the window better than the held one by `switch_nats`. That is the
+//!   change detector: a new fault, or a heal (healthy is a candidate), switches it.
+//!
+//! The math sees no bus and no sim: [`TransitionLikelihood`] is the model, [`DamageEstimator`]
+//! the state. What the estimator cannot know: for a motor the model never saw damaged, the damage
+//! vector's entry was constant in training, so the model's response to it is an extrapolation.
+
+use std::collections::VecDeque;
+
+use serde::{Deserialize, Serialize};
+
+use crate::model::{FastEnsemble, ModelError};
+use crate::sim::NUM_MOTORS;
+
+/// A damage vector: 1 healthy, 0 dead or locked, k weak(k).
+pub type DamageVector = [f32; NUM_MOTORS];
+
+/// `[identify]`: the candidate set and the test.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct IdentifyConfig {
+    /// Transitions in the window (25 = 1 s at 25 Hz).
+    pub window: usize,
+    /// Weak factors tried for each single motor.
+    pub weak_levels: Vec<f64>,
+    /// Also try every pair of motors at 0.
+    pub pairs: bool,
+    /// How much better (log posterior over the window, nats) the best candidate must explain the
+    /// window than the held estimate before the estimate changes.
+    pub switch_nats: f64,
+    /// Log prior per damaged motor, nats: a candidate with k damaged motors starts k times this
+    /// below healthy. It breaks ties toward the simpler diagnosis: a model that never saw a motor
+    /// damaged barely responds to that motor's entry, so "motor 1 dead" and "motors 1 and 3
+    /// dead" explain a dead motor 1 equally well without it (measured on the shipped model).
+    pub damage_prior_nats: f64,
+}
+
+impl Default for IdentifyConfig {
+    fn default() -> Self {
+        Self {
+            window: 25,
+            weak_levels: vec![0.3],
+            pairs: true,
+            switch_nats: 10.0,
+            damage_prior_nats: 5.0,
+        }
+    }
+}
+
+impl IdentifyConfig {
+    pub fn validate(&self) -> Result<(), String> {
+        if self.window == 0 {
+            return Err("`window` must be at least 1".into());
+        }
+        if let Some(k) = self.weak_levels.iter().find(|k| !(**k > 0.0 && **k < 1.0)) {
+            return Err(format!(
+                "`weak_levels`: {k} is not strictly between 0 and 1"
+            ));
+        }
+        if !(self.switch_nats.is_finite() && self.switch_nats >= 0.0) {
+            return Err("`switch_nats` must be finite and non-negative".into());
+        }
+        if !(self.damage_prior_nats.is_finite() && self.damage_prior_nats >= 0.0) {
+            return Err("`damage_prior_nats` must be finite and non-negative".into());
+        }
+        Ok(())
+    }
+
+    /// Healthy first, then each motor at 0, each motor at each weak level, then the pairs.
+    pub fn candidates(&self) -> Vec<DamageVector> {
+        let mut out = vec![[1.0; NUM_MOTORS]];
+        for motor in 0..NUM_MOTORS {
+            let mut v = [1.0; NUM_MOTORS];
+            v[motor] = 0.0;
+            out.push(v);
+        }
+        for &k in &self.weak_levels {
+            for motor in 0..NUM_MOTORS {
+                let mut v = [1.0; NUM_MOTORS];
+                v[motor] = k as f32;
+                out.push(v);
+            }
+        }
+        if self.pairs {
+            for a in 0..NUM_MOTORS {
+                for b in a + 1..NUM_MOTORS {
+                    let mut v = [1.0; NUM_MOTORS];
+                    v[a] = 0.0;
+                    v[b] = 0.0;
+                    out.push(v);
+                }
+            }
+        }
+        out
+    }
+}
+
+/// A model's log-likelihood of one observed transition under each candidate damage vector.
+pub trait TransitionLikelihood {
+    fn log_likelihoods(
+        &self,
+        state: &[f32],
+        action: &[f32],
+        next: &[f32],
+        candidates: &[DamageVector],
+    ) -> Result<Vec<f64>, ModelError>;
+}
+
+impl TransitionLikelihood for FastEnsemble {
+    /// The ensemble as an equal mixture of its members' diagonal Gaussians over the next state.
+    fn log_likelihoods(
+        &self,
+        state: &[f32],
+        action: &[f32],
+        next: &[f32],
+        candidates: &[DamageVector],
+    ) -> Result<Vec<f64>, ModelError> {
+        let (members, rows) = (self.members(), candidates.len());
+        let total = members * rows;
+        let states: Vec<f32> = (0..total).flat_map(|_| state.iter().copied()).collect();
+        let actions: Vec<f32> = (0..total).flat_map(|_| action.iter().copied()).collect();
+        let contexts: Vec<f32> = (0..members)
+            .flat_map(|_| candidates.iter().flatten().copied())
+            .collect();
+        let prediction = self.predict(&states, &contexts, &actions, rows)?;
+        let d = state.len();
+        let variance = prediction.variance.ok_or_else(|| {
+            ModelError::Config("damage identification needs a probabilistic model".into())
+        })?;
+        let member_ll = |b: usize, c: usize| -> f64 {
+            let at = (b * rows + c) * d;
+            let (mean, var) = (&prediction.mean_next[at..at + d], &variance[at..at + d]);
+            next.iter()
+                .zip(mean)
+                .zip(var)
+                .map(|((&y, &m), &v)| {
+                    let v = (v as f64).max(1e-8);
+                    -0.5 * ((y as f64 - m as f64).powi(2) / v + v.ln() + std::f64::consts::TAU.ln())
+                })
+                .sum()
+        };
+        Ok((0..rows)
+            .map(|c| {
+                let lls: Vec<f64> = (0..members).map(|b| member_ll(b, c)).collect();
+                log_mean_exp(&lls)
+            })
+            .collect())
+    }
+}
+
+fn log_mean_exp(values: &[f64]) -> f64 {
+    let max = values.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+    if !max.is_finite() {
+        return max;
+    }
+    max + (values.iter().map(|v| (v - max).exp()).sum::<f64>() / values.len() as f64).ln()
+}
+
+/// What the estimator believes after a transition.
+#[derive(Debug, Clone, PartialEq)]
+pub struct DamageEstimate {
+    /// The held estimate (changes only through the likelihood-ratio test).
+    pub vector: DamageVector,
+    /// Index of the held estimate in the candidate set.
+    pub candidate: usize,
+    /// Posterior over the candidates given the window, same order.
+    pub probabilities: Vec<f64>,
+    /// Per motor: expected damage under the posterior (sum over candidates of P x (1 - entry)).
+    pub motor_damage: [f64; NUM_MOTORS],
+    /// Window log posterior of the best candidate minus that of the runner-up, nats.
+    pub margin: f64,
+    /// Transitions since the held estimate last changed (or since the start).
+    pub steps_since_change: u64,
+    /// The estimate changed with this transition.
+    pub changed: bool,
+    /// Transitions in the window.
+    pub window_fill: usize,
+}
+
+/// The running estimate: a window of per-transition log-likelihoods per candidate.
+pub struct DamageEstimator {
+    config: IdentifyConfig,
+    candidates: Vec<DamageVector>,
+    /// Per transition in the window: the log-likelihood under each candidate.
+    window: VecDeque<Vec<f64>>,
+    /// Sum of `window` per candidate.
+    totals: Vec<f64>,
+    /// Log prior per candidate.
+    prior: Vec<f64>,
+    held: usize,
+    steps_since_change: u64,
+}
+
+impl DamageEstimator {
+    /// Starts believing `initial` (e.g. healthy); it must be among the candidates, or is added.
+    pub fn new(config: IdentifyConfig, initial: DamageVector) -> Result<Self, String> {
+        config.validate()?;
+        let mut candidates = config.candidates();
+        let held = match candidates.iter().position(|c| *c == initial) {
+            Some(i) => i,
+            None => {
+                candidates.push(initial);
+                candidates.len() - 1
+            }
+        };
+        let totals = vec![0.0; candidates.len()];
+        let prior = candidates
+            .iter()
+            .map(|c| -config.damage_prior_nats * c.iter().filter(|&&h| h < 1.0).count() as f64)
+            .collect();
+        Ok(Self {
+            config,
+            candidates,
+            window: VecDeque::new(),
+            totals,
+            prior,
+            held,
+            steps_since_change: 0,
+        })
+    }
+
+    pub fn candidates(&self) -> &[DamageVector] {
+        &self.candidates
+    }
+
+    /// Forgets the window and holds `initial` again (a new episode).
+    pub fn reset(&mut self, initial: DamageVector) {
+        self.forget_window();
+        self.held = self
+            .candidates
+            .iter()
+            .position(|c| *c == initial)
+            .unwrap_or(0);
+        self.steps_since_change = 0;
+    }
+
+    /// Forgets the window but keeps the held estimate (the robot was reset, not repaired).
+    pub fn forget_window(&mut self) {
+        self.window.clear();
+        self.totals.iter_mut().for_each(|t| *t = 0.0);
+    }
+
+    /// Takes in one transition and returns the estimate after it.
+    pub fn observe(
+        &mut self,
+        model: &dyn TransitionLikelihood,
+        state: &[f32],
+        action: &[f32],
+        next: &[f32],
+    ) -> Result<DamageEstimate, ModelError> {
+        let lls = model.log_likelihoods(state, action, next, &self.candidates)?;
+        if let Some(i) = lls.iter().position(|v| v.is_nan()) {
+            return Err(ModelError::NotFinite {
+                what: "transition log-likelihood",
+                index: i,
+            });
+        }
+        self.push(lls);
+        Ok(self.estimate())
+    }
+
+    fn push(&mut self, lls: Vec<f64>) {
+        self.totals.iter_mut().zip(&lls).for_each(|(t, v)| *t += v);
+        self.window.push_back(lls);
+        if self.window.len() > self.config.window {
+            let old = self.window.pop_front().expect("non-empty");
+            self.totals.iter_mut().zip(&old).for_each(|(t, v)| *t -= v);
+        }
+    }
+
+    fn estimate(&mut self) -> DamageEstimate {
+        self.steps_since_change += 1;
+        let scores: Vec<f64> = self
+            .totals
+            .iter()
+            .zip(&self.prior)
+            .map(|(t, p)| t + p)
+            .collect();
+        let mut order: Vec<usize> = (0..scores.len()).collect();
+        order.sort_by(|&a, &b| scores[b].total_cmp(&scores[a]));
+        let (best, second) = (order[0], order.get(1).copied().unwrap_or(order[0]));
+        let changed =
+            best != self.held && scores[best] - scores[self.held] > self.config.switch_nats;
+        if changed {
+            self.held = best;
+            self.steps_since_change = 0;
+        }
+        let max = scores[best];
+        let weights: Vec<f64> = scores.iter().map(|t| (t - max).exp()).collect();
+        let sum: f64 = weights.iter().sum();
+        let probabilities: Vec<f64> = weights.iter().map(|w| w / sum).collect();
+        let mut motor_damage = [0.0; NUM_MOTORS];
+        for (p, candidate) in probabilities.iter().zip(&self.candidates) {
+            for (m, &h) in motor_damage.iter_mut().zip(candidate) {
+                *m += p * (1.0 - h as f64);
+            }
+        }
+        DamageEstimate {
+            vector: self.candidates[self.held],
+            candidate: self.held,
+            probabilities,
+            motor_damage,
+            margin: scores[best] - scores[second],
+            steps_since_change: self.steps_since_change,
+            changed,
+            window_fill: self.window.len(),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use rand::{Rng, SeedableRng};
+    use rand_chacha::ChaCha8Rng;
+    use rand_distr::{Distribution, Normal};
+
+    use super::*;
+
+    /// next = state + gain * (action .* health) + noise: each motor moves its own coordinate,
+    /// so the truth is known and every motor can be told apart.
+    struct Linear {
+        gain: f64,
+        noise: f64,
+    }
+
+    impl Linear {
+        fn step(
+            &self,
+            state: &[f32],
+            action: &[f32],
+            health: &DamageVector,
+            rng: &mut ChaCha8Rng,
+        ) -> Vec<f32> {
+            let n = Normal::new(0.0, self.noise).unwrap();
+            (0..NUM_MOTORS)
+                .map(|i| {
+                    state[i]
+                        + (self.gain * action[i] as f64 * health[i] as f64 + n.sample(rng)) as f32
+                })
+                .collect()
+        }
+    }
+
+    impl TransitionLikelihood for Linear {
+        fn log_likelihoods(
+            &self,
+            state: &[f32],
+            action: &[f32],
+            next: &[f32],
+            candidates: &[DamageVector],
+        ) -> Result<Vec<f64>, ModelError> {
+            let v = self.noise * self.noise;
+            Ok(candidates
+                .iter()
+                .map(|c| {
+                    (0..NUM_MOTORS)
+                        .map(|i| {
+                            -0.5 * (next[i] as f64
+                                - state[i] as f64
+                                - self.gain * action[i] as f64 * c[i] as f64)
+                                .powi(2)
+                                / v
+                        })
+                        .sum()
+                })
+                .collect())
+        }
+    }
+
+    /// Steps `steps` transitions under `truth`; returns the estimates.
+    fn run(
+        estimator: &mut DamageEstimator,
+        model: &Linear,
+        truth: &DamageVector,
+        steps: usize,
+        rng: &mut ChaCha8Rng,
+    ) -> Vec<DamageEstimate> {
+        let mut state = vec![0.0f32; NUM_MOTORS];
+        (0..steps)
+            .map(|_| {
+                let action: Vec<f32> = (0..NUM_MOTORS).map(|_| rng.gen_range(-1.0..1.0)).collect();
+                let next = model.step(&state, &action, truth, rng);
+                let estimate = estimator.observe(model, &state, &action, &next).unwrap();
+                state = next;
+                estimate
+            })
+            .collect()
+    }
+
+    #[test]
+    fn names_a_dead_motor_a_weak_one_and_a_pair_and_switches_back_after_a_heal() {
+        let model = Linear {
+            gain: 0.2,
+            noise: 0.02,
+        };
+        let config = IdentifyConfig::default();
+        assert_eq!(config.candidates().len(), 1 + 8 + 8 + 28);
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        for truth in [
+            [1.0, 1.0, 1.0, 0.0, 1.0, 1.0, 1.0, 1.0],
+            [1.0, 0.3, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0],
+            [0.0, 1.0, 1.0, 1.0, 1.0, 0.0, 1.0, 1.0],
+        ] {
+            let mut estimator = DamageEstimator::new(config.clone(), [1.0; NUM_MOTORS]).unwrap();
+            let estimates = run(&mut estimator, &model, &truth, 25, &mut rng);
+            let first = estimates
+                .iter()
+                .position(|e| e.vector == truth)
+                .unwrap_or_else(|| panic!("{truth:?} never named: {:?}", estimates.last()));
+            // A change is detected well within the 25-step (1 s) window.
+            assert!(
+                first < 10,
+                "{truth:?} named after {} transitions",
+                first + 1
+            );
+            // Held from first naming to the end of the window: no flapping.
+            assert!(
+                estimates[first..].iter().all(|e| e.vector == truth),
+                "{truth:?} lost again"
+            );
+            let last = estimates.last().unwrap();
+            assert!(
+                last.probabilities[last.candidate] > 0.99 && last.margin > config.switch_nats,
+                "{last:?}"
+            );
+            for (m, &h) in truth.iter().enumerate() {
+                assert!(
+                    (last.motor_damage[m] - (1.0 - h as f64)).abs() < 0.05,
+                    "motor {m}: {:?}",
+                    last.motor_damage
+                );
+            }
+            // Healed: back to healthy.
+            let healed = run(&mut estimator, &model, &[1.0; NUM_MOTORS], 25, &mut rng);
+            assert!(
+                healed.last().unwrap().vector == [1.0; NUM_MOTORS]
+                    && healed.iter().any(|e| e.changed)
+            );
+        }
+    }
+
+    #[test]
+    fn a_healthy_robot_raises_no_alarm_and_bad_config_is_refused() {
+        let model = Linear {
+            gain: 0.2,
+            noise: 0.02,
+        };
+        let mut rng = ChaCha8Rng::seed_from_u64(5);
+        let mut estimator =
+            DamageEstimator::new(IdentifyConfig::default(), [1.0; NUM_MOTORS]).unwrap();
+        // 5000 transitions = 200 s at 25 Hz.
+        let estimates = run(&mut estimator, &model, &[1.0; NUM_MOTORS], 5000, &mut rng);
+        assert!(
+            estimates.iter().all(|e| !e.changed && e.candidate == 0),
+            "false alarm"
+        );
+        assert_eq!(estimates.last().unwrap().window_fill, 25);
+        assert!(IdentifyConfig {
+            window: 0,
+            ..IdentifyConfig::default()
+        }
+        .validate()
+        .is_err());
+        assert!(IdentifyConfig {
+            weak_levels: vec![1.5],
+            ..IdentifyConfig::default()
+        }
+        .validate()
+        .is_err());
+        assert!(IdentifyConfig {
+            switch_nats: f64::NAN,
+            ..IdentifyConfig::default()
+        }
+        .validate()
+        .is_err());
+        assert!(IdentifyConfig {
+            damage_prior_nats: -1.0,
+            ..IdentifyConfig::default()
+        }
+        .validate()
+        .is_err());
+    }
+
+    /// The shipped ensemble on the sim: which single dead motors it names within 1 s of trotting,
+    /// from a healthy start. Measured: the training damages 1, 2 and 7 after 9, 6 and 15
+    /// transitions; training damage 4 not (the model finds healthy likelier over the first second
+    /// of the trot); the unseen motors 0, 3, 5 and 6 not (the model barely responds to their
+    /// entries: their window log-likelihood equals healthy's within 0.2 nats).
+    #[test]
+    fn the_shipped_ensemble_names_training_damages_from_the_sim() {
+        use crate::sim::{Damage, EnvConfig, QuadrupedEnv, TrotGait};
+        let model = crate::model::checkpoint::load(std::path::Path::new(
+            "assets/models/quadruped-pe.safetensors",
+        ))
+        .unwrap();
+        let ensemble = FastEnsemble::from_model(&model);
+        let mut named = Vec::new();
+        for motor in 0..NUM_MOTORS {
+            let mut env = QuadrupedEnv::new(EnvConfig::default()).unwrap();
+            env.set_damage(Damage::dead(&[motor]).unwrap());
+            let gait = TrotGait::default();
+            let mut observation = env.reset(11);
+            let mut estimator =
+                DamageEstimator::new(IdentifyConfig::default(), [1.0; NUM_MOTORS]).unwrap();
+            let mut first = None;
+            for step in 0..25u64 {
+                let action: Vec<f32> = gait.action_at(step).iter().map(|&a| a as f32).collect();
+                let result = env.step(&gait.action_at(step)).unwrap();
+                let state: Vec<f32> = observation.state.iter().map(|&v| v as f32).collect();
+                let next: Vec<f32> = result.observation.state.iter().map(|&v| v as f32).collect();
+                let estimate = estimator
+                    .observe(&ensemble, &state, &action, &next)
+                    .unwrap();
+                if first.is_none()
+                    && estimate.vector[motor] == 0.0
+                    && estimate.vector.iter().filter(|&&h| h < 1.0).count() == 1
+                {
+                    first = Some(step + 1);
+                }
+                if result.done {
+                    break;
+                }
+                observation = result.observation;
+            }
+            let (totals, held) = (&estimator.totals, estimator.held);
+            println!(
+                "motor {motor} dead: named after {first:?} transitions; window log-likelihood healthy {:.1}, truth {:.1}; held {:?}",
+                totals[0], totals[1 + motor], estimator.candidates[held]
+            );
+            named.push(first);
+        }
+        for motor in [1, 2, 7] {
+            assert!(
+                named[motor].is_some_and(|n| n <= 20),
+                "training damage {motor}:dead not named within 20 transitions: {named:?}"
+            );
+        }
+    }
+}
