@@ -134,6 +134,22 @@ fn evaluate_with_the_estimated_damage_names_a_training_damage_and_records_when()
     let healthy = by_damage("none");
     assert_eq!(healthy["changes"], 0, "{healthy}");
     assert_eq!(healthy["final_estimate"], "none");
+    // A fault mid-episode: healthy first (no false alarm), then named within 1 s of the fault.
+    let out = dir.path().join("fault");
+    let output = hobble()
+        .args(["evaluate", "--checkpoint", checkpoint, "--damage", "2", "--seeds", "1", "--seconds", "4", "--no-gait", "--damage-source", "estimated", "--fault-after", "1,2", "--out"])
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(output.status.success(), "{}", String::from_utf8_lossy(&output.stderr));
+    let summary: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
+    let id = &summary["episodes"][0]["identification"];
+    let fault_at = id["fault_at_s"].as_f64().unwrap();
+    assert!((1.0..=2.0).contains(&fault_at), "{id}");
+    assert_eq!(id["false_alarms"], 0, "{id}");
+    assert!(id["correct_after_s"].as_f64().is_some_and(|t| t > 0.0 && t <= 1.0), "{id}");
+    let output = hobble().args(["evaluate", "--checkpoint", checkpoint, "--seconds", "4", "--fault-after", "3,5", "--out"]).arg(dir.path().join("y")).output().unwrap();
+    assert!(!output.status.success() && String::from_utf8_lossy(&output.stderr).contains("fault_after_s"), "{}", String::from_utf8_lossy(&output.stderr));
     // The estimator needs the ensemble it scores with: a run folder alone is refused.
     let output = hobble().args(["evaluate", "--run", "runs/none", "--damage-source", "estimated", "--out"]).arg(dir.path().join("x")).output().unwrap();
     assert!(!output.status.success() && String::from_utf8_lossy(&output.stderr).contains("needs a `checkpoint`"), "{}", String::from_utf8_lossy(&output.stderr));

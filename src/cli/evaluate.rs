@@ -52,6 +52,9 @@ pub struct EvaluateArgs {
     /// The damage vector the model sees: the sim's truth, the estimator's, or none.
     #[arg(long, value_enum)]
     pub damage_source: Option<crate::plan::DamageSource>,
+    /// Start healthy and break the case's motors at a random time in A..B s: `--fault-after 3,8`.
+    #[arg(long, value_name = "A,B")]
+    pub fault_after: Option<String>,
     /// Output folder: episodes.csv, summary.json, paths.png.
     #[arg(long)]
     pub out: PathBuf,
@@ -138,6 +141,17 @@ pub fn spec_of(args: &EvaluateArgs) -> Result<EvaluateSpec> {
     if let Some(source) = args.damage_source {
         spec.damage_source = source;
     }
+    if let Some(range) = &args.fault_after {
+        let parse = |v: &str| {
+            v.trim()
+                .parse::<f64>()
+                .with_context(|| format!("--fault-after `{range}`: expected A,B in seconds"))
+        };
+        let (a, b) = range
+            .split_once(',')
+            .with_context(|| format!("--fault-after `{range}`: expected A,B in seconds"))?;
+        spec.fault_after_s = Some([parse(a)?, parse(b)?]);
+    }
     Ok(spec)
 }
 
@@ -163,6 +177,8 @@ pub fn run(args: EvaluateArgs) -> Result<()> {
         );
         if let Some(id) = &record.identification {
             tracing::info!(
+                fault_at_s = format!("{:.2}", id.fault_at_s),
+                false_alarms = id.false_alarms,
                 correct_after_s = ?id.correct_after_s,
                 correct_share = format!("{:.2}", id.correct_share),
                 motors_correct_after_s = ?id.motors_correct_after_s,

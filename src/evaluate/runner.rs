@@ -81,6 +81,9 @@ pub struct EvaluateSpec {
     pub damage_source: DamageSource,
     /// The estimator, for `damage_source = "estimated"`.
     pub identify: IdentifyConfig,
+    /// `[a, b]`: the robot starts healthy and the case's damage begins at a time drawn uniformly
+    /// in [a, b] s per episode (from its seed); unset: damaged from the first step.
+    pub fault_after_s: Option<[f64; 2]>,
 }
 
 impl Default for EvaluateSpec {
@@ -102,6 +105,7 @@ impl Default for EvaluateSpec {
             env: EnvConfig::default(),
             damage_source: DamageSource::True,
             identify: IdentifyConfig::default(),
+            fault_after_s: None,
         }
     }
 }
@@ -201,6 +205,14 @@ impl EvaluateSpec {
         self.identify
             .validate()
             .map_err(|e| anyhow::anyhow!("`identify`: {e}"))?;
+        if let Some([a, b]) = self.fault_after_s {
+            if !(a.is_finite() && b.is_finite() && 0.0 <= a && a <= b && b < self.seconds) {
+                bail!(
+                    "`fault_after_s` = [{a}, {b}] must satisfy 0 <= a <= b < seconds ({})",
+                    self.seconds
+                );
+            }
+        }
         Ok(())
     }
 }
@@ -288,12 +300,20 @@ pub struct EpisodeRecord {
     pub path: Vec<TrajectoryPoint>,
 }
 
-/// The damage estimator over one episode (the case's damage is present from the start).
+/// The damage estimator over one episode. Times count from the fault (`fault_after_s`; else
+/// from the start, the damage present from the first step).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct IdentificationRecord {
-    /// First time the held estimate equalled the true damage vector, s; `None`: never.
+    /// When the fault began, s into the episode (0 without `fault_after_s`).
+    #[serde(default)]
+    pub fault_at_s: f64,
+    /// Changes of the held estimate before the fault: false alarms.
+    #[serde(default)]
+    pub false_alarms: u64,
+    /// First time after the fault the held estimate equalled the true damage vector, s; `None`:
+    /// never.
     pub correct_after_s: Option<f64>,
-    /// Share of control steps at which it did.
+    /// Share of control steps after the fault at which it did.
     pub correct_share: f64,
     /// The same for naming the right motors, whatever their level (e.g. weak=0.3 for a dead one).
     pub motors_correct_after_s: Option<f64>,
@@ -304,10 +324,13 @@ pub struct IdentificationRecord {
     pub changes: u64,
 }
 
-/// Watches an estimating [`MpcPolicy`] step by step against the truth.
+/// Watches an estimating [`MpcPolicy`] step by step against the truth, which is healthy until
+/// `fault_step` and the case's damage from then on.
 struct Identified<'a> {
     policy: &'a mut MpcPolicy,
     truth: [f32; NUM_MOTORS],
+    fault_step: u64,
+    false_alarms: u64,
     dt: f64,
     steps: u64,
     correct_steps: u64,
@@ -321,9 +344,17 @@ impl Policy for Identified<'_> {
     fn act(&mut self, observation: &Observation, step: u64) -> [f64; NUM_MOTORS] {
         let action = self.policy.act(observation, step);
         self.steps += 1;
+        // The estimate after this act saw the transitions up to the current observation, made
+        // with `steps - 1` actions: the fault (applied before action `fault_step`) shows from
+        // the transition that action makes.
+        let before_fault = self.steps <= self.fault_step;
         if let Some(estimate) = &self.policy.last_estimate {
+            if before_fault {
+                self.false_alarms += estimate.changed as u64;
+                return action;
+            }
             self.changes += estimate.changed as u64;
-            let t = self.steps as f64 * self.dt;
+            let t = (self.steps - self.fault_step) as f64 * self.dt;
             if estimate.vector == self.truth {
                 self.correct_steps += 1;
                 self.first_correct.get_or_insert(t);
@@ -349,10 +380,12 @@ impl Identified<'_> {
             .last_estimate
             .as_ref()
             .map_or([1.0; NUM_MOTORS], |e| e.vector);
-        let steps = self.steps.max(1) as f64;
+        let steps = self.steps.saturating_sub(self.fault_step).max(1) as f64;
         // Candidate levels are f32: round them back to what the config said (0.3, not 0.30000001).
         let held = held.map(|h| (h as f64 * 1e4).round() / 1e4);
         IdentificationRecord {
+            fault_at_s: self.fault_step.saturating_sub(1) as f64 * self.dt,
+            false_alarms: self.false_alarms,
             correct_after_s: self.first_correct,
             correct_share: self.correct_steps as f64 / steps,
             motors_correct_after_s: self.first_motors,
@@ -388,6 +421,19 @@ pub fn run_episode(
     seed: u64,
     heading_deg: f64,
 ) -> Result<(WalkMetrics, Vec<TrajectoryPoint>)> {
+    run_episode_with(env, policy, seconds, seed, heading_deg, &mut |_, _| {})
+}
+
+/// [`run_episode`] with `before_step(step, env)` called before each control step (1-based): e.g.
+/// to break a motor mid-episode.
+pub fn run_episode_with(
+    env: &mut QuadrupedEnv,
+    policy: &mut dyn Policy,
+    seconds: f64,
+    seed: u64,
+    heading_deg: f64,
+    before_step: &mut dyn FnMut(u64, &mut QuadrupedEnv),
+) -> Result<(WalkMetrics, Vec<TrajectoryPoint>)> {
     let dt = env.control_period();
     let steps = (seconds / dt).round() as u64;
     let mut tracker = WalkTracker::new(heading_deg);
@@ -410,6 +456,7 @@ pub fn run_episode(
     let mut path = vec![point(0.0, &observation, 0.0)];
     let mut since_reset = 0u64;
     for step in 1..=steps {
+        before_step(step, env);
         let action = policy.act(&observation, since_reset);
         let result = env.step(&action)?;
         tracker.clamped(result.info.clamped_actions as u64);
@@ -490,10 +537,23 @@ impl Evaluation {
         let began = std::time::Instant::now();
         let Case { damage, split } = &self.cases[case];
         let mut env = QuadrupedEnv::new(self.spec.env.clone())?;
-        env.set_damage(damage.clone());
         let dt = env.control_period();
         let episode_seed = splitmix(seed, 1 + case as u64);
         let heading = self.spec.reward.heading_deg();
+        // Damaged from the start, or from the control step (1-based) drawn from the episode seed.
+        let fault_step = self.spec.fault_after_s.map(|[a, b]| {
+            let u = (splitmix(episode_seed, 0xfa17) >> 11) as f64 / (1u64 << 53) as f64;
+            ((a + (b - a) * u) / dt).round() as u64 + 1
+        });
+        if fault_step.is_none() {
+            env.set_damage(damage.clone());
+        }
+        let fault = damage.clone();
+        let mut break_motors = move |step: u64, env: &mut QuadrupedEnv| {
+            if Some(step) == fault_step {
+                env.set_damage(fault.clone());
+            }
+        };
         let mut identification = None;
         let (metrics, path, failed_plans) = match controller {
             ControllerKind::Mpc => {
@@ -514,6 +574,8 @@ impl Evaluation {
                     let mut watched = Identified {
                         policy: &mut policy,
                         truth: damage.health_vector().map(|h| h as f32),
+                        fault_step: fault_step.unwrap_or(0),
+                        false_alarms: 0,
                         dt,
                         steps: 0,
                         correct_steps: 0,
@@ -522,28 +584,30 @@ impl Evaluation {
                         first_motors: None,
                         changes: 0,
                     };
-                    let out = run_episode(
+                    let out = run_episode_with(
                         &mut env,
                         &mut watched,
                         self.spec.seconds,
                         episode_seed,
                         heading,
+                        &mut break_motors,
                     )?;
                     identification = Some(watched.record());
                     out
                 } else {
-                    run_episode(
+                    run_episode_with(
                         &mut env,
                         &mut policy,
                         self.spec.seconds,
                         episode_seed,
                         heading,
+                        &mut break_motors,
                     )?
                 };
                 (metrics, path, policy.failed_plans)
             }
             ControllerKind::Gait => {
-                let (metrics, path) = run_episode(
+                let (metrics, path) = run_episode_with(
                     &mut env,
                     &mut TrotGait {
                         control_period: dt,
@@ -552,16 +616,18 @@ impl Evaluation {
                     self.spec.seconds,
                     episode_seed,
                     heading,
+                    &mut break_motors,
                 )?;
                 (metrics, path, 0)
             }
             ControllerKind::Stand => {
-                let (metrics, path) = run_episode(
+                let (metrics, path) = run_episode_with(
                     &mut env,
                     &mut Stand,
                     self.spec.seconds,
                     episode_seed,
                     heading,
+                    &mut break_motors,
                 )?;
                 (metrics, path, 0)
             }
