@@ -373,7 +373,23 @@ impl Policy for Identified<'_> {
     }
 }
 
-impl Identified<'_> {
+impl<'a> Identified<'a> {
+    fn new(policy: &'a mut MpcPolicy, truth: [f32; NUM_MOTORS], fault_step: u64, dt: f64) -> Self {
+        Self {
+            policy,
+            truth,
+            fault_step,
+            false_alarms: 0,
+            dt,
+            steps: 0,
+            correct_steps: 0,
+            first_correct: None,
+            motor_steps: 0,
+            first_motors: None,
+            changes: 0,
+        }
+    }
+
     fn record(&self) -> IdentificationRecord {
         let held = self
             .policy
@@ -571,19 +587,12 @@ impl Evaluation {
                         .map(|m| (m, self.spec.identify.clone())),
                 )?;
                 let (metrics, path) = if self.spec.damage_source == DamageSource::Estimated {
-                    let mut watched = Identified {
-                        policy: &mut policy,
-                        truth: damage.health_vector().map(|h| h as f32),
-                        fault_step: fault_step.unwrap_or(0),
-                        false_alarms: 0,
+                    let mut watched = Identified::new(
+                        &mut policy,
+                        damage.health_vector().map(|h| h as f32),
+                        fault_step.unwrap_or(0),
                         dt,
-                        steps: 0,
-                        correct_steps: 0,
-                        first_correct: None,
-                        motor_steps: 0,
-                        first_motors: None,
-                        changes: 0,
-                    };
+                    );
                     let out = run_episode_with(
                         &mut env,
                         &mut watched,

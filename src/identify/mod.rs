@@ -230,21 +230,6 @@ impl DamageEstimator {
         })
     }
 
-    pub fn candidates(&self) -> &[DamageVector] {
-        &self.candidates
-    }
-
-    /// Forgets the window and holds `initial` again (a new episode).
-    pub fn reset(&mut self, initial: DamageVector) {
-        self.forget_window();
-        self.held = self
-            .candidates
-            .iter()
-            .position(|c| *c == initial)
-            .unwrap_or(0);
-        self.steps_since_change = 0;
-    }
-
     /// Forgets the window but keeps the held estimate (the robot was reset, not repaired).
     pub fn forget_window(&mut self) {
         self.window.clear();

@@ -342,9 +342,10 @@ impl Server {
         // The judge needs held-out segments at least one horizon long; shorter ones judge one step.
         let rollout_before = rollout_error(&candidate, &holdout, &scale, horizon).ok();
         let damage = self.latest_damage.lock().unwrap_or_else(|p| p.into_inner()).unwrap_or([1.0; NUM_MOTORS]);
+        let judged_damage = Damage::from_health_vector(&damage);
         // An untrained model (version 0) has nothing to defend: any trained one replaces it.
         let walk_before = match (self.config.judge, version) {
-            (Judge::Walk, 1..) => Some(self.served_walk(&candidate, version, damage)?),
+            (Judge::Walk, 1..) => Some(self.served_walk(&candidate, version, damage, &judged_damage)?),
             _ => None,
         };
         candidate.config.epochs = self.config.epochs;
@@ -367,7 +368,7 @@ impl Server {
             _ => (before.mse, after.mse),
         };
         let walk_after = match walk_before {
-            Some(_) => Some(walk_score(&candidate, &Damage::from_health_vector(&damage), &self.config.walk_judge).context("walking the retrained model")?),
+            Some(_) => Some(walk_score(&candidate, &judged_damage, &self.config.walk_judge).context("walking the retrained model")?),
             None => None,
         };
         let seconds = began.elapsed().as_secs_f64();
@@ -378,7 +379,7 @@ impl Server {
         if let Some(walk) = &walk_after {
             self.stats.set("candidate_walk_score", walk.score);
         }
-        let damage_spec = Damage::from_health_vector(&damage).to_string();
+        let damage_spec = judged_damage.to_string();
         tracing::info!(
             attempt, train = train.len(), holdout = holdout.len(), epochs = report.epochs_run, mse_before = before.mse, mse_after = after.mse,
             rollout_mse_before = judged_before, rollout_mse_after = judged_after, horizon,
@@ -422,14 +423,15 @@ impl Server {
         Ok(Some(update))
     }
 
-    /// The served model's walk under `damage`, measured once per (version, damage).
-    fn served_walk(&self, served: &DynamicsModel, version: u64, damage: [f64; NUM_MOTORS]) -> Result<WalkScore> {
+    /// The served model's walk under `damage` (`judged_damage` is what that vector stands for),
+    /// measured once per (version, damage).
+    fn served_walk(&self, served: &DynamicsModel, version: u64, damage: [f64; NUM_MOTORS], judged_damage: &Damage) -> Result<WalkScore> {
         if let Some((v, d, score)) = self.served_walk.lock().unwrap_or_else(|p| p.into_inner()).as_ref() {
             if *v == version && *d == damage {
                 return Ok(score.clone());
             }
         }
-        let score = walk_score(served, &Damage::from_health_vector(&damage), &self.config.walk_judge).context("walking the served model")?;
+        let score = walk_score(served, judged_damage, &self.config.walk_judge).context("walking the served model")?;
         self.stats.set("served_walk_score", score.score);
         *self.served_walk.lock().unwrap_or_else(|p| p.into_inner()) = Some((version, damage, score.clone()));
         Ok(score)
