@@ -23,7 +23,7 @@ pub struct EvaluateArgs {
     pub run: Option<PathBuf>,
     #[arg(long, requires = "run")]
     pub iteration: Option<usize>,
-    /// Planner preset: walking, realtime-cpu, paper.
+    /// Planner preset: walking, walking-modulated, realtime-cpu, paper.
     #[arg(long)]
     pub preset: Option<String>,
     /// Planner key to replace, as TOML: `--planner horizon=20 --planner prior='"none"'`.

@@ -15,6 +15,15 @@
 //!   of from the stand pose, and the model only has to tell which corrections help.
 //! - **termination**: a particle whose predicted state the reward calls terminal (a fall) takes a
 //!   penalty once and earns nothing afterwards, as mbrl-lib's termination functions do.
+//! - a **modulated prior** (`prior = "modulated-trot"`): besides the per-step residuals, each
+//!   candidate carries a gait modulation held over the whole horizon, a scale and an offset per
+//!   joint (`action = prior * (1 + scale) + offset + residual`), as a policy modulating a
+//!   trajectory generator does (PMTG, the paper's ref. [19]). A damaged robot needs a different
+//!   gait, not a different twitch at each step: 16 numbers that persist are a far smaller search
+//!   than 8 x H residuals, and the modulation is carried from plan to plan (smoothed), so the
+//!   search for the gait goes on across replans while the damage vector stays the same. With the
+//!   shipped model it walks worse than `walking`, healthy most of all: the carried modulation
+//!   integrates the model's errors (results/walking-probes). An option, not the recipe.
 
 use std::time::Instant;
 
@@ -38,7 +47,21 @@ pub enum ActionPrior {
     /// Candidates are residuals added to the open-loop trot (`sim::TrotGait` defaults) at each
     /// planned step's phase; the executed action is their sum, clamped to [-1, 1].
     Trot,
+    /// As `Trot`, with a per-joint scale and offset of the trot held over the horizon and searched
+    /// with the residuals: `clamp(trot * (1 + scale) + offset + residual, -1, 1)`.
+    ModulatedTrot,
 }
+
+impl ActionPrior {
+    /// Whether candidates are residuals around the trot.
+    pub fn is_trot(self) -> bool {
+        matches!(self, Self::Trot | Self::ModulatedTrot)
+    }
+}
+
+/// Bounds of a gait modulation's scale (times the prior) and offset (action units).
+const GAIT_SCALE_BOUND: f32 = 1.0;
+const GAIT_OFFSET_BOUND: f32 = 0.5;
 
 /// How particles are bound to ensemble members.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -79,8 +102,15 @@ pub struct PlannerConfig {
     /// Subtracted from a candidate's score: this times the sum of its squared residuals over the
     /// horizon (the sampled values themselves: residuals with a prior, actions without). Keeps
     /// the plan at the prior unless the model predicts a clear gain, so that the search does not
-    /// chase the model's errors.
+    /// chase the model's errors. A gait modulation's values count `horizon` times (they act at
+    /// every step).
     pub residual_cost: f64,
+    /// `modulated-trot`: standard deviation of each plan's first sampling of the gait modulation.
+    pub gait_std: f64,
+    /// `modulated-trot`: the modulation carried to the next plan is `gait_momentum * carried +
+    /// (1 - gait_momentum) * this plan's`; it is what the robot executes. Averages the elites'
+    /// sampling noise over ~1 / (1 - gait_momentum) plans.
+    pub gait_momentum: f64,
     pub seed: u64,
 }
 
@@ -107,6 +137,8 @@ impl PlannerConfig {
             warm_start: true,
             prior: ActionPrior::None,
             residual_cost: 0.0,
+            gait_std: 0.2,
+            gait_momentum: 0.8,
             seed: 0,
         }
     }
@@ -123,13 +155,20 @@ impl PlannerConfig {
         Self { horizon: 15, candidates: 100, particles: 5, iterations: 2, initial_std: 0.15, prior: ActionPrior::Trot, ..Self::paper() }
     }
 
-    pub const PRESETS: [&'static str; 3] = ["paper", "realtime-cpu", "walking"];
+    /// `walking` with the trot's per-joint scale and offset searched too (`modulated-trot`), at
+    /// the same model budget.
+    pub fn walking_modulated() -> Self {
+        Self { prior: ActionPrior::ModulatedTrot, ..Self::walking() }
+    }
+
+    pub const PRESETS: [&'static str; 4] = ["paper", "realtime-cpu", "walking", "walking-modulated"];
 
     pub fn preset(name: &str) -> Option<Self> {
         match name {
             "paper" => Some(Self::paper()),
             "realtime-cpu" => Some(Self::realtime_cpu()),
             "walking" => Some(Self::walking()),
+            "walking-modulated" => Some(Self::walking_modulated()),
             _ => None,
         }
     }
@@ -181,6 +220,12 @@ impl PlannerConfig {
         if !(self.residual_cost.is_finite() && self.residual_cost >= 0.0) {
             return Err("`residual_cost` must be finite and non-negative".into());
         }
+        if !(self.gait_std.is_finite() && self.gait_std > 0.0) {
+            return Err("`gait_std` must be positive".into());
+        }
+        if !(0.0..1.0).contains(&self.gait_momentum) {
+            return Err("`gait_momentum` must be in [0, 1)".into());
+        }
         Ok(())
     }
 }
@@ -216,12 +261,17 @@ pub struct Plan {
     /// Model rows evaluated.
     pub model_rows: usize,
     pub seconds: f64,
+    /// `modulated-trot`: the executed gait modulation, per joint scales then offsets (empty
+    /// otherwise).
+    pub gait_modulation: Vec<f32>,
 }
 
 pub struct CemPlanner {
     config: PlannerConfig,
     action_dim: usize,
     mean: Vec<f32>,
+    /// `modulated-trot`: the carried gait modulation, [scales (A), offsets (A)].
+    gait: Vec<f32>,
     rng: ChaCha8Rng,
 }
 
@@ -229,16 +279,29 @@ impl CemPlanner {
     pub fn new(config: PlannerConfig, action_dim: usize, members: usize) -> Result<Self, PlanError> {
         config.validate(members).map_err(PlanError::Config)?;
         let rng = ChaCha8Rng::seed_from_u64(config.seed);
-        Ok(Self { mean: vec![0.0; config.horizon * action_dim], config, action_dim, rng })
+        let gait = vec![0.0; if config.prior == ActionPrior::ModulatedTrot { 2 * action_dim } else { 0 }];
+        Ok(Self { mean: vec![0.0; config.horizon * action_dim], gait, config, action_dim, rng })
     }
 
     pub fn config(&self) -> &PlannerConfig {
         &self.config
     }
 
-    /// Forgets the warm start (e.g. at the start of an episode).
+    /// Forgets the warm start (e.g. at the start of an episode). The carried gait modulation is
+    /// kept: it answers the robot's condition, which a reset does not repair; see
+    /// [`Self::forget_gait`].
     pub fn reset(&mut self) {
         self.mean.iter_mut().for_each(|m| *m = 0.0);
+    }
+
+    /// Back to the unmodulated prior (e.g. when the damage vector changes).
+    pub fn forget_gait(&mut self) {
+        self.gait.iter_mut().for_each(|g| *g = 0.0);
+    }
+
+    /// The carried gait modulation (`modulated-trot`), scales then offsets; empty otherwise.
+    pub fn gait_modulation(&self) -> &[f32] {
+        &self.gait
     }
 
     /// Shifts the warm start by `steps` control steps beyond the one `plan` already shifts: for a
@@ -297,11 +360,19 @@ impl CemPlanner {
         let per_member = n * p / b;
         let rows = n * p;
         let seq_len = h * a_dim;
-        let mut mean = self.mean.clone();
-        let mut var = vec![(cfg.initial_std * cfg.initial_std) as f32; seq_len];
+        // A candidate is [gait modulation (g values, modulated-trot only) | residuals (H x A)].
+        let g = self.gait.len();
+        let dim = g + seq_len;
+        let mut mean = [self.gait.as_slice(), self.mean.as_slice()].concat();
+        let mut var: Vec<f32> = (0..dim).map(|j| if j < g { cfg.gait_std } else { cfg.initial_std }).map(|sd| (sd * sd) as f32).collect();
+        let bounds = |j: usize| match j {
+            j if j < a_dim && j < g => (-GAIT_SCALE_BOUND, GAIT_SCALE_BOUND),
+            j if j < g => (-GAIT_OFFSET_BOUND, GAIT_OFFSET_BOUND),
+            j => (-1.0 - prior_at(j - g), 1.0 - prior_at(j - g)),
+        };
         let elites = cfg.elites();
 
-        let mut candidates = vec![0.0f32; n * seq_len];
+        let mut candidates = vec![0.0f32; n * dim];
         let mut scores = vec![0.0f32; n];
         let mut returns = vec![0.0f32; rows];
         let mut states = vec![0.0f32; rows * s_dim];
@@ -317,7 +388,7 @@ impl CemPlanner {
         // Row r holds a particle of candidate `candidate_of[r]`: member-major, then candidate, then slot.
         let slots = p / b;
         let candidate_of: Vec<usize> = (0..rows).map(|r| (r % per_member) / slots).collect();
-        let mut plan = Plan { action: Vec::new(), sequence: Vec::new(), iterations: 0, elite_scores: Vec::new(), best_score: f32::NEG_INFINITY, invalid_scores: 0, model_rows: 0, seconds: 0.0 };
+        let mut plan = Plan { action: Vec::new(), sequence: Vec::new(), iterations: 0, elite_scores: Vec::new(), best_score: f32::NEG_INFINITY, invalid_scores: 0, model_rows: 0, seconds: 0.0, gait_modulation: Vec::new() };
         let mut order: Vec<usize> = (0..n).collect();
         let mut permutation: Vec<usize> = (0..p).collect();
         // TS1: each candidate's permutation of its particle slots for the next step, back to back.
@@ -326,7 +397,7 @@ impl CemPlanner {
         for _ in 0..cfg.iterations {
             // Sample candidates from the truncated normal, variance capped by the bounds.
             for (j, (m, v)) in mean.iter().zip(&var).enumerate() {
-                let (low, high) = (-1.0 - prior_at(j), 1.0 - prior_at(j));
+                let (low, high) = bounds(j);
                 let to_bound = (m - low).min(high - m).max(0.0);
                 let sd = v.min((to_bound / 2.0).powi(2)).sqrt();
                 for c in 0..n {
@@ -336,7 +407,7 @@ impl CemPlanner {
                             break z;
                         }
                     };
-                    candidates[c * seq_len + j] = (m + sd * z).clamp(low, high);
+                    candidates[c * dim + j] = (m + sd * z).clamp(low, high);
                 }
             }
 
@@ -354,11 +425,9 @@ impl CemPlanner {
             for t in 0..h {
                 let step_prior = prior.get(t * a_dim..(t + 1) * a_dim);
                 for (r, a) in actions.chunks_exact_mut(a_dim).enumerate() {
-                    let c = candidate_of[r];
-                    a.copy_from_slice(&candidates[c * seq_len + t * a_dim..c * seq_len + (t + 1) * a_dim]);
-                    if let Some(step_prior) = step_prior {
-                        a.iter_mut().zip(step_prior).for_each(|(a, p)| *a = (*a + p).clamp(-1.0, 1.0));
-                    }
+                    let candidate = &candidates[candidate_of[r] * dim..(candidate_of[r] + 1) * dim];
+                    let (gait, residuals) = candidate.split_at(g);
+                    compose(step_prior, gait, &residuals[t * a_dim..(t + 1) * a_dim], a);
                 }
                 let seed = cfg.sample_noise.then(|| self.rng.gen::<u64>());
                 model.propagate(context, &states, &latents, &actions, per_member, &mut next, &mut next_latents, seed)?;
@@ -396,8 +465,10 @@ impl CemPlanner {
             }
             if cfg.residual_cost > 0.0 {
                 let weight = cfg.residual_cost as f32;
-                for (score, candidate) in scores.iter_mut().zip(candidates.chunks_exact(seq_len)) {
-                    *score -= weight * candidate.iter().map(|r| r * r).sum::<f32>();
+                for (score, candidate) in scores.iter_mut().zip(candidates.chunks_exact(dim)) {
+                    let (gait, residuals) = candidate.split_at(g);
+                    let squares = h as f32 * gait.iter().map(|x| x * x).sum::<f32>() + residuals.iter().map(|r| r * r).sum::<f32>();
+                    *score -= weight * squares;
                 }
             }
             for s in scores.iter_mut() {
@@ -417,9 +488,9 @@ impl CemPlanner {
             let elite = &order[..valid];
             plan.elite_scores.push(elite.iter().map(|&c| scores[c]).sum::<f32>() / valid as f32);
             let alpha = cfg.alpha as f32;
-            for j in 0..seq_len {
-                let mu = elite.iter().map(|&c| candidates[c * seq_len + j]).sum::<f32>() / valid as f32;
-                let v = elite.iter().map(|&c| (candidates[c * seq_len + j] - mu).powi(2)).sum::<f32>() / valid as f32;
+            for j in 0..dim {
+                let mu = elite.iter().map(|&c| candidates[c * dim + j]).sum::<f32>() / valid as f32;
+                let v = elite.iter().map(|&c| (candidates[c * dim + j] - mu).powi(2)).sum::<f32>() / valid as f32;
                 mean[j] = alpha * mean[j] + (1.0 - alpha) * mu;
                 var[j] = alpha * var[j] + (1.0 - alpha) * v;
             }
@@ -428,15 +499,38 @@ impl CemPlanner {
             }
         }
 
-        plan.sequence = mean.iter().enumerate().map(|(j, m)| (m + prior_at(j)).clamp(-1.0, 1.0)).collect();
+        // The carried modulation moves a step towards this plan's; it is the one executed.
+        let momentum = cfg.gait_momentum as f32;
+        for (carried, planned) in self.gait.iter_mut().zip(&mean[..g]) {
+            *carried = momentum * *carried + (1.0 - momentum) * planned;
+        }
+        let residuals = &mean[g..];
+        plan.sequence = vec![0.0; seq_len];
+        for (t, step) in plan.sequence.chunks_exact_mut(a_dim).enumerate() {
+            compose(prior.get(t * a_dim..(t + 1) * a_dim), &self.gait, &residuals[t * a_dim..(t + 1) * a_dim], step);
+        }
         plan.action = plan.sequence[..a_dim].to_vec();
+        plan.gait_modulation = self.gait.clone();
         // Warm start: shift by one step, the new last step at the centre of the range.
-        self.mean[..seq_len - a_dim].copy_from_slice(&mean[a_dim..]);
+        self.mean[..seq_len - a_dim].copy_from_slice(&residuals[a_dim..]);
         self.mean[seq_len - a_dim..].iter_mut().for_each(|m| *m = 0.0);
         plan.seconds = began.elapsed().as_secs_f64();
         Ok(plan)
     }
 
+}
+
+/// One step's action from its prior (none: zeros), the gait modulation ([scales | offsets], or
+/// empty) and the residuals: `clamp(prior * (1 + scale) + offset + residual, -1, 1)`. Without a
+/// prior the residuals are the actions (already inside the bounds).
+fn compose(prior: Option<&[f32]>, gait: &[f32], residuals: &[f32], action: &mut [f32]) {
+    action.copy_from_slice(residuals);
+    let Some(prior) = prior else { return };
+    let a_dim = action.len();
+    for (i, (a, p)) in action.iter_mut().zip(prior).enumerate() {
+        let modulated = if gait.is_empty() { *p } else { p * (1.0 + gait[i]) + gait[a_dim + i] };
+        *a = (*a + modulated).clamp(-1.0, 1.0);
+    }
 }
 
 /// TS1: moves each candidate's particles to a permutation of its slots (candidate c's is

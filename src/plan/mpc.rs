@@ -5,7 +5,7 @@ use std::sync::Arc;
 use serde::{Deserialize, Serialize};
 
 use super::adaptive::{EpisodeModel, StaticModel};
-use super::cem::{ActionPrior, CemPlanner, Plan, PlanError, PlannerConfig};
+use super::cem::{CemPlanner, Plan, PlanError, PlannerConfig};
 use super::particles::ParticleModel;
 use super::reward::{QuadrupedReward, RewardSpec};
 use crate::identify::{DamageEstimate, DamageEstimator, IdentifyConfig};
@@ -46,6 +46,9 @@ pub struct MpcPolicy {
     gait: Option<TrotGait>,
     /// The prior of the plan being made, [H, A] (reused buffer).
     prior: Vec<f32>,
+    /// The damage vector the last plan was conditioned on: when it changes, the carried gait
+    /// modulation (`modulated-trot`) is dropped, since it answered another condition.
+    last_context: Vec<f32>,
     /// The last plan's statistics.
     pub last_plan: Option<Plan>,
     /// Plans that failed (the robot then holds the stand pose for that step).
@@ -67,7 +70,7 @@ impl MpcPolicy {
             let (particles, _) = model.current()?;
             (particles.action_dim(), particles.members())
         };
-        let gait = (config.prior == ActionPrior::Trot).then(|| TrotGait { control_period, ..TrotGait::default() });
+        let gait = config.prior.is_trot().then(|| TrotGait { control_period, ..TrotGait::default() });
         let planner = CemPlanner::new(config, action_dim, members)?;
         let reward = reward.compile(control_period).map_err(PlanError::Config)?;
         Ok(Self {
@@ -78,6 +81,7 @@ impl MpcPolicy {
             control_period,
             gait,
             prior: Vec::new(),
+            last_context: Vec::new(),
             last_plan: None,
             failed_plans: 0,
             damage_source: DamageSource::True,
@@ -135,6 +139,10 @@ impl MpcPolicy {
             for k in 0..self.planner.config().horizon as u64 {
                 self.prior.extend(gait.action_at(step + k).iter().map(|&a| a as f32));
             }
+        }
+        if context != self.last_context {
+            self.planner.forget_gait();
+            self.last_context.clone_from(&context);
         }
         let (model, latent) = self.model.current()?;
         self.planner.plan_around(model, &self.reward, &state, latent, &context, &self.prior)

@@ -495,3 +495,45 @@ fn a_residual_cost_holds_the_plan_at_its_prior() {
     assert!(held.action[0].abs() < 0.15, "a residual cost of 10 holds it near the prior: {}", held.action[0]);
     assert!(PlannerConfig { residual_cost: -1.0, ..PlannerConfig::paper() }.validate(5).unwrap_err().contains("residual_cost"));
 }
+
+#[test]
+fn a_modulated_prior_learns_a_gait_offset_that_persists_across_plans() {
+    // The reward wants action 0 at 0.7 for good; the prior swings it around 0. With residuals too
+    // narrow to get there (std 0.02), only the gait modulation's offset of joint 0 can: it must
+    // grow plan after plan, stay inside its bound, and be what the plan executes.
+    let model = ToyWalker { members: 2, dt: 0.04, nan_above: None };
+    let reward = RewardSpec { objective: Objective::TargetSpeed { speed: 0.7, heading_deg: 0.0 }, ..RewardSpec::default() }.compile(0.04).unwrap();
+    let state = upright_state();
+    let config = PlannerConfig { prior: ActionPrior::ModulatedTrot, initial_std: 0.02, min_std: 0.0, ..small(5, 3, 11) };
+    let mut planner = CemPlanner::new(config, 8, 2).unwrap();
+    assert_eq!(planner.gait_modulation(), &[0.0; 16], "no modulation before the first plan");
+    let swing = |step: usize| 0.3 * (step as f32 * 0.75).sin();
+    let prior_at = |start: usize| (0..5).flat_map(|t| std::iter::once(swing(start + t)).chain(std::iter::repeat(0.0).take(7))).collect::<Vec<f32>>();
+    let mut offsets = Vec::new();
+    let mut last = None;
+    for step in 0..40 {
+        let prior = prior_at(step);
+        let plan = planner.plan_around(&model, &reward, &state, &[], &[1.0; 8], &prior).unwrap();
+        assert_eq!(plan.gait_modulation, planner.gait_modulation(), "the plan reports the carried modulation");
+        let (scale, offset) = (plan.gait_modulation[0], plan.gait_modulation[8]);
+        assert!(scale.abs() <= 1.0 && offset.abs() <= 0.5, "modulation out of bounds: scale {scale}, offset {offset}");
+        // The executed action is the modulated prior plus a residual of at most ~2 x 0.02 x 40 plans of warm start.
+        let modulated = prior[0] * (1.0 + scale) + offset;
+        assert!((plan.action[0] - modulated).abs() < 0.25, "step {step}: action {} vs modulated prior {modulated}", plan.action[0]);
+        offsets.push(offset);
+        last = Some(plan);
+    }
+    assert!(offsets[4] < offsets[39], "the offset grows across plans: {offsets:?}");
+    assert!(offsets[39] > 0.3, "after 40 plans the offset carries most of the way to 0.7 - swing (bound 0.5): {}", offsets[39]);
+    assert!(last.unwrap().action[0] > 0.3);
+    // Forgetting it (a new damage vector) goes back to the bare prior; a reset keeps it.
+    planner.reset();
+    assert!(planner.gait_modulation()[8] > 0.3, "a reset keeps the modulation");
+    planner.forget_gait();
+    assert_eq!(planner.gait_modulation(), &[0.0; 16]);
+    assert!(PlannerConfig { gait_momentum: 1.0, ..PlannerConfig::paper() }.validate(5).unwrap_err().contains("gait_momentum"));
+    assert!(PlannerConfig { gait_std: 0.0, ..PlannerConfig::paper() }.validate(5).unwrap_err().contains("gait_std"));
+    // The preset keeps the walking budget.
+    let modulated = PlannerConfig::preset("walking-modulated").unwrap();
+    assert_eq!((modulated.prior, modulated.rows_per_plan()), (ActionPrior::ModulatedTrot, PlannerConfig::walking().rows_per_plan()));
+}
