@@ -296,3 +296,54 @@ fn the_walk_judge_publishes_a_retrained_model_only_if_it_walks_as_well() {
         }
     });
 }
+
+#[test]
+fn an_estimating_planner_names_the_dead_motor_from_the_transitions_and_follows_a_heal_and_a_new_fault() {
+    let _serial = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
+    let dir = tempfile::tempdir().unwrap();
+    let ports = Ports::free().unwrap();
+    // Motor 2 (fr_hip) dead from the start; the planner is never told (it plans from the shipped
+    // checkpoint, with no model-server).
+    let mut sim = spawn("sim", &ports, SIM, dir.path(), &["sim", "--robot", "r0", "--damage", "2"]);
+    let mut planner = spawn("planner", &ports, PLANNER, dir.path(), &["planner", "--robot", "r0", "--checkpoint", CHECKPOINT, "--damage-source", "estimated"]);
+    runtime().block_on(async {
+        let probe = probe_once_acting(&ports, &mut [&mut sim, &mut planner], 10).await;
+        let holds = |s: &Seen, dead: &[usize]| s.estimates.last().is_some_and(|(_, e)| e.damage.iter().enumerate().all(|(m, &v)| (v == 0.0) == dead.contains(&m)));
+        // Training damages are named within 0.16-0.36 s in `hobble evaluate` (results/identify);
+        // on the bus, within a few seconds of the first plans.
+        let acting = Instant::now();
+        probe.wait_for("the estimate 2:dead", Duration::from_secs(10), &mut [&mut sim, &mut planner], |s| holds(s, &[2])).await.unwrap();
+        println!("2:dead named {:.2} s after the planner's 10th action", acting.elapsed().as_secs_f64());
+        {
+            let seen = probe.seen();
+            let (_, estimate) = seen.estimates.last().unwrap();
+            assert_eq!(estimate.spec, "2:dead", "{estimate:?}");
+            assert_eq!(estimate.robot_id, "r0");
+            assert_eq!((estimate.damage.len(), estimate.motor_damage.len()), (8, 8));
+            assert!(estimate.motor_damage[2] > 0.5, "the posterior puts motor 2 down: {:?}", estimate.motor_damage);
+            assert!(estimate.margin_nats.is_finite() && estimate.window_fill > 0, "{estimate:?}");
+        }
+        // Healed: the estimate goes back to healthy; a new dead knee (motor 1) is named next.
+        for (change, dead, what) in [(FaultChange::Heal { motor: None }, vec![], "healthy after the heal"), (FaultChange::Break { motor: 1, fault: MotorFault::Dead }, vec![1], "the estimate 1:dead")] {
+            let reply = client::inject_fault(&ports.client(), "r0", change, Duration::from_secs(5)).await.unwrap();
+            assert!(reply.accepted, "fault refused: {}", reply.error);
+            let asked = Instant::now();
+            probe.wait_for(what, Duration::from_secs(10), &mut [&mut sim, &mut planner], |s| holds(s, &dead)).await.unwrap();
+            println!("{what}: {:.2} s after the fault command", asked.elapsed().as_secs_f64());
+        }
+        // The planner's stats (published once a second) count it: every transition scored and
+        // published, none dropped, three changes (2:dead, healthy, 1:dead).
+        let counter = |s: &Seen, name: &str| s.stats.get("planner-r0").map_or(0, |st| st.counters.get(name).copied().unwrap_or(0));
+        probe
+            .wait_for("the planner's estimate counters", Duration::from_secs(5), &mut [&mut sim, &mut planner], |s| counter(s, "damage_estimate_changes") >= 3 && counter(s, "damage_estimates_published") >= 50)
+            .await
+            .unwrap();
+        let seen = probe.seen();
+        assert_eq!(counter(&seen, "transitions_dropped"), 0, "{:?}", seen.stats.get("planner-r0"));
+        assert!(counter(&seen, "transitions_received") >= counter(&seen, "damage_estimates_published"));
+        drop(seen);
+        for s in [&mut sim, &mut planner] {
+            s.check_running().unwrap();
+        }
+    });
+}

@@ -9,6 +9,7 @@ use prost::Message;
 
 use super::proto;
 use super::SCHEMA_VERSION;
+use crate::identify::DamageEstimate;
 use crate::plan::reward::{Objective, RewardSpec};
 use crate::sim::observation::{JOINT_POS, JOINT_VEL, LIN_VEL, POS, QUAT, STATE_DIM};
 use crate::sim::{Damage, MotorFault, Observation, MOTOR_NAMES, NUM_MOTORS};
@@ -68,6 +69,7 @@ versioned!(
     proto::Action,
     proto::Transition,
     proto::DamageEvent,
+    proto::DamageEstimate,
     proto::FaultCommand,
     proto::FaultReply,
     proto::RewardSpec,
@@ -313,6 +315,35 @@ pub fn damage_of(message: &proto::DamageEvent) -> Result<Damage, BusError> {
         damage.set(status.motor as usize, Some(fault)).map_err(|e| BusError::Invalid(e.to_string()))?;
     }
     Ok(damage)
+}
+
+/// What a planner's estimator says about the robot, as it goes on the bus.
+#[derive(Debug, Clone, PartialEq)]
+pub struct EstimateMeta {
+    pub state_sequence: u64,
+    pub since_change_s: f64,
+    pub model_version: u64,
+}
+
+pub fn damage_estimate_message(header: proto::Header, robot: &str, estimate: &DamageEstimate, meta: EstimateMeta) -> proto::DamageEstimate {
+    proto::DamageEstimate {
+        header: Some(header),
+        robot_id: robot.into(),
+        damage: estimate.vector.iter().map(|&v| v as f64).collect(),
+        spec: Damage::from_health_vector(&estimate.vector.map(|v| v as f64)).to_string(),
+        motor_damage: estimate.motor_damage.to_vec(),
+        margin_nats: estimate.margin,
+        since_change_s: meta.since_change_s,
+        changed: estimate.changed,
+        state_sequence: meta.state_sequence,
+        window_fill: estimate.window_fill as u32,
+        model_version: meta.model_version,
+    }
+}
+
+/// The estimated damage vector of a DamageEstimate, checked like a State's.
+pub fn estimated_damage_of(message: &proto::DamageEstimate) -> Result<[f64; NUM_MOTORS], BusError> {
+    damage_vector_of("damage", &message.damage)
 }
 
 pub fn reward_message(header: proto::Header, robot: &str, spec: &RewardSpec) -> proto::RewardSpec {

@@ -1,4 +1,5 @@
-//! Key expressions. Per robot: `hobble/<robot>/{state,action,damage,fault,reward,transition}`;
+//! Key expressions. Per robot:
+//! `hobble/<robot>/{state,action,damage,fault,reward,transition,damage_estimate}`;
 //! shared: `hobble/model/update`, `hobble/model/latest`; per service instance:
 //! `hobble/service/<instance>/stats` and the liveliness token `hobble/service/<instance>/alive`.
 
@@ -9,6 +10,7 @@ pub const ALL_STATES: &str = "hobble/*/state";
 pub const ALL_ACTIONS: &str = "hobble/*/action";
 pub const ALL_DAMAGE: &str = "hobble/*/damage";
 pub const ALL_TRANSITIONS: &str = "hobble/*/transition";
+pub const ALL_DAMAGE_ESTIMATES: &str = "hobble/*/damage_estimate";
 pub const MODEL_UPDATE: &str = "hobble/model/update";
 pub const MODEL_LATEST: &str = "hobble/model/latest";
 pub const ALL_STATS: &str = "hobble/service/*/stats";
@@ -31,6 +33,9 @@ pub fn reward(robot: &str) -> String {
 }
 pub fn transition(robot: &str) -> String {
     format!("hobble/{robot}/transition")
+}
+pub fn damage_estimate(robot: &str) -> String {
+    format!("hobble/{robot}/damage_estimate")
 }
 pub fn stats(instance: &str) -> String {
     format!("hobble/service/{instance}/stats")

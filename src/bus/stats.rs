@@ -67,6 +67,10 @@ pub struct ServiceStats {
 /// flood of garbage must not flood the log too.
 const LOGGED_REJECTIONS: u64 = 10;
 
+/// Distinct error labels kept; beyond, rejections count under `other/<reason>`. The key of a
+/// wildcard subscription is the sender's choice: without a bound, one label per invented robot id.
+pub const MAX_ERROR_LABELS: usize = 64;
+
 impl ServiceStats {
     pub fn new(service: &str, instance: &str, robot: &str) -> Self {
         Self { service: service.into(), instance: instance.into(), robot: robot.into(), started: Instant::now(), tallies: Mutex::default() }
@@ -99,9 +103,12 @@ impl ServiceStats {
 
     /// Counts and logs a message refused on `key`; the message is dropped by the caller.
     pub fn reject(&self, key: &str, error: &BusError) {
-        let label = format!("{key}/{}", error.reason());
+        let mut label = format!("{key}/{}", error.reason());
         let count = {
             let mut tallies = self.tallies();
+            if tallies.errors.len() >= MAX_ERROR_LABELS && !tallies.errors.contains_key(&label) {
+                label = format!("other/{}", error.reason());
+            }
             let count = tallies.errors.entry(label).or_default();
             *count += 1;
             *count
@@ -158,5 +165,17 @@ mod tests {
         assert_eq!(snapshot.errors["hobble/r0/action/missing_header"], 2);
         assert_eq!(snapshot.errors["hobble/r0/fault/unknown_motor"], 1);
         assert_eq!(stats.errors_total(), 3);
+    }
+
+    #[test]
+    fn invented_keys_cannot_grow_the_error_labels_without_bound() {
+        let stats = ServiceStats::new("model-server", "model-server", "");
+        for robot in 0..1000 {
+            stats.reject(&format!("hobble/robot{robot}/transition"), &BusError::MissingHeader);
+        }
+        let snapshot = stats.snapshot(super::super::Stamper::new("t").header());
+        assert!(snapshot.errors.len() <= MAX_ERROR_LABELS + 1, "{} labels", snapshot.errors.len());
+        assert_eq!(snapshot.errors["other/missing_header"], 1000 - (MAX_ERROR_LABELS as u64));
+        assert_eq!(stats.errors_total(), 1000, "every rejection is still counted");
     }
 }

@@ -61,9 +61,11 @@ pub struct EvaluateArgs {
 }
 
 fn seeds_of(text: &str) -> Result<Vec<u64>> {
+    // A comma list (`0,3,7`, or `3,` for seed 3 alone); else a count (`5`: seeds 0-4).
     if text.contains(',') {
         return text
             .split(',')
+            .filter(|s| !s.trim().is_empty())
             .map(|s| {
                 s.trim()
                     .parse::<u64>()

@@ -105,9 +105,13 @@ pub struct PlannerArgs {
     pub robot: Option<String>,
     #[arg(long, value_enum)]
     pub clock: Option<ClockArg>,
-    /// CEM preset: realtime-cpu, paper.
+    /// CEM preset: walking, walking-modulated, realtime-cpu, paper.
     #[arg(long)]
     pub preset: Option<String>,
+    /// The damage vector the model sees: the sim's truth, the planner's estimate from the
+    /// transitions (published on hobble/<robot>/damage_estimate), or none.
+    #[arg(long, value_enum)]
+    pub damage_source: Option<crate::plan::DamageSource>,
     /// Plan with this checkpoint instead of asking the model-server.
     #[arg(long)]
     pub checkpoint: Option<PathBuf>,
@@ -130,6 +134,9 @@ pub fn run_planner(args: PlannerArgs) -> Result<()> {
     }
     if args.checkpoint.is_some() {
         planner.checkpoint = args.checkpoint;
+    }
+    if let Some(source) = args.damage_source {
+        planner.damage_source = source;
     }
     if let Some(delay) = args.plan_delay_ms {
         planner.plan_delay_ms = delay;

@@ -155,13 +155,27 @@ pub fn load_replay(path: &Path, limit: usize) -> Result<ReplayBuffer> {
         let view = tensors.tensor(&name).with_context(|| format!("{}: tensor {name} missing", path.display()))?;
         Ok(view.data().chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect())
     };
+    if dims[0] == 0 || dims[1] == 0 {
+        bail!("{}: dims {dims:?}: a state and an action need at least one value", path.display());
+    }
     let mut replay = ReplayBuffer::new(dims[0], dims[1], dims[2]);
     for (i, &episode) in episodes.iter().enumerate() {
         let states = read(format!("{i}.states"))?;
         let actions = read(format!("{i}.actions"))?;
         let context = read(format!("{i}.context"))?;
         let (s, a) = (dims[0], dims[1]);
-        for t in 0..actions.len() / a {
+        // A hostile or torn file: the sizes must agree with the dims, or indexing would panic.
+        let steps = actions.len() / a;
+        if actions.len() != steps * a || states.len() != (steps + 1) * s || context.len() != dims[2] {
+            bail!(
+                "{}: segment {i} holds {} state, {} action and {} damage values, which do not fit dims {dims:?}",
+                path.display(),
+                states.len(),
+                actions.len(),
+                context.len()
+            );
+        }
+        for t in 0..steps {
             if replay.len() == limit {
                 return Ok(replay);
             }
@@ -170,4 +184,45 @@ pub fn load_replay(path: &Path, limit: usize) -> Result<ReplayBuffer> {
         }
     }
     Ok(replay)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn replay_with(steps: usize) -> ReplayBuffer {
+        let mut replay = ReplayBuffer::new(3, 2, 1);
+        for t in 0..steps {
+            let x = t as f32;
+            replay.push(4, &[x, x, x], &[0.5, -0.5], &[x + 1.0, x + 1.0, x + 1.0], &[1.0]).unwrap();
+        }
+        replay
+    }
+
+    #[test]
+    fn a_replay_round_trips_and_a_hostile_file_is_an_error_not_a_panic() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("replay.safetensors");
+        save_replay(&path, &replay_with(5)).unwrap();
+        let back = load_replay(&path, usize::MAX).unwrap();
+        assert_eq!((back.len(), back.segments().len(), back.state(0, 4)), (5, 1, &[4.0f32, 4.0, 4.0][..]));
+        assert_eq!(load_replay(&path, 3).unwrap().len(), 3);
+
+        // The same tensors under dims that do not fit them, or zero dims: errors naming the file.
+        let bytes = std::fs::read(&path).unwrap();
+        let (header_len, _) = SafeTensors::read_metadata(&bytes).unwrap();
+        let header = String::from_utf8(bytes[8..8 + header_len].to_vec()).unwrap();
+        for dims in ["[9,2,1]", "[0,2,1]", "[3,0,1]", "[3,2,4]"] {
+            let forged = header.replace("[3,2,1]", dims);
+            assert_eq!(forged.len(), header.len(), "the forged header keeps its length");
+            let mut hostile = bytes.clone();
+            hostile[8..8 + header_len].copy_from_slice(forged.as_bytes());
+            let file = dir.path().join("hostile.safetensors");
+            std::fs::write(&file, &hostile).unwrap();
+            let error = load_replay(&file, usize::MAX).expect_err(dims).to_string();
+            assert!(error.contains("hostile.safetensors"), "{dims}: {error}");
+        }
+        std::fs::write(dir.path().join("torn.safetensors"), &bytes[..bytes.len() / 2]).unwrap();
+        assert!(load_replay(&dir.path().join("torn.safetensors"), usize::MAX).is_err());
+    }
 }

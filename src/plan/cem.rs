@@ -205,7 +205,7 @@ impl PlannerConfig {
                 return Err(format!("`{key}` must be at least 1"));
             }
         }
-        if members == 0 || self.particles % members != 0 {
+        if members == 0 || !self.particles.is_multiple_of(members) {
             return Err(format!("`particles` ({}) must be a multiple of the ensemble size ({members})", self.particles));
         }
         if !(self.elite_fraction > 0.0 && self.elite_fraction <= 1.0) {
@@ -214,7 +214,7 @@ impl PlannerConfig {
         if !(0.0..1.0).contains(&self.alpha) {
             return Err("`alpha` must be in [0, 1)".into());
         }
-        if !(self.initial_std.is_finite() && self.initial_std > 0.0) || !(self.min_std.is_finite() && self.min_std >= 0.0) {
+        if !(self.initial_std.is_finite() && self.initial_std > 0.0 && self.min_std.is_finite() && self.min_std >= 0.0) {
             return Err("`initial_std` must be positive and `min_std` non-negative".into());
         }
         if !(self.residual_cost.is_finite() && self.residual_cost >= 0.0) {

@@ -508,7 +508,7 @@ fn a_modulated_prior_learns_a_gait_offset_that_persists_across_plans() {
     let mut planner = CemPlanner::new(config, 8, 2).unwrap();
     assert_eq!(planner.gait_modulation(), &[0.0; 16], "no modulation before the first plan");
     let swing = |step: usize| 0.3 * (step as f32 * 0.75).sin();
-    let prior_at = |start: usize| (0..5).flat_map(|t| std::iter::once(swing(start + t)).chain(std::iter::repeat(0.0).take(7))).collect::<Vec<f32>>();
+    let prior_at = |start: usize| (0..5).flat_map(|t| std::iter::once(swing(start + t)).chain(std::iter::repeat_n(0.0, 7))).collect::<Vec<f32>>();
     let mut offsets = Vec::new();
     let mut last = None;
     for step in 0..40 {

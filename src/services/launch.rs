@@ -102,6 +102,8 @@ pub struct Seen {
     pub stats: BTreeMap<String, proto::ServiceStats>,
     /// (arrival, version, validation) of every ModelUpdate (checkpoints are not kept).
     pub updates: Vec<(Instant, u64, Option<proto::ValidationMetrics>)>,
+    /// Every DamageEstimate of a planner with `damage_source = "estimated"`.
+    pub estimates: Vec<(Instant, proto::DamageEstimate)>,
 }
 
 impl Seen {
@@ -120,7 +122,8 @@ impl Seen {
     }
 }
 
-/// A bus session that records states, actions, damage events, stats and model updates.
+/// A bus session that records states, actions, damage events and estimates, stats and model
+/// updates.
 pub struct Probe {
     pub session: zenoh::Session,
     seen: Arc<Mutex<Seen>>,
@@ -132,10 +135,11 @@ impl Probe {
         let session = bus.open().await?;
         let seen = Arc::new(Mutex::new(Seen::default()));
         type Handler = fn(&mut Seen, &str, &[u8]);
-        let handlers: [(&str, Handler); 5] = [
+        let handlers: [(&str, Handler); 6] = [
             (keys::ALL_STATES, |s, _, b| s.states.extend(decode(b).ok().map(|m| (Instant::now(), m)))),
             (keys::ALL_ACTIONS, |s, _, b| s.actions.extend(decode(b).ok().map(|m| (Instant::now(), m)))),
             (keys::ALL_DAMAGE, |s, _, b| s.damage.extend(decode(b).ok())),
+            (keys::ALL_DAMAGE_ESTIMATES, |s, _, b| s.estimates.extend(decode(b).ok().map(|m| (Instant::now(), m)))),
             (keys::ALL_STATS, |s, k, b| {
                 if let (Ok(m), Some(instance)) = (decode::<proto::ServiceStats>(b), keys::robot_of(k)) {
                     s.stats.insert(instance.to_string(), m);

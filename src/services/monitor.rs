@@ -9,9 +9,12 @@ use std::time::{Duration, Instant};
 use anyhow::{anyhow, Result};
 
 use super::walk::StateWalk;
-use crate::bus::codec::{damage_of, observation_of};
+use crate::bus::codec::{damage_of, estimated_damage_of, observation_of};
 use crate::bus::{decode, keys, proto, BusConfig};
 use crate::sim::{Damage, Observation, MOTOR_NAMES, NUM_MOTORS};
+
+/// Robots the monitor keeps a view of; messages about others are counted as rejected.
+const MAX_ROBOTS: usize = 64;
 
 /// Window over which the action rate is measured.
 const RATE_WINDOW: Duration = Duration::from_secs(2);
@@ -29,6 +32,9 @@ struct RobotView {
     walk: StateWalk,
     actions: VecDeque<Instant>,
     model_version: Option<u64>,
+    /// The planner's estimate (damage_source = "estimated"): spec, margin, seconds since it
+    /// changed.
+    estimate: Option<(String, f64, f64)>,
 }
 
 #[derive(Debug, Default)]
@@ -46,32 +52,47 @@ pub struct MonitorState {
 }
 
 impl MonitorState {
+    /// The view of the robot a valid message on `key` is about. Call it only once the message
+    /// decoded: garbage must not create robots. At most `MAX_ROBOTS` are shown.
     fn robot(&mut self, key: &str) -> Option<&mut RobotView> {
         let robot = keys::robot_of(key)?;
+        if !self.robots.contains_key(robot) && self.robots.len() >= MAX_ROBOTS {
+            return None;
+        }
         Some(self.robots.entry(robot.to_string()).or_default())
     }
 
     fn on_state(&mut self, key: &str, bytes: &[u8]) {
         let parsed = decode::<proto::State>(bytes).and_then(|m| Ok((observation_of(&m)?, m)));
-        match (parsed, self.robot(key)) {
-            (Ok((observation, message)), Some(view)) => {
+        match parsed.ok().and_then(|parsed| Some((parsed, self.robot(key)?))) {
+            Some(((observation, message), view)) => {
                 view.walk.observe(&message);
                 view.state = Some((observation, message.episode, Instant::now()));
             }
-            _ => self.rejected += 1,
+            None => self.rejected += 1,
         }
     }
 
     fn on_damage(&mut self, key: &str, bytes: &[u8]) {
-        match (decode::<proto::DamageEvent>(bytes).and_then(|m| damage_of(&m)), self.robot(key)) {
-            (Ok(damage), Some(view)) => view.damage = damage,
-            _ => self.rejected += 1,
+        match decode::<proto::DamageEvent>(bytes).and_then(|m| damage_of(&m)).ok().and_then(|damage| Some((damage, self.robot(key)?))) {
+            Some((damage, view)) => view.damage = damage,
+            None => self.rejected += 1,
+        }
+    }
+
+    fn on_estimate(&mut self, key: &str, bytes: &[u8]) {
+        let parsed = decode::<proto::DamageEstimate>(bytes).and_then(|m| estimated_damage_of(&m).map(|vector| (vector, m)));
+        match parsed.ok().and_then(|parsed| Some((parsed, self.robot(key)?))) {
+            Some(((vector, message), view)) => {
+                view.estimate = Some((Damage::from_health_vector(&vector).to_string(), message.margin_nats, message.since_change_s));
+            }
+            None => self.rejected += 1,
         }
     }
 
     fn on_action(&mut self, key: &str, bytes: &[u8]) {
-        match (decode::<proto::Action>(bytes), self.robot(key)) {
-            (Ok(action), Some(view)) => {
+        match decode::<proto::Action>(bytes).ok().and_then(|action| Some((action, self.robot(key)?))) {
+            Some((action, view)) => {
                 let now = Instant::now();
                 view.actions.push_back(now);
                 while view.actions.front().is_some_and(|t| now.duration_since(*t) > RATE_WINDOW) {
@@ -79,7 +100,7 @@ impl MonitorState {
                 }
                 view.model_version = Some(action.model_version);
             }
-            _ => self.rejected += 1,
+            None => self.rejected += 1,
         }
     }
 
@@ -126,7 +147,7 @@ impl MonitorState {
         let _ = writeln!(out, "hobble monitor   (robots on the bus: {})", self.robots.len());
         let _ = writeln!(
             out,
-            "{:<6} {:>8} {:>8} {:>7} {:>8} {:>8} {:>9} {:>6} {:>8} {:>8} {:>8} {:>7} {:>6}  damage",
+            "{:<6} {:>8} {:>8} {:>7} {:>8} {:>8} {:>9} {:>6} {:>8} {:>8} {:>8} {:>7} {:>6}  damage (true | planner's estimate)",
             "robot", "x m", "y m", "v m/s", "heading", "ep +x m", "falls/min", "age s", "act Hz", "plan p50", "plan p99", "misses", "model"
         );
         for (robot, view) in &self.robots {
@@ -146,7 +167,10 @@ impl MonitorState {
             let gauge = |name: &str| planner.and_then(|s| s.gauges.get(name)).map_or("-".to_string(), |v| format!("{v:.1}ms"));
             let misses = planner.and_then(|s| s.counters.get("deadline_misses")).map_or("-".to_string(), |v| v.to_string());
             let model = view.model_version.map_or("-".to_string(), |v| format!("v{v}"));
-            let damage = view.state.as_ref().map_or_else(|| damage_label(&view.damage, None), |(obs, _, _)| damage_label(&view.damage, Some(&obs.damage)));
+            let mut damage = view.state.as_ref().map_or_else(|| damage_label(&view.damage, None), |(obs, _, _)| damage_label(&view.damage, Some(&obs.damage)));
+            if let Some((estimate, margin, since)) = &view.estimate {
+                let _ = write!(damage, " | est. {estimate} (margin {margin:.0} nats, held {since:.1} s)");
+            }
             let walk = view.walk.metrics();
             let (episode_distance, falls) = if view.state.is_some() {
                 (format!("{:.2}", view.walk.episode_distance()), format!("{:.1}", walk.falls_per_minute))
@@ -211,6 +235,7 @@ pub async fn run(bus: &BusConfig, refresh: Duration, duration: Option<Duration>,
         (keys::ALL_STATES, MonitorState::on_state as fn(&mut MonitorState, &str, &[u8])),
         (keys::ALL_DAMAGE, MonitorState::on_damage),
         (keys::ALL_ACTIONS, MonitorState::on_action),
+        (keys::ALL_DAMAGE_ESTIMATES, MonitorState::on_estimate),
         (keys::ALL_STATS, MonitorState::on_stats),
     ] {
         let state = state.clone();
@@ -263,4 +288,35 @@ pub async fn run(bus: &BusConfig, refresh: Duration, duration: Option<Duration>,
     drop(subscribers);
     session.close().await.map_err(|e| anyhow!("{e}"))?;
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::bus::codec::{state_message, StateMeta};
+    use crate::bus::Stamper;
+    use prost::Message;
+
+    #[test]
+    fn garbage_creates_no_robot_and_invented_robots_are_bounded() {
+        let mut monitor = MonitorState::default();
+        monitor.on_state("hobble/ghost/state", b"\xff\xfe not a state");
+        monitor.on_action("hobble/ghost/action", b"\x08");
+        monitor.on_damage("hobble/ghost/damage", &[0xff; 7]);
+        monitor.on_estimate("hobble/ghost/damage_estimate", &[0x12; 3]);
+        assert!(monitor.robots.is_empty(), "garbage made robots: {:?}", monitor.robots.keys());
+        assert_eq!(monitor.rejected, 4);
+
+        let mut observation = Observation { state: [0.0; 26], damage: [1.0; NUM_MOTORS] };
+        observation.state[2] = 0.3;
+        observation.state[3] = 1.0;
+        let mut stamper = Stamper::new("test");
+        for robot in 0..(MAX_ROBOTS + 10) {
+            let message = state_message(stamper.header(), &format!("r{robot}"), &observation, StateMeta { sim_time_s: 0.0, episode: 0, episode_step: 0, fallen: false });
+            monitor.on_state(&format!("hobble/r{robot}/state"), &message.encode_to_vec());
+        }
+        assert_eq!(monitor.robots.len(), MAX_ROBOTS);
+        assert_eq!(monitor.rejected, 4 + 10);
+        assert!(monitor.render(Instant::now()).contains("r0 "));
+    }
 }

@@ -6,9 +6,15 @@
 //! previous plan's next action; a plan that finishes more than one control period after its state
 //! arrived counts as a deadline miss. In lockstep (with `hobble sim --clock lockstep`) the
 //! planning thread answers every state itself and there is no control loop.
+//!
+//! With `damage_source = "estimated"` a third thread scores every transition of the robot with the
+//! served ensemble (`identify::DamageEstimator`), publishes the estimate on
+//! `hobble/<robot>/damage_estimate`, and the planning thread conditions the model on it. The sim's
+//! damage (its DamageEvents and the vector inside States and Transitions) is then never read.
 
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::mpsc::{sync_channel, Receiver, TrySendError};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
@@ -20,10 +26,11 @@ use zenoh::Wait;
 use super::mailbox::Mailbox;
 use super::sim::Clock;
 use super::{announce, runtime, shutdown_signal, spawn_worker, worker_result};
-use crate::bus::codec::{check_robot, damage_of, observation_of, reward_spec_of};
+use crate::bus::codec::{check_robot, damage_estimate_message, damage_of, observation_of, reward_spec_of, transition_of, CheckedTransition, EstimateMeta};
 use crate::bus::{decode, keys, proto, BusConfig, BusError, Percentiles, ServiceStats, Stamper};
 use crate::model::{checkpoint, DynamicsModel, FastEnsemble, StateLayout};
-use crate::plan::{EnsembleParticles, MpcPolicy, Objective, ParticleModel, PlannerConfig, RewardSpec};
+use crate::identify::{DamageEstimator, IdentifyConfig};
+use crate::plan::{DamageSource, EnsembleParticles, MpcPolicy, Objective, ParticleModel, PlannerConfig, RewardSpec};
 use crate::sim::{Observation, Policy, NUM_MOTORS};
 
 /// `[planner]` in configs/services.toml.
@@ -52,6 +59,12 @@ pub struct PlannerServiceConfig {
     /// state is usually done (the loop keeps its fixed rate and re-aligns its phase when the sim's
     /// clock drifts). Negative: free-running, no alignment.
     pub control_phase_ms: f64,
+    /// The damage vector the model is conditioned on: the sim's, from each State (`true`, the
+    /// paper); the planner's own estimate from the robot's transitions (`estimated`); or always
+    /// healthy (`none`).
+    pub damage_source: DamageSource,
+    /// `estimated`: the estimator's candidates and change test.
+    pub identify: IdentifyConfig,
 }
 
 impl Default for PlannerServiceConfig {
@@ -67,6 +80,8 @@ impl Default for PlannerServiceConfig {
             model_query_period_s: 1.0,
             plan_delay_ms: 0,
             control_phase_ms: 20.0,
+            damage_source: DamageSource::True,
+            identify: IdentifyConfig::default(),
         }
     }
 }
@@ -88,6 +103,7 @@ impl PlannerServiceConfig {
         if !(self.control_phase_ms.is_finite() && self.control_phase_ms * self.control_hz < 1000.0) {
             return Err(anyhow!("[planner] control_phase_ms must be finite and shorter than a control period"));
         }
+        self.identify.validate().map_err(|e| anyhow!("[planner.identify] {e}"))?;
         self.planner_config()?;
         Ok(())
     }
@@ -145,12 +161,18 @@ const PHASE_TOLERANCE_S: f64 = 0.003;
 pub struct VersionedModel {
     pub version: u64,
     pub particles: Arc<dyn ParticleModel + Send>,
+    /// The same ensemble, for the damage estimator's likelihoods.
+    pub ensemble: Arc<FastEnsemble>,
 }
 
-/// Decodes a ModelUpdate's checkpoint and checks that it fits hobble's quadruped.
-pub fn model_of_update(update: &proto::ModelUpdate) -> Result<VersionedModel, BusError> {
+/// Decodes a ModelUpdate's checkpoint and checks that it fits hobble's quadruped and `planner`
+/// (its particles must be a multiple of the ensemble's members): a model the planner could not
+/// plan with is refused here, and the served one stays.
+pub fn model_of_update(update: &proto::ModelUpdate, planner: &PlannerConfig) -> Result<VersionedModel, BusError> {
     let model = checkpoint::from_bytes(&update.checkpoint).map_err(|e| BusError::Invalid(format!("checkpoint of model version {}: {e}", update.version)))?;
-    versioned(model, update.version)
+    let model = versioned(model, update.version)?;
+    planner.validate(model.particles.members()).map_err(|e| BusError::Invalid(format!("model version {} does not fit the planner: {e}", update.version)))?;
+    Ok(model)
 }
 
 fn versioned(model: DynamicsModel, version: u64) -> Result<VersionedModel, BusError> {
@@ -162,8 +184,12 @@ fn versioned(model: DynamicsModel, version: u64) -> Result<VersionedModel, BusEr
             got.state_dim, got.action_dim, got.context_dim, expected.state_dim, expected.action_dim, expected.context_dim
         )));
     }
-    Ok(VersionedModel { version, particles: Arc::new(EnsembleParticles::new(FastEnsemble::from_model(&model))) })
+    let ensemble = FastEnsemble::from_model(&model);
+    Ok(VersionedModel { version, particles: Arc::new(EnsembleParticles::new(ensemble.clone())), ensemble: Arc::new(ensemble) })
 }
+
+/// What a subscription does with each payload; an error is counted and the message dropped.
+type Handler = Box<dyn Fn(&[u8]) -> Result<(), BusError> + Send + Sync>;
 
 /// Shared between the bus tasks, the planning thread and the control loop.
 struct Shared {
@@ -173,11 +199,17 @@ struct Shared {
     rewards: Mailbox<RewardSpec>,
     /// Bumped when the damage changes: the warm start belongs to the old robot.
     damage_changes: Mailbox<()>,
+    /// `estimated`: the estimator's held damage vector, put when it changes.
+    estimates: Mailbox<[f64; NUM_MOTORS]>,
     plans: Mailbox<CurrentPlan>,
     stats: Arc<ServiceStats>,
     plan_latency: Mutex<(Percentiles, Percentiles)>,
     /// Serialises model offers, so that an older version can never replace a newer one.
     model_swap: Mutex<()>,
+    /// ModelUpdates from the bus waiting to be decoded: the newest only (a burst costs one load).
+    pending_updates: Mailbox<proto::ModelUpdate>,
+    /// The preset with its overrides, checked at start.
+    planner_config: PlannerConfig,
     stop: AtomicBool,
 }
 
@@ -204,10 +236,13 @@ async fn serve(config: PlannerServiceConfig, bus: BusConfig, initial: Option<Ver
         models: Mailbox::new(),
         rewards: Mailbox::new(),
         damage_changes: Mailbox::new(),
+        estimates: Mailbox::new(),
         plans: Mailbox::new(),
         stats: stats.clone(),
         plan_latency: Mutex::new((Percentiles::new(500), Percentiles::new(500))),
         model_swap: Mutex::new(()),
+        pending_updates: Mailbox::new(),
+        planner_config: config.planner_config()?,
         stop: AtomicBool::new(false),
     });
     shared.rewards.put(config.reward.clone());
@@ -215,7 +250,7 @@ async fn serve(config: PlannerServiceConfig, bus: BusConfig, initial: Option<Ver
         shared.models.put(model);
     }
 
-    let subscribe = |key: String, handle: Box<dyn Fn(&[u8]) -> Result<(), BusError> + Send + Sync>| {
+    let subscribe = |key: String, handle: Handler| {
         let (session, stats) = (session.clone(), stats.clone());
         async move {
             let k = key.clone();
@@ -246,9 +281,12 @@ async fn serve(config: PlannerServiceConfig, bus: BusConfig, initial: Option<Ver
         )
         .await?
     };
-    let _damage_subscriber = {
+    // Estimated or no damage: the sim's damage events are not listened to.
+    let _damage_subscriber = if config.damage_source != DamageSource::True {
+        None
+    } else {
         let (shared, robot) = (shared.clone(), robot.clone());
-        subscribe(
+        let subscriber = subscribe(
             keys::damage(&robot),
             Box::new(move |bytes| {
                 let message: proto::DamageEvent = decode(bytes)?;
@@ -259,7 +297,33 @@ async fn serve(config: PlannerServiceConfig, bus: BusConfig, initial: Option<Ver
                 Ok(())
             }),
         )
-        .await?
+        .await?;
+        Some(subscriber)
+    };
+    // The estimator's input: every transition, through a bounded queue (a full queue drops and
+    // counts; the estimate then misses one transition of its window, nothing else).
+    let (transitions_in, transitions_out) = sync_channel::<(CheckedTransition, u64)>(TRANSITION_QUEUE);
+    let _transition_subscriber = if config.damage_source != DamageSource::Estimated {
+        None
+    } else {
+        let (shared, robot) = (shared.clone(), robot.clone());
+        let subscriber = subscribe(
+            keys::transition(&robot),
+            Box::new(move |bytes| {
+                let message: proto::Transition = decode(bytes)?;
+                check_robot(&message.robot_id, &robot)?;
+                let transition = transition_of(&message)?;
+                let next_sequence = message.next_state.as_ref().and_then(|s| s.header.as_ref()).map_or(0, |h| h.sequence);
+                match transitions_in.try_send((transition, next_sequence)) {
+                    Ok(()) => shared.stats.incr("transitions_received"),
+                    Err(TrySendError::Full(_)) => shared.stats.incr("transitions_dropped"),
+                    Err(TrySendError::Disconnected(_)) => {}
+                }
+                Ok(())
+            }),
+        )
+        .await?;
+        Some(subscriber)
     };
     let _reward_subscriber = {
         let (shared, robot) = (shared.clone(), robot.clone());
@@ -288,13 +352,8 @@ async fn serve(config: PlannerServiceConfig, bus: BusConfig, initial: Option<Ver
             Box::new(move |bytes| {
                 let update: proto::ModelUpdate = decode(bytes)?;
                 // Loading a checkpoint takes tens of ms: not on zenoh's receive thread, which
-                // also delivers the states.
-                let shared = shared.clone();
-                std::thread::spawn(move || {
-                    if let Err(e) = offer_model(&shared, update) {
-                        shared.stats.reject(keys::MODEL_UPDATE, &e);
-                    }
-                });
+                // also delivers the states, but on the one loader thread.
+                shared.pending_updates.put(update);
                 Ok(())
             }),
         )
@@ -333,17 +392,45 @@ async fn serve(config: PlannerServiceConfig, bus: BusConfig, initial: Option<Ver
         });
     }
 
+    let _loader = {
+        let shared = shared.clone();
+        spawn_worker("model-loader", move || {
+            let mut seen = 0;
+            while !shared.stop.load(Ordering::Relaxed) {
+                let Some((version, update)) = shared.pending_updates.wait_newer(seen, Duration::from_millis(100)) else { continue };
+                seen = version;
+                if let Err(e) = offer_model(&shared, update) {
+                    shared.stats.reject(keys::MODEL_UPDATE, &e);
+                }
+            }
+            Ok(())
+        })?
+    };
+
     tracing::info!(robot, preset = config.preset, clock = ?config.clock, control_hz = config.control_hz, "planner running");
     let mut planning = {
         let (shared, publisher) = (shared.clone(), action_publisher.clone());
         spawn_worker("planning", move || planning_loop(&shared, &publisher))?
     };
     let control = (config.clock == Clock::Realtime).then(|| tokio::spawn(control_loop(shared.clone(), action_publisher.clone())));
+    let mut identification = match config.damage_source {
+        DamageSource::Estimated => {
+            let publisher = session.declare_publisher(keys::damage_estimate(&robot)).await.map_err(|e| anyhow!("declaring the damage estimate publisher: {e}"))?;
+            let shared = shared.clone();
+            spawn_worker("identify", move || identify_loop(&shared, &transitions_out, &publisher))?
+        }
+        // Never finishes: no estimator runs.
+        _ => tokio::sync::oneshot::channel().1,
+    };
     tokio::select! {
         _ = shutdown_signal() => {}
         result = &mut planning => {
             worker_result(result, "planning")?;
             return Err(anyhow!("the planning thread stopped"));
+        }
+        result = &mut identification, if config.damage_source == DamageSource::Estimated => {
+            worker_result(result, "identify")?;
+            return Err(anyhow!("the identify thread stopped"));
         }
     }
     shared.stop.store(true, Ordering::Relaxed);
@@ -363,7 +450,7 @@ fn offer_model(shared: &Shared, update: proto::ModelUpdate) -> Result<(), BusErr
         shared.stats.incr("model_updates_ignored");
         return Ok(());
     }
-    let model = model_of_update(&update)?;
+    let model = model_of_update(&update, &shared.planner_config)?;
     tracing::info!(version = update.version, mse = update.validation.as_ref().map(|v| v.mse), "new model");
     shared.stats.incr("model_updates");
     shared.stats.set("model_version", update.version as f64);
@@ -376,26 +463,43 @@ fn actions_of(sequence: &[f32]) -> Vec<[f64; NUM_MOTORS]> {
 }
 
 fn planning_loop(shared: &Shared, publisher: &zenoh::pubsub::Publisher<'static>) -> Result<()> {
-    let planner_config = shared.config.planner_config()?;
+    let planner_config = shared.planner_config.clone();
     let period = 1.0 / shared.config.control_hz;
     let deadline = Duration::from_secs_f64(period);
     let lockstep = shared.config.clock == Clock::Lockstep;
     let mut stamper = Stamper::new(format!("planner-{}", shared.config.robot));
     let (mut policy, mut model_seen, mut reward_seen, mut damage_seen, mut state_seen) = (None::<MpcPolicy>, 0, 0, 0, 0);
     let mut model_version = 0;
+    let mut estimate_seen = 0;
     let mut last_planned: Option<(u64, u64)> = None;
     while !shared.stop.load(Ordering::Relaxed) {
-        let Some((version, state)) = shared.states.wait_newer(state_seen, Duration::from_millis(100)) else { continue };
+        let Some((version, mut state)) = shared.states.wait_newer(state_seen, Duration::from_millis(100)) else { continue };
         state_seen = version;
+        // The damage the model is told: the State's (the sim's truth), the estimate, or none.
+        match shared.config.damage_source {
+            DamageSource::True => {}
+            DamageSource::Estimated => state.observation.damage = shared.estimates.latest().map_or([1.0; NUM_MOTORS], |(_, vector)| vector),
+            DamageSource::None => state.observation.damage = [1.0; NUM_MOTORS],
+        }
         if let Some((v, model)) = shared.models.latest().filter(|(v, _)| *v > model_seen) {
             model_seen = v;
-            model_version = model.version;
-            match policy.as_mut() {
-                Some(p) => p.set_model(model.particles.clone()).map_err(|e| anyhow!("model version {}: {e}", model.version))?,
+            // `offer_model` checked the fit; should a model still be refused here, the planner
+            // goes on with the one it has (or waits for another) instead of stopping.
+            let installed = match policy.as_mut() {
+                Some(p) => p.set_model(model.particles.clone()),
                 None => {
                     let reward = shared.rewards.latest().map(|(_, r)| r).unwrap_or_default();
-                    policy = Some(MpcPolicy::new(planner_config.clone(), model.particles.clone(), &reward, period).map_err(|e| anyhow!("starting the planner: {e}"))?);
-                    reward_seen = shared.rewards.latest().map_or(0, |(v, _)| v);
+                    MpcPolicy::new(planner_config.clone(), model.particles.clone(), &reward, period).map(|p| {
+                        policy = Some(p);
+                        reward_seen = shared.rewards.latest().map_or(0, |(v, _)| v);
+                    })
+                }
+            };
+            match installed {
+                Ok(()) => model_version = model.version,
+                Err(e) => {
+                    shared.stats.incr("models_refused");
+                    tracing::warn!(error = %e, version = model.version, "model refused by the planner; keeping the one in use");
                 }
             }
         }
@@ -416,6 +520,10 @@ fn planning_loop(shared: &Shared, publisher: &zenoh::pubsub::Publisher<'static>)
         }
         if let Some((v, ())) = shared.damage_changes.latest().filter(|(v, _)| *v > damage_seen) {
             damage_seen = v;
+            policy.reset(state.episode);
+        }
+        if let Some((v, _)) = shared.estimates.latest().filter(|(v, _)| *v > estimate_seen) {
+            estimate_seen = v;
             policy.reset(state.episode);
         }
         if shared.config.plan_delay_ms > 0 {
@@ -451,6 +559,66 @@ fn planning_loop(shared: &Shared, publisher: &zenoh::pubsub::Publisher<'static>)
             count_published(shared, publisher.put(action_message(shared, &mut stamper, &current, state.sequence, decision.commands)).wait());
         }
         shared.plans.put(current);
+    }
+    Ok(())
+}
+
+/// The control loop stops publishing when the newest state arrived more than this many control
+/// periods ago (the sim's `MAX_ACTION_AGE_STEPS`).
+const STALE_STATE_PERIODS: u32 = 3;
+
+/// Transitions waiting for the estimator (4 s of robot time).
+const TRANSITION_QUEUE: usize = 100;
+
+/// `estimated`: scores each transition with the served ensemble, keeps the estimate, publishes it.
+/// The transitions' own damage vectors (the sim's truth) are never read.
+fn identify_loop(shared: &Shared, transitions: &Receiver<(CheckedTransition, u64)>, publisher: &zenoh::pubsub::Publisher<'static>) -> Result<()> {
+    let mut estimator = DamageEstimator::new(shared.config.identify.clone(), [1.0; NUM_MOTORS]).map_err(|e| anyhow!("[planner.identify] {e}"))?;
+    let mut stamper = Stamper::new(format!("planner-{}", shared.config.robot));
+    let period = 1.0 / shared.config.control_hz;
+    let f32s = |v: &[f64]| v.iter().map(|&x| x as f32).collect::<Vec<f32>>();
+    let mut last: Option<(u64, u64)> = None;
+    while !shared.stop.load(Ordering::Relaxed) {
+        let (transition, next_sequence) = match transitions.recv_timeout(Duration::from_millis(100)) {
+            Ok(received) => received,
+            Err(std::sync::mpsc::RecvTimeoutError::Timeout) => continue,
+            Err(std::sync::mpsc::RecvTimeoutError::Disconnected) => break,
+        };
+        let Some((_, model)) = shared.models.latest() else {
+            shared.stats.incr("transitions_without_model");
+            continue;
+        };
+        // No transition spans a reset or a gap: the window starts again (the estimate is kept).
+        if last.is_some_and(|(episode, step)| episode != transition.episode || transition.step != step + 1) {
+            estimator.forget_window();
+        }
+        last = Some((transition.episode, transition.step));
+        let estimate = match estimator.observe(model.ensemble.as_ref(), &f32s(&transition.state.state), &f32s(&transition.action), &f32s(&transition.next.state)) {
+            Ok(estimate) => estimate,
+            Err(error) => {
+                shared.stats.incr("estimate_errors");
+                tracing::warn!(%error, "the damage estimator could not score a transition");
+                continue;
+            }
+        };
+        let vector: [f64; NUM_MOTORS] = estimate.vector.map(|v| v as f64);
+        if estimate.changed || shared.estimates.latest().is_none() {
+            if estimate.changed {
+                shared.stats.incr("damage_estimate_changes");
+                tracing::info!(estimate = %crate::sim::Damage::from_health_vector(&vector), margin_nats = estimate.margin, "damage estimate changed");
+            }
+            shared.estimates.put(vector);
+        }
+        shared.stats.set("damage_estimate_margin_nats", estimate.margin);
+        let meta = EstimateMeta { state_sequence: next_sequence, since_change_s: estimate.steps_since_change as f64 * period, model_version: model.version };
+        let message = damage_estimate_message(stamper.header(), &shared.config.robot, &estimate, meta);
+        match publisher.put(message.encode_to_vec()).wait() {
+            Ok(()) => shared.stats.incr("damage_estimates_published"),
+            Err(e) => {
+                shared.stats.incr("publish_errors");
+                tracing::warn!(error = %e, "publishing the damage estimate failed");
+            }
+        }
     }
     Ok(())
 }
@@ -491,7 +659,7 @@ async fn control_loop(shared: Arc<Shared>, publisher: Arc<zenoh::pubsub::Publish
         }
         last = Some(now);
         ticks += 1;
-        if ticks % 25 == 0 {
+        if ticks.is_multiple_of(25) {
             shared.stats.set("control_jitter_ms_p50", jitter.quantile(0.5).unwrap_or(0.0));
             shared.stats.set("control_jitter_ms_p99", jitter.quantile(0.99).unwrap_or(0.0));
         }
@@ -502,6 +670,12 @@ async fn control_loop(shared: Arc<Shared>, publisher: Arc<zenoh::pubsub::Publish
         if plan.episode != state.episode || plan.state_sequence > state.sequence {
             // The robot was reset: the plan belongs to the last episode.
             shared.stats.incr("idle_ticks");
+            continue;
+        }
+        if now.duration_since(state.arrived) > period * STALE_STATE_PERIODS {
+            // States stopped coming: commanding on would drive a robot the planner cannot see.
+            // The sim's watchdog takes over (it also ignores actions for states this old).
+            shared.stats.incr("ticks_on_stale_state");
             continue;
         }
         if shared.config.control_phase_ms >= 0.0 {
@@ -550,6 +724,23 @@ mod tests {
         // A tick just after the next state's arrival is 20 ms early for that state, not 20 ms late.
         assert!(close(phase_error(0.001, 0.020, 0.040), -0.019));
         assert!(close(phase_error(0.059, 0.020, 0.040), -0.001));
+    }
+
+    #[test]
+    fn a_model_update_the_planner_cannot_plan_with_is_refused() {
+        use crate::model::{ModelConfig, StateLayout};
+        let update = |members: usize, version: u64| {
+            let config = ModelConfig { ensemble_size: members, hidden: vec![8, 8], weight_decay: vec![0.0; 3], ..ModelConfig::default() };
+            let model = DynamicsModel::new(config, StateLayout::quadruped()).unwrap();
+            proto::ModelUpdate { version, checkpoint: checkpoint::to_bytes(&model).unwrap(), ..Default::default() }
+        };
+        let walking = PlannerConfig::walking();
+        // 5 particles: a 3-member ensemble cannot bind them; a 5-member one can.
+        let refused = model_of_update(&update(3, 7), &walking).err().expect("3 members must be refused");
+        assert!(matches!(&refused, BusError::Invalid(m) if m.contains("version 7") && m.contains("particles")), "{refused}");
+        assert_eq!(model_of_update(&update(5, 8), &walking).unwrap().version, 8);
+        let garbage = proto::ModelUpdate { version: 9, checkpoint: vec![1, 2, 3], ..Default::default() };
+        assert!(model_of_update(&garbage, &walking).is_err());
     }
 
     #[test]

@@ -148,6 +148,8 @@ impl ReplayStore {
         let path = self.dir.join(segment_name(self.next_segment));
         self.next_segment += 1;
         let file = OpenOptions::new().create_new(true).append(true).open(&path).with_context(|| format!("creating replay segment {}", path.display()))?;
+        // The new file's name must survive a crash too, not only its records.
+        crate::atomic_file::sync_parent(&path)?;
         self.writer = Some(BufWriter::new(file));
         self.segments.push_back(SegmentFile { path, records: 0 });
         Ok(())
@@ -198,7 +200,7 @@ pub fn replay_buffers(transitions: &[CheckedTransition], holdout_every: u64) -> 
     for t in order {
         let episode_key = episode_key(&t.robot, t.episode);
         // Every holdout_every-th chunk, starting at an offset that differs between episodes.
-        let held = holdout_every > 0 && (t.step / HOLDOUT_CHUNK_STEPS).wrapping_add(episode_key) % holdout_every == 0;
+        let held = holdout_every > 0 && (t.step / HOLDOUT_CHUNK_STEPS).wrapping_add(episode_key).is_multiple_of(holdout_every);
         let target = if held { &mut holdout } else { &mut train };
         // Checked finite and sized on the way in.
         let _ = target.push(episode_key, &as_f32(&t.state.state), &as_f32(&t.action), &as_f32(&t.next.state), &as_f32(&t.state.damage));

@@ -3,9 +3,9 @@
 //! for the model-server, a DamageEvent on every change, the fault queryable.
 
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::mpsc::{Receiver, RecvTimeoutError};
+use std::sync::mpsc::{Receiver, RecvTimeoutError, TrySendError};
 use std::sync::Arc;
-use std::time::{Duration, Instant};
+use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 use anyhow::{anyhow, Context, Result};
 use prost::Message;
@@ -114,7 +114,11 @@ pub struct SimCore {
     config: SimServiceConfig,
     observation: Observation,
     sequence: u64,
+    /// Episodes since start (seeds each reset, reproducibly).
     episode: u64,
+    /// Added to `episode` in what the sim publishes: ids stay unique across restarts of the sim,
+    /// so that the model-server never mixes an old and a new "episode 0" into one segment.
+    episode_base: u64,
     episode_step: u64,
     pending: Option<PendingAction>,
     last_action_at: Option<Instant>,
@@ -131,7 +135,20 @@ impl SimCore {
         let mut env = QuadrupedEnv::new(config.env.clone()).context("[sim] env")?;
         env.set_damage(damage);
         let observation = env.reset(config.seed);
-        Ok(Self { env, config, observation, sequence: 0, episode: 0, episode_step: 0, pending: None, last_action_at: None, watchdog_tripped: true })
+        Ok(Self { env, config, observation, sequence: 0, episode: 0, episode_base: 0, episode_step: 0, pending: None, last_action_at: None, watchdog_tripped: true })
+    }
+
+    /// Publishes episode ids from `base` on (the service uses its start time in ms since the Unix
+    /// epoch: later starts get larger ids). Resets are seeded as before, from the episodes since
+    /// start.
+    pub fn with_episode_base(mut self, base: u64) -> Self {
+        self.episode_base = base;
+        self
+    }
+
+    /// Episodes begun since start (0 during the first).
+    pub fn episodes_since_start(&self) -> u64 {
+        self.episode
     }
 
     pub fn config(&self) -> &SimServiceConfig {
@@ -160,16 +177,19 @@ impl SimCore {
     }
 
     pub fn meta(&self) -> StateMeta {
-        StateMeta { sim_time_s: self.sequence as f64 * self.env.control_period(), episode: self.episode, episode_step: self.episode_step, fallen: false }
+        StateMeta { sim_time_s: self.sequence as f64 * self.env.control_period(), episode: self.episode_base + self.episode, episode_step: self.episode_step, fallen: false }
     }
 
     /// Takes an action from the planner. Refused: one that answers a state not yet published.
-    /// An action answering an older state than the one held is stale and ignored (`Ok(false)`).
+    /// Stale and ignored (`Ok(false)`): one answering an older state than the action held, or a
+    /// state more than `MAX_ACTION_AGE_STEPS` old. Only a fresh action feeds the watchdog: a
+    /// planner that has stopped seeing states (or replays old actions) cannot keep the robot off
+    /// its safe action.
     pub fn offer_action(&mut self, commands: [f64; NUM_MOTORS], state_sequence: u64, now: Instant) -> Result<bool, BusError> {
         if state_sequence > self.sequence {
             return Err(BusError::Invalid(format!("action answers state {state_sequence}, but the newest state is {}", self.sequence)));
         }
-        if self.pending.is_some_and(|p| p.state_sequence > state_sequence) {
+        if self.sequence - state_sequence > MAX_ACTION_AGE_STEPS || self.pending.is_some_and(|p| p.state_sequence > state_sequence) {
             return Ok(false);
         }
         self.pending = Some(PendingAction { commands, state_sequence });
@@ -241,9 +261,16 @@ struct Publishers {
     transition: Option<zenoh::pubsub::Publisher<'static>>,
 }
 
+/// An action answering a state this many control steps older than the newest is stale (0.12 s).
+pub const MAX_ACTION_AGE_STEPS: u64 = 3;
+
+/// Inputs (actions, fault commands) waiting for the physics thread: 10 s of actions at 25 Hz.
+const INPUT_QUEUE: usize = 256;
+
 /// Runs a sim service until SIGINT / SIGTERM.
 pub fn run(config: SimServiceConfig, bus: BusConfig) -> Result<()> {
-    let core = SimCore::new(config)?;
+    let started_ms = SystemTime::now().duration_since(UNIX_EPOCH).map_or(0, |d| d.as_millis() as u64);
+    let core = SimCore::new(config)?.with_episode_base(started_ms);
     runtime()?.block_on(serve(core, bus))
 }
 
@@ -252,7 +279,10 @@ async fn serve(core: SimCore, bus: BusConfig) -> Result<()> {
     let instance = format!("sim-{robot}");
     let session = bus.open().await?;
     let stats = Arc::new(ServiceStats::new("sim", &instance, &robot));
-    let (inputs, input_rx) = std::sync::mpsc::channel::<SimInput>();
+    // Bounded: a flood of actions or fault puts cannot grow the sim's memory. A full queue drops
+    // the input and counts it; a fault query is answered with a refusal (nothing acknowledged is
+    // dropped).
+    let (inputs, input_rx) = std::sync::mpsc::sync_channel::<SimInput>(INPUT_QUEUE);
 
     let action_key = keys::action(&robot);
     let _action_subscriber = {
@@ -267,7 +297,9 @@ async fn serve(core: SimCore, bus: BusConfig) -> Result<()> {
                 match checked {
                     Ok((commands, state_sequence)) => {
                         stats.incr("actions_received");
-                        let _ = inputs.send(SimInput::Action { commands, state_sequence, received: Instant::now() });
+                        if let Err(TrySendError::Full(_)) = inputs.try_send(SimInput::Action { commands, state_sequence, received: Instant::now() }) {
+                            stats.incr("inputs_dropped");
+                        }
                     }
                     Err(e) => stats.reject(&key, &e),
                 }
@@ -284,7 +316,10 @@ async fn serve(core: SimCore, bus: BusConfig) -> Result<()> {
             .declare_subscriber(&fault_key)
             .callback(move |sample| match parse_fault(&sample.payload().to_bytes(), &robot) {
                 Ok((change, sequence)) => {
-                    let _ = inputs.send(SimInput::Fault { change, sequence, reply: None });
+                    if let Err(TrySendError::Full(_)) = inputs.try_send(SimInput::Fault { change, sequence, reply: None }) {
+                        stats.incr("inputs_dropped");
+                        tracing::warn!("fault command dropped: the sim's input queue is full");
+                    }
                 }
                 Err((e, _)) => stats.reject(&key, &e),
             })
@@ -301,10 +336,15 @@ async fn serve(core: SimCore, bus: BusConfig) -> Result<()> {
                 let reply = match parse_fault(&bytes, &robot) {
                     Ok((change, sequence)) => {
                         let (tx, rx) = tokio::sync::oneshot::channel();
-                        let _ = inputs.send(SimInput::Fault { change, sequence, reply: Some(tx) });
-                        match rx.await {
-                            Ok(reply) => reply,
-                            Err(_) => refusal(&mut stamper, &robot, 0, "the sim is shutting down"),
+                        match inputs.try_send(SimInput::Fault { change, sequence, reply: Some(tx) }) {
+                            Err(TrySendError::Full(_)) => {
+                                stats.incr("inputs_dropped");
+                                refusal(&mut stamper, &robot, sequence, "the sim is busy (its input queue is full): try again")
+                            }
+                            _ => match rx.await {
+                                Ok(reply) => reply,
+                                Err(_) => refusal(&mut stamper, &robot, 0, "the sim is shutting down"),
+                            },
                         }
                     }
                     Err((e, sequence)) => {
@@ -502,7 +542,7 @@ impl PhysicsLoop {
         let sim_time = self.core.meta().sim_time_s;
         stats.set("sim_time_s", sim_time);
         stats.set("real_time_factor", sim_time / self.started.elapsed().as_secs_f64().max(1e-9));
-        stats.set("episode", self.core.meta().episode as f64);
+        stats.set("episode", self.core.episodes_since_start() as f64);
         Ok(())
     }
 
@@ -582,6 +622,26 @@ mod tests {
     }
 
     #[test]
+    fn actions_answering_old_states_do_not_feed_the_watchdog() {
+        let mut sim = core(Clock::Realtime);
+        let t0 = Instant::now();
+        assert!(sim.offer_action([0.5; NUM_MOTORS], 0, t0).unwrap());
+        for k in 1..=5 {
+            sim.step(t0 + Duration::from_millis(40 * k)).unwrap();
+        }
+        // State 5 is the newest: state 2 is 3 steps old (still fresh), state 1 is 4 (stale).
+        assert!(!sim.offer_action([0.7; NUM_MOTORS], 1, t0 + Duration::from_millis(200)).unwrap());
+        assert!(sim.offer_action([0.6; NUM_MOTORS], 2, t0 + Duration::from_millis(200)).unwrap());
+        // A planner that keeps replaying an old state's action: the watchdog trips all the same.
+        for k in 6..=12 {
+            sim.step(t0 + Duration::from_millis(40 * k)).unwrap();
+            assert!(!sim.offer_action([0.9; NUM_MOTORS], 2, t0 + Duration::from_millis(40 * k)).unwrap());
+        }
+        let record = sim.step(t0 + Duration::from_millis(40 * 13)).unwrap();
+        assert!(record.safe, "old actions kept the watchdog fed: {record:?}");
+    }
+
+    #[test]
     fn a_fault_changes_the_published_damage_at_once() {
         let mut sim = core(Clock::Realtime);
         let damage = sim.apply_fault(FaultChange::Break { motor: 3, fault: MotorFault::Dead });
@@ -602,5 +662,20 @@ mod tests {
         assert_eq!(records[2].next_meta.episode, 0);
         assert_eq!(records[3].state_meta.episode, 1);
         assert_eq!(sim.sequence(), 4);
+    }
+
+    #[test]
+    fn a_restarted_sim_publishes_new_episode_ids_and_the_same_resets() {
+        // Two starts of the same sim: the second's ids follow the first's, its physics repeats.
+        let config = SimServiceConfig { episode_steps: 3, ..SimServiceConfig::default() };
+        let now = Instant::now();
+        let run = |base: u64| {
+            let mut sim = SimCore::new(config.clone()).unwrap().with_episode_base(base);
+            (0..7).map(|_| sim.step(now).unwrap()).map(|r| (r.state_meta.episode, r.next.state)).collect::<Vec<_>>()
+        };
+        let (first, second) = (run(1_000), run(2_000));
+        assert_eq!(first.iter().map(|(e, _)| *e).collect::<Vec<_>>(), [1_000, 1_000, 1_000, 1_001, 1_001, 1_001, 1_002]);
+        assert!(second.iter().all(|(e, _)| *e >= 2_000), "no id of the second start repeats one of the first");
+        assert!(first.iter().zip(&second).all(|((_, a), (_, b))| a == b), "resets are seeded by the episodes since start");
     }
 }
