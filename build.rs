@@ -28,7 +28,8 @@ fn main() {
     for file in PROTO_FILES {
         println!("cargo::rerun-if-changed={file}");
     }
-    let descriptors = protox::compile(PROTO_FILES, ["proto"]).unwrap_or_else(|e| panic!("proto/ does not compile: {e}"));
+    let descriptors = protox::compile(PROTO_FILES, ["proto"])
+        .unwrap_or_else(|e| panic!("proto/ does not compile: {e}"));
     prost_build::Config::new()
         .compile_fds(descriptors)
         .unwrap_or_else(|e| panic!("generating Rust types from proto/ failed: {e}"));

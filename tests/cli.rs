@@ -11,32 +11,66 @@ fn rollout_writes_trajectory_and_summary() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("run");
     let status = hobble()
-        .args(["rollout", "--controller", "gait", "--damage", "none", "--steps", "100", "--seed", "3", "--out"])
+        .args([
+            "rollout",
+            "--controller",
+            "gait",
+            "--damage",
+            "none",
+            "--steps",
+            "100",
+            "--seed",
+            "3",
+            "--out",
+        ])
         .arg(&out)
         .output()
         .unwrap();
-    assert!(status.status.success(), "{}", String::from_utf8_lossy(&status.stderr));
+    assert!(
+        status.status.success(),
+        "{}",
+        String::from_utf8_lossy(&status.stderr)
+    );
     let csv = std::fs::read_to_string(out.join("trajectory.csv")).unwrap();
     let mut lines = csv.lines();
     assert_eq!(lines.next(), Some("t,x,y,z,reward"));
     assert_eq!(lines.count(), 101);
-    let summary: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
-    for key in ["distance_x", "lateral_drift", "total_reward", "fell", "steps"] {
+    let summary: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
+    for key in [
+        "distance_x",
+        "lateral_drift",
+        "total_reward",
+        "fell",
+        "steps",
+    ] {
         assert!(summary.get(key).is_some(), "summary.json lacks {key}");
     }
     assert_eq!(summary["steps"], 100);
-    assert!(summary["distance_x"].as_f64().unwrap() > 1.0, "the healthy gait should walk: {summary}");
+    assert!(
+        summary["distance_x"].as_f64().unwrap() > 1.0,
+        "the healthy gait should walk: {summary}"
+    );
 }
 
 #[test]
 fn figure1_draws_all_nine_cases() {
     let dir = tempfile::tempdir().unwrap();
-    let output = hobble().args(["figure1", "--steps", "50", "--out"]).arg(dir.path()).output().unwrap();
-    assert!(output.status.success(), "{}", String::from_utf8_lossy(&output.stderr));
+    let output = hobble()
+        .args(["figure1", "--steps", "50", "--out"])
+        .arg(dir.path())
+        .output()
+        .unwrap();
+    assert!(
+        output.status.success(),
+        "{}",
+        String::from_utf8_lossy(&output.stderr)
+    );
     let png = std::fs::read(dir.path().join("figure1.png")).unwrap();
     assert_eq!(&png[1..4], b"PNG");
     let summaries: Vec<serde_json::Value> =
-        serde_json::from_str(&std::fs::read_to_string(dir.path().join("summaries.json")).unwrap()).unwrap();
+        serde_json::from_str(&std::fs::read_to_string(dir.path().join("summaries.json")).unwrap())
+            .unwrap();
     assert_eq!(summaries.len(), 9);
     assert_eq!(summaries[0]["damage"], "none");
     assert_eq!(summaries[8]["damage"], "7:dead");
@@ -47,20 +81,43 @@ fn bad_input_is_refused_with_a_clear_message() {
     let dir = tempfile::tempdir().unwrap();
     let cases: [(&[&str], &str); 4] = [
         (&["rollout", "--damage", "11"], "unknown motor index 11"),
-        (&["rollout", "--damage", "2:melted"], "unknown fault mode `melted`"),
-        (&["rollout", "--asset", "/no/such/robot.xml"], "/no/such/robot.xml does not exist"),
-        (&["rollout", "--env-config", "/no/such/env.toml"], "reading /no/such/env.toml"),
+        (
+            &["rollout", "--damage", "2:melted"],
+            "unknown fault mode `melted`",
+        ),
+        (
+            &["rollout", "--asset", "/no/such/robot.xml"],
+            "/no/such/robot.xml does not exist",
+        ),
+        (
+            &["rollout", "--env-config", "/no/such/env.toml"],
+            "reading /no/such/env.toml",
+        ),
     ];
     for (args, expected) in cases {
-        let output = hobble().args(args).arg("--out").arg(dir.path()).output().unwrap();
+        let output = hobble()
+            .args(args)
+            .arg("--out")
+            .arg(dir.path())
+            .output()
+            .unwrap();
         assert!(!output.status.success(), "{args:?} should fail");
         let stderr = String::from_utf8_lossy(&output.stderr);
-        assert!(stderr.contains(expected), "{args:?}: expected `{expected}` in:\n{stderr}");
+        assert!(
+            stderr.contains(expected),
+            "{args:?}: expected `{expected}` in:\n{stderr}"
+        );
         assert!(!stderr.contains("panicked"), "{args:?} panicked:\n{stderr}");
     }
     let config = dir.path().join("env.toml");
     std::fs::write(&config, "frame_skp = 3\n").unwrap();
-    let output = hobble().args(["rollout", "--env-config"]).arg(&config).arg("--out").arg(dir.path()).output().unwrap();
+    let output = hobble()
+        .args(["rollout", "--env-config"])
+        .arg(&config)
+        .arg("--out")
+        .arg(dir.path())
+        .output()
+        .unwrap();
     assert!(!output.status.success());
     assert!(String::from_utf8_lossy(&output.stderr).contains("frame_skp"));
 }
@@ -71,64 +128,171 @@ fn evaluate_measures_each_episode_writes_its_files_and_report_redraws_them() {
     let out = dir.path().join("eval");
     // The shipped model on the healthy robot and one unseen dead motor, 4 s, 2 seeds: the trot
     // runs beside it on the same cases.
-    let checkpoint = concat!(env!("CARGO_MANIFEST_DIR"), "/assets/models/quadruped-pe.safetensors");
+    let checkpoint = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/assets/models/quadruped-pe.safetensors"
+    );
     let damage_sets = concat!(env!("CARGO_MANIFEST_DIR"), "/configs/damage_sets.toml");
     let output = hobble()
-        .args(["evaluate", "--checkpoint", checkpoint, "--damage-sets", damage_sets, "--damage", "none;6", "--seeds", "2", "--seconds", "4", "--out"])
+        .args([
+            "evaluate",
+            "--checkpoint",
+            checkpoint,
+            "--damage-sets",
+            damage_sets,
+            "--damage",
+            "none;6",
+            "--seeds",
+            "2",
+            "--seconds",
+            "4",
+            "--out",
+        ])
         .arg(&out)
         .output()
         .unwrap();
-    assert!(output.status.success(), "{}", String::from_utf8_lossy(&output.stderr));
+    assert!(
+        output.status.success(),
+        "{}",
+        String::from_utf8_lossy(&output.stderr)
+    );
     let stdout = String::from_utf8_lossy(&output.stdout);
-    assert!(stdout.contains("| mpc | none | train |") && stdout.contains("| gait | 6:dead | test_single |"), "{stdout}");
+    assert!(
+        stdout.contains("| mpc | none | train |")
+            && stdout.contains("| gait | 6:dead | test_single |"),
+        "{stdout}"
+    );
     let episodes = std::fs::read_to_string(out.join("episodes.csv")).unwrap();
     let header = episodes.lines().next().unwrap();
-    for column in ["falls", "falls_per_minute", "time_to_first_fall_s", "distance_before_first_fall_m", "distance_total_m", "mean_speed_m_s", "heading_drift_deg", "lateral_drift_m", "clamped_actions"] {
-        assert!(header.split(',').any(|c| c == column), "episodes.csv lacks {column}: {header}");
+    for column in [
+        "falls",
+        "falls_per_minute",
+        "time_to_first_fall_s",
+        "distance_before_first_fall_m",
+        "distance_total_m",
+        "mean_speed_m_s",
+        "heading_drift_deg",
+        "lateral_drift_m",
+        "clamped_actions",
+    ] {
+        assert!(
+            header.split(',').any(|c| c == column),
+            "episodes.csv lacks {column}: {header}"
+        );
     }
-    assert_eq!(episodes.lines().count(), 1 + 2 * 2 * 2, "controllers x cases x seeds");
-    let summary: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
+    assert_eq!(
+        episodes.lines().count(),
+        1 + 2 * 2 * 2,
+        "controllers x cases x seeds"
+    );
+    let summary: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
     let cases = summary["cases"].as_array().unwrap();
     assert_eq!(cases.len(), 4);
-    let healthy_trot = cases.iter().find(|c| c["controller"] == "gait" && c["damage"] == "none").unwrap();
+    let healthy_trot = cases
+        .iter()
+        .find(|c| c["controller"] == "gait" && c["damage"] == "none")
+        .unwrap();
     // The trot walks ~0.48 m/s and never falls when healthy (60 s episodes: 29 m).
     assert_eq!(healthy_trot["episodes_without_fall"], 2);
-    assert!(healthy_trot["distance_before_first_fall_m"]["mean"].as_f64().unwrap() > 1.4, "{healthy_trot}");
+    assert!(
+        healthy_trot["distance_before_first_fall_m"]["mean"]
+            .as_f64()
+            .unwrap()
+            > 1.4,
+        "{healthy_trot}"
+    );
     assert_eq!(&std::fs::read(out.join("paths.png")).unwrap()[1..4], b"PNG");
 
     // `hobble report` redraws the table and the paths from the written files alone.
     std::fs::remove_file(out.join("paths.png")).unwrap();
     std::fs::remove_file(out.join("table.md")).unwrap();
     let report = hobble().arg("report").arg(&out).output().unwrap();
-    assert!(report.status.success(), "{}", String::from_utf8_lossy(&report.stderr));
-    assert!(std::fs::read_to_string(out.join("table.md")).unwrap().contains("| gait | 6:dead |"));
+    assert!(
+        report.status.success(),
+        "{}",
+        String::from_utf8_lossy(&report.stderr)
+    );
+    assert!(std::fs::read_to_string(out.join("table.md"))
+        .unwrap()
+        .contains("| gait | 6:dead |"));
     assert_eq!(&std::fs::read(out.join("paths.png")).unwrap()[1..4], b"PNG");
 
     // Bad input: an unknown split, an mpc run without a model.
-    let output = hobble().args(["evaluate", "--controller", "gait", "--splits", "holdout", "--damage-sets", damage_sets, "--out"]).arg(&out).output().unwrap();
-    assert!(!output.status.success() && String::from_utf8_lossy(&output.stderr).contains("unknown split `holdout`"));
-    let output = hobble().args(["evaluate", "--out"]).arg(&out).output().unwrap();
-    assert!(!output.status.success() && String::from_utf8_lossy(&output.stderr).contains("exactly one of `checkpoint` and `run`"));
+    let output = hobble()
+        .args([
+            "evaluate",
+            "--controller",
+            "gait",
+            "--splits",
+            "holdout",
+            "--damage-sets",
+            damage_sets,
+            "--out",
+        ])
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(
+        !output.status.success()
+            && String::from_utf8_lossy(&output.stderr).contains("unknown split `holdout`")
+    );
+    let output = hobble()
+        .args(["evaluate", "--out"])
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(
+        !output.status.success()
+            && String::from_utf8_lossy(&output.stderr)
+                .contains("exactly one of `checkpoint` and `run`")
+    );
 }
 
 #[test]
 fn evaluate_with_the_estimated_damage_names_a_training_damage_and_records_when() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("identify");
-    let checkpoint = concat!(env!("CARGO_MANIFEST_DIR"), "/assets/models/quadruped-pe.safetensors");
+    let checkpoint = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/assets/models/quadruped-pe.safetensors"
+    );
     let output = hobble()
-        .args(["evaluate", "--checkpoint", checkpoint, "--damage", "2;none", "--seeds", "1", "--seconds", "3", "--no-gait", "--damage-source", "estimated", "--out"])
+        .args([
+            "evaluate",
+            "--checkpoint",
+            checkpoint,
+            "--damage",
+            "2;none",
+            "--seeds",
+            "1",
+            "--seconds",
+            "3",
+            "--no-gait",
+            "--damage-source",
+            "estimated",
+            "--out",
+        ])
         .arg(&out)
         .output()
         .unwrap();
-    assert!(output.status.success(), "{}", String::from_utf8_lossy(&output.stderr));
-    let summary: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
+    assert!(
+        output.status.success(),
+        "{}",
+        String::from_utf8_lossy(&output.stderr)
+    );
+    let summary: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
     assert_eq!(summary["spec"]["damage_source"], "estimated");
     let episodes = summary["episodes"].as_array().unwrap();
-    let by_damage = |d: &str| episodes.iter().find(|e| e["damage"] == d).unwrap()["identification"].clone();
+    let by_damage =
+        |d: &str| episodes.iter().find(|e| e["damage"] == d).unwrap()["identification"].clone();
     // Motor 2 dead is a training damage: named within 1 s (0.28 s measured in 20 s episodes).
     let dead = by_damage("2:dead");
-    assert!(dead["correct_after_s"].as_f64().is_some_and(|t| t <= 1.0), "{dead}");
+    assert!(
+        dead["correct_after_s"].as_f64().is_some_and(|t| t <= 1.0),
+        "{dead}"
+    );
     assert_eq!(dead["final_estimate"], "2:dead");
     // Healthy: no false alarm.
     let healthy = by_damage("none");
@@ -137,20 +301,80 @@ fn evaluate_with_the_estimated_damage_names_a_training_damage_and_records_when()
     // A fault mid-episode: healthy first (no false alarm), then named within 1 s of the fault.
     let out = dir.path().join("fault");
     let output = hobble()
-        .args(["evaluate", "--checkpoint", checkpoint, "--damage", "2", "--seeds", "1", "--seconds", "4", "--no-gait", "--damage-source", "estimated", "--fault-after", "1,2", "--out"])
+        .args([
+            "evaluate",
+            "--checkpoint",
+            checkpoint,
+            "--damage",
+            "2",
+            "--seeds",
+            "1",
+            "--seconds",
+            "4",
+            "--no-gait",
+            "--damage-source",
+            "estimated",
+            "--fault-after",
+            "1,2",
+            "--out",
+        ])
         .arg(&out)
         .output()
         .unwrap();
-    assert!(output.status.success(), "{}", String::from_utf8_lossy(&output.stderr));
-    let summary: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
+    assert!(
+        output.status.success(),
+        "{}",
+        String::from_utf8_lossy(&output.stderr)
+    );
+    let summary: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
     let id = &summary["episodes"][0]["identification"];
     let fault_at = id["fault_at_s"].as_f64().unwrap();
     assert!((1.0..=2.0).contains(&fault_at), "{id}");
     assert_eq!(id["false_alarms"], 0, "{id}");
-    assert!(id["correct_after_s"].as_f64().is_some_and(|t| t > 0.0 && t <= 1.0), "{id}");
-    let output = hobble().args(["evaluate", "--checkpoint", checkpoint, "--seconds", "4", "--fault-after", "3,5", "--out"]).arg(dir.path().join("y")).output().unwrap();
-    assert!(!output.status.success() && String::from_utf8_lossy(&output.stderr).contains("fault_after_s"), "{}", String::from_utf8_lossy(&output.stderr));
+    assert!(
+        id["correct_after_s"]
+            .as_f64()
+            .is_some_and(|t| t > 0.0 && t <= 1.0),
+        "{id}"
+    );
+    let output = hobble()
+        .args([
+            "evaluate",
+            "--checkpoint",
+            checkpoint,
+            "--seconds",
+            "4",
+            "--fault-after",
+            "3,5",
+            "--out",
+        ])
+        .arg(dir.path().join("y"))
+        .output()
+        .unwrap();
+    assert!(
+        !output.status.success()
+            && String::from_utf8_lossy(&output.stderr).contains("fault_after_s"),
+        "{}",
+        String::from_utf8_lossy(&output.stderr)
+    );
     // The estimator needs the ensemble it scores with: a run folder alone is refused.
-    let output = hobble().args(["evaluate", "--run", "runs/none", "--damage-source", "estimated", "--out"]).arg(dir.path().join("x")).output().unwrap();
-    assert!(!output.status.success() && String::from_utf8_lossy(&output.stderr).contains("needs a `checkpoint`"), "{}", String::from_utf8_lossy(&output.stderr));
+    let output = hobble()
+        .args([
+            "evaluate",
+            "--run",
+            "runs/none",
+            "--damage-source",
+            "estimated",
+            "--out",
+        ])
+        .arg(dir.path().join("x"))
+        .output()
+        .unwrap();
+    assert!(
+        !output.status.success()
+            && String::from_utf8_lossy(&output.stderr).contains("needs a `checkpoint`"),
+        "{}",
+        String::from_utf8_lossy(&output.stderr)
+    );
 }

@@ -14,7 +14,10 @@ use prost::Message;
 
 static SERIAL: Mutex<()> = Mutex::new(());
 
-const CHECKPOINT: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/assets/models/quadruped-pe.safetensors");
+const CHECKPOINT: &str = concat!(
+    env!("CARGO_MANIFEST_DIR"),
+    "/assets/models/quadruped-pe.safetensors"
+);
 /// The sim's control rate.
 const RATE_HZ: f64 = 25.0;
 /// Healthy, then with a dead motor: seconds watched. Healthy, the robot must cover this distance
@@ -24,28 +27,72 @@ const MIN_HEALTHY_M: f64 = 8.0;
 const DAMAGED_S: u64 = 20;
 
 fn spawn(name: &str, ports: &Ports, slot: usize, dir: &Path, args: &[&str]) -> ServiceProcess {
-    ServiceProcess::spawn(Path::new(env!("CARGO_BIN_EXE_hobble")), name, ports, slot, dir, args).unwrap()
+    ServiceProcess::spawn(
+        Path::new(env!("CARGO_BIN_EXE_hobble")),
+        name,
+        ports,
+        slot,
+        dir,
+        args,
+    )
+    .unwrap()
 }
 
 /// model-server (serving the shipped checkpoint, never retraining), sim r0, planner r0.
 fn three_services(ports: &Ports, dir: &Path) -> [ServiceProcess; 3] {
     let data = dir.join("model-server");
     [
-        spawn("model-server", ports, MODEL_SERVER, dir, &["model-server", "--data-dir", data.to_str().unwrap(), "--checkpoint", CHECKPOINT, "--min-transitions", "1000000"]),
+        spawn(
+            "model-server",
+            ports,
+            MODEL_SERVER,
+            dir,
+            &[
+                "model-server",
+                "--data-dir",
+                data.to_str().unwrap(),
+                "--checkpoint",
+                CHECKPOINT,
+                "--min-transitions",
+                "1000000",
+            ],
+        ),
         spawn("sim", ports, SIM, dir, &["sim", "--robot", "r0"]),
-        spawn("planner", ports, PLANNER, dir, &["planner", "--robot", "r0"]),
+        spawn(
+            "planner",
+            ports,
+            PLANNER,
+            dir,
+            &["planner", "--robot", "r0"],
+        ),
     ]
 }
 
 /// A probe on the bus, returned once the planner has sent `actions` actions.
-async fn probe_once_acting(ports: &Ports, services: &mut [&mut ServiceProcess], actions: usize) -> Probe {
+async fn probe_once_acting(
+    ports: &Ports,
+    services: &mut [&mut ServiceProcess],
+    actions: usize,
+) -> Probe {
     let probe = Probe::open(&ports.client()).await.unwrap();
-    probe.wait_for("actions from the planner", Duration::from_secs(60), services, |s| s.actions.len() >= actions).await.unwrap();
+    probe
+        .wait_for(
+            "actions from the planner",
+            Duration::from_secs(60),
+            services,
+            |s| s.actions.len() >= actions,
+        )
+        .await
+        .unwrap();
     probe
 }
 
 fn runtime() -> tokio::runtime::Runtime {
-    tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().unwrap()
+    tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+        .unwrap()
 }
 
 #[test]
@@ -62,15 +109,38 @@ fn end_to_end_states_flow_actions_answer_and_a_fault_is_survived() {
         tokio::time::sleep(Duration::from_secs(HEALTHY_S)).await;
         let healthy = {
             let seen = probe.seen();
-            let (states, actions) = (seen.states_since(window).count(), seen.actions_since(window).count());
+            let (states, actions) = (
+                seen.states_since(window).count(),
+                seen.actions_since(window).count(),
+            );
             let expected = HEALTHY_S as f64 * RATE_HZ;
-            assert!(states as f64 >= 0.8 * expected, "{states} states in {HEALTHY_S} s, expected ~{expected}");
-            assert!(actions as f64 >= 0.8 * expected, "{actions} actions in {HEALTHY_S} s, expected ~{expected}");
-            let newest = seen.states.last().unwrap().1.header.as_ref().unwrap().sequence;
+            assert!(
+                states as f64 >= 0.8 * expected,
+                "{states} states in {HEALTHY_S} s, expected ~{expected}"
+            );
+            assert!(
+                actions as f64 >= 0.8 * expected,
+                "{actions} actions in {HEALTHY_S} s, expected ~{expected}"
+            );
+            let newest = seen
+                .states
+                .last()
+                .unwrap()
+                .1
+                .header
+                .as_ref()
+                .unwrap()
+                .sequence;
             let answered = seen.actions.last().unwrap().1.state_sequence;
             // Either may arrive first at the probe: they come from different processes.
-            assert!(newest.abs_diff(answered) <= 2, "actions answer state {answered}, the newest is {newest}");
-            assert!(seen.actions.iter().all(|(_, a)| a.model_version == 1 && a.commands.len() == 8));
+            assert!(
+                newest.abs_diff(answered) <= 2,
+                "actions answer state {answered}, the newest is {newest}"
+            );
+            assert!(seen
+                .actions
+                .iter()
+                .all(|(_, a)| a.model_version == 1 && a.commands.len() == 8));
             assert!(observation_of(&seen.states.last().unwrap().1).is_ok());
             seen.walk_since(window)
         };
@@ -78,22 +148,49 @@ fn end_to_end_states_flow_actions_answer_and_a_fault_is_survived() {
         // Measured per episode: a fall resets the robot, and the distance of a lunge that ends in
         // a fall does not count as walking.
         assert_eq!(healthy.falls, 0, "the healthy robot fell: {healthy:?}");
-        assert!(healthy.distance_before_first_fall_m > MIN_HEALTHY_M, "the healthy robot walked {:.2} m in {HEALTHY_S} s", healthy.distance_before_first_fall_m);
+        assert!(
+            healthy.distance_before_first_fall_m > MIN_HEALTHY_M,
+            "the healthy robot walked {:.2} m in {HEALTHY_S} s",
+            healthy.distance_before_first_fall_m
+        );
 
         // A dead motor, injected through the queryable: a reply, then a DamageEvent.
         // hr_hip: not among the training damages (configs/damage_sets.toml) of the shipped model.
         let motor = 6;
-        let reply = client::inject_fault(&ports.client(), "r0", FaultChange::Break { motor, fault: MotorFault::Dead }, Duration::from_secs(5)).await.unwrap();
+        let reply = client::inject_fault(
+            &ports.client(),
+            "r0",
+            FaultChange::Break {
+                motor,
+                fault: MotorFault::Dead,
+            },
+            Duration::from_secs(5),
+        )
+        .await
+        .unwrap();
         assert!(reply.accepted, "fault refused: {}", reply.error);
         assert_eq!(reply.damage[motor], 0.0);
         probe
-            .wait_for("the damage event", Duration::from_secs(5), &mut [&mut sim], |s| s.damage.iter().any(|d| d.damage[motor] == 0.0 && d.cause == "fault command"))
+            .wait_for(
+                "the damage event",
+                Duration::from_secs(5),
+                &mut [&mut sim],
+                |s| {
+                    s.damage
+                        .iter()
+                        .any(|d| d.damage[motor] == 0.0 && d.cause == "fault command")
+                },
+            )
             .await
             .unwrap();
         let after_fault = Instant::now();
         tokio::time::sleep(Duration::from_secs(DAMAGED_S)).await;
         let seen = probe.seen();
-        assert!(seen.states_since(after_fault).all(|s| s.damage[motor] == 0.0), "states after the fault must carry the damage");
+        assert!(
+            seen.states_since(after_fault)
+                .all(|s| s.damage[motor] == 0.0),
+            "states after the fault must carry the damage"
+        );
         let damaged = seen.walk_since(after_fault);
         println!("motor {motor} dead, {DAMAGED_S} s: {damaged:?}");
         // At most one fall in 20 s (0, 1, 0 falls in 3 runs). The distance is printed, not
@@ -101,7 +198,11 @@ fn end_to_end_states_flow_actions_answer_and_a_fault_is_survived() {
         // fault and then walked backwards (-0.6 m); under this damage the walking recipe often
         // ends up turning in circles (RESULTS.md, "Walking"), so a distance bound would fail
         // one run in three. The target (a set distance) is not met yet.
-        assert!(damaged.falls <= 1, "with motor {motor} dead the robot fell {} times in {DAMAGED_S} s", damaged.falls);
+        assert!(
+            damaged.falls <= 1,
+            "with motor {motor} dead the robot fell {} times in {DAMAGED_S} s",
+            damaged.falls
+        );
         drop(seen);
         for s in [&mut server, &mut sim, &mut planner] {
             s.check_running().unwrap();
@@ -112,7 +213,9 @@ fn end_to_end_states_flow_actions_answer_and_a_fault_is_survived() {
 fn garbage(seed: &mut u64, len: usize) -> Vec<u8> {
     (0..len)
         .map(|_| {
-            *seed = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            *seed = seed
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
             (*seed >> 56) as u8
         })
         .collect()
@@ -127,51 +230,134 @@ fn garbage_on_every_topic_is_counted_and_every_service_lives_on() {
     runtime().block_on(async {
         let probe = probe_once_acting(&ports, &mut [&mut server, &mut sim, &mut planner], 5).await;
 
-        let topics = [keys::state("r0"), keys::action("r0"), keys::damage("r0"), keys::fault("r0"), keys::reward("r0"), keys::transition("r0"), keys::MODEL_UPDATE.to_string()];
+        let topics = [
+            keys::state("r0"),
+            keys::action("r0"),
+            keys::damage("r0"),
+            keys::fault("r0"),
+            keys::reward("r0"),
+            keys::transition("r0"),
+            keys::MODEL_UPDATE.to_string(),
+        ];
         let mut seed = 11;
         for key in &topics {
             for len in [0, 1, 7, 64, 300] {
-                probe.session.put(key, garbage(&mut seed, len)).await.unwrap();
+                probe
+                    .session
+                    .put(key, garbage(&mut seed, len))
+                    .await
+                    .unwrap();
             }
         }
         // Well-formed but wrong: a NaN command, an old schema version, an unknown motor.
         let mut stamper = Stamper::new("test");
-        let nan = proto::Action { header: Some(stamper.header()), robot_id: "r0".into(), commands: vec![f64::NAN; 8], ..Default::default() };
-        probe.session.put(keys::action("r0"), nan.encode_to_vec()).await.unwrap();
-        let mut old = proto::RewardSpec { header: Some(stamper.header()), robot_id: "r0".into(), objective: 1, ..Default::default() };
+        let nan = proto::Action {
+            header: Some(stamper.header()),
+            robot_id: "r0".into(),
+            commands: vec![f64::NAN; 8],
+            ..Default::default()
+        };
+        probe
+            .session
+            .put(keys::action("r0"), nan.encode_to_vec())
+            .await
+            .unwrap();
+        let mut old = proto::RewardSpec {
+            header: Some(stamper.header()),
+            robot_id: "r0".into(),
+            objective: 1,
+            ..Default::default()
+        };
         old.header.as_mut().unwrap().schema_version = 0;
-        probe.session.put(keys::reward("r0"), old.encode_to_vec()).await.unwrap();
-        let reply = client::inject_fault(&ports.client(), "r0", FaultChange::Break { motor: 9, fault: MotorFault::Dead }, Duration::from_secs(5)).await.unwrap();
-        assert!(!reply.accepted && reply.error.contains("unknown motor 9"), "reply: {reply:?}");
+        probe
+            .session
+            .put(keys::reward("r0"), old.encode_to_vec())
+            .await
+            .unwrap();
+        let reply = client::inject_fault(
+            &ports.client(),
+            "r0",
+            FaultChange::Break {
+                motor: 9,
+                fault: MotorFault::Dead,
+            },
+            Duration::from_secs(5),
+        )
+        .await
+        .unwrap();
+        assert!(
+            !reply.accepted && reply.error.contains("unknown motor 9"),
+            "reply: {reply:?}"
+        );
         // Garbage as a query gets an error reply too.
-        let replies = probe.session.get(keys::fault("r0")).payload(vec![0xff, 0x01, 0x02]).timeout(Duration::from_secs(5)).await.unwrap();
-        let answer: proto::FaultReply = decode(&replies.recv_async().await.unwrap().result().unwrap().payload().to_bytes()).unwrap();
-        assert!(!answer.accepted && answer.error.contains("malformed"), "reply: {answer:?}");
+        let replies = probe
+            .session
+            .get(keys::fault("r0"))
+            .payload(vec![0xff, 0x01, 0x02])
+            .timeout(Duration::from_secs(5))
+            .await
+            .unwrap();
+        let answer: proto::FaultReply = decode(
+            &replies
+                .recv_async()
+                .await
+                .unwrap()
+                .result()
+                .unwrap()
+                .payload()
+                .to_bytes(),
+        )
+        .unwrap();
+        assert!(
+            !answer.accepted && answer.error.contains("malformed"),
+            "reply: {answer:?}"
+        );
 
         // Every service counts what it dropped, per topic, and keeps working.
-        let counted = |s: &Seen, instance: &str, topic: &str| s.stats.get(instance).is_some_and(|st| st.errors.iter().any(|(k, v)| k.starts_with(topic) && *v > 0));
-        probe
-            .wait_for("error counts in every service's stats", Duration::from_secs(10), &mut [&mut server, &mut sim, &mut planner], |s| {
-                counted(s, "sim-r0", &keys::action("r0"))
-                    && counted(s, "sim-r0", &keys::fault("r0"))
-                    && counted(s, "planner-r0", &keys::state("r0"))
-                    && counted(s, "planner-r0", &keys::damage("r0"))
-                    && counted(s, "planner-r0", &keys::reward("r0"))
-                    && counted(s, "planner-r0", keys::MODEL_UPDATE)
-                    && counted(s, "model-server", &keys::transition("r0"))
+        let counted = |s: &Seen, instance: &str, topic: &str| {
+            s.stats.get(instance).is_some_and(|st| {
+                st.errors
+                    .iter()
+                    .any(|(k, v)| k.starts_with(topic) && *v > 0)
             })
+        };
+        probe
+            .wait_for(
+                "error counts in every service's stats",
+                Duration::from_secs(10),
+                &mut [&mut server, &mut sim, &mut planner],
+                |s| {
+                    counted(s, "sim-r0", &keys::action("r0"))
+                        && counted(s, "sim-r0", &keys::fault("r0"))
+                        && counted(s, "planner-r0", &keys::state("r0"))
+                        && counted(s, "planner-r0", &keys::damage("r0"))
+                        && counted(s, "planner-r0", &keys::reward("r0"))
+                        && counted(s, "planner-r0", keys::MODEL_UPDATE)
+                        && counted(s, "model-server", &keys::transition("r0"))
+                },
+            )
             .await
             .unwrap();
         {
             let seen = probe.seen();
-            assert!(seen.stats["planner-r0"].errors.contains_key(&format!("{}/schema_version", keys::reward("r0"))));
-            assert!(seen.stats["sim-r0"].errors.contains_key(&format!("{}/not_finite", keys::action("r0"))));
+            assert!(seen.stats["planner-r0"]
+                .errors
+                .contains_key(&format!("{}/schema_version", keys::reward("r0"))));
+            assert!(seen.stats["sim-r0"]
+                .errors
+                .contains_key(&format!("{}/not_finite", keys::action("r0"))));
         }
         let after = Instant::now();
         tokio::time::sleep(Duration::from_secs(2)).await;
         let seen = probe.seen();
-        let (states, actions) = (seen.states_since(after).count(), seen.actions_since(after).count());
-        assert!(states >= 35 && actions >= 35, "after the garbage: {states} states, {actions} actions in 2 s");
+        let (states, actions) = (
+            seen.states_since(after).count(),
+            seen.actions_since(after).count(),
+        );
+        assert!(
+            states >= 35 && actions >= 35,
+            "after the garbage: {states} states, {actions} actions in 2 s"
+        );
         drop(seen);
         for s in [&mut server, &mut sim, &mut planner] {
             s.check_running().unwrap();
@@ -186,19 +372,48 @@ fn a_slow_planner_does_not_slow_the_control_loop() {
     let ports = Ports::free().unwrap();
     let mut sim = spawn("sim", &ports, SIM, dir.path(), &["sim", "--robot", "r0"]);
     // 300 ms per plan: 7.5 control periods.
-    let mut planner = spawn("planner", &ports, PLANNER, dir.path(), &["planner", "--robot", "r0", "--checkpoint", CHECKPOINT, "--plan-delay-ms", "300"]);
+    let mut planner = spawn(
+        "planner",
+        &ports,
+        PLANNER,
+        dir.path(),
+        &[
+            "planner",
+            "--robot",
+            "r0",
+            "--checkpoint",
+            CHECKPOINT,
+            "--plan-delay-ms",
+            "300",
+        ],
+    );
     runtime().block_on(async {
         let probe = probe_once_acting(&ports, &mut [&mut sim, &mut planner], 5).await;
         let window = Instant::now();
         tokio::time::sleep(Duration::from_secs(3)).await;
         let seen = probe.seen();
         let actions: Vec<&proto::Action> = seen.actions_since(window).collect();
-        assert!(actions.len() as f64 >= 0.8 * 3.0 * RATE_HZ, "{} actions in 3 s with a 300 ms planner", actions.len());
+        assert!(
+            actions.len() as f64 >= 0.8 * 3.0 * RATE_HZ,
+            "{} actions in 3 s with a 300 ms planner",
+            actions.len()
+        );
         // Most actions come from plans several steps old: the control loop walks along them.
-        let deep = actions.iter().filter(|a| a.state_sequence >= a.plan_state_sequence + 3).count();
-        assert!(deep * 2 > actions.len(), "only {deep} of {} actions were taken deep into an older plan", actions.len());
+        let deep = actions
+            .iter()
+            .filter(|a| a.state_sequence >= a.plan_state_sequence + 3)
+            .count();
+        assert!(
+            deep * 2 > actions.len(),
+            "only {deep} of {} actions were taken deep into an older plan",
+            actions.len()
+        );
         let stats = &seen.stats["planner-r0"];
-        assert!(stats.counters.get("deadline_misses").copied().unwrap_or(0) > 0, "misses must be counted: {:?}", stats.counters);
+        assert!(
+            stats.counters.get("deadline_misses").copied().unwrap_or(0) > 0,
+            "misses must be counted: {:?}",
+            stats.counters
+        );
         drop(seen);
         sim.check_running().unwrap();
         planner.check_running().unwrap();
@@ -213,41 +428,115 @@ fn the_model_server_retrains_online_the_planner_swaps_and_a_restart_loses_nothin
     let ports = Ports::free().unwrap();
     // The rollout judge: cheap, and it publishes here, which is what the swap and restart need;
     // the walk judge (the services' default) has its own test below.
-    let server_args = ["model-server", "--data-dir", data.to_str().unwrap(), "--checkpoint", CHECKPOINT, "--retrain-every", "250", "--min-transitions", "250", "--epochs", "3", "--judge", "rollout"];
-    let mut server = spawn("model-server", &ports, MODEL_SERVER, dir.path(), &server_args);
+    let server_args = [
+        "model-server",
+        "--data-dir",
+        data.to_str().unwrap(),
+        "--checkpoint",
+        CHECKPOINT,
+        "--retrain-every",
+        "250",
+        "--min-transitions",
+        "250",
+        "--epochs",
+        "3",
+        "--judge",
+        "rollout",
+    ];
+    let mut server = spawn(
+        "model-server",
+        &ports,
+        MODEL_SERVER,
+        dir.path(),
+        &server_args,
+    );
     let mut sim = spawn("sim", &ports, SIM, dir.path(), &["sim", "--robot", "r0"]);
-    let mut planner = spawn("planner", &ports, PLANNER, dir.path(), &["planner", "--robot", "r0"]);
+    let mut planner = spawn(
+        "planner",
+        &ports,
+        PLANNER,
+        dir.path(),
+        &["planner", "--robot", "r0"],
+    );
     runtime().block_on(async {
         let probe = Probe::open(&ports.client()).await.unwrap();
         // 250 transitions take 10 s at 25 Hz; then a fine-tune, a held-out check, a publish, a swap.
         probe
-            .wait_for("actions planned with a retrained model", Duration::from_secs(120), &mut [&mut server, &mut sim, &mut planner], |s| s.actions.last().is_some_and(|(_, a)| a.model_version >= 2))
+            .wait_for(
+                "actions planned with a retrained model",
+                Duration::from_secs(120),
+                &mut [&mut server, &mut sim, &mut planner],
+                |s| s.actions.last().is_some_and(|(_, a)| a.model_version >= 2),
+            )
             .await
             .unwrap();
         // Stats go out once a second: wait for ones that count the update.
-        let server_version = |s: &Seen| s.stats.get("model-server").map_or(0.0, |st| st.gauges.get("model_version").copied().unwrap_or(0.0));
-        probe.wait_for("the model-server's stats to show the update", Duration::from_secs(10), &mut [&mut server], |s| server_version(s) >= 2.0).await.unwrap();
+        let server_version = |s: &Seen| {
+            s.stats.get("model-server").map_or(0.0, |st| {
+                st.gauges.get("model_version").copied().unwrap_or(0.0)
+            })
+        };
+        probe
+            .wait_for(
+                "the model-server's stats to show the update",
+                Duration::from_secs(10),
+                &mut [&mut server],
+                |s| server_version(s) >= 2.0,
+            )
+            .await
+            .unwrap();
         let (version, stored) = {
             let seen = probe.seen();
-            let update = seen.updates.first().expect("the planner's new version came as a ModelUpdate");
+            let update = seen
+                .updates
+                .first()
+                .expect("the planner's new version came as a ModelUpdate");
             let validation = update.2.clone().expect("an update carries its validation");
             // Judged over the walking planner's horizon on held-out data.
             assert_eq!(validation.rollout_horizon, 15, "{validation:?}");
-            assert!(validation.rollout_mse < validation.previous_rollout_mse, "published although not better: {validation:?}");
+            assert!(
+                validation.rollout_mse < validation.previous_rollout_mse,
+                "published although not better: {validation:?}"
+            );
             let stats = &seen.stats["model-server"];
-            (stats.gauges["model_version"], stats.gauges["replay_transitions"])
+            (
+                stats.gauges["model_version"],
+                stats.gauges["replay_transitions"],
+            )
         };
         assert!(version >= 2.0 && stored >= 250.0);
 
         // A hard kill, then a restart on the same folder: every stored transition and the version are back.
         drop(server);
         probe.seen().stats.remove("model-server");
-        let mut server = spawn("model-server-2", &ports, MODEL_SERVER, dir.path(), &server_args);
-        probe.wait_for("the restarted model-server's stats", Duration::from_secs(60), &mut [&mut server], |s| s.stats.contains_key("model-server")).await.unwrap();
+        let mut server = spawn(
+            "model-server-2",
+            &ports,
+            MODEL_SERVER,
+            dir.path(),
+            &server_args,
+        );
+        probe
+            .wait_for(
+                "the restarted model-server's stats",
+                Duration::from_secs(60),
+                &mut [&mut server],
+                |s| s.stats.contains_key("model-server"),
+            )
+            .await
+            .unwrap();
         let seen = probe.seen();
         let stats = &seen.stats["model-server"];
-        assert!(stats.gauges["replay_transitions"] >= stored, "{} transitions after the restart, {stored} stored before", stats.gauges["replay_transitions"]);
-        assert!(stats.gauges["model_version"] >= version, "version {} after the restart, {version} before", stats.gauges["model_version"]);
+        assert!(
+            stats.gauges["replay_transitions"] >= stored,
+            "{} transitions after the restart, {stored} stored before",
+            stats.gauges["replay_transitions"]
+        );
+        assert!(
+            stats.gauges["model_version"] >= version,
+            "version {} after the restart, {version} before",
+            stats.gauges["model_version"]
+        );
         drop(seen);
         server.check_running().unwrap();
     });
@@ -259,10 +548,44 @@ fn the_walk_judge_publishes_a_retrained_model_only_if_it_walks_as_well() {
     let dir = tempfile::tempdir().unwrap();
     let data = dir.path().join("model-server");
     let ports = Ports::free().unwrap();
-    let server_args = ["model-server", "--data-dir", data.to_str().unwrap(), "--checkpoint", CHECKPOINT, "--retrain-every", "250", "--min-transitions", "250", "--epochs", "3", "--judge", "walk", "--judge-seconds", "3"];
-    let mut server = spawn("model-server", &ports, MODEL_SERVER, dir.path(), &server_args);
-    let mut sim = spawn("sim", &ports, SIM, dir.path(), &["sim", "--robot", "r0", "--damage", "6"]);
-    let mut planner = spawn("planner", &ports, PLANNER, dir.path(), &["planner", "--robot", "r0"]);
+    let server_args = [
+        "model-server",
+        "--data-dir",
+        data.to_str().unwrap(),
+        "--checkpoint",
+        CHECKPOINT,
+        "--retrain-every",
+        "250",
+        "--min-transitions",
+        "250",
+        "--epochs",
+        "3",
+        "--judge",
+        "walk",
+        "--judge-seconds",
+        "3",
+    ];
+    let mut server = spawn(
+        "model-server",
+        &ports,
+        MODEL_SERVER,
+        dir.path(),
+        &server_args,
+    );
+    let mut sim = spawn(
+        "sim",
+        &ports,
+        SIM,
+        dir.path(),
+        &["sim", "--robot", "r0", "--damage", "6"],
+    );
+    let mut planner = spawn(
+        "planner",
+        &ports,
+        PLANNER,
+        dir.path(),
+        &["planner", "--robot", "r0"],
+    );
     runtime().block_on(async {
         let probe = Probe::open(&ports.client()).await.unwrap();
         let counter = |s: &Seen, name: &str| s.stats.get("model-server").map_or(0, |st| st.counters.get(name).copied().unwrap_or(0));
@@ -298,49 +621,141 @@ fn the_walk_judge_publishes_a_retrained_model_only_if_it_walks_as_well() {
 }
 
 #[test]
-fn an_estimating_planner_names_the_dead_motor_from_the_transitions_and_follows_a_heal_and_a_new_fault() {
+fn an_estimating_planner_names_the_dead_motor_from_the_transitions_and_follows_a_heal_and_a_new_fault(
+) {
     let _serial = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
     let dir = tempfile::tempdir().unwrap();
     let ports = Ports::free().unwrap();
     // Motor 2 (fr_hip) dead from the start; the planner is never told (it plans from the shipped
     // checkpoint, with no model-server).
-    let mut sim = spawn("sim", &ports, SIM, dir.path(), &["sim", "--robot", "r0", "--damage", "2"]);
-    let mut planner = spawn("planner", &ports, PLANNER, dir.path(), &["planner", "--robot", "r0", "--checkpoint", CHECKPOINT, "--damage-source", "estimated"]);
+    let mut sim = spawn(
+        "sim",
+        &ports,
+        SIM,
+        dir.path(),
+        &["sim", "--robot", "r0", "--damage", "2"],
+    );
+    let mut planner = spawn(
+        "planner",
+        &ports,
+        PLANNER,
+        dir.path(),
+        &[
+            "planner",
+            "--robot",
+            "r0",
+            "--checkpoint",
+            CHECKPOINT,
+            "--damage-source",
+            "estimated",
+        ],
+    );
     runtime().block_on(async {
         let probe = probe_once_acting(&ports, &mut [&mut sim, &mut planner], 10).await;
-        let holds = |s: &Seen, dead: &[usize]| s.estimates.last().is_some_and(|(_, e)| e.damage.iter().enumerate().all(|(m, &v)| (v == 0.0) == dead.contains(&m)));
+        let holds = |s: &Seen, dead: &[usize]| {
+            s.estimates.last().is_some_and(|(_, e)| {
+                e.damage
+                    .iter()
+                    .enumerate()
+                    .all(|(m, &v)| (v == 0.0) == dead.contains(&m))
+            })
+        };
         // Training damages are named within 0.16-0.36 s in `hobble evaluate` (results/identify);
         // on the bus, within a few seconds of the first plans.
         let acting = Instant::now();
-        probe.wait_for("the estimate 2:dead", Duration::from_secs(10), &mut [&mut sim, &mut planner], |s| holds(s, &[2])).await.unwrap();
-        println!("2:dead named {:.2} s after the planner's 10th action", acting.elapsed().as_secs_f64());
+        probe
+            .wait_for(
+                "the estimate 2:dead",
+                Duration::from_secs(10),
+                &mut [&mut sim, &mut planner],
+                |s| holds(s, &[2]),
+            )
+            .await
+            .unwrap();
+        println!(
+            "2:dead named {:.2} s after the planner's 10th action",
+            acting.elapsed().as_secs_f64()
+        );
         {
             let seen = probe.seen();
             let (_, estimate) = seen.estimates.last().unwrap();
             assert_eq!(estimate.spec, "2:dead", "{estimate:?}");
             assert_eq!(estimate.robot_id, "r0");
             assert_eq!((estimate.damage.len(), estimate.motor_damage.len()), (8, 8));
-            assert!(estimate.motor_damage[2] > 0.5, "the posterior puts motor 2 down: {:?}", estimate.motor_damage);
-            assert!(estimate.margin_nats.is_finite() && estimate.window_fill > 0, "{estimate:?}");
+            assert!(
+                estimate.motor_damage[2] > 0.5,
+                "the posterior puts motor 2 down: {:?}",
+                estimate.motor_damage
+            );
+            assert!(
+                estimate.margin_nats.is_finite() && estimate.window_fill > 0,
+                "{estimate:?}"
+            );
         }
         // Healed: the estimate goes back to healthy; a new dead knee (motor 1) is named next.
-        for (change, dead, what) in [(FaultChange::Heal { motor: None }, vec![], "healthy after the heal"), (FaultChange::Break { motor: 1, fault: MotorFault::Dead }, vec![1], "the estimate 1:dead")] {
-            let reply = client::inject_fault(&ports.client(), "r0", change, Duration::from_secs(5)).await.unwrap();
+        for (change, dead, what) in [
+            (
+                FaultChange::Heal { motor: None },
+                vec![],
+                "healthy after the heal",
+            ),
+            (
+                FaultChange::Break {
+                    motor: 1,
+                    fault: MotorFault::Dead,
+                },
+                vec![1],
+                "the estimate 1:dead",
+            ),
+        ] {
+            let reply = client::inject_fault(&ports.client(), "r0", change, Duration::from_secs(5))
+                .await
+                .unwrap();
             assert!(reply.accepted, "fault refused: {}", reply.error);
             let asked = Instant::now();
-            probe.wait_for(what, Duration::from_secs(10), &mut [&mut sim, &mut planner], |s| holds(s, &dead)).await.unwrap();
-            println!("{what}: {:.2} s after the fault command", asked.elapsed().as_secs_f64());
+            probe
+                .wait_for(
+                    what,
+                    Duration::from_secs(10),
+                    &mut [&mut sim, &mut planner],
+                    |s| holds(s, &dead),
+                )
+                .await
+                .unwrap();
+            println!(
+                "{what}: {:.2} s after the fault command",
+                asked.elapsed().as_secs_f64()
+            );
         }
         // The planner's stats (published once a second) count it: every transition scored and
         // published, none dropped, three changes (2:dead, healthy, 1:dead).
-        let counter = |s: &Seen, name: &str| s.stats.get("planner-r0").map_or(0, |st| st.counters.get(name).copied().unwrap_or(0));
+        let counter = |s: &Seen, name: &str| {
+            s.stats
+                .get("planner-r0")
+                .map_or(0, |st| st.counters.get(name).copied().unwrap_or(0))
+        };
         probe
-            .wait_for("the planner's estimate counters", Duration::from_secs(5), &mut [&mut sim, &mut planner], |s| counter(s, "damage_estimate_changes") >= 3 && counter(s, "damage_estimates_published") >= 50)
+            .wait_for(
+                "the planner's estimate counters",
+                Duration::from_secs(5),
+                &mut [&mut sim, &mut planner],
+                |s| {
+                    counter(s, "damage_estimate_changes") >= 3
+                        && counter(s, "damage_estimates_published") >= 50
+                },
+            )
             .await
             .unwrap();
         let seen = probe.seen();
-        assert_eq!(counter(&seen, "transitions_dropped"), 0, "{:?}", seen.stats.get("planner-r0"));
-        assert!(counter(&seen, "transitions_received") >= counter(&seen, "damage_estimates_published"));
+        assert_eq!(
+            counter(&seen, "transitions_dropped"),
+            0,
+            "{:?}",
+            seen.stats.get("planner-r0")
+        );
+        assert!(
+            counter(&seen, "transitions_received") >= counter(&seen, "damage_estimates_published")
+        );
         drop(seen);
         for s in [&mut sim, &mut planner] {
             s.check_running().unwrap();

@@ -15,7 +15,10 @@ use crate::model::fast::{matmul_with, FastEnsemble};
 use crate::model::grbal::{GrbalAdapter, GrbalConfig};
 use crate::model::rebal::{FastRecurrent, RebalConfig, RecurrentModel};
 use crate::model::{DynamicsModel, ModelConfig, StateLayout};
-use crate::plan::{CemPlanner, EnsembleParticles, EpisodeModel, PlannerConfig, RebalEpisode, RecurrentParticles, RewardSpec};
+use crate::plan::{
+    CemPlanner, EnsembleParticles, EpisodeModel, PlannerConfig, RebalEpisode, RecurrentParticles,
+    RewardSpec,
+};
 
 #[derive(Debug, Clone, Serialize)]
 pub struct BaselineBenchReport {
@@ -71,9 +74,12 @@ fn standing_state() -> Vec<f32> {
 }
 
 pub fn run(preset: &str, repeats: usize) -> Result<BaselineBenchReport> {
-    let planner_config = PlannerConfig::preset(preset).ok_or_else(|| anyhow::anyhow!("unknown preset `{preset}` (paper, realtime-cpu)"))?;
+    let planner_config = PlannerConfig::preset(preset)
+        .ok_or_else(|| anyhow::anyhow!("unknown preset `{preset}` (paper, realtime-cpu)"))?;
     let layout = StateLayout::quadruped();
-    let reward = RewardSpec::default().compile(0.04).map_err(anyhow::Error::msg)?;
+    let reward = RewardSpec::default()
+        .compile(0.04)
+        .map_err(anyhow::Error::msg)?;
     let state = standing_state();
     let context = vec![1.0f32; 8];
     let mut rng = ChaCha8Rng::seed_from_u64(4);
@@ -84,7 +90,15 @@ pub fn run(preset: &str, repeats: usize) -> Result<BaselineBenchReport> {
     let meta = DynamicsModel::new(model_config.clone(), layout.clone())?;
     let adapter = GrbalAdapter::new(&meta, &grbal);
     let k = grbal.adaptation_window;
-    let jitter = |rng: &mut ChaCha8Rng, n: usize, base: &[f32]| -> Vec<f32> { (0..n).flat_map(|_| base.iter().map(|v| v + rng.gen_range(-0.05..0.05)).collect::<Vec<_>>()).collect() };
+    let jitter = |rng: &mut ChaCha8Rng, n: usize, base: &[f32]| -> Vec<f32> {
+        (0..n)
+            .flat_map(|_| {
+                base.iter()
+                    .map(|v| v + rng.gen_range(-0.05..0.05))
+                    .collect::<Vec<_>>()
+            })
+            .collect()
+    };
     let states = jitter(&mut rng, k, &state);
     let next = jitter(&mut rng, k, &state);
     let actions: Vec<f32> = (0..k * 8).map(|_| rng.gen_range(-1.0..1.0)).collect();
@@ -100,7 +114,12 @@ pub fn run(preset: &str, repeats: usize) -> Result<BaselineBenchReport> {
     let grbal_adapt_gflops = adapt_flops / (grbal_adapt_ms * 1e-3) / 1e9;
     let particles = EnsembleParticles::new(adapted.expect("adapted in the warm-up"));
     let mut planner = CemPlanner::new(planner_config.clone(), 8, 1)?;
-    let grbal_replan_ms = 1e3 * median(timed(repeats, || Ok(planner.plan(&particles, &reward, &state, &context).map(|_| ())?))?);
+    let grbal_replan_ms = 1e3
+        * median(timed(repeats, || {
+            Ok(planner
+                .plan(&particles, &reward, &state, &context)
+                .map(|_| ())?)
+        })?);
 
     // ReBAL: the paper's LSTM of 256 units and a 200-unit head.
     let rebal = RebalConfig::default();
@@ -111,16 +130,32 @@ pub fn run(preset: &str, repeats: usize) -> Result<BaselineBenchReport> {
     let row_actions: Vec<f32> = (0..rows * 8).map(|_| rng.gen_range(-1.0..1.0)).collect();
     let latent: Vec<f32> = (0..rows * l).map(|_| rng.gen_range(-0.5..0.5)).collect();
     let (mut next_states, mut next_latent) = (vec![0.0; rows * 26], vec![0.0; rows * l]);
-    let step_times = timed(repeats * 20, || Ok(recurrent.step(&row_states, &latent, &row_actions, rows, &mut next_states, &mut next_latent)?))?;
+    let step_times = timed(repeats * 20, || {
+        Ok(recurrent.step(
+            &row_states,
+            &latent,
+            &row_actions,
+            rows,
+            &mut next_states,
+            &mut next_latent,
+        )?)
+    })?;
     let rebal_step_ms = 1e3 * median(step_times);
     let rebal_step_gflops = recurrent.flops_per_row() * rows as f64 / (rebal_step_ms * 1e-3) / 1e9;
     let rebal_ceiling_gflops = recurrent_ceiling(&layout, &rebal, rows, repeats * 20);
     let particles = std::sync::Arc::new(RecurrentParticles(recurrent));
     let mut episode = RebalEpisode::new(particles.clone());
-    let observe_times = timed(repeats * 20, || Ok(episode.observe(&state, &row_actions[..8], &state)?))?;
+    let observe_times = timed(repeats * 20, || {
+        Ok(episode.observe(&state, &row_actions[..8], &state)?)
+    })?;
     let mut planner = CemPlanner::new(planner_config.clone(), 8, 1)?;
     let start_latent = episode.latent().to_vec();
-    let rebal_replan_ms = 1e3 * median(timed(repeats, || Ok(planner.plan_from(particles.as_ref(), &reward, &state, &start_latent, &context).map(|_| ())?))?);
+    let rebal_replan_ms = 1e3
+        * median(timed(repeats, || {
+            Ok(planner
+                .plan_from(particles.as_ref(), &reward, &state, &start_latent, &context)
+                .map(|_| ())?)
+        })?);
 
     Ok(BaselineBenchReport {
         preset: preset.to_string(),
@@ -145,19 +180,33 @@ pub fn run(preset: &str, repeats: usize) -> Result<BaselineBenchReport> {
 
 /// Best-of GEMM GFLOP/s on the recurrent step's products ([rows, in + H] x [in + H, 4H] and the
 /// head) with gemm's own threading.
-fn recurrent_ceiling(layout: &StateLayout, config: &RebalConfig, rows: usize, repeats: usize) -> f64 {
+fn recurrent_ceiling(
+    layout: &StateLayout,
+    config: &RebalConfig,
+    rows: usize,
+    repeats: usize,
+) -> f64 {
     let (input, h) = (layout.input_dim(false), config.hidden_units);
     let mut dims = vec![(input + h, 4 * h)];
     let mut width = h + input;
-    for &out in config.head_hidden.iter().chain(std::iter::once(&layout.state_dim)) {
+    for &out in config
+        .head_hidden
+        .iter()
+        .chain(std::iter::once(&layout.state_dim))
+    {
         dims.push((width, out));
         width = out;
     }
     let flops: f64 = dims.iter().map(|&(i, o)| 2.0 * (rows * i * o) as f64).sum();
     let mut rng = ChaCha8Rng::seed_from_u64(5);
-    let weights: Vec<Vec<f32>> = dims.iter().map(|&(i, o)| (0..i * o).map(|_| rng.gen_range(-0.1..0.1)).collect()).collect();
+    let weights: Vec<Vec<f32>> = dims
+        .iter()
+        .map(|&(i, o)| (0..i * o).map(|_| rng.gen_range(-0.1..0.1)).collect())
+        .collect();
     let widest = dims.iter().map(|&(i, o)| i.max(o)).max().unwrap_or(0);
-    let a: Vec<f32> = (0..rows * widest).map(|_| rng.gen_range(-1.0..1.0)).collect();
+    let a: Vec<f32> = (0..rows * widest)
+        .map(|_| rng.gen_range(-1.0..1.0))
+        .collect();
     let mut c = vec![0.0f32; rows * widest];
     let threads = rayon::current_num_threads();
     let mut best = f64::INFINITY;

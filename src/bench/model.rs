@@ -59,11 +59,20 @@ fn synthetic_replay(transitions: usize) -> ReplayBuffer {
     let layout = StateLayout::quadruped();
     let mut rng = ChaCha8Rng::seed_from_u64(0);
     let mut replay = ReplayBuffer::new(layout.state_dim, layout.action_dim, layout.context_dim);
-    let mut state: Vec<f32> = (0..layout.state_dim).map(|_| rng.gen_range(-1.0..1.0)).collect();
+    let mut state: Vec<f32> = (0..layout.state_dim)
+        .map(|_| rng.gen_range(-1.0..1.0))
+        .collect();
     for t in 0..transitions {
-        let action: Vec<f32> = (0..layout.action_dim).map(|_| rng.gen_range(-1.0..1.0)).collect();
-        let next: Vec<f32> = state.iter().map(|s| s * 0.9 + rng.gen_range(-0.1..0.1)).collect();
-        replay.push((t / 500) as u64, &state, &action, &next, &[1.0; 8]).expect("finite synthetic data");
+        let action: Vec<f32> = (0..layout.action_dim)
+            .map(|_| rng.gen_range(-1.0..1.0))
+            .collect();
+        let next: Vec<f32> = state
+            .iter()
+            .map(|s| s * 0.9 + rng.gen_range(-0.1..0.1))
+            .collect();
+        replay
+            .push((t / 500) as u64, &state, &action, &next, &[1.0; 8])
+            .expect("finite synthetic data");
         state = next;
     }
     replay
@@ -79,25 +88,41 @@ pub fn run(rows_per_member: usize, repeats: usize) -> Result<ModelBenchReport> {
     // (a) training.
     let replay = synthetic_replay(4000);
     let train_steps = 20;
-    let one_step = DynamicsModel::new(ModelConfig { future_steps: 1, ..config.clone() }, layout.clone())?;
-    let train_steps_per_s = train::gradient_step_rate(&one_step, &replay, train_steps).context("timing one-step training")?;
+    let one_step = DynamicsModel::new(
+        ModelConfig {
+            future_steps: 1,
+            ..config.clone()
+        },
+        layout.clone(),
+    )?;
+    let train_steps_per_s = train::gradient_step_rate(&one_step, &replay, train_steps)
+        .context("timing one-step training")?;
     let future = DynamicsModel::new(config.clone(), layout.clone())?;
-    let train_steps_per_s_future = train::gradient_step_rate(&future, &replay, train_steps / 4).context("timing M-step training")?;
+    let train_steps_per_s_future = train::gradient_step_rate(&future, &replay, train_steps / 4)
+        .context("timing M-step training")?;
 
     // (b) inference at the planning shape.
     let fast = FastEnsemble::from_model(&future);
     let mut rng = ChaCha8Rng::seed_from_u64(1);
-    let inputs: Vec<f32> = (0..members * rows_per_member * shape.input_dim).map(|_| rng.gen_range(-1.0..1.0)).collect();
+    let inputs: Vec<f32> = (0..members * rows_per_member * shape.input_dim)
+        .map(|_| rng.gen_range(-1.0..1.0))
+        .collect();
     let out_width = shape.layer_dims().last().expect("layers").1;
     let mut outputs = vec![0.0; members * rows_per_member * out_width];
-    let fast_seconds = best_of(repeats, || fast.forward(&inputs, rows_per_member, &mut outputs).expect("shapes match"));
+    let fast_seconds = best_of(repeats, || {
+        fast.forward(&inputs, rows_per_member, &mut outputs)
+            .expect("shapes match")
+    });
     let total_rows = (members * rows_per_member) as f64;
     let flops = total_rows * shape.flops_per_row();
 
     let burn_seconds = {
         use burn::prelude::*;
         let device = crate::model::dynamics::cpu_device();
-        let x = Tensor::<3>::from_data(TensorData::new(inputs.clone(), [members, rows_per_member, shape.input_dim]), &device);
+        let x = Tensor::<3>::from_data(
+            TensorData::new(inputs.clone(), [members, rows_per_member, shape.input_dim]),
+            &device,
+        );
         best_of(repeats.min(5), || {
             let (mean, logvar) = future.net.forward(x.clone());
             let _ = mean.into_data();
@@ -111,7 +136,9 @@ pub fn run(rows_per_member: usize, repeats: usize) -> Result<ModelBenchReport> {
     let n = 1024;
     let a: Vec<f32> = (0..n * n).map(|_| rng.gen_range(-1.0..1.0)).collect();
     let mut c = vec![0.0f32; n * n];
-    let square = best_of(repeats.min(5), || matmul_with(n, n, n, &a, &a, &mut c, gemm::Parallelism::Rayon(threads)));
+    let square = best_of(repeats.min(5), || {
+        matmul_with(n, n, n, &a, &a, &mut c, gemm::Parallelism::Rayon(threads))
+    });
 
     let infer_gflops = flops / fast_seconds / 1e9;
     Ok(ModelBenchReport {
@@ -142,15 +169,28 @@ pub fn gemm_ceiling_gflops(shape: &NetShape, rows_per_member: usize, repeats: us
     let mut rng = ChaCha8Rng::seed_from_u64(2);
     let flops = (members * rows_per_member) as f64 * shape.flops_per_row();
     let dims = shape.layer_dims();
-    let weights: Vec<Vec<f32>> = dims.iter().map(|&(i, o)| (0..i * o).map(|_| rng.gen_range(-0.1..0.1)).collect()).collect();
+    let weights: Vec<Vec<f32>> = dims
+        .iter()
+        .map(|&(i, o)| (0..i * o).map(|_| rng.gen_range(-0.1..0.1)).collect())
+        .collect();
     let widest = dims.iter().map(|&(i, o)| i.max(o)).max().unwrap_or(0);
     let block = block_rows(rows_per_member, members);
-    let activations: Vec<f32> = (0..rows_per_member.max(block) * widest).map(|_| rng.gen_range(-1.0..1.0)).collect();
+    let activations: Vec<f32> = (0..rows_per_member.max(block) * widest)
+        .map(|_| rng.gen_range(-1.0..1.0))
+        .collect();
     let mut scratch = vec![0.0f32; rows_per_member * widest];
     let threaded = best_of(repeats, || {
         for _ in 0..members {
             for (l, &(i, o)) in dims.iter().enumerate() {
-                matmul_with(rows_per_member, o, i, &activations, &weights[l], &mut scratch, gemm::Parallelism::Rayon(threads));
+                matmul_with(
+                    rows_per_member,
+                    o,
+                    i,
+                    &activations,
+                    &weights[l],
+                    &mut scratch,
+                    gemm::Parallelism::Rayon(threads),
+                );
             }
         }
     });

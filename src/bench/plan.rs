@@ -37,11 +37,18 @@ pub struct PlanBenchReport {
 }
 
 pub fn run(preset: &str, replans: usize) -> Result<PlanBenchReport> {
-    let config = PlannerConfig::preset(preset).ok_or_else(|| anyhow::anyhow!("unknown preset `{preset}` ({})", PlannerConfig::PRESETS.join(", ")))?;
+    let config = PlannerConfig::preset(preset).ok_or_else(|| {
+        anyhow::anyhow!(
+            "unknown preset `{preset}` ({})",
+            PlannerConfig::PRESETS.join(", ")
+        )
+    })?;
     let model = DynamicsModel::new(ModelConfig::default(), StateLayout::quadruped())?;
     let shape = DynamicsModel::net_shape(&model.config, &model.layout);
     let particles = EnsembleParticles::new(FastEnsemble::from_model(&model));
-    let reward = RewardSpec::default().compile(0.04).map_err(anyhow::Error::msg)?;
+    let reward = RewardSpec::default()
+        .compile(0.04)
+        .map_err(anyhow::Error::msg)?;
     let mut planner = CemPlanner::new(config.clone(), 8, shape.members)?;
     let mut state = vec![0.0f32; 26];
     state[2] = 0.35;

@@ -58,46 +58,95 @@ fn quantile(samples: &[f64], q: f64) -> f64 {
 }
 
 fn gauge(stats: Option<&proto::ServiceStats>, name: &str) -> f64 {
-    stats.and_then(|s| s.gauges.get(name)).copied().unwrap_or(f64::NAN)
+    stats
+        .and_then(|s| s.gauges.get(name))
+        .copied()
+        .unwrap_or(f64::NAN)
 }
 
-pub fn run(binary: &Path, checkpoint: &Path, seconds: f64, turnaround_transitions: usize) -> Result<ServicesBenchReport> {
+pub fn run(
+    binary: &Path,
+    checkpoint: &Path,
+    seconds: f64,
+    turnaround_transitions: usize,
+) -> Result<ServicesBenchReport> {
     let dir = tempfile::tempdir().context("creating a scratch folder")?;
     let runtime = crate::services::runtime()?;
-    let checkpoint = checkpoint.to_str().context("checkpoint path is not UTF-8")?;
+    let checkpoint = checkpoint
+        .to_str()
+        .context("checkpoint path is not UTF-8")?;
     let data = dir.path().join("model-server");
     let data = data.to_str().context("scratch path is not UTF-8")?;
     let window = Duration::from_secs_f64(seconds);
 
     // Phase 1: real time.
     let ports = Ports::free()?;
-    let mut server = ServiceProcess::spawn(binary, "model-server", &ports, MODEL_SERVER, dir.path(), &["model-server", "--data-dir", data, "--checkpoint", checkpoint, "--min-transitions", "100000000"])?;
+    let mut server = ServiceProcess::spawn(
+        binary,
+        "model-server",
+        &ports,
+        MODEL_SERVER,
+        dir.path(),
+        &[
+            "model-server",
+            "--data-dir",
+            data,
+            "--checkpoint",
+            checkpoint,
+            "--min-transitions",
+            "100000000",
+        ],
+    )?;
     let mut sim = ServiceProcess::spawn(binary, "sim", &ports, SIM, dir.path(), &["sim"])?;
-    let mut planner = ServiceProcess::spawn(binary, "planner", &ports, PLANNER, dir.path(), &["planner"])?;
+    let mut planner =
+        ServiceProcess::spawn(binary, "planner", &ports, PLANNER, dir.path(), &["planner"])?;
     let mut report = runtime.block_on(async {
         let probe = Probe::open(&ports.client()).await?;
-        probe.wait_for("actions", Duration::from_secs(60), &mut [&mut server, &mut sim, &mut planner], |s| s.actions.len() >= 25).await?;
+        probe
+            .wait_for(
+                "actions",
+                Duration::from_secs(60),
+                &mut [&mut server, &mut sim, &mut planner],
+                |s| s.actions.len() >= 25,
+            )
+            .await?;
         let began = Instant::now();
         tokio::time::sleep(window).await;
         // Stats are published once a second: wait for ones that cover the window.
         tokio::time::sleep(Duration::from_millis(1100)).await;
         let seen = probe.seen();
-        let states: Vec<&(Instant, proto::State)> = seen.states.iter().filter(|(t, _)| *t >= began).collect();
-        let actions: Vec<&(Instant, proto::Action)> = seen.actions.iter().filter(|(t, _)| *t >= began).collect();
+        let states: Vec<&(Instant, proto::State)> =
+            seen.states.iter().filter(|(t, _)| *t >= began).collect();
+        let actions: Vec<&(Instant, proto::Action)> =
+            seen.actions.iter().filter(|(t, _)| *t >= began).collect();
         let (mut latency, mut fresh) = (Vec::new(), Vec::new());
         for (arrived, state) in &states {
             let sequence = state.header.as_ref().map_or(0, |h| h.sequence);
-            if let Some((answered, _)) = actions.iter().find(|(t, a)| a.state_sequence == sequence && t >= arrived) {
+            if let Some((answered, _)) = actions
+                .iter()
+                .find(|(t, a)| a.state_sequence == sequence && t >= arrived)
+            {
                 latency.push(answered.duration_since(*arrived).as_secs_f64() * 1e3);
             }
-            if let Some((answered, _)) = actions.iter().find(|(t, a)| a.plan_state_sequence == sequence && t >= arrived) {
+            if let Some((answered, _)) = actions
+                .iter()
+                .find(|(t, a)| a.plan_state_sequence == sequence && t >= arrived)
+            {
                 fresh.push(answered.duration_since(*arrived).as_secs_f64() * 1e3);
             }
         }
         let period_ms = 40.0;
-        let jitter: Vec<f64> = actions.windows(2).map(|w| (w[1].0.duration_since(w[0].0).as_secs_f64() * 1e3 - period_ms).abs()).collect();
+        let jitter: Vec<f64> = actions
+            .windows(2)
+            .map(|w| (w[1].0.duration_since(w[0].0).as_secs_f64() * 1e3 - period_ms).abs())
+            .collect();
         let planner_stats = seen.stats.get("planner-r0");
-        let counter = |name: &str| planner_stats.and_then(|s| s.counters.get(name)).copied().unwrap_or(0);
+        let counter = |name: &str| {
+            planner_stats
+                .and_then(|s| s.counters.get(name))
+                .copied()
+                .unwrap_or(0)
+        };
         Ok::<_, anyhow::Error>(ServicesBenchReport {
             seconds,
             control_period_ms: period_ms,
@@ -127,11 +176,32 @@ pub fn run(binary: &Path, checkpoint: &Path, seconds: f64, turnaround_transition
 
     // Phase 2: lockstep, sim and planner only.
     let ports2 = Ports::free()?;
-    let mut sim = ServiceProcess::spawn(binary, "sim-lockstep", &ports2, SIM, dir.path(), &["sim", "--clock", "lockstep"])?;
-    let mut planner = ServiceProcess::spawn(binary, "planner-lockstep", &ports2, PLANNER, dir.path(), &["planner", "--clock", "lockstep", "--checkpoint", checkpoint])?;
+    let mut sim = ServiceProcess::spawn(
+        binary,
+        "sim-lockstep",
+        &ports2,
+        SIM,
+        dir.path(),
+        &["sim", "--clock", "lockstep"],
+    )?;
+    let mut planner = ServiceProcess::spawn(
+        binary,
+        "planner-lockstep",
+        &ports2,
+        PLANNER,
+        dir.path(),
+        &["planner", "--clock", "lockstep", "--checkpoint", checkpoint],
+    )?;
     let steps_per_s = runtime.block_on(async {
         let probe = Probe::open(&ports2.client()).await?;
-        probe.wait_for("lockstep actions", Duration::from_secs(60), &mut [&mut sim, &mut planner], |s| s.actions.len() >= 25).await?;
+        probe
+            .wait_for(
+                "lockstep actions",
+                Duration::from_secs(60),
+                &mut [&mut sim, &mut planner],
+                |s| s.actions.len() >= 25,
+            )
+            .await?;
         let began = Instant::now();
         let first = probe.seen().states.len();
         tokio::time::sleep(window).await;
@@ -152,22 +222,61 @@ pub fn run(binary: &Path, checkpoint: &Path, seconds: f64, turnaround_transition
         &ports3,
         MODEL_SERVER,
         dir.path(),
-        &["model-server", "--data-dir", data3.to_str().context("UTF-8")?, "--checkpoint", checkpoint, "--retrain-every", &every, "--min-transitions", &every],
+        &[
+            "model-server",
+            "--data-dir",
+            data3.to_str().context("UTF-8")?,
+            "--checkpoint",
+            checkpoint,
+            "--retrain-every",
+            &every,
+            "--min-transitions",
+            &every,
+        ],
     )?;
     let transitions = recorded_transitions(turnaround_transitions)?;
     let (turnaround, retrain_s) = runtime.block_on(async {
         let probe = Probe::open(&ports3.client()).await?;
-        probe.wait_for("the model-server's stats", Duration::from_secs(60), &mut [&mut server], |s| s.stats.contains_key("model-server")).await?;
+        probe
+            .wait_for(
+                "the model-server's stats",
+                Duration::from_secs(60),
+                &mut [&mut server],
+                |s| s.stats.contains_key("model-server"),
+            )
+            .await?;
         for t in &transitions {
-            probe.session.put(keys::transition("r0"), t.encode_to_vec()).congestion_control(zenoh::qos::CongestionControl::Block).await.map_err(|e| anyhow::anyhow!("{e}"))?;
+            probe
+                .session
+                .put(keys::transition("r0"), t.encode_to_vec())
+                .congestion_control(zenoh::qos::CongestionControl::Block)
+                .await
+                .map_err(|e| anyhow::anyhow!("{e}"))?;
         }
         let sent = Instant::now();
-        let retrained = |s: &crate::services::launch::Seen| s.stats.get("model-server").is_some_and(|st| st.counters.get("retrains").copied().unwrap_or(0) >= 1);
-        probe.wait_for("a retrain", Duration::from_secs(600), &mut [&mut server], retrained).await?;
+        let retrained = |s: &crate::services::launch::Seen| {
+            s.stats
+                .get("model-server")
+                .is_some_and(|st| st.counters.get("retrains").copied().unwrap_or(0) >= 1)
+        };
+        probe
+            .wait_for(
+                "a retrain",
+                Duration::from_secs(600),
+                &mut [&mut server],
+                retrained,
+            )
+            .await?;
         // An update, if the retrained model was better, arrives before the stats that count it.
         let seen = probe.seen();
-        let turnaround = seen.updates.first().map(|(t, _, _)| t.duration_since(sent).as_secs_f64());
-        Ok::<_, anyhow::Error>((turnaround, gauge(seen.stats.get("model-server"), "last_retrain_s")))
+        let turnaround = seen
+            .updates
+            .first()
+            .map(|(t, _, _)| t.duration_since(sent).as_secs_f64());
+        Ok::<_, anyhow::Error>((
+            turnaround,
+            gauge(seen.stats.get("model-server"), "last_retrain_s"),
+        ))
     })?;
     report.model_update_turnaround_s = turnaround;
     report.retrain_s = retrain_s;
@@ -185,13 +294,28 @@ fn recorded_transitions(n: usize) -> Result<Vec<proto::Transition>> {
     for sequence in 0..n as u64 {
         let action = policy.act(&observation, step);
         let result = env.step(&action)?;
-        let meta = |step, fallen| StateMeta { sim_time_s: 0.0, episode, episode_step: step, fallen };
+        let meta = |step, fallen| StateMeta {
+            sim_time_s: 0.0,
+            episode,
+            episode_step: step,
+            fallen,
+        };
         out.push(proto::Transition {
             header: Some(stamper.header_at(sequence)),
             robot_id: "r0".into(),
-            state: Some(state_message(stamper.header_at(sequence), "r0", &observation, meta(step, false))),
+            state: Some(state_message(
+                stamper.header_at(sequence),
+                "r0",
+                &observation,
+                meta(step, false),
+            )),
             action: action.to_vec(),
-            next_state: Some(state_message(stamper.header_at(sequence + 1), "r0", &result.observation, meta(step + 1, result.done))),
+            next_state: Some(state_message(
+                stamper.header_at(sequence + 1),
+                "r0",
+                &result.observation,
+                meta(step + 1, result.done),
+            )),
             safe_action: false,
         });
         step += 1;

@@ -32,10 +32,16 @@ pub struct SimBenchReport {
 }
 
 pub fn run(control_steps: u64, repeats: usize) -> Result<SimBenchReport> {
-    ensure!(control_steps > 0 && repeats > 0, "control_steps and repeats must be positive");
+    ensure!(
+        control_steps > 0 && repeats > 0,
+        "control_steps and repeats must be positive"
+    );
     let config = EnvConfig::default();
     let mut env = QuadrupedEnv::new(config.clone()).context("loading the quadruped")?;
-    let mut gait = TrotGait { control_period: env.control_period(), ..TrotGait::default() };
+    let mut gait = TrotGait {
+        control_period: env.control_period(),
+        ..TrotGait::default()
+    };
 
     let mut best_env = f64::INFINITY;
     let mut commands = Vec::new();
@@ -56,7 +62,8 @@ pub fn run(control_steps: u64, repeats: usize) -> Result<SimBenchReport> {
         end_state = env.physics_state();
     }
 
-    let model = MjModel::from_xml_string(EMBEDDED_QUADRUPED_XML).context("loading the raw model")?;
+    let model =
+        MjModel::from_xml_string(EMBEDDED_QUADRUPED_XML).context("loading the raw model")?;
     let mut data = MjData::new(&model);
     let mut best_raw = f64::INFINITY;
     for _ in 0..repeats {

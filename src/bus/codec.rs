@@ -23,9 +23,17 @@ pub enum BusError {
     #[error("schema version {got}; this build speaks version {expected}")]
     SchemaVersion { got: u32, expected: u32 },
     #[error("`{field}` has {got} values, expected {expected}")]
-    Dimension { field: &'static str, got: usize, expected: usize },
+    Dimension {
+        field: &'static str,
+        got: usize,
+        expected: usize,
+    },
     #[error("`{field}[{index}]` is {value}: values must be finite")]
-    NotFinite { field: &'static str, index: usize, value: f64 },
+    NotFinite {
+        field: &'static str,
+        index: usize,
+        value: f64,
+    },
     #[error("message is for robot `{got}`, this is robot `{expected}`")]
     WrongRobot { got: String, expected: String },
     #[error("unknown motor {0}: motors are 0..{max} ({names})", max = NUM_MOTORS - 1, names = MOTOR_NAMES.join(", "))]
@@ -82,13 +90,19 @@ pub fn decode<M: Versioned>(bytes: &[u8]) -> Result<M, BusError> {
     let message = M::decode(bytes).map_err(|e| BusError::Malformed(e.to_string()))?;
     let header = message.header().ok_or(BusError::MissingHeader)?;
     if header.schema_version != SCHEMA_VERSION {
-        return Err(BusError::SchemaVersion { got: header.schema_version, expected: SCHEMA_VERSION });
+        return Err(BusError::SchemaVersion {
+            got: header.schema_version,
+            expected: SCHEMA_VERSION,
+        });
     }
     Ok(message)
 }
 
 pub fn unix_ns() -> i64 {
-    SystemTime::now().duration_since(UNIX_EPOCH).map(|d| d.as_nanos() as i64).unwrap_or(0)
+    SystemTime::now()
+        .duration_since(UNIX_EPOCH)
+        .map(|d| d.as_nanos() as i64)
+        .unwrap_or(0)
 }
 
 /// Headers for one publisher: its source name and a sequence that increases by one per message.
@@ -100,13 +114,21 @@ pub struct Stamper {
 
 impl Stamper {
     pub fn new(source: impl Into<String>) -> Self {
-        Self { source: source.into(), next: 0 }
+        Self {
+            source: source.into(),
+            next: 0,
+        }
     }
 
     /// Continues at `sequence` (e.g. the sim's step counter).
     pub fn header_at(&mut self, sequence: u64) -> proto::Header {
         self.next = sequence + 1;
-        proto::Header { schema_version: SCHEMA_VERSION, stamp_unix_ns: unix_ns(), sequence, source: self.source.clone() }
+        proto::Header {
+            schema_version: SCHEMA_VERSION,
+            stamp_unix_ns: unix_ns(),
+            sequence,
+            source: self.source.clone(),
+        }
     }
 
     pub fn header(&mut self) -> proto::Header {
@@ -117,10 +139,18 @@ impl Stamper {
 
 fn finite_exact(field: &'static str, values: &[f64], expected: usize) -> Result<(), BusError> {
     if values.len() != expected {
-        return Err(BusError::Dimension { field, got: values.len(), expected });
+        return Err(BusError::Dimension {
+            field,
+            got: values.len(),
+            expected,
+        });
     }
     match values.iter().position(|v| !v.is_finite()) {
-        Some(index) => Err(BusError::NotFinite { field, index, value: values[index] }),
+        Some(index) => Err(BusError::NotFinite {
+            field,
+            index,
+            value: values[index],
+        }),
         None => Ok(()),
     }
 }
@@ -130,7 +160,10 @@ pub fn check_robot(got: &str, expected: &str) -> Result<(), BusError> {
     if got == expected {
         Ok(())
     } else {
-        Err(BusError::WrongRobot { got: got.into(), expected: expected.into() })
+        Err(BusError::WrongRobot {
+            got: got.into(),
+            expected: expected.into(),
+        })
     }
 }
 
@@ -143,7 +176,12 @@ pub struct StateMeta {
     pub fallen: bool,
 }
 
-pub fn state_message(header: proto::Header, robot: &str, observation: &Observation, meta: StateMeta) -> proto::State {
+pub fn state_message(
+    header: proto::Header,
+    robot: &str,
+    observation: &Observation,
+    meta: StateMeta,
+) -> proto::State {
     let s = &observation.state;
     proto::State {
         header: Some(header),
@@ -174,9 +212,16 @@ pub fn observation_of(message: &proto::State) -> Result<Observation, BusError> {
         finite_exact(field, values, range.len())?;
         state[range].copy_from_slice(values);
     }
-    let norm: f64 = message.orientation_wxyz.iter().map(|v| v * v).sum::<f64>().sqrt();
+    let norm: f64 = message
+        .orientation_wxyz
+        .iter()
+        .map(|v| v * v)
+        .sum::<f64>()
+        .sqrt();
     if (norm - 1.0).abs() > 1e-3 {
-        return Err(BusError::Invalid(format!("orientation_wxyz has norm {norm:.4}, expected a unit quaternion")));
+        return Err(BusError::Invalid(format!(
+            "orientation_wxyz has norm {norm:.4}, expected a unit quaternion"
+        )));
     }
     let damage = damage_vector_of("damage", &message.damage)?;
     Ok(Observation { state, damage })
@@ -185,7 +230,10 @@ pub fn observation_of(message: &proto::State) -> Result<Observation, BusError> {
 fn damage_vector_of(field: &'static str, values: &[f64]) -> Result<[f64; NUM_MOTORS], BusError> {
     finite_exact(field, values, NUM_MOTORS)?;
     if let Some(i) = values.iter().position(|v| !(0.0..=1.0).contains(v)) {
-        return Err(BusError::Invalid(format!("`{field}[{i}]` is {}: damage entries lie in [0, 1]", values[i])));
+        return Err(BusError::Invalid(format!(
+            "`{field}[{i}]` is {}: damage entries lie in [0, 1]",
+            values[i]
+        )));
     }
     Ok(std::array::from_fn(|i| values[i]))
 }
@@ -208,13 +256,21 @@ pub struct CheckedTransition {
 }
 
 pub fn transition_of(message: &proto::Transition) -> Result<CheckedTransition, BusError> {
-    let state_msg = message.state.as_ref().ok_or_else(|| BusError::Invalid("transition without `state`".into()))?;
-    let next_msg = message.next_state.as_ref().ok_or_else(|| BusError::Invalid("transition without `next_state`".into()))?;
+    let state_msg = message
+        .state
+        .as_ref()
+        .ok_or_else(|| BusError::Invalid("transition without `state`".into()))?;
+    let next_msg = message
+        .next_state
+        .as_ref()
+        .ok_or_else(|| BusError::Invalid("transition without `next_state`".into()))?;
     let state = observation_of(state_msg)?;
     let next = observation_of(next_msg)?;
     finite_exact("action", &message.action, NUM_MOTORS)?;
     if state_msg.episode != next_msg.episode {
-        return Err(BusError::Invalid("transition crosses an episode boundary".into()));
+        return Err(BusError::Invalid(
+            "transition crosses an episode boundary".into(),
+        ));
     }
     Ok(CheckedTransition {
         robot: message.robot_id.clone(),
@@ -229,17 +285,26 @@ pub fn transition_of(message: &proto::Transition) -> Result<CheckedTransition, B
 /// What a FaultCommand asks for.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum FaultChange {
-    Break { motor: usize, fault: MotorFault },
+    Break {
+        motor: usize,
+        fault: MotorFault,
+    },
     /// `None`: every motor.
-    Heal { motor: Option<usize> },
+    Heal {
+        motor: Option<usize>,
+    },
 }
 
 impl FaultChange {
     pub fn apply(self, damage: &Damage) -> Damage {
         let mut next = damage.clone();
         match self {
-            FaultChange::Break { motor, fault } => next.set(motor, Some(fault)).expect("motor index checked by fault_of"),
-            FaultChange::Heal { motor: Some(motor) } => next.set(motor, None).expect("motor index checked by fault_of"),
+            FaultChange::Break { motor, fault } => next
+                .set(motor, Some(fault))
+                .expect("motor index checked by fault_of"),
+            FaultChange::Heal { motor: Some(motor) } => next
+                .set(motor, None)
+                .expect("motor index checked by fault_of"),
             FaultChange::Heal { motor: None } => next = Damage::none(),
         }
         next
@@ -251,24 +316,48 @@ pub fn fault_of(message: &proto::FaultCommand) -> Result<FaultChange, BusError> 
         Some(m) if m as usize >= NUM_MOTORS => return Err(BusError::UnknownMotor(m)),
         m => m.map(|m| m as usize),
     };
-    let mode = proto::FaultMode::try_from(message.mode).map_err(|_| BusError::Invalid(format!("unknown fault mode {}", message.mode)))?;
-    let needs_motor = || motor.ok_or_else(|| BusError::Invalid(format!("fault mode {} needs a motor", mode.as_str_name())));
+    let mode = proto::FaultMode::try_from(message.mode)
+        .map_err(|_| BusError::Invalid(format!("unknown fault mode {}", message.mode)))?;
+    let needs_motor = || {
+        motor.ok_or_else(|| {
+            BusError::Invalid(format!("fault mode {} needs a motor", mode.as_str_name()))
+        })
+    };
     Ok(match mode {
-        proto::FaultMode::Unspecified => return Err(BusError::Invalid("fault mode is unset (dead, locked, weak or heal)".into())),
-        proto::FaultMode::Dead => FaultChange::Break { motor: needs_motor()?, fault: MotorFault::Dead },
-        proto::FaultMode::Locked => FaultChange::Break { motor: needs_motor()?, fault: MotorFault::Locked },
+        proto::FaultMode::Unspecified => {
+            return Err(BusError::Invalid(
+                "fault mode is unset (dead, locked, weak or heal)".into(),
+            ))
+        }
+        proto::FaultMode::Dead => FaultChange::Break {
+            motor: needs_motor()?,
+            fault: MotorFault::Dead,
+        },
+        proto::FaultMode::Locked => FaultChange::Break {
+            motor: needs_motor()?,
+            fault: MotorFault::Locked,
+        },
         proto::FaultMode::Weak => {
             let k = message.weak_factor;
             if !(k > 0.0 && k < 1.0) {
-                return Err(BusError::Invalid(format!("weak_factor is {k}: a weak motor keeps a fraction in (0, 1) of its torque")));
+                return Err(BusError::Invalid(format!(
+                    "weak_factor is {k}: a weak motor keeps a fraction in (0, 1) of its torque"
+                )));
             }
-            FaultChange::Break { motor: needs_motor()?, fault: MotorFault::Weak(k) }
+            FaultChange::Break {
+                motor: needs_motor()?,
+                fault: MotorFault::Weak(k),
+            }
         }
         proto::FaultMode::Heal => FaultChange::Heal { motor },
     })
 }
 
-pub fn fault_command(header: proto::Header, robot: &str, change: FaultChange) -> proto::FaultCommand {
+pub fn fault_command(
+    header: proto::Header,
+    robot: &str,
+    change: FaultChange,
+) -> proto::FaultCommand {
     let (motor, mode, weak_factor) = match change {
         FaultChange::Break { motor, fault } => {
             let (mode, k) = mode_of(fault);
@@ -276,7 +365,13 @@ pub fn fault_command(header: proto::Header, robot: &str, change: FaultChange) ->
         }
         FaultChange::Heal { motor } => (motor.map(|m| m as u32), proto::FaultMode::Heal, 0.0),
     };
-    proto::FaultCommand { header: Some(header), robot_id: robot.into(), motor, mode: mode as i32, weak_factor }
+    proto::FaultCommand {
+        header: Some(header),
+        robot_id: robot.into(),
+        motor,
+        mode: mode as i32,
+        weak_factor,
+    }
 }
 
 fn mode_of(fault: MotorFault) -> (proto::FaultMode, f64) {
@@ -293,7 +388,12 @@ pub fn motor_statuses(damage: &Damage) -> Vec<proto::MotorStatus> {
         .faults()
         .map(|(motor, fault)| {
             let (mode, weak_factor) = mode_of(fault);
-            proto::MotorStatus { motor: motor as u32, name: MOTOR_NAMES[motor].into(), mode: mode as i32, weak_factor }
+            proto::MotorStatus {
+                motor: motor as u32,
+                name: MOTOR_NAMES[motor].into(),
+                mode: mode as i32,
+                weak_factor,
+            }
         })
         .collect()
 }
@@ -310,9 +410,16 @@ pub fn damage_of(message: &proto::DamageEvent) -> Result<Damage, BusError> {
             Ok(proto::FaultMode::Dead) => MotorFault::Dead,
             Ok(proto::FaultMode::Locked) => MotorFault::Locked,
             Ok(proto::FaultMode::Weak) => MotorFault::Weak(status.weak_factor),
-            _ => return Err(BusError::Invalid(format!("motor {} has fault mode {}", status.motor, status.mode))),
+            _ => {
+                return Err(BusError::Invalid(format!(
+                    "motor {} has fault mode {}",
+                    status.motor, status.mode
+                )))
+            }
         };
-        damage.set(status.motor as usize, Some(fault)).map_err(|e| BusError::Invalid(e.to_string()))?;
+        damage
+            .set(status.motor as usize, Some(fault))
+            .map_err(|e| BusError::Invalid(e.to_string()))?;
     }
     Ok(damage)
 }
@@ -325,7 +432,12 @@ pub struct EstimateMeta {
     pub model_version: u64,
 }
 
-pub fn damage_estimate_message(header: proto::Header, robot: &str, estimate: &DamageEstimate, meta: EstimateMeta) -> proto::DamageEstimate {
+pub fn damage_estimate_message(
+    header: proto::Header,
+    robot: &str,
+    estimate: &DamageEstimate,
+    meta: EstimateMeta,
+) -> proto::DamageEstimate {
     proto::DamageEstimate {
         header: Some(header),
         robot_id: robot.into(),
@@ -349,8 +461,12 @@ pub fn estimated_damage_of(message: &proto::DamageEstimate) -> Result<[f64; NUM_
 pub fn reward_message(header: proto::Header, robot: &str, spec: &RewardSpec) -> proto::RewardSpec {
     let (objective, heading_deg, speed) = match spec.objective {
         Objective::ForwardVelocity => (proto::Objective::ForwardVelocity, 0.0, 0.0),
-        Objective::HeadingVelocity { heading_deg } => (proto::Objective::HeadingVelocity, heading_deg, 0.0),
-        Objective::TargetSpeed { speed, heading_deg } => (proto::Objective::TargetSpeed, heading_deg, speed),
+        Objective::HeadingVelocity { heading_deg } => {
+            (proto::Objective::HeadingVelocity, heading_deg, 0.0)
+        }
+        Objective::TargetSpeed { speed, heading_deg } => {
+            (proto::Objective::TargetSpeed, heading_deg, speed)
+        }
     };
     proto::RewardSpec {
         header: Some(header),
@@ -372,9 +488,19 @@ pub fn reward_message(header: proto::Header, robot: &str, spec: &RewardSpec) -> 
 pub fn reward_spec_of(message: &proto::RewardSpec) -> Result<RewardSpec, BusError> {
     let objective = match proto::Objective::try_from(message.objective) {
         Ok(proto::Objective::ForwardVelocity) => Objective::ForwardVelocity,
-        Ok(proto::Objective::HeadingVelocity) => Objective::HeadingVelocity { heading_deg: message.heading_deg },
-        Ok(proto::Objective::TargetSpeed) => Objective::TargetSpeed { speed: message.speed, heading_deg: message.heading_deg },
-        _ => return Err(BusError::Invalid(format!("unknown or unset reward objective {}", message.objective))),
+        Ok(proto::Objective::HeadingVelocity) => Objective::HeadingVelocity {
+            heading_deg: message.heading_deg,
+        },
+        Ok(proto::Objective::TargetSpeed) => Objective::TargetSpeed {
+            speed: message.speed,
+            heading_deg: message.heading_deg,
+        },
+        _ => {
+            return Err(BusError::Invalid(format!(
+                "unknown or unset reward objective {}",
+                message.objective
+            )))
+        }
     };
     let defaults = RewardSpec::default();
     let spec = RewardSpec {
@@ -405,20 +531,38 @@ mod tests {
     fn a_state_survives_the_round_trip_and_bad_states_are_named() {
         let mut env = QuadrupedEnv::new(EnvConfig::default()).unwrap();
         let observation = env.reset(1);
-        let meta = StateMeta { sim_time_s: 0.0, episode: 0, episode_step: 0, fallen: false };
+        let meta = StateMeta {
+            sim_time_s: 0.0,
+            episode: 0,
+            episode_step: 0,
+            fallen: false,
+        };
         let message = state_message(header(), "r0", &observation, meta);
         let decoded: proto::State = decode(&message.encode_to_vec()).unwrap();
         assert_eq!(observation_of(&decoded).unwrap(), observation);
 
         let mut short = message.clone();
         short.joint_positions.pop();
-        assert_eq!(observation_of(&short), Err(BusError::Dimension { field: "joint_positions", got: 7, expected: 8 }));
+        assert_eq!(
+            observation_of(&short),
+            Err(BusError::Dimension {
+                field: "joint_positions",
+                got: 7,
+                expected: 8
+            })
+        );
         let mut nan = message.clone();
         nan.linear_velocity[1] = f64::NAN;
         assert_eq!(observation_of(&nan).unwrap_err().reason(), "not_finite");
         let mut old = message;
         old.header.as_mut().unwrap().schema_version = 0;
-        assert_eq!(decode::<proto::State>(&old.encode_to_vec()), Err(BusError::SchemaVersion { got: 0, expected: 1 }));
+        assert_eq!(
+            decode::<proto::State>(&old.encode_to_vec()),
+            Err(BusError::SchemaVersion {
+                got: 0,
+                expected: 1
+            })
+        );
     }
 
     #[test]
@@ -427,7 +571,9 @@ mod tests {
         for len in 0..200 {
             let bytes: Vec<u8> = (0..len)
                 .map(|_| {
-                    seed = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+                    seed = seed
+                        .wrapping_mul(6364136223846793005)
+                        .wrapping_add(1442695040888963407);
                     (seed >> 56) as u8
                 })
                 .collect();
@@ -452,13 +598,29 @@ mod tests {
             mode: mode as i32,
             weak_factor: k,
         };
-        assert_eq!(fault_of(&cmd(Some(3), proto::FaultMode::Dead, 0.0)), Ok(FaultChange::Break { motor: 3, fault: MotorFault::Dead }));
-        assert_eq!(fault_of(&cmd(Some(8), proto::FaultMode::Dead, 0.0)), Err(BusError::UnknownMotor(8)));
+        assert_eq!(
+            fault_of(&cmd(Some(3), proto::FaultMode::Dead, 0.0)),
+            Ok(FaultChange::Break {
+                motor: 3,
+                fault: MotorFault::Dead
+            })
+        );
+        assert_eq!(
+            fault_of(&cmd(Some(8), proto::FaultMode::Dead, 0.0)),
+            Err(BusError::UnknownMotor(8))
+        );
         assert!(fault_of(&cmd(None, proto::FaultMode::Locked, 0.0)).is_err());
         assert!(fault_of(&cmd(Some(1), proto::FaultMode::Weak, 1.5)).is_err());
         assert!(fault_of(&cmd(Some(1), proto::FaultMode::Unspecified, 0.0)).is_err());
-        assert_eq!(fault_of(&cmd(None, proto::FaultMode::Heal, 0.0)), Ok(FaultChange::Heal { motor: None }));
-        let damaged = FaultChange::Break { motor: 5, fault: MotorFault::Weak(0.5) }.apply(&Damage::none());
+        assert_eq!(
+            fault_of(&cmd(None, proto::FaultMode::Heal, 0.0)),
+            Ok(FaultChange::Heal { motor: None })
+        );
+        let damaged = FaultChange::Break {
+            motor: 5,
+            fault: MotorFault::Weak(0.5),
+        }
+        .apply(&Damage::none());
         assert_eq!(damaged.health_vector()[5], 0.5);
         let event = proto::DamageEvent {
             header: Some(header()),
@@ -467,13 +629,18 @@ mod tests {
             ..Default::default()
         };
         assert_eq!(damage_of(&event).unwrap(), damaged);
-        assert!(FaultChange::Heal { motor: None }.apply(&damaged).is_healthy());
+        assert!(FaultChange::Heal { motor: None }
+            .apply(&damaged)
+            .is_healthy());
     }
 
     #[test]
     fn reward_specs_round_trip_and_nan_is_refused() {
         let spec = RewardSpec::heading(90.0);
-        assert_eq!(reward_spec_of(&reward_message(header(), "r0", &spec)).unwrap(), spec);
+        assert_eq!(
+            reward_spec_of(&reward_message(header(), "r0", &spec)).unwrap(),
+            spec
+        );
         let mut bad = reward_message(header(), "r0", &spec);
         bad.heading_deg = f64::NAN;
         assert!(reward_spec_of(&bad).is_err());

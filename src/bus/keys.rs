@@ -59,11 +59,18 @@ pub fn validate_name(what: &str, name: &str) -> Result<(), String> {
     if name.is_empty() || name.len() > 64 {
         return Err(format!("{what} must have 1 to 64 characters"));
     }
-    if !name.chars().all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_') {
-        return Err(format!("{what} `{name}` may contain only ASCII letters, digits, `-` and `_`"));
+    if !name
+        .chars()
+        .all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_')
+    {
+        return Err(format!(
+            "{what} `{name}` may contain only ASCII letters, digits, `-` and `_`"
+        ));
     }
     if RESERVED.contains(&name) {
-        return Err(format!("{what} `{name}` is reserved (it names shared keys)"));
+        return Err(format!(
+            "{what} `{name}` is reserved (it names shared keys)"
+        ));
     }
     Ok(())
 }

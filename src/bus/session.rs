@@ -27,21 +27,42 @@ pub struct BusConfig {
 impl BusConfig {
     pub fn zenoh_config(&self) -> Result<zenoh::Config> {
         let mut config = match &self.zenoh_config {
-            Some(path) => {
-                zenoh::Config::from_file(path).map_err(|e| anyhow!("{e}")).with_context(|| format!("reading zenoh config {}", path.display()))?
-            }
-            None => zenoh::Config::from_json5(DEFAULT_ZENOH_CONFIG).map_err(|e| anyhow!("built-in zenoh config: {e}"))?,
+            Some(path) => zenoh::Config::from_file(path)
+                .map_err(|e| anyhow!("{e}"))
+                .with_context(|| format!("reading zenoh config {}", path.display()))?,
+            None => zenoh::Config::from_json5(DEFAULT_ZENOH_CONFIG)
+                .map_err(|e| anyhow!("built-in zenoh config: {e}"))?,
         };
         let file_list = |key: &str| -> Result<Vec<String>> {
-            let json = config.get_json(key).map_err(|e| anyhow!("zenoh config `{key}`: {e}"))?;
-            serde_json::from_str(&json).with_context(|| format!("zenoh config `{key}` is not a list of endpoints"))
+            let json = config
+                .get_json(key)
+                .map_err(|e| anyhow!("zenoh config `{key}`: {e}"))?;
+            serde_json::from_str(&json)
+                .with_context(|| format!("zenoh config `{key}` is not a list of endpoints"))
         };
-        let listen = if self.listen.is_empty() { file_list("listen/endpoints")? } else { self.listen.clone() };
-        let connect = if self.connect.is_empty() { file_list("connect/endpoints")? } else { self.connect.clone() };
-        let connect: Vec<String> = connect.into_iter().filter(|e| !listen.contains(e)).collect();
-        for (key, list) in [("listen/endpoints", &listen), ("connect/endpoints", &connect)] {
+        let listen = if self.listen.is_empty() {
+            file_list("listen/endpoints")?
+        } else {
+            self.listen.clone()
+        };
+        let connect = if self.connect.is_empty() {
+            file_list("connect/endpoints")?
+        } else {
+            self.connect.clone()
+        };
+        let connect: Vec<String> = connect
+            .into_iter()
+            .filter(|e| !listen.contains(e))
+            .collect();
+        for (key, list) in [
+            ("listen/endpoints", &listen),
+            ("connect/endpoints", &connect),
+        ] {
             config
-                .insert_json5(key, &serde_json::to_string(list).expect("strings serialise"))
+                .insert_json5(
+                    key,
+                    &serde_json::to_string(list).expect("strings serialise"),
+                )
                 .map_err(|e| anyhow!("zenoh config `{key}` = {list:?}: {e}"))?;
         }
         Ok(config)
@@ -49,7 +70,9 @@ impl BusConfig {
 
     pub async fn open(&self) -> Result<zenoh::Session> {
         let config = self.zenoh_config()?;
-        zenoh::open(config).await.map_err(|e| anyhow!("opening the zenoh session: {e}"))
+        zenoh::open(config)
+            .await
+            .map_err(|e| anyhow!("opening the zenoh session: {e}"))
     }
 }
 

@@ -16,7 +16,10 @@ pub struct Percentiles {
 
 impl Percentiles {
     pub fn new(capacity: usize) -> Self {
-        Self { samples: VecDeque::with_capacity(capacity), capacity: capacity.max(1) }
+        Self {
+            samples: VecDeque::with_capacity(capacity),
+            capacity: capacity.max(1),
+        }
     }
 
     pub fn push(&mut self, value: f64) {
@@ -41,7 +44,8 @@ impl Percentiles {
         }
         let mut sorted: Vec<f64> = self.samples.iter().copied().collect();
         sorted.sort_by(f64::total_cmp);
-        let rank = ((q.clamp(0.0, 1.0) * sorted.len() as f64).ceil() as usize).clamp(1, sorted.len());
+        let rank =
+            ((q.clamp(0.0, 1.0) * sorted.len() as f64).ceil() as usize).clamp(1, sorted.len());
         Some(sorted[rank - 1])
     }
 }
@@ -73,12 +77,20 @@ pub const MAX_ERROR_LABELS: usize = 64;
 
 impl ServiceStats {
     pub fn new(service: &str, instance: &str, robot: &str) -> Self {
-        Self { service: service.into(), instance: instance.into(), robot: robot.into(), started: Instant::now(), tallies: Mutex::default() }
+        Self {
+            service: service.into(),
+            instance: instance.into(),
+            robot: robot.into(),
+            started: Instant::now(),
+            tallies: Mutex::default(),
+        }
     }
 
     fn tallies(&self) -> std::sync::MutexGuard<'_, Tallies> {
         // A panic elsewhere while holding the lock leaves plain numbers behind: still usable.
-        self.tallies.lock().unwrap_or_else(|poisoned| poisoned.into_inner())
+        self.tallies
+            .lock()
+            .unwrap_or_else(|poisoned| poisoned.into_inner())
     }
 
     pub fn add(&self, counter: &str, by: u64) {
@@ -171,11 +183,25 @@ mod tests {
     fn invented_keys_cannot_grow_the_error_labels_without_bound() {
         let stats = ServiceStats::new("model-server", "model-server", "");
         for robot in 0..1000 {
-            stats.reject(&format!("hobble/robot{robot}/transition"), &BusError::MissingHeader);
+            stats.reject(
+                &format!("hobble/robot{robot}/transition"),
+                &BusError::MissingHeader,
+            );
         }
         let snapshot = stats.snapshot(super::super::Stamper::new("t").header());
-        assert!(snapshot.errors.len() <= MAX_ERROR_LABELS + 1, "{} labels", snapshot.errors.len());
-        assert_eq!(snapshot.errors["other/missing_header"], 1000 - (MAX_ERROR_LABELS as u64));
-        assert_eq!(stats.errors_total(), 1000, "every rejection is still counted");
+        assert!(
+            snapshot.errors.len() <= MAX_ERROR_LABELS + 1,
+            "{} labels",
+            snapshot.errors.len()
+        );
+        assert_eq!(
+            snapshot.errors["other/missing_header"],
+            1000 - (MAX_ERROR_LABELS as u64)
+        );
+        assert_eq!(
+            stats.errors_total(),
+            1000,
+            "every rejection is still counted"
+        );
     }
 }

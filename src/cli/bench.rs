@@ -38,7 +38,11 @@ pub enum BenchTarget {
         #[arg(long)]
         json: bool,
         /// Presets to measure.
-        #[arg(long, value_delimiter = ',', default_value = "paper,realtime-cpu,walking")]
+        #[arg(
+            long,
+            value_delimiter = ',',
+            default_value = "paper,realtime-cpu,walking"
+        )]
         presets: Vec<String>,
         /// Replans timed per preset (the real-time presets run 20x as many).
         #[arg(long, default_value_t = 5)]
@@ -77,21 +81,51 @@ pub enum BenchTarget {
 
 pub fn run(args: BenchArgs) -> Result<()> {
     match args.target {
-        BenchTarget::Services { json, seconds, transitions, checkpoint } => {
+        BenchTarget::Services {
+            json,
+            seconds,
+            transitions,
+            checkpoint,
+        } => {
             let binary = std::env::current_exe()?;
             let r = crate::bench::services::run(&binary, &checkpoint, seconds, transitions)?;
             if json {
                 println!("{}", serde_json::to_string(&r)?);
             } else {
                 let ms = |v: f64| format!("{v:.1} ms");
-                println!("hobble bench services ({} s per phase, control period {} ms, loopback zenoh)", r.seconds, r.control_period_ms);
-                println!("  state -> action       p50 {:>9}  p99 {:>9}  ({} states answered)", ms(r.state_to_action_ms_p50), ms(r.state_to_action_ms_p99), r.latency_samples);
+                println!(
+                    "hobble bench services ({} s per phase, control period {} ms, loopback zenoh)",
+                    r.seconds, r.control_period_ms
+                );
+                println!(
+                    "  state -> action       p50 {:>9}  p99 {:>9}  ({} states answered)",
+                    ms(r.state_to_action_ms_p50),
+                    ms(r.state_to_action_ms_p99),
+                    r.latency_samples
+                );
                 println!("  state -> fresh plan   p50 {:>9}  p99 {:>9}  (first action planned from that state)", ms(r.state_to_fresh_action_ms_p50), ms(r.state_to_fresh_action_ms_p99));
-                println!("  action interval error p50 {:>9}  p99 {:>9}  (at the probe)", ms(r.action_interval_jitter_ms_p50), ms(r.action_interval_jitter_ms_p99));
-                println!("  control period error  p50 {:>9}  p99 {:>9}  (the planner's own clock)", ms(r.control_jitter_ms_p50), ms(r.control_jitter_ms_p99));
-                println!("  plan                  p50 {:>9}  p99 {:>9}  ({} plans, {} deadline misses)", ms(r.plan_ms_p50), ms(r.plan_ms_p99), r.plans, r.deadline_misses);
+                println!(
+                    "  action interval error p50 {:>9}  p99 {:>9}  (at the probe)",
+                    ms(r.action_interval_jitter_ms_p50),
+                    ms(r.action_interval_jitter_ms_p99)
+                );
+                println!(
+                    "  control period error  p50 {:>9}  p99 {:>9}  (the planner's own clock)",
+                    ms(r.control_jitter_ms_p50),
+                    ms(r.control_jitter_ms_p99)
+                );
+                println!(
+                    "  plan                  p50 {:>9}  p99 {:>9}  ({} plans, {} deadline misses)",
+                    ms(r.plan_ms_p50),
+                    ms(r.plan_ms_p99),
+                    r.plans,
+                    r.deadline_misses
+                );
                 println!("  actions               {:.1} /s", r.actions_per_s);
-                println!("  sim real-time factor  {:.3} (realtime clock)", r.sim_realtime_factor);
+                println!(
+                    "  sim real-time factor  {:.3} (realtime clock)",
+                    r.sim_realtime_factor
+                );
                 println!("  lockstep              {:.1} steps/s = {:.2}x real time (sim waits for each action)", r.lockstep_steps_per_s, r.lockstep_realtime_factor);
                 match r.model_update_turnaround_s {
                     Some(s) => println!("  model update          {:.1} s from the last of {} transitions to the new version (retrain {:.1} s)", s, r.turnaround_transitions, r.retrain_s),
@@ -100,46 +134,91 @@ pub fn run(args: BenchArgs) -> Result<()> {
             }
             Ok(())
         }
-        BenchTarget::Sim { json, steps, repeats } => {
+        BenchTarget::Sim {
+            json,
+            steps,
+            repeats,
+        } => {
             let report = crate::bench::sim::run(steps, repeats)?;
             if json {
                 println!("{}", serde_json::to_string(&report)?);
             } else {
-                println!("hobble bench sim ({} control steps x {} physics steps, best of {})", report.control_steps, report.frame_skip, report.repeats);
-                println!("  environment      {:>10.0} control steps/s = {:>10.0} physics steps/s", report.env_steps_per_s, report.env_physics_steps_per_s);
-                println!("  raw mj_step      {:>10.0} physics steps/s (same model, same commands)", report.raw_mj_steps_per_s);
-                println!("  overhead         {:>10.1} % of raw", 100.0 * report.overhead_fraction);
+                println!(
+                    "hobble bench sim ({} control steps x {} physics steps, best of {})",
+                    report.control_steps, report.frame_skip, report.repeats
+                );
+                println!(
+                    "  environment      {:>10.0} control steps/s = {:>10.0} physics steps/s",
+                    report.env_steps_per_s, report.env_physics_steps_per_s
+                );
+                println!(
+                    "  raw mj_step      {:>10.0} physics steps/s (same model, same commands)",
+                    report.raw_mj_steps_per_s
+                );
+                println!(
+                    "  overhead         {:>10.1} % of raw",
+                    100.0 * report.overhead_fraction
+                );
                 println!("  real-time factor {:>10.0} x", report.realtime_factor);
             }
             Ok(())
         }
-        BenchTarget::Model { json, rows, repeats } => {
+        BenchTarget::Model {
+            json,
+            rows,
+            repeats,
+        } => {
             let r = crate::bench::model::run(rows, repeats)?;
             if json {
                 println!("{}", serde_json::to_string(&r)?);
             } else {
-                println!("hobble bench model ({} members x {} rows, hidden {:?}, input {}, {} threads)", r.members, r.rows_per_member, r.hidden, r.input_dim, r.threads);
+                println!(
+                    "hobble bench model ({} members x {} rows, hidden {:?}, input {}, {} threads)",
+                    r.members, r.rows_per_member, r.hidden, r.input_dim, r.threads
+                );
                 println!("  training (batch 256/member)  {:>8.1} steps/s (M = 1), {:>8.1} steps/s (M = {})", r.train_steps_per_s, r.train_steps_per_s_future, r.future_steps);
-                println!("  inference, fast path         {:>8.0} rows/s = {:>6.1} GFLOP/s", r.infer_rows_per_s, r.infer_gflops);
-                println!("  inference, burn (Flex)       {:>8.1} GFLOP/s", r.burn_infer_gflops);
-                println!("  GEMM ceiling, same shapes    {:>8.1} GFLOP/s   (1024^3: {:.1} GFLOP/s)", r.ceiling_gflops, r.gemm_1024_gflops);
-                println!("  fast path / ceiling          {:>8.1} %", 100.0 * r.infer_fraction_of_ceiling);
+                println!(
+                    "  inference, fast path         {:>8.0} rows/s = {:>6.1} GFLOP/s",
+                    r.infer_rows_per_s, r.infer_gflops
+                );
+                println!(
+                    "  inference, burn (Flex)       {:>8.1} GFLOP/s",
+                    r.burn_infer_gflops
+                );
+                println!(
+                    "  GEMM ceiling, same shapes    {:>8.1} GFLOP/s   (1024^3: {:.1} GFLOP/s)",
+                    r.ceiling_gflops, r.gemm_1024_gflops
+                );
+                println!(
+                    "  fast path / ceiling          {:>8.1} %",
+                    100.0 * r.infer_fraction_of_ceiling
+                );
             }
             Ok(())
         }
-        BenchTarget::Baselines { json, presets, repeats } => {
+        BenchTarget::Baselines {
+            json,
+            presets,
+            repeats,
+        } => {
             for preset in presets {
                 let r = crate::bench::baselines::run(&preset, repeats)?;
                 if json {
                     println!("{}", serde_json::to_string(&r)?);
                     continue;
                 }
-                println!("hobble bench baselines --presets {} ({} threads, control period {} ms)", r.preset, r.threads, r.control_period_ms);
+                println!(
+                    "hobble bench baselines --presets {} ({} threads, control period {} ms)",
+                    r.preset, r.threads, r.control_period_ms
+                );
                 println!(
                     "  GrBAL adaptation   {:>8.3} ms per control step ({} SGD step(s) on K = {} transitions, MLP {:?}: {:.1} GFLOP/s)",
                     r.grbal_adapt_ms, r.inner_steps, r.adaptation_window, r.grbal_hidden, r.grbal_adapt_gflops
                 );
-                println!("  GrBAL replan       {:>8.1} ms median with the adapted model", r.grbal_replan_ms);
+                println!(
+                    "  GrBAL replan       {:>8.1} ms median with the adapted model",
+                    r.grbal_replan_ms
+                );
                 println!(
                     "  ReBAL step         {:>8.3} ms for {} rows (LSTM {}: {:.1} GFLOP/s; GEMM ceiling {:.1} -> {:.1} %)",
                     r.rebal_step_ms,
@@ -149,14 +228,25 @@ pub fn run(args: BenchArgs) -> Result<()> {
                     r.rebal_ceiling_gflops,
                     100.0 * r.rebal_fraction_of_ceiling
                 );
-                println!("  ReBAL observe      {:>8.3} ms per real transition (1 row)", r.rebal_observe_ms);
+                println!(
+                    "  ReBAL observe      {:>8.3} ms per real transition (1 row)",
+                    r.rebal_observe_ms
+                );
                 println!("  ReBAL replan       {:>8.1} ms median", r.rebal_replan_ms);
             }
             Ok(())
         }
-        BenchTarget::Plan { json, presets, replans } => {
+        BenchTarget::Plan {
+            json,
+            presets,
+            replans,
+        } => {
             for preset in presets {
-                let count = if preset == "paper" { replans } else { 20 * replans };
+                let count = if preset == "paper" {
+                    replans
+                } else {
+                    20 * replans
+                };
                 let r = crate::bench::plan::run(&preset, count)?;
                 if json {
                     println!("{}", serde_json::to_string(&r)?);
@@ -166,7 +256,10 @@ pub fn run(args: BenchArgs) -> Result<()> {
                         r.preset, r.candidates, r.particles, r.horizon, r.iterations
                     );
                     println!("  replan            {:>8.1} ms median, {:.1} ms best, over {} replans (control period {} ms)", r.replan_ms, r.replan_ms_best, r.replans, r.control_period_ms);
-                    println!("  model rows        {:>8.0} rows/s = {:.1} GFLOP/s", r.rows_per_s, r.gflops);
+                    println!(
+                        "  model rows        {:>8.0} rows/s = {:.1} GFLOP/s",
+                        r.rows_per_s, r.gflops
+                    );
                     println!("  fastest replan    {:>8.1} GFLOP/s", r.gflops_best_replan);
                     println!(
                         "  GEMM ceiling      {:>8.1} GFLOP/s  -> {:.1} % inside the CEM loop ({:.1} % in the fastest replan)",

@@ -5,7 +5,9 @@ use anyhow::{Context, Result};
 use super::EnvArgs;
 use crate::atomic_file::write as write_atomic;
 use crate::report::plot::{plot_ground_paths, PathSeries};
-use crate::sim::{rollout, Damage, QuadrupedEnv, RolloutSummary, TrotGait, MOTOR_NAMES, NUM_MOTORS};
+use crate::sim::{
+    rollout, Damage, QuadrupedEnv, RolloutSummary, TrotGait, MOTOR_NAMES, NUM_MOTORS,
+};
 
 #[derive(Debug, clap::Args)]
 pub struct Figure1Args {
@@ -25,35 +27,65 @@ pub struct Figure1Args {
 /// same seeded start, and draws every torso path from (0, 0).
 pub fn run(args: Figure1Args) -> Result<()> {
     let mut env = QuadrupedEnv::new(args.env.load()?)?;
-    std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
+    std::fs::create_dir_all(&args.out)
+        .with_context(|| format!("creating {}", args.out.display()))?;
     let cases: Vec<(String, Damage)> = std::iter::once(("healthy".to_string(), Damage::none()))
-        .chain((0..NUM_MOTORS).map(|m| (format!("motor {m} ({}) dead", MOTOR_NAMES[m]), Damage::dead(&[m]).expect("valid motor"))))
+        .chain((0..NUM_MOTORS).map(|m| {
+            (
+                format!("motor {m} ({}) dead", MOTOR_NAMES[m]),
+                Damage::dead(&[m]).expect("valid motor"),
+            )
+        }))
         .collect();
     let mut series = Vec::new();
     let mut summaries: Vec<RolloutSummary> = Vec::new();
     for (label, damage) in cases {
         env.set_damage(damage.clone());
-        let mut gait = TrotGait { control_period: env.control_period(), ..TrotGait::default() };
+        let mut gait = TrotGait {
+            control_period: env.control_period(),
+            ..TrotGait::default()
+        };
         let trajectory = rollout(&mut env, &mut gait, args.steps, args.seed)?;
         let (x0, y0) = (trajectory.points[0].x, trajectory.points[0].y);
         series.push(PathSeries {
             label: label.clone(),
-            points: trajectory.points.iter().map(|p| (p.x - x0, p.y - y0)).collect(),
+            points: trajectory
+                .points
+                .iter()
+                .map(|p| (p.x - x0, p.y - y0))
+                .collect(),
             emphasised: damage.is_healthy(),
         });
         let s = &trajectory.summary;
         println!(
             "{label:<24} distance_x {:>6.2} m  lateral {:>6.2} m  heading {:>7.1} deg{}",
-            s.distance_x, s.lateral_drift, s.heading_change_deg, if s.fell { "  FELL" } else { "" }
+            s.distance_x,
+            s.lateral_drift,
+            s.heading_change_deg,
+            if s.fell { "  FELL" } else { "" }
         );
         summaries.push(trajectory.summary);
     }
     let png = args.out.join("figure1.png");
     let seconds = args.steps as f64 * env.control_period();
-    plot_ground_paths(&png, &format!("Open-loop trot, {seconds:.0} s: healthy (black) vs one dead motor"), &series)?;
-    write_atomic(&args.out.join("summaries.json"), serde_json::to_string_pretty(&summaries)?.as_bytes())?;
+    plot_ground_paths(
+        &png,
+        &format!("Open-loop trot, {seconds:.0} s: healthy (black) vs one dead motor"),
+        &series,
+    )?;
+    write_atomic(
+        &args.out.join("summaries.json"),
+        serde_json::to_string_pretty(&summaries)?.as_bytes(),
+    )?;
     let mut csv = csv::WriterBuilder::new().from_writer(Vec::new());
-    csv.write_record(["damage", "distance_x", "lateral_drift", "heading_change_deg", "fell", "steps"])?;
+    csv.write_record([
+        "damage",
+        "distance_x",
+        "lateral_drift",
+        "heading_change_deg",
+        "fell",
+        "steps",
+    ])?;
     for s in &summaries {
         csv.write_record([
             s.damage.clone(),

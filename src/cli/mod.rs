@@ -16,7 +16,11 @@ use clap::{Parser, Subcommand};
 use crate::sim::EnvConfig;
 
 #[derive(Debug, Parser)]
-#[command(name = "hobble", version, about = "Keeps a damaged quadruped walking: model-based RL damage recovery on MuJoCo")]
+#[command(
+    name = "hobble",
+    version,
+    about = "Keeps a damaged quadruped walking: model-based RL damage recovery on MuJoCo"
+)]
 pub struct Cli {
     #[command(subcommand)]
     pub command: Command,
@@ -86,8 +90,10 @@ impl EnvArgs {
     pub fn load(&self) -> Result<EnvConfig> {
         let mut config = match &self.env_config {
             Some(path) => {
-                let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
-                toml::from_str(&text).with_context(|| format!("invalid environment config {}", path.display()))?
+                let text = std::fs::read_to_string(path)
+                    .with_context(|| format!("reading {}", path.display()))?;
+                toml::from_str(&text)
+                    .with_context(|| format!("invalid environment config {}", path.display()))?
             }
             None => EnvConfig::default(),
         };

@@ -4,7 +4,9 @@ use anyhow::{Context, Result};
 
 use super::EnvArgs;
 use crate::atomic_file::write as write_atomic;
-use crate::sim::{rollout, Damage, Policy, QuadrupedEnv, RandomPolicy, Trajectory, TrotGait, NUM_MOTORS};
+use crate::sim::{
+    rollout, Damage, Policy, QuadrupedEnv, RandomPolicy, Trajectory, TrotGait, NUM_MOTORS,
+};
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
 pub enum ControllerKind {
@@ -48,7 +50,10 @@ pub fn run(args: RolloutArgs) -> Result<()> {
     let mut env = QuadrupedEnv::new(config)?;
     env.set_damage(args.damage.clone());
     let mut policy: Box<dyn Policy> = match args.controller {
-        ControllerKind::Gait => Box::new(TrotGait { control_period: env.control_period(), ..TrotGait::default() }),
+        ControllerKind::Gait => Box::new(TrotGait {
+            control_period: env.control_period(),
+            ..TrotGait::default()
+        }),
         ControllerKind::Random => Box::new(RandomPolicy::new(args.seed)),
         ControllerKind::Stand => Box::new(Stand),
     };
@@ -71,6 +76,9 @@ pub fn write_trajectory(dir: &Path, trajectory: &Trajectory) -> Result<()> {
         csv.serialize(point)?;
     }
     write_atomic(&dir.join("trajectory.csv"), &csv.into_inner()?)?;
-    write_atomic(&dir.join("summary.json"), serde_json::to_string_pretty(&trajectory.summary)?.as_bytes())?;
+    write_atomic(
+        &dir.join("summary.json"),
+        serde_json::to_string_pretty(&trajectory.summary)?.as_bytes(),
+    )?;
     Ok(())
 }

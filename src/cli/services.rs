@@ -8,8 +8,8 @@ use anyhow::{anyhow, bail, Result};
 
 use crate::bus::codec::FaultChange;
 use crate::bus::BusConfig;
-use crate::plan::RewardSpec;
 use crate::plan::reward::Objective;
+use crate::plan::RewardSpec;
 use crate::services::config::ServicesConfig;
 use crate::services::sim::Clock;
 use crate::services::{self, client, monitor};
@@ -235,7 +235,12 @@ fn motor_of(text: &str) -> Result<usize> {
     if let Ok(index) = text.parse::<usize>() {
         return Ok(index);
     }
-    MOTOR_NAMES.iter().position(|n| *n == text).ok_or_else(|| anyhow!("unknown motor `{text}`: use 0..7 or one of {}", MOTOR_NAMES.join(", ")))
+    MOTOR_NAMES.iter().position(|n| *n == text).ok_or_else(|| {
+        anyhow!(
+            "unknown motor `{text}`: use 0..7 or one of {}",
+            MOTOR_NAMES.join(", ")
+        )
+    })
 }
 
 pub fn run_fault(args: FaultArgs) -> Result<()> {
@@ -245,20 +250,35 @@ pub fn run_fault(args: FaultArgs) -> Result<()> {
         FaultChange::Heal { motor }
     } else {
         let motor = motor.ok_or_else(|| anyhow!("--motor is required (or --heal)"))?;
-        let fault = match args.mode.ok_or_else(|| anyhow!("--mode dead|locked|weak is required (or --heal)"))? {
+        let fault = match args
+            .mode
+            .ok_or_else(|| anyhow!("--mode dead|locked|weak is required (or --heal)"))?
+        {
             FaultModeArg::Dead => MotorFault::Dead,
             FaultModeArg::Locked => MotorFault::Locked,
-            FaultModeArg::Weak => MotorFault::Weak(args.factor.ok_or_else(|| anyhow!("--mode weak needs --factor in (0, 1)"))?),
+            FaultModeArg::Weak => MotorFault::Weak(
+                args.factor
+                    .ok_or_else(|| anyhow!("--mode weak needs --factor in (0, 1)"))?,
+            ),
         };
         FaultChange::Break { motor, fault }
     };
     let timeout = Duration::from_secs_f64(args.timeout_s);
-    let reply = services::runtime()?.block_on(client::inject_fault(&bus, &args.robot, change, timeout))?;
+    let reply =
+        services::runtime()?.block_on(client::inject_fault(&bus, &args.robot, change, timeout))?;
     if !reply.accepted {
-        bail!("robot {} refused the fault command: {}", args.robot, reply.error);
+        bail!(
+            "robot {} refused the fault command: {}",
+            args.robot,
+            reply.error
+        );
     }
     let damage: Vec<String> = reply.damage.iter().map(|v| format!("{v}")).collect();
-    println!("robot {} accepted; damage vector (1 = healthy) now [{}]", reply.robot_id, damage.join(", "));
+    println!(
+        "robot {} accepted; damage vector (1 = healthy) now [{}]",
+        reply.robot_id,
+        damage.join(", ")
+    );
     Ok(())
 }
 
@@ -299,7 +319,10 @@ pub struct RewardArgs {
 pub fn run_reward(args: RewardArgs) -> Result<()> {
     let (_, bus) = args.bus.load()?;
     let objective = match (args.speed, args.heading) {
-        (Some(speed), heading) => Objective::TargetSpeed { speed, heading_deg: heading.unwrap_or(0.0) },
+        (Some(speed), heading) => Objective::TargetSpeed {
+            speed,
+            heading_deg: heading.unwrap_or(0.0),
+        },
         (None, Some(heading_deg)) => Objective::HeadingVelocity { heading_deg },
         (None, None) => Objective::ForwardVelocity,
     };
@@ -310,7 +333,12 @@ pub fn run_reward(args: RewardArgs) -> Result<()> {
     spec.height_cost = args.height_cost.unwrap_or(spec.height_cost);
     spec.heading_cost = args.heading_cost.unwrap_or(spec.heading_cost);
     spec.fall_penalty = args.fall_penalty.unwrap_or(spec.fall_penalty);
-    services::runtime()?.block_on(client::set_reward(&bus, &args.robot, &spec, Duration::from_secs_f64(args.timeout_s)))?;
+    services::runtime()?.block_on(client::set_reward(
+        &bus,
+        &args.robot,
+        &spec,
+        Duration::from_secs_f64(args.timeout_s),
+    ))?;
     println!("robot {}: reward set to {:?}", args.robot, spec);
     Ok(())
 }
@@ -335,5 +363,11 @@ pub struct MonitorArgs {
 pub fn run_monitor(args: MonitorArgs) -> Result<()> {
     let (_, bus) = args.bus.load()?;
     let duration = args.for_s.map(Duration::from_secs_f64);
-    services::runtime()?.block_on(monitor::run(&bus, Duration::from_millis(args.refresh_ms.max(50)), duration, args.plain, args.stats))
+    services::runtime()?.block_on(monitor::run(
+        &bus,
+        Duration::from_millis(args.refresh_ms.max(50)),
+        duration,
+        args.plain,
+        args.stats,
+    ))
 }

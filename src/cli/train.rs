@@ -42,16 +42,30 @@ pub struct ReportArgs {
 fn bar(total: u64) -> ProgressBar {
     let bar = ProgressBar::new(total);
     bar.set_style(
-        ProgressStyle::with_template("{spinner} [{elapsed_precise} eta {eta}] {bar:30} {pos}/{len} iterations  {msg}")
-            .expect("static template")
-            .progress_chars("=> "),
+        ProgressStyle::with_template(
+            "{spinner} [{elapsed_precise} eta {eta}] {bar:30} {pos}/{len} iterations  {msg}",
+        )
+        .expect("static template")
+        .progress_chars("=> "),
     );
     bar
 }
 
 fn describe(report: &IterationReport) -> String {
-    let rewards: Vec<String> = report.split_rewards.iter().map(|(s, r)| format!("{s} {r:.1}")).collect();
-    format!("{} transitions; reward {}", report.transitions, if rewards.is_empty() { "-".into() } else { rewards.join(", ") })
+    let rewards: Vec<String> = report
+        .split_rewards
+        .iter()
+        .map(|(s, r)| format!("{s} {r:.1}"))
+        .collect();
+    format!(
+        "{} transitions; reward {}",
+        report.transitions,
+        if rewards.is_empty() {
+            "-".into()
+        } else {
+            rewards.join(", ")
+        }
+    )
 }
 
 pub fn run_train(args: TrainArgs) -> Result<()> {
@@ -66,7 +80,12 @@ pub fn run_train(args: TrainArgs) -> Result<()> {
     let summary = train(&config, &args.out, args.resume, &mut |report| {
         bar.set_position(report.iteration as u64 + 1);
         bar.set_message(describe(report));
-        tracing::info!(iteration = report.iteration, seconds = report.seconds, "{}", describe(report));
+        tracing::info!(
+            iteration = report.iteration,
+            seconds = report.seconds,
+            "{}",
+            describe(report)
+        );
         std::ops::ControlFlow::Continue(())
     })?;
     bar.finish();
@@ -84,7 +103,14 @@ pub fn run_experiment(args: ExperimentArgs) -> Result<()> {
         if report.iteration + 1 == report.iterations {
             done_runs += 1;
         }
-        bar.set_position(done_runs * iterations + if report.iteration + 1 == report.iterations { 0 } else { report.iteration as u64 + 1 });
+        bar.set_position(
+            done_runs * iterations
+                + if report.iteration + 1 == report.iterations {
+                    0
+                } else {
+                    report.iteration as u64 + 1
+                },
+        );
         bar.set_message(format!("{method} seed {seed}: {}", describe(report)));
         tracing::info!(%method, seed, iteration = report.iteration, "{}", describe(report));
     })?;

@@ -14,5 +14,7 @@ pub mod summary;
 
 pub use judge::{walk_score, WalkJudgeConfig, WalkScore};
 pub use metrics::{Pose, WalkMetrics, WalkTracker};
-pub use runner::{run_episode, run_episode_with, ControllerKind, EpisodeRecord, EvaluateSpec, Evaluation};
+pub use runner::{
+    run_episode, run_episode_with, ControllerKind, EpisodeRecord, EvaluateSpec, Evaluation,
+};
 pub use summary::{summarise, table, CaseSummary, EvaluationSummary, Spread};

@@ -15,15 +15,25 @@ pub fn run_dir(out: &Path, method: Method, seed: u64) -> PathBuf {
 }
 
 /// Runs the comparison; `on_iteration` sees (method, seed, report) after every iteration.
-pub fn run_comparison(config: &ResolvedConfig, out: &Path, on_iteration: &mut dyn FnMut(Method, u64, &IterationReport)) -> Result<()> {
+pub fn run_comparison(
+    config: &ResolvedConfig,
+    out: &Path,
+    on_iteration: &mut dyn FnMut(Method, u64, &IterationReport),
+) -> Result<()> {
     std::fs::create_dir_all(out)?;
-    crate::atomic_file::write(&out.join("experiment.resolved.toml"), toml::to_string(config)?.as_bytes())?;
+    crate::atomic_file::write(
+        &out.join("experiment.resolved.toml"),
+        toml::to_string(config)?.as_bytes(),
+    )?;
     for &method in &config.experiment.methods {
         for &seed in &config.experiment.seeds {
             let dir = run_dir(out, method, seed);
             let files = RunFiles::new(&dir)?;
             let progress = files.read_progress()?;
-            if progress.as_ref().is_some_and(|p| p.completed_iterations >= config.run.iterations) {
+            if progress
+                .as_ref()
+                .is_some_and(|p| p.completed_iterations >= config.run.iterations)
+            {
                 tracing::info!(%method, seed, "already complete, kept");
                 continue;
             }

@@ -10,8 +10,13 @@ use serde::{Deserialize, Serialize};
 
 use crate::model::grbal::{self, GrbalAdapter, GrbalConfig};
 use crate::model::rebal::{self, FastRecurrent, RebalConfig, RecurrentModel};
-use crate::model::{checkpoint, fit, DynamicsModel, FastEnsemble, ModelConfig, ModelError, ModelKind, ReplayBuffer, StateLayout};
-use crate::plan::{EnsembleParticles, EpisodeModel, GrbalEpisode, RebalEpisode, RecurrentParticles, StaticModel};
+use crate::model::{
+    checkpoint, fit, DynamicsModel, FastEnsemble, ModelConfig, ModelError, ModelKind, ReplayBuffer,
+    StateLayout,
+};
+use crate::plan::{
+    EnsembleParticles, EpisodeModel, GrbalEpisode, RebalEpisode, RecurrentParticles, StaticModel,
+};
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
@@ -35,7 +40,14 @@ pub enum Method {
 
 impl Method {
     pub fn all() -> [Method; 6] {
-        [Method::Proposed, Method::NoFuture, Method::NoDamageInfo, Method::VanillaDm, Method::Grbal, Method::Rebal]
+        [
+            Method::Proposed,
+            Method::NoFuture,
+            Method::NoDamageInfo,
+            Method::VanillaDm,
+            Method::Grbal,
+            Method::Rebal,
+        ]
     }
 
     pub fn name(self) -> &'static str {
@@ -83,18 +95,34 @@ impl Method {
 
     /// A fresh learner for this method. `model` comes from [`Method::model_config`]; GrBAL and
     /// ReBAL take their own settings from `grbal` / `rebal`.
-    pub fn learner(self, model: ModelConfig, grbal: &GrbalConfig, rebal: &RebalConfig, layout: StateLayout) -> Result<Box<dyn Learner>, ModelError> {
+    pub fn learner(
+        self,
+        model: ModelConfig,
+        grbal: &GrbalConfig,
+        rebal: &RebalConfig,
+        layout: StateLayout,
+    ) -> Result<Box<dyn Learner>, ModelError> {
         Ok(match self {
             Method::Grbal => {
                 grbal.validate().map_err(ModelError::Config)?;
-                Box::new(GrbalLearner { model: DynamicsModel::new(model, layout)?, config: grbal.clone() })
+                Box::new(GrbalLearner {
+                    model: DynamicsModel::new(model, layout)?,
+                    config: grbal.clone(),
+                })
             }
             Method::Rebal => {
-                let config = RebalConfig { seed: model.seed, ..rebal.clone() };
-                Box::new(RebalLearner { model: RecurrentModel::new(config, layout)? })
+                let config = RebalConfig {
+                    seed: model.seed,
+                    ..rebal.clone()
+                };
+                Box::new(RebalLearner {
+                    model: RecurrentModel::new(config, layout)?,
+                })
             }
             Method::Proposed | Method::NoFuture | Method::NoDamageInfo | Method::VanillaDm => {
-                Box::new(EnsembleLearner { model: DynamicsModel::new(model, layout)? })
+                Box::new(EnsembleLearner {
+                    model: DynamicsModel::new(model, layout)?,
+                })
             }
         })
     }
@@ -112,7 +140,12 @@ impl FromStr for Method {
         Method::all()
             .into_iter()
             .find(|m| m.name() == s)
-            .ok_or_else(|| format!("unknown method `{s}` (known: {})", Method::all().map(|m| m.name()).join(", ")))
+            .ok_or_else(|| {
+                format!(
+                    "unknown method `{s}` (known: {})",
+                    Method::all().map(|m| m.name()).join(", ")
+                )
+            })
     }
 }
 
@@ -135,7 +168,10 @@ pub trait Learner: Send {
 }
 
 fn config_mismatch(path: &Path) -> ModelError {
-    ModelError::Checkpoint { path: path.display().to_string(), message: "its model config differs from this run's".into() }
+    ModelError::Checkpoint {
+        path: path.display().to_string(),
+        message: "its model config differs from this run's".into(),
+    }
 }
 
 /// The ensemble-based methods (proposed, ablations, Vanilla DM): `model::fit` + the fast path.
@@ -155,7 +191,9 @@ impl Learner for EnsembleLearner {
     }
 
     fn episode_model(&self) -> Box<dyn EpisodeModel> {
-        Box::new(StaticModel(Arc::new(EnsembleParticles::new(FastEnsemble::from_model(&self.model)))))
+        Box::new(StaticModel(Arc::new(EnsembleParticles::new(
+            FastEnsemble::from_model(&self.model),
+        ))))
     }
 
     fn save(&self, path: &Path) -> Result<(), ModelError> {
@@ -185,14 +223,29 @@ struct GrbalLearner {
 impl Learner for GrbalLearner {
     fn fit(&mut self, replay: &ReplayBuffer) -> Result<FitSummary, ModelError> {
         let report = grbal::meta_fit(&mut self.model, &self.config, replay)?;
-        if let (Some(before), Some(adapted)) = (report.validation_mse_before, report.validation_mse_adapted) {
-            tracing::info!(before, adapted, epochs = report.epochs_run, "GrBAL validation one-step MSE (normalised) before and after adapting on K steps");
+        if let (Some(before), Some(adapted)) =
+            (report.validation_mse_before, report.validation_mse_adapted)
+        {
+            tracing::info!(
+                before,
+                adapted,
+                epochs = report.epochs_run,
+                "GrBAL validation one-step MSE (normalised) before and after adapting on K steps"
+            );
         }
-        Ok(FitSummary { validation_nll: None, validation_mse: report.validation_mse_adapted, epochs: report.epochs_run, seconds: report.wall_seconds })
+        Ok(FitSummary {
+            validation_nll: None,
+            validation_mse: report.validation_mse_adapted,
+            epochs: report.epochs_run,
+            seconds: report.wall_seconds,
+        })
     }
 
     fn episode_model(&self) -> Box<dyn EpisodeModel> {
-        Box::new(GrbalEpisode::new(Arc::new(GrbalAdapter::new(&self.model, &self.config)), self.config.adaptation_window))
+        Box::new(GrbalEpisode::new(
+            Arc::new(GrbalAdapter::new(&self.model, &self.config)),
+            self.config.adaptation_window,
+        ))
     }
 
     fn save(&self, path: &Path) -> Result<(), ModelError> {
@@ -213,11 +266,18 @@ struct RebalLearner {
 impl Learner for RebalLearner {
     fn fit(&mut self, replay: &ReplayBuffer) -> Result<FitSummary, ModelError> {
         let report = rebal::fit(&mut self.model, replay)?;
-        Ok(FitSummary { validation_nll: None, validation_mse: report.validation_mse, epochs: report.epochs_run, seconds: report.wall_seconds })
+        Ok(FitSummary {
+            validation_nll: None,
+            validation_mse: report.validation_mse,
+            epochs: report.epochs_run,
+            seconds: report.wall_seconds,
+        })
     }
 
     fn episode_model(&self) -> Box<dyn EpisodeModel> {
-        Box::new(RebalEpisode::new(Arc::new(RecurrentParticles(FastRecurrent::from_model(&self.model)))))
+        Box::new(RebalEpisode::new(Arc::new(RecurrentParticles(
+            FastRecurrent::from_model(&self.model),
+        ))))
     }
 
     fn save(&self, path: &Path) -> Result<(), ModelError> {

@@ -33,10 +33,17 @@ pub fn welch_t_test(a: &[f64], b: &[f64]) -> Option<WelchTest> {
         return None;
     }
     let t = (ma - mb) / se2.sqrt();
-    let df = se2.powi(2) / (sa.powi(2) / (a.len() as f64 - 1.0) + sb.powi(2) / (b.len() as f64 - 1.0));
+    let df =
+        se2.powi(2) / (sa.powi(2) / (a.len() as f64 - 1.0) + sb.powi(2) / (b.len() as f64 - 1.0));
     let dist = StudentsT::new(0.0, 1.0, df).ok()?;
     let p_value = 2.0 * (1.0 - dist.cdf(t.abs()));
-    Some(WelchTest { t, df, p_value, mean_a: ma, mean_b: mb })
+    Some(WelchTest {
+        t,
+        df,
+        p_value,
+        mean_a: ma,
+        mean_b: mb,
+    })
 }
 
 #[cfg(test)]
@@ -47,8 +54,14 @@ mod tests {
     /// of 15 with t = -2.46, df = 24.99, two-sided p = 0.021.
     #[test]
     fn matches_the_textbook_example() {
-        let a = [27.5, 21.0, 19.0, 23.6, 17.0, 17.9, 16.9, 20.1, 21.9, 22.6, 23.1, 19.6, 19.0, 21.7, 21.4];
-        let b = [27.1, 22.0, 20.8, 23.4, 23.4, 23.5, 25.8, 22.0, 24.8, 20.2, 21.9, 22.1, 22.9, 20.5, 24.4];
+        let a = [
+            27.5, 21.0, 19.0, 23.6, 17.0, 17.9, 16.9, 20.1, 21.9, 22.6, 23.1, 19.6, 19.0, 21.7,
+            21.4,
+        ];
+        let b = [
+            27.1, 22.0, 20.8, 23.4, 23.4, 23.5, 25.8, 22.0, 24.8, 20.2, 21.9, 22.1, 22.9, 20.5,
+            24.4,
+        ];
         let test = welch_t_test(&a, &b).unwrap();
         assert!((test.t - (-2.46)).abs() < 0.01, "t = {}", test.t);
         assert!((test.df - 24.99).abs() < 0.05, "df = {}", test.df);

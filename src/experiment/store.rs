@@ -60,8 +60,11 @@ pub struct RunFiles {
 
 impl RunFiles {
     pub fn new(dir: &Path) -> Result<Self> {
-        std::fs::create_dir_all(dir.join("checkpoints")).with_context(|| format!("creating {}", dir.display()))?;
-        Ok(Self { dir: dir.to_path_buf() })
+        std::fs::create_dir_all(dir.join("checkpoints"))
+            .with_context(|| format!("creating {}", dir.display()))?;
+        Ok(Self {
+            dir: dir.to_path_buf(),
+        })
     }
 
     pub fn metrics(&self) -> PathBuf {
@@ -80,10 +83,14 @@ impl RunFiles {
         self.dir.join("config.resolved.toml")
     }
     pub fn checkpoint(&self, iteration: usize) -> PathBuf {
-        self.dir.join("checkpoints").join(format!("iter-{iteration:03}.safetensors"))
+        self.dir
+            .join("checkpoints")
+            .join(format!("iter-{iteration:03}.safetensors"))
     }
     pub fn trajectories(&self, iteration: usize) -> PathBuf {
-        self.dir.join("trajectories").join(format!("iter-{iteration:03}"))
+        self.dir
+            .join("trajectories")
+            .join(format!("iter-{iteration:03}"))
     }
 
     pub fn read_progress(&self) -> Result<Option<Progress>> {
@@ -91,12 +98,18 @@ impl RunFiles {
         if !path.exists() {
             return Ok(None);
         }
-        let text = std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
-        Ok(Some(serde_json::from_str(&text).with_context(|| format!("parsing {}", path.display()))?))
+        let text = std::fs::read_to_string(&path)
+            .with_context(|| format!("reading {}", path.display()))?;
+        Ok(Some(
+            serde_json::from_str(&text).with_context(|| format!("parsing {}", path.display()))?,
+        ))
     }
 
     pub fn write_progress(&self, progress: &Progress) -> Result<()> {
-        atomic_file::write(&self.progress(), serde_json::to_string_pretty(progress)?.as_bytes())
+        atomic_file::write(
+            &self.progress(),
+            serde_json::to_string_pretty(progress)?.as_bytes(),
+        )
     }
 }
 
@@ -109,8 +122,12 @@ pub fn write_metrics(path: &Path, rows: &[MetricRow]) -> Result<()> {
 }
 
 pub fn read_metrics(path: &Path) -> Result<Vec<MetricRow>> {
-    let mut reader = csv::Reader::from_path(path).with_context(|| format!("reading {}", path.display()))?;
-    reader.deserialize().map(|row| row.with_context(|| format!("parsing {}", path.display()))).collect()
+    let mut reader =
+        csv::Reader::from_path(path).with_context(|| format!("reading {}", path.display()))?;
+    reader
+        .deserialize()
+        .map(|row| row.with_context(|| format!("parsing {}", path.display())))
+        .collect()
 }
 
 fn f32_bytes(values: &[f32]) -> Vec<u8> {
@@ -124,18 +141,38 @@ pub fn save_replay(path: &Path, replay: &ReplayBuffer) -> Result<()> {
     let mut episodes = Vec::new();
     for (i, segment) in replay.segments().iter().enumerate() {
         let n = segment.len(replay.action_dim);
-        buffers.push((format!("{i}.states"), vec![n + 1, replay.state_dim], f32_bytes(&segment.states)));
-        buffers.push((format!("{i}.actions"), vec![n, replay.action_dim], f32_bytes(&segment.actions)));
-        buffers.push((format!("{i}.context"), vec![replay.context_dim], f32_bytes(&segment.context)));
+        buffers.push((
+            format!("{i}.states"),
+            vec![n + 1, replay.state_dim],
+            f32_bytes(&segment.states),
+        ));
+        buffers.push((
+            format!("{i}.actions"),
+            vec![n, replay.action_dim],
+            f32_bytes(&segment.actions),
+        ));
+        buffers.push((
+            format!("{i}.context"),
+            vec![replay.context_dim],
+            f32_bytes(&segment.context),
+        ));
         episodes.push(segment.episode);
     }
     let views: Vec<(String, TensorView<'_>)> = buffers
         .iter()
-        .map(|(name, shape, data)| Ok((name.clone(), TensorView::new(Dtype::F32, shape.clone(), data)?)))
+        .map(|(name, shape, data)| {
+            Ok((
+                name.clone(),
+                TensorView::new(Dtype::F32, shape.clone(), data)?,
+            ))
+        })
         .collect::<Result<_, safetensors::SafeTensorError>>()?;
     let mut metadata = HashMap::new();
     metadata.insert("format".into(), "hobble-replay".into());
-    metadata.insert("dims".into(), serde_json::to_string(&[replay.state_dim, replay.action_dim, replay.context_dim])?);
+    metadata.insert(
+        "dims".into(),
+        serde_json::to_string(&[replay.state_dim, replay.action_dim, replay.context_dim])?,
+    );
     metadata.insert("episodes".into(), serde_json::to_string(&episodes)?);
     atomic_file::write(path, &safetensors::serialize(views, Some(metadata))?)
 }
@@ -143,20 +180,32 @@ pub fn save_replay(path: &Path, replay: &ReplayBuffer) -> Result<()> {
 /// Loads the first `limit` transitions of a replay snapshot.
 pub fn load_replay(path: &Path, limit: usize) -> Result<ReplayBuffer> {
     let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
-    let (_, header) = SafeTensors::read_metadata(&bytes).with_context(|| format!("{} is not a replay snapshot", path.display()))?;
+    let (_, header) = SafeTensors::read_metadata(&bytes)
+        .with_context(|| format!("{} is not a replay snapshot", path.display()))?;
     let meta = header.metadata().clone().unwrap_or_default();
     if meta.get("format").map(String::as_str) != Some("hobble-replay") {
         bail!("{} is not a hobble replay snapshot", path.display());
     }
-    let dims: [usize; 3] = serde_json::from_str(meta.get("dims").map(String::as_str).unwrap_or("null"))?;
-    let episodes: Vec<u64> = serde_json::from_str(meta.get("episodes").map(String::as_str).unwrap_or("null"))?;
+    let dims: [usize; 3] =
+        serde_json::from_str(meta.get("dims").map(String::as_str).unwrap_or("null"))?;
+    let episodes: Vec<u64> =
+        serde_json::from_str(meta.get("episodes").map(String::as_str).unwrap_or("null"))?;
     let tensors = SafeTensors::deserialize(&bytes)?;
     let read = |name: String| -> Result<Vec<f32>> {
-        let view = tensors.tensor(&name).with_context(|| format!("{}: tensor {name} missing", path.display()))?;
-        Ok(view.data().chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect())
+        let view = tensors
+            .tensor(&name)
+            .with_context(|| format!("{}: tensor {name} missing", path.display()))?;
+        Ok(view
+            .data()
+            .chunks_exact(4)
+            .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+            .collect())
     };
     if dims[0] == 0 || dims[1] == 0 {
-        bail!("{}: dims {dims:?}: a state and an action need at least one value", path.display());
+        bail!(
+            "{}: dims {dims:?}: a state and an action need at least one value",
+            path.display()
+        );
     }
     let mut replay = ReplayBuffer::new(dims[0], dims[1], dims[2]);
     for (i, &episode) in episodes.iter().enumerate() {
@@ -166,7 +215,8 @@ pub fn load_replay(path: &Path, limit: usize) -> Result<ReplayBuffer> {
         let (s, a) = (dims[0], dims[1]);
         // A hostile or torn file: the sizes must agree with the dims, or indexing would panic.
         let steps = actions.len() / a;
-        if actions.len() != steps * a || states.len() != (steps + 1) * s || context.len() != dims[2] {
+        if actions.len() != steps * a || states.len() != (steps + 1) * s || context.len() != dims[2]
+        {
             bail!(
                 "{}: segment {i} holds {} state, {} action and {} damage values, which do not fit dims {dims:?}",
                 path.display(),
@@ -180,7 +230,13 @@ pub fn load_replay(path: &Path, limit: usize) -> Result<ReplayBuffer> {
                 return Ok(replay);
             }
             // Re-pushing reproduces the segmentation: segments only ever split where `push` splits.
-            replay.push(episode, &states[t * s..(t + 1) * s], &actions[t * a..(t + 1) * a], &states[(t + 1) * s..(t + 2) * s], &context)?;
+            replay.push(
+                episode,
+                &states[t * s..(t + 1) * s],
+                &actions[t * a..(t + 1) * a],
+                &states[(t + 1) * s..(t + 2) * s],
+                &context,
+            )?;
         }
     }
     Ok(replay)
@@ -194,7 +250,15 @@ mod tests {
         let mut replay = ReplayBuffer::new(3, 2, 1);
         for t in 0..steps {
             let x = t as f32;
-            replay.push(4, &[x, x, x], &[0.5, -0.5], &[x + 1.0, x + 1.0, x + 1.0], &[1.0]).unwrap();
+            replay
+                .push(
+                    4,
+                    &[x, x, x],
+                    &[0.5, -0.5],
+                    &[x + 1.0, x + 1.0, x + 1.0],
+                    &[1.0],
+                )
+                .unwrap();
         }
         replay
     }
@@ -205,7 +269,10 @@ mod tests {
         let path = dir.path().join("replay.safetensors");
         save_replay(&path, &replay_with(5)).unwrap();
         let back = load_replay(&path, usize::MAX).unwrap();
-        assert_eq!((back.len(), back.segments().len(), back.state(0, 4)), (5, 1, &[4.0f32, 4.0, 4.0][..]));
+        assert_eq!(
+            (back.len(), back.segments().len(), back.state(0, 4)),
+            (5, 1, &[4.0f32, 4.0, 4.0][..])
+        );
         assert_eq!(load_replay(&path, 3).unwrap().len(), 3);
 
         // The same tensors under dims that do not fit them, or zero dims: errors naming the file.
@@ -214,7 +281,11 @@ mod tests {
         let header = String::from_utf8(bytes[8..8 + header_len].to_vec()).unwrap();
         for dims in ["[9,2,1]", "[0,2,1]", "[3,0,1]", "[3,2,4]"] {
             let forged = header.replace("[3,2,1]", dims);
-            assert_eq!(forged.len(), header.len(), "the forged header keeps its length");
+            assert_eq!(
+                forged.len(),
+                header.len(),
+                "the forged header keeps its length"
+            );
             let mut hostile = bytes.clone();
             hostile[8..8 + header_len].copy_from_slice(forged.as_bytes());
             let file = dir.path().join("hostile.safetensors");
@@ -222,7 +293,11 @@ mod tests {
             let error = load_replay(&file, usize::MAX).expect_err(dims).to_string();
             assert!(error.contains("hostile.safetensors"), "{dims}: {error}");
         }
-        std::fs::write(dir.path().join("torn.safetensors"), &bytes[..bytes.len() / 2]).unwrap();
+        std::fs::write(
+            dir.path().join("torn.safetensors"),
+            &bytes[..bytes.len() / 2],
+        )
+        .unwrap();
         assert!(load_replay(&dir.path().join("torn.safetensors"), usize::MAX).is_err());
     }
 }

@@ -7,7 +7,9 @@ use super::store::read_metrics;
 use super::*;
 
 fn config_path(name: &str) -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("configs").join(name)
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("configs")
+        .join(name)
 }
 
 fn smoke() -> ResolvedConfig {
@@ -21,20 +23,38 @@ fn smoke_config_runs_train_experiment_and_report() {
     let out = dir.path().join("train");
     let summary = train(&config, &out, false, &mut |_| ControlFlow::Continue(())).unwrap();
     assert_eq!(summary.iterations, 2);
-    for file in ["metrics.csv", "progress.json", "replay.safetensors", "model.safetensors", "config.resolved.toml", "checkpoints/iter-001.safetensors"] {
+    for file in [
+        "metrics.csv",
+        "progress.json",
+        "replay.safetensors",
+        "model.safetensors",
+        "config.resolved.toml",
+        "checkpoints/iter-001.safetensors",
+    ] {
         assert!(out.join(file).is_file(), "train did not write {file}");
     }
     let rows = read_metrics(&out.join("metrics.csv")).unwrap();
     // 2 iterations x (1 train + 1 unseen single + 1 unseen pair) cases.
     assert_eq!(rows.len(), 6);
-    assert!(rows.iter().all(|r| r.episode_reward.is_finite() && r.model_validation_nll.is_some_and(f64::is_finite)));
+    assert!(rows.iter().all(
+        |r| r.episode_reward.is_finite() && r.model_validation_nll.is_some_and(f64::is_finite)
+    ));
     assert!(crate::model::checkpoint::load(&out.join("model.safetensors")).is_ok());
     // A second plain run into the same folder is refused rather than overwriting it.
-    assert!(train(&config, &out, false, &mut |_| ControlFlow::Continue(())).unwrap_err().to_string().contains("--resume"));
+    assert!(
+        train(&config, &out, false, &mut |_| ControlFlow::Continue(()))
+            .unwrap_err()
+            .to_string()
+            .contains("--resume")
+    );
 
     let exp = dir.path().join("experiment");
     run_comparison(&config, &exp, &mut |_, _, _| {}).unwrap();
-    assert_eq!(config.experiment.methods, Method::all(), "the smoke test covers every method");
+    assert_eq!(
+        config.experiment.methods,
+        Method::all(),
+        "the smoke test covers every method"
+    );
     for method in Method::all() {
         for seed in [0, 1, 2] {
             let rows = read_metrics(&run_dir(&exp, method, seed).join("metrics.csv")).unwrap();
@@ -42,17 +62,32 @@ fn smoke_config_runs_train_experiment_and_report() {
         }
     }
     let report = crate::report::experiment::write_report(&exp).unwrap();
-    for file in ["reward_curves_train.png", "reward_curves_test.png", "trajectories_proposed.png", "trajectories_vanilla-dm.png", "trajectories_grbal.png", "trajectories_rebal.png"] {
+    for file in [
+        "reward_curves_train.png",
+        "reward_curves_test.png",
+        "trajectories_proposed.png",
+        "trajectories_vanilla-dm.png",
+        "trajectories_grbal.png",
+        "trajectories_rebal.png",
+    ] {
         let bytes = std::fs::read(exp.join(file)).unwrap();
         assert_eq!(&bytes[1..4], b"PNG", "{file}");
     }
     let summary = std::fs::read_to_string(exp.join("summary.md")).unwrap();
     assert!(summary.contains("unseen / training") && summary.contains("Welch"));
     assert_eq!(report.t_tests.len(), 5, "proposed vs the five others");
-    assert!(report.t_tests.iter().all(|t| (0.0..=1.0).contains(&t.p_value)));
+    assert!(report
+        .t_tests
+        .iter()
+        .all(|t| (0.0..=1.0).contains(&t.p_value)));
     let curves = std::fs::read_to_string(exp.join("curves.csv")).unwrap();
-    assert_eq!(curves.lines().count(), 1 + 6 * 2 * 2, "header + methods x splits x iterations");
-    let _: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(exp.join("report.json")).unwrap()).unwrap();
+    assert_eq!(
+        curves.lines().count(),
+        1 + 6 * 2 * 2,
+        "header + methods x splits x iterations"
+    );
+    let _: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(exp.join("report.json")).unwrap()).unwrap();
 }
 
 #[test]
@@ -65,7 +100,11 @@ fn resume_after_an_interruption_gives_the_uninterrupted_results() {
     let parts = dir.path().join("parts");
     let first = train(&config, &parts, false, &mut |_| ControlFlow::Break(())).unwrap();
     assert_eq!(first.iterations, 1, "stopped after the first iteration");
-    let after_first = store::RunFiles::new(&parts).unwrap().read_progress().unwrap().unwrap();
+    let after_first = store::RunFiles::new(&parts)
+        .unwrap()
+        .read_progress()
+        .unwrap()
+        .unwrap();
     let second = train(&config, &parts, true, &mut |_| ControlFlow::Continue(())).unwrap();
     assert_eq!(second.resumed_from, Some(1));
 
@@ -73,19 +112,41 @@ fn resume_after_an_interruption_gives_the_uninterrupted_results() {
     // marker: the newer files are rolled back and iteration 1 reruns to the same result.
     let crashed = dir.path().join("crashed");
     copy_dir(&whole, &crashed);
-    store::RunFiles::new(&crashed).unwrap().write_progress(&after_first).unwrap();
+    store::RunFiles::new(&crashed)
+        .unwrap()
+        .write_progress(&after_first)
+        .unwrap();
     train(&config, &crashed, true, &mut |_| ControlFlow::Continue(())).unwrap();
 
-    let strip = |rows: Vec<store::MetricRow>| rows.into_iter().map(|mut r| { r.wall_seconds = 0.0; r }).collect::<Vec<_>>();
+    let strip = |rows: Vec<store::MetricRow>| {
+        rows.into_iter()
+            .map(|mut r| {
+                r.wall_seconds = 0.0;
+                r
+            })
+            .collect::<Vec<_>>()
+    };
     let a = strip(read_metrics(&whole.join("metrics.csv")).unwrap());
     let b = strip(read_metrics(&parts.join("metrics.csv")).unwrap());
     assert_eq!(a, b, "a resumed run must reproduce the uninterrupted one");
     let c = strip(read_metrics(&crashed.join("metrics.csv")).unwrap());
-    assert_eq!(a, c, "a run resumed after a crash mid-write must reproduce the uninterrupted one");
+    assert_eq!(
+        a, c,
+        "a run resumed after a crash mid-write must reproduce the uninterrupted one"
+    );
     let wa = crate::model::checkpoint::load(&whole.join("model.safetensors")).unwrap();
     let wb = crate::model::checkpoint::load(&parts.join("model.safetensors")).unwrap();
-    let values = |m: &crate::model::DynamicsModel| m.net.weights.iter().map(|w| crate::model::ensemble::tensor_values(&w.val()).0).collect::<Vec<_>>();
-    assert!(values(&wa) == values(&wb), "final weights differ after resume");
+    let values = |m: &crate::model::DynamicsModel| {
+        m.net
+            .weights
+            .iter()
+            .map(|w| crate::model::ensemble::tensor_values(&w.val()).0)
+            .collect::<Vec<_>>()
+    };
+    assert!(
+        values(&wa) == values(&wb),
+        "final weights differ after resume"
+    );
 }
 
 fn copy_dir(from: &Path, to: &Path) {
@@ -111,24 +172,77 @@ fn invalid_configs_name_the_problem() {
     };
     let inline = "[damage]\ntrain = [\"1\"]\ntest_single = [\"0\"]\ntest_pair = [\"0,5\"]\n";
     let cases = [
-        ("unknown.toml", format!("bogus_key = 1\n{inline}"), "bogus_key"),
-        ("negative.toml", format!("[run]\niterations = -3\n{inline}"), "iterations"),
-        ("particles.toml", format!("[planner]\nparticles = 7\n{inline}"), "multiple of the ensemble size"),
-        ("motor.toml", "[damage]\ntrain = [\"12\"]\ntest_single = []\ntest_pair = []\n".to_string(), "unknown motor index 12"),
-        ("method.toml", format!("method = \"magic\"\n{inline}"), "magic"),
-        ("preset.toml", format!("planner_preset = \"turbo\"\n{inline}"), "turbo"),
-        ("planner_key.toml", format!("[planner]\nhorizn = 3\n{inline}"), "horizn"),
-        ("grbal_key.toml", format!("[grbal]\nadaption_window = 3\n{inline}"), "adaption_window"),
-        ("grbal_steps.toml", format!("[grbal]\nadaptation_window = 0\n{inline}"), "`grbal`: `adaptation_window` must be at least 1"),
-        ("rebal_lr.toml", format!("[rebal]\nlearning_rate = -1.0\n{inline}"), "`rebal`: `learning_rate`"),
+        (
+            "unknown.toml",
+            format!("bogus_key = 1\n{inline}"),
+            "bogus_key",
+        ),
+        (
+            "negative.toml",
+            format!("[run]\niterations = -3\n{inline}"),
+            "iterations",
+        ),
+        (
+            "particles.toml",
+            format!("[planner]\nparticles = 7\n{inline}"),
+            "multiple of the ensemble size",
+        ),
+        (
+            "motor.toml",
+            "[damage]\ntrain = [\"12\"]\ntest_single = []\ntest_pair = []\n".to_string(),
+            "unknown motor index 12",
+        ),
+        (
+            "method.toml",
+            format!("method = \"magic\"\n{inline}"),
+            "magic",
+        ),
+        (
+            "preset.toml",
+            format!("planner_preset = \"turbo\"\n{inline}"),
+            "turbo",
+        ),
+        (
+            "planner_key.toml",
+            format!("[planner]\nhorizn = 3\n{inline}"),
+            "horizn",
+        ),
+        (
+            "grbal_key.toml",
+            format!("[grbal]\nadaption_window = 3\n{inline}"),
+            "adaption_window",
+        ),
+        (
+            "grbal_steps.toml",
+            format!("[grbal]\nadaptation_window = 0\n{inline}"),
+            "`grbal`: `adaptation_window` must be at least 1",
+        ),
+        (
+            "rebal_lr.toml",
+            format!("[rebal]\nlearning_rate = -1.0\n{inline}"),
+            "`rebal`: `learning_rate`",
+        ),
     ];
     for (name, text, expected) in cases {
-        let err = ExperimentConfig::load(&write(name, &text)).unwrap_err().to_string();
-        assert!(err.contains(expected), "{name}: expected `{expected}` in: {err}");
+        let err = ExperimentConfig::load(&write(name, &text))
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.contains(expected),
+            "{name}: expected `{expected}` in: {err}"
+        );
     }
-    let err = ExperimentConfig::load(&dir.path().join("missing.toml")).unwrap_err().to_string();
+    let err = ExperimentConfig::load(&dir.path().join("missing.toml"))
+        .unwrap_err()
+        .to_string();
     assert!(err.contains("missing.toml"), "{err}");
-    for name in ["paper.toml", "quick.toml", "quick-grbal-lr.toml", "smoke.toml"] {
-        ExperimentConfig::load(&config_path(name)).unwrap_or_else(|e| panic!("shipped {name}: {e}"));
+    for name in [
+        "paper.toml",
+        "quick.toml",
+        "quick-grbal-lr.toml",
+        "smoke.toml",
+    ] {
+        ExperimentConfig::load(&config_path(name))
+            .unwrap_or_else(|e| panic!("shipped {name}: {e}"));
     }
 }

@@ -117,7 +117,10 @@ impl ModelConfig {
         if !(self.validation_fraction >= 0.0 && self.validation_fraction < 1.0) {
             return Err("`validation_fraction` must be in [0, 1)".into());
         }
-        if !(self.min_logvar_init.is_finite() && self.max_logvar_init.is_finite() && self.min_logvar_init < self.max_logvar_init) {
+        if !(self.min_logvar_init.is_finite()
+            && self.max_logvar_init.is_finite()
+            && self.min_logvar_init < self.max_logvar_init)
+        {
             return Err("`min_logvar_init` must be below `max_logvar_init`".into());
         }
         if !(self.logvar_bound_penalty.is_finite() && self.logvar_bound_penalty >= 0.0) {

@@ -45,7 +45,13 @@ impl DynamicsModel {
         config.validate().map_err(ModelError::Config)?;
         layout.validate().map_err(ModelError::Config)?;
         let shape = Self::net_shape(&config, &layout);
-        let net = EnsembleNet::init(&shape, config.max_logvar_init, config.min_logvar_init, config.seed, &cpu_device());
+        let net = EnsembleNet::init(
+            &shape,
+            config.max_logvar_init,
+            config.min_logvar_init,
+            config.seed,
+            &cpu_device(),
+        );
         Ok(Self {
             input_norm: Normalizer::identity(shape.input_dim),
             target_norm: Normalizer::identity(layout.state_dim),
@@ -75,26 +81,53 @@ impl DynamicsModel {
     }
 
     /// Builds the model input rows for `rows` (state, context, action) triples laid out back to back.
-    pub fn inputs(&self, states: &[f32], contexts: &[f32], actions: &[f32], rows: usize) -> Result<Vec<f32>, ModelError> {
+    pub fn inputs(
+        &self,
+        states: &[f32],
+        contexts: &[f32],
+        actions: &[f32],
+        rows: usize,
+    ) -> Result<Vec<f32>, ModelError> {
         let l = &self.layout;
         l.check_rows(states, contexts, actions, rows, self.config.use_damage)?;
         let mut out = vec![0.0; rows * self.input_dim()];
-        l.write_input_rows(&l.kept_inputs(), self.config.use_damage, states, contexts, actions, 0, &mut out);
+        l.write_input_rows(
+            &l.kept_inputs(),
+            self.config.use_damage,
+            states,
+            contexts,
+            actions,
+            0,
+            &mut out,
+        );
         Ok(out)
     }
 
     /// Reference prediction through burn for `rows` rows per member, inputs laid out
     /// [B, rows, ...]. `contexts` is ignored when the model does not use the damage vector.
-    pub fn predict(&self, states: &[f32], contexts: &[f32], actions: &[f32], rows: usize) -> Result<Prediction, ModelError> {
+    pub fn predict(
+        &self,
+        states: &[f32],
+        contexts: &[f32],
+        actions: &[f32],
+        rows: usize,
+    ) -> Result<Prediction, ModelError> {
         let b = self.members();
         let s_dim = self.layout.state_dim;
         let mut inputs = self.inputs(states, contexts, actions, b * rows)?;
         if let Some(index) = inputs.iter().position(|v| !v.is_finite()) {
-            return Err(ModelError::NotFinite { what: "model input", index });
+            return Err(ModelError::NotFinite {
+                what: "model input",
+                index,
+            });
         }
         let width = self.input_dim();
         for row in inputs.chunks_exact_mut(width) {
-            for ((v, m), s) in row.iter_mut().zip(&self.input_norm.mean).zip(&self.input_norm.std) {
+            for ((v, m), s) in row
+                .iter_mut()
+                .zip(&self.input_norm.mean)
+                .zip(&self.input_norm.std)
+            {
                 *v = (*v - m) / s;
             }
         }
@@ -111,8 +144,14 @@ impl DynamicsModel {
         }
         let variance = logvar.map(|lv| {
             let (lv, _) = tensor_values(&lv);
-            lv.iter().enumerate().map(|(i, v)| v.exp() * self.target_norm.std[i % s_dim].powi(2)).collect()
+            lv.iter()
+                .enumerate()
+                .map(|(i, v)| v.exp() * self.target_norm.std[i % s_dim].powi(2))
+                .collect()
         });
-        Ok(Prediction { mean_next, variance })
+        Ok(Prediction {
+            mean_next,
+            variance,
+        })
     }
 }

@@ -42,14 +42,21 @@ impl NetShape {
             dims.push((width, h));
             width = h;
         }
-        let out = if self.probabilistic { 2 * self.output_dim } else { self.output_dim };
+        let out = if self.probabilistic {
+            2 * self.output_dim
+        } else {
+            self.output_dim
+        };
         dims.push((width, out));
         dims
     }
 
     /// Multiply-adds x2 per input row through the whole network (one member).
     pub fn flops_per_row(&self) -> f64 {
-        self.layer_dims().iter().map(|&(i, o)| 2.0 * (i * o) as f64).sum()
+        self.layer_dims()
+            .iter()
+            .map(|&(i, o)| 2.0 * (i * o) as f64)
+            .sum()
     }
 }
 
@@ -61,7 +68,13 @@ pub fn swish<const D: usize>(x: Tensor<D>) -> Tensor<D> {
 impl EnsembleNet {
     /// PETS's initialisation: weights from a normal truncated at 2 std, std = 1 / (2 sqrt(in)),
     /// biases 0; log-variance bounds at the configured starts. Seeded, so runs repeat exactly.
-    pub fn init(shape: &NetShape, max_logvar: f64, min_logvar: f64, seed: u64, device: &Device) -> Self {
+    pub fn init(
+        shape: &NetShape,
+        max_logvar: f64,
+        min_logvar: f64,
+        seed: u64,
+        device: &Device,
+    ) -> Self {
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         let mut weights = Vec::new();
         let mut biases = Vec::new();
@@ -76,14 +89,35 @@ impl EnsembleNet {
                     }
                 })
                 .collect();
-            let w = Tensor::<3>::from_data(TensorData::new(values, [shape.members, fan_in, fan_out]), device);
+            let w = Tensor::<3>::from_data(
+                TensorData::new(values, [shape.members, fan_in, fan_out]),
+                device,
+            );
             weights.push(Param::from_tensor(w));
-            biases.push(Param::from_tensor(Tensor::<3>::zeros([shape.members, 1, fan_out], device)));
+            biases.push(Param::from_tensor(Tensor::<3>::zeros(
+                [shape.members, 1, fan_out],
+                device,
+            )));
         }
-        let bound = |v: f64| Param::from_tensor(Tensor::<3>::full([1, 1, shape.output_dim], v as f32, device));
-        let (max_logvar, min_logvar) =
-            if shape.probabilistic { (Some(bound(max_logvar)), Some(bound(min_logvar))) } else { (None, None) };
-        Self { weights, biases, max_logvar, min_logvar, output_dim: shape.output_dim }
+        let bound = |v: f64| {
+            Param::from_tensor(Tensor::<3>::full(
+                [1, 1, shape.output_dim],
+                v as f32,
+                device,
+            ))
+        };
+        let (max_logvar, min_logvar) = if shape.probabilistic {
+            (Some(bound(max_logvar)), Some(bound(min_logvar)))
+        } else {
+            (None, None)
+        };
+        Self {
+            weights,
+            biases,
+            max_logvar,
+            min_logvar,
+            output_dim: shape.output_dim,
+        }
     }
 
     pub fn members(&self) -> usize {
@@ -102,7 +136,10 @@ impl EnsembleNet {
         NetShape {
             members: self.members(),
             input_dim: self.input_dim(),
-            hidden: self.weights[..self.weights.len() - 1].iter().map(|w| w.dims()[2]).collect(),
+            hidden: self.weights[..self.weights.len() - 1]
+                .iter()
+                .map(|w| w.dims()[2])
+                .collect(),
             output_dim: self.output_dim,
             probabilistic: self.probabilistic(),
         }
@@ -160,6 +197,10 @@ pub fn bound_logvar(raw: Tensor<3>, max: Tensor<3>, min: Tensor<3>) -> Tensor<3>
 /// Reads a rank-3 float tensor back as (values, dims).
 pub fn tensor_values(t: &Tensor<3>) -> (Vec<f32>, [usize; 3]) {
     let dims = t.dims();
-    let values = t.to_data().convert::<f32>().try_to_vec::<f32>().expect("float tensor");
+    let values = t
+        .to_data()
+        .convert::<f32>()
+        .try_to_vec::<f32>()
+        .expect("float tensor");
     (values, dims)
 }

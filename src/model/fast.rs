@@ -28,7 +28,9 @@ pub const MAX_BLOCK_ROWS: usize = 400;
 /// core gets about three tasks to balance the load, and equal within a member.
 pub fn block_rows(rows: usize, members: usize) -> usize {
     let threads = rayon::current_num_threads().max(1);
-    let per_task = (rows * members).div_ceil(threads * 3).clamp(1, MAX_BLOCK_ROWS);
+    let per_task = (rows * members)
+        .div_ceil(threads * 3)
+        .clamp(1, MAX_BLOCK_ROWS);
     let blocks = rows.div_ceil(per_task).max(1);
     rows.div_ceil(blocks).max(1)
 }
@@ -62,17 +64,28 @@ impl PlainNet {
             .map(|(w, b)| {
                 let (weights, dims) = tensor_values(&w.val());
                 let (biases, _) = tensor_values(&b.val());
-                PlainLayer { input: dims[1], output: dims[2], weights, biases }
+                PlainLayer {
+                    input: dims[1],
+                    output: dims[2],
+                    weights,
+                    biases,
+                }
             })
             .collect();
         let bounds = match (&net.max_logvar, &net.min_logvar) {
-            (Some(max), Some(min)) => Some((tensor_values(&max.val()).0, tensor_values(&min.val()).0)),
+            (Some(max), Some(min)) => {
+                Some((tensor_values(&max.val()).0, tensor_values(&min.val()).0))
+            }
             _ => None,
         };
-        Self { members: net.members(), layers, output_dim: net.output_dim, bounds }
+        Self {
+            members: net.members(),
+            layers,
+            output_dim: net.output_dim,
+            bounds,
+        }
     }
 }
-
 
 /// Per-column constants of the log-variance repeated over `TILE_ROWS` rows, so that a run of
 /// consecutive rows is processed as flat, equal-length slices.
@@ -103,11 +116,23 @@ pub struct FastEnsemble {
 
 impl FastEnsemble {
     pub fn from_model(model: &DynamicsModel) -> Self {
-        Self::from_plain(PlainNet::of(&model.net), &model.input_norm, &model.target_norm, &model.layout, model.config.use_damage)
+        Self::from_plain(
+            PlainNet::of(&model.net),
+            &model.input_norm,
+            &model.target_norm,
+            &model.layout,
+            model.config.use_damage,
+        )
     }
 
     /// From weights in normalised units (as trained): folds the normalisers in.
-    pub fn from_plain(net: PlainNet, input_norm: &Normalizer, target_norm: &Normalizer, layout: &StateLayout, use_context: bool) -> Self {
+    pub fn from_plain(
+        net: PlainNet,
+        input_norm: &Normalizer,
+        target_norm: &Normalizer,
+        layout: &StateLayout,
+        use_context: bool,
+    ) -> Self {
         let members = net.members;
         let mut layers = net.layers;
         // Fold input normalisation into the first layer.
@@ -115,7 +140,8 @@ impl FastEnsemble {
             let first = &mut layers[0];
             let (mean, std) = (&input_norm.mean, &input_norm.std);
             for m in 0..members {
-                let w = &mut first.weights[m * first.input * first.output..(m + 1) * first.input * first.output];
+                let w = &mut first.weights
+                    [m * first.input * first.output..(m + 1) * first.input * first.output];
                 let b = &mut first.biases[m * first.output..(m + 1) * first.output];
                 for i in 0..first.input {
                     let row = &mut w[i * first.output..(i + 1) * first.output];
@@ -133,7 +159,8 @@ impl FastEnsemble {
             let (mean, std) = (&target_norm.mean, &target_norm.std);
             for m in 0..members {
                 for i in 0..last.input {
-                    let row = &mut last.weights[(m * last.input + i) * last.output..(m * last.input + i + 1) * last.output];
+                    let row = &mut last.weights[(m * last.input + i) * last.output
+                        ..(m * last.input + i + 1) * last.output];
                     for o in 0..d {
                         row[o] *= std[o];
                     }
@@ -144,10 +171,23 @@ impl FastEnsemble {
                 }
             }
         }
-        let tile = |v: &[f32]| -> Vec<f32> { (0..TILE_ROWS).flat_map(|_| v.iter().copied()).collect() };
+        let tile =
+            |v: &[f32]| -> Vec<f32> { (0..TILE_ROWS).flat_map(|_| v.iter().copied()).collect() };
         let shift: Vec<f32> = target_norm.std.iter().map(|s| 2.0 * s.ln()).collect();
-        let tiled_bounds = net.bounds.map(|(max, min)| TiledBounds { max: tile(&max), min: tile(&min), shift: tile(&shift) });
-        Self { members, layers, output_dim: d, tiled_bounds, kept: layout.kept_inputs(), layout: layout.clone(), use_context }
+        let tiled_bounds = net.bounds.map(|(max, min)| TiledBounds {
+            max: tile(&max),
+            min: tile(&min),
+            shift: tile(&shift),
+        });
+        Self {
+            members,
+            layers,
+            output_dim: d,
+            tiled_bounds,
+            kept: layout.kept_inputs(),
+            layout: layout.clone(),
+            use_context,
+        }
     }
 
     pub fn members(&self) -> usize {
@@ -176,19 +216,35 @@ impl FastEnsemble {
 
     /// Floating-point operations of one row through one member.
     pub fn flops_per_row(&self) -> f64 {
-        self.layers.iter().map(|l| 2.0 * (l.input * l.output) as f64).sum()
+        self.layers
+            .iter()
+            .map(|l| 2.0 * (l.input * l.output) as f64)
+            .sum()
     }
 
     /// Raw (unnormalised) model inputs [B, rows, in] -> outputs [B, rows, D or 2D]: the mean change
     /// of the state in real units, then (probabilistic) its log-variance in real units.
-    pub fn forward(&self, inputs: &[f32], rows: usize, outputs: &mut [f32]) -> Result<(), ModelError> {
+    pub fn forward(
+        &self,
+        inputs: &[f32],
+        rows: usize,
+        outputs: &mut [f32],
+    ) -> Result<(), ModelError> {
         let width_in = self.input_dim();
         let width_out = self.layers.last().expect("layers").output;
         if inputs.len() != self.members * rows * width_in {
-            return Err(ModelError::Dimension { what: "inputs", got: inputs.len(), expected: self.members * rows * width_in });
+            return Err(ModelError::Dimension {
+                what: "inputs",
+                got: inputs.len(),
+                expected: self.members * rows * width_in,
+            });
         }
         if outputs.len() != self.members * rows * width_out {
-            return Err(ModelError::Dimension { what: "outputs", got: outputs.len(), expected: self.members * rows * width_out });
+            return Err(ModelError::Dimension {
+                what: "outputs",
+                got: outputs.len(),
+                expected: self.members * rows * width_out,
+            });
         }
         // Tasks: (member, first row, row count), each owning its slice of the output.
         let mut tasks = Vec::new();
@@ -204,10 +260,17 @@ impl FastEnsemble {
                 start += count;
             }
         }
-        tasks.into_par_iter().for_each(|(member, start, count, out)| {
-            let offset = (member * rows + start) * width_in;
-            self.forward_block(member, &inputs[offset..offset + count * width_in], count, out);
-        });
+        tasks
+            .into_par_iter()
+            .for_each(|(member, start, count, out)| {
+                let offset = (member * rows + start) * width_in;
+                self.forward_block(
+                    member,
+                    &inputs[offset..offset + count * width_in],
+                    count,
+                    out,
+                );
+            });
         Ok(())
     }
 
@@ -223,20 +286,40 @@ impl FastEnsemble {
         });
     }
 
-    fn forward_block_with(&self, member: usize, input: &[f32], rows: usize, out: &mut [f32], a: &mut Vec<f32>, b: &mut Vec<f32>) {
+    fn forward_block_with(
+        &self,
+        member: usize,
+        input: &[f32],
+        rows: usize,
+        out: &mut [f32],
+        a: &mut Vec<f32>,
+        b: &mut Vec<f32>,
+    ) {
         let widest = self.layers.iter().map(|l| l.output).max().unwrap_or(0);
         a.resize(rows * widest, 0.0);
         b.resize(rows * widest, 0.0);
         let last = self.layers.len() - 1;
         for (l, layer) in self.layers.iter().enumerate() {
-            let w = &layer.weights[member * layer.input * layer.output..(member + 1) * layer.input * layer.output];
+            let w = &layer.weights
+                [member * layer.input * layer.output..(member + 1) * layer.input * layer.output];
             let bias = &layer.biases[member * layer.output..(member + 1) * layer.output];
-            let src: &[f32] = if l == 0 { input } else { &a[..rows * layer.input] };
+            let src: &[f32] = if l == 0 {
+                input
+            } else {
+                &a[..rows * layer.input]
+            };
             if l == last {
                 matmul(rows, layer.output, layer.input, src, w, out);
                 add_bias(out, bias);
             } else {
-                matmul(rows, layer.output, layer.input, src, w, &mut b[..rows * layer.output]);
+                matmul(
+                    rows,
+                    layer.output,
+                    layer.input,
+                    src,
+                    w,
+                    &mut b[..rows * layer.output],
+                );
                 bias_swish(&mut b[..rows * layer.output], bias);
                 std::mem::swap(a, b);
             }
@@ -264,39 +347,78 @@ impl FastEnsemble {
     }
 
     /// Builds raw inputs for [B, rows] (state, context, action) triples, on all cores.
-    pub fn write_inputs(&self, states: &[f32], contexts: &[f32], actions: &[f32], total_rows: usize, inputs: &mut [f32]) {
+    pub fn write_inputs(
+        &self,
+        states: &[f32],
+        contexts: &[f32],
+        actions: &[f32],
+        total_rows: usize,
+        inputs: &mut [f32],
+    ) {
         const CHUNK_ROWS: usize = 512;
         let l = &self.layout;
         let width = self.input_dim();
-        inputs[..total_rows * width].par_chunks_mut(CHUNK_ROWS * width).enumerate().for_each(|(chunk, out)| {
-            l.write_input_rows(&self.kept, self.use_context, states, contexts, actions, chunk * CHUNK_ROWS, out);
-        });
+        inputs[..total_rows * width]
+            .par_chunks_mut(CHUNK_ROWS * width)
+            .enumerate()
+            .for_each(|(chunk, out)| {
+                l.write_input_rows(
+                    &self.kept,
+                    self.use_context,
+                    states,
+                    contexts,
+                    actions,
+                    chunk * CHUNK_ROWS,
+                    out,
+                );
+            });
     }
 
     /// Same contract as [`DynamicsModel::predict`], on the fast path.
-    pub fn predict(&self, states: &[f32], contexts: &[f32], actions: &[f32], rows: usize) -> Result<Prediction, ModelError> {
+    pub fn predict(
+        &self,
+        states: &[f32],
+        contexts: &[f32],
+        actions: &[f32],
+        rows: usize,
+    ) -> Result<Prediction, ModelError> {
         let total = self.members * rows;
         let l = &self.layout;
         l.check_rows(states, contexts, actions, total, self.use_context)?;
         let mut inputs = vec![0.0; total * self.input_dim()];
         self.write_inputs(states, contexts, actions, total, &mut inputs);
         if let Some(index) = inputs.iter().position(|v| !v.is_finite()) {
-            return Err(ModelError::NotFinite { what: "model input", index });
+            return Err(ModelError::NotFinite {
+                what: "model input",
+                index,
+            });
         }
         let width_out = self.layers.last().expect("layers").output;
         let mut outputs = vec![0.0; total * width_out];
         self.forward(&inputs, rows, &mut outputs)?;
         let d = self.output_dim;
         let mut mean_next = states.to_vec();
-        for (next, out) in mean_next.chunks_exact_mut(d).zip(outputs.chunks_exact(width_out)) {
-            next.iter_mut().zip(&out[..d]).for_each(|(s, delta)| *s += delta);
+        for (next, out) in mean_next
+            .chunks_exact_mut(d)
+            .zip(outputs.chunks_exact(width_out))
+        {
+            next.iter_mut()
+                .zip(&out[..d])
+                .for_each(|(s, delta)| *s += delta);
             l.renormalise(next);
         }
-        let variance = self.probabilistic().then(|| outputs.chunks_exact(width_out).flat_map(|o| o[d..].iter().map(|lv| lv.exp())).collect());
-        Ok(Prediction { mean_next, variance })
+        let variance = self.probabilistic().then(|| {
+            outputs
+                .chunks_exact(width_out)
+                .flat_map(|o| o[d..].iter().map(|lv| lv.exp()))
+                .collect()
+        });
+        Ok(Prediction {
+            mean_next,
+            variance,
+        })
     }
 }
-
 
 /// C[m x n] = A[m x k] * B[k x n], all row-major and contiguous, on the calling thread.
 pub fn matmul(m: usize, n: usize, k: usize, a: &[f32], b: &[f32], c: &mut [f32]) {
@@ -304,17 +426,41 @@ pub fn matmul(m: usize, n: usize, k: usize, a: &[f32], b: &[f32], c: &mut [f32])
 }
 
 /// As [`matmul`], with gemm's own threading.
-pub fn matmul_with(m: usize, n: usize, k: usize, a: &[f32], b: &[f32], c: &mut [f32], parallelism: gemm::Parallelism) {
-    assert!(a.len() >= m * k && b.len() >= k * n && c.len() >= m * n, "matmul operand sizes");
+pub fn matmul_with(
+    m: usize,
+    n: usize,
+    k: usize,
+    a: &[f32],
+    b: &[f32],
+    c: &mut [f32],
+    parallelism: gemm::Parallelism,
+) {
+    assert!(
+        a.len() >= m * k && b.len() >= k * n && c.len() >= m * n,
+        "matmul operand sizes"
+    );
     // SAFETY: the asserts above keep every access of the m x k, k x n and m x n row-major
     // operands inside their slices; `c` is exclusively borrowed and does not alias `a` or `b`.
     unsafe {
         gemm::gemm(
-            m, n, k,
-            c.as_mut_ptr(), 1, n as isize, false,
-            a.as_ptr(), 1, k as isize,
-            b.as_ptr(), 1, n as isize,
-            0.0, 1.0, false, false, false,
+            m,
+            n,
+            k,
+            c.as_mut_ptr(),
+            1,
+            n as isize,
+            false,
+            a.as_ptr(),
+            1,
+            k as isize,
+            b.as_ptr(),
+            1,
+            n as isize,
+            0.0,
+            1.0,
+            false,
+            false,
+            false,
             parallelism,
         );
     }
@@ -332,8 +478,8 @@ fn add_bias(rows: &mut [f32], bias: &[f32]) {
 pub fn fast_exp(x: f32) -> f32 {
     const LOG2E: f32 = std::f32::consts::LOG2_E;
     const ROUND: f32 = 12_582_912.0; // 1.5 * 2^23: adding and subtracting rounds to an integer
-    // Cody-Waite reduction: ln 2 split in a part exact in f32 and a remainder, so that f is
-    // accurate even where n is large.
+                                     // Cody-Waite reduction: ln 2 split in a part exact in f32 and a remainder, so that f is
+                                     // accurate even where n is large.
     const LN2_HI: f32 = 0.693_145_75;
     const LN2_LO: f32 = 1.428_606_8e-6;
     let x = x.clamp(-87.0, 88.0);
@@ -342,7 +488,10 @@ pub fn fast_exp(x: f32) -> f32 {
     // n as an integer, read from the mantissa bits (a float-to-int cast would not vectorise).
     let n_int = shifted.to_bits().wrapping_sub(ROUND.to_bits()) as i32;
     let f = (x - n * LN2_HI) - n * LN2_LO;
-    let p = 1.0 + f * (1.0 + f * (0.5 + f * (1.0 / 6.0 + f * (1.0 / 24.0 + f * (1.0 / 120.0 + f * (1.0 / 720.0))))));
+    let p = 1.0
+        + f * (1.0
+            + f * (0.5
+                + f * (1.0 / 6.0 + f * (1.0 / 24.0 + f * (1.0 / 120.0 + f * (1.0 / 720.0))))));
     f32::from_bits((n_int.wrapping_add(127) as u32) << 23) * p
 }
 
@@ -352,7 +501,10 @@ pub fn fast_exp(x: f32) -> f32 {
 fn ln_1_to_2(m: f32) -> f32 {
     let t = (m - 1.0) / (m + 1.0);
     let t2 = t * t;
-    2.0 * t * (1.0 + t2 * (1.0 / 3.0 + t2 * (1.0 / 5.0 + t2 * (1.0 / 7.0 + t2 * (1.0 / 9.0 + t2 * (1.0 / 11.0))))))
+    2.0 * t
+        * (1.0
+            + t2 * (1.0 / 3.0
+                + t2 * (1.0 / 5.0 + t2 * (1.0 / 7.0 + t2 * (1.0 / 9.0 + t2 * (1.0 / 11.0))))))
 }
 
 /// softplus(x) = ln(1 + e^x) = max(x, 0) + ln(1 + e^-|x|), vectorisable.
@@ -454,17 +606,30 @@ mod avx512 {
     #[target_feature(enable = "avx512f")]
     unsafe fn exp(x: __m512) -> __m512 {
         const ROUND: f32 = 12_582_912.0;
-        let x = _mm512_min_ps(_mm512_max_ps(x, _mm512_set1_ps(-87.0)), _mm512_set1_ps(88.0));
-        let shifted = _mm512_fmadd_ps(x, _mm512_set1_ps(std::f32::consts::LOG2_E), _mm512_set1_ps(ROUND));
+        let x = _mm512_min_ps(
+            _mm512_max_ps(x, _mm512_set1_ps(-87.0)),
+            _mm512_set1_ps(88.0),
+        );
+        let shifted = _mm512_fmadd_ps(
+            x,
+            _mm512_set1_ps(std::f32::consts::LOG2_E),
+            _mm512_set1_ps(ROUND),
+        );
         let n = _mm512_sub_ps(shifted, _mm512_set1_ps(ROUND));
-        let n_int = _mm512_sub_epi32(_mm512_castps_si512(shifted), _mm512_set1_epi32(ROUND.to_bits() as i32));
+        let n_int = _mm512_sub_epi32(
+            _mm512_castps_si512(shifted),
+            _mm512_set1_epi32(ROUND.to_bits() as i32),
+        );
         let f = _mm512_fnmadd_ps(n, _mm512_set1_ps(0.693_145_75), x);
         let f = _mm512_fnmadd_ps(n, _mm512_set1_ps(1.428_606_8e-6), f);
         let mut p = _mm512_set1_ps(1.0 / 720.0);
         for c in [1.0 / 120.0, 1.0 / 24.0, 1.0 / 6.0, 0.5, 1.0, 1.0] {
             p = _mm512_fmadd_ps(p, f, _mm512_set1_ps(c));
         }
-        let scale = _mm512_castsi512_ps(_mm512_slli_epi32::<23>(_mm512_add_epi32(n_int, _mm512_set1_epi32(127))));
+        let scale = _mm512_castsi512_ps(_mm512_slli_epi32::<23>(_mm512_add_epi32(
+            n_int,
+            _mm512_set1_epi32(127),
+        )));
         _mm512_mul_ps(p, scale)
     }
 }
@@ -489,10 +654,19 @@ mod tests {
         assert!(worst < 1e-6, "fast_exp relative error {worst}");
         let mut rows: Vec<f32> = (0..64).map(|i| (i as f32 - 32.0) * 0.7).collect();
         let bias = vec![0.25; 8];
-        let expected: Vec<f32> = rows.iter().map(|v| { let x = v + 0.25; x / (1.0 + (-x).exp()) }).collect();
+        let expected: Vec<f32> = rows
+            .iter()
+            .map(|v| {
+                let x = v + 0.25;
+                x / (1.0 + (-x).exp())
+            })
+            .collect();
         bias_swish(&mut rows, &bias);
         for (got, want) in rows.iter().zip(&expected) {
-            assert!((got - want).abs() <= 1e-5 * want.abs().max(1.0), "{got} vs {want}");
+            assert!(
+                (got - want).abs() <= 1e-5 * want.abs().max(1.0),
+                "{got} vs {want}"
+            );
         }
     }
 
@@ -502,7 +676,10 @@ mod tests {
             let x = i as f32 * 0.1;
             let exact = (x as f64).exp().ln_1p() as f32;
             let got = fast_softplus(x);
-            assert!((got - exact).abs() <= 2e-6 * exact.abs().max(1.0), "softplus({x}) = {got}, exact {exact}");
+            assert!(
+                (got - exact).abs() <= 2e-6 * exact.abs().max(1.0),
+                "softplus({x}) = {got}, exact {exact}"
+            );
         }
     }
 

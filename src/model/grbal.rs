@@ -35,7 +35,9 @@ use super::fast::{matmul, FastEnsemble, PlainNet};
 use super::layout::StateLayout;
 use super::normalizer::Normalizer;
 use super::replay::{ReplayBuffer, WindowStart};
-use super::train::{fit_input_target_normalizers, normalised_rows, scalar, split_windows, EarlyStopping};
+use super::train::{
+    fit_input_target_normalizers, normalised_rows, scalar, split_windows, EarlyStopping,
+};
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -90,7 +92,10 @@ impl GrbalConfig {
                 return Err(format!("`{key}` must be at least 1"));
             }
         }
-        for (key, value) in [("inner_learning_rate", self.inner_learning_rate), ("learning_rate", self.learning_rate)] {
+        for (key, value) in [
+            ("inner_learning_rate", self.inner_learning_rate),
+            ("learning_rate", self.learning_rate),
+        ] {
             if !(value.is_finite() && value >= 0.0) {
                 return Err(format!("`{key}` must be a finite, non-negative number"));
             }
@@ -105,7 +110,12 @@ impl GrbalConfig {
     /// Of `[model]` it uses `hidden`, `validation_fraction` and `seed`; its training is
     /// `[grbal]`'s (no weight decay: the inner and outer losses are plain one-step MSE).
     pub fn model_config(base: &ModelConfig) -> ModelConfig {
-        ModelConfig { kind: ModelKind::Vanilla, use_damage: false, future_steps: 1, ..base.clone() }
+        ModelConfig {
+            kind: ModelKind::Vanilla,
+            use_damage: false,
+            future_steps: 1,
+            ..base.clone()
+        }
     }
 }
 
@@ -150,7 +160,11 @@ fn forward_traced(params: &TaskParams, x: Tensor<3>) -> Trace {
             h = z;
         }
     }
-    Trace { inputs, pre_activations, output: h }
+    Trace {
+        inputs,
+        pre_activations,
+        output: h,
+    }
 }
 
 pub fn forward(params: &TaskParams, x: Tensor<3>) -> Tensor<3> {
@@ -160,7 +174,11 @@ pub fn forward(params: &TaskParams, x: Tensor<3>) -> Tensor<3> {
 /// Per-task one-step MSE (mean over rows and dimensions), [T].
 pub fn task_mse(params: &TaskParams, x: Tensor<3>, target: Tensor<3>) -> Tensor<1> {
     let [t, _, _] = target.dims();
-    (forward(params, x) - target).square().mean_dim(2).mean_dim(1).reshape([t])
+    (forward(params, x) - target)
+        .square()
+        .mean_dim(2)
+        .mean_dim(1)
+        .reshape([t])
 }
 
 /// The gradient of each task's MSE with respect to its own weights, as differentiable tensor
@@ -174,7 +192,12 @@ pub fn mse_gradients(params: &TaskParams, x: Tensor<3>, target: Tensor<3>) -> Ta
     let layers = params.weights.len();
     let (mut weights, mut biases) = (Vec::with_capacity(layers), Vec::with_capacity(layers));
     for l in (0..layers).rev() {
-        weights.push(trace.inputs[l].clone().swap_dims(1, 2).matmul(delta.clone()));
+        weights.push(
+            trace.inputs[l]
+                .clone()
+                .swap_dims(1, 2)
+                .matmul(delta.clone()),
+        );
         biases.push(delta.clone().sum_dim(1));
         if l > 0 {
             let z = trace.pre_activations[l - 1].clone();
@@ -190,25 +213,55 @@ pub fn mse_gradients(params: &TaskParams, x: Tensor<3>, target: Tensor<3>) -> Ta
 
 /// The inner loop: `steps` SGD steps of size `lr` on (x, target) from `params`, one set of
 /// weights per task. With `first_order`, the gradients are detached.
-pub fn adapt(params: &TaskParams, x: Tensor<3>, target: Tensor<3>, lr: f64, steps: usize, first_order: bool) -> TaskParams {
+pub fn adapt(
+    params: &TaskParams,
+    x: Tensor<3>,
+    target: Tensor<3>,
+    lr: f64,
+    steps: usize,
+    first_order: bool,
+) -> TaskParams {
     let [tasks, _, _] = x.dims();
     let mut adapted = TaskParams {
-        weights: params.weights.iter().map(|w| w.clone().repeat_dim(0, tasks)).collect(),
-        biases: params.biases.iter().map(|b| b.clone().repeat_dim(0, tasks)).collect(),
+        weights: params
+            .weights
+            .iter()
+            .map(|w| w.clone().repeat_dim(0, tasks))
+            .collect(),
+        biases: params
+            .biases
+            .iter()
+            .map(|b| b.clone().repeat_dim(0, tasks))
+            .collect(),
     };
     for _ in 0..steps {
         let grads = mse_gradients(&adapted, x.clone(), target.clone());
-        let step = |p: Tensor<3>, g: Tensor<3>| p - if first_order { g.detach() } else { g }.mul_scalar(lr);
+        let step = |p: Tensor<3>, g: Tensor<3>| {
+            p - if first_order { g.detach() } else { g }.mul_scalar(lr)
+        };
         adapted = TaskParams {
-            weights: adapted.weights.into_iter().zip(grads.weights).map(|(p, g)| step(p, g)).collect(),
-            biases: adapted.biases.into_iter().zip(grads.biases).map(|(p, g)| step(p, g)).collect(),
+            weights: adapted
+                .weights
+                .into_iter()
+                .zip(grads.weights)
+                .map(|(p, g)| step(p, g))
+                .collect(),
+            biases: adapted
+                .biases
+                .into_iter()
+                .zip(grads.biases)
+                .map(|(p, g)| step(p, g))
+                .collect(),
         };
     }
     adapted
 }
 
 fn params_of(model_net: &super::ensemble::EnsembleNet) -> TaskParams {
-    TaskParams { weights: model_net.weights.iter().map(|w| w.val()).collect(), biases: model_net.biases.iter().map(|b| b.val()).collect() }
+    TaskParams {
+        weights: model_net.weights.iter().map(|w| w.val()).collect(),
+        biases: model_net.biases.iter().map(|b| b.val()).collect(),
+    }
 }
 
 /// Windows gathered into normalised tensors: (x, target) of the adaptation part [T, K, .] and of
@@ -220,22 +273,56 @@ struct MetaBatch {
     eval_y: Tensor<3>,
 }
 
-fn gather(layout: &StateLayout, norms: (&Normalizer, &Normalizer), replay: &ReplayBuffer, windows: &[WindowStart], k: usize, m: usize, device: &Device) -> MetaBatch {
+fn gather(
+    layout: &StateLayout,
+    norms: (&Normalizer, &Normalizer),
+    replay: &ReplayBuffer,
+    windows: &[WindowStart],
+    k: usize,
+    m: usize,
+    device: &Device,
+) -> MetaBatch {
     let t = windows.len();
     let (width, d) = (layout.input_dim(false), layout.state_dim);
     let (mut adapt, mut eval) = ((Vec::new(), Vec::new()), (Vec::new(), Vec::new()));
     for w in windows {
-        normalised_rows(layout, norms, replay, w.segment, w.step..w.step + k, &mut adapt);
-        normalised_rows(layout, norms, replay, w.segment, w.step + k..w.step + k + m, &mut eval);
+        normalised_rows(
+            layout,
+            norms,
+            replay,
+            w.segment,
+            w.step..w.step + k,
+            &mut adapt,
+        );
+        normalised_rows(
+            layout,
+            norms,
+            replay,
+            w.segment,
+            w.step + k..w.step + k + m,
+            &mut eval,
+        );
     }
     let ((ax, ay), (ex, ey)) = (adapt, eval);
-    let tensor = |v: Vec<f32>, rows: usize, cols: usize| Tensor::<3>::from_data(TensorData::new(v, [t, rows, cols]), device);
-    MetaBatch { adapt_x: tensor(ax, k, width), adapt_y: tensor(ay, k, d), eval_x: tensor(ex, m, width), eval_y: tensor(ey, m, d) }
+    let tensor = |v: Vec<f32>, rows: usize, cols: usize| {
+        Tensor::<3>::from_data(TensorData::new(v, [t, rows, cols]), device)
+    };
+    MetaBatch {
+        adapt_x: tensor(ax, k, width),
+        adapt_y: tensor(ay, k, d),
+        eval_x: tensor(ex, m, width),
+        eval_y: tensor(ey, m, d),
+    }
 }
 
 /// Mean one-step MSE (normalised units) on the last M steps of each window: with the meta
 /// weights as they are, and after adapting them on the window's first K steps.
-pub fn adaptation_errors(model: &DynamicsModel, config: &GrbalConfig, replay: &ReplayBuffer, windows: &[WindowStart]) -> (f64, f64) {
+pub fn adaptation_errors(
+    model: &DynamicsModel,
+    config: &GrbalConfig,
+    replay: &ReplayBuffer,
+    windows: &[WindowStart],
+) -> (f64, f64) {
     let device = cpu_device();
     let params = params_of(&model.net);
     let norms = (&model.input_norm, &model.target_norm);
@@ -243,9 +330,20 @@ pub fn adaptation_errors(model: &DynamicsModel, config: &GrbalConfig, replay: &R
     let (mut before, mut after, mut count) = (0.0, 0.0, 0.0);
     for chunk in windows.chunks(256) {
         let batch = gather(&model.layout, norms, replay, chunk, k, m, &device);
-        let adapted = adapt(&params, batch.adapt_x, batch.adapt_y, config.inner_learning_rate, config.inner_steps, true);
+        let adapted = adapt(
+            &params,
+            batch.adapt_x,
+            batch.adapt_y,
+            config.inner_learning_rate,
+            config.inner_steps,
+            true,
+        );
         let sum = |t: Tensor<1>| scalar(&t.sum());
-        before += sum(task_mse(&params, batch.eval_x.clone(), batch.eval_y.clone()));
+        before += sum(task_mse(
+            &params,
+            batch.eval_x.clone(),
+            batch.eval_y.clone(),
+        ));
         after += sum(task_mse(&adapted, batch.eval_x, batch.eval_y));
         count += chunk.len() as f64;
     }
@@ -255,21 +353,42 @@ pub fn adaptation_errors(model: &DynamicsModel, config: &GrbalConfig, replay: &R
 /// Meta-trains `model` (built from [`GrbalConfig::model_config`]) on every window of K + M steps
 /// in `replay`, continuing from its weights; refits the normalisers. Keeps the epoch with the
 /// best adapted validation MSE.
-pub fn meta_fit(model: &mut DynamicsModel, config: &GrbalConfig, replay: &ReplayBuffer) -> Result<MetaReport, ModelError> {
+pub fn meta_fit(
+    model: &mut DynamicsModel,
+    config: &GrbalConfig,
+    replay: &ReplayBuffer,
+) -> Result<MetaReport, ModelError> {
     let began = Instant::now();
     config.validate().map_err(ModelError::Config)?;
     if model.config.probabilistic() || model.config.use_damage || model.members() != 1 {
-        return Err(ModelError::Config("GrBAL meta-trains one deterministic MLP without the damage vector".into()));
+        return Err(ModelError::Config(
+            "GrBAL meta-trains one deterministic MLP without the damage vector".into(),
+        ));
     }
     let layout = model.layout.clone();
     if (replay.state_dim, replay.action_dim) != (layout.state_dim, layout.action_dim) {
-        return Err(ModelError::Dimension { what: "replay state/action", got: replay.state_dim, expected: layout.state_dim });
+        return Err(ModelError::Dimension {
+            what: "replay state/action",
+            got: replay.state_dim,
+            expected: layout.state_dim,
+        });
     }
     let (k, m) = (config.adaptation_window, config.evaluation_window);
-    let mut rng = ChaCha8Rng::seed_from_u64(model.config.seed ^ model.fits.wrapping_mul(0x9e37_79b9_7f4a_7c15));
-    let (mut train, validation) = split_windows(replay.windows(k + m), k + m, model.config.validation_fraction, &mut rng);
+    let mut rng = ChaCha8Rng::seed_from_u64(
+        model.config.seed ^ model.fits.wrapping_mul(0x9e37_79b9_7f4a_7c15),
+    );
+    let (mut train, validation) = split_windows(
+        replay.windows(k + m),
+        k + m,
+        model.config.validation_fraction,
+        &mut rng,
+    );
     if train.len() < 2 {
-        return Err(ModelError::NotEnoughData { windows: train.len(), steps: k + m, needed: 2 });
+        return Err(ModelError::NotEnoughData {
+            windows: train.len(),
+            steps: k + m,
+            needed: 2,
+        });
     }
     let (input_norm, target_norm) = fit_input_target_normalizers(&layout, false, replay);
     model.input_norm = input_norm;
@@ -278,20 +397,43 @@ pub fn meta_fit(model: &mut DynamicsModel, config: &GrbalConfig, replay: &Replay
     let device = cpu_device().autodiff();
     let mut net = model.net.clone().to_device(&device).train();
     let mut optimizer = AdamConfig::new().init();
-    let mut report = MetaReport { epochs_run: 0, outer_steps: 0, validation_mse_before: None, validation_mse_adapted: None, wall_seconds: 0.0 };
+    let mut report = MetaReport {
+        epochs_run: 0,
+        outer_steps: 0,
+        validation_mse_before: None,
+        validation_mse_adapted: None,
+        wall_seconds: 0.0,
+    };
     let mut stopping = EarlyStopping::new(config.patience);
     for epoch in 1..=config.epochs {
         train.shuffle(&mut rng);
         let mut epoch_loss = 0.0;
         let mut batches = 0;
         for tasks in train.chunks(config.meta_batch_size) {
-            let batch = gather(&layout, (&model.input_norm, &model.target_norm), replay, tasks, k, m, &device);
+            let batch = gather(
+                &layout,
+                (&model.input_norm, &model.target_norm),
+                replay,
+                tasks,
+                k,
+                m,
+                &device,
+            );
             let params = params_of(&net);
-            let adapted = adapt(&params, batch.adapt_x, batch.adapt_y, config.inner_learning_rate, config.inner_steps, config.first_order);
+            let adapted = adapt(
+                &params,
+                batch.adapt_x,
+                batch.adapt_y,
+                config.inner_learning_rate,
+                config.inner_steps,
+                config.first_order,
+            );
             let loss = task_mse(&adapted, batch.eval_x, batch.eval_y).mean();
             let value = scalar(&loss);
             if !value.is_finite() {
-                return Err(ModelError::Diverged(format!("meta-loss became {value} in epoch {epoch}")));
+                return Err(ModelError::Diverged(format!(
+                    "meta-loss became {value} in epoch {epoch}"
+                )));
             }
             let grads = GradientsParams::from_grads(loss.backward(), &net);
             net = optimizer.step(config.learning_rate, net, grads);
@@ -303,7 +445,10 @@ pub fn meta_fit(model: &mut DynamicsModel, config: &GrbalConfig, replay: &Replay
         let score = if validation.is_empty() {
             epoch_loss / batches as f64
         } else {
-            let trial = DynamicsModel { net: net.valid(), ..model.clone() };
+            let trial = DynamicsModel {
+                net: net.valid(),
+                ..model.clone()
+            };
             adaptation_errors(&trial, config, replay, &validation).1
         };
         if stopping.should_stop(epoch, score, || net.clone()) {
@@ -350,10 +495,20 @@ impl GrbalAdapter {
 
     /// The meta weights after the inner steps on the `rows` transitions given (states, actions,
     /// next states back to back); the caller picks which (at run time, the episode's last K).
-    pub fn adapted_weights(&self, states: &[f32], actions: &[f32], next_states: &[f32], rows: usize) -> Result<PlainNet, ModelError> {
+    pub fn adapted_weights(
+        &self,
+        states: &[f32],
+        actions: &[f32],
+        next_states: &[f32],
+        rows: usize,
+    ) -> Result<PlainNet, ModelError> {
         let (s, a) = (self.layout.state_dim, self.layout.action_dim);
         if states.len() != rows * s || next_states.len() != rows * s || actions.len() != rows * a {
-            return Err(ModelError::Dimension { what: "adaptation transitions", got: states.len(), expected: rows * s });
+            return Err(ModelError::Dimension {
+                what: "adaptation transitions",
+                got: states.len(),
+                expected: rows * s,
+            });
         }
         let mut net = self.meta.clone();
         if rows == 0 || self.steps == 0 || self.learning_rate == 0.0 {
@@ -364,36 +519,77 @@ impl GrbalAdapter {
         let mut y = vec![0.0; rows * s];
         for r in 0..rows {
             let row = &mut x[r * width..(r + 1) * width];
-            self.layout.write_input(&self.kept, &states[r * s..(r + 1) * s], None, &actions[r * a..(r + 1) * a], row);
-            for ((v, m), sd) in row.iter_mut().zip(&self.input_norm.mean).zip(&self.input_norm.std) {
+            self.layout.write_input(
+                &self.kept,
+                &states[r * s..(r + 1) * s],
+                None,
+                &actions[r * a..(r + 1) * a],
+                row,
+            );
+            for ((v, m), sd) in row
+                .iter_mut()
+                .zip(&self.input_norm.mean)
+                .zip(&self.input_norm.std)
+            {
                 *v = (*v - m) / sd;
             }
             for j in 0..s {
-                y[r * s + j] = (next_states[r * s + j] - states[r * s + j] - self.target_norm.mean[j]) / self.target_norm.std[j];
+                y[r * s + j] =
+                    (next_states[r * s + j] - states[r * s + j] - self.target_norm.mean[j])
+                        / self.target_norm.std[j];
             }
         }
         if let Some(index) = x.iter().chain(&y).position(|v| !v.is_finite()) {
-            return Err(ModelError::NotFinite { what: "adaptation transitions", index });
+            return Err(ModelError::NotFinite {
+                what: "adaptation transitions",
+                index,
+            });
         }
         for _ in 0..self.steps {
             let (dw, db) = plain_mse_gradients(&net, &x, &y, rows);
             for ((layer, dw), db) in net.layers.iter_mut().zip(dw).zip(db) {
-                layer.weights.iter_mut().zip(&dw).for_each(|(w, g)| *w -= self.learning_rate * g);
-                layer.biases.iter_mut().zip(&db).for_each(|(b, g)| *b -= self.learning_rate * g);
+                layer
+                    .weights
+                    .iter_mut()
+                    .zip(&dw)
+                    .for_each(|(w, g)| *w -= self.learning_rate * g);
+                layer
+                    .biases
+                    .iter_mut()
+                    .zip(&db)
+                    .for_each(|(b, g)| *b -= self.learning_rate * g);
             }
         }
         Ok(net)
     }
 
     /// The adapted model on the fast path.
-    pub fn adapt(&self, states: &[f32], actions: &[f32], next_states: &[f32], rows: usize) -> Result<FastEnsemble, ModelError> {
+    pub fn adapt(
+        &self,
+        states: &[f32],
+        actions: &[f32],
+        next_states: &[f32],
+        rows: usize,
+    ) -> Result<FastEnsemble, ModelError> {
         let net = self.adapted_weights(states, actions, next_states, rows)?;
-        Ok(FastEnsemble::from_plain(net, &self.input_norm, &self.target_norm, &self.layout, false))
+        Ok(FastEnsemble::from_plain(
+            net,
+            &self.input_norm,
+            &self.target_norm,
+            &self.layout,
+            false,
+        ))
     }
 
     /// The meta weights themselves (no adaptation) on the fast path.
     pub fn unadapted(&self) -> FastEnsemble {
-        FastEnsemble::from_plain(self.meta.clone(), &self.input_norm, &self.target_norm, &self.layout, false)
+        FastEnsemble::from_plain(
+            self.meta.clone(),
+            &self.input_norm,
+            &self.target_norm,
+            &self.layout,
+            false,
+        )
     }
 
     pub fn layout(&self) -> &StateLayout {
@@ -408,7 +604,12 @@ impl GrbalAdapter {
 
 /// The hand-written MSE gradient of [`mse_gradients`] for one task in plain arrays:
 /// (dW per layer [in][out], db per layer [out]).
-pub fn plain_mse_gradients(net: &PlainNet, x: &[f32], y: &[f32], rows: usize) -> (Vec<Vec<f32>>, Vec<Vec<f32>>) {
+pub fn plain_mse_gradients(
+    net: &PlainNet,
+    x: &[f32],
+    y: &[f32],
+    rows: usize,
+) -> (Vec<Vec<f32>>, Vec<Vec<f32>>) {
     let layers = net.layers.len();
     let mut inputs: Vec<Vec<f32>> = Vec::with_capacity(layers);
     let mut pre: Vec<Vec<f32>> = Vec::with_capacity(layers);

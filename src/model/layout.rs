@@ -37,12 +37,20 @@ impl StateLayout {
 
     /// A plain vector system: every state number is an input, nothing renormalised.
     pub fn plain(state_dim: usize, action_dim: usize, context_dim: usize) -> Self {
-        Self { state_dim, action_dim, context_dim, dropped_inputs: Vec::new(), quaternion: None }
+        Self {
+            state_dim,
+            action_dim,
+            context_dim,
+            dropped_inputs: Vec::new(),
+            quaternion: None,
+        }
     }
 
     /// State indices that feed the model, in order.
     pub fn kept_inputs(&self) -> Vec<usize> {
-        (0..self.state_dim).filter(|i| !self.dropped_inputs.contains(i)).collect()
+        (0..self.state_dim)
+            .filter(|i| !self.dropped_inputs.contains(i))
+            .collect()
     }
 
     /// Model input width: kept state numbers, then the context if used, then the action.
@@ -55,18 +63,31 @@ impl StateLayout {
             return Err("state and action dimensions must be positive".into());
         }
         if let Some(i) = self.dropped_inputs.iter().find(|&&i| i >= self.state_dim) {
-            return Err(format!("dropped input {i} is outside the state (dimension {})", self.state_dim));
+            return Err(format!(
+                "dropped input {i} is outside the state (dimension {})",
+                self.state_dim
+            ));
         }
         if let Some(q) = self.quaternion {
             if q + 4 > self.state_dim {
-                return Err(format!("quaternion at {q} does not fit in a state of dimension {}", self.state_dim));
+                return Err(format!(
+                    "quaternion at {q} does not fit in a state of dimension {}",
+                    self.state_dim
+                ));
             }
         }
         Ok(())
     }
 
     /// Writes one model input row into `out` (length `input_dim`).
-    pub fn write_input(&self, kept: &[usize], state: &[f32], context: Option<&[f32]>, action: &[f32], out: &mut [f32]) {
+    pub fn write_input(
+        &self,
+        kept: &[usize],
+        state: &[f32],
+        context: Option<&[f32]>,
+        action: &[f32],
+        out: &mut [f32],
+    ) {
         let mut k = 0;
         for &i in kept {
             out[k] = state[i];
@@ -81,9 +102,24 @@ impl StateLayout {
 
     /// Checks that `rows` (state, context, action) triples are laid out back to back; the context
     /// only when `use_context`.
-    pub fn check_rows(&self, states: &[f32], contexts: &[f32], actions: &[f32], rows: usize, use_context: bool) -> Result<(), ModelError> {
+    pub fn check_rows(
+        &self,
+        states: &[f32],
+        contexts: &[f32],
+        actions: &[f32],
+        rows: usize,
+        use_context: bool,
+    ) -> Result<(), ModelError> {
         let expect = |what: &'static str, got: usize, width: usize| {
-            if got != rows * width { Err(ModelError::Dimension { what, got, expected: rows * width }) } else { Ok(()) }
+            if got != rows * width {
+                Err(ModelError::Dimension {
+                    what,
+                    got,
+                    expected: rows * width,
+                })
+            } else {
+                Ok(())
+            }
         };
         expect("states", states.len(), self.state_dim)?;
         expect("actions", actions.len(), self.action_dim)?;
@@ -96,13 +132,28 @@ impl StateLayout {
     /// Writes the model inputs of rows `first..` (as many as `out` holds) of triples laid out back
     /// to back; `kept` is [`Self::kept_inputs`].
     #[allow(clippy::too_many_arguments)]
-    pub fn write_input_rows(&self, kept: &[usize], use_context: bool, states: &[f32], contexts: &[f32], actions: &[f32], first: usize, out: &mut [f32]) {
+    pub fn write_input_rows(
+        &self,
+        kept: &[usize],
+        use_context: bool,
+        states: &[f32],
+        contexts: &[f32],
+        actions: &[f32],
+        first: usize,
+        out: &mut [f32],
+    ) {
         let width = kept.len() + if use_context { self.context_dim } else { 0 } + self.action_dim;
         let (s, a, c) = (self.state_dim, self.action_dim, self.context_dim);
         for (k, row) in out.chunks_exact_mut(width).enumerate() {
             let r = first + k;
             let context = use_context.then(|| &contexts[r * c..(r + 1) * c]);
-            self.write_input(kept, &states[r * s..(r + 1) * s], context, &actions[r * a..(r + 1) * a], row);
+            self.write_input(
+                kept,
+                &states[r * s..(r + 1) * s],
+                context,
+                &actions[r * a..(r + 1) * a],
+                row,
+            );
         }
     }
 

@@ -12,7 +12,10 @@ pub struct Normalizer {
 
 impl Normalizer {
     pub fn identity(dim: usize) -> Self {
-        Self { mean: vec![0.0; dim], std: vec![1.0; dim] }
+        Self {
+            mean: vec![0.0; dim],
+            std: vec![1.0; dim],
+        }
     }
 
     /// Fits on rows of width `dim` stored back to back in `data` (accumulated in f64).
@@ -38,10 +41,17 @@ impl Normalizer {
             .iter()
             .map(|s| {
                 let sd = (s / rows as f64).sqrt();
-                if sd < 1e-6 { 1.0 } else { sd as f32 }
+                if sd < 1e-6 {
+                    1.0
+                } else {
+                    sd as f32
+                }
             })
             .collect();
-        Self { mean: mean.into_iter().map(|m| m as f32).collect(), std }
+        Self {
+            mean: mean.into_iter().map(|m| m as f32).collect(),
+            std,
+        }
     }
 
     pub fn dim(&self) -> usize {

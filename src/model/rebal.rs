@@ -133,7 +133,12 @@ pub struct RecurrentNet {
 impl RecurrentNet {
     /// Weights from a normal truncated at 2 std, std = 1 / sqrt(fan in); biases 0 except the
     /// forget gate's, 1 (so the cell remembers by default). Seeded.
-    pub fn init(input_dim: usize, output_dim: usize, config: &RebalConfig, device: &Device) -> Self {
+    pub fn init(
+        input_dim: usize,
+        output_dim: usize,
+        config: &RebalConfig,
+        device: &Device,
+    ) -> Self {
         let mut rng = ChaCha8Rng::seed_from_u64(config.seed);
         let mut matrix = |rows: usize, cols: usize, fan_in: usize| {
             let std = 1.0 / (fan_in as f64).sqrt();
@@ -146,22 +151,38 @@ impl RecurrentNet {
                     }
                 })
                 .collect();
-            Param::from_tensor(Tensor::<2>::from_data(TensorData::new(values, [rows, cols]), device))
+            Param::from_tensor(Tensor::<2>::from_data(
+                TensorData::new(values, [rows, cols]),
+                device,
+            ))
         };
         let h = config.hidden_units;
         let input_weight = matrix(input_dim, 4 * h, input_dim + h);
         let hidden_weight = matrix(h, 4 * h, input_dim + h);
         let mut bias = vec![0.0f32; 4 * h];
         bias[h..2 * h].iter_mut().for_each(|b| *b = 1.0);
-        let gate_bias = Param::from_tensor(Tensor::<2>::from_data(TensorData::new(bias, [1, 4 * h]), device));
+        let gate_bias = Param::from_tensor(Tensor::<2>::from_data(
+            TensorData::new(bias, [1, 4 * h]),
+            device,
+        ));
         let (mut head_weights, mut head_biases) = (Vec::new(), Vec::new());
         let mut width = h + input_dim;
-        for &out in config.head_hidden.iter().chain(std::iter::once(&output_dim)) {
+        for &out in config
+            .head_hidden
+            .iter()
+            .chain(std::iter::once(&output_dim))
+        {
             head_weights.push(matrix(width, out, width));
             head_biases.push(Param::from_tensor(Tensor::<2>::zeros([1, out], device)));
             width = out;
         }
-        Self { input_weight, hidden_weight, gate_bias, head_weights, head_biases }
+        Self {
+            input_weight,
+            hidden_weight,
+            gate_bias,
+            head_weights,
+            head_biases,
+        }
     }
 
     pub fn hidden_units(&self) -> usize {
@@ -170,11 +191,23 @@ impl RecurrentNet {
 
     /// One step: normalised input x [N, in] and state (h, c) [N, H] -> (normalised predicted
     /// change [N, D], h', c').
-    pub fn step(&self, x: Tensor<2>, h: Tensor<2>, c: Tensor<2>) -> (Tensor<2>, Tensor<2>, Tensor<2>) {
+    pub fn step(
+        &self,
+        x: Tensor<2>,
+        h: Tensor<2>,
+        c: Tensor<2>,
+    ) -> (Tensor<2>, Tensor<2>, Tensor<2>) {
         let units = self.hidden_units();
-        let gates = x.clone().matmul(self.input_weight.val()) + h.matmul(self.hidden_weight.val()) + self.gate_bias.val();
+        let gates = x.clone().matmul(self.input_weight.val())
+            + h.matmul(self.hidden_weight.val())
+            + self.gate_bias.val();
         let gate = |k: usize| gates.clone().narrow(1, k * units, units);
-        let (i, f, g, o) = (sigmoid(gate(0)), sigmoid(gate(1)), gate(2).tanh(), sigmoid(gate(3)));
+        let (i, f, g, o) = (
+            sigmoid(gate(0)),
+            sigmoid(gate(1)),
+            gate(2).tanh(),
+            sigmoid(gate(3)),
+        );
         let c = f * c + i * g;
         let h = o * c.clone().tanh();
         let mut y = Tensor::cat(vec![h.clone(), x], 1);
@@ -220,14 +253,28 @@ impl RecurrentModel {
         layout.validate().map_err(ModelError::Config)?;
         let input_dim = layout.input_dim(false);
         let net = RecurrentNet::init(input_dim, layout.state_dim, &config, &cpu_device());
-        Ok(Self { input_norm: Normalizer::identity(input_dim), target_norm: Normalizer::identity(layout.state_dim), config, layout, net, fits: 0 })
+        Ok(Self {
+            input_norm: Normalizer::identity(input_dim),
+            target_norm: Normalizer::identity(layout.state_dim),
+            config,
+            layout,
+            net,
+            fits: 0,
+        })
     }
 
     /// Normalised inputs and targets of a whole segment, [len, in] and [len, D].
     fn segment_rows(&self, replay: &ReplayBuffer, segment: usize) -> (Vec<f32>, Vec<f32>) {
         let len = replay.segments()[segment].len(replay.action_dim);
         let mut rows = (Vec::new(), Vec::new());
-        normalised_rows(&self.layout, (&self.input_norm, &self.target_norm), replay, segment, 0..len, &mut rows);
+        normalised_rows(
+            &self.layout,
+            (&self.input_norm, &self.target_norm),
+            replay,
+            segment,
+            0..len,
+            &mut rows,
+        );
         rows
     }
 
@@ -236,20 +283,38 @@ impl RecurrentModel {
     /// uses: `errors[s][t]`.
     pub fn episode_errors(&self, replay: &ReplayBuffer) -> Vec<Vec<f64>> {
         let fast = FastRecurrent::from_model(self);
-        let (s, a, l) = (self.layout.state_dim, self.layout.action_dim, fast.latent_dim());
+        let (s, a, l) = (
+            self.layout.state_dim,
+            self.layout.action_dim,
+            fast.latent_dim(),
+        );
         let mut out = Vec::new();
         for (segment, seg) in replay.segments().iter().enumerate() {
             let steps = seg.len(a);
-            let (mut latent, mut next_latent, mut predicted) = (vec![0.0; l], vec![0.0; l], vec![0.0; s]);
+            let (mut latent, mut next_latent, mut predicted) =
+                (vec![0.0; l], vec![0.0; l], vec![0.0; s]);
             let mut errors = Vec::with_capacity(steps);
             for t in 0..steps {
                 let (state, next) = (replay.state(segment, t), replay.state(segment, t + 1));
-                if fast.step(state, &latent, replay.action(segment, t), 1, &mut predicted, &mut next_latent).is_err() {
+                if fast
+                    .step(
+                        state,
+                        &latent,
+                        replay.action(segment, t),
+                        1,
+                        &mut predicted,
+                        &mut next_latent,
+                    )
+                    .is_err()
+                {
                     errors.push(f64::INFINITY);
                     continue;
                 }
                 std::mem::swap(&mut latent, &mut next_latent);
-                let error = (0..s).map(|j| (((predicted[j] - next[j]) / self.target_norm.std[j]) as f64).powi(2)).sum::<f64>() / s as f64;
+                let error = (0..s)
+                    .map(|j| (((predicted[j] - next[j]) / self.target_norm.std[j]) as f64).powi(2))
+                    .sum::<f64>()
+                    / s as f64;
                 errors.push(error);
             }
             out.push(errors);
@@ -262,14 +327,27 @@ impl RecurrentModel {
     }
 
     pub fn to_bytes(&self) -> Result<Vec<u8>, ModelError> {
-        let fail = |message: String| ModelError::Checkpoint { path: "<memory>".into(), message };
+        let fail = |message: String| ModelError::Checkpoint {
+            path: "<memory>".into(),
+            message,
+        };
         let values2 = |t: &Param<Tensor<2>>| (t.dims().to_vec(), param_values(t));
         let mut tensors = Vec::new();
-        for (name, p) in [("lstm.input_weight", &self.net.input_weight), ("lstm.hidden_weight", &self.net.hidden_weight), ("lstm.bias", &self.net.gate_bias)] {
+        for (name, p) in [
+            ("lstm.input_weight", &self.net.input_weight),
+            ("lstm.hidden_weight", &self.net.hidden_weight),
+            ("lstm.bias", &self.net.gate_bias),
+        ] {
             let (shape, v) = values2(p);
             tensors.push((name.to_string(), shape, v));
         }
-        for (l, (w, b)) in self.net.head_weights.iter().zip(&self.net.head_biases).enumerate() {
+        for (l, (w, b)) in self
+            .net
+            .head_weights
+            .iter()
+            .zip(&self.net.head_biases)
+            .enumerate()
+        {
             let (shape, v) = values2(w);
             tensors.push((format!("head.{l}.weight"), shape, v));
             let (shape, v) = values2(b);
@@ -283,25 +361,53 @@ impl RecurrentModel {
         ] {
             tensors.push((name.to_string(), vec![v.len()], v.clone()));
         }
-        let metadata = header(FORMAT, FORMAT_VERSION, &self.config, &self.layout, self.fits).map_err(fail)?;
+        let metadata = header(
+            FORMAT,
+            FORMAT_VERSION,
+            &self.config,
+            &self.layout,
+            self.fits,
+        )
+        .map_err(fail)?;
         serialize_f32(&tensors, metadata).map_err(fail)
     }
 
     pub fn load(path: &Path) -> Result<Self, ModelError> {
-        let fail = |message: String| ModelError::Checkpoint { path: path.display().to_string(), message };
-        let bytes = std::fs::read(path).map_err(|source| ModelError::Io { path: path.display().to_string(), source })?;
-        let (config, layout, fits): (RebalConfig, StateLayout, u64) = read_header(&bytes, FORMAT, FORMAT_VERSION).map_err(fail)?;
-        config.validate().map_err(|e| fail(format!("config: {e}")))?;
+        let fail = |message: String| ModelError::Checkpoint {
+            path: path.display().to_string(),
+            message,
+        };
+        let bytes = std::fs::read(path).map_err(|source| ModelError::Io {
+            path: path.display().to_string(),
+            source,
+        })?;
+        let (config, layout, fits): (RebalConfig, StateLayout, u64) =
+            read_header(&bytes, FORMAT, FORMAT_VERSION).map_err(fail)?;
+        config
+            .validate()
+            .map_err(|e| fail(format!("config: {e}")))?;
         let tensors = SafeTensors::deserialize(&bytes).map_err(|e| fail(e.to_string()))?;
         let device = cpu_device();
         let param = |name: &str, shape: [usize; 2]| -> Result<Param<Tensor<2>>, ModelError> {
             let v = read_f32(&tensors, name, &shape).map_err(fail)?;
-            Ok(Param::from_tensor(Tensor::<2>::from_data(TensorData::new(v, shape), &device)))
+            Ok(Param::from_tensor(Tensor::<2>::from_data(
+                TensorData::new(v, shape),
+                &device,
+            )))
         };
-        let (input_dim, d, h) = (layout.input_dim(false), layout.state_dim, config.hidden_units);
+        let (input_dim, d, h) = (
+            layout.input_dim(false),
+            layout.state_dim,
+            config.hidden_units,
+        );
         let (mut head_weights, mut head_biases) = (Vec::new(), Vec::new());
         let mut width = h + input_dim;
-        for (l, &out) in config.head_hidden.iter().chain(std::iter::once(&d)).enumerate() {
+        for (l, &out) in config
+            .head_hidden
+            .iter()
+            .chain(std::iter::once(&d))
+            .enumerate()
+        {
             head_weights.push(param(&format!("head.{l}.weight"), [width, out])?);
             head_biases.push(param(&format!("head.{l}.bias"), [1, out])?);
             width = out;
@@ -314,39 +420,81 @@ impl RecurrentModel {
             head_biases,
         };
         let vector = |name: &str, n: usize| read_f32(&tensors, name, &[n]).map_err(fail);
-        let input_norm = Normalizer { mean: vector("input_norm.mean", input_dim)?, std: vector("input_norm.std", input_dim)? };
-        let target_norm = Normalizer { mean: vector("target_norm.mean", d)?, std: vector("target_norm.std", d)? };
-        if input_norm.std.iter().chain(&target_norm.std).any(|s| *s <= 0.0) {
+        let input_norm = Normalizer {
+            mean: vector("input_norm.mean", input_dim)?,
+            std: vector("input_norm.std", input_dim)?,
+        };
+        let target_norm = Normalizer {
+            mean: vector("target_norm.mean", d)?,
+            std: vector("target_norm.std", d)?,
+        };
+        if input_norm
+            .std
+            .iter()
+            .chain(&target_norm.std)
+            .any(|s| *s <= 0.0)
+        {
             return Err(fail("a normaliser std is not positive".into()));
         }
-        Ok(Self { config, layout, net, input_norm, target_norm, fits })
+        Ok(Self {
+            config,
+            layout,
+            net,
+            input_norm,
+            target_norm,
+            fits,
+        })
     }
 }
 
 /// Trains the model on every segment of `replay`, continuing from its weights; refits the
 /// normalisers. Keeps the epoch with the best validation error.
-pub fn fit(model: &mut RecurrentModel, replay: &ReplayBuffer) -> Result<RecurrentReport, ModelError> {
+pub fn fit(
+    model: &mut RecurrentModel,
+    replay: &ReplayBuffer,
+) -> Result<RecurrentReport, ModelError> {
     let began = Instant::now();
     let config = model.config.clone();
     let layout = model.layout.clone();
     if (replay.state_dim, replay.action_dim) != (layout.state_dim, layout.action_dim) {
-        return Err(ModelError::Dimension { what: "replay state/action", got: replay.state_dim, expected: layout.state_dim });
+        return Err(ModelError::Dimension {
+            what: "replay state/action",
+            got: replay.state_dim,
+            expected: layout.state_dim,
+        });
     }
     let (input_norm, target_norm) = fit_input_target_normalizers(&layout, false, replay);
     model.input_norm = input_norm;
     model.target_norm = target_norm;
-    let (width, d, units) = (layout.input_dim(false), layout.state_dim, config.hidden_units);
+    let (width, d, units) = (
+        layout.input_dim(false),
+        layout.state_dim,
+        config.hidden_units,
+    );
     let (window, steps) = (config.window, config.sequence_steps());
     // Every segment's rows; its first `train_len` steps train, the rest validate.
-    let rows: Vec<(Vec<f32>, Vec<f32>)> = (0..replay.segments().len()).map(|s| model.segment_rows(replay, s)).collect();
-    let train_len = |len: usize| len - ((len as f64 * config.validation_fraction).ceil() as usize).min(len);
-    let has_validation = config.validation_fraction > 0.0 && rows.iter().any(|(x, _)| train_len(x.len() / width) < x.len() / width);
+    let rows: Vec<(Vec<f32>, Vec<f32>)> = (0..replay.segments().len())
+        .map(|s| model.segment_rows(replay, s))
+        .collect();
+    let train_len =
+        |len: usize| len - ((len as f64 * config.validation_fraction).ceil() as usize).min(len);
+    let has_validation = config.validation_fraction > 0.0
+        && rows
+            .iter()
+            .any(|(x, _)| train_len(x.len() / width) < x.len() / width);
 
-    let mut rng = ChaCha8Rng::seed_from_u64(config.seed ^ model.fits.wrapping_mul(0x9e37_79b9_7f4a_7c15));
+    let mut rng =
+        ChaCha8Rng::seed_from_u64(config.seed ^ model.fits.wrapping_mul(0x9e37_79b9_7f4a_7c15));
     let device = cpu_device().autodiff();
     let mut net = model.net.clone().to_device(&device).train();
     let mut optimizer = AdamConfig::new().init();
-    let mut report = RecurrentReport { epochs_run: 0, gradient_steps: 0, train_sequences: 0, validation_mse: None, wall_seconds: 0.0 };
+    let mut report = RecurrentReport {
+        epochs_run: 0,
+        gradient_steps: 0,
+        train_sequences: 0,
+        validation_mse: None,
+        wall_seconds: 0.0,
+    };
     let mut stopping = EarlyStopping::new(config.patience);
     for epoch in 1..=config.epochs {
         // Sequences (segment, first step) at this epoch's offset (or at 0, when segments are too
@@ -368,18 +516,26 @@ pub fn fit(model: &mut RecurrentModel, replay: &ReplayBuffer) -> Result<Recurren
             starts = sequences_from(0);
         }
         if starts.is_empty() {
-            return Err(ModelError::NotEnoughData { windows: 0, steps, needed: 1 });
+            return Err(ModelError::NotEnoughData {
+                windows: 0,
+                steps,
+                needed: 1,
+            });
         }
         rand::seq::SliceRandom::shuffle(starts.as_mut_slice(), &mut rng);
         report.train_sequences = starts.len();
         let (mut epoch_loss, mut batches) = (0.0, 0);
         for batch in starts.chunks(config.batch_size) {
             let n = batch.len();
-            let (mut h, mut c) = (Tensor::<2>::zeros([n, units], &device), Tensor::<2>::zeros([n, units], &device));
+            let (mut h, mut c) = (
+                Tensor::<2>::zeros([n, units], &device),
+                Tensor::<2>::zeros([n, units], &device),
+            );
             for w in 0..config.windows_per_sequence {
                 let mut loss: Option<Tensor<1>> = None;
                 for t in w * window..(w + 1) * window {
-                    let (mut xt, mut yt) = (Vec::with_capacity(n * width), Vec::with_capacity(n * d));
+                    let (mut xt, mut yt) =
+                        (Vec::with_capacity(n * width), Vec::with_capacity(n * d));
                     for &(s, first) in batch {
                         let (x, y) = &rows[s];
                         xt.extend_from_slice(&x[(first + t) * width..(first + t + 1) * width]);
@@ -395,10 +551,14 @@ pub fn fit(model: &mut RecurrentModel, replay: &ReplayBuffer) -> Result<Recurren
                         None => step_loss,
                     });
                 }
-                let loss = loss.expect("window of at least one step").div_scalar(window as f64);
+                let loss = loss
+                    .expect("window of at least one step")
+                    .div_scalar(window as f64);
                 let value = scalar(&loss);
                 if !value.is_finite() {
-                    return Err(ModelError::Diverged(format!("loss became {value} in epoch {epoch}")));
+                    return Err(ModelError::Diverged(format!(
+                        "loss became {value} in epoch {epoch}"
+                    )));
                 }
                 let grads = GradientsParams::from_grads(loss.backward(), &net);
                 net = optimizer.step(config.learning_rate, net, grads);
@@ -411,7 +571,10 @@ pub fn fit(model: &mut RecurrentModel, replay: &ReplayBuffer) -> Result<Recurren
         }
         report.epochs_run = epoch;
         let score = if has_validation {
-            let trial = RecurrentModel { net: net.valid(), ..model.clone() };
+            let trial = RecurrentModel {
+                net: net.valid(),
+                ..model.clone()
+            };
             validation_error(&trial, replay, &train_len)
         } else {
             epoch_loss / batches as f64
@@ -430,7 +593,11 @@ pub fn fit(model: &mut RecurrentModel, replay: &ReplayBuffer) -> Result<Recurren
 }
 
 /// Mean one-step error over the held-out tail of every segment, hidden state carried from the start.
-fn validation_error(model: &RecurrentModel, replay: &ReplayBuffer, train_len: &dyn Fn(usize) -> usize) -> f64 {
+fn validation_error(
+    model: &RecurrentModel,
+    replay: &ReplayBuffer,
+    train_len: &dyn Fn(usize) -> usize,
+) -> f64 {
     let (mut sum, mut count) = (0.0, 0usize);
     for errors in model.episode_errors(replay) {
         let tail = &errors[train_len(errors.len())..];
@@ -442,7 +609,11 @@ fn validation_error(model: &RecurrentModel, replay: &ReplayBuffer, train_len: &d
 
 /// A matrix parameter's values, row-major.
 fn param_values(t: &Param<Tensor<2>>) -> Vec<f32> {
-    t.val().to_data().convert::<f32>().try_to_vec::<f32>().expect("float tensor")
+    t.val()
+        .to_data()
+        .convert::<f32>()
+        .try_to_vec::<f32>()
+        .expect("float tensor")
 }
 
 #[inline]
@@ -515,13 +686,30 @@ impl FastRecurrent {
     /// Floating-point operations per row and step.
     pub fn flops_per_row(&self) -> f64 {
         let gates = 2.0 * ((self.input_dim + self.units) * 4 * self.units) as f64;
-        gates + self.head.iter().map(|(i, o, _, _)| 2.0 * (i * o) as f64).sum::<f64>()
+        gates
+            + self
+                .head
+                .iter()
+                .map(|(i, o, _, _)| 2.0 * (i * o) as f64)
+                .sum::<f64>()
     }
 
     /// Advances `rows` rows one step: reads (state, action) with the recurrent state `latent`,
     /// writes the predicted next state and the new recurrent state.
-    pub fn step(&self, states: &[f32], latent: &[f32], actions: &[f32], rows: usize, next: &mut [f32], next_latent: &mut [f32]) -> Result<(), ModelError> {
-        let (s, a, l) = (self.layout.state_dim, self.layout.action_dim, self.latent_dim());
+    pub fn step(
+        &self,
+        states: &[f32],
+        latent: &[f32],
+        actions: &[f32],
+        rows: usize,
+        next: &mut [f32],
+        next_latent: &mut [f32],
+    ) -> Result<(), ModelError> {
+        let (s, a, l) = (
+            self.layout.state_dim,
+            self.layout.action_dim,
+            self.latent_dim(),
+        );
         for (what, got, expected) in [
             ("states", states.len(), rows * s),
             ("actions", actions.len(), rows * a),
@@ -530,18 +718,40 @@ impl FastRecurrent {
             ("next recurrent states", next_latent.len(), rows * l),
         ] {
             if got != expected {
-                return Err(ModelError::Dimension { what, got, expected });
+                return Err(ModelError::Dimension {
+                    what,
+                    got,
+                    expected,
+                });
             }
         }
-        next.par_chunks_mut(BLOCK_ROWS * s).zip(next_latent.par_chunks_mut(BLOCK_ROWS * l)).enumerate().for_each(|(block, (next, next_latent))| {
-            let first = block * BLOCK_ROWS;
-            let count = next.len() / s;
-            self.step_block(&states[first * s..(first + count) * s], &latent[first * l..(first + count) * l], &actions[first * a..(first + count) * a], count, next, next_latent);
-        });
+        next.par_chunks_mut(BLOCK_ROWS * s)
+            .zip(next_latent.par_chunks_mut(BLOCK_ROWS * l))
+            .enumerate()
+            .for_each(|(block, (next, next_latent))| {
+                let first = block * BLOCK_ROWS;
+                let count = next.len() / s;
+                self.step_block(
+                    &states[first * s..(first + count) * s],
+                    &latent[first * l..(first + count) * l],
+                    &actions[first * a..(first + count) * a],
+                    count,
+                    next,
+                    next_latent,
+                );
+            });
         Ok(())
     }
 
-    fn step_block(&self, states: &[f32], latent: &[f32], actions: &[f32], rows: usize, next: &mut [f32], next_latent: &mut [f32]) {
+    fn step_block(
+        &self,
+        states: &[f32],
+        latent: &[f32],
+        actions: &[f32],
+        rows: usize,
+        next: &mut [f32],
+        next_latent: &mut [f32],
+    ) {
         thread_local! {
             // Per-thread buffers reused across calls: fresh ones this size would be mapped and
             // faulted in by the allocator on every call.
@@ -549,7 +759,18 @@ impl FastRecurrent {
         }
         SCRATCH.with(|scratch| {
             let [cell_input, gates, activations, out] = &mut *scratch.borrow_mut();
-            self.step_block_with(states, latent, actions, rows, next, next_latent, cell_input, gates, activations, out);
+            self.step_block_with(
+                states,
+                latent,
+                actions,
+                rows,
+                next,
+                next_latent,
+                cell_input,
+                gates,
+                activations,
+                out,
+            );
         });
     }
 
@@ -567,14 +788,29 @@ impl FastRecurrent {
         activations: &mut Vec<f32>,
         out: &mut Vec<f32>,
     ) {
-        let (s, a, h, width) = (self.layout.state_dim, self.layout.action_dim, self.units, self.input_dim);
+        let (s, a, h, width) = (
+            self.layout.state_dim,
+            self.layout.action_dim,
+            self.units,
+            self.input_dim,
+        );
         let cell_in = width + h;
         // [x | h] per row: the cell's input; [h' | x] per row: the head's.
         cell_input.resize(rows * cell_in, 0.0);
         for r in 0..rows {
             let row = &mut cell_input[r * cell_in..(r + 1) * cell_in];
-            self.layout.write_input(&self.kept, &states[r * s..(r + 1) * s], None, &actions[r * a..(r + 1) * a], &mut row[..width]);
-            for ((v, m), sd) in row[..width].iter_mut().zip(&self.input_norm.mean).zip(&self.input_norm.std) {
+            self.layout.write_input(
+                &self.kept,
+                &states[r * s..(r + 1) * s],
+                None,
+                &actions[r * a..(r + 1) * a],
+                &mut row[..width],
+            );
+            for ((v, m), sd) in row[..width]
+                .iter_mut()
+                .zip(&self.input_norm.mean)
+                .zip(&self.input_norm.std)
+            {
                 *v = (*v - m) / sd;
             }
             row[width..].copy_from_slice(&latent[r * 2 * h..r * 2 * h + h]);
@@ -604,7 +840,14 @@ impl FastRecurrent {
         let last = self.head.len() - 1;
         for (k, (fan_in, fan_out, w, b)) in self.head.iter().enumerate() {
             out.resize(rows * fan_out, 0.0);
-            matmul(rows, *fan_out, *fan_in, &activations[..rows * fan_in], w, out);
+            matmul(
+                rows,
+                *fan_out,
+                *fan_in,
+                &activations[..rows * fan_in],
+                w,
+                out,
+            );
             if k < last {
                 bias_swish(out, b);
             } else {
@@ -617,7 +860,9 @@ impl FastRecurrent {
         for r in 0..rows {
             let (state, next_state) = (&states[r * s..(r + 1) * s], &mut next[r * s..(r + 1) * s]);
             for j in 0..s {
-                next_state[j] = state[j] + activations[r * s + j] * self.target_norm.std[j] + self.target_norm.mean[j];
+                next_state[j] = state[j]
+                    + activations[r * s + j] * self.target_norm.std[j]
+                    + self.target_norm.mean[j];
             }
             self.layout.renormalise(next_state);
         }

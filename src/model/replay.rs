@@ -31,7 +31,11 @@ pub struct WindowStart {
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum ReplayError {
     #[error("{what} has {got} values, expected {expected}")]
-    Dimension { what: &'static str, got: usize, expected: usize },
+    Dimension {
+        what: &'static str,
+        got: usize,
+        expected: usize,
+    },
     #[error("{what} contains a non-finite value at index {index}: training data must be finite")]
     NotFinite { what: &'static str, index: usize },
 }
@@ -47,7 +51,11 @@ pub struct ReplayBuffer {
 
 fn check(what: &'static str, values: &[f32], expected: usize) -> Result<(), ReplayError> {
     if values.len() != expected {
-        return Err(ReplayError::Dimension { what, got: values.len(), expected });
+        return Err(ReplayError::Dimension {
+            what,
+            got: values.len(),
+            expected,
+        });
     }
     if let Some(index) = values.iter().position(|v| !v.is_finite()) {
         return Err(ReplayError::NotFinite { what, index });
@@ -57,24 +65,47 @@ fn check(what: &'static str, values: &[f32], expected: usize) -> Result<(), Repl
 
 impl ReplayBuffer {
     pub fn new(state_dim: usize, action_dim: usize, context_dim: usize) -> Self {
-        Self { state_dim, action_dim, context_dim, segments: Vec::new(), transitions: 0 }
+        Self {
+            state_dim,
+            action_dim,
+            context_dim,
+            segments: Vec::new(),
+            transitions: 0,
+        }
     }
 
     /// Appends one transition. It continues the last segment when it belongs to the same episode,
     /// has the same context and starts where the last one ended; otherwise it opens a new segment.
-    pub fn push(&mut self, episode: u64, state: &[f32], action: &[f32], next_state: &[f32], context: &[f32]) -> Result<(), ReplayError> {
+    pub fn push(
+        &mut self,
+        episode: u64,
+        state: &[f32],
+        action: &[f32],
+        next_state: &[f32],
+        context: &[f32],
+    ) -> Result<(), ReplayError> {
         check("state", state, self.state_dim)?;
         check("action", action, self.action_dim)?;
         check("next state", next_state, self.state_dim)?;
         check("context", context, self.context_dim)?;
         let s = self.state_dim;
         let continues = self.segments.last().is_some_and(|seg| {
-            seg.episode == episode && seg.context == context && seg.states[seg.states.len() - s..] == *state
+            seg.episode == episode
+                && seg.context == context
+                && seg.states[seg.states.len() - s..] == *state
         });
         if !continues {
-            self.segments.push(Segment { episode, states: state.to_vec(), actions: Vec::new(), context: context.to_vec() });
+            self.segments.push(Segment {
+                episode,
+                states: state.to_vec(),
+                actions: Vec::new(),
+                context: context.to_vec(),
+            });
         }
-        let seg = self.segments.last_mut().expect("a segment was just ensured");
+        let seg = self
+            .segments
+            .last_mut()
+            .expect("a segment was just ensured");
         seg.actions.extend_from_slice(action);
         seg.states.extend_from_slice(next_state);
         self.transitions += 1;
@@ -100,7 +131,10 @@ impl ReplayBuffer {
         for (index, seg) in self.segments.iter().enumerate() {
             let len = seg.len(self.action_dim);
             if len >= m {
-                out.extend((0..=len - m).map(|step| WindowStart { segment: index, step }));
+                out.extend((0..=len - m).map(|step| WindowStart {
+                    segment: index,
+                    step,
+                }));
             }
         }
         out
@@ -123,8 +157,14 @@ impl ReplayBuffer {
 
     /// Adds all of `other`'s segments (same dimensions required).
     pub fn extend(&mut self, other: &ReplayBuffer) -> Result<(), ReplayError> {
-        if (other.state_dim, other.action_dim, other.context_dim) != (self.state_dim, self.action_dim, self.context_dim) {
-            return Err(ReplayError::Dimension { what: "replay buffer", got: other.state_dim, expected: self.state_dim });
+        if (other.state_dim, other.action_dim, other.context_dim)
+            != (self.state_dim, self.action_dim, self.context_dim)
+        {
+            return Err(ReplayError::Dimension {
+                what: "replay buffer",
+                got: other.state_dim,
+                expected: self.state_dim,
+            });
         }
         self.segments.extend(other.segments.iter().cloned());
         self.transitions += other.transitions;
@@ -141,17 +181,27 @@ mod tests {
         let mut replay = ReplayBuffer::new(1, 1, 1);
         // Episode 0: 3 steps healthy, then 2 steps damaged.
         for t in 0..3 {
-            replay.push(0, &[t as f32], &[0.0], &[t as f32 + 1.0], &[1.0]).unwrap();
+            replay
+                .push(0, &[t as f32], &[0.0], &[t as f32 + 1.0], &[1.0])
+                .unwrap();
         }
         for t in 3..5 {
-            replay.push(0, &[t as f32], &[0.0], &[t as f32 + 1.0], &[0.0]).unwrap();
+            replay
+                .push(0, &[t as f32], &[0.0], &[t as f32 + 1.0], &[0.0])
+                .unwrap();
         }
         // Episode 1 starts where episode 0 ended, but is another episode.
         replay.push(1, &[5.0], &[0.0], &[6.0], &[0.0]).unwrap();
         assert_eq!(replay.len(), 6);
         assert_eq!(replay.segments().len(), 3);
         // 3-step windows fit only in the first segment; 2-step windows in the first two.
-        assert_eq!(replay.windows(3), vec![WindowStart { segment: 0, step: 0 }]);
+        assert_eq!(
+            replay.windows(3),
+            vec![WindowStart {
+                segment: 0,
+                step: 0
+            }]
+        );
         assert_eq!(replay.windows(2).len(), 2 + 1);
         assert_eq!(replay.windows(1).len(), 6);
         assert_eq!(replay.state(1, 2), &[5.0]);
@@ -162,10 +212,22 @@ mod tests {
         let mut replay = ReplayBuffer::new(2, 1, 0);
         assert_eq!(
             replay.push(0, &[0.0], &[0.0], &[0.0, 0.0], &[]),
-            Err(ReplayError::Dimension { what: "state", got: 1, expected: 2 })
+            Err(ReplayError::Dimension {
+                what: "state",
+                got: 1,
+                expected: 2
+            })
         );
-        let err = replay.push(0, &[0.0, 0.0], &[f32::NAN], &[0.0, 0.0], &[]).unwrap_err();
-        assert_eq!(err, ReplayError::NotFinite { what: "action", index: 0 });
+        let err = replay
+            .push(0, &[0.0, 0.0], &[f32::NAN], &[0.0, 0.0], &[])
+            .unwrap_err();
+        assert_eq!(
+            err,
+            ReplayError::NotFinite {
+                what: "action",
+                index: 0
+            }
+        );
         assert!(err.to_string().contains("non-finite"));
         assert!(replay.is_empty());
     }

@@ -12,7 +12,12 @@ fn gauss(rng: &mut ChaCha8Rng) -> f32 {
 }
 
 /// A small, quick configuration for tests: same code paths as the paper's, fewer units and epochs.
-fn small_config(members: usize, future_steps: usize, use_damage: bool, epochs: usize) -> ModelConfig {
+fn small_config(
+    members: usize,
+    future_steps: usize,
+    use_damage: bool,
+    epochs: usize,
+) -> ModelConfig {
     ModelConfig {
         ensemble_size: members,
         hidden: vec![64, 64],
@@ -67,9 +72,13 @@ impl NoisyLinear {
 #[test]
 fn fits_a_noisy_linear_system_to_its_noise_floor_and_learns_the_noise() {
     let replay = NoisyLinear::record(40, 100, 1);
-    let mut model = DynamicsModel::new(small_config(3, 1, false, 40), StateLayout::plain(2, 1, 0)).unwrap();
+    let mut model =
+        DynamicsModel::new(small_config(3, 1, false, 40), StateLayout::plain(2, 1, 0)).unwrap();
     let report = fit(&mut model, &replay).unwrap();
-    assert!(report.validation_windows > 0 && report.best_epoch > 0, "{report:?}");
+    assert!(
+        report.validation_windows > 0 && report.best_epoch > 0,
+        "{report:?}"
+    );
 
     // Fresh held-out data from the same system.
     let mut rng = ChaCha8Rng::seed_from_u64(99);
@@ -104,14 +113,28 @@ fn fits_a_noisy_linear_system_to_its_noise_floor_and_learns_the_noise() {
         }
     }
     let mean_log = ratio_log.iter().sum::<f64>() / ratio_log.len() as f64;
-    eprintln!("mean error {mean_error:.5} vs noise {noise:.5}; variance ratio (geometric mean) {:.3}", mean_log.exp());
+    eprintln!(
+        "mean error {mean_error:.5} vs noise {noise:.5}; variance ratio (geometric mean) {:.3}",
+        mean_log.exp()
+    );
     // The mean is learnt well below the noise floor: its error is a small share of the noise.
-    assert!(mean_error < 0.25 * noise, "mean error {mean_error} vs noise {noise}");
+    assert!(
+        mean_error < 0.25 * noise,
+        "mean error {mean_error} vs noise {noise}"
+    );
     // The predicted variance tracks the true, state-dependent variance within a factor of 2
     // (geometric mean of the ratio), and on most rows within a factor of 3.
-    assert!(mean_log.abs() < 2f64.ln(), "variance off by a factor {}", mean_log.exp());
-    let within3 = ratio_log.iter().filter(|l| l.abs() < 3f64.ln()).count() as f64 / ratio_log.len() as f64;
-    assert!(within3 > 0.8, "only {within3} of rows have variance within 3x");
+    assert!(
+        mean_log.abs() < 2f64.ln(),
+        "variance off by a factor {}",
+        mean_log.exp()
+    );
+    let within3 =
+        ratio_log.iter().filter(|l| l.abs() < 3f64.ln()).count() as f64 / ratio_log.len() as f64;
+    assert!(
+        within3 > 0.8,
+        "only {within3} of rows have variance within 3x"
+    );
 }
 
 /// A lightly damped pendulum-like oscillator, recorded through a noisy sensor: the recorded
@@ -124,12 +147,20 @@ fn oscillator_replay(episodes: usize, steps: usize, seed: u64) -> ReplayBuffer {
     let sensor = 0.1;
     for episode in 0..episodes {
         let mut s = [rng.gen_range(-1.5f32..1.5), rng.gen_range(-1.5f32..1.5)];
-        let mut seen = [s[0] + sensor * gauss(&mut rng), s[1] + sensor * gauss(&mut rng)];
+        let mut seen = [
+            s[0] + sensor * gauss(&mut rng),
+            s[1] + sensor * gauss(&mut rng),
+        ];
         for _ in 0..steps {
             let a: f32 = rng.gen_range(-1.0..1.0);
             s = oscillator_step(&s, a);
-            let next_seen = [s[0] + sensor * gauss(&mut rng), s[1] + sensor * gauss(&mut rng)];
-            replay.push(episode as u64, &seen, &[a], &next_seen, &[]).unwrap();
+            let next_seen = [
+                s[0] + sensor * gauss(&mut rng),
+                s[1] + sensor * gauss(&mut rng),
+            ];
+            replay
+                .push(episode as u64, &seen, &[a], &next_seen, &[])
+                .unwrap();
             seen = next_seen;
         }
     }
@@ -151,12 +182,19 @@ fn rollout_error(model: &DynamicsModel, horizon: usize, seed: u64) -> f64 {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let mut total = 0.0;
     let starts = 200;
-    let mut truth: Vec<[f32; 2]> = (0..starts).map(|_| [rng.gen_range(-1.5f32..1.5), rng.gen_range(-1.5f32..1.5)]).collect();
-    let mut predicted: Vec<f32> = (0..members).flat_map(|_| truth.iter().flat_map(|s| s.iter().copied())).collect();
+    let mut truth: Vec<[f32; 2]> = (0..starts)
+        .map(|_| [rng.gen_range(-1.5f32..1.5), rng.gen_range(-1.5f32..1.5)])
+        .collect();
+    let mut predicted: Vec<f32> = (0..members)
+        .flat_map(|_| truth.iter().flat_map(|s| s.iter().copied()))
+        .collect();
     for _ in 0..horizon {
         let actions: Vec<f32> = (0..starts).map(|_| rng.gen_range(-1.0f32..1.0)).collect();
         let all_actions: Vec<f32> = (0..members).flat_map(|_| actions.iter().copied()).collect();
-        predicted = fast.predict(&predicted, &[], &all_actions, starts).unwrap().mean_next;
+        predicted = fast
+            .predict(&predicted, &[], &all_actions, starts)
+            .unwrap()
+            .mean_next;
         for (s, a) in truth.iter_mut().zip(&actions) {
             *s = oscillator_step(s, *a);
         }
@@ -176,13 +214,24 @@ fn future_trajectory_training_lowers_multi_step_error() {
     let replay = oscillator_replay(12, 100, 3);
     let mut errors = Vec::new();
     for m in [1, 5, 10] {
-        let mut model = DynamicsModel::new(small_config(2, m, false, 30), StateLayout::plain(2, 1, 0)).unwrap();
+        let mut model =
+            DynamicsModel::new(small_config(2, m, false, 30), StateLayout::plain(2, 1, 0)).unwrap();
         fit(&mut model, &replay).unwrap();
         errors.push(rollout_error(&model, 10, 5));
     }
     eprintln!("10-step rollout MSE for M = 1, 5, 10: {errors:?}");
-    assert!(errors[1] < 0.6 * errors[0], "M=5 rollout MSE {} not clearly below M=1's {}", errors[1], errors[0]);
-    assert!(errors[2] < 0.6 * errors[0], "M=10 rollout MSE {} not clearly below M=1's {}", errors[2], errors[0]);
+    assert!(
+        errors[1] < 0.6 * errors[0],
+        "M=5 rollout MSE {} not clearly below M=1's {}",
+        errors[1],
+        errors[0]
+    );
+    assert!(
+        errors[2] < 0.6 * errors[0],
+        "M=10 rollout MSE {} not clearly below M=1's {}",
+        errors[2],
+        errors[0]
+    );
 }
 
 /// Two regimes that differ only in the hidden damage flag: the action pushes the state one way
@@ -196,7 +245,9 @@ fn regimes_replay(seed: u64) -> ReplayBuffer {
         for _ in 0..50 {
             let a: f32 = rng.gen_range(-1.0..1.0);
             let next = [0.8 * s[0] + if healthy { a } else { -a }];
-            replay.push(episode, &s, &[a], &next, &[if healthy { 1.0 } else { 0.0 }]).unwrap();
+            replay
+                .push(episode, &s, &[a], &next, &[if healthy { 1.0 } else { 0.0 }])
+                .unwrap();
             s = next;
         }
     }
@@ -208,18 +259,31 @@ fn the_damage_vector_lets_one_model_fit_two_regimes() {
     let replay = regimes_replay(4);
     let mut mse = Vec::new();
     for use_damage in [true, false] {
-        let mut model = DynamicsModel::new(small_config(2, 1, use_damage, 25), StateLayout::plain(1, 1, 1)).unwrap();
+        let mut model = DynamicsModel::new(
+            small_config(2, 1, use_damage, 25),
+            StateLayout::plain(1, 1, 1),
+        )
+        .unwrap();
         let report = fit(&mut model, &replay).unwrap();
         mse.push(report.validation_mse.unwrap());
     }
-    eprintln!("validation MSE with damage vector {:.5}, without {:.5}", mse[0], mse[1]);
-    assert!(mse[0] < 0.05 * mse[1], "validation MSE with damage vector {} vs without {}", mse[0], mse[1]);
+    eprintln!(
+        "validation MSE with damage vector {:.5}, without {:.5}",
+        mse[0], mse[1]
+    );
+    assert!(
+        mse[0] < 0.05 * mse[1],
+        "validation MSE with damage vector {} vs without {}",
+        mse[0],
+        mse[1]
+    );
 }
 
 #[test]
 fn save_load_is_bit_identical_and_fast_path_matches_burn() {
     let replay = NoisyLinear::record(6, 60, 2);
-    let mut model = DynamicsModel::new(small_config(2, 2, false, 2), StateLayout::plain(2, 1, 0)).unwrap();
+    let mut model =
+        DynamicsModel::new(small_config(2, 2, false, 2), StateLayout::plain(2, 1, 0)).unwrap();
     fit(&mut model, &replay).unwrap();
 
     let dir = tempfile::tempdir().unwrap();
@@ -229,87 +293,167 @@ fn save_load_is_bit_identical_and_fast_path_matches_burn() {
 
     let rows = 50;
     let mut rng = ChaCha8Rng::seed_from_u64(3);
-    let states: Vec<f32> = (0..2 * rows * 2).map(|_| rng.gen_range(-1.0..1.0)).collect();
+    let states: Vec<f32> = (0..2 * rows * 2)
+        .map(|_| rng.gen_range(-1.0..1.0))
+        .collect();
     let actions: Vec<f32> = (0..2 * rows).map(|_| rng.gen_range(-1.0..1.0)).collect();
     let a = model.predict(&states, &[], &actions, rows).unwrap();
     let b = loaded.predict(&states, &[], &actions, rows).unwrap();
     assert_eq!(a, b, "a reloaded model must predict bit for bit the same");
-    let fast_a = FastEnsemble::from_model(&model).predict(&states, &[], &actions, rows).unwrap();
-    let fast_b = FastEnsemble::from_model(&loaded).predict(&states, &[], &actions, rows).unwrap();
+    let fast_a = FastEnsemble::from_model(&model)
+        .predict(&states, &[], &actions, rows)
+        .unwrap();
+    let fast_b = FastEnsemble::from_model(&loaded)
+        .predict(&states, &[], &actions, rows)
+        .unwrap();
     assert_eq!(fast_a, fast_b);
     for (x, y) in a.mean_next.iter().zip(&fast_a.mean_next) {
-        assert!((x - y).abs() < 1e-4 * x.abs().max(1.0), "fast mean {y} vs burn {x}");
+        assert!(
+            (x - y).abs() < 1e-4 * x.abs().max(1.0),
+            "fast mean {y} vs burn {x}"
+        );
     }
-    for (x, y) in a.variance.unwrap().iter().zip(fast_a.variance.as_ref().unwrap()) {
-        assert!((x - y).abs() < 1e-3 * x.abs().max(1e-6), "fast variance {y} vs burn {x}");
+    for (x, y) in a
+        .variance
+        .unwrap()
+        .iter()
+        .zip(fast_a.variance.as_ref().unwrap())
+    {
+        assert!(
+            (x - y).abs() < 1e-3 * x.abs().max(1e-6),
+            "fast variance {y} vs burn {x}"
+        );
     }
 }
 
 #[test]
 fn fast_path_matches_burn_on_the_quadruped_shape() {
     // The paper's network on the quadruped's layout, untrained but with non-trivial normalisers.
-    let config = ModelConfig { ensemble_size: 5, ..ModelConfig::default() };
+    let config = ModelConfig {
+        ensemble_size: 5,
+        ..ModelConfig::default()
+    };
     let mut model = DynamicsModel::new(config, StateLayout::quadruped()).unwrap();
     let mut rng = ChaCha8Rng::seed_from_u64(8);
     let width = model.input_dim();
-    model.input_norm = Normalizer { mean: (0..width).map(|_| rng.gen_range(-0.5..0.5)).collect(), std: (0..width).map(|_| rng.gen_range(0.5..2.0)).collect() };
-    model.target_norm = Normalizer { mean: (0..26).map(|_| rng.gen_range(-0.1..0.1)).collect(), std: (0..26).map(|_| rng.gen_range(0.01..1.0)).collect() };
+    model.input_norm = Normalizer {
+        mean: (0..width).map(|_| rng.gen_range(-0.5..0.5)).collect(),
+        std: (0..width).map(|_| rng.gen_range(0.5..2.0)).collect(),
+    };
+    model.target_norm = Normalizer {
+        mean: (0..26).map(|_| rng.gen_range(-0.1..0.1)).collect(),
+        std: (0..26).map(|_| rng.gen_range(0.01..1.0)).collect(),
+    };
     let rows = 230; // not a multiple of the block size
     let total = 5 * rows;
     let mut states: Vec<f32> = (0..total * 26).map(|_| rng.gen_range(-1.0..1.0)).collect();
     for s in states.chunks_exact_mut(26) {
         model.layout.renormalise(s);
     }
-    let contexts: Vec<f32> = (0..total * 8).map(|_| if rng.gen_bool(0.8) { 1.0 } else { 0.0 }).collect();
+    let contexts: Vec<f32> = (0..total * 8)
+        .map(|_| if rng.gen_bool(0.8) { 1.0 } else { 0.0 })
+        .collect();
     let actions: Vec<f32> = (0..total * 8).map(|_| rng.gen_range(-1.0..1.0)).collect();
     let reference = model.predict(&states, &contexts, &actions, rows).unwrap();
-    let fast = FastEnsemble::from_model(&model).predict(&states, &contexts, &actions, rows).unwrap();
-    let worst = reference.mean_next.iter().zip(&fast.mean_next).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
+    let fast = FastEnsemble::from_model(&model)
+        .predict(&states, &contexts, &actions, rows)
+        .unwrap();
+    let worst = reference
+        .mean_next
+        .iter()
+        .zip(&fast.mean_next)
+        .map(|(a, b)| (a - b).abs())
+        .fold(0.0f32, f32::max);
     assert!(worst < 1e-4, "largest mean difference {worst}");
-    let worst_var = reference.variance.unwrap().iter().zip(fast.variance.unwrap()).map(|(a, b)| ((a - b) / a).abs()).fold(0.0f32, f32::max);
-    assert!(worst_var < 1e-3, "largest relative variance difference {worst_var}");
+    let worst_var = reference
+        .variance
+        .unwrap()
+        .iter()
+        .zip(fast.variance.unwrap())
+        .map(|(a, b)| ((a - b) / a).abs())
+        .fold(0.0f32, f32::max);
+    assert!(
+        worst_var < 1e-3,
+        "largest relative variance difference {worst_var}"
+    );
 }
 
 #[test]
 fn bad_input_is_a_clear_error() {
-    let model = DynamicsModel::new(small_config(2, 1, true, 1), StateLayout::plain(2, 1, 1)).unwrap();
-    let err = model.predict(&[0.0; 3], &[1.0; 2], &[0.0; 2], 1).unwrap_err();
-    assert!(matches!(err, ModelError::Dimension { what: "states", got: 3, expected: 4 }), "{err}");
-    let err = model.predict(&[0.0, f32::NAN, 0.0, 0.0], &[1.0; 2], &[0.0; 2], 1).unwrap_err();
+    let model =
+        DynamicsModel::new(small_config(2, 1, true, 1), StateLayout::plain(2, 1, 1)).unwrap();
+    let err = model
+        .predict(&[0.0; 3], &[1.0; 2], &[0.0; 2], 1)
+        .unwrap_err();
+    assert!(
+        matches!(
+            err,
+            ModelError::Dimension {
+                what: "states",
+                got: 3,
+                expected: 4
+            }
+        ),
+        "{err}"
+    );
+    let err = model
+        .predict(&[0.0, f32::NAN, 0.0, 0.0], &[1.0; 2], &[0.0; 2], 1)
+        .unwrap_err();
     assert!(matches!(err, ModelError::NotFinite { .. }), "{err}");
 
     // Training data with NaN is refused at the door, naming the field.
     let mut replay = ReplayBuffer::new(2, 1, 1);
-    let err = replay.push(0, &[0.0, 0.0], &[0.0], &[f32::NAN, 0.0], &[1.0]).unwrap_err();
+    let err = replay
+        .push(0, &[0.0, 0.0], &[0.0], &[f32::NAN, 0.0], &[1.0])
+        .unwrap_err();
     assert!(err.to_string().contains("next state"), "{err}");
     // Too little data is an error, not a panic.
-    replay.push(0, &[0.0, 0.0], &[0.0], &[0.1, 0.0], &[1.0]).unwrap();
+    replay
+        .push(0, &[0.0, 0.0], &[0.0], &[0.1, 0.0], &[1.0])
+        .unwrap();
     let mut model = model;
-    assert!(matches!(fit(&mut model, &replay), Err(ModelError::NotEnoughData { .. })));
+    assert!(matches!(
+        fit(&mut model, &replay),
+        Err(ModelError::NotEnoughData { .. })
+    ));
     // A replay of another shape is refused.
     let other = NoisyLinear::record(2, 10, 0);
-    assert!(matches!(fit(&mut model, &other), Err(ModelError::Dimension { .. })));
+    assert!(matches!(
+        fit(&mut model, &other),
+        Err(ModelError::Dimension { .. })
+    ));
 
     // Invalid configs name the key.
-    let bad = ModelConfig { weight_decay: vec![0.0], ..ModelConfig::default() };
+    let bad = ModelConfig {
+        weight_decay: vec![0.0],
+        ..ModelConfig::default()
+    };
     let err = DynamicsModel::new(bad, StateLayout::quadruped()).unwrap_err();
     assert!(err.to_string().contains("weight_decay"), "{err}");
 }
 
 #[test]
 fn mismatched_or_corrupt_checkpoints_are_clear_errors() {
-    let model = DynamicsModel::new(small_config(2, 1, false, 1), StateLayout::plain(2, 1, 0)).unwrap();
+    let model =
+        DynamicsModel::new(small_config(2, 1, false, 1), StateLayout::plain(2, 1, 0)).unwrap();
     let bytes = checkpoint::to_bytes(&model).unwrap();
     // Claim a wider network than the tensors hold.
-    let at = bytes.windows(7).position(|w| w == b"[64,64]").expect("the config is in the header");
+    let at = bytes
+        .windows(7)
+        .position(|w| w == b"[64,64]")
+        .expect("the config is in the header");
     let mut tampered = bytes.clone();
     tampered[at + 5] = b'5';
     let err = checkpoint::from_bytes(&tampered).err().unwrap();
     assert!(err.to_string().contains("shape"), "{err}");
-    let err = checkpoint::from_bytes(b"not a checkpoint at all").err().unwrap();
+    let err = checkpoint::from_bytes(b"not a checkpoint at all")
+        .err()
+        .unwrap();
     assert!(err.to_string().contains("safetensors"), "{err}");
     let dir = tempfile::tempdir().unwrap();
-    let err = checkpoint::load(&dir.path().join("missing.safetensors")).err().unwrap();
+    let err = checkpoint::load(&dir.path().join("missing.safetensors"))
+        .err()
+        .unwrap();
     assert!(err.to_string().contains("missing.safetensors"), "{err}");
 }
 
@@ -317,9 +461,15 @@ fn mismatched_or_corrupt_checkpoints_are_clear_errors() {
 fn training_is_deterministic_for_a_seed() {
     let replay = NoisyLinear::record(5, 60, 6);
     let run = || {
-        let mut model = DynamicsModel::new(small_config(2, 2, false, 2), StateLayout::plain(2, 1, 0)).unwrap();
+        let mut model =
+            DynamicsModel::new(small_config(2, 2, false, 2), StateLayout::plain(2, 1, 0)).unwrap();
         let report = fit(&mut model, &replay).unwrap();
-        let weights: Vec<Vec<f32>> = model.net.weights.iter().map(|w| ensemble::tensor_values(&w.val()).0).collect();
+        let weights: Vec<Vec<f32>> = model
+            .net
+            .weights
+            .iter()
+            .map(|w| ensemble::tensor_values(&w.val()).0)
+            .collect();
         (weights, report.train_loss, model.target_norm)
     };
     let (a, loss_a, norm_a) = run();

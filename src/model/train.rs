@@ -63,12 +63,22 @@ pub(crate) struct EarlyStopping<T> {
 
 impl<T> EarlyStopping<T> {
     pub(crate) fn new(patience: usize) -> Self {
-        Self { best: None, best_epoch: 0, since_best: 0, patience }
+        Self {
+            best: None,
+            best_epoch: 0,
+            since_best: 0,
+            patience,
+        }
     }
 
     /// Records an epoch's score (lower is better); `weights` is called only for a new best.
     /// Returns true when training should stop.
-    pub(crate) fn should_stop(&mut self, epoch: usize, score: f64, weights: impl FnOnce() -> T) -> bool {
+    pub(crate) fn should_stop(
+        &mut self,
+        epoch: usize,
+        score: f64,
+        weights: impl FnOnce() -> T,
+    ) -> bool {
         if self.best.as_ref().is_none_or(|(b, _)| score < *b) {
             self.best = Some((score, weights()));
             self.best_epoch = epoch;
@@ -109,8 +119,15 @@ struct WindowBatch {
 }
 
 impl LossContext {
-    fn new(layout: &StateLayout, input_norm: &Normalizer, target_norm: &Normalizer, device: &Device) -> Self {
-        let row = |v: &[f32]| Tensor::<3>::from_data(TensorData::new(v.to_vec(), [1, 1, v.len()]), device);
+    fn new(
+        layout: &StateLayout,
+        input_norm: &Normalizer,
+        target_norm: &Normalizer,
+        device: &Device,
+    ) -> Self {
+        let row = |v: &[f32]| {
+            Tensor::<3>::from_data(TensorData::new(v.to_vec(), [1, 1, v.len()]), device)
+        };
         let kept: Vec<i64> = layout.kept_inputs().iter().map(|&i| i as i64).collect();
         let n = kept.len();
         Self {
@@ -125,7 +142,9 @@ impl LossContext {
     }
 
     fn renormalise(&self, state: Tensor<3>) -> Tensor<3> {
-        let Some(q) = self.quaternion else { return state };
+        let Some(q) = self.quaternion else {
+            return state;
+        };
         let quat = state.clone().narrow(2, q, 4);
         let norm = quat.clone().square().sum_dim(2).sqrt() + 1e-8;
         let mut parts = Vec::new();
@@ -141,7 +160,11 @@ impl LossContext {
 
     /// Mean over steps of per-step (mean over rows and dims, summed over members) loss; returns the
     /// total and, for reporting, the first step's squared error and log-variance terms.
-    fn rollout_loss(&self, net: &EnsembleNet, batch: &WindowBatch) -> (Tensor<1>, Tensor<1>, Option<Tensor<1>>) {
+    fn rollout_loss(
+        &self,
+        net: &EnsembleNet,
+        batch: &WindowBatch,
+    ) -> (Tensor<1>, Tensor<1>, Option<Tensor<1>>) {
         let members = net.members() as f64;
         let steps = batch.actions.len();
         let mut predicted = batch.states[0].clone();
@@ -156,7 +179,9 @@ impl LossContext {
             features.push(batch.actions[i].clone());
             let x = (Tensor::cat(features, 2) - self.input_mean.clone()) / self.input_std.clone();
             let (mean, logvar) = net.forward(x);
-            let target = (batch.states[i + 1].clone() - predicted.clone() - self.target_mean.clone()) / self.target_std.clone();
+            let target =
+                (batch.states[i + 1].clone() - predicted.clone() - self.target_mean.clone())
+                    / self.target_std.clone();
             let squared = (target - mean.clone()).square();
             let step_loss = match &logvar {
                 Some(lv) => (squared.clone() * lv.clone().neg().exp() + lv.clone()).mean(),
@@ -171,7 +196,8 @@ impl LossContext {
                 Some(t) => t + step_loss,
                 None => step_loss,
             });
-            predicted = self.renormalise(predicted + mean * self.target_std.clone() + self.target_mean.clone());
+            predicted = self
+                .renormalise(predicted + mean * self.target_std.clone() + self.target_mean.clone());
         }
         let total = total.expect("at least one step").div_scalar(steps as f64);
         (total, first_sq.expect("at least one step"), first_lv)
@@ -179,7 +205,13 @@ impl LossContext {
 }
 
 /// Gathers windows into tensors. `picks[b]` lists the windows member b trains on in this batch.
-fn gather(replay: &ReplayBuffer, picks: &[&[WindowStart]], steps: usize, use_context: bool, device: &Device) -> WindowBatch {
+fn gather(
+    replay: &ReplayBuffer,
+    picks: &[&[WindowStart]],
+    steps: usize,
+    use_context: bool,
+    device: &Device,
+) -> WindowBatch {
     let b = picks.len();
     let n = picks[0].len();
     let (s, a, c) = (replay.state_dim, replay.action_dim, replay.context_dim);
@@ -199,7 +231,9 @@ fn gather(replay: &ReplayBuffer, picks: &[&[WindowStart]], steps: usize, use_con
             }
         }
     }
-    let tensor = |v: Vec<f32>, width: usize| Tensor::<3>::from_data(TensorData::new(v, [b, n, width]), device);
+    let tensor = |v: Vec<f32>, width: usize| {
+        Tensor::<3>::from_data(TensorData::new(v, [b, n, width]), device)
+    };
     WindowBatch {
         states: states.into_iter().map(|v| tensor(v, s)).collect(),
         actions: actions.into_iter().map(|v| tensor(v, a)).collect(),
@@ -215,7 +249,11 @@ fn fit_normalizers(model: &DynamicsModel, replay: &ReplayBuffer) -> (Normalizer,
 
 /// Normalisers over every recorded transition for a model of `layout` that sees the context or
 /// not: inputs (kept state, damage if used, action) and one-step state changes.
-pub(crate) fn fit_input_target_normalizers(layout: &StateLayout, use_context: bool, replay: &ReplayBuffer) -> (Normalizer, Normalizer) {
+pub(crate) fn fit_input_target_normalizers(
+    layout: &StateLayout,
+    use_context: bool,
+    replay: &ReplayBuffer,
+) -> (Normalizer, Normalizer) {
     let kept = layout.kept_inputs();
     let width = layout.input_dim(use_context);
     let mut inputs = Vec::with_capacity(replay.len() * width);
@@ -231,25 +269,47 @@ pub(crate) fn fit_input_target_normalizers(layout: &StateLayout, use_context: bo
             deltas.extend(next.iter().zip(state).map(|(n, s)| n - s));
         }
     }
-    (Normalizer::fit(&inputs, width), Normalizer::fit(&deltas, layout.state_dim))
+    (
+        Normalizer::fit(&inputs, width),
+        Normalizer::fit(&deltas, layout.state_dim),
+    )
 }
 
 /// Appends the normalised model inputs (to `out.0`) and targets (to `out.1`) of the transitions
 /// `steps` of a segment, for a model without the context (GrBAL, ReBAL).
-pub(crate) fn normalised_rows(layout: &StateLayout, norms: (&Normalizer, &Normalizer), replay: &ReplayBuffer, segment: usize, steps: std::ops::Range<usize>, out: &mut (Vec<f32>, Vec<f32>)) {
+pub(crate) fn normalised_rows(
+    layout: &StateLayout,
+    norms: (&Normalizer, &Normalizer),
+    replay: &ReplayBuffer,
+    segment: usize,
+    steps: std::ops::Range<usize>,
+    out: &mut (Vec<f32>, Vec<f32>),
+) {
     let kept = layout.kept_inputs();
     let mut row = vec![0.0; layout.input_dim(false)];
     let (x, y) = out;
     for i in steps {
         let (state, next) = (replay.state(segment, i), replay.state(segment, i + 1));
         layout.write_input(&kept, state, None, replay.action(segment, i), &mut row);
-        x.extend(row.iter().zip(&norms.0.mean).zip(&norms.0.std).map(|((v, m), s)| (v - m) / s));
-        y.extend((0..layout.state_dim).map(|j| (next[j] - state[j] - norms.1.mean[j]) / norms.1.std[j]));
+        x.extend(
+            row.iter()
+                .zip(&norms.0.mean)
+                .zip(&norms.0.std)
+                .map(|((v, m), s)| (v - m) / s),
+        );
+        y.extend(
+            (0..layout.state_dim).map(|j| (next[j] - state[j] - norms.1.mean[j]) / norms.1.std[j]),
+        );
     }
 }
 
 /// Splits M-step windows into training and validation by whole chunks of `CHUNK_STEPS`.
-pub(crate) fn split_windows(windows: Vec<WindowStart>, steps: usize, fraction: f64, rng: &mut ChaCha8Rng) -> (Vec<WindowStart>, Vec<WindowStart>) {
+pub(crate) fn split_windows(
+    windows: Vec<WindowStart>,
+    steps: usize,
+    fraction: f64,
+    rng: &mut ChaCha8Rng,
+) -> (Vec<WindowStart>, Vec<WindowStart>) {
     let chunk_of = |w: &WindowStart| (w.segment, w.step / CHUNK_STEPS);
     let mut chunks: Vec<(usize, usize)> = windows.iter().map(chunk_of).collect();
     chunks.dedup();
@@ -258,7 +318,10 @@ pub(crate) fn split_windows(windows: Vec<WindowStart>, steps: usize, fraction: f
         return (windows, Vec::new());
     }
     chunks.shuffle(rng);
-    let held_out: std::collections::HashSet<_> = chunks[..validation_chunks.min(chunks.len() - 1)].iter().copied().collect();
+    let held_out: std::collections::HashSet<_> = chunks[..validation_chunks.min(chunks.len() - 1)]
+        .iter()
+        .copied()
+        .collect();
     let mut train = Vec::new();
     let mut validation = Vec::new();
     for w in windows {
@@ -277,7 +340,14 @@ pub(crate) fn split_windows(windows: Vec<WindowStart>, steps: usize, fraction: f
 }
 
 /// Validation objective (mean over members) of `net` over `windows`, each member seeing every window.
-fn evaluate(net: &EnsembleNet, ctx: &LossContext, replay: &ReplayBuffer, windows: &[WindowStart], steps: usize, use_context: bool) -> (f64, f64, Option<f64>) {
+fn evaluate(
+    net: &EnsembleNet,
+    ctx: &LossContext,
+    replay: &ReplayBuffer,
+    windows: &[WindowStart],
+    steps: usize,
+    use_context: bool,
+) -> (f64, f64, Option<f64>) {
     let device = cpu_device();
     let members = net.members();
     let (mut loss_sum, mut sq_sum, mut lv_sum, mut count) = (0.0, 0.0, 0.0, 0.0);
@@ -298,7 +368,10 @@ fn evaluate(net: &EnsembleNet, ctx: &LossContext, replay: &ReplayBuffer, windows
 }
 
 pub(crate) fn scalar(t: &Tensor<1>) -> f64 {
-    t.to_data().convert::<f64>().try_to_vec::<f64>().expect("float scalar")[0]
+    t.to_data()
+        .convert::<f64>()
+        .try_to_vec::<f64>()
+        .expect("float scalar")[0]
 }
 
 /// One gradient step on the windows `picks[b]` for each member b; returns the updated network and
@@ -312,7 +385,13 @@ fn train_step(
     picks: &[&[WindowStart]],
     device: &Device,
 ) -> (EnsembleNet, f64) {
-    let batch = gather(replay, picks, config.future_steps, config.use_damage, device);
+    let batch = gather(
+        replay,
+        picks,
+        config.future_steps,
+        config.use_damage,
+        device,
+    );
     let (fit_loss, _, _) = ctx.rollout_loss(&net, &batch);
     let mut loss = fit_loss.clone() + net.weight_decay_loss(&config.weight_decay);
     if let Some(spread) = net.logvar_bound_spread() {
@@ -325,11 +404,19 @@ fn train_step(
 
 /// Gradient steps per second at the model's batch size and M (for `hobble bench model`): batches
 /// are gathered and stepped exactly as in `fit`.
-pub fn gradient_step_rate(model: &DynamicsModel, replay: &ReplayBuffer, steps: usize) -> Result<f64, ModelError> {
+pub fn gradient_step_rate(
+    model: &DynamicsModel,
+    replay: &ReplayBuffer,
+    steps: usize,
+) -> Result<f64, ModelError> {
     let config = model.config.clone();
     let windows = replay.windows(config.future_steps);
     if windows.len() < config.batch_size {
-        return Err(ModelError::NotEnoughData { windows: windows.len(), steps: config.future_steps, needed: config.batch_size });
+        return Err(ModelError::NotEnoughData {
+            windows: windows.len(),
+            steps: config.future_steps,
+            needed: config.batch_size,
+        });
     }
     let device = cpu_device().autodiff();
     let (input_norm, target_norm) = fit_normalizers(model, replay);
@@ -339,15 +426,32 @@ pub fn gradient_step_rate(model: &DynamicsModel, replay: &ReplayBuffer, steps: u
     let picks_for = |k: usize| -> Vec<&[WindowStart]> {
         (0..config.members())
             .map(|b| {
-                let start = ((k * config.members() + b) * config.batch_size) % (windows.len() - config.batch_size + 1);
+                let start = ((k * config.members() + b) * config.batch_size)
+                    % (windows.len() - config.batch_size + 1);
                 &windows[start..start + config.batch_size]
             })
             .collect()
     };
-    (net, _) = train_step(net, &mut optimizer, &ctx, &config, replay, &picks_for(0), &device);
+    (net, _) = train_step(
+        net,
+        &mut optimizer,
+        &ctx,
+        &config,
+        replay,
+        &picks_for(0),
+        &device,
+    );
     let began = Instant::now();
     for k in 1..=steps.max(1) {
-        (net, _) = train_step(net, &mut optimizer, &ctx, &config, replay, &picks_for(k), &device);
+        (net, _) = train_step(
+            net,
+            &mut optimizer,
+            &ctx,
+            &config,
+            replay,
+            &picks_for(k),
+            &device,
+        );
     }
     Ok(steps.max(1) as f64 / began.elapsed().as_secs_f64())
 }
@@ -361,28 +465,48 @@ pub fn fit(model: &mut DynamicsModel, replay: &ReplayBuffer) -> Result<TrainRepo
 /// Like [`fit`], but keeps the model's normalisers: for fine-tuning a trained model on a little
 /// new data (the model-server), where refitted statistics would shift every input the weights
 /// were trained on.
-pub fn fine_tune(model: &mut DynamicsModel, replay: &ReplayBuffer) -> Result<TrainReport, ModelError> {
+pub fn fine_tune(
+    model: &mut DynamicsModel,
+    replay: &ReplayBuffer,
+) -> Result<TrainReport, ModelError> {
     fit_with(model, replay, false)
 }
 
-fn fit_with(model: &mut DynamicsModel, replay: &ReplayBuffer, refit_normalizers: bool) -> Result<TrainReport, ModelError> {
+fn fit_with(
+    model: &mut DynamicsModel,
+    replay: &ReplayBuffer,
+    refit_normalizers: bool,
+) -> Result<TrainReport, ModelError> {
     let began = Instant::now();
     let config = model.config.clone();
     let layout = model.layout.clone();
     if (replay.state_dim, replay.action_dim) != (layout.state_dim, layout.action_dim)
         || (config.use_damage && replay.context_dim != layout.context_dim)
     {
-        return Err(ModelError::Dimension { what: "replay state/action/context", got: replay.state_dim, expected: layout.state_dim });
+        return Err(ModelError::Dimension {
+            what: "replay state/action/context",
+            got: replay.state_dim,
+            expected: layout.state_dim,
+        });
     }
     let steps = config.future_steps;
-    let mut rng = ChaCha8Rng::seed_from_u64(config.seed ^ (model.fits.wrapping_mul(0x9e37_79b9_7f4a_7c15)));
+    let mut rng =
+        ChaCha8Rng::seed_from_u64(config.seed ^ (model.fits.wrapping_mul(0x9e37_79b9_7f4a_7c15)));
     let windows = replay.windows(steps);
     let (train, validation) = split_windows(windows, steps, config.validation_fraction, &mut rng);
     if train.len() < 2 {
-        return Err(ModelError::NotEnoughData { windows: train.len(), steps, needed: 2 });
+        return Err(ModelError::NotEnoughData {
+            windows: train.len(),
+            steps,
+            needed: 2,
+        });
     }
 
-    let (input_norm, target_norm) = if refit_normalizers { fit_normalizers(model, replay) } else { (model.input_norm.clone(), model.target_norm.clone()) };
+    let (input_norm, target_norm) = if refit_normalizers {
+        fit_normalizers(model, replay)
+    } else {
+        (model.input_norm.clone(), model.target_norm.clone())
+    };
     let train_device = cpu_device().autodiff();
     let ctx = LossContext::new(&layout, &input_norm, &target_norm, &train_device);
     let eval_ctx = LossContext::new(&layout, &input_norm, &target_norm, &cpu_device());
@@ -392,7 +516,9 @@ fn fit_with(model: &mut DynamicsModel, replay: &ReplayBuffer, refit_normalizers:
     let bootstraps: Vec<Vec<WindowStart>> = (0..members)
         .map(|_| {
             if config.probabilistic() {
-                (0..train.len()).map(|_| train[rng.gen_range(0..train.len())]).collect()
+                (0..train.len())
+                    .map(|_| train[rng.gen_range(0..train.len())])
+                    .collect()
             } else {
                 train.clone()
             }
@@ -425,9 +551,19 @@ fn fit_with(model: &mut DynamicsModel, replay: &ReplayBuffer, refit_normalizers:
             let end = (start + batch_size).min(train.len());
             let picks: Vec<&[WindowStart]> = orders.iter().map(|o| &o[start..end]).collect();
             let value;
-            (net, value) = train_step(net, &mut optimizer, &ctx, &config, replay, &picks, &train_device);
+            (net, value) = train_step(
+                net,
+                &mut optimizer,
+                &ctx,
+                &config,
+                replay,
+                &picks,
+                &train_device,
+            );
             if !value.is_finite() {
-                return Err(ModelError::Diverged(format!("loss became {value} in epoch {epoch}")));
+                return Err(ModelError::Diverged(format!(
+                    "loss became {value} in epoch {epoch}"
+                )));
             }
             epoch_loss += value;
             batches += 1;
@@ -438,7 +574,14 @@ fn fit_with(model: &mut DynamicsModel, replay: &ReplayBuffer, refit_normalizers:
         let score = if validation.is_empty() {
             epoch_loss / batches as f64
         } else {
-            let (loss, _, _) = evaluate(&net.valid(), &eval_ctx, replay, &validation, steps, config.use_damage);
+            let (loss, _, _) = evaluate(
+                &net.valid(),
+                &eval_ctx,
+                replay,
+                &validation,
+                steps,
+                config.use_damage,
+            );
             report.validation_loss.push(loss);
             loss
         };
@@ -455,7 +598,14 @@ fn fit_with(model: &mut DynamicsModel, replay: &ReplayBuffer, refit_normalizers:
         // One-step scores on the first transition of every validation window. For the Gaussian
         // model the objective is E[sq / var + log var] per dimension, so the NLL per dimension is
         // half of it plus 0.5 log 2 pi; for the deterministic model the variance is taken as 1.
-        let (loss, mse, _) = evaluate(&model.net, &eval_ctx, replay, &validation, 1, config.use_damage);
+        let (loss, mse, _) = evaluate(
+            &model.net,
+            &eval_ctx,
+            replay,
+            &validation,
+            1,
+            config.use_damage,
+        );
         report.validation_mse = Some(mse);
         report.validation_nll = Some(0.5 * (loss + (2.0 * std::f64::consts::PI).ln()));
     }

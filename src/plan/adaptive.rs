@@ -19,7 +19,12 @@ pub trait EpisodeModel: Send {
     /// A new episode starts: forget what the last one showed.
     fn reset(&mut self);
     /// A real transition of this episode: `state`, the executed `action`, the observed `next_state`.
-    fn observe(&mut self, state: &[f32], action: &[f32], next_state: &[f32]) -> Result<(), ModelError>;
+    fn observe(
+        &mut self,
+        state: &[f32],
+        action: &[f32],
+        next_state: &[f32],
+    ) -> Result<(), ModelError>;
     /// The model to plan the next step with, and the recurrent state every particle starts from
     /// (empty for a feed-forward model).
     fn current(&mut self) -> Result<(&dyn ParticleModel, &[f32]), ModelError>;
@@ -52,7 +57,12 @@ pub struct GrbalEpisode {
 
 impl GrbalEpisode {
     pub fn new(adapter: Arc<GrbalAdapter>, window: usize) -> Self {
-        Self { adapter, window, recent: VecDeque::with_capacity(window + 1), adapted: None }
+        Self {
+            adapter,
+            window,
+            recent: VecDeque::with_capacity(window + 1),
+            adapted: None,
+        }
     }
 }
 
@@ -62,8 +72,14 @@ impl EpisodeModel for GrbalEpisode {
         self.adapted = None;
     }
 
-    fn observe(&mut self, state: &[f32], action: &[f32], next_state: &[f32]) -> Result<(), ModelError> {
-        self.recent.push_back((state.to_vec(), action.to_vec(), next_state.to_vec()));
+    fn observe(
+        &mut self,
+        state: &[f32],
+        action: &[f32],
+        next_state: &[f32],
+    ) -> Result<(), ModelError> {
+        self.recent
+            .push_back((state.to_vec(), action.to_vec(), next_state.to_vec()));
         while self.recent.len() > self.window {
             self.recent.pop_front();
         }
@@ -79,7 +95,9 @@ impl EpisodeModel for GrbalEpisode {
                 actions.extend_from_slice(a);
                 next.extend_from_slice(n);
             }
-            let model = self.adapter.adapt(&states, &actions, &next, self.recent.len())?;
+            let model = self
+                .adapter
+                .adapt(&states, &actions, &next, self.recent.len())?;
             self.adapted = Some(EnsembleParticles::new(model));
         }
         Ok((self.adapted.as_ref().expect("adapted just above"), &[]))
@@ -121,7 +139,8 @@ impl ParticleModel for RecurrentParticles {
         next_latent: &mut [f32],
         _noise_seed: Option<u64>,
     ) -> Result<(), ModelError> {
-        self.0.step(states, latent, actions, rows_per_member, next, next_latent)
+        self.0
+            .step(states, latent, actions, rows_per_member, next, next_latent)
     }
 }
 
@@ -136,7 +155,11 @@ impl RebalEpisode {
     pub fn new(model: Arc<RecurrentParticles>) -> Self {
         let latent = vec![0.0; model.latent_dim()];
         let scratch = (vec![0.0; model.state_dim()], vec![0.0; model.latent_dim()]);
-        Self { model, latent, scratch }
+        Self {
+            model,
+            latent,
+            scratch,
+        }
     }
 
     pub fn latent(&self) -> &[f32] {
@@ -149,11 +172,21 @@ impl EpisodeModel for RebalEpisode {
         self.latent.iter_mut().for_each(|v| *v = 0.0);
     }
 
-    fn observe(&mut self, state: &[f32], action: &[f32], _next_state: &[f32]) -> Result<(), ModelError> {
+    fn observe(
+        &mut self,
+        state: &[f32],
+        action: &[f32],
+        _next_state: &[f32],
+    ) -> Result<(), ModelError> {
         let (next, next_latent) = &mut self.scratch;
-        self.model.0.step(state, &self.latent, action, 1, next, next_latent)?;
+        self.model
+            .0
+            .step(state, &self.latent, action, 1, next, next_latent)?;
         if let Some(index) = next_latent.iter().position(|v| !v.is_finite()) {
-            return Err(ModelError::NotFinite { what: "recurrent state", index });
+            return Err(ModelError::NotFinite {
+                what: "recurrent state",
+                index,
+            });
         }
         std::mem::swap(&mut self.latent, next_latent);
         Ok(())

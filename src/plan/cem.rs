@@ -146,22 +146,40 @@ impl PlannerConfig {
     /// Sized so that one replan fits in a 0.04 s control period on this repository's 2-core
     /// reference machine with the paper's 5 x 4x200 ensemble (see BENCHMARKS.md for the numbers).
     pub fn realtime_cpu() -> Self {
-        Self { horizon: 10, candidates: 100, particles: 5, iterations: 2, ..Self::paper() }
+        Self {
+            horizon: 10,
+            candidates: 100,
+            particles: 5,
+            iterations: 2,
+            ..Self::paper()
+        }
     }
 
     /// The services' walking recipe: residuals around the trot, a 0.6 s horizon, sized like
     /// `realtime-cpu` to plan inside the 40 ms control period on 2 cores (BENCHMARKS.md).
     pub fn walking() -> Self {
-        Self { horizon: 15, candidates: 100, particles: 5, iterations: 2, initial_std: 0.15, prior: ActionPrior::Trot, ..Self::paper() }
+        Self {
+            horizon: 15,
+            candidates: 100,
+            particles: 5,
+            iterations: 2,
+            initial_std: 0.15,
+            prior: ActionPrior::Trot,
+            ..Self::paper()
+        }
     }
 
     /// `walking` with the trot's per-joint scale and offset searched too (`modulated-trot`), at
     /// the same model budget.
     pub fn walking_modulated() -> Self {
-        Self { prior: ActionPrior::ModulatedTrot, ..Self::walking() }
+        Self {
+            prior: ActionPrior::ModulatedTrot,
+            ..Self::walking()
+        }
     }
 
-    pub const PRESETS: [&'static str; 4] = ["paper", "realtime-cpu", "walking", "walking-modulated"];
+    pub const PRESETS: [&'static str; 4] =
+        ["paper", "realtime-cpu", "walking", "walking-modulated"];
 
     pub fn preset(name: &str) -> Option<Self> {
         match name {
@@ -177,14 +195,21 @@ impl PlannerConfig {
     pub fn resolve(preset: Option<&str>, overrides: Option<&toml::Table>) -> Result<Self, String> {
         let mut planner = match preset {
             None => Self::paper(),
-            Some(name) => Self::preset(name).ok_or_else(|| format!("`planner_preset`: unknown preset `{name}` ({})", Self::PRESETS.join(", ")))?,
+            Some(name) => Self::preset(name).ok_or_else(|| {
+                format!(
+                    "`planner_preset`: unknown preset `{name}` ({})",
+                    Self::PRESETS.join(", ")
+                )
+            })?,
         };
         if let Some(overrides) = overrides {
             let mut table = toml::Table::try_from(&planner).map_err(|e| e.to_string())?;
             for (key, value) in overrides {
                 table.insert(key.clone(), value.clone());
             }
-            planner = table.try_into().map_err(|e: toml::de::Error| format!("`planner`: {}", e.message()))?;
+            planner = table
+                .try_into()
+                .map_err(|e: toml::de::Error| format!("`planner`: {}", e.message()))?;
         }
         Ok(planner)
     }
@@ -200,13 +225,21 @@ impl PlannerConfig {
 
     /// Checks the config against an ensemble of `members`; the error names the key.
     pub fn validate(&self, members: usize) -> Result<(), String> {
-        for (key, value) in [("horizon", self.horizon), ("candidates", self.candidates), ("particles", self.particles), ("iterations", self.iterations)] {
+        for (key, value) in [
+            ("horizon", self.horizon),
+            ("candidates", self.candidates),
+            ("particles", self.particles),
+            ("iterations", self.iterations),
+        ] {
             if value == 0 {
                 return Err(format!("`{key}` must be at least 1"));
             }
         }
         if members == 0 || !self.particles.is_multiple_of(members) {
-            return Err(format!("`particles` ({}) must be a multiple of the ensemble size ({members})", self.particles));
+            return Err(format!(
+                "`particles` ({}) must be a multiple of the ensemble size ({members})",
+                self.particles
+            ));
         }
         if !(self.elite_fraction > 0.0 && self.elite_fraction <= 1.0) {
             return Err("`elite_fraction` must be in (0, 1]".into());
@@ -214,7 +247,11 @@ impl PlannerConfig {
         if !(0.0..1.0).contains(&self.alpha) {
             return Err("`alpha` must be in [0, 1)".into());
         }
-        if !(self.initial_std.is_finite() && self.initial_std > 0.0 && self.min_std.is_finite() && self.min_std >= 0.0) {
+        if !(self.initial_std.is_finite()
+            && self.initial_std > 0.0
+            && self.min_std.is_finite()
+            && self.min_std >= 0.0)
+        {
             return Err("`initial_std` must be positive and `min_std` non-negative".into());
         }
         if !(self.residual_cost.is_finite() && self.residual_cost >= 0.0) {
@@ -276,11 +313,28 @@ pub struct CemPlanner {
 }
 
 impl CemPlanner {
-    pub fn new(config: PlannerConfig, action_dim: usize, members: usize) -> Result<Self, PlanError> {
+    pub fn new(
+        config: PlannerConfig,
+        action_dim: usize,
+        members: usize,
+    ) -> Result<Self, PlanError> {
         config.validate(members).map_err(PlanError::Config)?;
         let rng = ChaCha8Rng::seed_from_u64(config.seed);
-        let gait = vec![0.0; if config.prior == ActionPrior::ModulatedTrot { 2 * action_dim } else { 0 }];
-        Ok(Self { mean: vec![0.0; config.horizon * action_dim], gait, config, action_dim, rng })
+        let gait = vec![
+            0.0;
+            if config.prior == ActionPrior::ModulatedTrot {
+                2 * action_dim
+            } else {
+                0
+            }
+        ];
+        Ok(Self {
+            mean: vec![0.0; config.horizon * action_dim],
+            gait,
+            config,
+            action_dim,
+            rng,
+        })
     }
 
     pub fn config(&self) -> &PlannerConfig {
@@ -315,13 +369,26 @@ impl CemPlanner {
     }
 
     /// Plans from `state` with the damage vector `context`, for a feed-forward model.
-    pub fn plan(&mut self, model: &dyn ParticleModel, reward: &dyn Reward, state: &[f32], context: &[f32]) -> Result<Plan, PlanError> {
+    pub fn plan(
+        &mut self,
+        model: &dyn ParticleModel,
+        reward: &dyn Reward,
+        state: &[f32],
+        context: &[f32],
+    ) -> Result<Plan, PlanError> {
         self.plan_from(model, reward, state, &[], context)
     }
 
     /// Plans from `state` with the damage vector `context`; every particle starts from the
     /// recurrent state `latent` (length `model.latent_dim()`, empty for a feed-forward model).
-    pub fn plan_from(&mut self, model: &dyn ParticleModel, reward: &dyn Reward, state: &[f32], latent: &[f32], context: &[f32]) -> Result<Plan, PlanError> {
+    pub fn plan_from(
+        &mut self,
+        model: &dyn ParticleModel,
+        reward: &dyn Reward,
+        state: &[f32],
+        latent: &[f32],
+        context: &[f32],
+    ) -> Result<Plan, PlanError> {
         self.plan_around(model, reward, state, latent, context, &[])
     }
 
@@ -330,22 +397,40 @@ impl CemPlanner {
     /// the sampling distribution live in residual space; the actions the model sees, and those the
     /// plan returns, are `clamp(prior + residual, -1, 1)`.
     #[allow(clippy::too_many_arguments)]
-    pub fn plan_around(&mut self, model: &dyn ParticleModel, reward: &dyn Reward, state: &[f32], latent: &[f32], context: &[f32], prior: &[f32]) -> Result<Plan, PlanError> {
+    pub fn plan_around(
+        &mut self,
+        model: &dyn ParticleModel,
+        reward: &dyn Reward,
+        state: &[f32],
+        latent: &[f32],
+        context: &[f32],
+        prior: &[f32],
+    ) -> Result<Plan, PlanError> {
         let began = Instant::now();
         let cfg = self.config.clone();
         cfg.validate(model.members()).map_err(PlanError::Config)?;
         let (s_dim, a_dim, l_dim) = (model.state_dim(), self.action_dim, model.latent_dim());
         if state.len() != s_dim {
-            return Err(PlanError::StateDimension { got: state.len(), expected: s_dim });
+            return Err(PlanError::StateDimension {
+                got: state.len(),
+                expected: s_dim,
+            });
         }
         if let Some(i) = state.iter().position(|v| !v.is_finite()) {
             return Err(PlanError::StateNotFinite(i));
         }
         if latent.len() != l_dim {
-            return Err(PlanError::Model(ModelError::Dimension { what: "recurrent state", got: latent.len(), expected: l_dim }));
+            return Err(PlanError::Model(ModelError::Dimension {
+                what: "recurrent state",
+                got: latent.len(),
+                expected: l_dim,
+            }));
         }
         if !prior.is_empty() && prior.len() != cfg.horizon * self.action_dim {
-            return Err(PlanError::PriorLength { got: prior.len(), expected: cfg.horizon * self.action_dim });
+            return Err(PlanError::PriorLength {
+                got: prior.len(),
+                expected: cfg.horizon * self.action_dim,
+            });
         }
         if !cfg.warm_start {
             self.reset();
@@ -355,7 +440,8 @@ impl CemPlanner {
         let prior_at = |j: usize| prior.get(j).copied().unwrap_or(0.0);
         // Without noise, TS-inf particles bound to one member follow the same path: one of them
         // stands for all (the score, a mean over particles, is unchanged).
-        let identical = cfg.propagation == Propagation::TsInf && !(cfg.sample_noise && model.stochastic());
+        let identical =
+            cfg.propagation == Propagation::TsInf && !(cfg.sample_noise && model.stochastic());
         let p = if identical { b } else { cfg.particles };
         let per_member = n * p / b;
         let rows = n * p;
@@ -364,7 +450,10 @@ impl CemPlanner {
         let g = self.gait.len();
         let dim = g + seq_len;
         let mut mean = [self.gait.as_slice(), self.mean.as_slice()].concat();
-        let mut var: Vec<f32> = (0..dim).map(|j| if j < g { cfg.gait_std } else { cfg.initial_std }).map(|sd| (sd * sd) as f32).collect();
+        let mut var: Vec<f32> = (0..dim)
+            .map(|j| if j < g { cfg.gait_std } else { cfg.initial_std })
+            .map(|sd| (sd * sd) as f32)
+            .collect();
         let bounds = |j: usize| match j {
             j if j < a_dim && j < g => (-GAIT_SCALE_BOUND, GAIT_SCALE_BOUND),
             j if j < g => (-GAIT_OFFSET_BOUND, GAIT_OFFSET_BOUND),
@@ -388,11 +477,25 @@ impl CemPlanner {
         // Row r holds a particle of candidate `candidate_of[r]`: member-major, then candidate, then slot.
         let slots = p / b;
         let candidate_of: Vec<usize> = (0..rows).map(|r| (r % per_member) / slots).collect();
-        let mut plan = Plan { action: Vec::new(), sequence: Vec::new(), iterations: 0, elite_scores: Vec::new(), best_score: f32::NEG_INFINITY, invalid_scores: 0, model_rows: 0, seconds: 0.0, gait_modulation: Vec::new() };
+        let mut plan = Plan {
+            action: Vec::new(),
+            sequence: Vec::new(),
+            iterations: 0,
+            elite_scores: Vec::new(),
+            best_score: f32::NEG_INFINITY,
+            invalid_scores: 0,
+            model_rows: 0,
+            seconds: 0.0,
+            gait_modulation: Vec::new(),
+        };
         let mut order: Vec<usize> = (0..n).collect();
         let mut permutation: Vec<usize> = (0..p).collect();
         // TS1: each candidate's permutation of its particle slots for the next step, back to back.
-        let mut draws: Vec<usize> = Vec::with_capacity(if cfg.propagation == Propagation::Ts1 { n * p } else { 0 });
+        let mut draws: Vec<usize> = Vec::with_capacity(if cfg.propagation == Propagation::Ts1 {
+            n * p
+        } else {
+            0
+        });
 
         for _ in 0..cfg.iterations {
             // Sample candidates from the truncated normal, variance capped by the bounds.
@@ -430,10 +533,24 @@ impl CemPlanner {
                     compose(step_prior, gait, &residuals[t * a_dim..(t + 1) * a_dim], a);
                 }
                 let seed = cfg.sample_noise.then(|| self.rng.gen::<u64>());
-                model.propagate(context, &states, &latents, &actions, per_member, &mut next, &mut next_latents, seed)?;
+                model.propagate(
+                    context,
+                    &states,
+                    &latents,
+                    &actions,
+                    per_member,
+                    &mut next,
+                    &mut next_latents,
+                    seed,
+                )?;
                 rewards.iter_mut().for_each(|r| *r = 0.0);
                 reward.accumulate(&states, &actions, &next, &mut rewards);
-                for (r, ((total, gained), alive)) in returns.iter_mut().zip(&rewards).zip(alive.iter_mut()).enumerate() {
+                for (r, ((total, gained), alive)) in returns
+                    .iter_mut()
+                    .zip(&rewards)
+                    .zip(alive.iter_mut())
+                    .enumerate()
+                {
                     if *alive == 0.0 {
                         continue;
                     }
@@ -467,7 +584,8 @@ impl CemPlanner {
                 let weight = cfg.residual_cost as f32;
                 for (score, candidate) in scores.iter_mut().zip(candidates.chunks_exact(dim)) {
                     let (gait, residuals) = candidate.split_at(g);
-                    let squares = h as f32 * gait.iter().map(|x| x * x).sum::<f32>() + residuals.iter().map(|r| r * r).sum::<f32>();
+                    let squares = h as f32 * gait.iter().map(|x| x * x).sum::<f32>()
+                        + residuals.iter().map(|r| r * r).sum::<f32>();
                     *score -= weight * squares;
                 }
             }
@@ -478,7 +596,11 @@ impl CemPlanner {
                 }
             }
             order.sort_unstable_by(|&x, &y| scores[y].total_cmp(&scores[x]));
-            let valid = order.iter().take(elites).filter(|&&c| scores[c].is_finite()).count();
+            let valid = order
+                .iter()
+                .take(elites)
+                .filter(|&&c| scores[c].is_finite())
+                .count();
             plan.iterations += 1;
             if valid == 0 {
                 plan.elite_scores.push(f32::NEG_INFINITY);
@@ -486,11 +608,16 @@ impl CemPlanner {
             }
             plan.best_score = plan.best_score.max(scores[order[0]]);
             let elite = &order[..valid];
-            plan.elite_scores.push(elite.iter().map(|&c| scores[c]).sum::<f32>() / valid as f32);
+            plan.elite_scores
+                .push(elite.iter().map(|&c| scores[c]).sum::<f32>() / valid as f32);
             let alpha = cfg.alpha as f32;
             for j in 0..dim {
                 let mu = elite.iter().map(|&c| candidates[c * dim + j]).sum::<f32>() / valid as f32;
-                let v = elite.iter().map(|&c| (candidates[c * dim + j] - mu).powi(2)).sum::<f32>() / valid as f32;
+                let v = elite
+                    .iter()
+                    .map(|&c| (candidates[c * dim + j] - mu).powi(2))
+                    .sum::<f32>()
+                    / valid as f32;
                 mean[j] = alpha * mean[j] + (1.0 - alpha) * mu;
                 var[j] = alpha * var[j] + (1.0 - alpha) * v;
             }
@@ -507,17 +634,23 @@ impl CemPlanner {
         let residuals = &mean[g..];
         plan.sequence = vec![0.0; seq_len];
         for (t, step) in plan.sequence.chunks_exact_mut(a_dim).enumerate() {
-            compose(prior.get(t * a_dim..(t + 1) * a_dim), &self.gait, &residuals[t * a_dim..(t + 1) * a_dim], step);
+            compose(
+                prior.get(t * a_dim..(t + 1) * a_dim),
+                &self.gait,
+                &residuals[t * a_dim..(t + 1) * a_dim],
+                step,
+            );
         }
         plan.action = plan.sequence[..a_dim].to_vec();
         plan.gait_modulation = self.gait.clone();
         // Warm start: shift by one step, the new last step at the centre of the range.
         self.mean[..seq_len - a_dim].copy_from_slice(&residuals[a_dim..]);
-        self.mean[seq_len - a_dim..].iter_mut().for_each(|m| *m = 0.0);
+        self.mean[seq_len - a_dim..]
+            .iter_mut()
+            .for_each(|m| *m = 0.0);
         plan.seconds = began.elapsed().as_secs_f64();
         Ok(plan)
     }
-
 }
 
 /// One step's action from its prior (none: zeros), the gait modulation ([scales | offsets], or
@@ -528,7 +661,11 @@ fn compose(prior: Option<&[f32]>, gait: &[f32], residuals: &[f32], action: &mut 
     let Some(prior) = prior else { return };
     let a_dim = action.len();
     for (i, (a, p)) in action.iter_mut().zip(prior).enumerate() {
-        let modulated = if gait.is_empty() { *p } else { p * (1.0 + gait[i]) + gait[a_dim + i] };
+        let modulated = if gait.is_empty() {
+            *p
+        } else {
+            p * (1.0 + gait[i]) + gait[a_dim + i]
+        };
         *a = (*a + modulated).clamp(-1.0, 1.0);
     }
 }
@@ -536,7 +673,15 @@ fn compose(prior: Option<&[f32]>, gait: &[f32], residuals: &[f32], action: &mut 
 /// TS1: moves each candidate's particles to a permutation of its slots (candidate c's is
 /// `draws[c * p..(c + 1) * p]`), so that each particle meets a random member at the next step.
 /// `width` floats per row.
-fn reshuffle_members(rows: &mut Vec<f32>, scratch: &mut Vec<f32>, draws: &[usize], n: usize, p: usize, b: usize, width: usize) {
+fn reshuffle_members(
+    rows: &mut Vec<f32>,
+    scratch: &mut Vec<f32>,
+    draws: &[usize],
+    n: usize,
+    p: usize,
+    b: usize,
+    width: usize,
+) {
     if width == 0 {
         return;
     }
@@ -546,7 +691,8 @@ fn reshuffle_members(rows: &mut Vec<f32>, scratch: &mut Vec<f32>, draws: &[usize
     for (c, permutation) in draws.chunks_exact(p).enumerate() {
         for (k, &to) in permutation.iter().enumerate() {
             let (from, to) = (row_of(c, k), row_of(c, to));
-            scratch[to * width..(to + 1) * width].copy_from_slice(&rows[from * width..(from + 1) * width]);
+            scratch[to * width..(to + 1) * width]
+                .copy_from_slice(&rows[from * width..(from + 1) * width]);
         }
     }
     std::mem::swap(rows, scratch);

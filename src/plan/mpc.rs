@@ -60,17 +60,30 @@ pub struct MpcPolicy {
 }
 
 impl MpcPolicy {
-    pub fn new(config: PlannerConfig, model: Arc<dyn ParticleModel + Send>, reward: &RewardSpec, control_period: f64) -> Result<Self, PlanError> {
+    pub fn new(
+        config: PlannerConfig,
+        model: Arc<dyn ParticleModel + Send>,
+        reward: &RewardSpec,
+        control_period: f64,
+    ) -> Result<Self, PlanError> {
         Self::adaptive(config, Box::new(StaticModel(model)), reward, control_period)
     }
 
     /// With a model that adapts along the episode.
-    pub fn adaptive(config: PlannerConfig, mut model: Box<dyn EpisodeModel>, reward: &RewardSpec, control_period: f64) -> Result<Self, PlanError> {
+    pub fn adaptive(
+        config: PlannerConfig,
+        mut model: Box<dyn EpisodeModel>,
+        reward: &RewardSpec,
+        control_period: f64,
+    ) -> Result<Self, PlanError> {
         let (action_dim, members) = {
             let (particles, _) = model.current()?;
             (particles.action_dim(), particles.members())
         };
-        let gait = config.prior.is_trot().then(|| TrotGait { control_period, ..TrotGait::default() });
+        let gait = config.prior.is_trot().then(|| TrotGait {
+            control_period,
+            ..TrotGait::default()
+        });
         let planner = CemPlanner::new(config, action_dim, members)?;
         let reward = reward.compile(control_period).map_err(PlanError::Config)?;
         Ok(Self {
@@ -92,12 +105,22 @@ impl MpcPolicy {
 
     /// Conditions the model on `source`. `Estimated` needs the probabilistic ensemble the
     /// estimator scores transitions with (usually the one planned with) and starts at healthy.
-    pub fn set_damage_source(&mut self, source: DamageSource, estimator: Option<(Arc<FastEnsemble>, IdentifyConfig)>) -> Result<(), PlanError> {
+    pub fn set_damage_source(
+        &mut self,
+        source: DamageSource,
+        estimator: Option<(Arc<FastEnsemble>, IdentifyConfig)>,
+    ) -> Result<(), PlanError> {
         self.identification = match (source, estimator) {
-            (DamageSource::Estimated, Some((model, config))) => {
-                Some(Identification { estimator: DamageEstimator::new(config, [1.0; NUM_MOTORS]).map_err(PlanError::Config)?, model })
+            (DamageSource::Estimated, Some((model, config))) => Some(Identification {
+                estimator: DamageEstimator::new(config, [1.0; NUM_MOTORS])
+                    .map_err(PlanError::Config)?,
+                model,
+            }),
+            (DamageSource::Estimated, None) => {
+                return Err(PlanError::Config(
+                    "`damage_source = \"estimated\"` needs an ensemble for the estimator".into(),
+                ))
             }
-            (DamageSource::Estimated, None) => return Err(PlanError::Config("`damage_source = \"estimated\"` needs an ensemble for the estimator".into())),
             _ => None,
         };
         self.damage_source = source;
@@ -108,14 +131,19 @@ impl MpcPolicy {
     /// Takes effect at the next plan. The warm start is dropped: it was optimised for the old
     /// reward and would only slow the search for the new one.
     pub fn set_reward(&mut self, spec: &RewardSpec) -> Result<(), PlanError> {
-        self.reward = spec.compile(self.control_period).map_err(PlanError::Config)?;
+        self.reward = spec
+            .compile(self.control_period)
+            .map_err(PlanError::Config)?;
         self.planner.reset();
         Ok(())
     }
 
     /// Replaces the model (e.g. after retraining); the warm start is kept.
     pub fn set_model(&mut self, model: Arc<dyn ParticleModel + Send>) -> Result<(), PlanError> {
-        self.planner.config().validate(model.members()).map_err(PlanError::Config)?;
+        self.planner
+            .config()
+            .validate(model.members())
+            .map_err(PlanError::Config)?;
         self.model = Box::new(StaticModel(model));
         Ok(())
     }
@@ -131,13 +159,17 @@ impl MpcPolicy {
         let state: Vec<f32> = observation.state.iter().map(|&v| v as f32).collect();
         let context: Vec<f32> = match self.damage_source {
             DamageSource::True => observation.damage.iter().map(|&v| v as f32).collect(),
-            DamageSource::Estimated => self.last_estimate.as_ref().map_or(vec![1.0; NUM_MOTORS], |e| e.vector.to_vec()),
+            DamageSource::Estimated => self
+                .last_estimate
+                .as_ref()
+                .map_or(vec![1.0; NUM_MOTORS], |e| e.vector.to_vec()),
             DamageSource::None => vec![1.0; NUM_MOTORS],
         };
         self.prior.clear();
         if let Some(gait) = &self.gait {
             for k in 0..self.planner.config().horizon as u64 {
-                self.prior.extend(gait.action_at(step + k).iter().map(|&a| a as f32));
+                self.prior
+                    .extend(gait.action_at(step + k).iter().map(|&a| a as f32));
             }
         }
         if context != self.last_context {
@@ -145,7 +177,8 @@ impl MpcPolicy {
             self.last_context.clone_from(&context);
         }
         let (model, latent) = self.model.current()?;
-        self.planner.plan_around(model, &self.reward, &state, latent, &context, &self.prior)
+        self.planner
+            .plan_around(model, &self.reward, &state, latent, &context, &self.prior)
     }
 
     /// Tells the model the transition that ends in `observation` (when the policy acted before).
@@ -156,9 +189,14 @@ impl MpcPolicy {
                 tracing::warn!(%error, "the model could not take in the last transition");
             }
             if let Some(id) = &mut self.identification {
-                match id.estimator.observe(id.model.as_ref(), &state, &action, &next) {
+                match id
+                    .estimator
+                    .observe(id.model.as_ref(), &state, &action, &next)
+                {
                     Ok(estimate) => self.last_estimate = Some(estimate),
-                    Err(error) => tracing::warn!(%error, "the damage estimator could not take in the last transition"),
+                    Err(error) => {
+                        tracing::warn!(%error, "the damage estimator could not take in the last transition")
+                    }
                 }
             }
         }

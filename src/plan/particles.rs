@@ -58,7 +58,10 @@ pub struct EnsembleParticles {
 
 impl EnsembleParticles {
     pub fn new(model: FastEnsemble) -> Self {
-        Self { model, buffers: Mutex::new((Vec::new(), Vec::new(), Vec::new())) }
+        Self {
+            model,
+            buffers: Mutex::new((Vec::new(), Vec::new(), Vec::new())),
+        }
     }
 
     pub fn model(&self) -> &FastEnsemble {
@@ -98,15 +101,30 @@ impl ParticleModel for EnsembleParticles {
         let (s, a, c) = (layout.state_dim, layout.action_dim, layout.context_dim);
         let rows = self.model.members() * rows_per_member;
         if states.len() != rows * s || next.len() != rows * s {
-            return Err(ModelError::Dimension { what: "particle states", got: states.len(), expected: rows * s });
+            return Err(ModelError::Dimension {
+                what: "particle states",
+                got: states.len(),
+                expected: rows * s,
+            });
         }
         if actions.len() != rows * a {
-            return Err(ModelError::Dimension { what: "particle actions", got: actions.len(), expected: rows * a });
+            return Err(ModelError::Dimension {
+                what: "particle actions",
+                got: actions.len(),
+                expected: rows * a,
+            });
         }
         if self.model.uses_context() && context.len() != c {
-            return Err(ModelError::Dimension { what: "damage vector", got: context.len(), expected: c });
+            return Err(ModelError::Dimension {
+                what: "damage vector",
+                got: context.len(),
+                expected: c,
+            });
         }
-        let mut guard = self.buffers.lock().unwrap_or_else(|poisoned| poisoned.into_inner());
+        let mut guard = self
+            .buffers
+            .lock()
+            .unwrap_or_else(|poisoned| poisoned.into_inner());
         let (inputs, outputs, contexts) = &mut *guard;
         let width_in = self.model.input_dim();
         let width_out = if self.model.probabilistic() { 2 * s } else { s };
@@ -116,28 +134,35 @@ impl ParticleModel for EnsembleParticles {
             contexts.clear();
             (0..rows).for_each(|_| contexts.extend_from_slice(context));
         }
-        self.model.write_inputs(states, contexts, actions, rows, inputs);
+        self.model
+            .write_inputs(states, contexts, actions, rows, inputs);
         self.model.forward(inputs, rows_per_member, outputs)?;
         let sample = noise_seed.filter(|_| self.model.probabilistic());
         let outputs = &*outputs;
-        next.par_chunks_mut(NOISE_CHUNK_ROWS * s).enumerate().for_each(|(chunk, next_chunk)| {
-            let mut rng = sample.map(|seed| Xoshiro256PlusPlus::seed_from_u64(seed ^ (chunk as u64).wrapping_mul(0x9e37_79b9_7f4a_7c15)));
-            let first = chunk * NOISE_CHUNK_ROWS;
-            for (k, out_state) in next_chunk.chunks_exact_mut(s).enumerate() {
-                let r = first + k;
-                let out = &outputs[r * width_out..(r + 1) * width_out];
-                let state = &states[r * s..(r + 1) * s];
-                for j in 0..s {
-                    let mut delta = out[j];
-                    if let Some(rng) = rng.as_mut() {
-                        let z: f32 = StandardNormal.sample(rng);
-                        delta += fast_exp(0.5 * out[s + j]) * z;
+        next.par_chunks_mut(NOISE_CHUNK_ROWS * s)
+            .enumerate()
+            .for_each(|(chunk, next_chunk)| {
+                let mut rng = sample.map(|seed| {
+                    Xoshiro256PlusPlus::seed_from_u64(
+                        seed ^ (chunk as u64).wrapping_mul(0x9e37_79b9_7f4a_7c15),
+                    )
+                });
+                let first = chunk * NOISE_CHUNK_ROWS;
+                for (k, out_state) in next_chunk.chunks_exact_mut(s).enumerate() {
+                    let r = first + k;
+                    let out = &outputs[r * width_out..(r + 1) * width_out];
+                    let state = &states[r * s..(r + 1) * s];
+                    for j in 0..s {
+                        let mut delta = out[j];
+                        if let Some(rng) = rng.as_mut() {
+                            let z: f32 = StandardNormal.sample(rng);
+                            delta += fast_exp(0.5 * out[s + j]) * z;
+                        }
+                        out_state[j] = state[j] + delta;
                     }
-                    out_state[j] = state[j] + delta;
+                    layout.renormalise(out_state);
                 }
-                layout.renormalise(out_state);
-            }
-        });
+            });
         Ok(())
     }
 }

@@ -78,16 +78,33 @@ impl RewardSpec {
     /// The walking recipe (the services' default, `hobble evaluate`'s and the shipped model's):
     /// `objective` plus an upright posture, the commanded heading, and predicted falls charged.
     pub fn walking(objective: Objective) -> Self {
-        Self { objective, tilt_cost: 1.0, height_target: Some(0.3), height_cost: 20.0, heading_cost: 10.0, fall_penalty: 20.0, ..Self::default() }
+        Self {
+            objective,
+            tilt_cost: 1.0,
+            height_target: Some(0.3),
+            height_cost: 20.0,
+            heading_cost: 10.0,
+            fall_penalty: 20.0,
+            ..Self::default()
+        }
     }
 
     /// Velocity along a heading (the `hobble reward --heading` shortcut).
     pub fn heading(heading_deg: f64) -> Self {
-        Self { objective: Objective::HeadingVelocity { heading_deg }, ..Self::default() }
+        Self {
+            objective: Objective::HeadingVelocity { heading_deg },
+            ..Self::default()
+        }
     }
 
     pub fn validate(&self) -> Result<(), String> {
-        let finite = |name: &str, v: f64| if v.is_finite() { Ok(()) } else { Err(format!("`{name}` must be finite")) };
+        let finite = |name: &str, v: f64| {
+            if v.is_finite() {
+                Ok(())
+            } else {
+                Err(format!("`{name}` must be finite"))
+            }
+        };
         match &self.objective {
             Objective::ForwardVelocity => {}
             Objective::HeadingVelocity { heading_deg } => finite("heading_deg", *heading_deg)?,
@@ -122,7 +139,8 @@ impl RewardSpec {
     pub fn heading_deg(&self) -> f64 {
         match self.objective {
             Objective::ForwardVelocity => 0.0,
-            Objective::HeadingVelocity { heading_deg } | Objective::TargetSpeed { heading_deg, .. } => heading_deg,
+            Objective::HeadingVelocity { heading_deg }
+            | Objective::TargetSpeed { heading_deg, .. } => heading_deg,
         }
     }
 
@@ -135,7 +153,9 @@ impl RewardSpec {
         let (direction, target) = match self.objective {
             Objective::ForwardVelocity => ((1.0, 0.0), None),
             Objective::HeadingVelocity { heading_deg } => (unit(heading_deg), None),
-            Objective::TargetSpeed { speed, heading_deg } => (unit(heading_deg), Some(speed as f32)),
+            Objective::TargetSpeed { speed, heading_deg } => {
+                (unit(heading_deg), Some(speed as f32))
+            }
         };
         Ok(QuadrupedReward {
             direction: (direction.0 as f32, direction.1 as f32),
@@ -143,7 +163,9 @@ impl RewardSpec {
             inverse_dt: (1.0 / dt) as f32,
             control_cost: self.control_cost as f32,
             tilt_cost: self.tilt_cost as f32,
-            height: self.height_target.map(|h| (h as f32, self.height_cost as f32)),
+            height: self
+                .height_target
+                .map(|h| (h as f32, self.height_cost as f32)),
             heading_cost: self.heading_cost as f32,
             fall_penalty: self.fall_penalty as f32,
             fall_height: self.fall_height as f32,
@@ -197,7 +219,8 @@ impl Reward for QuadrupedReward {
             let s = &states[r * STATE_DIM..(r + 1) * STATE_DIM];
             let n = &next_states[r * STATE_DIM..(r + 1) * STATE_DIM];
             // Mean velocity over the control period, as the environment's own reward.
-            let speed = ((n[0] - s[0]) * self.direction.0 + (n[1] - s[1]) * self.direction.1) * self.inverse_dt;
+            let speed = ((n[0] - s[0]) * self.direction.0 + (n[1] - s[1]) * self.direction.1)
+                * self.inverse_dt;
             let mut value = match self.target_speed {
                 None => speed,
                 Some(target) => -(speed - target).powi(2),
@@ -223,7 +246,10 @@ impl Reward for QuadrupedReward {
     }
 
     fn terminal(&self, next_state: &[f32]) -> bool {
-        self.fall_penalty > 0.0 && (next_state[2] < self.fall_height || cos_tilt(&next_state[QUAT]) < self.fall_cos_tilt || !next_state[2].is_finite())
+        self.fall_penalty > 0.0
+            && (next_state[2] < self.fall_height
+                || cos_tilt(&next_state[QUAT]) < self.fall_cos_tilt
+                || !next_state[2].is_finite())
     }
 
     fn termination_penalty(&self) -> f32 {
@@ -252,28 +278,49 @@ mod tests {
         let action = vec![0.0; 8];
         let score = |spec: RewardSpec| {
             let mut out = [0.0];
-            spec.compile(0.04).unwrap().accumulate(&before, &action, &after, &mut out);
+            spec.compile(0.04)
+                .unwrap()
+                .accumulate(&before, &action, &after, &mut out);
             out[0]
         };
         assert!((score(RewardSpec::default()) - 1.0).abs() < 1e-5);
         assert!((score(RewardSpec::heading(180.0)) + 1.0).abs() < 1e-5);
         assert!(score(RewardSpec::heading(90.0)).abs() < 1e-5);
-        let hold = RewardSpec { objective: Objective::TargetSpeed { speed: 0.5, heading_deg: 0.0 }, ..RewardSpec::default() };
+        let hold = RewardSpec {
+            objective: Objective::TargetSpeed {
+                speed: 0.5,
+                heading_deg: 0.0,
+            },
+            ..RewardSpec::default()
+        };
         assert!((score(hold) + 0.25).abs() < 1e-5);
 
         let tilted = state(0.04, 0.0, 0.35, [0.9238795, 0.3826834, 0.0, 0.0]); // rolled 45 degrees
-        let penalised = RewardSpec { tilt_cost: 1.0, ..RewardSpec::default() };
+        let penalised = RewardSpec {
+            tilt_cost: 1.0,
+            ..RewardSpec::default()
+        };
         let mut out = [0.0];
-        penalised.compile(0.04).unwrap().accumulate(&before, &action, &tilted, &mut out);
+        penalised
+            .compile(0.04)
+            .unwrap()
+            .accumulate(&before, &action, &tilted, &mut out);
         assert!((out[0] - (1.0 - (1.0 - std::f32::consts::FRAC_1_SQRT_2))).abs() < 1e-4);
     }
 
     #[test]
     fn specs_round_trip_through_toml_and_reject_bad_values() {
-        let spec = RewardSpec { objective: Objective::HeadingVelocity { heading_deg: 90.0 }, control_cost: 0.01, ..RewardSpec::default() };
+        let spec = RewardSpec {
+            objective: Objective::HeadingVelocity { heading_deg: 90.0 },
+            control_cost: 0.01,
+            ..RewardSpec::default()
+        };
         let text = toml::to_string(&spec).unwrap();
         assert_eq!(toml::from_str::<RewardSpec>(&text).unwrap(), spec);
-        let bad = RewardSpec { control_cost: -1.0, ..RewardSpec::default() };
+        let bad = RewardSpec {
+            control_cost: -1.0,
+            ..RewardSpec::default()
+        };
         assert!(bad.compile(0.04).unwrap_err().contains("control_cost"));
         let nan = RewardSpec::heading(f64::NAN);
         assert!(nan.compile(0.04).unwrap_err().contains("heading_deg"));

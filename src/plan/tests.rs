@@ -23,7 +23,17 @@ impl ParticleModel for ToyWalker {
     fn members(&self) -> usize {
         self.members
     }
-    fn propagate(&self, _: &[f32], states: &[f32], _: &[f32], actions: &[f32], _: usize, next: &mut [f32], _: &mut [f32], _: Option<u64>) -> Result<(), ModelError> {
+    fn propagate(
+        &self,
+        _: &[f32],
+        states: &[f32],
+        _: &[f32],
+        actions: &[f32],
+        _: usize,
+        next: &mut [f32],
+        _: &mut [f32],
+        _: Option<u64>,
+    ) -> Result<(), ModelError> {
         next.copy_from_slice(states);
         for (n, a) in next.chunks_exact_mut(26).zip(actions.chunks_exact(8)) {
             n[0] += self.dt * a[0];
@@ -51,8 +61,22 @@ impl ParticleModel for DoubleIntegrator {
     fn members(&self) -> usize {
         2
     }
-    fn propagate(&self, _: &[f32], states: &[f32], _: &[f32], actions: &[f32], _: usize, next: &mut [f32], _: &mut [f32], _: Option<u64>) -> Result<(), ModelError> {
-        for ((n, s), a) in next.chunks_exact_mut(2).zip(states.chunks_exact(2)).zip(actions) {
+    fn propagate(
+        &self,
+        _: &[f32],
+        states: &[f32],
+        _: &[f32],
+        actions: &[f32],
+        _: usize,
+        next: &mut [f32],
+        _: &mut [f32],
+        _: Option<u64>,
+    ) -> Result<(), ModelError> {
+        for ((n, s), a) in next
+            .chunks_exact_mut(2)
+            .zip(states.chunks_exact(2))
+            .zip(actions)
+        {
             n[1] = s[1] + self.dt * a;
             n[0] = s[0] + self.dt * n[1];
         }
@@ -74,7 +98,14 @@ impl Reward for Velocity {
 }
 
 fn small(horizon: usize, iterations: usize, seed: u64) -> PlannerConfig {
-    PlannerConfig { horizon, candidates: 100, particles: 2, iterations, seed, ..PlannerConfig::paper() }
+    PlannerConfig {
+        horizon,
+        candidates: 100,
+        particles: 2,
+        iterations,
+        seed,
+        ..PlannerConfig::paper()
+    }
 }
 
 /// Summed reward of always pushing with a = 1 from rest: sum over t of (t + 1) dt.
@@ -91,8 +122,16 @@ fn reaches_the_analytic_optimum_of_a_double_integrator() {
     let optimum = analytic_optimum(10, 0.1);
     // The optimum (full thrust throughout) sits on the action bound, which CEM approaches only
     // asymptotically: PETS's variance cap shrinks the search as the mean nears a bound.
-    assert!(plan.best_score > 0.8 * optimum, "best {} vs optimum {optimum}", plan.best_score);
-    assert!(plan.action[0] > 0.7, "first action {} should push near full thrust", plan.action[0]);
+    assert!(
+        plan.best_score > 0.8 * optimum,
+        "best {} vs optimum {optimum}",
+        plan.best_score
+    );
+    assert!(
+        plan.action[0] > 0.7,
+        "first action {} should push near full thrust",
+        plan.action[0]
+    );
     assert_eq!(plan.invalid_scores, 0);
     assert_eq!(plan.model_rows, 100 * 2 * 10 * plan.iterations);
 }
@@ -103,30 +142,66 @@ fn warm_start_converges_in_fewer_iterations_and_seeds_repeat() {
     let reward = Velocity { dt: 0.1 };
     let optimum = analytic_optimum(10, 0.1);
     // Iterations until the elites' mean score is within 20% of the optimum from that state.
-    let first_good = |plan: &Plan, v: f32| plan.elite_scores.iter().position(|s| *s > 0.8 * (optimum + 10.0 * v)).map(|i| i + 1).unwrap_or(usize::MAX);
+    let first_good = |plan: &Plan, v: f32| {
+        plan.elite_scores
+            .iter()
+            .position(|s| *s > 0.8 * (optimum + 10.0 * v))
+            .map(|i| i + 1)
+            .unwrap_or(usize::MAX)
+    };
 
     let mut warm = CemPlanner::new(small(10, 12, 2), 1, 2).unwrap();
     warm.plan(&model, &reward, &[0.0, 0.0], &[]).unwrap();
     // One step later (pushed at full thrust), plan again from the warm start ...
     let warm_plan = warm.plan(&model, &reward, &[0.01, 0.1], &[]).unwrap();
     // ... and from scratch.
-    let mut cold = CemPlanner::new(PlannerConfig { warm_start: false, ..small(10, 12, 2) }, 1, 2).unwrap();
+    let mut cold = CemPlanner::new(
+        PlannerConfig {
+            warm_start: false,
+            ..small(10, 12, 2)
+        },
+        1,
+        2,
+    )
+    .unwrap();
     let cold_plan = cold.plan(&model, &reward, &[0.01, 0.1], &[]).unwrap();
     let (w, c) = (first_good(&warm_plan, 0.1), first_good(&cold_plan, 0.1));
-    assert!(c < usize::MAX, "the cold start never got within 20%: {:?}", cold_plan.elite_scores);
-    assert!(w < c, "warm start took {w} iterations, cold {c} (elite scores {:?} vs {:?})", warm_plan.elite_scores, cold_plan.elite_scores);
+    assert!(
+        c < usize::MAX,
+        "the cold start never got within 20%: {:?}",
+        cold_plan.elite_scores
+    );
+    assert!(
+        w < c,
+        "warm start took {w} iterations, cold {c} (elite scores {:?} vs {:?})",
+        warm_plan.elite_scores,
+        cold_plan.elite_scores
+    );
 
-    let again = CemPlanner::new(small(10, 5, 2), 1, 2).unwrap().plan(&model, &reward, &[0.0, 0.0], &[]).unwrap();
-    let first = CemPlanner::new(small(10, 5, 2), 1, 2).unwrap().plan(&model, &reward, &[0.0, 0.0], &[]).unwrap();
+    let again = CemPlanner::new(small(10, 5, 2), 1, 2)
+        .unwrap()
+        .plan(&model, &reward, &[0.0, 0.0], &[])
+        .unwrap();
+    let first = CemPlanner::new(small(10, 5, 2), 1, 2)
+        .unwrap()
+        .plan(&model, &reward, &[0.0, 0.0], &[])
+        .unwrap();
     assert_eq!(again.sequence, first.sequence, "same seed, same plan");
 }
 
 #[test]
 fn changing_the_reward_spec_between_plans_reverses_the_motion() {
     use crate::sim::{Observation, Policy};
-    let model: Arc<dyn ParticleModel + Send> = Arc::new(ToyWalker { members: 2, dt: 0.04, nan_above: None });
+    let model: Arc<dyn ParticleModel + Send> = Arc::new(ToyWalker {
+        members: 2,
+        dt: 0.04,
+        nan_above: None,
+    });
     let mut mpc = MpcPolicy::new(small(8, 10, 3), model, &RewardSpec::heading(0.0), 0.04).unwrap();
-    let mut observation = Observation { state: [0.0; 26], damage: [1.0; 8] };
+    let mut observation = Observation {
+        state: [0.0; 26],
+        damage: [1.0; 8],
+    };
     observation.state[2] = 0.35;
     observation.state[3] = 1.0;
     let forward = mpc.act(&observation, 0);
@@ -136,22 +211,45 @@ fn changing_the_reward_spec_between_plans_reverses_the_motion() {
     let left = mpc.act(&observation, 2);
     assert!(forward[0] > 0.5, "+x heading: x command {}", forward[0]);
     assert!(backward[0] < -0.5, "-x heading: x command {}", backward[0]);
-    assert!(left[1] > 0.5 && left[0].abs() < 0.5, "+y heading: commands {:?}", &left[..2]);
+    assert!(
+        left[1] > 0.5 && left[0].abs() < 0.5,
+        "+y heading: commands {:?}",
+        &left[..2]
+    );
     assert_eq!(mpc.failed_plans, 0);
 }
 
 #[test]
 fn actions_that_make_the_model_return_nan_are_never_chosen() {
-    let model = ToyWalker { members: 2, dt: 0.04, nan_above: Some(0.3) };
+    let model = ToyWalker {
+        members: 2,
+        dt: 0.04,
+        nan_above: Some(0.3),
+    };
     let mut state = vec![0.0f32; 26];
     state[3] = 1.0;
     let forward = RewardSpec::default().compile(0.04).unwrap();
     for propagation in [Propagation::TsInf, Propagation::Ts1] {
-        let mut planner = CemPlanner::new(PlannerConfig { propagation, ..small(6, 8, 4) }, 8, 2).unwrap();
+        let mut planner = CemPlanner::new(
+            PlannerConfig {
+                propagation,
+                ..small(6, 8, 4)
+            },
+            8,
+            2,
+        )
+        .unwrap();
         for _ in 0..3 {
             let plan = planner.plan(&model, &forward, &state, &[1.0; 8]).unwrap();
-            assert!(plan.invalid_scores > 0, "the sampler should have tried the forbidden region");
-            assert!(plan.action[0] <= 0.3, "chose {} where the model returns NaN", plan.action[0]);
+            assert!(
+                plan.invalid_scores > 0,
+                "the sampler should have tried the forbidden region"
+            );
+            assert!(
+                plan.action[0] <= 0.3,
+                "chose {} where the model returns NaN",
+                plan.action[0]
+            );
             assert!(plan.sequence.iter().step_by(8).all(|a| *a <= 0.3));
             assert!(plan.best_score.is_finite());
             // It still pushes as hard as the model allows.
@@ -162,15 +260,47 @@ fn actions_that_make_the_model_return_nan_are_never_chosen() {
 
 #[test]
 fn bad_configs_and_states_are_clear_errors() {
-    let err = CemPlanner::new(PlannerConfig { particles: 7, ..PlannerConfig::paper() }, 8, 5).err().unwrap();
-    assert!(err.to_string().contains("multiple of the ensemble size"), "{err}");
-    let err = CemPlanner::new(PlannerConfig { horizon: 0, ..PlannerConfig::paper() }, 8, 5).err().unwrap();
+    let err = CemPlanner::new(
+        PlannerConfig {
+            particles: 7,
+            ..PlannerConfig::paper()
+        },
+        8,
+        5,
+    )
+    .err()
+    .unwrap();
+    assert!(
+        err.to_string().contains("multiple of the ensemble size"),
+        "{err}"
+    );
+    let err = CemPlanner::new(
+        PlannerConfig {
+            horizon: 0,
+            ..PlannerConfig::paper()
+        },
+        8,
+        5,
+    )
+    .err()
+    .unwrap();
     assert!(err.to_string().contains("horizon"), "{err}");
     let model = DoubleIntegrator { dt: 0.1 };
     let mut planner = CemPlanner::new(small(5, 1, 0), 1, 2).unwrap();
-    assert!(matches!(planner.plan(&model, &Velocity { dt: 0.1 }, &[0.0], &[]), Err(PlanError::StateDimension { got: 1, expected: 2 })));
-    assert!(matches!(planner.plan(&model, &Velocity { dt: 0.1 }, &[f32::NAN, 0.0], &[]), Err(PlanError::StateNotFinite(0))));
-    assert!(PlannerConfig::preset("realtime-cpu").is_some() && PlannerConfig::preset("fast").is_none());
+    assert!(matches!(
+        planner.plan(&model, &Velocity { dt: 0.1 }, &[0.0], &[]),
+        Err(PlanError::StateDimension {
+            got: 1,
+            expected: 2
+        })
+    ));
+    assert!(matches!(
+        planner.plan(&model, &Velocity { dt: 0.1 }, &[f32::NAN, 0.0], &[]),
+        Err(PlanError::StateNotFinite(0))
+    ));
+    assert!(
+        PlannerConfig::preset("realtime-cpu").is_some() && PlannerConfig::preset("fast").is_none()
+    );
 }
 
 /// The whole loop on the real simulator, at a small budget: random-action data, two rounds of
@@ -185,15 +315,25 @@ fn learned_model_plus_cem_walks_the_real_quadruped_forward() {
     let dt = env.control_period();
     let mut replay = ReplayBuffer::new(layout.state_dim, layout.action_dim, layout.context_dim);
     let mut episode = 0u64;
-    let mut record = |env: &mut QuadrupedEnv, policy: &mut dyn Policy, steps: u64, replay: &mut ReplayBuffer| {
-        let f = |v: &[f64]| v.iter().map(|&x| x as f32).collect::<Vec<f32>>();
-        let trajectory = rollout_observed(env, policy, steps, episode, &mut |obs, action, result| {
-            replay.push(episode, &f(&obs.state), &f(action), &f(&result.observation.state), &f(&obs.damage)).unwrap();
-        })
-        .unwrap();
-        episode += 1;
-        trajectory.summary.distance_x
-    };
+    let mut record =
+        |env: &mut QuadrupedEnv, policy: &mut dyn Policy, steps: u64, replay: &mut ReplayBuffer| {
+            let f = |v: &[f64]| v.iter().map(|&x| x as f32).collect::<Vec<f32>>();
+            let trajectory =
+                rollout_observed(env, policy, steps, episode, &mut |obs, action, result| {
+                    replay
+                        .push(
+                            episode,
+                            &f(&obs.state),
+                            &f(action),
+                            &f(&result.observation.state),
+                            &f(&obs.damage),
+                        )
+                        .unwrap();
+                })
+                .unwrap();
+            episode += 1;
+            trajectory.summary.distance_x
+        };
     for seed in 0..12 {
         record(&mut env, &mut RandomPolicy::new(seed), 200, &mut replay);
     }
@@ -209,18 +349,36 @@ fn learned_model_plus_cem_walks_the_real_quadruped_forward() {
         ..ModelConfig::default()
     };
     let mut model = DynamicsModel::new(config, layout).unwrap();
-    let planner = PlannerConfig { horizon: 15, candidates: 200, particles: 2, iterations: 5, seed: 2, ..PlannerConfig::paper() };
+    let planner = PlannerConfig {
+        horizon: 15,
+        candidates: 200,
+        particles: 2,
+        iterations: 5,
+        seed: 2,
+        ..PlannerConfig::paper()
+    };
     let mut walked = 0.0;
     for round in 0..3 {
         fit(&mut model, &replay).unwrap();
-        let particles: Arc<dyn ParticleModel + Send> = Arc::new(EnsembleParticles::new(FastEnsemble::from_model(&model)));
-        let mut mpc = MpcPolicy::new(planner.clone(), particles, &RewardSpec::default(), dt).unwrap();
+        let particles: Arc<dyn ParticleModel + Send> =
+            Arc::new(EnsembleParticles::new(FastEnsemble::from_model(&model)));
+        let mut mpc =
+            MpcPolicy::new(planner.clone(), particles, &RewardSpec::default(), dt).unwrap();
         walked = record(&mut env, &mut mpc, 100, &mut replay);
-        eprintln!("round {round}: MPC walked {walked:.2} m in 100 steps ({} transitions)", replay.len());
+        eprintln!(
+            "round {round}: MPC walked {walked:.2} m in 100 steps ({} transitions)",
+            replay.len()
+        );
     }
-    let random = rollout(&mut env, &mut RandomPolicy::new(99), 100, 99).unwrap().summary.distance_x;
+    let random = rollout(&mut env, &mut RandomPolicy::new(99), 100, 99)
+        .unwrap()
+        .summary
+        .distance_x;
     eprintln!("random actions: {random:.2} m");
-    assert!(walked > 0.5 && walked > random + 0.5, "MPC walked {walked:.2} m, random {random:.2} m");
+    assert!(
+        walked > 0.5 && walked > random + 0.5,
+        "MPC walked {walked:.2} m, random {random:.2} m"
+    );
 }
 
 /// The double integrator's position moved by `gain * a` per step, where the gain is each row's
@@ -245,8 +403,23 @@ impl ParticleModel for GainFromLatent {
     fn stochastic(&self) -> bool {
         false
     }
-    fn propagate(&self, _: &[f32], states: &[f32], latent: &[f32], actions: &[f32], _: usize, next: &mut [f32], next_latent: &mut [f32], _: Option<u64>) -> Result<(), ModelError> {
-        for (((n, s), a), gain) in next.chunks_exact_mut(2).zip(states.chunks_exact(2)).zip(actions).zip(latent) {
+    fn propagate(
+        &self,
+        _: &[f32],
+        states: &[f32],
+        latent: &[f32],
+        actions: &[f32],
+        _: usize,
+        next: &mut [f32],
+        next_latent: &mut [f32],
+        _: Option<u64>,
+    ) -> Result<(), ModelError> {
+        for (((n, s), a), gain) in next
+            .chunks_exact_mut(2)
+            .zip(states.chunks_exact(2))
+            .zip(actions)
+            .zip(latent)
+        {
             n[0] = s[0] + self.dt * gain * a;
             n[1] = 0.0;
         }
@@ -259,13 +432,30 @@ impl ParticleModel for GainFromLatent {
 fn every_particle_starts_from_the_given_recurrent_state() {
     let model = GainFromLatent { dt: 0.1 };
     let reward = Velocity { dt: 0.1 };
-    let config = PlannerConfig { particles: 4, ..small(6, 4, 5) };
-    let forward = CemPlanner::new(config.clone(), 1, 1).unwrap().plan_from(&model, &reward, &[0.0, 0.0], &[1.0], &[]).unwrap();
-    let reverse = CemPlanner::new(config.clone(), 1, 1).unwrap().plan_from(&model, &reward, &[0.0, 0.0], &[-1.0], &[]).unwrap();
-    assert!(forward.action[0] > 0.5 && reverse.action[0] < -0.5, "{} / {}", forward.action[0], reverse.action[0]);
+    let config = PlannerConfig {
+        particles: 4,
+        ..small(6, 4, 5)
+    };
+    let forward = CemPlanner::new(config.clone(), 1, 1)
+        .unwrap()
+        .plan_from(&model, &reward, &[0.0, 0.0], &[1.0], &[])
+        .unwrap();
+    let reverse = CemPlanner::new(config.clone(), 1, 1)
+        .unwrap()
+        .plan_from(&model, &reward, &[0.0, 0.0], &[-1.0], &[])
+        .unwrap();
+    assert!(
+        forward.action[0] > 0.5 && reverse.action[0] < -0.5,
+        "{} / {}",
+        forward.action[0],
+        reverse.action[0]
+    );
     // A deterministic single-member model: one particle per candidate stands for all four.
     assert_eq!(forward.model_rows, 100 * 6 * forward.iterations);
-    let wrong = CemPlanner::new(config, 1, 1).unwrap().plan_from(&model, &reward, &[0.0, 0.0], &[], &[]);
+    let wrong =
+        CemPlanner::new(config, 1, 1)
+            .unwrap()
+            .plan_from(&model, &reward, &[0.0, 0.0], &[], &[]);
     assert!(wrong.unwrap_err().to_string().contains("recurrent state"));
 }
 
@@ -287,7 +477,17 @@ impl ParticleModel for DeclaredIntegrator {
     fn stochastic(&self) -> bool {
         self.stochastic
     }
-    fn propagate(&self, c: &[f32], s: &[f32], l: &[f32], a: &[f32], rows: usize, n: &mut [f32], nl: &mut [f32], seed: Option<u64>) -> Result<(), ModelError> {
+    fn propagate(
+        &self,
+        c: &[f32],
+        s: &[f32],
+        l: &[f32],
+        a: &[f32],
+        rows: usize,
+        n: &mut [f32],
+        nl: &mut [f32],
+        seed: Option<u64>,
+    ) -> Result<(), ModelError> {
         DoubleIntegrator { dt: 0.1 }.propagate(c, s, l, a, rows, n, nl, seed)
     }
 }
@@ -295,12 +495,40 @@ impl ParticleModel for DeclaredIntegrator {
 #[test]
 fn identical_particles_are_evaluated_once_with_the_same_plan() {
     let reward = Velocity { dt: 0.1 };
-    let config = PlannerConfig { particles: 6, ..small(8, 3, 9) };
-    let all = CemPlanner::new(config.clone(), 1, 2).unwrap().plan(&DeclaredIntegrator { stochastic: true }, &reward, &[0.0, 0.0], &[]).unwrap();
-    let once = CemPlanner::new(config, 1, 2).unwrap().plan(&DeclaredIntegrator { stochastic: false }, &reward, &[0.0, 0.0], &[]).unwrap();
-    assert_eq!(all.model_rows, 3 * once.model_rows, "6 particles on 2 members are 2 distinct paths");
+    let config = PlannerConfig {
+        particles: 6,
+        ..small(8, 3, 9)
+    };
+    let all = CemPlanner::new(config.clone(), 1, 2)
+        .unwrap()
+        .plan(
+            &DeclaredIntegrator { stochastic: true },
+            &reward,
+            &[0.0, 0.0],
+            &[],
+        )
+        .unwrap();
+    let once = CemPlanner::new(config, 1, 2)
+        .unwrap()
+        .plan(
+            &DeclaredIntegrator { stochastic: false },
+            &reward,
+            &[0.0, 0.0],
+            &[],
+        )
+        .unwrap();
+    assert_eq!(
+        all.model_rows,
+        3 * once.model_rows,
+        "6 particles on 2 members are 2 distinct paths"
+    );
     for (a, b) in all.sequence.iter().zip(&once.sequence) {
-        assert!((a - b).abs() < 1e-5, "{:?} vs {:?}", all.sequence, once.sequence);
+        assert!(
+            (a - b).abs() < 1e-5,
+            "{:?} vs {:?}",
+            all.sequence,
+            once.sequence
+        );
     }
 }
 
@@ -315,7 +543,10 @@ impl EpisodeModel for Recorder {
         self.seen.lock().unwrap().clear();
     }
     fn observe(&mut self, state: &[f32], action: &[f32], next: &[f32]) -> Result<(), ModelError> {
-        self.seen.lock().unwrap().push((state[0], action[0], next[0]));
+        self.seen
+            .lock()
+            .unwrap()
+            .push((state[0], action[0], next[0]));
         Ok(())
     }
     fn current(&mut self) -> Result<(&dyn ParticleModel, &[f32]), ModelError> {
@@ -327,9 +558,25 @@ impl EpisodeModel for Recorder {
 fn the_policy_tells_an_episode_model_every_transition_and_the_start_of_each_episode() {
     use crate::sim::{Observation, Policy};
     let seen = Arc::new(std::sync::Mutex::new(Vec::new()));
-    let inner = StaticModel(Arc::new(ToyWalker { members: 2, dt: 0.04, nan_above: None }));
-    let mut mpc = MpcPolicy::adaptive(small(4, 2, 3), Box::new(Recorder { inner, seen: seen.clone() }), &RewardSpec::default(), 0.04).unwrap();
-    let mut observation = Observation { state: [0.0; 26], damage: [1.0; 8] };
+    let inner = StaticModel(Arc::new(ToyWalker {
+        members: 2,
+        dt: 0.04,
+        nan_above: None,
+    }));
+    let mut mpc = MpcPolicy::adaptive(
+        small(4, 2, 3),
+        Box::new(Recorder {
+            inner,
+            seen: seen.clone(),
+        }),
+        &RewardSpec::default(),
+        0.04,
+    )
+    .unwrap();
+    let mut observation = Observation {
+        state: [0.0; 26],
+        damage: [1.0; 8],
+    };
     observation.state[3] = 1.0;
     let mut actions = Vec::new();
     for step in 0..5 {
@@ -337,15 +584,25 @@ fn the_policy_tells_an_episode_model_every_transition_and_the_start_of_each_epis
         actions.push(mpc.act(&observation, step)[0] as f32);
     }
     let transitions = seen.lock().unwrap().clone();
-    assert_eq!(transitions.len(), 4, "the first observation ends no transition");
+    assert_eq!(
+        transitions.len(),
+        4,
+        "the first observation ends no transition"
+    );
     for (k, (state, action, next)) in transitions.iter().enumerate() {
         assert_eq!((*state, *next), (k as f32, k as f32 + 1.0));
         assert_eq!(*action, actions[k], "the executed action of step {k}");
     }
     mpc.reset(1);
-    assert!(seen.lock().unwrap().is_empty(), "reset starts a new episode");
+    assert!(
+        seen.lock().unwrap().is_empty(),
+        "reset starts a new episode"
+    );
     mpc.act(&observation, 0);
-    assert!(seen.lock().unwrap().is_empty(), "no transition across episodes");
+    assert!(
+        seen.lock().unwrap().is_empty(),
+        "no transition across episodes"
+    );
 }
 
 /// [`ToyWalker`] whose torso drops to the ground (a fall) when action 0 exceeds `fall_above`.
@@ -363,8 +620,23 @@ impl ParticleModel for FallingWalker {
     fn members(&self) -> usize {
         2
     }
-    fn propagate(&self, c: &[f32], s: &[f32], l: &[f32], a: &[f32], rows: usize, n: &mut [f32], nl: &mut [f32], seed: Option<u64>) -> Result<(), ModelError> {
-        ToyWalker { members: 2, dt: 0.04, nan_above: None }.propagate(c, s, l, a, rows, n, nl, seed)?;
+    fn propagate(
+        &self,
+        c: &[f32],
+        s: &[f32],
+        l: &[f32],
+        a: &[f32],
+        rows: usize,
+        n: &mut [f32],
+        nl: &mut [f32],
+        seed: Option<u64>,
+    ) -> Result<(), ModelError> {
+        ToyWalker {
+            members: 2,
+            dt: 0.04,
+            nan_above: None,
+        }
+        .propagate(c, s, l, a, rows, n, nl, seed)?;
         for (next, action) in n.chunks_exact_mut(26).zip(a.chunks_exact(8)) {
             if action[0] > self.fall_above {
                 next[2] = 0.05;
@@ -386,23 +658,53 @@ fn predicted_falls_are_charged_once_and_end_the_particle() {
     let model = FallingWalker { fall_above: 0.4 };
     let state = upright_state();
     let plan_with = |fall_penalty: f64, propagation: Propagation| {
-        let reward = RewardSpec { fall_penalty, ..RewardSpec::default() }.compile(0.04).unwrap();
-        let mut planner = CemPlanner::new(PlannerConfig { propagation, ..small(6, 8, 4) }, 8, 2).unwrap();
+        let reward = RewardSpec {
+            fall_penalty,
+            ..RewardSpec::default()
+        }
+        .compile(0.04)
+        .unwrap();
+        let mut planner = CemPlanner::new(
+            PlannerConfig {
+                propagation,
+                ..small(6, 8, 4)
+            },
+            8,
+            2,
+        )
+        .unwrap();
         planner.plan(&model, &reward, &state, &[1.0; 8]).unwrap()
     };
     for propagation in [Propagation::TsInf, Propagation::Ts1] {
         // Without fall awareness the fastest push wins although the model says it falls ...
         let blind = plan_with(0.0, propagation);
-        assert!(blind.action[0] > 0.5, "{propagation:?}: blind planner pushed only {}", blind.action[0]);
+        assert!(
+            blind.action[0] > 0.5,
+            "{propagation:?}: blind planner pushed only {}",
+            blind.action[0]
+        );
         // ... with it, the planner pushes as hard as it can without falling.
         let aware = plan_with(10.0, propagation);
-        assert!(aware.action[0] <= 0.4 && aware.action[0] > 0.1, "{propagation:?}: fall-aware first action {}", aware.action[0]);
-        assert!(aware.sequence.iter().step_by(8).all(|a| *a <= 0.4), "{propagation:?}: {:?}", aware.sequence);
+        assert!(
+            aware.action[0] <= 0.4 && aware.action[0] > 0.1,
+            "{propagation:?}: fall-aware first action {}",
+            aware.action[0]
+        );
+        assert!(
+            aware.sequence.iter().step_by(8).all(|a| *a <= 0.4),
+            "{propagation:?}: {:?}",
+            aware.sequence
+        );
         // A fall costs the penalty once, not once per later step: the best return is bounded
         // below by one penalty plus what was earned before.
         assert!(aware.best_score > 0.0);
     }
-    let reward = RewardSpec { fall_penalty: 10.0, ..RewardSpec::default() }.compile(0.04).unwrap();
+    let reward = RewardSpec {
+        fall_penalty: 10.0,
+        ..RewardSpec::default()
+    }
+    .compile(0.04)
+    .unwrap();
     let mut fallen = state.clone();
     fallen[2] = 0.1;
     assert!(reward.terminal(&fallen) && !reward.terminal(&state));
@@ -418,26 +720,77 @@ fn predicted_falls_are_charged_once_and_end_the_particle() {
 #[test]
 fn a_prior_centres_the_search_and_the_plan_returns_prior_plus_residual() {
     // The reward wants action 0 at 0.7; the search is too narrow to get there from 0 alone.
-    let model = ToyWalker { members: 2, dt: 0.04, nan_above: None };
-    let reward = RewardSpec { objective: Objective::TargetSpeed { speed: 0.7, heading_deg: 0.0 }, ..RewardSpec::default() }.compile(0.04).unwrap();
-    let config = PlannerConfig { initial_std: 0.02, ..small(5, 4, 6) };
+    let model = ToyWalker {
+        members: 2,
+        dt: 0.04,
+        nan_above: None,
+    };
+    let reward = RewardSpec {
+        objective: Objective::TargetSpeed {
+            speed: 0.7,
+            heading_deg: 0.0,
+        },
+        ..RewardSpec::default()
+    }
+    .compile(0.04)
+    .unwrap();
+    let config = PlannerConfig {
+        initial_std: 0.02,
+        ..small(5, 4, 6)
+    };
     let state = upright_state();
-    let bare = CemPlanner::new(config.clone(), 8, 2).unwrap().plan(&model, &reward, &state, &[1.0; 8]).unwrap();
-    assert!(bare.action[0].abs() < 0.15, "without a prior the narrow search stays near 0: {}", bare.action[0]);
+    let bare = CemPlanner::new(config.clone(), 8, 2)
+        .unwrap()
+        .plan(&model, &reward, &state, &[1.0; 8])
+        .unwrap();
+    assert!(
+        bare.action[0].abs() < 0.15,
+        "without a prior the narrow search stays near 0: {}",
+        bare.action[0]
+    );
     let mut prior = vec![0.0f32; 5 * 8];
     prior.iter_mut().step_by(8).for_each(|p| *p = 0.7);
     prior[1] = 0.95; // action 1 of step 0, near the bound: prior + residual is clamped to [-1, 1]
     let mut planner = CemPlanner::new(config.clone(), 8, 2).unwrap();
-    let around = planner.plan_around(&model, &reward, &state, &[], &[1.0; 8], &prior).unwrap();
-    assert!((around.action[0] - 0.7).abs() < 0.05, "with the prior the plan sits at it: {}", around.action[0]);
+    let around = planner
+        .plan_around(&model, &reward, &state, &[], &[1.0; 8], &prior)
+        .unwrap();
+    assert!(
+        (around.action[0] - 0.7).abs() < 0.05,
+        "with the prior the plan sits at it: {}",
+        around.action[0]
+    );
     assert!(around.sequence.iter().all(|a| (-1.0..=1.0).contains(a)));
-    assert!((around.action[1] - 0.95).abs() < 0.06, "action 1 follows its prior: {}", around.action[1]);
+    assert!(
+        (around.action[1] - 0.95).abs() < 0.06,
+        "action 1 follows its prior: {}",
+        around.action[1]
+    );
     // The warm start keeps the residual, not the sum: the next plan around a new prior is centred on it.
     prior.iter_mut().step_by(8).for_each(|p| *p = 0.5);
-    let next = planner.plan_around(&model, &reward, &state, &[], &[1.0; 8], &prior).unwrap();
-    assert!(next.action[0] > 0.45 && next.action[0] < 0.75, "{}", next.action[0]);
-    let wrong = CemPlanner::new(config, 8, 2).unwrap().plan_around(&model, &reward, &state, &[], &[1.0; 8], &[0.0; 7]);
-    assert!(matches!(wrong, Err(PlanError::PriorLength { got: 7, expected: 40 })));
+    let next = planner
+        .plan_around(&model, &reward, &state, &[], &[1.0; 8], &prior)
+        .unwrap();
+    assert!(
+        next.action[0] > 0.45 && next.action[0] < 0.75,
+        "{}",
+        next.action[0]
+    );
+    let wrong = CemPlanner::new(config, 8, 2).unwrap().plan_around(
+        &model,
+        &reward,
+        &state,
+        &[],
+        &[1.0; 8],
+        &[0.0; 7],
+    );
+    assert!(matches!(
+        wrong,
+        Err(PlanError::PriorLength {
+            got: 7,
+            expected: 40
+        })
+    ));
 }
 
 #[test]
@@ -456,7 +809,17 @@ fn the_walking_preset_plans_around_the_trot() {
         fn members(&self) -> usize {
             5
         }
-        fn propagate(&self, _: &[f32], s: &[f32], _: &[f32], _: &[f32], _: usize, n: &mut [f32], _: &mut [f32], _: Option<u64>) -> Result<(), ModelError> {
+        fn propagate(
+            &self,
+            _: &[f32],
+            s: &[f32],
+            _: &[f32],
+            _: &[f32],
+            _: usize,
+            n: &mut [f32],
+            _: &mut [f32],
+            _: Option<u64>,
+        ) -> Result<(), ModelError> {
             n.copy_from_slice(s);
             Ok(())
         }
@@ -465,16 +828,33 @@ fn the_walking_preset_plans_around_the_trot() {
     assert_eq!(walking.prior, ActionPrior::Trot);
     // Every candidate an elite, one iteration: the residual mean is the candidates' sample mean,
     // within ~0.03 of zero; the trot's own swing is 0.3-0.35.
-    let config = PlannerConfig { iterations: 1, elite_fraction: 1.0, ..walking };
-    let mut observation = Observation { state: [0.0; 26], damage: [1.0; 8] };
+    let config = PlannerConfig {
+        iterations: 1,
+        elite_fraction: 1.0,
+        ..walking
+    };
+    let mut observation = Observation {
+        state: [0.0; 26],
+        damage: [1.0; 8],
+    };
     observation.state[2] = 0.3;
     observation.state[3] = 1.0;
     let gait = TrotGait::default();
     for step in [0, 3, 10] {
-        let mut mpc = MpcPolicy::new(config.clone(), Arc::new(Inert), &RewardSpec::walking(Objective::ForwardVelocity), 0.04).unwrap();
+        let mut mpc = MpcPolicy::new(
+            config.clone(),
+            Arc::new(Inert),
+            &RewardSpec::walking(Objective::ForwardVelocity),
+            0.04,
+        )
+        .unwrap();
         let action = mpc.act(&observation, step);
         let trot = gait.action_at(step);
-        let gap = action.iter().zip(trot).map(|(a, t)| (a - t).abs()).fold(0.0, f64::max);
+        let gap = action
+            .iter()
+            .zip(trot)
+            .map(|(a, t)| (a - t).abs())
+            .fold(0.0, f64::max);
         assert!(gap < 0.12, "step {step}: {action:?} vs the trot {trot:?}");
     }
 }
@@ -482,18 +862,50 @@ fn the_walking_preset_plans_around_the_trot() {
 #[test]
 fn a_residual_cost_holds_the_plan_at_its_prior() {
     // The reward wants action 0 at 0.7; a high enough residual cost keeps it at the prior (0).
-    let model = ToyWalker { members: 2, dt: 0.04, nan_above: None };
-    let reward = RewardSpec { objective: Objective::TargetSpeed { speed: 0.7, heading_deg: 0.0 }, ..RewardSpec::default() }.compile(0.04).unwrap();
+    let model = ToyWalker {
+        members: 2,
+        dt: 0.04,
+        nan_above: None,
+    };
+    let reward = RewardSpec {
+        objective: Objective::TargetSpeed {
+            speed: 0.7,
+            heading_deg: 0.0,
+        },
+        ..RewardSpec::default()
+    }
+    .compile(0.04)
+    .unwrap();
     let state = upright_state();
     let plan = |residual_cost: f64| {
-        let config = PlannerConfig { residual_cost, ..small(5, 8, 7) };
-        CemPlanner::new(config, 8, 2).unwrap().plan_around(&model, &reward, &state, &[], &[1.0; 8], &[0.0; 40]).unwrap()
+        let config = PlannerConfig {
+            residual_cost,
+            ..small(5, 8, 7)
+        };
+        CemPlanner::new(config, 8, 2)
+            .unwrap()
+            .plan_around(&model, &reward, &state, &[], &[1.0; 8], &[0.0; 40])
+            .unwrap()
     };
     let free = plan(0.0);
     let held = plan(10.0);
-    assert!(free.action[0] > 0.4, "without a residual cost the plan moves towards 0.7: {}", free.action[0]);
-    assert!(held.action[0].abs() < 0.15, "a residual cost of 10 holds it near the prior: {}", held.action[0]);
-    assert!(PlannerConfig { residual_cost: -1.0, ..PlannerConfig::paper() }.validate(5).unwrap_err().contains("residual_cost"));
+    assert!(
+        free.action[0] > 0.4,
+        "without a residual cost the plan moves towards 0.7: {}",
+        free.action[0]
+    );
+    assert!(
+        held.action[0].abs() < 0.15,
+        "a residual cost of 10 holds it near the prior: {}",
+        held.action[0]
+    );
+    assert!(PlannerConfig {
+        residual_cost: -1.0,
+        ..PlannerConfig::paper()
+    }
+    .validate(5)
+    .unwrap_err()
+    .contains("residual_cost"));
 }
 
 #[test]
@@ -501,39 +913,105 @@ fn a_modulated_prior_learns_a_gait_offset_that_persists_across_plans() {
     // The reward wants action 0 at 0.7 for good; the prior swings it around 0. With residuals too
     // narrow to get there (std 0.02), only the gait modulation's offset of joint 0 can: it must
     // grow plan after plan, stay inside its bound, and be what the plan executes.
-    let model = ToyWalker { members: 2, dt: 0.04, nan_above: None };
-    let reward = RewardSpec { objective: Objective::TargetSpeed { speed: 0.7, heading_deg: 0.0 }, ..RewardSpec::default() }.compile(0.04).unwrap();
+    let model = ToyWalker {
+        members: 2,
+        dt: 0.04,
+        nan_above: None,
+    };
+    let reward = RewardSpec {
+        objective: Objective::TargetSpeed {
+            speed: 0.7,
+            heading_deg: 0.0,
+        },
+        ..RewardSpec::default()
+    }
+    .compile(0.04)
+    .unwrap();
     let state = upright_state();
-    let config = PlannerConfig { prior: ActionPrior::ModulatedTrot, initial_std: 0.02, min_std: 0.0, ..small(5, 3, 11) };
+    let config = PlannerConfig {
+        prior: ActionPrior::ModulatedTrot,
+        initial_std: 0.02,
+        min_std: 0.0,
+        ..small(5, 3, 11)
+    };
     let mut planner = CemPlanner::new(config, 8, 2).unwrap();
-    assert_eq!(planner.gait_modulation(), &[0.0; 16], "no modulation before the first plan");
+    assert_eq!(
+        planner.gait_modulation(),
+        &[0.0; 16],
+        "no modulation before the first plan"
+    );
     let swing = |step: usize| 0.3 * (step as f32 * 0.75).sin();
-    let prior_at = |start: usize| (0..5).flat_map(|t| std::iter::once(swing(start + t)).chain(std::iter::repeat_n(0.0, 7))).collect::<Vec<f32>>();
+    let prior_at = |start: usize| {
+        (0..5)
+            .flat_map(|t| std::iter::once(swing(start + t)).chain(std::iter::repeat_n(0.0, 7)))
+            .collect::<Vec<f32>>()
+    };
     let mut offsets = Vec::new();
     let mut last = None;
     for step in 0..40 {
         let prior = prior_at(step);
-        let plan = planner.plan_around(&model, &reward, &state, &[], &[1.0; 8], &prior).unwrap();
-        assert_eq!(plan.gait_modulation, planner.gait_modulation(), "the plan reports the carried modulation");
+        let plan = planner
+            .plan_around(&model, &reward, &state, &[], &[1.0; 8], &prior)
+            .unwrap();
+        assert_eq!(
+            plan.gait_modulation,
+            planner.gait_modulation(),
+            "the plan reports the carried modulation"
+        );
         let (scale, offset) = (plan.gait_modulation[0], plan.gait_modulation[8]);
-        assert!(scale.abs() <= 1.0 && offset.abs() <= 0.5, "modulation out of bounds: scale {scale}, offset {offset}");
+        assert!(
+            scale.abs() <= 1.0 && offset.abs() <= 0.5,
+            "modulation out of bounds: scale {scale}, offset {offset}"
+        );
         // The executed action is the modulated prior plus a residual of at most ~2 x 0.02 x 40 plans of warm start.
         let modulated = prior[0] * (1.0 + scale) + offset;
-        assert!((plan.action[0] - modulated).abs() < 0.25, "step {step}: action {} vs modulated prior {modulated}", plan.action[0]);
+        assert!(
+            (plan.action[0] - modulated).abs() < 0.25,
+            "step {step}: action {} vs modulated prior {modulated}",
+            plan.action[0]
+        );
         offsets.push(offset);
         last = Some(plan);
     }
-    assert!(offsets[4] < offsets[39], "the offset grows across plans: {offsets:?}");
-    assert!(offsets[39] > 0.3, "after 40 plans the offset carries most of the way to 0.7 - swing (bound 0.5): {}", offsets[39]);
+    assert!(
+        offsets[4] < offsets[39],
+        "the offset grows across plans: {offsets:?}"
+    );
+    assert!(
+        offsets[39] > 0.3,
+        "after 40 plans the offset carries most of the way to 0.7 - swing (bound 0.5): {}",
+        offsets[39]
+    );
     assert!(last.unwrap().action[0] > 0.3);
     // Forgetting it (a new damage vector) goes back to the bare prior; a reset keeps it.
     planner.reset();
-    assert!(planner.gait_modulation()[8] > 0.3, "a reset keeps the modulation");
+    assert!(
+        planner.gait_modulation()[8] > 0.3,
+        "a reset keeps the modulation"
+    );
     planner.forget_gait();
     assert_eq!(planner.gait_modulation(), &[0.0; 16]);
-    assert!(PlannerConfig { gait_momentum: 1.0, ..PlannerConfig::paper() }.validate(5).unwrap_err().contains("gait_momentum"));
-    assert!(PlannerConfig { gait_std: 0.0, ..PlannerConfig::paper() }.validate(5).unwrap_err().contains("gait_std"));
+    assert!(PlannerConfig {
+        gait_momentum: 1.0,
+        ..PlannerConfig::paper()
+    }
+    .validate(5)
+    .unwrap_err()
+    .contains("gait_momentum"));
+    assert!(PlannerConfig {
+        gait_std: 0.0,
+        ..PlannerConfig::paper()
+    }
+    .validate(5)
+    .unwrap_err()
+    .contains("gait_std"));
     // The preset keeps the walking budget.
     let modulated = PlannerConfig::preset("walking-modulated").unwrap();
-    assert_eq!((modulated.prior, modulated.rows_per_plan()), (ActionPrior::ModulatedTrot, PlannerConfig::walking().rows_per_plan()));
+    assert_eq!(
+        (modulated.prior, modulated.rows_per_plan()),
+        (
+            ActionPrior::ModulatedTrot,
+            PlannerConfig::walking().rows_per_plan()
+        )
+    );
 }

@@ -59,19 +59,28 @@ fn discover(dir: &Path) -> Result<Vec<Run>> {
     let mut runs = Vec::new();
     for method in Method::all() {
         let method_dir = dir.join(method.name());
-        let Ok(entries) = std::fs::read_dir(&method_dir) else { continue };
+        let Ok(entries) = std::fs::read_dir(&method_dir) else {
+            continue;
+        };
         let mut seeds: Vec<(u64, PathBuf)> = entries
             .filter_map(|e| e.ok())
             .filter_map(|e| {
                 let name = e.file_name().to_string_lossy().to_string();
-                name.strip_prefix("seed-").and_then(|s| s.parse().ok()).map(|seed| (seed, e.path()))
+                name.strip_prefix("seed-")
+                    .and_then(|s| s.parse().ok())
+                    .map(|seed| (seed, e.path()))
             })
             .collect();
         seeds.sort();
         for (seed, path) in seeds {
             let metrics = path.join("metrics.csv");
             if metrics.exists() {
-                runs.push(Run { method, seed, rows: read_metrics(&metrics)?, dir: path });
+                runs.push(Run {
+                    method,
+                    seed,
+                    rows: read_metrics(&metrics)?,
+                    dir: path,
+                });
             }
         }
     }
@@ -89,19 +98,29 @@ fn per_iteration(rows: &[MetricRow], splits: &[&str]) -> BTreeMap<usize, f64> {
         e.0 += r.episode_reward;
         e.1 += 1;
     }
-    sums.into_iter().map(|(i, (s, n))| (i, s / n as f64)).collect()
+    sums.into_iter()
+        .map(|(i, (s, n))| (i, s / n as f64))
+        .collect()
 }
 
 fn mean_std(values: &[f64]) -> (f64, f64) {
     let n = values.len() as f64;
     let mean = values.iter().sum::<f64>() / n;
-    let var = if values.len() > 1 { values.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / (n - 1.0) } else { 0.0 };
+    let var = if values.len() > 1 {
+        values.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / (n - 1.0)
+    } else {
+        0.0
+    };
     (mean, var.sqrt())
 }
 
 fn read_trajectory(path: &Path) -> Result<Vec<(f64, f64)>> {
-    let mut reader = csv::Reader::from_path(path).with_context(|| format!("reading {}", path.display()))?;
-    let points: Vec<TrajectoryPoint> = reader.deserialize().collect::<Result<_, _>>().with_context(|| format!("parsing {}", path.display()))?;
+    let mut reader =
+        csv::Reader::from_path(path).with_context(|| format!("reading {}", path.display()))?;
+    let points: Vec<TrajectoryPoint> = reader
+        .deserialize()
+        .collect::<Result<_, _>>()
+        .with_context(|| format!("parsing {}", path.display()))?;
     let (x0, y0) = points.first().map(|p| (p.x, p.y)).unwrap_or_default();
     Ok(points.iter().map(|p| (p.x - x0, p.y - y0)).collect())
 }
@@ -120,22 +139,54 @@ pub fn write_report(dir: &Path) -> Result<Report> {
     for (split_name, splits) in [("train", vec!["train"]), ("test", TEST_SPLITS.to_vec())] {
         let mut series = Vec::new();
         for &method in &methods {
-            let per_seed: Vec<BTreeMap<usize, f64>> = runs.iter().filter(|r| r.method == method).map(|r| per_iteration(&r.rows, &splits)).collect();
-            let iterations: Vec<usize> = per_seed.first().map(|m| m.keys().copied().collect()).unwrap_or_default();
-            let mut s = CurveSeries { label: method.to_string(), x: Vec::new(), mean: Vec::new(), std: Vec::new() };
+            let per_seed: Vec<BTreeMap<usize, f64>> = runs
+                .iter()
+                .filter(|r| r.method == method)
+                .map(|r| per_iteration(&r.rows, &splits))
+                .collect();
+            let iterations: Vec<usize> = per_seed
+                .first()
+                .map(|m| m.keys().copied().collect())
+                .unwrap_or_default();
+            let mut s = CurveSeries {
+                label: method.to_string(),
+                x: Vec::new(),
+                mean: Vec::new(),
+                std: Vec::new(),
+            };
             for it in iterations {
-                let values: Vec<f64> = per_seed.iter().filter_map(|m| m.get(&it).copied()).collect();
+                let values: Vec<f64> = per_seed
+                    .iter()
+                    .filter_map(|m| m.get(&it).copied())
+                    .collect();
                 let (mean, std) = mean_std(&values);
                 s.x.push(it as f64);
                 s.mean.push(mean);
                 s.std.push(std);
-                curves.push(CurvePoint { method: method.to_string(), split: split_name.into(), iteration: it, mean, std, seeds: values.len() });
+                curves.push(CurvePoint {
+                    method: method.to_string(),
+                    split: split_name.into(),
+                    iteration: it,
+                    mean,
+                    std,
+                    seeds: values.len(),
+                });
             }
             series.push(s);
         }
         let name = format!("reward_curves_{split_name}.png");
-        let title = if split_name == "train" { "Episode reward on training damages (mean +- std over seeds)" } else { "Episode reward on unseen damages (mean +- std over seeds)" };
-        plot_curves(&dir.join(&name), title, "iteration", "episode reward (sum of x velocity)", &series)?;
+        let title = if split_name == "train" {
+            "Episode reward on training damages (mean +- std over seeds)"
+        } else {
+            "Episode reward on unseen damages (mean +- std over seeds)"
+        };
+        plot_curves(
+            &dir.join(&name),
+            title,
+            "iteration",
+            "episode reward (sum of x velocity)",
+            &series,
+        )?;
         files.push(name);
     }
     let mut csv = csv::Writer::from_writer(Vec::new());
@@ -152,14 +203,38 @@ pub fn write_report(dir: &Path) -> Result<Report> {
             let mut series = Vec::new();
             let mut damage_label = String::new();
             for run in runs.iter().filter(|r| r.method == method) {
-                let Some(last) = run.rows.iter().map(|r| r.iteration).max() else { continue };
+                let Some(last) = run.rows.iter().map(|r| r.iteration).max() else {
+                    continue;
+                };
                 // A damaged case where there is one (the healthy robot is also a training case).
-                let cases: Vec<&MetricRow> = run.rows.iter().filter(|r| r.iteration == last && r.split == split).collect();
-                let Some(row) = cases.iter().find(|r| r.damage != "none").or(cases.first()).copied() else { continue };
-                let damage: crate::sim::Damage = row.damage.parse().map_err(|e| anyhow::anyhow!("{e}"))?;
-                let file = run.dir.join("trajectories").join(format!("iter-{last:03}")).join(crate::experiment::trainer::trajectory_file_name(split, &damage));
+                let cases: Vec<&MetricRow> = run
+                    .rows
+                    .iter()
+                    .filter(|r| r.iteration == last && r.split == split)
+                    .collect();
+                let Some(row) = cases
+                    .iter()
+                    .find(|r| r.damage != "none")
+                    .or(cases.first())
+                    .copied()
+                else {
+                    continue;
+                };
+                let damage: crate::sim::Damage =
+                    row.damage.parse().map_err(|e| anyhow::anyhow!("{e}"))?;
+                let file = run
+                    .dir
+                    .join("trajectories")
+                    .join(format!("iter-{last:03}"))
+                    .join(crate::experiment::trainer::trajectory_file_name(
+                        split, &damage,
+                    ));
                 damage_label = row.damage.clone();
-                series.push(PathSeries { label: format!("seed {}", run.seed), points: read_trajectory(&file)?, emphasised: false });
+                series.push(PathSeries {
+                    label: format!("seed {}", run.seed),
+                    points: read_trajectory(&file)?,
+                    emphasised: false,
+                });
             }
             if !series.is_empty() {
                 panels.push((format!("{split}: damage {damage_label}"), series));
@@ -179,7 +254,9 @@ pub fn write_report(dir: &Path) -> Result<Report> {
             .flat_map(|r| {
                 let per = per_iteration(&r.rows, &TEST_SPLITS);
                 let n = per.len();
-                per.into_values().skip(n.saturating_sub(LAST_ITERATIONS)).collect::<Vec<_>>()
+                per.into_values()
+                    .skip(n.saturating_sub(LAST_ITERATIONS))
+                    .collect::<Vec<_>>()
             })
             .collect()
     };
@@ -205,7 +282,13 @@ pub fn write_report(dir: &Path) -> Result<Report> {
     // summary.md
     let mut md = String::new();
     writeln!(md, "# Experiment summary\n")?;
-    writeln!(md, "Runs: {} ({} methods). Regenerate with `hobble report {}`.\n", runs.len(), methods.len(), dir.display())?;
+    writeln!(
+        md,
+        "Runs: {} ({} methods). Regenerate with `hobble report {}`.\n",
+        runs.len(),
+        methods.len(),
+        dir.display()
+    )?;
     writeln!(md, "## Walking with the final model (mean over seeds)\n")?;
     writeln!(md, "Distance is along +x before the first fall; falls per minute count the resets of the whole episode (runs made before these metrics show `-`).\n")?;
     writeln!(md, "| method | damage split | damage | distance before 1st fall m | falls/min | first fall s (runs that fell) | lateral drift m | fell (runs) |")?;
@@ -214,9 +297,14 @@ pub fn write_report(dir: &Path) -> Result<Report> {
     for &method in &methods {
         let mut by_case: BTreeMap<(String, String), Vec<&MetricRow>> = BTreeMap::new();
         for run in runs.iter().filter(|r| r.method == method) {
-            let Some(last) = run.rows.iter().map(|r| r.iteration).max() else { continue };
+            let Some(last) = run.rows.iter().map(|r| r.iteration).max() else {
+                continue;
+            };
             for row in run.rows.iter().filter(|r| r.iteration == last) {
-                by_case.entry((row.split.clone(), row.damage.clone())).or_default().push(row);
+                by_case
+                    .entry((row.split.clone(), row.damage.clone()))
+                    .or_default()
+                    .push(row);
             }
         }
         let mut split_distance: BTreeMap<String, Vec<f64>> = BTreeMap::new();
@@ -226,14 +314,29 @@ pub fn write_report(dir: &Path) -> Result<Report> {
             let fell = rows.iter().filter(|r| r.fell).count();
             let mean_of = |values: Vec<Option<f64>>| -> String {
                 let known: Vec<f64> = values.into_iter().flatten().collect();
-                if known.is_empty() { "-".into() } else { format!("{:.1}", known.iter().sum::<f64>() / known.len() as f64) }
+                if known.is_empty() {
+                    "-".into()
+                } else {
+                    format!("{:.1}", known.iter().sum::<f64>() / known.len() as f64)
+                }
             };
             let falls = mean_of(rows.iter().map(|r| r.falls_per_minute).collect());
             let first_fall = mean_of(rows.iter().map(|r| r.time_to_first_fall_s).collect());
             writeln!(md, "| {method} | {split} | {damage} | {d:.2} | {falls} | {first_fall} | {y:.2} | {fell}/{} |", rows.len())?;
-            split_distance.entry(if split == "train" { "train".into() } else { "unseen".into() }).or_default().push(d);
+            split_distance
+                .entry(if split == "train" {
+                    "train".into()
+                } else {
+                    "unseen".into()
+                })
+                .or_default()
+                .push(d);
         }
-        let avg = |k: &str| split_distance.get(k).map(|v| v.iter().sum::<f64>() / v.len() as f64);
+        let avg = |k: &str| {
+            split_distance
+                .get(k)
+                .map(|v| v.iter().sum::<f64>() / v.len() as f64)
+        };
         if let (Some(train), Some(unseen)) = (avg("train"), avg("unseen")) {
             ratios.push((method, train, unseen));
         }
@@ -242,14 +345,25 @@ pub fn write_report(dir: &Path) -> Result<Report> {
     writeln!(md, "| method | mean distance, training damages (m) | mean distance, unseen damages (m) | unseen / training |")?;
     writeln!(md, "|---|---|---|---|")?;
     for (method, train, unseen) in &ratios {
-        let ratio = if train.abs() > 1e-9 { format!("{:.1}%", 100.0 * unseen / train) } else { "n/a".into() };
+        let ratio = if train.abs() > 1e-9 {
+            format!("{:.1}%", 100.0 * unseen / train)
+        } else {
+            "n/a".into()
+        };
         writeln!(md, "| {method} | {train:.2} | {unseen:.2} | {ratio} |")?;
     }
     writeln!(md, "\n## Welch t-test, last {LAST_ITERATIONS} test rewards (per seed and iteration), proposed vs each (Table II)\n")?;
-    writeln!(md, "| method | proposed mean | method mean | t | df | p (two-sided) | samples |")?;
+    writeln!(
+        md,
+        "| method | proposed mean | method mean | t | df | p (two-sided) | samples |"
+    )?;
     writeln!(md, "|---|---|---|---|---|---|---|")?;
     for t in &t_tests {
-        writeln!(md, "| {} | {:.2} | {:.2} | {:.3} | {:.1} | {:.4} | {} vs {} |", t.method, t.proposed_mean, t.other_mean, t.t, t.df, t.p_value, t.samples.0, t.samples.1)?;
+        writeln!(
+            md,
+            "| {} | {:.2} | {:.2} | {:.3} | {:.1} | {:.4} | {} vs {} |",
+            t.method, t.proposed_mean, t.other_mean, t.t, t.df, t.p_value, t.samples.0, t.samples.1
+        )?;
     }
     writeln!(md, "\n## Figures\n")?;
     for f in files.iter().filter(|f| f.ends_with(".png")) {
@@ -257,7 +371,14 @@ pub fn write_report(dir: &Path) -> Result<Report> {
     }
     atomic_file::write(&dir.join("summary.md"), md.as_bytes())?;
     files.push("summary.md".into());
-    let report = Report { curves, t_tests, files };
-    atomic_file::write(&dir.join("report.json"), serde_json::to_string_pretty(&report)?.as_bytes())?;
+    let report = Report {
+        curves,
+        t_tests,
+        files,
+    };
+    atomic_file::write(
+        &dir.join("report.json"),
+        serde_json::to_string_pretty(&report)?.as_bytes(),
+    )?;
     Ok(report)
 }

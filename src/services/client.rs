@@ -27,32 +27,61 @@ fn bus_endpoints(bus: &BusConfig) -> Vec<String> {
 }
 
 /// Sends a FaultCommand as a query on `hobble/<robot>/fault` and returns the sim's reply.
-pub async fn inject_fault(bus: &BusConfig, robot: &str, change: FaultChange, timeout: Duration) -> Result<proto::FaultReply> {
+pub async fn inject_fault(
+    bus: &BusConfig,
+    robot: &str,
+    change: FaultChange,
+    timeout: Duration,
+) -> Result<proto::FaultReply> {
     keys::validate_name("robot id", robot).map_err(|e| anyhow!(e))?;
     let session = connect(bus, timeout).await?;
     let command = fault_command(Stamper::new("cli-fault").header(), robot, change);
     let key = keys::fault(robot);
-    let replies = session.get(&key).payload(command.encode_to_vec()).timeout(timeout).await.map_err(|e| anyhow!("querying {key}: {e}"))?;
+    let replies = session
+        .get(&key)
+        .payload(command.encode_to_vec())
+        .timeout(timeout)
+        .await
+        .map_err(|e| anyhow!("querying {key}: {e}"))?;
     let reply = replies.recv_async().await.map_err(|_| anyhow!("no sim answered on {key} within {timeout:?}: is robot `{robot}` running? (`hobble monitor` lists the robots)"))?;
-    let sample = reply.result().map_err(|e| anyhow!("the sim replied with an error: {}", String::from_utf8_lossy(&e.payload().to_bytes())))?;
-    let message: proto::FaultReply = decode(&sample.payload().to_bytes()).map_err(|e| anyhow!("the sim's reply does not decode: {e}"))?;
+    let sample = reply.result().map_err(|e| {
+        anyhow!(
+            "the sim replied with an error: {}",
+            String::from_utf8_lossy(&e.payload().to_bytes())
+        )
+    })?;
+    let message: proto::FaultReply = decode(&sample.payload().to_bytes())
+        .map_err(|e| anyhow!("the sim's reply does not decode: {e}"))?;
     session.close().await.map_err(|e| anyhow!("{e}"))?;
     Ok(message)
 }
 
 /// Puts a RewardSpec on `hobble/<robot>/reward` (the planner logs and counts it).
-pub async fn set_reward(bus: &BusConfig, robot: &str, spec: &RewardSpec, timeout: Duration) -> Result<()> {
+pub async fn set_reward(
+    bus: &BusConfig,
+    robot: &str,
+    spec: &RewardSpec,
+    timeout: Duration,
+) -> Result<()> {
     keys::validate_name("robot id", robot).map_err(|e| anyhow!(e))?;
     spec.validate().map_err(|e| anyhow!("reward: {e}"))?;
     let session = connect(bus, timeout).await?;
     let message = reward_message(Stamper::new("cli-reward").header(), robot, spec);
     let key = keys::reward(robot);
     // The planner must have discovered this new peer's publication before the put goes out.
-    let alive = session.liveliness().get(keys::alive(&format!("planner-{robot}"))).timeout(timeout).await.map_err(|e| anyhow!("{e}"))?;
+    let alive = session
+        .liveliness()
+        .get(keys::alive(&format!("planner-{robot}")))
+        .timeout(timeout)
+        .await
+        .map_err(|e| anyhow!("{e}"))?;
     if alive.recv_async().await.is_err() {
         bail!("no planner for robot `{robot}` is alive on the bus");
     }
-    session.put(&key, message.encode_to_vec()).await.map_err(|e| anyhow!("publishing on {key}: {e}"))?;
+    session
+        .put(&key, message.encode_to_vec())
+        .await
+        .map_err(|e| anyhow!("publishing on {key}: {e}"))?;
     // Let the sample leave before the session closes.
     tokio::time::sleep(Duration::from_millis(300)).await;
     session.close().await.map_err(|e| anyhow!("{e}"))?;

@@ -23,8 +23,11 @@ pub struct ServicesConfig {
 impl ServicesConfig {
     /// Reads the file; `None` gives the defaults.
     pub fn load(path: Option<&Path>) -> Result<Self> {
-        let Some(path) = path else { return Ok(Self::default()) };
-        let text = std::fs::read_to_string(path).with_context(|| format!("reading services config {}", path.display()))?;
+        let Some(path) = path else {
+            return Ok(Self::default());
+        };
+        let text = std::fs::read_to_string(path)
+            .with_context(|| format!("reading services config {}", path.display()))?;
         toml::from_str(&text).with_context(|| format!("invalid services config {}", path.display()))
     }
 }
@@ -36,11 +39,18 @@ mod tests {
     #[test]
     fn the_shipped_file_states_the_defaults_and_typos_are_errors() {
         let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("configs/services.toml");
-        assert_eq!(ServicesConfig::load(Some(&path)).unwrap(), ServicesConfig::default(), "configs/services.toml must document the real defaults");
+        assert_eq!(
+            ServicesConfig::load(Some(&path)).unwrap(),
+            ServicesConfig::default(),
+            "configs/services.toml must document the real defaults"
+        );
         let bad = tempfile::NamedTempFile::new().unwrap();
         std::fs::write(bad.path(), "[sim]\nwatchdog = 3\n").unwrap();
         let error = format!("{:#}", ServicesConfig::load(Some(bad.path())).unwrap_err());
         assert!(error.contains("watchdog"), "{error}");
-        assert!(ServicesConfig::load(Some(Path::new("/nonexistent.toml"))).unwrap_err().to_string().contains("/nonexistent.toml"));
+        assert!(ServicesConfig::load(Some(Path::new("/nonexistent.toml")))
+            .unwrap_err()
+            .to_string()
+            .contains("/nonexistent.toml"));
     }
 }

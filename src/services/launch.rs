@@ -26,7 +26,10 @@ pub struct Ports(pub [u16; SLOTS]);
 
 impl Ports {
     pub fn free() -> Result<Self> {
-        let listeners = (0..SLOTS).map(|_| TcpListener::bind("127.0.0.1:0")).collect::<std::io::Result<Vec<_>>>().context("finding free ports")?;
+        let listeners = (0..SLOTS)
+            .map(|_| TcpListener::bind("127.0.0.1:0"))
+            .collect::<std::io::Result<Vec<_>>>()
+            .context("finding free ports")?;
         let mut ports = [0; SLOTS];
         for (port, listener) in ports.iter_mut().zip(&listeners) {
             *port = listener.local_addr()?.port();
@@ -44,7 +47,11 @@ impl Ports {
 
     /// For a tool or probe that only connects.
     pub fn client(&self) -> BusConfig {
-        BusConfig { zenoh_config: None, listen: Vec::new(), connect: self.all() }
+        BusConfig {
+            zenoh_config: None,
+            listen: Vec::new(),
+            connect: self.all(),
+        }
     }
 }
 
@@ -57,7 +64,14 @@ pub struct ServiceProcess {
 
 impl ServiceProcess {
     /// Starts `binary args... --listen <slot> --connect <every slot>`.
-    pub fn spawn(binary: &Path, name: &str, ports: &Ports, slot: usize, log_dir: &Path, args: &[&str]) -> Result<Self> {
+    pub fn spawn(
+        binary: &Path,
+        name: &str,
+        ports: &Ports,
+        slot: usize,
+        log_dir: &Path,
+        args: &[&str],
+    ) -> Result<Self> {
         let log = log_dir.join(format!("{name}.log"));
         let out = File::create(&log).with_context(|| format!("creating {}", log.display()))?;
         let mut command = Command::new(binary);
@@ -65,17 +79,39 @@ impl ServiceProcess {
         for endpoint in ports.all() {
             command.arg("--connect").arg(endpoint);
         }
-        command.env("RUST_BACKTRACE", "0").env("RUST_LOG", "info,zenoh=warn").stdin(Stdio::null()).stdout(Stdio::null()).stderr(out);
-        let child = command.spawn().with_context(|| format!("starting {name} ({})", binary.display()))?;
-        Ok(Self { name: name.into(), log, child })
+        command
+            .env("RUST_BACKTRACE", "0")
+            .env("RUST_LOG", "info,zenoh=warn")
+            .stdin(Stdio::null())
+            .stdout(Stdio::null())
+            .stderr(out);
+        let child = command
+            .spawn()
+            .with_context(|| format!("starting {name} ({})", binary.display()))?;
+        Ok(Self {
+            name: name.into(),
+            log,
+            child,
+        })
     }
 
     /// An error with the log's tail if the process has exited.
     pub fn check_running(&mut self) -> Result<()> {
         if let Some(status) = self.child.try_wait()? {
             let log = std::fs::read_to_string(&self.log).unwrap_or_default();
-            let tail: Vec<&str> = log.lines().rev().take(30).collect::<Vec<_>>().into_iter().rev().collect();
-            bail!("{} exited ({status}); log tail:\n{}", self.name, tail.join("\n"));
+            let tail: Vec<&str> = log
+                .lines()
+                .rev()
+                .take(30)
+                .collect::<Vec<_>>()
+                .into_iter()
+                .rev()
+                .collect();
+            bail!(
+                "{} exited ({status}); log tail:\n{}",
+                self.name,
+                tail.join("\n")
+            );
         }
         Ok(())
     }
@@ -108,11 +144,17 @@ pub struct Seen {
 
 impl Seen {
     pub fn states_since(&self, since: Instant) -> impl Iterator<Item = &proto::State> {
-        self.states.iter().filter(move |(t, _)| *t >= since).map(|(_, s)| s)
+        self.states
+            .iter()
+            .filter(move |(t, _)| *t >= since)
+            .map(|(_, s)| s)
     }
 
     pub fn actions_since(&self, since: Instant) -> impl Iterator<Item = &proto::Action> {
-        self.actions.iter().filter(move |(t, _)| *t >= since).map(|(_, a)| a)
+        self.actions
+            .iter()
+            .filter(move |(t, _)| *t >= since)
+            .map(|(_, a)| a)
     }
 
     /// The walk since `since`, measured per episode along +x (falls, distance before the first
@@ -136,12 +178,22 @@ impl Probe {
         let seen = Arc::new(Mutex::new(Seen::default()));
         type Handler = fn(&mut Seen, &str, &[u8]);
         let handlers: [(&str, Handler); 6] = [
-            (keys::ALL_STATES, |s, _, b| s.states.extend(decode(b).ok().map(|m| (Instant::now(), m)))),
-            (keys::ALL_ACTIONS, |s, _, b| s.actions.extend(decode(b).ok().map(|m| (Instant::now(), m)))),
+            (keys::ALL_STATES, |s, _, b| {
+                s.states.extend(decode(b).ok().map(|m| (Instant::now(), m)))
+            }),
+            (keys::ALL_ACTIONS, |s, _, b| {
+                s.actions
+                    .extend(decode(b).ok().map(|m| (Instant::now(), m)))
+            }),
             (keys::ALL_DAMAGE, |s, _, b| s.damage.extend(decode(b).ok())),
-            (keys::ALL_DAMAGE_ESTIMATES, |s, _, b| s.estimates.extend(decode(b).ok().map(|m| (Instant::now(), m)))),
+            (keys::ALL_DAMAGE_ESTIMATES, |s, _, b| {
+                s.estimates
+                    .extend(decode(b).ok().map(|m| (Instant::now(), m)))
+            }),
             (keys::ALL_STATS, |s, k, b| {
-                if let (Ok(m), Some(instance)) = (decode::<proto::ServiceStats>(b), keys::robot_of(k)) {
+                if let (Ok(m), Some(instance)) =
+                    (decode::<proto::ServiceStats>(b), keys::robot_of(k))
+                {
                     s.stats.insert(instance.to_string(), m);
                 }
             }),
@@ -156,12 +208,22 @@ impl Probe {
             let seen = seen.clone();
             let subscriber = session
                 .declare_subscriber(pattern)
-                .callback(move |sample| handler(&mut seen.lock().unwrap_or_else(|p| p.into_inner()), sample.key_expr().as_str(), &sample.payload().to_bytes()))
+                .callback(move |sample| {
+                    handler(
+                        &mut seen.lock().unwrap_or_else(|p| p.into_inner()),
+                        sample.key_expr().as_str(),
+                        &sample.payload().to_bytes(),
+                    )
+                })
                 .await
                 .map_err(|e| anyhow!("probe subscribing to {pattern}: {e}"))?;
             subscribers.push(subscriber);
         }
-        Ok(Self { session, seen, _subscribers: subscribers })
+        Ok(Self {
+            session,
+            seen,
+            _subscribers: subscribers,
+        })
     }
 
     pub fn seen(&self) -> MutexGuard<'_, Seen> {
@@ -170,15 +232,27 @@ impl Probe {
 
     /// Polls until `check` holds; an error names `what` and carries the services' logs if it
     /// does not within `timeout` or a service exits.
-    pub async fn wait_for(&self, what: &str, timeout: Duration, services: &mut [&mut ServiceProcess], check: impl Fn(&Seen) -> bool) -> Result<()> {
+    pub async fn wait_for(
+        &self,
+        what: &str,
+        timeout: Duration,
+        services: &mut [&mut ServiceProcess],
+        check: impl Fn(&Seen) -> bool,
+    ) -> Result<()> {
         let deadline = Instant::now() + timeout;
         while !check(&self.seen()) {
             for s in services.iter_mut() {
                 s.check_running()?;
             }
             if Instant::now() > deadline {
-                let logs: Vec<String> = services.iter().map(|s| format!("--- {}:\n{}", s.name, s.log_text())).collect();
-                bail!("timed out after {timeout:?} waiting for {what}\n{}", logs.join("\n"));
+                let logs: Vec<String> = services
+                    .iter()
+                    .map(|s| format!("--- {}:\n{}", s.name, s.log_text()))
+                    .collect();
+                bail!(
+                    "timed out after {timeout:?} waiting for {what}\n{}",
+                    logs.join("\n")
+                );
             }
             tokio::time::sleep(Duration::from_millis(100)).await;
         }

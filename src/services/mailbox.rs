@@ -18,11 +18,16 @@ impl<T: Clone> Default for Mailbox<T> {
 
 impl<T: Clone> Mailbox<T> {
     pub fn new() -> Self {
-        Self { slot: Mutex::new((0, None)), changed: Condvar::new() }
+        Self {
+            slot: Mutex::new((0, None)),
+            changed: Condvar::new(),
+        }
     }
 
     fn lock(&self) -> std::sync::MutexGuard<'_, (u64, Option<T>)> {
-        self.slot.lock().unwrap_or_else(|poisoned| poisoned.into_inner())
+        self.slot
+            .lock()
+            .unwrap_or_else(|poisoned| poisoned.into_inner())
     }
 
     /// Replaces the value; returns its version (1 for the first value).
@@ -43,8 +48,13 @@ impl<T: Clone> Mailbox<T> {
     /// Waits up to `timeout` for a value newer than `seen`.
     pub fn wait_newer(&self, seen: u64, timeout: Duration) -> Option<(u64, T)> {
         let slot = self.lock();
-        let (slot, _) = self.changed.wait_timeout_while(slot, timeout, |s| s.0 <= seen).unwrap_or_else(|p| p.into_inner());
-        (slot.0 > seen).then(|| slot.1.clone().map(|v| (slot.0, v))).flatten()
+        let (slot, _) = self
+            .changed
+            .wait_timeout_while(slot, timeout, |s| s.0 <= seen)
+            .unwrap_or_else(|p| p.into_inner());
+        (slot.0 > seen)
+            .then(|| slot.1.clone().map(|v| (slot.0, v)))
+            .flatten()
     }
 }
 

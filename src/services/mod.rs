@@ -28,19 +28,27 @@ use crate::bus::{keys, ServiceStats, Stamper};
 /// A multi-threaded runtime for the bus side of a service: two workers are plenty (the heavy
 /// work runs on dedicated threads) and leave the cores to physics and planning.
 pub fn runtime() -> Result<tokio::runtime::Runtime> {
-    tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().context("starting the tokio runtime")
+    tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+        .context("starting the tokio runtime")
 }
 
 /// Runs `work` on a named OS thread (physics, planning, training: not on the async runtime). The
 /// receiver resolves with its result, also when it panicked. Dropping the receiver does not wait
 /// for the thread: a process that stops mid-training exits without finishing the fit.
-pub fn spawn_worker(name: &str, work: impl FnOnce() -> Result<()> + Send + 'static) -> Result<tokio::sync::oneshot::Receiver<Result<()>>> {
+pub fn spawn_worker(
+    name: &str,
+    work: impl FnOnce() -> Result<()> + Send + 'static,
+) -> Result<tokio::sync::oneshot::Receiver<Result<()>>> {
     let (done, receiver) = tokio::sync::oneshot::channel();
     let thread_name = name.to_string();
     std::thread::Builder::new()
         .name(thread_name.clone())
         .spawn(move || {
-            let result = std::panic::catch_unwind(std::panic::AssertUnwindSafe(work)).unwrap_or_else(|_| Err(anyhow!("the {thread_name} thread panicked")));
+            let result = std::panic::catch_unwind(std::panic::AssertUnwindSafe(work))
+                .unwrap_or_else(|_| Err(anyhow!("the {thread_name} thread panicked")));
             let _ = done.send(result);
         })
         .with_context(|| format!("starting the {name} thread"))?;
@@ -48,7 +56,10 @@ pub fn spawn_worker(name: &str, work: impl FnOnce() -> Result<()> + Send + 'stat
 }
 
 /// What a worker's receiver gives: its own result, or an error if it vanished without one.
-pub fn worker_result(received: Result<Result<()>, tokio::sync::oneshot::error::RecvError>, name: &str) -> Result<()> {
+pub fn worker_result(
+    received: Result<Result<()>, tokio::sync::oneshot::error::RecvError>,
+    name: &str,
+) -> Result<()> {
     received.map_err(|_| anyhow!("the {name} thread ended without a result"))?
 }
 
@@ -71,14 +82,21 @@ pub async fn shutdown_signal() {
 
 /// Declares the instance's liveliness token (held until the returned value drops) and publishes
 /// its stats every `period` until the session closes.
-pub async fn announce(session: &zenoh::Session, stats: Arc<ServiceStats>, period: Duration) -> Result<zenoh::liveliness::LivelinessToken> {
+pub async fn announce(
+    session: &zenoh::Session,
+    stats: Arc<ServiceStats>,
+    period: Duration,
+) -> Result<zenoh::liveliness::LivelinessToken> {
     let instance = stats.instance.clone();
     let token = session
         .liveliness()
         .declare_token(keys::alive(&instance))
         .await
         .map_err(|e| anyhow!("declaring the liveliness token of {instance}: {e}"))?;
-    let publisher = session.declare_publisher(keys::stats(&instance)).await.map_err(|e| anyhow!("declaring the stats publisher: {e}"))?;
+    let publisher = session
+        .declare_publisher(keys::stats(&instance))
+        .await
+        .map_err(|e| anyhow!("declaring the stats publisher: {e}"))?;
     tokio::spawn(async move {
         let mut stamper = Stamper::new(instance);
         let mut tick = tokio::time::interval(period);

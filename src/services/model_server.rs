@@ -23,8 +23,8 @@ use super::{announce, runtime, shutdown_signal, spawn_worker, worker_result};
 use crate::atomic_file;
 use crate::bus::codec::transition_of;
 use crate::bus::{decode, keys, proto, BusConfig, ServiceStats, Stamper};
-use crate::model::evaluate::{delta_scale, holdout_error, rollout_error};
 use crate::evaluate::{walk_score, WalkJudgeConfig, WalkScore};
+use crate::model::evaluate::{delta_scale, holdout_error, rollout_error};
 use crate::model::{checkpoint, fine_tune, fit, DynamicsModel, ModelConfig, StateLayout};
 use crate::sim::{Damage, NUM_MOTORS};
 
@@ -121,8 +121,12 @@ impl ModelServerConfig {
         if !(self.retrain_every_s.is_finite() && self.retrain_every_s > 0.0) {
             return Err(anyhow!("[model_server] retrain_every_s must be positive"));
         }
-        self.walk_judge.validate().map_err(|e| anyhow!("[model_server.walk_judge] {e}"))?;
-        self.model.validate().map_err(|e| anyhow!("[model_server] model: {e}"))
+        self.walk_judge
+            .validate()
+            .map_err(|e| anyhow!("[model_server.walk_judge] {e}"))?;
+        self.model
+            .validate()
+            .map_err(|e| anyhow!("[model_server] model: {e}"))
     }
 }
 
@@ -166,27 +170,62 @@ fn initial_model(config: &ModelServerConfig) -> Result<(DynamicsModel, ServedRec
     let dir = model_dir(config);
     let record_path = dir.join("current.json");
     if record_path.exists() {
-        let record: ServedRecord = serde_json::from_slice(&std::fs::read(&record_path)?).with_context(|| format!("reading {}", record_path.display()))?;
-        let model = checkpoint::load(&dir.join(&record.checkpoint)).context("loading the model this server last published")?;
+        let record: ServedRecord = serde_json::from_slice(&std::fs::read(&record_path)?)
+            .with_context(|| format!("reading {}", record_path.display()))?;
+        let model = checkpoint::load(&dir.join(&record.checkpoint))
+            .context("loading the model this server last published")?;
         return Ok((model, record));
     }
     match &config.initial_checkpoint {
         Some(path) => {
-            let model = checkpoint::load(path).with_context(|| format!("[model_server] initial_checkpoint {}", path.display()))?;
-            Ok((model, ServedRecord { version: 1, holdout_mse: None, checkpoint: String::new() }))
+            let model = checkpoint::load(path)
+                .with_context(|| format!("[model_server] initial_checkpoint {}", path.display()))?;
+            Ok((
+                model,
+                ServedRecord {
+                    version: 1,
+                    holdout_mse: None,
+                    checkpoint: String::new(),
+                },
+            ))
         }
-        None => Ok((DynamicsModel::new(config.model.clone(), StateLayout::quadruped())?, ServedRecord { version: 0, holdout_mse: None, checkpoint: String::new() })),
+        None => Ok((
+            DynamicsModel::new(config.model.clone(), StateLayout::quadruped())?,
+            ServedRecord {
+                version: 0,
+                holdout_mse: None,
+                checkpoint: String::new(),
+            },
+        )),
     }
 }
 
-fn update_message(stamper: &mut Stamper, model: &DynamicsModel, version: u64, validation: Option<proto::ValidationMetrics>, transitions: u64, train_seconds: f64) -> Result<proto::ModelUpdate> {
-    Ok(proto::ModelUpdate { header: Some(stamper.header()), version, checkpoint: checkpoint::to_bytes(model)?, validation, transitions, train_seconds })
+fn update_message(
+    stamper: &mut Stamper,
+    model: &DynamicsModel,
+    version: u64,
+    validation: Option<proto::ValidationMetrics>,
+    transitions: u64,
+    train_seconds: f64,
+) -> Result<proto::ModelUpdate> {
+    Ok(proto::ModelUpdate {
+        header: Some(stamper.header()),
+        version,
+        checkpoint: checkpoint::to_bytes(model)?,
+        validation,
+        transitions,
+        train_seconds,
+    })
 }
 
 pub fn run(config: ModelServerConfig, bus: BusConfig) -> Result<()> {
     config.validate()?;
     let (model, record) = initial_model(&config)?;
-    let (store, recovery) = ReplayStore::open(&config.data_dir.join("replay"), config.segment_records, config.capacity)?;
+    let (store, recovery) = ReplayStore::open(
+        &config.data_dir.join("replay"),
+        config.segment_records,
+        config.capacity,
+    )?;
     tracing::info!(
         segments = recovery.segments,
         transitions = recovery.records,
@@ -198,11 +237,24 @@ pub fn run(config: ModelServerConfig, bus: BusConfig) -> Result<()> {
     runtime()?.block_on(serve(config, bus, model, record, store))
 }
 
-async fn serve(config: ModelServerConfig, bus: BusConfig, model: DynamicsModel, record: ServedRecord, store: ReplayStore) -> Result<()> {
+async fn serve(
+    config: ModelServerConfig,
+    bus: BusConfig,
+    model: DynamicsModel,
+    record: ServedRecord,
+    store: ReplayStore,
+) -> Result<()> {
     let session = bus.open().await?;
     let stats = Arc::new(ServiceStats::new("model-server", "model-server", ""));
     let mut stamper = Stamper::new("model-server");
-    let update = update_message(&mut stamper, &model, record.version, None, store.len() as u64, 0.0)?;
+    let update = update_message(
+        &mut stamper,
+        &model,
+        record.version,
+        None,
+        store.len() as u64,
+        0.0,
+    )?;
     stats.set("model_version", record.version as f64);
     stats.set("replay_transitions", store.len() as f64);
     let server = Arc::new(Server {
@@ -223,13 +275,17 @@ async fn serve(config: ModelServerConfig, bus: BusConfig, model: DynamicsModel, 
             .declare_subscriber(keys::ALL_TRANSITIONS)
             .callback(move |sample| {
                 let key = sample.key_expr().as_str();
-                let checked = decode::<proto::Transition>(&sample.payload().to_bytes()).and_then(|m| {
-                    let t = transition_of(&m)?;
-                    if keys::robot_of(key) != Some(t.robot.as_str()) {
-                        return Err(crate::bus::BusError::WrongRobot { got: t.robot.clone(), expected: keys::robot_of(key).unwrap_or("?").into() });
-                    }
-                    Ok((m, t))
-                });
+                let checked =
+                    decode::<proto::Transition>(&sample.payload().to_bytes()).and_then(|m| {
+                        let t = transition_of(&m)?;
+                        if keys::robot_of(key) != Some(t.robot.as_str()) {
+                            return Err(crate::bus::BusError::WrongRobot {
+                                got: t.robot.clone(),
+                                expected: keys::robot_of(key).unwrap_or("?").into(),
+                            });
+                        }
+                        Ok((m, t))
+                    });
                 match checked {
                     Ok((message, transition)) => server.ingest(&message, transition),
                     Err(e) => server.stats.reject(key, &e),
@@ -238,12 +294,20 @@ async fn serve(config: ModelServerConfig, bus: BusConfig, model: DynamicsModel, 
             .await
             .map_err(|e| anyhow!("subscribing to {}: {e}", keys::ALL_TRANSITIONS))?
     };
-    let latest = session.declare_queryable(keys::MODEL_LATEST).await.map_err(|e| anyhow!("declaring {}: {e}", keys::MODEL_LATEST))?;
+    let latest = session
+        .declare_queryable(keys::MODEL_LATEST)
+        .await
+        .map_err(|e| anyhow!("declaring {}: {e}", keys::MODEL_LATEST))?;
     {
         let server = server.clone();
         tokio::spawn(async move {
             while let Ok(query) = latest.recv_async().await {
-                let bytes = server.served.lock().unwrap_or_else(|p| p.into_inner()).update.encode_to_vec();
+                let bytes = server
+                    .served
+                    .lock()
+                    .unwrap_or_else(|p| p.into_inner())
+                    .update
+                    .encode_to_vec();
                 server.stats.incr("latest_queries");
                 if let Err(e) = query.reply(keys::MODEL_LATEST, bytes).await {
                     tracing::warn!(error = %e, "could not answer a model query");
@@ -251,13 +315,27 @@ async fn serve(config: ModelServerConfig, bus: BusConfig, model: DynamicsModel, 
             }
         });
     }
-    let publisher = session.declare_publisher(keys::MODEL_UPDATE).congestion_control(zenoh::qos::CongestionControl::Block).await.map_err(|e| anyhow!("declaring {}: {e}", keys::MODEL_UPDATE))?;
+    let publisher = session
+        .declare_publisher(keys::MODEL_UPDATE)
+        .congestion_control(zenoh::qos::CongestionControl::Block)
+        .await
+        .map_err(|e| anyhow!("declaring {}: {e}", keys::MODEL_UPDATE))?;
     let _token = announce(&session, stats.clone(), Duration::from_secs(1)).await?;
-    tracing::info!(version = server.served.lock().unwrap_or_else(|p| p.into_inner()).update.version, "model-server running");
+    tracing::info!(
+        version = server
+            .served
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .update
+            .version,
+        "model-server running"
+    );
 
     let mut trainer = {
         let server = server.clone();
-        spawn_worker("training", move || server.training_loop(&publisher, stamper))?
+        spawn_worker("training", move || {
+            server.training_loop(&publisher, stamper)
+        })?
     };
     tokio::select! {
         _ = shutdown_signal() => {}
@@ -266,12 +344,19 @@ async fn serve(config: ModelServerConfig, bus: BusConfig, model: DynamicsModel, 
     // A fit in progress is abandoned: the served model and every stored transition are on disk.
     drop(trainer);
     server.stop.store(true, Ordering::Relaxed);
-    session.close().await.map_err(|e| anyhow!("closing the session: {e}"))?;
+    session
+        .close()
+        .await
+        .map_err(|e| anyhow!("closing the session: {e}"))?;
     Ok(())
 }
 
 impl Server {
-    fn ingest(&self, message: &proto::Transition, transition: crate::bus::codec::CheckedTransition) {
+    fn ingest(
+        &self,
+        message: &proto::Transition,
+        transition: crate::bus::codec::CheckedTransition,
+    ) {
         let damage = transition.next.damage;
         let mut store = self.store.lock().unwrap_or_else(|p| p.into_inner());
         match store.append(message, transition) {
@@ -285,29 +370,50 @@ impl Server {
         self.stats.set("replay_transitions", store.len() as f64);
         drop(store);
         *self.latest_damage.lock().unwrap_or_else(|p| p.into_inner()) = Some(damage);
-        self.new_transitions.lock().unwrap_or_else(|p| p.into_inner()).0 += 1;
+        self.new_transitions
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .0 += 1;
     }
 
     fn due(&self) -> bool {
-        let (new, since) = *self.new_transitions.lock().unwrap_or_else(|p| p.into_inner());
-        let enough = self.store.lock().unwrap_or_else(|p| p.into_inner()).len() >= self.config.min_transitions;
-        enough && (new >= self.config.retrain_every_transitions || (new > 0 && since.elapsed().as_secs_f64() >= self.config.retrain_every_s))
+        let (new, since) = *self
+            .new_transitions
+            .lock()
+            .unwrap_or_else(|p| p.into_inner());
+        let enough = self.store.lock().unwrap_or_else(|p| p.into_inner()).len()
+            >= self.config.min_transitions;
+        enough
+            && (new >= self.config.retrain_every_transitions
+                || (new > 0 && since.elapsed().as_secs_f64() >= self.config.retrain_every_s))
     }
 
-    fn training_loop(&self, publisher: &zenoh::pubsub::Publisher<'static>, mut stamper: Stamper) -> Result<()> {
-        let pool = rayon::ThreadPoolBuilder::new().num_threads(self.config.train_threads).thread_name(|i| format!("train-{i}")).build()?;
+    fn training_loop(
+        &self,
+        publisher: &zenoh::pubsub::Publisher<'static>,
+        mut stamper: Stamper,
+    ) -> Result<()> {
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(self.config.train_threads)
+            .thread_name(|i| format!("train-{i}"))
+            .build()?;
         while !self.stop.load(Ordering::Relaxed) {
             if !self.due() {
                 std::thread::sleep(Duration::from_millis(200));
                 continue;
             }
-            *self.new_transitions.lock().unwrap_or_else(|p| p.into_inner()) = (0, Instant::now());
+            *self
+                .new_transitions
+                .lock()
+                .unwrap_or_else(|p| p.into_inner()) = (0, Instant::now());
             match pool.install(|| self.retrain(&mut stamper)) {
                 Ok(Some(update)) => {
                     let version = update.version;
                     match publisher.put(update.encode_to_vec()).wait() {
                         Ok(()) => self.stats.incr("updates_published"),
-                        Err(e) => tracing::warn!(error = %e, version, "publishing a model update failed"),
+                        Err(e) => {
+                            tracing::warn!(error = %e, version, "publishing a model update failed")
+                        }
                     }
                 }
                 Ok(None) => {}
@@ -325,7 +431,11 @@ impl Server {
     /// is at least as good.
     fn retrain(&self, stamper: &mut Stamper) -> Result<Option<proto::ModelUpdate>> {
         let began = Instant::now();
-        let snapshot = self.store.lock().unwrap_or_else(|p| p.into_inner()).snapshot();
+        let snapshot = self
+            .store
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .snapshot();
         let (train, holdout) = replay_buffers(&snapshot, self.config.holdout_every);
         if holdout.is_empty() {
             tracing::info!("no held-out chunk yet: waiting for more data before retraining");
@@ -341,18 +451,30 @@ impl Server {
         let before = holdout_error(&candidate, &holdout, &scale)?;
         // The judge needs held-out segments at least one horizon long; shorter ones judge one step.
         let rollout_before = rollout_error(&candidate, &holdout, &scale, horizon).ok();
-        let damage = self.latest_damage.lock().unwrap_or_else(|p| p.into_inner()).unwrap_or([1.0; NUM_MOTORS]);
+        let damage = self
+            .latest_damage
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .unwrap_or([1.0; NUM_MOTORS]);
         let judged_damage = Damage::from_health_vector(&damage);
         // An untrained model (version 0) has nothing to defend: any trained one replaces it.
         let walk_before = match (self.config.judge, version) {
-            (Judge::Walk, 1..) => Some(self.served_walk(&candidate, version, damage, &judged_damage)?),
+            (Judge::Walk, 1..) => {
+                Some(self.served_walk(&candidate, version, damage, &judged_damage)?)
+            }
             _ => None,
         };
         candidate.config.epochs = self.config.epochs;
         // A trained model keeps its input statistics; an untrained one (version 0) gets them from the data.
-        let report = if version == 0 { fit(&mut candidate, &train) } else { fine_tune(&mut candidate, &train) }.context("fitting")?;
+        let report = if version == 0 {
+            fit(&mut candidate, &train)
+        } else {
+            fine_tune(&mut candidate, &train)
+        }
+        .context("fitting")?;
         let after = holdout_error(&candidate, &holdout, &scale)?;
-        let rollout_after = rollout_before.and_then(|_| rollout_error(&candidate, &holdout, &scale, horizon).ok());
+        let rollout_after =
+            rollout_before.and_then(|_| rollout_error(&candidate, &holdout, &scale, horizon).ok());
         let attempt = {
             let mut attempts = self.attempts.lock().unwrap_or_else(|p| p.into_inner());
             *attempts += 1;
@@ -361,14 +483,20 @@ impl Server {
         if self.config.keep_candidates {
             let dir = model_dir(&self.config).join("candidates");
             std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
-            atomic_file::write(&dir.join(format!("retrain-{attempt:04}.safetensors")), &checkpoint::to_bytes(&candidate)?)?;
+            atomic_file::write(
+                &dir.join(format!("retrain-{attempt:04}.safetensors")),
+                &checkpoint::to_bytes(&candidate)?,
+            )?;
         }
         let (judged_before, judged_after) = match (rollout_before, rollout_after) {
             (Some(b), Some(a)) => (b.mse, a.mse),
             _ => (before.mse, after.mse),
         };
         let walk_after = match walk_before {
-            Some(_) => Some(walk_score(&candidate, &judged_damage, &self.config.walk_judge).context("walking the retrained model")?),
+            Some(_) => Some(
+                walk_score(&candidate, &judged_damage, &self.config.walk_judge)
+                    .context("walking the retrained model")?,
+            ),
             None => None,
         };
         let seconds = began.elapsed().as_secs_f64();
@@ -411,29 +539,63 @@ impl Server {
             rollout_horizon: rollout_after.map_or(0, |r| r.horizon as u32),
             walk_score: walk_after.as_ref().map(|w| w.score),
             previous_walk_score: walk_before.as_ref().map(|w| w.score),
-            walk_damage: walk_after.as_ref().map(|_| damage_spec.clone()).unwrap_or_default(),
+            walk_damage: walk_after
+                .as_ref()
+                .map(|_| damage_spec.clone())
+                .unwrap_or_default(),
         };
-        let update = update_message(stamper, &candidate, version, Some(validation), snapshot.len() as u64, seconds)?;
-        self.persist(&candidate, &ServedRecord { version, holdout_mse: Some(after.mse), checkpoint: format!("model-v{version:06}.safetensors") })?;
+        let update = update_message(
+            stamper,
+            &candidate,
+            version,
+            Some(validation),
+            snapshot.len() as u64,
+            seconds,
+        )?;
+        self.persist(
+            &candidate,
+            &ServedRecord {
+                version,
+                holdout_mse: Some(after.mse),
+                checkpoint: format!("model-v{version:06}.safetensors"),
+            },
+        )?;
         if let Some(walk) = walk_after {
-            *self.served_walk.lock().unwrap_or_else(|p| p.into_inner()) = Some((version, damage, walk));
+            *self.served_walk.lock().unwrap_or_else(|p| p.into_inner()) =
+                Some((version, damage, walk));
         }
-        *self.served.lock().unwrap_or_else(|p| p.into_inner()) = Served { model: candidate, update: update.clone() };
+        *self.served.lock().unwrap_or_else(|p| p.into_inner()) = Served {
+            model: candidate,
+            update: update.clone(),
+        };
         self.stats.set("model_version", version as f64);
         Ok(Some(update))
     }
 
     /// The served model's walk under `damage` (`judged_damage` is what that vector stands for),
     /// measured once per (version, damage).
-    fn served_walk(&self, served: &DynamicsModel, version: u64, damage: [f64; NUM_MOTORS], judged_damage: &Damage) -> Result<WalkScore> {
-        if let Some((v, d, score)) = self.served_walk.lock().unwrap_or_else(|p| p.into_inner()).as_ref() {
+    fn served_walk(
+        &self,
+        served: &DynamicsModel,
+        version: u64,
+        damage: [f64; NUM_MOTORS],
+        judged_damage: &Damage,
+    ) -> Result<WalkScore> {
+        if let Some((v, d, score)) = self
+            .served_walk
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .as_ref()
+        {
             if *v == version && *d == damage {
                 return Ok(score.clone());
             }
         }
-        let score = walk_score(served, judged_damage, &self.config.walk_judge).context("walking the served model")?;
+        let score = walk_score(served, judged_damage, &self.config.walk_judge)
+            .context("walking the served model")?;
         self.stats.set("served_walk_score", score.score);
-        *self.served_walk.lock().unwrap_or_else(|p| p.into_inner()) = Some((version, damage, score.clone()));
+        *self.served_walk.lock().unwrap_or_else(|p| p.into_inner()) =
+            Some((version, damage, score.clone()));
         Ok(score)
     }
 
@@ -443,9 +605,16 @@ impl Server {
         let dir = model_dir(&self.config);
         std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
         atomic_file::write(&dir.join(&record.checkpoint), &checkpoint::to_bytes(model)?)?;
-        let previous: Option<ServedRecord> = std::fs::read(dir.join("current.json")).ok().and_then(|b| serde_json::from_slice(&b).ok());
-        atomic_file::write(&dir.join("current.json"), &serde_json::to_vec_pretty(record)?)?;
-        if let Some(previous) = previous.filter(|p| !p.checkpoint.is_empty() && p.checkpoint != record.checkpoint) {
+        let previous: Option<ServedRecord> = std::fs::read(dir.join("current.json"))
+            .ok()
+            .and_then(|b| serde_json::from_slice(&b).ok());
+        atomic_file::write(
+            &dir.join("current.json"),
+            &serde_json::to_vec_pretty(record)?,
+        )?;
+        if let Some(previous) =
+            previous.filter(|p| !p.checkpoint.is_empty() && p.checkpoint != record.checkpoint)
+        {
             let _ = std::fs::remove_file(dir.join(previous.checkpoint));
         }
         Ok(())

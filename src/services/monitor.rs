@@ -64,7 +64,10 @@ impl MonitorState {
 
     fn on_state(&mut self, key: &str, bytes: &[u8]) {
         let parsed = decode::<proto::State>(bytes).and_then(|m| Ok((observation_of(&m)?, m)));
-        match parsed.ok().and_then(|parsed| Some((parsed, self.robot(key)?))) {
+        match parsed
+            .ok()
+            .and_then(|parsed| Some((parsed, self.robot(key)?)))
+        {
             Some(((observation, message), view)) => {
                 view.walk.observe(&message);
                 view.state = Some((observation, message.episode, Instant::now()));
@@ -74,28 +77,47 @@ impl MonitorState {
     }
 
     fn on_damage(&mut self, key: &str, bytes: &[u8]) {
-        match decode::<proto::DamageEvent>(bytes).and_then(|m| damage_of(&m)).ok().and_then(|damage| Some((damage, self.robot(key)?))) {
+        match decode::<proto::DamageEvent>(bytes)
+            .and_then(|m| damage_of(&m))
+            .ok()
+            .and_then(|damage| Some((damage, self.robot(key)?)))
+        {
             Some((damage, view)) => view.damage = damage,
             None => self.rejected += 1,
         }
     }
 
     fn on_estimate(&mut self, key: &str, bytes: &[u8]) {
-        let parsed = decode::<proto::DamageEstimate>(bytes).and_then(|m| estimated_damage_of(&m).map(|vector| (vector, m)));
-        match parsed.ok().and_then(|parsed| Some((parsed, self.robot(key)?))) {
+        let parsed = decode::<proto::DamageEstimate>(bytes)
+            .and_then(|m| estimated_damage_of(&m).map(|vector| (vector, m)));
+        match parsed
+            .ok()
+            .and_then(|parsed| Some((parsed, self.robot(key)?)))
+        {
             Some(((vector, message), view)) => {
-                view.estimate = Some((Damage::from_health_vector(&vector).to_string(), message.margin_nats, message.since_change_s));
+                view.estimate = Some((
+                    Damage::from_health_vector(&vector).to_string(),
+                    message.margin_nats,
+                    message.since_change_s,
+                ));
             }
             None => self.rejected += 1,
         }
     }
 
     fn on_action(&mut self, key: &str, bytes: &[u8]) {
-        match decode::<proto::Action>(bytes).ok().and_then(|action| Some((action, self.robot(key)?))) {
+        match decode::<proto::Action>(bytes)
+            .ok()
+            .and_then(|action| Some((action, self.robot(key)?)))
+        {
             Some((action, view)) => {
                 let now = Instant::now();
                 view.actions.push_back(now);
-                while view.actions.front().is_some_and(|t| now.duration_since(*t) > RATE_WINDOW) {
+                while view
+                    .actions
+                    .front()
+                    .is_some_and(|t| now.duration_since(*t) > RATE_WINDOW)
+                {
                     view.actions.pop_front();
                 }
                 view.model_version = Some(action.model_version);
@@ -106,7 +128,9 @@ impl MonitorState {
 
     fn on_stats(&mut self, key: &str, bytes: &[u8]) {
         match (decode::<proto::ServiceStats>(bytes), keys::robot_of(key)) {
-            (Ok(stats), Some(instance)) => self.services.entry(instance.to_string()).or_default().stats = Some(stats),
+            (Ok(stats), Some(instance)) => {
+                self.services.entry(instance.to_string()).or_default().stats = Some(stats)
+            }
             _ => self.rejected += 1,
         }
     }
@@ -118,14 +142,18 @@ impl MonitorState {
     }
 
     fn planner_stats(&self, robot: &str) -> Option<&proto::ServiceStats> {
-        self.services.get(&format!("planner-{robot}")).and_then(|s| s.stats.as_ref())
+        self.services
+            .get(&format!("planner-{robot}"))
+            .and_then(|s| s.stats.as_ref())
     }
 
     /// Every service's counters, gauges and error counts, one block per service.
     pub fn render_stats(&self) -> String {
         let mut out = String::new();
         for (name, service) in &self.services {
-            let Some(stats) = &service.stats else { continue };
+            let Some(stats) = &service.stats else {
+                continue;
+            };
             let mut counters: Vec<_> = stats.counters.iter().collect();
             counters.sort();
             let mut gauges: Vec<_> = stats.gauges.iter().collect();
@@ -133,10 +161,34 @@ impl MonitorState {
             let mut errors: Vec<_> = stats.errors.iter().collect();
             errors.sort();
             let _ = writeln!(out, "{name} (up {:.0} s)", stats.uptime_s);
-            let _ = writeln!(out, "  counters: {}", counters.iter().map(|(k, v)| format!("{k}={v}")).collect::<Vec<_>>().join(" "));
-            let _ = writeln!(out, "  gauges:   {}", gauges.iter().map(|(k, v)| format!("{k}={v:.2}")).collect::<Vec<_>>().join(" "));
+            let _ = writeln!(
+                out,
+                "  counters: {}",
+                counters
+                    .iter()
+                    .map(|(k, v)| format!("{k}={v}"))
+                    .collect::<Vec<_>>()
+                    .join(" ")
+            );
+            let _ = writeln!(
+                out,
+                "  gauges:   {}",
+                gauges
+                    .iter()
+                    .map(|(k, v)| format!("{k}={v:.2}"))
+                    .collect::<Vec<_>>()
+                    .join(" ")
+            );
             if !errors.is_empty() {
-                let _ = writeln!(out, "  dropped:  {}", errors.iter().map(|(k, v)| format!("{k}={v}")).collect::<Vec<_>>().join(" "));
+                let _ = writeln!(
+                    out,
+                    "  dropped:  {}",
+                    errors
+                        .iter()
+                        .map(|(k, v)| format!("{k}={v}"))
+                        .collect::<Vec<_>>()
+                        .join(" ")
+                );
             }
         }
         out
@@ -144,7 +196,11 @@ impl MonitorState {
 
     pub fn render(&self, now: Instant) -> String {
         let mut out = String::new();
-        let _ = writeln!(out, "hobble monitor   (robots on the bus: {})", self.robots.len());
+        let _ = writeln!(
+            out,
+            "hobble monitor   (robots on the bus: {})",
+            self.robots.len()
+        );
         let _ = writeln!(
             out,
             "{:<6} {:>8} {:>8} {:>7} {:>8} {:>8} {:>9} {:>6} {:>8} {:>8} {:>8} {:>7} {:>6}  damage (true | planner's estimate)",
@@ -155,25 +211,56 @@ impl MonitorState {
                 Some((obs, _, at)) => {
                     let p = obs.position();
                     let vel = obs.linear_velocity();
-                    (format!("{:.2}", p.x), format!("{:.2}", p.y), format!("{:.2}", vel.x.hypot(vel.y)), format!("{:.0}°", obs.heading().to_degrees()), format!("{:.1}", now.duration_since(*at).as_secs_f64()))
+                    (
+                        format!("{:.2}", p.x),
+                        format!("{:.2}", p.y),
+                        format!("{:.2}", vel.x.hypot(vel.y)),
+                        format!("{:.0}°", obs.heading().to_degrees()),
+                        format!("{:.1}", now.duration_since(*at).as_secs_f64()),
+                    )
                 }
                 None => ("-".into(), "-".into(), "-".into(), "-".into(), "-".into()),
             };
-            let recent: Vec<&Instant> = view.actions.iter().filter(|t| now.duration_since(**t) <= RATE_WINDOW).collect();
+            let recent: Vec<&Instant> = view
+                .actions
+                .iter()
+                .filter(|t| now.duration_since(**t) <= RATE_WINDOW)
+                .collect();
             // Over the window, or over what the monitor has seen of it so far.
-            let span = recent.first().map_or(RATE_WINDOW, |first| now.duration_since(**first).max(Duration::from_millis(200)).min(RATE_WINDOW));
+            let span = recent.first().map_or(RATE_WINDOW, |first| {
+                now.duration_since(**first)
+                    .max(Duration::from_millis(200))
+                    .min(RATE_WINDOW)
+            });
             let rate = recent.len() as f64 / span.as_secs_f64();
             let planner = self.planner_stats(robot);
-            let gauge = |name: &str| planner.and_then(|s| s.gauges.get(name)).map_or("-".to_string(), |v| format!("{v:.1}ms"));
-            let misses = planner.and_then(|s| s.counters.get("deadline_misses")).map_or("-".to_string(), |v| v.to_string());
-            let model = view.model_version.map_or("-".to_string(), |v| format!("v{v}"));
-            let mut damage = view.state.as_ref().map_or_else(|| damage_label(&view.damage, None), |(obs, _, _)| damage_label(&view.damage, Some(&obs.damage)));
+            let gauge = |name: &str| {
+                planner
+                    .and_then(|s| s.gauges.get(name))
+                    .map_or("-".to_string(), |v| format!("{v:.1}ms"))
+            };
+            let misses = planner
+                .and_then(|s| s.counters.get("deadline_misses"))
+                .map_or("-".to_string(), |v| v.to_string());
+            let model = view
+                .model_version
+                .map_or("-".to_string(), |v| format!("v{v}"));
+            let mut damage = view.state.as_ref().map_or_else(
+                || damage_label(&view.damage, None),
+                |(obs, _, _)| damage_label(&view.damage, Some(&obs.damage)),
+            );
             if let Some((estimate, margin, since)) = &view.estimate {
-                let _ = write!(damage, " | est. {estimate} (margin {margin:.0} nats, held {since:.1} s)");
+                let _ = write!(
+                    damage,
+                    " | est. {estimate} (margin {margin:.0} nats, held {since:.1} s)"
+                );
             }
             let walk = view.walk.metrics();
             let (episode_distance, falls) = if view.state.is_some() {
-                (format!("{:.2}", view.walk.episode_distance()), format!("{:.1}", walk.falls_per_minute))
+                (
+                    format!("{:.2}", view.walk.episode_distance()),
+                    format!("{:.1}", walk.falls_per_minute),
+                )
             } else {
                 ("-".into(), "-".into())
             };
@@ -190,16 +277,40 @@ impl MonitorState {
             .iter()
             .map(|(name, s)| {
                 let errors: u64 = s.stats.as_ref().map_or(0, |st| st.errors.values().sum());
-                format!("{name} {}{}", if s.alive { "up" } else { "DOWN" }, if errors > 0 { format!(" ({errors} bad msgs)") } else { String::new() })
+                format!(
+                    "{name} {}{}",
+                    if s.alive { "up" } else { "DOWN" },
+                    if errors > 0 {
+                        format!(" ({errors} bad msgs)")
+                    } else {
+                        String::new()
+                    }
+                )
             })
             .collect();
-        let _ = writeln!(out, "services: {}", if services.is_empty() { "none seen yet".into() } else { services.join(" | ") });
-        if let Some(server) = self.services.get("model-server").and_then(|s| s.stats.as_ref()) {
+        let _ = writeln!(
+            out,
+            "services: {}",
+            if services.is_empty() {
+                "none seen yet".into()
+            } else {
+                services.join(" | ")
+            }
+        );
+        if let Some(server) = self
+            .services
+            .get("model-server")
+            .and_then(|s| s.stats.as_ref())
+        {
             let g = |k: &str| server.gauges.get(k).copied().unwrap_or(0.0);
             let _ = writeln!(out, "model-server: version {} | replay {} transitions | retrains {} | last retrain {:.1}s", g("model_version"), g("replay_transitions"), server.counters.get("retrains").copied().unwrap_or(0), g("last_retrain_s"));
         }
         if self.rejected > 0 {
-            let _ = writeln!(out, "monitor: {} undecodable messages ignored", self.rejected);
+            let _ = writeln!(
+                out,
+                "monitor: {} undecodable messages ignored",
+                self.rejected
+            );
         }
         out
     }
@@ -209,13 +320,23 @@ impl MonitorState {
 /// has seen no DamageEvent); the last DamageEvent names the modes when it agrees with it.
 fn damage_label(event: &Damage, vector: Option<&[f64; NUM_MOTORS]>) -> String {
     let Some(vector) = vector.filter(|v| **v != event.health_vector()) else {
-        return if event.is_healthy() { "healthy".into() } else { event.to_string() };
+        return if event.is_healthy() {
+            "healthy".into()
+        } else {
+            event.to_string()
+        };
     };
     let faults: Vec<String> = vector
         .iter()
         .enumerate()
         .filter(|(_, &h)| h < 1.0)
-        .map(|(motor, &h)| if h == 0.0 { format!("{motor}:off ({})", MOTOR_NAMES[motor]) } else { format!("{motor}:weak={h} ({})", MOTOR_NAMES[motor]) })
+        .map(|(motor, &h)| {
+            if h == 0.0 {
+                format!("{motor}:off ({})", MOTOR_NAMES[motor])
+            } else {
+                format!("{motor}:weak={h} ({})", MOTOR_NAMES[motor])
+            }
+        })
         .collect();
     if faults.is_empty() {
         "healthy".into()
@@ -227,12 +348,21 @@ fn damage_label(event: &Damage, vector: Option<&[f64; NUM_MOTORS]>) -> String {
 /// Runs until Ctrl-C, or for `duration` (then prints the last view once more and returns).
 /// `plain` prints views one after another instead of redrawing the screen; `with_stats` adds
 /// every service's counters and gauges.
-pub async fn run(bus: &BusConfig, refresh: Duration, duration: Option<Duration>, plain: bool, with_stats: bool) -> Result<()> {
+pub async fn run(
+    bus: &BusConfig,
+    refresh: Duration,
+    duration: Option<Duration>,
+    plain: bool,
+    with_stats: bool,
+) -> Result<()> {
     let session = bus.open().await?;
     let state = Arc::new(Mutex::new(MonitorState::default()));
     let mut subscribers = Vec::new();
     for (pattern, handler) in [
-        (keys::ALL_STATES, MonitorState::on_state as fn(&mut MonitorState, &str, &[u8])),
+        (
+            keys::ALL_STATES,
+            MonitorState::on_state as fn(&mut MonitorState, &str, &[u8]),
+        ),
         (keys::ALL_DAMAGE, MonitorState::on_damage),
         (keys::ALL_ACTIONS, MonitorState::on_action),
         (keys::ALL_DAMAGE_ESTIMATES, MonitorState::on_estimate),
@@ -241,7 +371,13 @@ pub async fn run(bus: &BusConfig, refresh: Duration, duration: Option<Duration>,
         let state = state.clone();
         let subscriber = session
             .declare_subscriber(pattern)
-            .callback(move |sample| handler(&mut lock(&state), sample.key_expr().as_str(), &sample.payload().to_bytes()))
+            .callback(move |sample| {
+                handler(
+                    &mut lock(&state),
+                    sample.key_expr().as_str(),
+                    &sample.payload().to_bytes(),
+                )
+            })
             .await
             .map_err(|e| anyhow!("subscribing to {pattern}: {e}"))?;
         subscribers.push(subscriber);
@@ -252,7 +388,12 @@ pub async fn run(bus: &BusConfig, refresh: Duration, duration: Option<Duration>,
             .liveliness()
             .declare_subscriber(keys::ALL_ALIVE)
             .history(true)
-            .callback(move |sample| lock(&state).on_liveliness(sample.key_expr().as_str(), sample.kind() == zenoh::sample::SampleKind::Put))
+            .callback(move |sample| {
+                lock(&state).on_liveliness(
+                    sample.key_expr().as_str(),
+                    sample.kind() == zenoh::sample::SampleKind::Put,
+                )
+            })
             .await
             .map_err(|e| anyhow!("watching liveliness: {e}"))?
     };
@@ -304,15 +445,32 @@ mod tests {
         monitor.on_action("hobble/ghost/action", b"\x08");
         monitor.on_damage("hobble/ghost/damage", &[0xff; 7]);
         monitor.on_estimate("hobble/ghost/damage_estimate", &[0x12; 3]);
-        assert!(monitor.robots.is_empty(), "garbage made robots: {:?}", monitor.robots.keys());
+        assert!(
+            monitor.robots.is_empty(),
+            "garbage made robots: {:?}",
+            monitor.robots.keys()
+        );
         assert_eq!(monitor.rejected, 4);
 
-        let mut observation = Observation { state: [0.0; 26], damage: [1.0; NUM_MOTORS] };
+        let mut observation = Observation {
+            state: [0.0; 26],
+            damage: [1.0; NUM_MOTORS],
+        };
         observation.state[2] = 0.3;
         observation.state[3] = 1.0;
         let mut stamper = Stamper::new("test");
         for robot in 0..(MAX_ROBOTS + 10) {
-            let message = state_message(stamper.header(), &format!("r{robot}"), &observation, StateMeta { sim_time_s: 0.0, episode: 0, episode_step: 0, fallen: false });
+            let message = state_message(
+                stamper.header(),
+                &format!("r{robot}"),
+                &observation,
+                StateMeta {
+                    sim_time_s: 0.0,
+                    episode: 0,
+                    episode_step: 0,
+                    fallen: false,
+                },
+            );
             monitor.on_state(&format!("hobble/r{robot}/state"), &message.encode_to_vec());
         }
         assert_eq!(monitor.robots.len(), MAX_ROBOTS);

@@ -26,11 +26,16 @@ use zenoh::Wait;
 use super::mailbox::Mailbox;
 use super::sim::Clock;
 use super::{announce, runtime, shutdown_signal, spawn_worker, worker_result};
-use crate::bus::codec::{check_robot, damage_estimate_message, damage_of, observation_of, reward_spec_of, transition_of, CheckedTransition, EstimateMeta};
+use crate::bus::codec::{
+    check_robot, damage_estimate_message, damage_of, observation_of, reward_spec_of, transition_of,
+    CheckedTransition, EstimateMeta,
+};
 use crate::bus::{decode, keys, proto, BusConfig, BusError, Percentiles, ServiceStats, Stamper};
-use crate::model::{checkpoint, DynamicsModel, FastEnsemble, StateLayout};
 use crate::identify::{DamageEstimator, IdentifyConfig};
-use crate::plan::{DamageSource, EnsembleParticles, MpcPolicy, Objective, ParticleModel, PlannerConfig, RewardSpec};
+use crate::model::{checkpoint, DynamicsModel, FastEnsemble, StateLayout};
+use crate::plan::{
+    DamageSource, EnsembleParticles, MpcPolicy, Objective, ParticleModel, PlannerConfig, RewardSpec,
+};
 use crate::sim::{Observation, Policy, NUM_MOTORS};
 
 /// `[planner]` in configs/services.toml.
@@ -88,22 +93,34 @@ impl Default for PlannerServiceConfig {
 
 impl PlannerServiceConfig {
     pub fn planner_config(&self) -> Result<PlannerConfig> {
-        PlannerConfig::resolve(Some(&self.preset), self.overrides.as_ref()).map_err(|e| anyhow!("[planner] {e}"))
+        PlannerConfig::resolve(Some(&self.preset), self.overrides.as_ref())
+            .map_err(|e| anyhow!("[planner] {e}"))
     }
 
     fn validate(&self) -> Result<()> {
-        keys::validate_name("robot id", &self.robot).map_err(|e| anyhow!("[planner] robot: {e}"))?;
+        keys::validate_name("robot id", &self.robot)
+            .map_err(|e| anyhow!("[planner] robot: {e}"))?;
         if !(self.control_hz.is_finite() && self.control_hz > 0.0 && self.control_hz <= 1000.0) {
-            return Err(anyhow!("[planner] control_hz must lie in (0, 1000], got {}", self.control_hz));
+            return Err(anyhow!(
+                "[planner] control_hz must lie in (0, 1000], got {}",
+                self.control_hz
+            ));
         }
         if !(self.model_query_period_s.is_finite() && self.model_query_period_s > 0.0) {
             return Err(anyhow!("[planner] model_query_period_s must be positive"));
         }
-        self.reward.validate().map_err(|e| anyhow!("[planner] reward: {e}"))?;
-        if !(self.control_phase_ms.is_finite() && self.control_phase_ms * self.control_hz < 1000.0) {
-            return Err(anyhow!("[planner] control_phase_ms must be finite and shorter than a control period"));
+        self.reward
+            .validate()
+            .map_err(|e| anyhow!("[planner] reward: {e}"))?;
+        if !(self.control_phase_ms.is_finite() && self.control_phase_ms * self.control_hz < 1000.0)
+        {
+            return Err(anyhow!(
+                "[planner] control_phase_ms must be finite and shorter than a control period"
+            ));
         }
-        self.identify.validate().map_err(|e| anyhow!("[planner.identify] {e}"))?;
+        self.identify
+            .validate()
+            .map_err(|e| anyhow!("[planner.identify] {e}"))?;
         self.planner_config()?;
         Ok(())
     }
@@ -144,7 +161,15 @@ pub fn control_decision(plan: &CurrentPlan, newest: u64) -> ControlDecision {
     let offset = newest.saturating_sub(plan.state_sequence);
     let last = plan.actions.len().saturating_sub(1);
     let index = (offset as usize).min(last);
-    ControlDecision { commands: plan.actions.get(index).copied().unwrap_or([0.0; NUM_MOTORS]), offset, beyond_horizon: offset as usize > last }
+    ControlDecision {
+        commands: plan
+            .actions
+            .get(index)
+            .copied()
+            .unwrap_or([0.0; NUM_MOTORS]),
+        offset,
+        beyond_horizon: offset as usize > last,
+    }
 }
 
 /// How far (seconds, in [-period/2, period/2)) a tick at `since_arrival` seconds after the newest
@@ -168,24 +193,47 @@ pub struct VersionedModel {
 /// Decodes a ModelUpdate's checkpoint and checks that it fits hobble's quadruped and `planner`
 /// (its particles must be a multiple of the ensemble's members): a model the planner could not
 /// plan with is refused here, and the served one stays.
-pub fn model_of_update(update: &proto::ModelUpdate, planner: &PlannerConfig) -> Result<VersionedModel, BusError> {
-    let model = checkpoint::from_bytes(&update.checkpoint).map_err(|e| BusError::Invalid(format!("checkpoint of model version {}: {e}", update.version)))?;
+pub fn model_of_update(
+    update: &proto::ModelUpdate,
+    planner: &PlannerConfig,
+) -> Result<VersionedModel, BusError> {
+    let model = checkpoint::from_bytes(&update.checkpoint).map_err(|e| {
+        BusError::Invalid(format!(
+            "checkpoint of model version {}: {e}",
+            update.version
+        ))
+    })?;
     let model = versioned(model, update.version)?;
-    planner.validate(model.particles.members()).map_err(|e| BusError::Invalid(format!("model version {} does not fit the planner: {e}", update.version)))?;
+    planner.validate(model.particles.members()).map_err(|e| {
+        BusError::Invalid(format!(
+            "model version {} does not fit the planner: {e}",
+            update.version
+        ))
+    })?;
     Ok(model)
 }
 
 fn versioned(model: DynamicsModel, version: u64) -> Result<VersionedModel, BusError> {
     let expected = StateLayout::quadruped();
     let got = &model.layout;
-    if (got.state_dim, got.action_dim, got.context_dim) != (expected.state_dim, expected.action_dim, expected.context_dim) {
+    if (got.state_dim, got.action_dim, got.context_dim)
+        != (
+            expected.state_dim,
+            expected.action_dim,
+            expected.context_dim,
+        )
+    {
         return Err(BusError::Invalid(format!(
             "the model predicts {} state / {} action / {} damage numbers; the quadruped has {} / {} / {}",
             got.state_dim, got.action_dim, got.context_dim, expected.state_dim, expected.action_dim, expected.context_dim
         )));
     }
     let ensemble = FastEnsemble::from_model(&model);
-    Ok(VersionedModel { version, particles: Arc::new(EnsembleParticles::new(ensemble.clone())), ensemble: Arc::new(ensemble) })
+    Ok(VersionedModel {
+        version,
+        particles: Arc::new(EnsembleParticles::new(ensemble.clone())),
+        ensemble: Arc::new(ensemble),
+    })
 }
 
 /// What a subscription does with each payload; an error is counted and the message dropped.
@@ -217,15 +265,23 @@ pub fn run(config: PlannerServiceConfig, bus: BusConfig) -> Result<()> {
     config.validate()?;
     let initial = match &config.checkpoint {
         Some(path) => {
-            let model = checkpoint::load(path).with_context(|| format!("[planner] checkpoint {}", path.display()))?;
-            Some(versioned(model, 0).map_err(|e| anyhow!("[planner] checkpoint {}: {e}", path.display()))?)
+            let model = checkpoint::load(path)
+                .with_context(|| format!("[planner] checkpoint {}", path.display()))?;
+            Some(
+                versioned(model, 0)
+                    .map_err(|e| anyhow!("[planner] checkpoint {}: {e}", path.display()))?,
+            )
         }
         None => None,
     };
     runtime()?.block_on(serve(config, bus, initial))
 }
 
-async fn serve(config: PlannerServiceConfig, bus: BusConfig, initial: Option<VersionedModel>) -> Result<()> {
+async fn serve(
+    config: PlannerServiceConfig,
+    bus: BusConfig,
+    initial: Option<VersionedModel>,
+) -> Result<()> {
     let robot = config.robot.clone();
     let instance = format!("planner-{robot}");
     let session = bus.open().await?;
@@ -275,7 +331,13 @@ async fn serve(config: PlannerServiceConfig, bus: BusConfig, initial: Option<Ver
                 let observation = observation_of(&message)?;
                 let sequence = message.header.as_ref().map_or(0, |h| h.sequence);
                 shared.stats.incr("states_received");
-                shared.states.put(ReceivedState { sequence, episode: message.episode, episode_step: message.episode_step, observation, arrived: Instant::now() });
+                shared.states.put(ReceivedState {
+                    sequence,
+                    episode: message.episode,
+                    episode_step: message.episode_step,
+                    observation,
+                    arrived: Instant::now(),
+                });
                 Ok(())
             }),
         )
@@ -302,7 +364,8 @@ async fn serve(config: PlannerServiceConfig, bus: BusConfig, initial: Option<Ver
     };
     // The estimator's input: every transition, through a bounded queue (a full queue drops and
     // counts; the estimate then misses one transition of its window, nothing else).
-    let (transitions_in, transitions_out) = sync_channel::<(CheckedTransition, u64)>(TRANSITION_QUEUE);
+    let (transitions_in, transitions_out) =
+        sync_channel::<(CheckedTransition, u64)>(TRANSITION_QUEUE);
     let _transition_subscriber = if config.damage_source != DamageSource::Estimated {
         None
     } else {
@@ -313,7 +376,11 @@ async fn serve(config: PlannerServiceConfig, bus: BusConfig, initial: Option<Ver
                 let message: proto::Transition = decode(bytes)?;
                 check_robot(&message.robot_id, &robot)?;
                 let transition = transition_of(&message)?;
-                let next_sequence = message.next_state.as_ref().and_then(|s| s.header.as_ref()).map_or(0, |h| h.sequence);
+                let next_sequence = message
+                    .next_state
+                    .as_ref()
+                    .and_then(|s| s.header.as_ref())
+                    .map_or(0, |h| h.sequence);
                 match transitions_in.try_send((transition, next_sequence)) {
                     Ok(()) => shared.stats.incr("transitions_received"),
                     Err(TrySendError::Full(_)) => shared.stats.incr("transitions_dropped"),
@@ -361,7 +428,11 @@ async fn serve(config: PlannerServiceConfig, bus: BusConfig, initial: Option<Ver
     };
 
     let _token = announce(&session, stats.clone(), Duration::from_secs(1)).await?;
-    let action_publisher = session.declare_publisher(keys::action(&robot)).express(true).await.map_err(|e| anyhow!("declaring the action publisher: {e}"))?;
+    let action_publisher = session
+        .declare_publisher(keys::action(&robot))
+        .express(true)
+        .await
+        .map_err(|e| anyhow!("declaring the action publisher: {e}"))?;
     let action_publisher = Arc::new(action_publisher);
 
     // Ask the model-server until a model is here (a ModelUpdate may also arrive first).
@@ -374,8 +445,12 @@ async fn serve(config: PlannerServiceConfig, bus: BusConfig, initial: Option<Ver
                     Ok(replies) => {
                         while let Ok(reply) = replies.recv_async().await {
                             let result = match reply.result() {
-                                Ok(sample) => decode(&sample.payload().to_bytes()).and_then(|update| offer_model(&shared, update)),
-                                Err(e) => Err(BusError::Invalid(format!("model-server replied with an error: {}", String::from_utf8_lossy(&e.payload().to_bytes())))),
+                                Ok(sample) => decode(&sample.payload().to_bytes())
+                                    .and_then(|update| offer_model(&shared, update)),
+                                Err(e) => Err(BusError::Invalid(format!(
+                                    "model-server replied with an error: {}",
+                                    String::from_utf8_lossy(&e.payload().to_bytes())
+                                ))),
                             };
                             if let Err(e) = result {
                                 shared.stats.reject(keys::MODEL_LATEST, &e);
@@ -397,7 +472,12 @@ async fn serve(config: PlannerServiceConfig, bus: BusConfig, initial: Option<Ver
         spawn_worker("model-loader", move || {
             let mut seen = 0;
             while !shared.stop.load(Ordering::Relaxed) {
-                let Some((version, update)) = shared.pending_updates.wait_newer(seen, Duration::from_millis(100)) else { continue };
+                let Some((version, update)) = shared
+                    .pending_updates
+                    .wait_newer(seen, Duration::from_millis(100))
+                else {
+                    continue;
+                };
                 seen = version;
                 if let Err(e) = offer_model(&shared, update) {
                     shared.stats.reject(keys::MODEL_UPDATE, &e);
@@ -412,12 +492,18 @@ async fn serve(config: PlannerServiceConfig, bus: BusConfig, initial: Option<Ver
         let (shared, publisher) = (shared.clone(), action_publisher.clone());
         spawn_worker("planning", move || planning_loop(&shared, &publisher))?
     };
-    let control = (config.clock == Clock::Realtime).then(|| tokio::spawn(control_loop(shared.clone(), action_publisher.clone())));
+    let control = (config.clock == Clock::Realtime)
+        .then(|| tokio::spawn(control_loop(shared.clone(), action_publisher.clone())));
     let mut identification = match config.damage_source {
         DamageSource::Estimated => {
-            let publisher = session.declare_publisher(keys::damage_estimate(&robot)).await.map_err(|e| anyhow!("declaring the damage estimate publisher: {e}"))?;
+            let publisher = session
+                .declare_publisher(keys::damage_estimate(&robot))
+                .await
+                .map_err(|e| anyhow!("declaring the damage estimate publisher: {e}"))?;
             let shared = shared.clone();
-            spawn_worker("identify", move || identify_loop(&shared, &transitions_out, &publisher))?
+            spawn_worker("identify", move || {
+                identify_loop(&shared, &transitions_out, &publisher)
+            })?
         }
         // Never finishes: no estimator runs.
         _ => tokio::sync::oneshot::channel().1,
@@ -439,7 +525,10 @@ async fn serve(config: PlannerServiceConfig, bus: BusConfig, initial: Option<Ver
     }
     // Not waiting for a plan in progress (a paper-preset plan takes ~1 s): nothing of it is kept.
     drop(planning);
-    session.close().await.map_err(|e| anyhow!("closing the session: {e}"))?;
+    session
+        .close()
+        .await
+        .map_err(|e| anyhow!("closing the session: {e}"))?;
     Ok(())
 }
 
@@ -451,7 +540,11 @@ fn offer_model(shared: &Shared, update: proto::ModelUpdate) -> Result<(), BusErr
         return Ok(());
     }
     let model = model_of_update(&update, &shared.planner_config)?;
-    tracing::info!(version = update.version, mse = update.validation.as_ref().map(|v| v.mse), "new model");
+    tracing::info!(
+        version = update.version,
+        mse = update.validation.as_ref().map(|v| v.mse),
+        "new model"
+    );
     shared.stats.incr("model_updates");
     shared.stats.set("model_version", update.version as f64);
     shared.models.put(model);
@@ -459,7 +552,10 @@ fn offer_model(shared: &Shared, update: proto::ModelUpdate) -> Result<(), BusErr
 }
 
 fn actions_of(sequence: &[f32]) -> Vec<[f64; NUM_MOTORS]> {
-    sequence.chunks_exact(NUM_MOTORS).map(|a| std::array::from_fn(|i| a[i] as f64)).collect()
+    sequence
+        .chunks_exact(NUM_MOTORS)
+        .map(|a| std::array::from_fn(|i| a[i] as f64))
+        .collect()
 }
 
 fn planning_loop(shared: &Shared, publisher: &zenoh::pubsub::Publisher<'static>) -> Result<()> {
@@ -468,17 +564,28 @@ fn planning_loop(shared: &Shared, publisher: &zenoh::pubsub::Publisher<'static>)
     let deadline = Duration::from_secs_f64(period);
     let lockstep = shared.config.clock == Clock::Lockstep;
     let mut stamper = Stamper::new(format!("planner-{}", shared.config.robot));
-    let (mut policy, mut model_seen, mut reward_seen, mut damage_seen, mut state_seen) = (None::<MpcPolicy>, 0, 0, 0, 0);
+    let (mut policy, mut model_seen, mut reward_seen, mut damage_seen, mut state_seen) =
+        (None::<MpcPolicy>, 0, 0, 0, 0);
     let mut model_version = 0;
     let mut estimate_seen = 0;
     let mut last_planned: Option<(u64, u64)> = None;
     while !shared.stop.load(Ordering::Relaxed) {
-        let Some((version, mut state)) = shared.states.wait_newer(state_seen, Duration::from_millis(100)) else { continue };
+        let Some((version, mut state)) = shared
+            .states
+            .wait_newer(state_seen, Duration::from_millis(100))
+        else {
+            continue;
+        };
         state_seen = version;
         // The damage the model is told: the State's (the sim's truth), the estimate, or none.
         match shared.config.damage_source {
             DamageSource::True => {}
-            DamageSource::Estimated => state.observation.damage = shared.estimates.latest().map_or([1.0; NUM_MOTORS], |(_, vector)| vector),
+            DamageSource::Estimated => {
+                state.observation.damage = shared
+                    .estimates
+                    .latest()
+                    .map_or([1.0; NUM_MOTORS], |(_, vector)| vector)
+            }
             DamageSource::None => state.observation.damage = [1.0; NUM_MOTORS],
         }
         if let Some((v, model)) = shared.models.latest().filter(|(v, _)| *v > model_seen) {
@@ -489,7 +596,13 @@ fn planning_loop(shared: &Shared, publisher: &zenoh::pubsub::Publisher<'static>)
                 Some(p) => p.set_model(model.particles.clone()),
                 None => {
                     let reward = shared.rewards.latest().map(|(_, r)| r).unwrap_or_default();
-                    MpcPolicy::new(planner_config.clone(), model.particles.clone(), &reward, period).map(|p| {
+                    MpcPolicy::new(
+                        planner_config.clone(),
+                        model.particles.clone(),
+                        &reward,
+                        period,
+                    )
+                    .map(|p| {
                         policy = Some(p);
                         reward_seen = shared.rewards.latest().map_or(0, |(v, _)| v);
                     })
@@ -515,14 +628,24 @@ fn planning_loop(shared: &Shared, publisher: &zenoh::pubsub::Publisher<'static>)
         }
         match last_planned {
             Some((episode, _)) if episode != state.episode => policy.reset(state.episode),
-            Some((_, sequence)) if state.sequence > sequence + 1 => policy.advance_warm_start((state.sequence - sequence - 1) as usize),
+            Some((_, sequence)) if state.sequence > sequence + 1 => {
+                policy.advance_warm_start((state.sequence - sequence - 1) as usize)
+            }
             _ => {}
         }
-        if let Some((v, ())) = shared.damage_changes.latest().filter(|(v, _)| *v > damage_seen) {
+        if let Some((v, ())) = shared
+            .damage_changes
+            .latest()
+            .filter(|(v, _)| *v > damage_seen)
+        {
             damage_seen = v;
             policy.reset(state.episode);
         }
-        if let Some((v, _)) = shared.estimates.latest().filter(|(v, _)| *v > estimate_seen) {
+        if let Some((v, _)) = shared
+            .estimates
+            .latest()
+            .filter(|(v, _)| *v > estimate_seen)
+        {
             estimate_seen = v;
             policy.reset(state.episode);
         }
@@ -545,18 +668,41 @@ fn planning_loop(shared: &Shared, publisher: &zenoh::pubsub::Publisher<'static>)
             shared.stats.incr("deadline_misses");
         }
         {
-            let mut latency = shared.plan_latency.lock().unwrap_or_else(|p| p.into_inner());
+            let mut latency = shared
+                .plan_latency
+                .lock()
+                .unwrap_or_else(|p| p.into_inner());
             latency.0.push(plan.seconds * 1e3);
             latency.1.push(age.as_secs_f64() * 1e3);
             for (name, p) in [("plan_ms", &latency.0), ("state_to_plan_ms", &latency.1)] {
-                shared.stats.set(&format!("{name}_p50"), p.quantile(0.5).unwrap_or(0.0));
-                shared.stats.set(&format!("{name}_p99"), p.quantile(0.99).unwrap_or(0.0));
+                shared
+                    .stats
+                    .set(&format!("{name}_p50"), p.quantile(0.5).unwrap_or(0.0));
+                shared
+                    .stats
+                    .set(&format!("{name}_p99"), p.quantile(0.99).unwrap_or(0.0));
             }
         }
-        let current = CurrentPlan { state_sequence: state.sequence, episode: state.episode, actions: actions_of(&plan.sequence), model_version };
+        let current = CurrentPlan {
+            state_sequence: state.sequence,
+            episode: state.episode,
+            actions: actions_of(&plan.sequence),
+            model_version,
+        };
         if lockstep {
             let decision = control_decision(&current, state.sequence);
-            count_published(shared, publisher.put(action_message(shared, &mut stamper, &current, state.sequence, decision.commands)).wait());
+            count_published(
+                shared,
+                publisher
+                    .put(action_message(
+                        shared,
+                        &mut stamper,
+                        &current,
+                        state.sequence,
+                        decision.commands,
+                    ))
+                    .wait(),
+            );
         }
         shared.plans.put(current);
     }
@@ -572,14 +718,20 @@ const TRANSITION_QUEUE: usize = 100;
 
 /// `estimated`: scores each transition with the served ensemble, keeps the estimate, publishes it.
 /// The transitions' own damage vectors (the sim's truth) are never read.
-fn identify_loop(shared: &Shared, transitions: &Receiver<(CheckedTransition, u64)>, publisher: &zenoh::pubsub::Publisher<'static>) -> Result<()> {
-    let mut estimator = DamageEstimator::new(shared.config.identify.clone(), [1.0; NUM_MOTORS]).map_err(|e| anyhow!("[planner.identify] {e}"))?;
+fn identify_loop(
+    shared: &Shared,
+    transitions: &Receiver<(CheckedTransition, u64)>,
+    publisher: &zenoh::pubsub::Publisher<'static>,
+) -> Result<()> {
+    let mut estimator = DamageEstimator::new(shared.config.identify.clone(), [1.0; NUM_MOTORS])
+        .map_err(|e| anyhow!("[planner.identify] {e}"))?;
     let mut stamper = Stamper::new(format!("planner-{}", shared.config.robot));
     let period = 1.0 / shared.config.control_hz;
     let f32s = |v: &[f64]| v.iter().map(|&x| x as f32).collect::<Vec<f32>>();
     let mut last: Option<(u64, u64)> = None;
     while !shared.stop.load(Ordering::Relaxed) {
-        let (transition, next_sequence) = match transitions.recv_timeout(Duration::from_millis(100)) {
+        let (transition, next_sequence) = match transitions.recv_timeout(Duration::from_millis(100))
+        {
             Ok(received) => received,
             Err(std::sync::mpsc::RecvTimeoutError::Timeout) => continue,
             Err(std::sync::mpsc::RecvTimeoutError::Disconnected) => break,
@@ -589,11 +741,18 @@ fn identify_loop(shared: &Shared, transitions: &Receiver<(CheckedTransition, u64
             continue;
         };
         // No transition spans a reset or a gap: the window starts again (the estimate is kept).
-        if last.is_some_and(|(episode, step)| episode != transition.episode || transition.step != step + 1) {
+        if last.is_some_and(|(episode, step)| {
+            episode != transition.episode || transition.step != step + 1
+        }) {
             estimator.forget_window();
         }
         last = Some((transition.episode, transition.step));
-        let estimate = match estimator.observe(model.ensemble.as_ref(), &f32s(&transition.state.state), &f32s(&transition.action), &f32s(&transition.next.state)) {
+        let estimate = match estimator.observe(
+            model.ensemble.as_ref(),
+            &f32s(&transition.state.state),
+            &f32s(&transition.action),
+            &f32s(&transition.next.state),
+        ) {
             Ok(estimate) => estimate,
             Err(error) => {
                 shared.stats.incr("estimate_errors");
@@ -609,9 +768,16 @@ fn identify_loop(shared: &Shared, transitions: &Receiver<(CheckedTransition, u64
             }
             shared.estimates.put(vector);
         }
-        shared.stats.set("damage_estimate_margin_nats", estimate.margin);
-        let meta = EstimateMeta { state_sequence: next_sequence, since_change_s: estimate.steps_since_change as f64 * period, model_version: model.version };
-        let message = damage_estimate_message(stamper.header(), &shared.config.robot, &estimate, meta);
+        shared
+            .stats
+            .set("damage_estimate_margin_nats", estimate.margin);
+        let meta = EstimateMeta {
+            state_sequence: next_sequence,
+            since_change_s: estimate.steps_since_change as f64 * period,
+            model_version: model.version,
+        };
+        let message =
+            damage_estimate_message(stamper.header(), &shared.config.robot, &estimate, meta);
         match publisher.put(message.encode_to_vec()).wait() {
             Ok(()) => shared.stats.incr("damage_estimates_published"),
             Err(e) => {
@@ -624,7 +790,13 @@ fn identify_loop(shared: &Shared, transitions: &Receiver<(CheckedTransition, u64
 }
 
 /// The Action for `state_sequence` taken from `plan`.
-fn action_message(shared: &Shared, stamper: &mut Stamper, plan: &CurrentPlan, state_sequence: u64, commands: [f64; NUM_MOTORS]) -> Vec<u8> {
+fn action_message(
+    shared: &Shared,
+    stamper: &mut Stamper,
+    plan: &CurrentPlan,
+    state_sequence: u64,
+    commands: [f64; NUM_MOTORS],
+) -> Vec<u8> {
     proto::Action {
         header: Some(stamper.header()),
         robot_id: shared.config.robot.clone(),
@@ -655,15 +827,22 @@ async fn control_loop(shared: Arc<Shared>, publisher: Arc<zenoh::pubsub::Publish
         tick.tick().await;
         let now = Instant::now();
         if let Some(last) = last {
-            jitter.push((now.duration_since(last).as_secs_f64() - period.as_secs_f64()).abs() * 1e3);
+            jitter
+                .push((now.duration_since(last).as_secs_f64() - period.as_secs_f64()).abs() * 1e3);
         }
         last = Some(now);
         ticks += 1;
         if ticks.is_multiple_of(25) {
-            shared.stats.set("control_jitter_ms_p50", jitter.quantile(0.5).unwrap_or(0.0));
-            shared.stats.set("control_jitter_ms_p99", jitter.quantile(0.99).unwrap_or(0.0));
+            shared
+                .stats
+                .set("control_jitter_ms_p50", jitter.quantile(0.5).unwrap_or(0.0));
+            shared.stats.set(
+                "control_jitter_ms_p99",
+                jitter.quantile(0.99).unwrap_or(0.0),
+            );
         }
-        let (Some((_, state)), Some((_, plan))) = (shared.states.latest(), shared.plans.latest()) else {
+        let (Some((_, state)), Some((_, plan))) = (shared.states.latest(), shared.plans.latest())
+        else {
             shared.stats.incr("idle_ticks");
             continue;
         };
@@ -679,11 +858,19 @@ async fn control_loop(shared: Arc<Shared>, publisher: Arc<zenoh::pubsub::Publish
             continue;
         }
         if shared.config.control_phase_ms >= 0.0 {
-            let error = phase_error(now.duration_since(state.arrived).as_secs_f64(), shared.config.control_phase_ms / 1e3, period.as_secs_f64());
+            let error = phase_error(
+                now.duration_since(state.arrived).as_secs_f64(),
+                shared.config.control_phase_ms / 1e3,
+                period.as_secs_f64(),
+            );
             if error.abs() > PHASE_TOLERANCE_S {
                 // Move the next tick by -error; the rate stays fixed.
                 let next = now + period;
-                let next = if error > 0.0 { next - Duration::from_secs_f64(error) } else { next + Duration::from_secs_f64(-error) };
+                let next = if error > 0.0 {
+                    next - Duration::from_secs_f64(error)
+                } else {
+                    next + Duration::from_secs_f64(-error)
+                };
                 tick = tokio::time::interval_at(next.into(), period);
                 tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
                 shared.stats.incr("phase_adjustments");
@@ -696,7 +883,13 @@ async fn control_loop(shared: Arc<Shared>, publisher: Arc<zenoh::pubsub::Publish
         if decision.beyond_horizon {
             shared.stats.incr("ticks_beyond_horizon");
         }
-        let message = action_message(&shared, &mut stamper, &plan, state.sequence, decision.commands);
+        let message = action_message(
+            &shared,
+            &mut stamper,
+            &plan,
+            state.sequence,
+            decision.commands,
+        );
         count_published(&shared, publisher.put(message).await);
     }
 }
@@ -707,10 +900,18 @@ mod tests {
 
     #[test]
     fn control_walks_along_the_plan_and_holds_its_end() {
-        let plan = CurrentPlan { state_sequence: 10, episode: 0, actions: (0..3).map(|i| [i as f64; NUM_MOTORS]).collect(), model_version: 1 };
+        let plan = CurrentPlan {
+            state_sequence: 10,
+            episode: 0,
+            actions: (0..3).map(|i| [i as f64; NUM_MOTORS]).collect(),
+            model_version: 1,
+        };
         assert_eq!(control_decision(&plan, 10).commands[0], 0.0);
         let late = control_decision(&plan, 12);
-        assert_eq!((late.commands[0], late.offset, late.beyond_horizon), (2.0, 2, false));
+        assert_eq!(
+            (late.commands[0], late.offset, late.beyond_horizon),
+            (2.0, 2, false)
+        );
         let beyond = control_decision(&plan, 20);
         assert_eq!((beyond.commands[0], beyond.beyond_horizon), (2.0, true));
     }
@@ -730,24 +931,52 @@ mod tests {
     fn a_model_update_the_planner_cannot_plan_with_is_refused() {
         use crate::model::{ModelConfig, StateLayout};
         let update = |members: usize, version: u64| {
-            let config = ModelConfig { ensemble_size: members, hidden: vec![8, 8], weight_decay: vec![0.0; 3], ..ModelConfig::default() };
+            let config = ModelConfig {
+                ensemble_size: members,
+                hidden: vec![8, 8],
+                weight_decay: vec![0.0; 3],
+                ..ModelConfig::default()
+            };
             let model = DynamicsModel::new(config, StateLayout::quadruped()).unwrap();
-            proto::ModelUpdate { version, checkpoint: checkpoint::to_bytes(&model).unwrap(), ..Default::default() }
+            proto::ModelUpdate {
+                version,
+                checkpoint: checkpoint::to_bytes(&model).unwrap(),
+                ..Default::default()
+            }
         };
         let walking = PlannerConfig::walking();
         // 5 particles: a 3-member ensemble cannot bind them; a 5-member one can.
-        let refused = model_of_update(&update(3, 7), &walking).err().expect("3 members must be refused");
-        assert!(matches!(&refused, BusError::Invalid(m) if m.contains("version 7") && m.contains("particles")), "{refused}");
+        let refused = model_of_update(&update(3, 7), &walking)
+            .err()
+            .expect("3 members must be refused");
+        assert!(
+            matches!(&refused, BusError::Invalid(m) if m.contains("version 7") && m.contains("particles")),
+            "{refused}"
+        );
         assert_eq!(model_of_update(&update(5, 8), &walking).unwrap().version, 8);
-        let garbage = proto::ModelUpdate { version: 9, checkpoint: vec![1, 2, 3], ..Default::default() };
+        let garbage = proto::ModelUpdate {
+            version: 9,
+            checkpoint: vec![1, 2, 3],
+            ..Default::default()
+        };
         assert!(model_of_update(&garbage, &walking).is_err());
     }
 
     #[test]
     fn config_errors_name_the_key() {
-        let bad = PlannerServiceConfig { control_hz: 0.0, ..PlannerServiceConfig::default() };
-        assert!(bad.validate().unwrap_err().to_string().contains("control_hz"));
-        let bad = PlannerServiceConfig { preset: "warp".into(), ..PlannerServiceConfig::default() };
+        let bad = PlannerServiceConfig {
+            control_hz: 0.0,
+            ..PlannerServiceConfig::default()
+        };
+        assert!(bad
+            .validate()
+            .unwrap_err()
+            .to_string()
+            .contains("control_hz"));
+        let bad = PlannerServiceConfig {
+            preset: "warp".into(),
+            ..PlannerServiceConfig::default()
+        };
         assert!(bad.validate().unwrap_err().to_string().contains("warp"));
         assert!(PlannerServiceConfig::default().validate().is_ok());
     }

@@ -54,15 +54,22 @@ impl ReplayStore {
     /// Opens (or creates) the store in `dir` and loads what is there.
     pub fn open(dir: &Path, segment_records: usize, capacity: usize) -> Result<(Self, Recovery)> {
         if segment_records == 0 || capacity == 0 {
-            return Err(anyhow!("replay segment_records and capacity must be positive"));
+            return Err(anyhow!(
+                "replay segment_records and capacity must be positive"
+            ));
         }
-        fs::create_dir_all(dir).with_context(|| format!("creating the replay folder {}", dir.display()))?;
+        fs::create_dir_all(dir)
+            .with_context(|| format!("creating the replay folder {}", dir.display()))?;
         let mut indices: Vec<(u64, PathBuf)> = fs::read_dir(dir)
             .with_context(|| format!("listing {}", dir.display()))?
             .filter_map(|entry| entry.ok().map(|e| e.path()))
             .filter_map(|path| {
                 let name = path.file_name()?.to_str()?;
-                let index = name.strip_prefix("segment-")?.strip_suffix(".pb")?.parse().ok()?;
+                let index = name
+                    .strip_prefix("segment-")?
+                    .strip_suffix(".pb")?
+                    .parse()
+                    .ok()?;
                 Some((index, path))
             })
             .collect();
@@ -90,7 +97,8 @@ impl ReplayStore {
     }
 
     fn load_segment(&mut self, path: &Path) -> Result<(usize, u64, usize)> {
-        let bytes = fs::read(path).with_context(|| format!("reading replay segment {}", path.display()))?;
+        let bytes =
+            fs::read(path).with_context(|| format!("reading replay segment {}", path.display()))?;
         let mut rest: &[u8] = &bytes;
         let (mut records, mut invalid) = (0, 0);
         while !rest.is_empty() {
@@ -107,8 +115,12 @@ impl ReplayStore {
                     let good = (bytes.len() - before.len()) as u64;
                     let cut = bytes.len() as u64 - good;
                     tracing::warn!(segment = %path.display(), kept_bytes = good, cut_bytes = cut, "replay segment ends in an incomplete record: cutting it");
-                    let file = OpenOptions::new().write(true).open(path).with_context(|| format!("opening {} to cut it", path.display()))?;
-                    file.set_len(good).with_context(|| format!("cutting {}", path.display()))?;
+                    let file = OpenOptions::new()
+                        .write(true)
+                        .open(path)
+                        .with_context(|| format!("opening {} to cut it", path.display()))?;
+                    file.set_len(good)
+                        .with_context(|| format!("cutting {}", path.display()))?;
                     return Ok((records, cut, invalid));
                 }
             }
@@ -125,12 +137,24 @@ impl ReplayStore {
 
     /// Writes the message to the current segment (flushed to the OS before returning) and keeps
     /// the checked transition in memory.
-    pub fn append(&mut self, message: &proto::Transition, checked: CheckedTransition) -> Result<()> {
-        if self.segments.back().is_none_or(|s| s.records >= self.segment_records) || self.writer.is_none() {
+    pub fn append(
+        &mut self,
+        message: &proto::Transition,
+        checked: CheckedTransition,
+    ) -> Result<()> {
+        if self
+            .segments
+            .back()
+            .is_none_or(|s| s.records >= self.segment_records)
+            || self.writer.is_none()
+        {
             self.start_segment()?;
         }
         let writer = self.writer.as_mut().expect("a segment was just started");
-        let segment = self.segments.back_mut().expect("a segment was just started");
+        let segment = self
+            .segments
+            .back_mut()
+            .expect("a segment was just started");
         writer
             .write_all(&message.encode_length_delimited_to_vec())
             .and_then(|_| writer.flush())
@@ -143,11 +167,18 @@ impl ReplayStore {
     fn start_segment(&mut self) -> Result<()> {
         if let Some(mut writer) = self.writer.take() {
             writer.flush()?;
-            writer.get_ref().sync_all().context("syncing the finished replay segment")?;
+            writer
+                .get_ref()
+                .sync_all()
+                .context("syncing the finished replay segment")?;
         }
         let path = self.dir.join(segment_name(self.next_segment));
         self.next_segment += 1;
-        let file = OpenOptions::new().create_new(true).append(true).open(&path).with_context(|| format!("creating replay segment {}", path.display()))?;
+        let file = OpenOptions::new()
+            .create_new(true)
+            .append(true)
+            .open(&path)
+            .with_context(|| format!("creating replay segment {}", path.display()))?;
         // The new file's name must survive a crash too, not only its records.
         crate::atomic_file::sync_parent(&path)?;
         self.writer = Some(BufWriter::new(file));
@@ -161,7 +192,9 @@ impl ReplayStore {
         while self.segments.len() > 1 && total - self.segments[0].records >= self.capacity {
             let oldest = self.segments.pop_front().expect("checked non-empty");
             total -= oldest.records;
-            fs::remove_file(&oldest.path).with_context(|| format!("deleting old replay segment {}", oldest.path.display()))?;
+            fs::remove_file(&oldest.path).with_context(|| {
+                format!("deleting old replay segment {}", oldest.path.display())
+            })?;
             tracing::info!(segment = %oldest.path.display(), "replay capacity reached: deleted the oldest segment");
         }
         Ok(())
@@ -192,7 +225,10 @@ fn as_f32(values: &[f64]) -> Vec<f32> {
 
 /// Splits transitions into training and held-out replay buffers (whole 50-step chunks of an
 /// episode, one in `holdout_every`), each episode's steps in order so segments form correctly.
-pub fn replay_buffers(transitions: &[CheckedTransition], holdout_every: u64) -> (ReplayBuffer, ReplayBuffer) {
+pub fn replay_buffers(
+    transitions: &[CheckedTransition],
+    holdout_every: u64,
+) -> (ReplayBuffer, ReplayBuffer) {
     let mut order: Vec<&CheckedTransition> = transitions.iter().collect();
     order.sort_by(|a, b| (&a.robot, a.episode, a.step).cmp(&(&b.robot, b.episode, b.step)));
     let mut train = ReplayBuffer::new(STATE_DIM, NUM_MOTORS, NUM_MOTORS);
@@ -200,10 +236,19 @@ pub fn replay_buffers(transitions: &[CheckedTransition], holdout_every: u64) -> 
     for t in order {
         let episode_key = episode_key(&t.robot, t.episode);
         // Every holdout_every-th chunk, starting at an offset that differs between episodes.
-        let held = holdout_every > 0 && (t.step / HOLDOUT_CHUNK_STEPS).wrapping_add(episode_key).is_multiple_of(holdout_every);
+        let held = holdout_every > 0
+            && (t.step / HOLDOUT_CHUNK_STEPS)
+                .wrapping_add(episode_key)
+                .is_multiple_of(holdout_every);
         let target = if held { &mut holdout } else { &mut train };
         // Checked finite and sized on the way in.
-        let _ = target.push(episode_key, &as_f32(&t.state.state), &as_f32(&t.action), &as_f32(&t.next.state), &as_f32(&t.state.damage));
+        let _ = target.push(
+            episode_key,
+            &as_f32(&t.state.state),
+            &as_f32(&t.action),
+            &as_f32(&t.next.state),
+            &as_f32(&t.state.damage),
+        );
     }
     (train, holdout)
 }
@@ -223,7 +268,12 @@ mod tests {
             .map(|step| {
                 let action = [0.3 * ((step as f64) * 0.7).sin(); NUM_MOTORS];
                 let next = env.step(&action).unwrap().observation;
-                let meta = |s| StateMeta { sim_time_s: 0.0, episode: 0, episode_step: s, fallen: false };
+                let meta = |s| StateMeta {
+                    sim_time_s: 0.0,
+                    episode: 0,
+                    episode_step: s,
+                    fallen: false,
+                };
                 let message = proto::Transition {
                     header: Some(stamper.header()),
                     robot_id: "r0".into(),
@@ -251,8 +301,21 @@ mod tests {
             assert_eq!(store.len(), 25);
         }
         let (store, recovery) = ReplayStore::open(dir.path(), 10, 1000).unwrap();
-        assert_eq!((recovery.segments, recovery.records, recovery.truncated_bytes), (3, 25, 0));
-        assert_eq!(store.snapshot(), messages.iter().map(|m| transition_of(m).unwrap()).collect::<Vec<_>>());
+        assert_eq!(
+            (
+                recovery.segments,
+                recovery.records,
+                recovery.truncated_bytes
+            ),
+            (3, 25, 0)
+        );
+        assert_eq!(
+            store.snapshot(),
+            messages
+                .iter()
+                .map(|m| transition_of(m).unwrap())
+                .collect::<Vec<_>>()
+        );
         drop(store);
 
         // A crash mid-write leaves half a record at the end of the newest segment.

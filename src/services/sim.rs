@@ -14,7 +14,9 @@ use zenoh::qos::CongestionControl;
 use zenoh::Wait;
 
 use super::{announce, runtime, shutdown_signal, spawn_worker, worker_result};
-use crate::bus::codec::{check_robot, commands_of, fault_of, motor_statuses, state_message, FaultChange, StateMeta};
+use crate::bus::codec::{
+    check_robot, commands_of, fault_of, motor_statuses, state_message, FaultChange, StateMeta,
+};
 use crate::bus::{decode, keys, proto, BusConfig, BusError, ServiceStats, Stamper};
 use crate::sim::{Damage, EnvConfig, Observation, QuadrupedEnv, SimError, NUM_MOTORS};
 
@@ -131,11 +133,25 @@ impl SimCore {
         if config.watchdog_ms == 0 {
             return Err(anyhow!("[sim] watchdog_ms must be positive"));
         }
-        let damage: Damage = config.initial_damage.parse().map_err(|e| anyhow!("[sim] initial_damage `{}`: {e}", config.initial_damage))?;
+        let damage: Damage = config
+            .initial_damage
+            .parse()
+            .map_err(|e| anyhow!("[sim] initial_damage `{}`: {e}", config.initial_damage))?;
         let mut env = QuadrupedEnv::new(config.env.clone()).context("[sim] env")?;
         env.set_damage(damage);
         let observation = env.reset(config.seed);
-        Ok(Self { env, config, observation, sequence: 0, episode: 0, episode_base: 0, episode_step: 0, pending: None, last_action_at: None, watchdog_tripped: true })
+        Ok(Self {
+            env,
+            config,
+            observation,
+            sequence: 0,
+            episode: 0,
+            episode_base: 0,
+            episode_step: 0,
+            pending: None,
+            last_action_at: None,
+            watchdog_tripped: true,
+        })
     }
 
     /// Publishes episode ids from `base` on (the service uses its start time in ms since the Unix
@@ -177,7 +193,12 @@ impl SimCore {
     }
 
     pub fn meta(&self) -> StateMeta {
-        StateMeta { sim_time_s: self.sequence as f64 * self.env.control_period(), episode: self.episode_base + self.episode, episode_step: self.episode_step, fallen: false }
+        StateMeta {
+            sim_time_s: self.sequence as f64 * self.env.control_period(),
+            episode: self.episode_base + self.episode,
+            episode_step: self.episode_step,
+            fallen: false,
+        }
     }
 
     /// Takes an action from the planner. Refused: one that answers a state not yet published.
@@ -185,25 +206,42 @@ impl SimCore {
     /// state more than `MAX_ACTION_AGE_STEPS` old. Only a fresh action feeds the watchdog: a
     /// planner that has stopped seeing states (or replays old actions) cannot keep the robot off
     /// its safe action.
-    pub fn offer_action(&mut self, commands: [f64; NUM_MOTORS], state_sequence: u64, now: Instant) -> Result<bool, BusError> {
+    pub fn offer_action(
+        &mut self,
+        commands: [f64; NUM_MOTORS],
+        state_sequence: u64,
+        now: Instant,
+    ) -> Result<bool, BusError> {
         if state_sequence > self.sequence {
-            return Err(BusError::Invalid(format!("action answers state {state_sequence}, but the newest state is {}", self.sequence)));
+            return Err(BusError::Invalid(format!(
+                "action answers state {state_sequence}, but the newest state is {}",
+                self.sequence
+            )));
         }
-        if self.sequence - state_sequence > MAX_ACTION_AGE_STEPS || self.pending.is_some_and(|p| p.state_sequence > state_sequence) {
+        if self.sequence - state_sequence > MAX_ACTION_AGE_STEPS
+            || self
+                .pending
+                .is_some_and(|p| p.state_sequence > state_sequence)
+        {
             return Ok(false);
         }
-        self.pending = Some(PendingAction { commands, state_sequence });
+        self.pending = Some(PendingAction {
+            commands,
+            state_sequence,
+        });
         self.last_action_at = Some(now);
         Ok(true)
     }
 
     /// Lockstep: whether the action for the current state is here.
     pub fn has_action_for_current_state(&self) -> bool {
-        self.pending.is_some_and(|p| p.state_sequence == self.sequence)
+        self.pending
+            .is_some_and(|p| p.state_sequence == self.sequence)
     }
 
     fn actions_silent(&self, now: Instant) -> bool {
-        self.last_action_at.is_none_or(|t| now.duration_since(t) > self.watchdog())
+        self.last_action_at
+            .is_none_or(|t| now.duration_since(t) > self.watchdog())
     }
 
     /// Advances one control step with the newest action, or the safe action when the planner
@@ -230,14 +268,28 @@ impl SimCore {
         let state_sequence = self.sequence;
         self.sequence += 1;
         self.episode_step += 1;
-        let ended = result.done || (self.config.episode_steps > 0 && self.episode_step >= self.config.episode_steps);
-        let next_meta = StateMeta { fallen: result.done, ..self.meta() };
+        let ended = result.done
+            || (self.config.episode_steps > 0 && self.episode_step >= self.config.episode_steps);
+        let next_meta = StateMeta {
+            fallen: result.done,
+            ..self.meta()
+        };
         if ended {
             self.episode += 1;
             self.episode_step = 0;
             self.observation = self.env.reset(self.config.seed.wrapping_add(self.episode));
         }
-        Ok(StepRecord { state, state_meta, state_sequence, action, safe: silent, next: result.observation, next_meta, watchdog, reset: ended })
+        Ok(StepRecord {
+            state,
+            state_meta,
+            state_sequence,
+            action,
+            safe: silent,
+            next: result.observation,
+            next_meta,
+            watchdog,
+            reset: ended,
+        })
     }
 
     /// Applies a fault or heal at once (also mid-step-period); returns the damage after it.
@@ -251,8 +303,16 @@ impl SimCore {
 
 /// What the bus side hands the physics thread.
 enum SimInput {
-    Action { commands: [f64; NUM_MOTORS], state_sequence: u64, received: Instant },
-    Fault { change: FaultChange, sequence: u64, reply: Option<tokio::sync::oneshot::Sender<proto::FaultReply>> },
+    Action {
+        commands: [f64; NUM_MOTORS],
+        state_sequence: u64,
+        received: Instant,
+    },
+    Fault {
+        change: FaultChange,
+        sequence: u64,
+        reply: Option<tokio::sync::oneshot::Sender<proto::FaultReply>>,
+    },
 }
 
 struct Publishers {
@@ -269,7 +329,9 @@ const INPUT_QUEUE: usize = 256;
 
 /// Runs a sim service until SIGINT / SIGTERM.
 pub fn run(config: SimServiceConfig, bus: BusConfig) -> Result<()> {
-    let started_ms = SystemTime::now().duration_since(UNIX_EPOCH).map_or(0, |d| d.as_millis() as u64);
+    let started_ms = SystemTime::now()
+        .duration_since(UNIX_EPOCH)
+        .map_or(0, |d| d.as_millis() as u64);
     let core = SimCore::new(config)?.with_episode_base(started_ms);
     runtime()?.block_on(serve(core, bus))
 }
@@ -286,7 +348,12 @@ async fn serve(core: SimCore, bus: BusConfig) -> Result<()> {
 
     let action_key = keys::action(&robot);
     let _action_subscriber = {
-        let (inputs, stats, robot, key) = (inputs.clone(), stats.clone(), robot.clone(), action_key.clone());
+        let (inputs, stats, robot, key) = (
+            inputs.clone(),
+            stats.clone(),
+            robot.clone(),
+            action_key.clone(),
+        );
         session
             .declare_subscriber(&action_key)
             .callback(move |sample| {
@@ -297,7 +364,11 @@ async fn serve(core: SimCore, bus: BusConfig) -> Result<()> {
                 match checked {
                     Ok((commands, state_sequence)) => {
                         stats.incr("actions_received");
-                        if let Err(TrySendError::Full(_)) = inputs.try_send(SimInput::Action { commands, state_sequence, received: Instant::now() }) {
+                        if let Err(TrySendError::Full(_)) = inputs.try_send(SimInput::Action {
+                            commands,
+                            state_sequence,
+                            received: Instant::now(),
+                        }) {
                             stats.incr("inputs_dropped");
                         }
                     }
@@ -311,39 +382,72 @@ async fn serve(core: SimCore, bus: BusConfig) -> Result<()> {
     let fault_key = keys::fault(&robot);
     // Tools that can only publish put a FaultCommand on the key: applied, errors only logged.
     let _fault_subscriber = {
-        let (inputs, stats, robot, key) = (inputs.clone(), stats.clone(), robot.clone(), fault_key.clone());
+        let (inputs, stats, robot, key) = (
+            inputs.clone(),
+            stats.clone(),
+            robot.clone(),
+            fault_key.clone(),
+        );
         session
             .declare_subscriber(&fault_key)
-            .callback(move |sample| match parse_fault(&sample.payload().to_bytes(), &robot) {
-                Ok((change, sequence)) => {
-                    if let Err(TrySendError::Full(_)) = inputs.try_send(SimInput::Fault { change, sequence, reply: None }) {
-                        stats.incr("inputs_dropped");
-                        tracing::warn!("fault command dropped: the sim's input queue is full");
+            .callback(
+                move |sample| match parse_fault(&sample.payload().to_bytes(), &robot) {
+                    Ok((change, sequence)) => {
+                        if let Err(TrySendError::Full(_)) = inputs.try_send(SimInput::Fault {
+                            change,
+                            sequence,
+                            reply: None,
+                        }) {
+                            stats.incr("inputs_dropped");
+                            tracing::warn!("fault command dropped: the sim's input queue is full");
+                        }
                     }
-                }
-                Err((e, _)) => stats.reject(&key, &e),
-            })
+                    Err((e, _)) => stats.reject(&key, &e),
+                },
+            )
             .await
             .map_err(|e| anyhow!("subscribing to {fault_key}: {e}"))?
     };
-    let fault_queryable = session.declare_queryable(&fault_key).await.map_err(|e| anyhow!("declaring the queryable {fault_key}: {e}"))?;
+    let fault_queryable = session
+        .declare_queryable(&fault_key)
+        .await
+        .map_err(|e| anyhow!("declaring the queryable {fault_key}: {e}"))?;
     {
-        let (inputs, stats, robot, key) = (inputs.clone(), stats.clone(), robot.clone(), fault_key.clone());
+        let (inputs, stats, robot, key) = (
+            inputs.clone(),
+            stats.clone(),
+            robot.clone(),
+            fault_key.clone(),
+        );
         tokio::spawn(async move {
             let mut stamper = Stamper::new(format!("sim-{robot}"));
             while let Ok(query) = fault_queryable.recv_async().await {
-                let bytes = query.payload().map(|p| p.to_bytes().into_owned()).unwrap_or_default();
+                let bytes = query
+                    .payload()
+                    .map(|p| p.to_bytes().into_owned())
+                    .unwrap_or_default();
                 let reply = match parse_fault(&bytes, &robot) {
                     Ok((change, sequence)) => {
                         let (tx, rx) = tokio::sync::oneshot::channel();
-                        match inputs.try_send(SimInput::Fault { change, sequence, reply: Some(tx) }) {
+                        match inputs.try_send(SimInput::Fault {
+                            change,
+                            sequence,
+                            reply: Some(tx),
+                        }) {
                             Err(TrySendError::Full(_)) => {
                                 stats.incr("inputs_dropped");
-                                refusal(&mut stamper, &robot, sequence, "the sim is busy (its input queue is full): try again")
+                                refusal(
+                                    &mut stamper,
+                                    &robot,
+                                    sequence,
+                                    "the sim is busy (its input queue is full): try again",
+                                )
                             }
                             _ => match rx.await {
                                 Ok(reply) => reply,
-                                Err(_) => refusal(&mut stamper, &robot, 0, "the sim is shutting down"),
+                                Err(_) => {
+                                    refusal(&mut stamper, &robot, 0, "the sim is shutting down")
+                                }
                             },
                         }
                     }
@@ -352,7 +456,10 @@ async fn serve(core: SimCore, bus: BusConfig) -> Result<()> {
                         refusal(&mut stamper, &robot, sequence, &e.to_string())
                     }
                 };
-                if let Err(e) = query.reply(query.key_expr().clone(), reply.encode_to_vec()).await {
+                if let Err(e) = query
+                    .reply(query.key_expr().clone(), reply.encode_to_vec())
+                    .await
+                {
                     tracing::warn!(error = %e, "could not send a fault reply");
                 }
             }
@@ -365,14 +472,24 @@ async fn serve(core: SimCore, bus: BusConfig) -> Result<()> {
         let session = session.clone();
         async move {
             let builder = session.declare_publisher(key.clone());
-            let builder = if lossless { builder.congestion_control(CongestionControl::Block) } else { builder.express(true) };
-            builder.await.map_err(|e| anyhow!("declaring the publisher {key}: {e}"))
+            let builder = if lossless {
+                builder.congestion_control(CongestionControl::Block)
+            } else {
+                builder.express(true)
+            };
+            builder
+                .await
+                .map_err(|e| anyhow!("declaring the publisher {key}: {e}"))
         }
     };
     let publishers = Publishers {
         state: declare(keys::state(&robot), false).await?,
         damage: declare(keys::damage(&robot), true).await?,
-        transition: if core.config().publish_transitions { Some(declare(keys::transition(&robot), true).await?) } else { None },
+        transition: if core.config().publish_transitions {
+            Some(declare(keys::transition(&robot), true).await?)
+        } else {
+            None
+        },
     };
     let _token = announce(&session, stats.clone(), Duration::from_secs(1)).await?;
     tracing::info!(robot, clock = ?core.config().clock, damage = %core.damage(), "sim running");
@@ -380,7 +497,9 @@ async fn serve(core: SimCore, bus: BusConfig) -> Result<()> {
     let stop = Arc::new(AtomicBool::new(false));
     let mut physics = {
         let (stop, stats) = (stop.clone(), stats.clone());
-        spawn_worker("physics", move || physics_loop(core, input_rx, publishers, stats, stop))?
+        spawn_worker("physics", move || {
+            physics_loop(core, input_rx, publishers, stats, stop)
+        })?
     };
     drop(inputs);
     tokio::select! {
@@ -391,7 +510,10 @@ async fn serve(core: SimCore, bus: BusConfig) -> Result<()> {
         }
         result = &mut physics => worker_result(result, "physics")?,
     }
-    session.close().await.map_err(|e| anyhow!("closing the session: {e}"))?;
+    session
+        .close()
+        .await
+        .map_err(|e| anyhow!("closing the session: {e}"))?;
     Ok(())
 }
 
@@ -402,11 +524,25 @@ fn parse_fault(bytes: &[u8], robot: &str) -> Result<(FaultChange, u64), (BusErro
     if !command.robot_id.is_empty() {
         check_robot(&command.robot_id, robot).map_err(|e| (e, sequence))?;
     }
-    fault_of(&command).map(|c| (c, sequence)).map_err(|e| (e, sequence))
+    fault_of(&command)
+        .map(|c| (c, sequence))
+        .map_err(|e| (e, sequence))
 }
 
-fn refusal(stamper: &mut Stamper, robot: &str, command_sequence: u64, error: &str) -> proto::FaultReply {
-    proto::FaultReply { header: Some(stamper.header()), robot_id: robot.into(), accepted: false, error: error.into(), damage: Vec::new(), command_sequence }
+fn refusal(
+    stamper: &mut Stamper,
+    robot: &str,
+    command_sequence: u64,
+    error: &str,
+) -> proto::FaultReply {
+    proto::FaultReply {
+        header: Some(stamper.header()),
+        robot_id: robot.into(),
+        accepted: false,
+        error: error.into(),
+        damage: Vec::new(),
+        command_sequence,
+    }
 }
 
 struct PhysicsLoop {
@@ -420,7 +556,13 @@ struct PhysicsLoop {
     started: Instant,
 }
 
-fn physics_loop(core: SimCore, inputs: Receiver<SimInput>, publishers: Publishers, stats: Arc<ServiceStats>, stop: Arc<AtomicBool>) -> Result<()> {
+fn physics_loop(
+    core: SimCore,
+    inputs: Receiver<SimInput>,
+    publishers: Publishers,
+    stats: Arc<ServiceStats>,
+    stop: Arc<AtomicBool>,
+) -> Result<()> {
     let robot = core.config().robot.clone();
     let instance = format!("sim-{robot}");
     let mut sim = PhysicsLoop {
@@ -443,7 +585,8 @@ fn physics_loop(core: SimCore, inputs: Receiver<SimInput>, publishers: Publisher
     while !stop.load(Ordering::Relaxed) {
         let now = Instant::now();
         let due = if lockstep {
-            sim.core.has_action_for_current_state() || now.duration_since(published_at) > sim.core.watchdog()
+            sim.core.has_action_for_current_state()
+                || now.duration_since(published_at) > sim.core.watchdog()
         } else {
             now >= next_tick
         };
@@ -461,7 +604,11 @@ fn physics_loop(core: SimCore, inputs: Receiver<SimInput>, publishers: Publisher
             }
             continue;
         }
-        let wait = if lockstep { (published_at + sim.core.watchdog()).saturating_duration_since(now) } else { next_tick.saturating_duration_since(now) };
+        let wait = if lockstep {
+            (published_at + sim.core.watchdog()).saturating_duration_since(now)
+        } else {
+            next_tick.saturating_duration_since(now)
+        };
         match inputs.recv_timeout(wait) {
             Ok(input) => sim.handle(input),
             Err(RecvTimeoutError::Timeout) => {}
@@ -474,16 +621,30 @@ fn physics_loop(core: SimCore, inputs: Receiver<SimInput>, publishers: Publisher
 impl PhysicsLoop {
     fn handle(&mut self, input: SimInput) {
         match input {
-            SimInput::Action { commands, state_sequence, received } => match self.core.offer_action(commands, state_sequence, received) {
+            SimInput::Action {
+                commands,
+                state_sequence,
+                received,
+            } => match self.core.offer_action(commands, state_sequence, received) {
                 Ok(true) => {}
                 Ok(false) => self.stats.incr("actions_stale"),
-                Err(e) => self.stats.reject(&keys::action(&self.core.config().robot), &e),
+                Err(e) => self
+                    .stats
+                    .reject(&keys::action(&self.core.config().robot), &e),
             },
-            SimInput::Fault { change, sequence, reply } => {
+            SimInput::Fault {
+                change,
+                sequence,
+                reply,
+            } => {
                 let damage = self.core.apply_fault(change);
                 self.stats.incr("faults_applied");
                 tracing::info!(damage = %damage, "damage changed by a fault command");
-                let cause = if matches!(change, FaultChange::Heal { .. }) { "heal" } else { "fault command" };
+                let cause = if matches!(change, FaultChange::Heal { .. }) {
+                    "heal"
+                } else {
+                    "fault command"
+                };
                 self.publish_damage(cause);
                 if let Some(reply) = reply {
                     let message = proto::FaultReply {
@@ -520,8 +681,18 @@ impl PhysicsLoop {
         let recordable = !(record.safe && self.core.config().safe_action == SafeAction::ZeroTorque);
         if let Some(publisher) = self.publishers.transition.as_ref().filter(|_| recordable) {
             let robot = &self.core.config().robot;
-            let state = state_message(self.transitions.header_at(record.state_sequence), robot, &record.state, record.state_meta);
-            let next = state_message(self.transitions.header_at(record.state_sequence + 1), robot, &record.next, record.next_meta);
+            let state = state_message(
+                self.transitions.header_at(record.state_sequence),
+                robot,
+                &record.state,
+                record.state_meta,
+            );
+            let next = state_message(
+                self.transitions.header_at(record.state_sequence + 1),
+                robot,
+                &record.next,
+                record.next_meta,
+            );
             let message = proto::Transition {
                 header: Some(self.transitions.header_at(record.state_sequence)),
                 robot_id: robot.clone(),
@@ -536,18 +707,30 @@ impl PhysicsLoop {
         }
         if record.reset {
             stats.incr("episodes");
-            tracing::info!(fallen = record.next_meta.fallen, episode = self.core.meta().episode, "episode ended; robot reset");
+            tracing::info!(
+                fallen = record.next_meta.fallen,
+                episode = self.core.meta().episode,
+                "episode ended; robot reset"
+            );
         }
         self.publish_state();
         let sim_time = self.core.meta().sim_time_s;
         stats.set("sim_time_s", sim_time);
-        stats.set("real_time_factor", sim_time / self.started.elapsed().as_secs_f64().max(1e-9));
+        stats.set(
+            "real_time_factor",
+            sim_time / self.started.elapsed().as_secs_f64().max(1e-9),
+        );
         stats.set("episode", self.core.episodes_since_start() as f64);
         Ok(())
     }
 
     fn publish_state(&mut self) {
-        let message = state_message(self.states.header_at(self.core.sequence()), &self.core.config().robot, self.core.observation(), self.core.meta());
+        let message = state_message(
+            self.states.header_at(self.core.sequence()),
+            &self.core.config().robot,
+            self.core.observation(),
+            self.core.meta(),
+        );
         if let Err(e) = self.publishers.state.put(message.encode_to_vec()).wait() {
             tracing::warn!(error = %e, "publishing a state failed");
         }
@@ -575,7 +758,12 @@ mod tests {
     use crate::sim::MotorFault;
 
     fn core(clock: Clock) -> SimCore {
-        SimCore::new(SimServiceConfig { clock, watchdog_ms: 100, ..SimServiceConfig::default() }).unwrap()
+        SimCore::new(SimServiceConfig {
+            clock,
+            watchdog_ms: 100,
+            ..SimServiceConfig::default()
+        })
+        .unwrap()
     }
 
     #[test]
@@ -588,21 +776,41 @@ mod tests {
         let push = [0.8; NUM_MOTORS];
         assert!(sim.offer_action(push, sim.sequence(), t0).unwrap());
         let acting = sim.step(t0 + Duration::from_millis(40)).unwrap();
-        assert_eq!((acting.safe, acting.action, acting.watchdog), (false, push, Some(WatchdogChange::Recovered)));
+        assert_eq!(
+            (acting.safe, acting.action, acting.watchdog),
+            (false, push, Some(WatchdogChange::Recovered))
+        );
         // Held while within the watchdog, then the stand pose.
-        assert_eq!(sim.step(t0 + Duration::from_millis(80)).unwrap().action, push);
+        assert_eq!(
+            sim.step(t0 + Duration::from_millis(80)).unwrap().action,
+            push
+        );
         let tripped = sim.step(t0 + Duration::from_millis(300)).unwrap();
-        assert_eq!((tripped.safe, tripped.action, tripped.watchdog), (true, [0.0; NUM_MOTORS], Some(WatchdogChange::Tripped)));
-        assert!(sim.step(t0 + Duration::from_millis(340)).unwrap().watchdog.is_none());
+        assert_eq!(
+            (tripped.safe, tripped.action, tripped.watchdog),
+            (true, [0.0; NUM_MOTORS], Some(WatchdogChange::Tripped))
+        );
+        assert!(sim
+            .step(t0 + Duration::from_millis(340))
+            .unwrap()
+            .watchdog
+            .is_none());
     }
 
     #[test]
     fn the_zero_torque_safe_action_really_switches_the_motors_off() {
-        let mut sim = SimCore::new(SimServiceConfig { safe_action: SafeAction::ZeroTorque, ..SimServiceConfig::default() }).unwrap();
+        let mut sim = SimCore::new(SimServiceConfig {
+            safe_action: SafeAction::ZeroTorque,
+            ..SimServiceConfig::default()
+        })
+        .unwrap();
         let now = Instant::now();
         sim.offer_action([0.9; NUM_MOTORS], 0, now).unwrap();
         assert!(!sim.step(now).unwrap().safe);
-        assert!(sim.env.motor_torques().iter().any(|t| t.abs() > 0.1), "the servo pushes while actions arrive");
+        assert!(
+            sim.env.motor_torques().iter().any(|t| t.abs() > 0.1),
+            "the servo pushes while actions arrive"
+        );
         let silent = sim.step(now + Duration::from_secs(1)).unwrap();
         assert!(silent.safe);
         assert_eq!(sim.env.motor_torques(), [0.0; NUM_MOTORS]);
@@ -630,12 +838,18 @@ mod tests {
             sim.step(t0 + Duration::from_millis(40 * k)).unwrap();
         }
         // State 5 is the newest: state 2 is 3 steps old (still fresh), state 1 is 4 (stale).
-        assert!(!sim.offer_action([0.7; NUM_MOTORS], 1, t0 + Duration::from_millis(200)).unwrap());
-        assert!(sim.offer_action([0.6; NUM_MOTORS], 2, t0 + Duration::from_millis(200)).unwrap());
+        assert!(!sim
+            .offer_action([0.7; NUM_MOTORS], 1, t0 + Duration::from_millis(200))
+            .unwrap());
+        assert!(sim
+            .offer_action([0.6; NUM_MOTORS], 2, t0 + Duration::from_millis(200))
+            .unwrap());
         // A planner that keeps replaying an old state's action: the watchdog trips all the same.
         for k in 6..=12 {
             sim.step(t0 + Duration::from_millis(40 * k)).unwrap();
-            assert!(!sim.offer_action([0.9; NUM_MOTORS], 2, t0 + Duration::from_millis(40 * k)).unwrap());
+            assert!(!sim
+                .offer_action([0.9; NUM_MOTORS], 2, t0 + Duration::from_millis(40 * k))
+                .unwrap());
         }
         let record = sim.step(t0 + Duration::from_millis(40 * 13)).unwrap();
         assert!(record.safe, "old actions kept the watchdog fed: {record:?}");
@@ -644,21 +858,33 @@ mod tests {
     #[test]
     fn a_fault_changes_the_published_damage_at_once() {
         let mut sim = core(Clock::Realtime);
-        let damage = sim.apply_fault(FaultChange::Break { motor: 3, fault: MotorFault::Dead });
+        let damage = sim.apply_fault(FaultChange::Break {
+            motor: 3,
+            fault: MotorFault::Dead,
+        });
         assert_eq!(damage.fault(3), Some(MotorFault::Dead));
         assert_eq!(sim.observation().damage[3], 0.0);
         let record = sim.step(Instant::now()).unwrap();
         assert_eq!(record.state.damage[3], 0.0);
         assert_eq!(record.next.damage[3], 0.0);
-        assert!(sim.apply_fault(FaultChange::Heal { motor: None }).is_healthy());
+        assert!(sim
+            .apply_fault(FaultChange::Heal { motor: None })
+            .is_healthy());
     }
 
     #[test]
     fn episodes_restart_after_their_length() {
-        let mut sim = SimCore::new(SimServiceConfig { episode_steps: 3, ..SimServiceConfig::default() }).unwrap();
+        let mut sim = SimCore::new(SimServiceConfig {
+            episode_steps: 3,
+            ..SimServiceConfig::default()
+        })
+        .unwrap();
         let now = Instant::now();
         let records: Vec<StepRecord> = (0..4).map(|_| sim.step(now).unwrap()).collect();
-        assert_eq!(records.iter().map(|r| r.reset).collect::<Vec<_>>(), [false, false, true, false]);
+        assert_eq!(
+            records.iter().map(|r| r.reset).collect::<Vec<_>>(),
+            [false, false, true, false]
+        );
         assert_eq!(records[2].next_meta.episode, 0);
         assert_eq!(records[3].state_meta.episode, 1);
         assert_eq!(sim.sequence(), 4);
@@ -667,15 +893,32 @@ mod tests {
     #[test]
     fn a_restarted_sim_publishes_new_episode_ids_and_the_same_resets() {
         // Two starts of the same sim: the second's ids follow the first's, its physics repeats.
-        let config = SimServiceConfig { episode_steps: 3, ..SimServiceConfig::default() };
+        let config = SimServiceConfig {
+            episode_steps: 3,
+            ..SimServiceConfig::default()
+        };
         let now = Instant::now();
         let run = |base: u64| {
-            let mut sim = SimCore::new(config.clone()).unwrap().with_episode_base(base);
-            (0..7).map(|_| sim.step(now).unwrap()).map(|r| (r.state_meta.episode, r.next.state)).collect::<Vec<_>>()
+            let mut sim = SimCore::new(config.clone())
+                .unwrap()
+                .with_episode_base(base);
+            (0..7)
+                .map(|_| sim.step(now).unwrap())
+                .map(|r| (r.state_meta.episode, r.next.state))
+                .collect::<Vec<_>>()
         };
         let (first, second) = (run(1_000), run(2_000));
-        assert_eq!(first.iter().map(|(e, _)| *e).collect::<Vec<_>>(), [1_000, 1_000, 1_000, 1_001, 1_001, 1_001, 1_002]);
-        assert!(second.iter().all(|(e, _)| *e >= 2_000), "no id of the second start repeats one of the first");
-        assert!(first.iter().zip(&second).all(|((_, a), (_, b))| a == b), "resets are seeded by the episodes since start");
+        assert_eq!(
+            first.iter().map(|(e, _)| *e).collect::<Vec<_>>(),
+            [1_000, 1_000, 1_000, 1_001, 1_001, 1_001, 1_002]
+        );
+        assert!(
+            second.iter().all(|(e, _)| *e >= 2_000),
+            "no id of the second start repeats one of the first"
+        );
+        assert!(
+            first.iter().zip(&second).all(|((_, a), (_, b))| a == b),
+            "resets are seeded by the episodes since start"
+        );
     }
 }

@@ -12,8 +12,9 @@ use serde::{Deserialize, Serialize};
 pub const NUM_MOTORS: usize = 8;
 
 /// Motor names in actuator order; the damage vector uses the same order.
-pub const MOTOR_NAMES: [&str; NUM_MOTORS] =
-    ["fl_hip", "fl_knee", "fr_hip", "fr_knee", "hl_hip", "hl_knee", "hr_hip", "hr_knee"];
+pub const MOTOR_NAMES: [&str; NUM_MOTORS] = [
+    "fl_hip", "fl_knee", "fr_hip", "fr_knee", "hl_hip", "hl_knee", "hr_hip", "hr_knee",
+];
 
 /// How one motor is broken.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -96,7 +97,10 @@ impl Damage {
         }
         if let Some(MotorFault::Weak(k)) = fault {
             if !(k > 0.0 && k < 1.0) {
-                return Err(DamageSpecError::BadWeakFactor { motor, value: k.to_string() });
+                return Err(DamageSpecError::BadWeakFactor {
+                    motor,
+                    value: k.to_string(),
+                });
             }
         }
         match fault {
@@ -151,7 +155,10 @@ impl fmt::Display for Damage {
         if self.faults.is_empty() {
             return write!(f, "none");
         }
-        let parts: Vec<String> = self.faults().map(|(m, fault)| format!("{m}:{fault}")).collect();
+        let parts: Vec<String> = self
+            .faults()
+            .map(|(m, fault)| format!("{m}:{fault}"))
+            .collect();
         write!(f, "{}", parts.join(","))
     }
 }
@@ -174,7 +181,9 @@ impl FromStr for Damage {
                 Some((index, mode)) => (index.trim(), Some(mode.trim())),
                 None => (item, None),
             };
-            let motor: usize = index.parse().map_err(|_| DamageSpecError::BadIndex(index.to_string()))?;
+            let motor: usize = index
+                .parse()
+                .map_err(|_| DamageSpecError::BadIndex(index.to_string()))?;
             if motor >= NUM_MOTORS {
                 return Err(DamageSpecError::UnknownMotor(motor));
             }
@@ -203,13 +212,22 @@ fn parse_mode(motor: usize, mode: &str) -> Result<MotorFault, DamageSpecError> {
         let k: f64 = value
             .trim()
             .parse()
-            .map_err(|_| DamageSpecError::BadWeakFactor { motor, value: value.to_string() })?;
+            .map_err(|_| DamageSpecError::BadWeakFactor {
+                motor,
+                value: value.to_string(),
+            })?;
         if !(k > 0.0 && k < 1.0) {
-            return Err(DamageSpecError::BadWeakFactor { motor, value: value.to_string() });
+            return Err(DamageSpecError::BadWeakFactor {
+                motor,
+                value: value.to_string(),
+            });
         }
         return Ok(MotorFault::Weak(k));
     }
-    Err(DamageSpecError::UnknownMode { motor, mode: mode.to_string() })
+    Err(DamageSpecError::UnknownMode {
+        motor,
+        mode: mode.to_string(),
+    })
 }
 
 impl Serialize for Damage {
@@ -242,16 +260,24 @@ pub struct DamageSets {
 #[derive(Debug, thiserror::Error)]
 pub enum DamageSetsError {
     #[error("cannot read damage sets from {path}: {source}")]
-    Read { path: String, source: std::io::Error },
+    Read {
+        path: String,
+        source: std::io::Error,
+    },
     #[error("invalid damage sets in {path}: {message}")]
     Invalid { path: String, message: String },
 }
 
 impl DamageSets {
     pub fn load(path: &Path) -> Result<Self, DamageSetsError> {
-        let text = std::fs::read_to_string(path)
-            .map_err(|source| DamageSetsError::Read { path: path.display().to_string(), source })?;
-        Self::from_toml(&text).map_err(|message| DamageSetsError::Invalid { path: path.display().to_string(), message })
+        let text = std::fs::read_to_string(path).map_err(|source| DamageSetsError::Read {
+            path: path.display().to_string(),
+            source,
+        })?;
+        Self::from_toml(&text).map_err(|message| DamageSetsError::Invalid {
+            path: path.display().to_string(),
+            message,
+        })
     }
 
     /// Parses and checks: no empty set, and no test case that also appears in the training set.
@@ -260,9 +286,14 @@ impl DamageSets {
         if sets.train.is_empty() {
             return Err("`train` must list at least one damage".into());
         }
-        for (name, cases) in [("test_single", &sets.test_single), ("test_pair", &sets.test_pair)] {
+        for (name, cases) in [
+            ("test_single", &sets.test_single),
+            ("test_pair", &sets.test_pair),
+        ] {
             if let Some(seen) = cases.iter().find(|case| sets.train.contains(case)) {
-                return Err(format!("`{name}` case `{seen}` is also in `train`: test damages must be unseen"));
+                return Err(format!(
+                    "`{name}` case `{seen}` is also in `train`: test damages must be unseen"
+                ));
             }
         }
         Ok(sets)
@@ -280,11 +311,15 @@ mod tests {
         assert_eq!(damage.fault(5), Some(MotorFault::Locked));
         assert_eq!(damage.fault(1), Some(MotorFault::Weak(0.5)));
         assert_eq!(damage.fault(7), Some(MotorFault::Dead));
-        let read = Damage::from_health_vector(&Damage::from_str("3,5:weak=0.5").unwrap().health_vector());
+        let read =
+            Damage::from_health_vector(&Damage::from_str("3,5:weak=0.5").unwrap().health_vector());
         assert_eq!(read.to_string(), "3:dead,5:weak=0.5");
         assert!(Damage::from_health_vector(&[1.0; NUM_MOTORS]).is_healthy());
         assert_eq!(damage.fault(0), None);
-        assert_eq!(damage.health_vector(), [1.0, 0.5, 1.0, 0.0, 1.0, 0.0, 1.0, 0.0]);
+        assert_eq!(
+            damage.health_vector(),
+            [1.0, 0.5, 1.0, 0.0, 1.0, 0.0, 1.0, 0.0]
+        );
         let again: Damage = damage.to_string().parse().unwrap();
         assert_eq!(again, damage);
         assert_eq!("none".parse::<Damage>().unwrap(), Damage::none());
@@ -294,13 +329,34 @@ mod tests {
     #[test]
     fn rejects_bad_specs_with_the_reason() {
         assert_eq!("8".parse::<Damage>(), Err(DamageSpecError::UnknownMotor(8)));
-        assert_eq!("x:dead".parse::<Damage>(), Err(DamageSpecError::BadIndex("x".into())));
-        assert_eq!("-1".parse::<Damage>(), Err(DamageSpecError::BadIndex("-1".into())));
-        assert!(matches!("2:broken".parse::<Damage>(), Err(DamageSpecError::UnknownMode { motor: 2, .. })));
-        assert!(matches!("2:weak=1.5".parse::<Damage>(), Err(DamageSpecError::BadWeakFactor { motor: 2, .. })));
-        assert!(matches!("2:weak=abc".parse::<Damage>(), Err(DamageSpecError::BadWeakFactor { .. })));
-        assert!(matches!("2:weak=NaN".parse::<Damage>(), Err(DamageSpecError::BadWeakFactor { .. })));
-        assert_eq!("2,2:locked".parse::<Damage>(), Err(DamageSpecError::Duplicate(2)));
+        assert_eq!(
+            "x:dead".parse::<Damage>(),
+            Err(DamageSpecError::BadIndex("x".into()))
+        );
+        assert_eq!(
+            "-1".parse::<Damage>(),
+            Err(DamageSpecError::BadIndex("-1".into()))
+        );
+        assert!(matches!(
+            "2:broken".parse::<Damage>(),
+            Err(DamageSpecError::UnknownMode { motor: 2, .. })
+        ));
+        assert!(matches!(
+            "2:weak=1.5".parse::<Damage>(),
+            Err(DamageSpecError::BadWeakFactor { motor: 2, .. })
+        ));
+        assert!(matches!(
+            "2:weak=abc".parse::<Damage>(),
+            Err(DamageSpecError::BadWeakFactor { .. })
+        ));
+        assert!(matches!(
+            "2:weak=NaN".parse::<Damage>(),
+            Err(DamageSpecError::BadWeakFactor { .. })
+        ));
+        assert_eq!(
+            "2,2:locked".parse::<Damage>(),
+            Err(DamageSpecError::Duplicate(2))
+        );
         assert_eq!("".parse::<Damage>(), Err(DamageSpecError::Empty));
         let message = "12".parse::<Damage>().unwrap_err().to_string();
         assert!(message.contains("unknown motor index 12"), "{message}");
@@ -310,14 +366,22 @@ mod tests {
     fn shipped_damage_sets_load_and_keep_test_cases_unseen() {
         let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("configs/damage_sets.toml");
         let sets = DamageSets::load(&path).unwrap();
-        assert!(!sets.train.is_empty() && !sets.test_single.is_empty() && !sets.test_pair.is_empty());
+        assert!(
+            !sets.train.is_empty() && !sets.test_single.is_empty() && !sets.test_pair.is_empty()
+        );
         assert!(sets.test_pair.iter().all(|d| d.faults().count() == 2));
 
         let overlapping = "train = [\"7\"]\ntest_single = [\"7\"]\ntest_pair = []\n";
-        assert!(DamageSets::from_toml(overlapping).unwrap_err().contains("unseen"));
+        assert!(DamageSets::from_toml(overlapping)
+            .unwrap_err()
+            .contains("unseen"));
         let unknown_motor = "train = [\"9\"]\ntest_single = []\ntest_pair = []\n";
-        assert!(DamageSets::from_toml(unknown_motor).unwrap_err().contains("unknown motor index 9"));
+        assert!(DamageSets::from_toml(unknown_motor)
+            .unwrap_err()
+            .contains("unknown motor index 9"));
         let unknown_key = "train = [\"1\"]\ntest_single = []\ntest_pair = []\nextra = 1\n";
-        assert!(DamageSets::from_toml(unknown_key).unwrap_err().contains("extra"));
+        assert!(DamageSets::from_toml(unknown_key)
+            .unwrap_err()
+            .contains("extra"));
     }
 }

@@ -68,9 +68,15 @@ pub enum SimError {
     #[error("asset file {0} does not exist")]
     AssetMissing(PathBuf),
     #[error("MuJoCo could not load {source_name}: {message}")]
-    AssetInvalid { source_name: String, message: String },
+    AssetInvalid {
+        source_name: String,
+        message: String,
+    },
     #[error("{source_name} does not describe hobble's quadruped: {message}")]
-    AssetMismatch { source_name: String, message: String },
+    AssetMismatch {
+        source_name: String,
+        message: String,
+    },
     #[error("action has {got} values, expected {NUM_MOTORS} (one per motor)")]
     ActionLength { got: usize },
     #[error("action value for motor {motor} ({name}) is {value}: actions must be finite", name = MOTOR_NAMES[*motor])]
@@ -184,7 +190,9 @@ impl QuadrupedEnv {
     /// across resets (a broken motor stays broken); locked joints are held at their reset angle.
     pub fn reset(&mut self, seed: u64) -> Observation {
         self.rng = ChaCha8Rng::seed_from_u64(seed);
-        self.data.reset_keyframe(0).expect("asset validated to have the stand keyframe");
+        self.data
+            .reset_keyframe(0)
+            .expect("asset validated to have the stand keyframe");
         let joint_noise = self.config.reset_joint_noise;
         let velocity_noise = self.config.reset_velocity_noise;
         for motor in 0..NUM_MOTORS {
@@ -221,7 +229,10 @@ impl QuadrupedEnv {
                 let reference = self.data.model().qpos0()[slots.qpos];
                 // SAFETY: only the numeric offset of a joint equality constraint changes; no size,
                 // index or address table of the model is touched.
-                unsafe { self.data.model_mut().eq_data_mut()[slots.lock_constraint][0] = angle - reference };
+                unsafe {
+                    self.data.model_mut().eq_data_mut()[slots.lock_constraint][0] =
+                        angle - reference
+                };
                 self.data.eq_active_mut()[slots.lock_constraint] = true;
             } else if was_locked && !is_locked {
                 self.data.eq_active_mut()[slots.lock_constraint] = false;
@@ -246,7 +257,8 @@ impl QuadrupedEnv {
             if clamped != a {
                 clamped_actions += 1;
             }
-            targets[motor] = self.config.stand_pose[motor] + self.config.action_scale[motor] * clamped;
+            targets[motor] =
+                self.config.stand_pose[motor] + self.config.action_scale[motor] * clamped;
         }
         self.clamped_total += clamped_actions as u64;
         Ok(self.advance(Some(&targets), clamped_actions))
@@ -259,7 +271,11 @@ impl QuadrupedEnv {
     }
 
     /// Servoes to `targets` (or applies no torque) for one control period.
-    fn advance(&mut self, targets: Option<&[f64; NUM_MOTORS]>, clamped_actions: usize) -> StepResult {
+    fn advance(
+        &mut self,
+        targets: Option<&[f64; NUM_MOTORS]>,
+        clamped_actions: usize,
+    ) -> StepResult {
         let torque_scale = self.torque_scales();
         let x_before = self.data.qpos()[0];
         for _ in 0..self.config.frame_skip {
@@ -274,7 +290,16 @@ impl QuadrupedEnv {
         let observation = self.observe();
         let reward = (observation.state[0] - x_before) / self.control_period();
         let termination = self.termination(&observation);
-        StepResult { observation, reward, done: termination.is_some(), info: StepInfo { time: self.data.time(), clamped_actions, termination } }
+        StepResult {
+            observation,
+            reward,
+            done: termination.is_some(),
+            info: StepInfo {
+                time: self.data.time(),
+                clamped_actions,
+                termination,
+            },
+        }
     }
 
     fn torque_scales(&self) -> [f64; NUM_MOTORS] {
@@ -312,7 +337,10 @@ impl QuadrupedEnv {
 
     /// The motor commands recorded since `record_motor_commands(true)`.
     pub fn take_motor_command_log(&mut self) -> Vec<[f64; NUM_MOTORS]> {
-        self.motor_command_log.as_mut().map(std::mem::take).unwrap_or_default()
+        self.motor_command_log
+            .as_mut()
+            .map(std::mem::take)
+            .unwrap_or_default()
     }
 
     /// MuJoCo's full position and velocity vectors (free joint first), for replay and checks.
@@ -333,7 +361,10 @@ impl QuadrupedEnv {
             state[10 + motor] = qpos[slots.qpos];
             state[18 + motor] = qvel[slots.dof];
         }
-        Observation { state, damage: self.damage.health_vector() }
+        Observation {
+            state,
+            damage: self.damage.health_vector(),
+        }
     }
 
     /// The torque each motor put on its joint during the last physics step, N m (MuJoCo's
@@ -361,13 +392,20 @@ fn validate_config(config: &EnvConfig) -> Result<(), SimError> {
     if config.frame_skip == 0 {
         return Err(SimError::Config("frame_skip must be at least 1".into()));
     }
-    let finite = [config.servo_kp, config.servo_kd, config.reset_joint_noise, config.reset_velocity_noise]
-        .iter()
-        .chain(config.stand_pose.iter())
-        .chain(config.action_scale.iter())
-        .all(|v| v.is_finite());
+    let finite = [
+        config.servo_kp,
+        config.servo_kd,
+        config.reset_joint_noise,
+        config.reset_velocity_noise,
+    ]
+    .iter()
+    .chain(config.stand_pose.iter())
+    .chain(config.action_scale.iter())
+    .all(|v| v.is_finite());
     if !finite || config.servo_kp < 0.0 || config.servo_kd < 0.0 {
-        return Err(SimError::Config("servo gains, poses and noise must be finite, gains non-negative".into()));
+        return Err(SimError::Config(
+            "servo gains, poses and noise must be finite, gains non-negative".into(),
+        ));
     }
     Ok(())
 }
@@ -378,7 +416,10 @@ fn load_model(asset: Option<&Path>) -> Result<(MjModel, String), SimError> {
             let name = "the embedded assets/quadruped.xml".to_string();
             MjModel::from_xml_string(EMBEDDED_QUADRUPED_XML)
                 .map(|m| (m, name.clone()))
-                .map_err(|e| SimError::AssetInvalid { source_name: name, message: e.to_string() })
+                .map_err(|e| SimError::AssetInvalid {
+                    source_name: name,
+                    message: e.to_string(),
+                })
         }
         Some(path) => {
             if !path.is_file() {
@@ -387,7 +428,10 @@ fn load_model(asset: Option<&Path>) -> Result<(MjModel, String), SimError> {
             let name = path.display().to_string();
             MjModel::from_xml(path)
                 .map(|m| (m, name.clone()))
-                .map_err(|e| SimError::AssetInvalid { source_name: name, message: e.to_string() })
+                .map_err(|e| SimError::AssetInvalid {
+                    source_name: name,
+                    message: e.to_string(),
+                })
         }
     }
 }
@@ -395,9 +439,15 @@ fn load_model(asset: Option<&Path>) -> Result<(MjModel, String), SimError> {
 /// Finds each motor's joint, actuator and lock constraint by name, and checks the structure the
 /// environment relies on (a free-floating torso first, one hinge and one motor per motor name).
 fn locate_motors(model: &MjModel, source_name: &str) -> Result<[MotorSlots; NUM_MOTORS], SimError> {
-    let mismatch = |message: String| SimError::AssetMismatch { source_name: source_name.to_string(), message };
+    let mismatch = |message: String| SimError::AssetMismatch {
+        source_name: source_name.to_string(),
+        message,
+    };
     if model.nu() as usize != NUM_MOTORS {
-        return Err(mismatch(format!("it has {} actuators, hobble's quadruped has {NUM_MOTORS}", model.nu())));
+        return Err(mismatch(format!(
+            "it has {} actuators, hobble's quadruped has {NUM_MOTORS}",
+            model.nu()
+        )));
     }
     if model.nq() as usize != 7 + NUM_MOTORS || model.nv() as usize != 6 + NUM_MOTORS {
         return Err(mismatch(format!(
@@ -418,7 +468,9 @@ fn locate_motors(model: &MjModel, source_name: &str) -> Result<[MotorSlots; NUM_
             .name_to_id(MjtObjBase::mjOBJ_ACTUATOR, name)
             .ok_or_else(|| mismatch(format!("no actuator named `{name}`")))?;
         if actuator != motor {
-            return Err(mismatch(format!("actuator `{name}` is number {actuator}, expected {motor}")));
+            return Err(mismatch(format!(
+                "actuator `{name}` is number {actuator}, expected {motor}"
+            )));
         }
         let lock_name = format!("lock_{name}");
         let lock_constraint = model
@@ -426,7 +478,9 @@ fn locate_motors(model: &MjModel, source_name: &str) -> Result<[MotorSlots; NUM_
             .ok_or_else(|| mismatch(format!("no equality constraint named `{lock_name}`")))?;
         let gear = model.actuator_gear()[actuator][0];
         if !(gear.is_finite() && gear > 0.0) {
-            return Err(mismatch(format!("actuator `{name}` has gear {gear}, expected a positive torque scale")));
+            return Err(mismatch(format!(
+                "actuator `{name}` has gear {gear}, expected a positive torque scale"
+            )));
         }
         slots.push(MotorSlots {
             qpos: model.jnt_qposadr()[joint] as usize,
@@ -449,7 +503,9 @@ mod tests {
 
     fn random_actions(seed: u64, steps: usize) -> Vec<[f64; NUM_MOTORS]> {
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
-        (0..steps).map(|_| std::array::from_fn(|_| rng.gen_range(-1.0..=1.0))).collect()
+        (0..steps)
+            .map(|_| std::array::from_fn(|_| rng.gen_range(-1.0..=1.0)))
+            .collect()
     }
 
     #[test]
@@ -475,11 +531,19 @@ mod tests {
         let mut last = None;
         for _ in 0..100 {
             let r = env.step(&[0.0; NUM_MOTORS]).unwrap();
-            assert!(!r.done, "robot fell while standing: {:?}", r.info.termination);
+            assert!(
+                !r.done,
+                "robot fell while standing: {:?}",
+                r.info.termination
+            );
             last = Some(r.observation);
         }
         let obs = last.unwrap();
-        assert!(obs.state[0].abs() < 0.05 && obs.state[1].abs() < 0.05, "drifted: {:?}", &obs.state[0..3]);
+        assert!(
+            obs.state[0].abs() < 0.05 && obs.state[1].abs() < 0.05,
+            "drifted: {:?}",
+            &obs.state[0..3]
+        );
     }
 
     #[test]
@@ -499,7 +563,10 @@ mod tests {
             assert_eq!(env.data.actuator_force()[3], 0.0);
             other_torque += torques[2].abs();
         }
-        assert!(other_torque > 1.0, "healthy motors should deliver torque, got {other_torque}");
+        assert!(
+            other_torque > 1.0,
+            "healthy motors should deliver torque, got {other_torque}"
+        );
     }
 
     #[test]
@@ -542,7 +609,10 @@ mod tests {
             let r = env.step(&action).unwrap();
             moved = moved.max((r.observation.state[JOINT_POS][5] - locked_angle).abs());
         }
-        assert!(moved > 0.05, "healed joint should move again, moved {moved}");
+        assert!(
+            moved > 0.05,
+            "healed joint should move again, moved {moved}"
+        );
     }
 
     #[test]
@@ -551,18 +621,36 @@ mod tests {
             let mut env = env();
             env.set_damage(damage.parse().unwrap());
             env.reset(11);
-            random_actions(12, 60).iter().map(|a| env.step(a).unwrap().observation.state).collect::<Vec<_>>()
+            random_actions(12, 60)
+                .iter()
+                .map(|a| env.step(a).unwrap().observation.state)
+                .collect::<Vec<_>>()
         };
         let a = run("none");
         let b = run("none");
-        assert_eq!(a, b, "same seed and actions must give the identical trajectory");
+        assert_eq!(
+            a, b,
+            "same seed and actions must give the identical trajectory"
+        );
         let damaged = run("2");
-        let gap: f64 = a.last().unwrap().iter().zip(damaged.last().unwrap()).map(|(x, y)| (x - y).abs()).sum();
-        assert!(gap > 0.1, "a dead motor should change the trajectory, gap {gap}");
+        let gap: f64 = a
+            .last()
+            .unwrap()
+            .iter()
+            .zip(damaged.last().unwrap())
+            .map(|(x, y)| (x - y).abs())
+            .sum();
+        assert!(
+            gap > 0.1,
+            "a dead motor should change the trajectory, gap {gap}"
+        );
         let mut env = env();
         let first = env.reset(1);
         let other = env.reset(2);
-        assert_ne!(first.state, other.state, "different seeds perturb differently");
+        assert_ne!(
+            first.state, other.state,
+            "different seeds perturb differently"
+        );
     }
 
     #[test]
@@ -570,7 +658,10 @@ mod tests {
         let mut env = env();
         env.reset(0);
         let before = env.observe();
-        assert!(matches!(env.step(&[0.0; 7]), Err(SimError::ActionLength { got: 7 })));
+        assert!(matches!(
+            env.step(&[0.0; 7]),
+            Err(SimError::ActionLength { got: 7 })
+        ));
         let mut nan = [0.0; NUM_MOTORS];
         nan[4] = f64::NAN;
         let err = env.step(&nan).unwrap_err();
@@ -578,15 +669,24 @@ mod tests {
         assert!(err.to_string().contains("hl_hip"), "{err}");
         nan[4] = f64::INFINITY;
         assert!(env.step(&nan).is_err());
-        assert_eq!(env.observe(), before, "a rejected action must not advance the simulation");
-        let r = env.step(&[2.0, -3.0, 0.5, 0.0, 0.0, 0.0, 0.0, 1.0]).unwrap();
+        assert_eq!(
+            env.observe(),
+            before,
+            "a rejected action must not advance the simulation"
+        );
+        let r = env
+            .step(&[2.0, -3.0, 0.5, 0.0, 0.0, 0.0, 0.0, 1.0])
+            .unwrap();
         assert_eq!(r.info.clamped_actions, 2);
         assert_eq!(env.clamped_actions_total(), 2);
     }
 
     #[test]
     fn missing_or_invalid_assets_are_clear_errors() {
-        let missing = EnvConfig { asset: Some("/nonexistent/robot.xml".into()), ..EnvConfig::default() };
+        let missing = EnvConfig {
+            asset: Some("/nonexistent/robot.xml".into()),
+            ..EnvConfig::default()
+        };
         let err = QuadrupedEnv::new(missing).err().unwrap();
         assert!(matches!(err, SimError::AssetMissing(_)), "{err}");
         assert!(err.to_string().contains("/nonexistent/robot.xml"));
@@ -594,16 +694,33 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let broken = dir.path().join("broken.xml");
         std::fs::write(&broken, "<mujoco><worldbody><body></mujoco>").unwrap();
-        let err = QuadrupedEnv::new(EnvConfig { asset: Some(broken), ..EnvConfig::default() }).err().unwrap();
+        let err = QuadrupedEnv::new(EnvConfig {
+            asset: Some(broken),
+            ..EnvConfig::default()
+        })
+        .err()
+        .unwrap();
         assert!(matches!(err, SimError::AssetInvalid { .. }), "{err}");
 
         let other = dir.path().join("other.xml");
-        std::fs::write(&other, "<mujoco><worldbody><body><freejoint/><geom size='0.1'/></body></worldbody></mujoco>").unwrap();
-        let err = QuadrupedEnv::new(EnvConfig { asset: Some(other), ..EnvConfig::default() }).err().unwrap();
+        std::fs::write(
+            &other,
+            "<mujoco><worldbody><body><freejoint/><geom size='0.1'/></body></worldbody></mujoco>",
+        )
+        .unwrap();
+        let err = QuadrupedEnv::new(EnvConfig {
+            asset: Some(other),
+            ..EnvConfig::default()
+        })
+        .err()
+        .unwrap();
         assert!(matches!(err, SimError::AssetMismatch { .. }), "{err}");
         assert!(err.to_string().contains("actuators"), "{err}");
 
-        let bad = EnvConfig { frame_skip: 0, ..EnvConfig::default() };
+        let bad = EnvConfig {
+            frame_skip: 0,
+            ..EnvConfig::default()
+        };
         assert!(matches!(QuadrupedEnv::new(bad), Err(SimError::Config(_))));
     }
 }

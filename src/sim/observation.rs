@@ -60,13 +60,18 @@ impl Observation {
 
     /// Torso linear velocity expressed in the torso frame (x forward, y left, z up).
     pub fn body_velocity(&self) -> Vector3<f64> {
-        self.orientation().inverse_transform_vector(&self.linear_velocity())
+        self.orientation()
+            .inverse_transform_vector(&self.linear_velocity())
     }
 
     /// The state with the damage vector appended (34 floats), as the model sees it when the damage
     /// vector is enabled.
     pub fn state_with_damage(&self) -> Vec<f64> {
-        self.state.iter().chain(self.damage.iter()).copied().collect()
+        self.state
+            .iter()
+            .chain(self.damage.iter())
+            .copied()
+            .collect()
     }
 }
 
@@ -96,7 +101,10 @@ mod tests {
         let q = orientation.into_inner();
         state[QUAT].copy_from_slice(&[q.w, q.i, q.j, q.k]);
         state[LIN_VEL].copy_from_slice(velocity.as_slice());
-        Observation { state, damage: [1.0; NUM_MOTORS] }
+        Observation {
+            state,
+            damage: [1.0; NUM_MOTORS],
+        }
     }
 
     #[test]
@@ -111,6 +119,11 @@ mod tests {
 
         let rolled = UnitQuaternion::from_euler_angles(0.5, 0.0, 0.0);
         assert!((observation_with(rolled, Vector3::zeros()).tilt() - 0.5).abs() < 1e-12);
-        assert_eq!(observation_with(rolled, Vector3::zeros()).state_with_damage().len(), STATE_DIM + NUM_MOTORS);
+        assert_eq!(
+            observation_with(rolled, Vector3::zeros())
+                .state_with_damage()
+                .len(),
+            STATE_DIM + NUM_MOTORS
+        );
     }
 }

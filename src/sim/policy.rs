@@ -88,7 +88,13 @@ pub struct NoisyTrot {
 
 impl NoisyTrot {
     pub fn new(gait: TrotGait, std: f64, correlation: f64, seed: u64) -> Self {
-        Self { gait, std, correlation: correlation.clamp(0.0, 0.999), noise: [0.0; NUM_MOTORS], rng: ChaCha8Rng::seed_from_u64(seed) }
+        Self {
+            gait,
+            std,
+            correlation: correlation.clamp(0.0, 0.999),
+            noise: [0.0; NUM_MOTORS],
+            rng: ChaCha8Rng::seed_from_u64(seed),
+        }
     }
 }
 
@@ -97,7 +103,8 @@ impl Policy for NoisyTrot {
         let innovation = (1.0 - self.correlation * self.correlation).sqrt() * self.std;
         let trot = self.gait.action_at(step);
         std::array::from_fn(|i| {
-            let z: f64 = rand_distr::Distribution::sample(&rand_distr::StandardNormal, &mut self.rng);
+            let z: f64 =
+                rand_distr::Distribution::sample(&rand_distr::StandardNormal, &mut self.rng);
             self.noise[i] = self.correlation * self.noise[i] + innovation * z;
             (trot[i] + self.noise[i]).clamp(-1.0, 1.0)
         })
@@ -107,7 +114,8 @@ impl Policy for NoisyTrot {
         self.rng = ChaCha8Rng::seed_from_u64(seed ^ 0x7e07_a01c);
         // Start from the stationary distribution.
         for n in &mut self.noise {
-            let z: f64 = rand_distr::Distribution::sample(&rand_distr::StandardNormal, &mut self.rng);
+            let z: f64 =
+                rand_distr::Distribution::sample(&rand_distr::StandardNormal, &mut self.rng);
             *n = self.std * z;
         }
     }
@@ -121,7 +129,9 @@ pub struct RandomPolicy {
 
 impl RandomPolicy {
     pub fn new(seed: u64) -> Self {
-        Self { rng: ChaCha8Rng::seed_from_u64(seed) }
+        Self {
+            rng: ChaCha8Rng::seed_from_u64(seed),
+        }
     }
 }
 

@@ -48,7 +48,12 @@ pub struct Trajectory {
 
 /// Resets `env` with `seed` (keeping its damage) and runs `policy` for up to `steps` control steps,
 /// stopping early when the episode is done.
-pub fn rollout(env: &mut QuadrupedEnv, policy: &mut dyn Policy, steps: u64, seed: u64) -> Result<Trajectory, SimError> {
+pub fn rollout(
+    env: &mut QuadrupedEnv,
+    policy: &mut dyn Policy,
+    steps: u64,
+    seed: u64,
+) -> Result<Trajectory, SimError> {
     rollout_observed(env, policy, steps, seed, &mut |_, _, _| {})
 }
 
@@ -65,7 +70,13 @@ pub fn rollout_observed(
     policy.reset(seed);
     let start = observation.clone();
     let clamped_before = env.clamped_actions_total();
-    let mut points = vec![TrajectoryPoint { t: 0.0, x: start.state[0], y: start.state[1], z: start.state[2], reward: 0.0 }];
+    let mut points = vec![TrajectoryPoint {
+        t: 0.0,
+        x: start.state[0],
+        y: start.state[1],
+        z: start.state[2],
+        reward: 0.0,
+    }];
     let mut total_reward = 0.0;
     let mut termination = None;
     for step in 0..steps {
@@ -74,7 +85,13 @@ pub fn rollout_observed(
         on_step(&observation, &action, &result);
         total_reward += result.reward;
         let s = &result.observation.state;
-        points.push(TrajectoryPoint { t: result.info.time, x: s[0], y: s[1], z: s[2], reward: result.reward });
+        points.push(TrajectoryPoint {
+            t: result.info.time,
+            x: s[0],
+            y: s[1],
+            z: s[2],
+            reward: result.reward,
+        });
         observation = result.observation;
         if result.done {
             termination = result.info.termination;
@@ -116,8 +133,17 @@ mod tests {
         let trajectory = rollout(&mut env, &mut TrotGait::default(), GAIT_STEPS, 0).unwrap();
         let s = &trajectory.summary;
         assert!(!s.fell, "healthy robot fell: {s:?}");
-        assert!(s.distance_x > MIN_HEALTHY_DISTANCE_M, "walked only {} m on +x", s.distance_x);
-        assert!(s.lateral_drift.abs() < 0.25 * s.distance_x, "veered {} m over {} m", s.lateral_drift, s.distance_x);
+        assert!(
+            s.distance_x > MIN_HEALTHY_DISTANCE_M,
+            "walked only {} m on +x",
+            s.distance_x
+        );
+        assert!(
+            s.lateral_drift.abs() < 0.25 * s.distance_x,
+            "veered {} m over {} m",
+            s.lateral_drift,
+            s.distance_x
+        );
         assert_eq!(trajectory.points.len() as u64, GAIT_STEPS + 1);
         // total_reward is the summed x velocity: it times the period is the distance.
         assert!((s.total_reward * s.control_period_s - s.distance_x).abs() < 1e-9);
@@ -134,18 +160,26 @@ mod tests {
     #[test]
     fn dead_motors_hurt_the_open_loop_gait() {
         let mut env = QuadrupedEnv::new(EnvConfig::default()).unwrap();
-        let healthy = rollout(&mut env, &mut TrotGait::default(), GAIT_STEPS, 0).unwrap().summary;
+        let healthy = rollout(&mut env, &mut TrotGait::default(), GAIT_STEPS, 0)
+            .unwrap()
+            .summary;
         // Under the same commands, a dead motor makes the robot veer, turn or lose ground.
         let mut hurt = 0;
         for motor in 0..8 {
             env.set_damage(crate::sim::damage::Damage::dead(&[motor]).unwrap());
-            let s = rollout(&mut env, &mut TrotGait::default(), GAIT_STEPS, 0).unwrap().summary;
-            let veered = (s.lateral_drift - healthy.lateral_drift).abs() > 0.3 || (s.heading_change_deg - healthy.heading_change_deg).abs() > 20.0;
+            let s = rollout(&mut env, &mut TrotGait::default(), GAIT_STEPS, 0)
+                .unwrap()
+                .summary;
+            let veered = (s.lateral_drift - healthy.lateral_drift).abs() > 0.3
+                || (s.heading_change_deg - healthy.heading_change_deg).abs() > 20.0;
             let lost = s.distance_x < 0.7 * healthy.distance_x;
             if veered || lost || s.fell {
                 hurt += 1;
             }
         }
-        assert!(hurt >= 6, "only {hurt} of 8 dead motors visibly changed the walk");
+        assert!(
+            hurt >= 6,
+            "only {hurt} of 8 dead motors visibly changed the walk"
+        );
     }
 }
