@@ -1,6 +1,7 @@
 //! Benchmarks behind `hobble bench`: each measures one hot path against this machine's own ceiling.
 
 pub mod baselines;
+pub mod fuzz;
 pub mod model;
 pub mod plan;
 pub mod services;

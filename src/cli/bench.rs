@@ -61,6 +61,18 @@ pub enum BenchTarget {
         #[arg(long, default_value_t = 10)]
         repeats: usize,
     },
+    /// Every bus message type, random and mutated, through the services' decode-and-check path:
+    /// no input may panic (a panic fails the command); refusals counted by reason.
+    Fuzz {
+        /// Print one JSON object instead of a table.
+        #[arg(long)]
+        json: bool,
+        /// Inputs per message type.
+        #[arg(long, default_value_t = 1_000_000)]
+        inputs: u64,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+    },
     /// The three services on loopback: state->action latency, jitter, real-time factor,
     /// lockstep speed, model-update turnaround.
     Services {
@@ -81,6 +93,32 @@ pub enum BenchTarget {
 
 pub fn run(args: BenchArgs) -> Result<()> {
     match args.target {
+        BenchTarget::Fuzz { json, inputs, seed } => {
+            let report = crate::bench::fuzz::run(inputs, seed);
+            if json {
+                println!("{}", serde_json::to_string(&report)?);
+            } else {
+                println!(
+                    "hobble bench fuzz (seed {seed}, {inputs} inputs per type, {:.0} s)",
+                    report.seconds
+                );
+                for (name, t) in &report.types {
+                    let refused: Vec<String> =
+                        t.refused.iter().map(|(r, n)| format!("{r} {n}")).collect();
+                    println!(
+                        "  {name:<15} {:>9} inputs  {:>8} accepted  {} panics  refused: {}",
+                        t.inputs,
+                        t.accepted,
+                        t.panics,
+                        refused.join(", ")
+                    );
+                }
+            }
+            if report.panics() > 0 {
+                anyhow::bail!("{} inputs made a handler panic", report.panics());
+            }
+            Ok(())
+        }
         BenchTarget::Services {
             json,
             seconds,

@@ -477,4 +477,51 @@ mod tests {
         assert_eq!(monitor.rejected, 4 + 10);
         assert!(monitor.render(Instant::now()).contains("r0 "));
     }
+
+    #[test]
+    fn the_planners_estimate_is_shown_beside_the_true_damage() {
+        let mut monitor = MonitorState::default();
+        let mut observation = Observation {
+            state: [0.0; 26],
+            damage: [1.0; NUM_MOTORS],
+        };
+        observation.state[2] = 0.3;
+        observation.state[3] = 1.0;
+        observation.damage[6] = 0.0;
+        let meta = StateMeta {
+            sim_time_s: 0.0,
+            episode: 0,
+            episode_step: 0,
+            fallen: false,
+        };
+        let mut stamper = Stamper::new("test");
+        let state = state_message(stamper.header(), "r0", &observation, meta);
+        monitor.on_state("hobble/r0/state", &state.encode_to_vec());
+        let mut damage = [1.0; NUM_MOTORS];
+        damage[4] = 0.0;
+        let estimate = proto::DamageEstimate {
+            header: Some(stamper.header()),
+            robot_id: "r0".into(),
+            damage: damage.to_vec(),
+            spec: "4:dead".into(),
+            motor_damage: vec![0.0; NUM_MOTORS],
+            margin_nats: 12.4,
+            since_change_s: 3.2,
+            ..Default::default()
+        };
+        monitor.on_estimate("hobble/r0/damage_estimate", &estimate.encode_to_vec());
+        let view = monitor.render(Instant::now());
+        // The truth (from the states: motor 6 off) and the planner's wrong estimate, side by side.
+        assert!(
+            view.contains("6:off (hr_hip) | est. 4:dead (margin 12 nats, held 3.2 s)"),
+            "{view}"
+        );
+        // An estimate with a value outside [0, 1] is refused.
+        let bad = proto::DamageEstimate {
+            damage: vec![2.0; NUM_MOTORS],
+            ..estimate
+        };
+        monitor.on_estimate("hobble/r0/damage_estimate", &bad.encode_to_vec());
+        assert_eq!(monitor.rejected, 1);
+    }
 }

@@ -3,7 +3,7 @@
 //! for the model-server, a DamageEvent on every change, the fault queryable.
 
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::mpsc::{Receiver, RecvTimeoutError, TrySendError};
+use std::sync::mpsc::{Receiver, RecvTimeoutError, SyncSender, TrySendError};
 use std::sync::Arc;
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
@@ -318,11 +318,15 @@ enum SimInput {
 struct Publishers {
     state: zenoh::pubsub::Publisher<'static>,
     damage: zenoh::pubsub::Publisher<'static>,
-    transition: Option<zenoh::pubsub::Publisher<'static>>,
+    /// Encoded Transitions for the publisher thread (None: `publish_transitions = false`).
+    transition: Option<SyncSender<Vec<u8>>>,
 }
 
 /// An action answering a state this many control steps older than the newest is stale (0.12 s).
 pub const MAX_ACTION_AGE_STEPS: u64 = 3;
+
+/// Transitions waiting for the publisher thread: 160 s of robot time at 25 Hz.
+const TRANSITION_QUEUE: usize = 4096;
 
 /// Inputs (actions, fault commands) waiting for the physics thread: 10 s of actions at 25 Hz.
 const INPUT_QUEUE: usize = 256;
@@ -482,14 +486,34 @@ async fn serve(core: SimCore, bus: BusConfig) -> Result<()> {
                 .map_err(|e| anyhow!("declaring the publisher {key}: {e}"))
         }
     };
+    // Transitions go out from their own thread: a congested link or a slow model-server blocks
+    // that thread (congestion control Block: nothing queued is dropped by zenoh), never a physics
+    // step. The queue between them is bounded; when it is full the physics thread drops the
+    // transition and counts it (`transitions_dropped`).
+    let (transition, transition_publisher) = if core.config().publish_transitions {
+        let publisher = declare(keys::transition(&robot), true).await?;
+        let (queue, pending) = std::sync::mpsc::sync_channel::<Vec<u8>>(TRANSITION_QUEUE);
+        let stats = stats.clone();
+        let thread = std::thread::Builder::new()
+            .name("transitions".into())
+            .spawn(move || {
+                // Ends when the physics loop drops its sender, after the queue is drained.
+                for bytes in pending {
+                    match publisher.put(bytes).wait() {
+                        Ok(()) => stats.incr("transitions_published"),
+                        Err(e) => tracing::warn!(error = %e, "publishing a transition failed"),
+                    }
+                }
+            })
+            .context("starting the transitions thread")?;
+        (Some(queue), Some(thread))
+    } else {
+        (None, None)
+    };
     let publishers = Publishers {
         state: declare(keys::state(&robot), false).await?,
         damage: declare(keys::damage(&robot), true).await?,
-        transition: if core.config().publish_transitions {
-            Some(declare(keys::transition(&robot), true).await?)
-        } else {
-            None
-        },
+        transition,
     };
     let _token = announce(&session, stats.clone(), Duration::from_secs(1)).await?;
     tracing::info!(robot, clock = ?core.config().clock, damage = %core.damage(), "sim running");
@@ -509,6 +533,10 @@ async fn serve(core: SimCore, bus: BusConfig) -> Result<()> {
             worker_result((&mut physics).await, "physics")?;
         }
         result = &mut physics => worker_result(result, "physics")?,
+    }
+    // The physics loop has ended and dropped its sender: the queued transitions go out first.
+    if let Some(thread) = transition_publisher {
+        let _ = tokio::task::spawn_blocking(move || thread.join()).await;
     }
     session
         .close()
@@ -701,8 +729,12 @@ impl PhysicsLoop {
                 next_state: Some(next),
                 safe_action: record.safe,
             };
-            if let Err(e) = publisher.put(message.encode_to_vec()).wait() {
-                tracing::warn!(error = %e, "publishing a transition failed");
+            if let Err(TrySendError::Full(_)) = publisher.try_send(message.encode_to_vec()) {
+                let dropped = stats.counter("transitions_dropped") + 1;
+                stats.incr("transitions_dropped");
+                if dropped <= 10 || dropped.is_multiple_of(1000) {
+                    tracing::warn!(dropped, "the transition queue is full (a congested link or a slow model-server): transition dropped");
+                }
             }
         }
         if record.reset {
