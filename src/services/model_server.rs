@@ -10,6 +10,7 @@
 
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::mpsc::{sync_channel, Receiver, RecvTimeoutError, TrySendError};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
@@ -21,7 +22,7 @@ use zenoh::Wait;
 use super::replay_store::{replay_buffers, ReplayStore};
 use super::{announce, runtime, shutdown_signal, spawn_worker, worker_result};
 use crate::atomic_file;
-use crate::bus::codec::transition_of;
+use crate::bus::codec::{transition_of, CheckedTransition};
 use crate::bus::{decode, keys, proto, BusConfig, ServiceStats, Stamper};
 use crate::evaluate::{walk_score, WalkJudgeConfig, WalkScore};
 use crate::model::evaluate::{delta_scale, holdout_error, rollout_error};
@@ -269,7 +270,18 @@ async fn serve(
         stop: AtomicBool::new(false),
     });
 
-    let _transitions = {
+    // Ingestion (disk writes, a segment's fsync, the store's lock that a retrain holds while it
+    // takes its snapshot) runs on a writer thread of its own: zenoh's callback only checks and
+    // queues. A full queue drops the transition and counts it (`transitions_dropped`).
+    let (queue, pending) = sync_channel::<(proto::Transition, CheckedTransition)>(INGEST_QUEUE);
+    let writer = {
+        let server = server.clone();
+        std::thread::Builder::new()
+            .name("replay-writer".into())
+            .spawn(move || server.writer_loop(&pending))
+            .context("starting the replay writer thread")?
+    };
+    let transitions = {
         let server = server.clone();
         session
             .declare_subscriber(keys::ALL_TRANSITIONS)
@@ -287,7 +299,11 @@ async fn serve(
                         Ok((m, t))
                     });
                 match checked {
-                    Ok((message, transition)) => server.ingest(&message, transition),
+                    Ok(received) => {
+                        if let Err(TrySendError::Full(_)) = queue.try_send(received) {
+                            server.stats.incr("transitions_dropped");
+                        }
+                    }
                     Err(e) => server.stats.reject(key, &e),
                 }
             })
@@ -342,8 +358,11 @@ async fn serve(
         result = &mut trainer => worker_result(result, "training")?,
     }
     // A fit in progress is abandoned: the served model and every stored transition are on disk.
+    // No more transitions come in; those queued are written before the process ends.
     drop(trainer);
+    drop(transitions);
     server.stop.store(true, Ordering::Relaxed);
+    let _ = tokio::task::spawn_blocking(move || writer.join()).await;
     session
         .close()
         .await
@@ -351,12 +370,26 @@ async fn serve(
     Ok(())
 }
 
+/// Transitions checked and waiting for the replay writer: 80 s of one robot at 25 Hz.
+const INGEST_QUEUE: usize = 2000;
+
 impl Server {
-    fn ingest(
-        &self,
-        message: &proto::Transition,
-        transition: crate::bus::codec::CheckedTransition,
-    ) {
+    /// Writes queued transitions until the server stops, then what is left in the queue.
+    fn writer_loop(&self, pending: &Receiver<(proto::Transition, CheckedTransition)>) {
+        loop {
+            match pending.recv_timeout(Duration::from_millis(100)) {
+                Ok((message, transition)) => self.ingest(&message, transition),
+                Err(RecvTimeoutError::Timeout) if self.stop.load(Ordering::Relaxed) => break,
+                Err(RecvTimeoutError::Timeout) => {}
+                Err(RecvTimeoutError::Disconnected) => break,
+            }
+        }
+        while let Ok((message, transition)) = pending.try_recv() {
+            self.ingest(&message, transition);
+        }
+    }
+
+    fn ingest(&self, message: &proto::Transition, transition: CheckedTransition) {
         let damage = transition.next.damage;
         let mut store = self.store.lock().unwrap_or_else(|p| p.into_inner());
         match store.append(message, transition) {
