@@ -34,6 +34,11 @@ pub struct RunConfig {
     pub exploration: Exploration,
     /// `noisy_trot`: the noise's standard deviation, action units.
     pub exploration_std: f64,
+    /// Robots per iteration that collect with the exploration policy besides the `robots` that
+    /// plan (iteration 0: all explore). Collection by the planner only sees where the planner
+    /// goes; exploring robots keep showing the model the trot's neighbourhood under each damage,
+    /// where the residual planner searches, at a fraction of a planned episode's cost.
+    pub exploration_robots: usize,
 }
 
 /// Iteration 0's data collection.
@@ -59,6 +64,7 @@ impl Default for RunConfig {
             seed: 0,
             exploration: Exploration::Random,
             exploration_std: 0.3,
+            exploration_robots: 0,
         }
     }
 }
@@ -74,7 +80,10 @@ pub struct ExperimentSection {
 
 impl Default for ExperimentSection {
     fn default() -> Self {
-        Self { methods: Method::all().to_vec(), seeds: vec![0, 1, 2] }
+        Self {
+            methods: Method::all().to_vec(),
+            seeds: vec![0, 1, 2],
+        }
     }
 }
 
@@ -89,14 +98,21 @@ impl DamageSource {
         match &self.0 {
             toml::Value::String(file) => {
                 let file = PathBuf::from(file);
-                let path = if file.is_absolute() { file } else { base.join(file) };
+                let path = if file.is_absolute() {
+                    file
+                } else {
+                    base.join(file)
+                };
                 DamageSets::load(&path).map_err(|e| format!("`damage`: {e}"))
             }
             toml::Value::Table(table) => {
                 let text = toml::to_string(table).map_err(|e| e.to_string())?;
                 DamageSets::from_toml(&text).map_err(|e| format!("`damage`: {e}"))
             }
-            other => Err(format!("`damage` must be a file name or a table, not {}", other.type_str())),
+            other => Err(format!(
+                "`damage` must be a file name or a table, not {}",
+                other.type_str()
+            )),
         }
     }
 }
@@ -155,23 +171,35 @@ pub struct ResolvedConfig {
 #[derive(Debug, thiserror::Error)]
 pub enum ConfigError {
     #[error("cannot read config {path}: {source}")]
-    Read { path: String, source: std::io::Error },
+    Read {
+        path: String,
+        source: std::io::Error,
+    },
     #[error("invalid config {path}: {message}")]
     Invalid { path: String, message: String },
 }
 
 impl ExperimentConfig {
     pub fn load(path: &Path) -> Result<ResolvedConfig, ConfigError> {
-        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read { path: path.display().to_string(), source })?;
-        let invalid = |message: String| ConfigError::Invalid { path: path.display().to_string(), message };
+        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read {
+            path: path.display().to_string(),
+            source,
+        })?;
+        let invalid = |message: String| ConfigError::Invalid {
+            path: path.display().to_string(),
+            message,
+        };
         let config: ExperimentConfig = toml::from_str(&text).map_err(|e| invalid(e.to_string()))?;
-        config.resolve(path.parent().unwrap_or(Path::new("."))).map_err(invalid)
+        config
+            .resolve(path.parent().unwrap_or(Path::new(".")))
+            .map_err(invalid)
     }
 
     /// Loads damage sets, applies the planner preset and the method, and checks every section.
     pub fn resolve(&self, base: &Path) -> Result<ResolvedConfig, String> {
         let damage = self.damage.load(base)?;
-        let planner = PlannerConfig::resolve(self.planner_preset.as_deref(), self.planner.as_ref())?;
+        let planner =
+            PlannerConfig::resolve(self.planner_preset.as_deref(), self.planner.as_ref())?;
         let resolved = ResolvedConfig {
             method: self.method,
             run: self.run.clone(),
@@ -192,7 +220,11 @@ impl ExperimentConfig {
 impl ResolvedConfig {
     pub fn validate(&self) -> Result<(), String> {
         let r = &self.run;
-        for (key, value) in [("run.iterations", r.iterations), ("run.robots", r.robots), ("run.eval_every", r.eval_every)] {
+        for (key, value) in [
+            ("run.iterations", r.iterations),
+            ("run.robots", r.robots),
+            ("run.eval_every", r.eval_every),
+        ] {
             if value == 0 {
                 return Err(format!("`{key}` must be at least 1"));
             }
@@ -211,9 +243,13 @@ impl ResolvedConfig {
         self.rebal.validate().map_err(|e| format!("`rebal`: {e}"))?;
         for method in std::iter::once(&self.method).chain(&self.experiment.methods) {
             let members = method.model_config(&self.model).members();
-            self.planner.validate(members).map_err(|e| format!("`planner` with method {method}: {e}"))?;
+            self.planner
+                .validate(members)
+                .map_err(|e| format!("`planner` with method {method}: {e}"))?;
         }
-        self.reward.validate().map_err(|e| format!("`reward`: {e}"))?;
+        self.reward
+            .validate()
+            .map_err(|e| format!("`reward`: {e}"))?;
         Ok(())
     }
 
@@ -236,13 +272,25 @@ impl ResolvedConfig {
     /// The evaluation cases: (split name, damage), training cases first.
     pub fn eval_cases(&self) -> Vec<(&'static str, Damage)> {
         let take = |cases: &[Damage]| -> Vec<Damage> {
-            let n = if self.run.eval_cases_per_split == 0 { cases.len() } else { self.run.eval_cases_per_split.min(cases.len()) };
+            let n = if self.run.eval_cases_per_split == 0 {
+                cases.len()
+            } else {
+                self.run.eval_cases_per_split.min(cases.len())
+            };
             cases[..n].to_vec()
         };
         let mut out = Vec::new();
         out.extend(take(&self.damage.train).into_iter().map(|d| ("train", d)));
-        out.extend(take(&self.damage.test_single).into_iter().map(|d| ("test_single", d)));
-        out.extend(take(&self.damage.test_pair).into_iter().map(|d| ("test_pair", d)));
+        out.extend(
+            take(&self.damage.test_single)
+                .into_iter()
+                .map(|d| ("test_single", d)),
+        );
+        out.extend(
+            take(&self.damage.test_pair)
+                .into_iter()
+                .map(|d| ("test_pair", d)),
+        );
         out
     }
 }

@@ -1,6 +1,7 @@
 //! Algorithm 1 in process: each iteration, robots with damages drawn from the training set collect
-//! an episode (random actions in iteration 0, the CEM planner after), the model retrains on all
-//! data, and the planner with the current model is evaluated on training and unseen damages.
+//! an episode (the exploration policy in iteration 0, the CEM planner after, and the exploration
+//! policy again for `exploration_robots` more), the model retrains on all data, and the planner
+//! with the current model is evaluated on training and unseen damages.
 //!
 //! Every random choice derives from (seed, iteration, robot or case), so an iteration does the same
 //! whether it follows its predecessor in the same process or in a resumed one.
@@ -17,10 +18,12 @@ use serde::{Deserialize, Serialize};
 use super::config::{Exploration, ResolvedConfig};
 use super::store::{self, MetricRow, Progress, RunFiles};
 use crate::atomic_file;
+use crate::evaluate::run_episode;
 use crate::model::{ReplayBuffer, StateLayout};
 use crate::plan::MpcPolicy;
-use crate::evaluate::run_episode;
-use crate::sim::{rollout_observed, Damage, NoisyTrot, Policy, QuadrupedEnv, RandomPolicy, TrotGait};
+use crate::sim::{
+    rollout_observed, Damage, NoisyTrot, Policy, QuadrupedEnv, RandomPolicy, TrotGait,
+};
 
 /// Reported after each finished iteration.
 #[derive(Debug, Clone)]
@@ -42,27 +45,44 @@ pub struct RunSummary {
 }
 
 fn mix(seed: u64, a: u64, b: u64) -> u64 {
-    let mut rng = ChaCha8Rng::seed_from_u64(seed ^ a.wrapping_mul(0x9e37_79b9_7f4a_7c15) ^ b.wrapping_mul(0xc2b2_ae3d_27d4_eb4f));
+    let mut rng = ChaCha8Rng::seed_from_u64(
+        seed ^ a.wrapping_mul(0x9e37_79b9_7f4a_7c15) ^ b.wrapping_mul(0xc2b2_ae3d_27d4_eb4f),
+    );
     rng.gen()
 }
 
 /// Runs (or, with `resume`, continues) a training run into `out`. After each iteration (whose files
 /// are then complete) `on_iteration` may return `Break` to stop the run there.
-pub fn train(config: &ResolvedConfig, out: &Path, resume: bool, on_iteration: &mut dyn FnMut(&IterationReport) -> ControlFlow<()>) -> Result<RunSummary> {
+pub fn train(
+    config: &ResolvedConfig,
+    out: &Path,
+    resume: bool,
+    on_iteration: &mut dyn FnMut(&IterationReport) -> ControlFlow<()>,
+) -> Result<RunSummary> {
     config.validate().map_err(anyhow::Error::msg)?;
     let files = RunFiles::new(out)?;
     let resolved_toml = toml::to_string(config).context("serialising the resolved config")?;
     let layout = StateLayout::quadruped();
-    let mut learner = config.method.learner(config.model_config(), &config.grbal, &config.rebal, layout.clone())?;
+    let mut learner = config.method.learner(
+        config.model_config(),
+        &config.grbal,
+        &config.rebal,
+        layout.clone(),
+    )?;
     let mut replay = ReplayBuffer::new(layout.state_dim, layout.action_dim, layout.context_dim);
     let mut rows: Vec<MetricRow> = Vec::new();
     let mut start = 0;
     let mut resumed_from = None;
     match (resume, files.read_progress()?) {
         (true, Some(progress)) => {
-            let previous = std::fs::read_to_string(files.config()).context("reading the run's resolved config")?;
+            let previous = std::fs::read_to_string(files.config())
+                .context("reading the run's resolved config")?;
             if previous != resolved_toml {
-                bail!("cannot resume {}: its config differs from this one (see {})", out.display(), files.config().display());
+                bail!(
+                    "cannot resume {}: its config differs from this one (see {})",
+                    out.display(),
+                    files.config().display()
+                );
             }
             // Files newer than the progress marker (a crash between the writes) are rolled back:
             // the replay to the marker's transition count, the model to that iteration's checkpoint.
@@ -75,7 +95,10 @@ pub fn train(config: &ResolvedConfig, out: &Path, resume: bool, on_iteration: &m
             start = progress.completed_iterations;
             resumed_from = Some(start);
         }
-        (false, Some(_)) => bail!("{} already holds a run; pass --resume to continue it or choose another folder", out.display()),
+        (false, Some(_)) => bail!(
+            "{} already holds a run; pass --resume to continue it or choose another folder",
+            out.display()
+        ),
         _ => atomic_file::write(&files.config(), resolved_toml.as_bytes())?,
     }
 
@@ -86,26 +109,58 @@ pub fn train(config: &ResolvedConfig, out: &Path, resume: bool, on_iteration: &m
     for iteration in start..config.run.iterations {
         let began = Instant::now();
         // Collect.
-        for robot in 0..config.run.robots {
-            let episode = (iteration * config.run.robots + robot) as u64;
+        let robots = config.run.robots + config.run.exploration_robots;
+        for robot in 0..robots {
+            // Episode ids of the planning robots are those of a run without exploring robots, so
+            // that adding them leaves those robots' damages and seeds as they were.
+            let episode = if robot < config.run.robots {
+                iteration * config.run.robots + robot
+            } else {
+                1_000_000 + iteration * config.run.exploration_robots + robot - config.run.robots
+            } as u64;
             let pick = mix(seed, episode, 1) as usize % config.damage.train.len();
             env.set_damage(config.damage.train[pick].clone());
             let episode_seed = mix(seed, episode, 2);
-            if iteration == 0 {
+            if iteration == 0 || robot >= config.run.robots {
                 let mut explorer: Box<dyn Policy> = match config.run.exploration {
                     Exploration::Random => Box::new(RandomPolicy::new(episode_seed)),
-                    Exploration::NoisyTrot => Box::new(NoisyTrot::new(TrotGait { control_period: dt, ..TrotGait::default() }, config.run.exploration_std, 0.8, episode_seed)),
+                    Exploration::NoisyTrot => Box::new(NoisyTrot::new(
+                        TrotGait {
+                            control_period: dt,
+                            ..TrotGait::default()
+                        },
+                        config.run.exploration_std,
+                        0.8,
+                        episode_seed,
+                    )),
                 };
-                collect_episode(&mut env, explorer.as_mut(), config.run.path_length, episode_seed, &mut replay, episode)?;
+                collect_episode(
+                    &mut env,
+                    explorer.as_mut(),
+                    config.run.path_length,
+                    episode_seed,
+                    &mut replay,
+                    episode,
+                )?;
             } else {
                 let mut planner = config.planner.clone();
                 planner.seed = mix(seed, episode, 3);
-                let mut mpc = MpcPolicy::adaptive(planner, learner.episode_model(), &config.reward, dt)?;
-                collect_episode(&mut env, &mut mpc, config.run.path_length, episode_seed, &mut replay, episode)?;
+                let mut mpc =
+                    MpcPolicy::adaptive(planner, learner.episode_model(), &config.reward, dt)?;
+                collect_episode(
+                    &mut env,
+                    &mut mpc,
+                    config.run.path_length,
+                    episode_seed,
+                    &mut replay,
+                    episode,
+                )?;
             }
         }
         // Retrain on everything.
-        let fit = learner.fit(&replay).with_context(|| format!("retraining in iteration {iteration}"))?;
+        let fit = learner
+            .fit(&replay)
+            .with_context(|| format!("retraining in iteration {iteration}"))?;
         // Evaluate.
         let last = iteration + 1 == config.run.iterations;
         let mut new_rows = Vec::new();
@@ -115,12 +170,19 @@ pub fn train(config: &ResolvedConfig, out: &Path, resume: bool, on_iteration: &m
                 env.set_damage(damage.clone());
                 let mut planner = config.planner.clone();
                 planner.seed = mix(seed, 1_000_000 + iteration as u64, case as u64);
-                let mut mpc = MpcPolicy::adaptive(planner, learner.episode_model(), &config.reward, dt)?;
+                let mut mpc =
+                    MpcPolicy::adaptive(planner, learner.episode_model(), &config.reward, dt)?;
                 let eval_seed = mix(seed, 2_000_000, case as u64);
                 // Measured as `hobble evaluate` measures: a fall resets the robot and the
                 // episode goes on.
                 let seconds = config.run.eval_path_length as f64 * dt;
-                let (walk, points) = run_episode(&mut env, &mut mpc, seconds, eval_seed, config.reward.heading_deg())?;
+                let (walk, points) = run_episode(
+                    &mut env,
+                    &mut mpc,
+                    seconds,
+                    eval_seed,
+                    config.reward.heading_deg(),
+                )?;
                 new_rows.push(MetricRow {
                     iteration,
                     split: split.to_string(),
@@ -159,39 +221,89 @@ pub fn train(config: &ResolvedConfig, out: &Path, resume: bool, on_iteration: &m
                 for p in points {
                     csv.serialize(p)?;
                 }
-                atomic_file::write(&dir.join(trajectory_file_name(split, damage)), &csv.into_inner()?)?;
+                atomic_file::write(
+                    &dir.join(trajectory_file_name(split, damage)),
+                    &csv.into_inner()?,
+                )?;
             }
         }
-        files.write_progress(&Progress { completed_iterations: iteration + 1, iterations: config.run.iterations, transitions: replay.len() })?;
+        files.write_progress(&Progress {
+            completed_iterations: iteration + 1,
+            iterations: config.run.iterations,
+            transitions: replay.len(),
+        })?;
 
         let mut split_rewards = Vec::new();
         for split in ["train", "test_single", "test_pair"] {
-            let values: Vec<f64> = new_rows.iter().filter(|r| r.split == split).map(|r| r.episode_reward).collect();
+            let values: Vec<f64> = new_rows
+                .iter()
+                .filter(|r| r.split == split)
+                .map(|r| r.episode_reward)
+                .collect();
             if !values.is_empty() {
-                split_rewards.push((split.to_string(), values.iter().sum::<f64>() / values.len() as f64));
+                split_rewards.push((
+                    split.to_string(),
+                    values.iter().sum::<f64>() / values.len() as f64,
+                ));
             }
         }
-        let report = IterationReport { iteration, iterations: config.run.iterations, transitions: replay.len(), split_rewards, seconds };
+        let report = IterationReport {
+            iteration,
+            iterations: config.run.iterations,
+            transitions: replay.len(),
+            split_rewards,
+            seconds,
+        };
         if on_iteration(&report).is_break() {
-            return Ok(RunSummary { iterations: iteration + 1, transitions: replay.len(), resumed_from });
+            return Ok(RunSummary {
+                iterations: iteration + 1,
+                transitions: replay.len(),
+                resumed_from,
+            });
         }
     }
-    Ok(RunSummary { iterations: config.run.iterations, transitions: replay.len(), resumed_from })
+    Ok(RunSummary {
+        iterations: config.run.iterations,
+        transitions: replay.len(),
+        resumed_from,
+    })
 }
 
 /// One episode of `policy` from a seeded reset, recorded into `replay` as episode `episode`.
-fn collect_episode(env: &mut QuadrupedEnv, policy: &mut dyn Policy, steps: u64, seed: u64, replay: &mut ReplayBuffer, episode: u64) -> Result<()> {
+fn collect_episode(
+    env: &mut QuadrupedEnv,
+    policy: &mut dyn Policy,
+    steps: u64,
+    seed: u64,
+    replay: &mut ReplayBuffer,
+    episode: u64,
+) -> Result<()> {
     let f32s = |v: &[f64]| v.iter().map(|&x| x as f32).collect::<Vec<f32>>();
     let mut pushed = Ok(());
-    rollout_observed(env, policy, steps, seed, &mut |observation, action, result| {
-        if pushed.is_ok() {
-            pushed = replay.push(episode, &f32s(&observation.state), &f32s(action), &f32s(&result.observation.state), &f32s(&observation.damage));
-        }
-    })?;
+    rollout_observed(
+        env,
+        policy,
+        steps,
+        seed,
+        &mut |observation, action, result| {
+            if pushed.is_ok() {
+                pushed = replay.push(
+                    episode,
+                    &f32s(&observation.state),
+                    &f32s(action),
+                    &f32s(&result.observation.state),
+                    &f32s(&observation.damage),
+                );
+            }
+        },
+    )?;
     Ok(pushed?)
 }
 
 /// A damage's evaluation-file name stem, as `train` writes it.
 pub fn trajectory_file_name(split: &str, damage: &Damage) -> String {
-    format!("{split}-{}.csv", damage.to_string().replace([',', ':', '='], "_"))
+    format!(
+        "{split}-{}.csv",
+        damage.to_string().replace([',', ':', '='], "_")
+    )
 }

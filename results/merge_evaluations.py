@@ -1,0 +1,46 @@
+"""Merges `hobble evaluate` folders of the same spec run on different seeds into one folder.
+
+    python3 results/merge_evaluations.py OUT IN1 IN2 ...
+    target/release/hobble report OUT      # recomputes the statistics and table.md from the episodes
+
+Episodes keep their order: case by case (as in the spec's list), seed by seed. paths.csv comes from
+the first input (the first seed's paths, as `hobble evaluate` writes them). The spec's `seeds`
+becomes the union.
+"""
+import csv
+import json
+import os
+import shutil
+import sys
+
+out, inputs = sys.argv[1], sys.argv[2:]
+summaries = [json.load(open(os.path.join(d, "summary.json"))) for d in inputs]
+merged = summaries[0]
+specs = [{k: v for k, v in s["spec"].items() if k != "seeds"} for s in summaries]
+if any(spec != specs[0] for spec in specs) or any(s["model"] != merged["model"] for s in summaries):
+    sys.exit("merge_evaluations: the inputs differ in more than their seeds")
+order = {}
+for s in summaries:
+    for e in s["episodes"]:
+        order.setdefault((e["controller"], e["damage"]), len(order))
+episodes = [e for s in summaries for e in s["episodes"]]
+episodes.sort(key=lambda e: (order[(e["controller"], e["damage"])], e["seed"]))
+merged["episodes"] = episodes
+merged["spec"]["seeds"] = sorted({seed for s in summaries for seed in s["spec"]["seeds"]})
+os.makedirs(out, exist_ok=True)
+rows = []
+for d in inputs:
+    with open(os.path.join(d, "episodes.csv")) as f:
+        reader = csv.DictReader(f)
+        fields = reader.fieldnames
+        rows.extend(reader)
+rows.sort(key=lambda r: (order[(r["controller"], r["damage"])], int(r["seed"])))
+with open(os.path.join(out, "episodes.csv"), "w", newline="") as f:
+    writer = csv.DictWriter(f, fieldnames=fields)
+    writer.writeheader()
+    writer.writerows(rows)
+json.dump(merged, open(os.path.join(out, "summary.json"), "w"), indent=2)
+for name in ["paths.csv", "paths.png"]:
+    if os.path.isfile(os.path.join(inputs[0], name)):
+        shutil.copy(os.path.join(inputs[0], name), os.path.join(out, name))
+print(f"{out}: {len(episodes)} episodes from {len(inputs)} folders")
