@@ -9,7 +9,7 @@
 use std::collections::VecDeque;
 use std::sync::Arc;
 
-use super::particles::{EnsembleParticles, ParticleModel};
+use super::particles::{EnsembleParticles, ParticleBatch, ParticleModel, ParticleStep};
 use crate::model::grbal::GrbalAdapter;
 use crate::model::rebal::FastRecurrent;
 use crate::model::ModelError;
@@ -130,15 +130,17 @@ impl ParticleModel for RecurrentParticles {
 
     fn propagate(
         &self,
-        _context: &[f32],
-        states: &[f32],
-        latent: &[f32],
-        actions: &[f32],
-        rows_per_member: usize,
-        next: &mut [f32],
-        next_latent: &mut [f32],
-        _noise_seed: Option<u64>,
+        batch: &ParticleBatch<'_>,
+        out: &mut ParticleStep<'_>,
     ) -> Result<(), ModelError> {
+        let ParticleBatch {
+            states,
+            latent,
+            actions,
+            rows_per_member,
+            ..
+        } = *batch;
+        let (next, next_latent) = (&mut *out.next, &mut *out.next_latent);
         self.0
             .step(states, latent, actions, rows_per_member, next, next_latent)
     }

@@ -33,7 +33,7 @@ use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, StandardNormal};
 use serde::{Deserialize, Serialize};
 
-use super::particles::ParticleModel;
+use super::particles::{ParticleBatch, ParticleModel, ParticleStep};
 use super::reward::Reward;
 use crate::model::ModelError;
 
@@ -533,15 +533,20 @@ impl CemPlanner {
                     compose(step_prior, gait, &residuals[t * a_dim..(t + 1) * a_dim], a);
                 }
                 let seed = cfg.sample_noise.then(|| self.rng.gen::<u64>());
-                model.propagate(
+                let batch = ParticleBatch {
                     context,
-                    &states,
-                    &latents,
-                    &actions,
-                    per_member,
-                    &mut next,
-                    &mut next_latents,
-                    seed,
+                    states: &states,
+                    latent: &latents,
+                    actions: &actions,
+                    rows_per_member: per_member,
+                    noise_seed: seed,
+                };
+                model.propagate(
+                    &batch,
+                    &mut ParticleStep {
+                        next: &mut next,
+                        next_latent: &mut next_latents,
+                    },
                 )?;
                 rewards.iter_mut().for_each(|r| *r = 0.0);
                 reward.accumulate(&states, &actions, &next, &mut rewards);

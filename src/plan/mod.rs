@@ -16,7 +16,7 @@ pub mod reward;
 pub use adaptive::{EpisodeModel, GrbalEpisode, RebalEpisode, RecurrentParticles, StaticModel};
 pub use cem::{ActionPrior, CemPlanner, Plan, PlanError, PlannerConfig, Propagation};
 pub use mpc::{DamageSource, MpcPolicy};
-pub use particles::{EnsembleParticles, ParticleModel};
+pub use particles::{EnsembleParticles, ParticleBatch, ParticleModel, ParticleStep};
 pub use reward::{Objective, QuadrupedReward, Reward, RewardSpec};
 
 #[cfg(test)]

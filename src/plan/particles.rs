@@ -13,6 +13,31 @@ use crate::model::{FastEnsemble, ModelError};
 /// call's seed and the chunk index, so results do not depend on the number of threads.
 const NOISE_CHUNK_ROWS: usize = 256;
 
+/// One step's input for a batch of particles, rows grouped by ensemble member.
+#[derive(Debug, Clone, Copy)]
+pub struct ParticleBatch<'a> {
+    /// The damage vector, the same for every row.
+    pub context: &'a [f32],
+    /// [rows, state_dim].
+    pub states: &'a [f32],
+    /// [rows, latent_dim] (empty for a feed-forward model).
+    pub latent: &'a [f32],
+    /// [rows, action_dim].
+    pub actions: &'a [f32],
+    /// Rows `[b * rows_per_member, (b + 1) * rows_per_member)` go through member `b`.
+    pub rows_per_member: usize,
+    /// Some: sample the next state from each member's predicted Gaussian (aleatoric noise, as
+    /// PETS), seeded; None: the predicted mean.
+    pub noise_seed: Option<u64>,
+}
+
+/// Where one step's results go, shaped as the batch's `states` and `latent`.
+#[derive(Debug)]
+pub struct ParticleStep<'a> {
+    pub next: &'a mut [f32],
+    pub next_latent: &'a mut [f32],
+}
+
 /// A model the planner can roll particles through. Rows are grouped by ensemble member: rows
 /// `[b * n, (b + 1) * n)` go through member `b`.
 pub trait ParticleModel: Sync {
@@ -30,23 +55,13 @@ pub trait ParticleModel: Sync {
     fn stochastic(&self) -> bool {
         true
     }
-    /// Writes the next state of every row into `next` and its next recurrent state into
-    /// `next_latent` (both empty for a feed-forward model). `context` is the damage vector, the
-    /// same for every row. With `noise_seed`, the next state is sampled from each member's
-    /// predicted Gaussian (aleatoric noise, as PETS); without, it is the predicted mean.
-    /// Non-finite inputs are not an error here: they propagate, and the planner scores them as
-    /// invalid.
-    #[allow(clippy::too_many_arguments)]
+    /// Writes the next state of every row of `batch` into `out.next` and its next recurrent
+    /// state into `out.next_latent` (both empty for a feed-forward model). Non-finite inputs are
+    /// not an error here: they propagate, and the planner scores them as invalid.
     fn propagate(
         &self,
-        context: &[f32],
-        states: &[f32],
-        latent: &[f32],
-        actions: &[f32],
-        rows_per_member: usize,
-        next: &mut [f32],
-        next_latent: &mut [f32],
-        noise_seed: Option<u64>,
+        batch: &ParticleBatch<'_>,
+        out: &mut ParticleStep<'_>,
     ) -> Result<(), ModelError>;
 }
 
@@ -88,15 +103,18 @@ impl ParticleModel for EnsembleParticles {
 
     fn propagate(
         &self,
-        context: &[f32],
-        states: &[f32],
-        _latent: &[f32],
-        actions: &[f32],
-        rows_per_member: usize,
-        next: &mut [f32],
-        _next_latent: &mut [f32],
-        noise_seed: Option<u64>,
+        batch: &ParticleBatch<'_>,
+        out: &mut ParticleStep<'_>,
     ) -> Result<(), ModelError> {
+        let ParticleBatch {
+            context,
+            states,
+            actions,
+            rows_per_member,
+            noise_seed,
+            ..
+        } = *batch;
+        let next = &mut *out.next;
         let layout = self.model.layout();
         let (s, a, c) = (layout.state_dim, layout.action_dim, layout.context_dim);
         let rows = self.model.members() * rows_per_member;

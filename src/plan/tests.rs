@@ -25,15 +25,13 @@ impl ParticleModel for ToyWalker {
     }
     fn propagate(
         &self,
-        _: &[f32],
-        states: &[f32],
-        _: &[f32],
-        actions: &[f32],
-        _: usize,
-        next: &mut [f32],
-        _: &mut [f32],
-        _: Option<u64>,
+        batch: &ParticleBatch<'_>,
+        out: &mut ParticleStep<'_>,
     ) -> Result<(), ModelError> {
+        let ParticleBatch {
+            states, actions, ..
+        } = *batch;
+        let next = &mut *out.next;
         next.copy_from_slice(states);
         for (n, a) in next.chunks_exact_mut(26).zip(actions.chunks_exact(8)) {
             n[0] += self.dt * a[0];
@@ -63,15 +61,13 @@ impl ParticleModel for DoubleIntegrator {
     }
     fn propagate(
         &self,
-        _: &[f32],
-        states: &[f32],
-        _: &[f32],
-        actions: &[f32],
-        _: usize,
-        next: &mut [f32],
-        _: &mut [f32],
-        _: Option<u64>,
+        batch: &ParticleBatch<'_>,
+        out: &mut ParticleStep<'_>,
     ) -> Result<(), ModelError> {
+        let ParticleBatch {
+            states, actions, ..
+        } = *batch;
+        let next = &mut *out.next;
         for ((n, s), a) in next
             .chunks_exact_mut(2)
             .zip(states.chunks_exact(2))
@@ -405,15 +401,16 @@ impl ParticleModel for GainFromLatent {
     }
     fn propagate(
         &self,
-        _: &[f32],
-        states: &[f32],
-        latent: &[f32],
-        actions: &[f32],
-        _: usize,
-        next: &mut [f32],
-        next_latent: &mut [f32],
-        _: Option<u64>,
+        batch: &ParticleBatch<'_>,
+        out: &mut ParticleStep<'_>,
     ) -> Result<(), ModelError> {
+        let ParticleBatch {
+            states,
+            latent,
+            actions,
+            ..
+        } = *batch;
+        let (next, next_latent) = (&mut *out.next, &mut *out.next_latent);
         for (((n, s), a), gain) in next
             .chunks_exact_mut(2)
             .zip(states.chunks_exact(2))
@@ -479,16 +476,33 @@ impl ParticleModel for DeclaredIntegrator {
     }
     fn propagate(
         &self,
-        c: &[f32],
-        s: &[f32],
-        l: &[f32],
-        a: &[f32],
-        rows: usize,
-        n: &mut [f32],
-        nl: &mut [f32],
-        seed: Option<u64>,
+        batch: &ParticleBatch<'_>,
+        out: &mut ParticleStep<'_>,
     ) -> Result<(), ModelError> {
-        DoubleIntegrator { dt: 0.1 }.propagate(c, s, l, a, rows, n, nl, seed)
+        let ParticleBatch {
+            context: c,
+            states: s,
+            latent: l,
+            actions: a,
+            rows_per_member: rows,
+            noise_seed: seed,
+            ..
+        } = *batch;
+        let (n, nl) = (&mut *out.next, &mut *out.next_latent);
+        DoubleIntegrator { dt: 0.1 }.propagate(
+            &ParticleBatch {
+                context: c,
+                states: s,
+                latent: l,
+                actions: a,
+                rows_per_member: rows,
+                noise_seed: seed,
+            },
+            &mut ParticleStep {
+                next: &mut *n,
+                next_latent: &mut *nl,
+            },
+        )
     }
 }
 
@@ -622,21 +636,38 @@ impl ParticleModel for FallingWalker {
     }
     fn propagate(
         &self,
-        c: &[f32],
-        s: &[f32],
-        l: &[f32],
-        a: &[f32],
-        rows: usize,
-        n: &mut [f32],
-        nl: &mut [f32],
-        seed: Option<u64>,
+        batch: &ParticleBatch<'_>,
+        out: &mut ParticleStep<'_>,
     ) -> Result<(), ModelError> {
+        let ParticleBatch {
+            context: c,
+            states: s,
+            latent: l,
+            actions: a,
+            rows_per_member: rows,
+            noise_seed: seed,
+            ..
+        } = *batch;
+        let (n, nl) = (&mut *out.next, &mut *out.next_latent);
         ToyWalker {
             members: 2,
             dt: 0.04,
             nan_above: None,
         }
-        .propagate(c, s, l, a, rows, n, nl, seed)?;
+        .propagate(
+            &ParticleBatch {
+                context: c,
+                states: s,
+                latent: l,
+                actions: a,
+                rows_per_member: rows,
+                noise_seed: seed,
+            },
+            &mut ParticleStep {
+                next: &mut *n,
+                next_latent: &mut *nl,
+            },
+        )?;
         for (next, action) in n.chunks_exact_mut(26).zip(a.chunks_exact(8)) {
             if action[0] > self.fall_above {
                 next[2] = 0.05;
@@ -811,15 +842,11 @@ fn the_walking_preset_plans_around_the_trot() {
         }
         fn propagate(
             &self,
-            _: &[f32],
-            s: &[f32],
-            _: &[f32],
-            _: &[f32],
-            _: usize,
-            n: &mut [f32],
-            _: &mut [f32],
-            _: Option<u64>,
+            batch: &ParticleBatch<'_>,
+            out: &mut ParticleStep<'_>,
         ) -> Result<(), ModelError> {
+            let ParticleBatch { states: s, .. } = *batch;
+            let n = &mut *out.next;
             n.copy_from_slice(s);
             Ok(())
         }
