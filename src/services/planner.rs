@@ -505,7 +505,8 @@ async fn serve(
                 identify_loop(&shared, &transitions_out, &publisher)
             })?
         }
-        // Never finishes: no estimator runs.
+        // No estimator: a receiver whose sender is already gone. The select! branch below is off
+        // unless the damage is estimated, so it is never polled.
         _ => tokio::sync::oneshot::channel().1,
     };
     tokio::select! {
