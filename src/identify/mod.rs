@@ -478,10 +478,11 @@ mod tests {
     }
 
     /// The shipped ensemble on the sim: which single dead motors it names within 1 s of trotting,
-    /// from a healthy start. Measured: the training damages 1, 2 and 7 after 9, 6 and 15
-    /// transitions; training damage 4 not (the model finds healthy likelier over the first second
-    /// of the trot); the unseen motors 0, 3, 5 and 6 not (the model barely responds to their
-    /// entries: their window log-likelihood equals healthy's within 0.2 nats).
+    /// from a healthy start. Measured with the shipped model (46k transitions,
+    /// results/walking-explore): the four training damages 1, 2, 4 and 7 after 2, 3, 3 and 3
+    /// transitions; the unseen motors 0, 3, 5 and 6 not (the model ignores their entries: their
+    /// window log-likelihood equals healthy's to 0.1 nats). The previous model (12k transitions,
+    /// assets/models/quadruped-pe-12k.safetensors) needed 9, 6 and 15 and missed 4.
     #[test]
     fn the_shipped_ensemble_names_training_damages_from_the_sim() {
         use crate::sim::{Damage, EnvConfig, QuadrupedEnv, TrotGait};
@@ -525,10 +526,10 @@ mod tests {
             );
             named.push(first);
         }
-        for motor in [1, 2, 7] {
+        for motor in [1, 2, 4, 7] {
             assert!(
-                named[motor].is_some_and(|n| n <= 20),
-                "training damage {motor}:dead not named within 20 transitions: {named:?}"
+                named[motor].is_some_and(|n| n <= 6),
+                "training damage {motor}:dead not named within 6 transitions: {named:?}"
             );
         }
     }
