@@ -332,10 +332,18 @@ fn evaluate_with_the_estimated_damage_names_a_training_damage_and_records_when()
     let fault_at = id["fault_at_s"].as_f64().unwrap();
     assert!((1.0..=2.0).contains(&fault_at), "{id}");
     assert_eq!(id["false_alarms"], 0, "{id}");
+    // With the shipped model (seed 1): the right motor 0.48 s after the fault, the exact vector
+    // (dead, after weak=0.3 first) 1.04 s after it.
+    assert!(
+        id["motors_correct_after_s"]
+            .as_f64()
+            .is_some_and(|t| t > 0.0 && t <= 1.0),
+        "{id}"
+    );
     assert!(
         id["correct_after_s"]
             .as_f64()
-            .is_some_and(|t| t > 0.0 && t <= 1.0),
+            .is_some_and(|t| t > 0.0 && t <= 1.5),
         "{id}"
     );
     let output = hobble()

@@ -27,7 +27,7 @@ use crate::bus::{decode, proto, Stamper};
 use crate::identify::DamageEstimate;
 use crate::model::{checkpoint, DynamicsModel, ModelConfig, StateLayout};
 use crate::plan::PlannerConfig;
-use crate::services::planner::model_of_update;
+use crate::services::planner::{model_of_update, update_is_newer};
 use crate::sim::{Observation, NUM_MOTORS};
 
 /// What happened to the inputs of one message type.
@@ -320,7 +320,17 @@ fn hostile_model_update(rng: &mut ChaCha8Rng) -> Vec<u8> {
     let mut stamper = Stamper::new("fuzz");
     proto::ModelUpdate {
         header: header(&mut stamper, rng),
-        version: rng.gen(),
+        // Mostly honest order fields, so that most inputs reach the checkpoint's checks.
+        version: if rng.gen_bool(0.9) {
+            rng.gen_range(0..1000)
+        } else {
+            rng.gen()
+        },
+        epoch: if rng.gen_bool(0.9) {
+            FUZZ_NOW_MS - rng.gen_range(0..1_000_000_000)
+        } else {
+            rng.gen()
+        },
         checkpoint: bytes,
         validation: None,
         transitions: rng.gen(),
@@ -328,6 +338,9 @@ fn hostile_model_update(rng: &mut ChaCha8Rng) -> Vec<u8> {
     }
     .encode_to_vec()
 }
+
+/// The planner's clock in the ModelUpdate handler: fixed, so that a run is reproducible.
+const FUZZ_NOW_MS: u64 = 1_765_000_000_000;
 
 /// Byte-level mutation of an encoding: flips, inserts, deletes, truncation, self-splices.
 fn mutate(rng: &mut ChaCha8Rng, bytes: &mut Vec<u8>) {
@@ -436,7 +449,12 @@ fn targets() -> Vec<Target> {
             }
             .encode_to_vec()],
             hostile: hostile_model_update,
-            handle: Box::new(move |b| model_of_update(&decode(b)?, &planner).map(drop)),
+            // The planner's two checks: the order against a held model, then the checkpoint.
+            handle: Box::new(move |b| {
+                let update: proto::ModelUpdate = decode(b)?;
+                update_is_newer(Some((0, 0)), &update, FUZZ_NOW_MS)?;
+                model_of_update(&update, &planner).map(drop)
+            }),
         },
         Target {
             name: "ServiceStats",

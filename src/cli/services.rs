@@ -172,6 +172,12 @@ pub struct ModelServerArgs {
     /// Keep every retrained model in <data-dir>/model/candidates.
     #[arg(long)]
     pub keep_candidates: bool,
+    /// Older training data (a `hobble train` replay.safetensors) rehearsed in every fine-tune.
+    #[arg(long)]
+    pub prior_replay: Option<PathBuf>,
+    /// Prior transitions per stream transition in each fine-tune.
+    #[arg(long)]
+    pub prior_per_new: Option<f64>,
 }
 
 pub fn run_model_server(args: ModelServerArgs) -> Result<()> {
@@ -199,6 +205,12 @@ pub fn run_model_server(args: ModelServerArgs) -> Result<()> {
         server.walk_judge.seconds = seconds;
     }
     server.keep_candidates |= args.keep_candidates;
+    if args.prior_replay.is_some() {
+        server.prior_replay = args.prior_replay;
+    }
+    if let Some(ratio) = args.prior_per_new {
+        server.prior_per_new = ratio;
+    }
     services::model_server::run(server, bus)
 }
 

@@ -170,6 +170,25 @@ impl ReplayBuffer {
         self.transitions += other.transitions;
         Ok(())
     }
+
+    /// Whole segments drawn at random without replacement until they hold at least
+    /// `transitions` (all of them if there are fewer): a rehearsal sample of older data that keeps
+    /// every M-step window intact.
+    pub fn sample_segments(&self, transitions: usize, rng: &mut impl rand::Rng) -> ReplayBuffer {
+        use rand::seq::SliceRandom;
+        let mut order: Vec<usize> = (0..self.segments.len()).collect();
+        order.shuffle(rng);
+        let mut out = ReplayBuffer::new(self.state_dim, self.action_dim, self.context_dim);
+        for index in order {
+            if out.transitions >= transitions {
+                break;
+            }
+            let segment = &self.segments[index];
+            out.transitions += segment.len(self.action_dim);
+            out.segments.push(segment.clone());
+        }
+        out
+    }
 }
 
 #[cfg(test)]
@@ -205,6 +224,43 @@ mod tests {
         assert_eq!(replay.windows(2).len(), 2 + 1);
         assert_eq!(replay.windows(1).len(), 6);
         assert_eq!(replay.state(1, 2), &[5.0]);
+    }
+
+    #[test]
+    fn a_segment_sample_keeps_whole_segments_and_reaches_the_count() {
+        use rand::SeedableRng;
+        let mut replay = ReplayBuffer::new(1, 1, 1);
+        // Ten episodes of 1..=10 steps: 55 transitions.
+        for episode in 0..10u64 {
+            for t in 0..=episode {
+                let x = (episode * 100 + t) as f32;
+                replay
+                    .push(episode, &[x], &[0.0], &[x + 1.0], &[1.0])
+                    .unwrap();
+            }
+        }
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
+        let sample = replay.sample_segments(20, &mut rng);
+        let counted: usize = sample.segments().iter().map(|s| s.len(1)).sum();
+        assert_eq!(counted, sample.len());
+        // At least the count, and no more than one segment (at most 10 steps) beyond it.
+        assert!((20..30).contains(&sample.len()), "{}", sample.len());
+        for segment in sample.segments() {
+            assert!(
+                replay.segments().contains(segment),
+                "a segment was cut or altered"
+            );
+        }
+        let mut episodes: Vec<u64> = sample.segments().iter().map(|s| s.episode).collect();
+        episodes.sort();
+        episodes.dedup();
+        assert_eq!(
+            episodes.len(),
+            sample.segments().len(),
+            "drawn without replacement"
+        );
+        assert_eq!(replay.sample_segments(1000, &mut rng).len(), 55);
+        assert!(replay.sample_segments(0, &mut rng).is_empty());
     }
 
     #[test]

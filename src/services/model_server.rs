@@ -16,6 +16,8 @@ use std::time::{Duration, Instant};
 
 use anyhow::{anyhow, Context, Result};
 use prost::Message;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 use zenoh::Wait;
 
@@ -25,9 +27,12 @@ use crate::atomic_file;
 use crate::bus::codec::{transition_of, CheckedTransition};
 use crate::bus::{decode, keys, proto, BusConfig, ServiceStats, Stamper};
 use crate::evaluate::{walk_score, WalkJudgeConfig, WalkScore};
+use crate::experiment::store::load_replay;
 use crate::model::evaluate::{delta_scale, holdout_error, rollout_error};
-use crate::model::{checkpoint, fine_tune, fit, DynamicsModel, ModelConfig, StateLayout};
-use crate::sim::{Damage, NUM_MOTORS};
+use crate::model::{
+    checkpoint, fine_tune, fit, DynamicsModel, ModelConfig, ReplayBuffer, StateLayout,
+};
+use crate::sim::{Damage, NUM_MOTORS, STATE_DIM};
 
 /// What decides whether a retrained model replaces the one in service.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
@@ -77,6 +82,14 @@ pub struct ModelServerConfig {
     /// Keep every retrained model, published or not, in `<data_dir>/model/candidates`
     /// (for `deploy/adapt`, which walks the rejected ones too).
     pub keep_candidates: bool,
+    /// Older training data rehearsed in every fine-tune: a `replay.safetensors` of `hobble
+    /// train` (e.g. the served model's own training set). Without it a fine-tune sees only the
+    /// stream, the planner's own actions under one damage, and the planner then exploits the
+    /// model off that band (RESULTS.md, "Online retraining under a fault").
+    pub prior_replay: Option<PathBuf>,
+    /// Prior transitions drawn per stream transition into each fine-tune's training set (whole
+    /// episodes, at random, a new draw per retrain).
+    pub prior_per_new: f64,
 }
 
 impl Default for ModelServerConfig {
@@ -97,6 +110,8 @@ impl Default for ModelServerConfig {
             judge: Judge::Walk,
             walk_judge: WalkJudgeConfig::default(),
             keep_candidates: false,
+            prior_replay: None,
+            prior_per_new: 1.0,
         }
     }
 }
@@ -122,6 +137,12 @@ impl ModelServerConfig {
         if !(self.retrain_every_s.is_finite() && self.retrain_every_s > 0.0) {
             return Err(anyhow!("[model_server] retrain_every_s must be positive"));
         }
+        if !(self.prior_per_new.is_finite() && self.prior_per_new >= 0.0) {
+            return Err(anyhow!(
+                "[model_server] prior_per_new must be a finite number >= 0, not {}",
+                self.prior_per_new
+            ));
+        }
         self.walk_judge
             .validate()
             .map_err(|e| anyhow!("[model_server.walk_judge] {e}"))?;
@@ -134,6 +155,9 @@ impl ModelServerConfig {
 /// The model in service: what `hobble/model/latest` answers.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 struct ServedRecord {
+    /// The server's epoch (see [`now_epoch`]); 0 in records written before epochs existed.
+    #[serde(default)]
+    epoch: u64,
     version: u64,
     holdout_mse: Option<f64>,
     /// File name of the checkpoint in `<data_dir>/model`.
@@ -147,6 +171,8 @@ struct Served {
 
 struct Server {
     config: ModelServerConfig,
+    /// Every update this process publishes carries it (kept in `current.json`).
+    epoch: u64,
     store: Mutex<ReplayStore>,
     served: Mutex<Served>,
     stats: Arc<ServiceStats>,
@@ -158,11 +184,39 @@ struct Server {
     served_walk: Mutex<Option<(u64, [f64; NUM_MOTORS], WalkScore)>>,
     /// Retrains done, published or not (names the kept candidates).
     attempts: Mutex<u64>,
+    /// `prior_replay`, loaded once.
+    prior: Option<ReplayBuffer>,
     stop: AtomicBool,
+}
+
+/// A new epoch: unix milliseconds now. Planners order updates by (epoch, version), so a
+/// model-server that starts again on an empty folder (versions from 1 again) is heard.
+fn now_epoch() -> u64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(1, |d| d.as_millis() as u64)
 }
 
 fn model_dir(config: &ModelServerConfig) -> PathBuf {
     config.data_dir.join("model")
+}
+
+/// `prior_replay`, checked against the quadruped's dimensions (the stream's).
+fn load_prior(config: &ModelServerConfig) -> Result<Option<ReplayBuffer>> {
+    let Some(path) = &config.prior_replay else {
+        return Ok(None);
+    };
+    let prior = load_replay(path, usize::MAX)
+        .with_context(|| format!("[model_server] prior_replay {}", path.display()))?;
+    let dims = (prior.state_dim, prior.action_dim, prior.context_dim);
+    if dims != (STATE_DIM, NUM_MOTORS, NUM_MOTORS) {
+        return Err(anyhow!(
+            "[model_server] prior_replay {}: state, action and damage dimensions {dims:?}, the stream's are {:?}",
+            path.display(),
+            (STATE_DIM, NUM_MOTORS, NUM_MOTORS)
+        ));
+    }
+    Ok(Some(prior))
 }
 
 /// The model to serve at start: the one this server last published, else the initial
@@ -171,8 +225,12 @@ fn initial_model(config: &ModelServerConfig) -> Result<(DynamicsModel, ServedRec
     let dir = model_dir(config);
     let record_path = dir.join("current.json");
     if record_path.exists() {
-        let record: ServedRecord = serde_json::from_slice(&std::fs::read(&record_path)?)
+        let mut record: ServedRecord = serde_json::from_slice(&std::fs::read(&record_path)?)
             .with_context(|| format!("reading {}", record_path.display()))?;
+        if record.epoch == 0 {
+            // Written before epochs: any epoch orders after the planners' 0.
+            record.epoch = now_epoch();
+        }
         let model = checkpoint::load(&dir.join(&record.checkpoint))
             .context("loading the model this server last published")?;
         return Ok((model, record));
@@ -184,6 +242,7 @@ fn initial_model(config: &ModelServerConfig) -> Result<(DynamicsModel, ServedRec
             Ok((
                 model,
                 ServedRecord {
+                    epoch: now_epoch(),
                     version: 1,
                     holdout_mse: None,
                     checkpoint: String::new(),
@@ -193,6 +252,7 @@ fn initial_model(config: &ModelServerConfig) -> Result<(DynamicsModel, ServedRec
         None => Ok((
             DynamicsModel::new(config.model.clone(), StateLayout::quadruped())?,
             ServedRecord {
+                epoch: now_epoch(),
                 version: 0,
                 holdout_mse: None,
                 checkpoint: String::new(),
@@ -204,14 +264,15 @@ fn initial_model(config: &ModelServerConfig) -> Result<(DynamicsModel, ServedRec
 fn update_message(
     stamper: &mut Stamper,
     model: &DynamicsModel,
-    version: u64,
+    record: &ServedRecord,
     validation: Option<proto::ValidationMetrics>,
     transitions: u64,
     train_seconds: f64,
 ) -> Result<proto::ModelUpdate> {
     Ok(proto::ModelUpdate {
         header: Some(stamper.header()),
-        version,
+        version: record.version,
+        epoch: record.epoch,
         checkpoint: checkpoint::to_bytes(model)?,
         validation,
         transitions,
@@ -222,6 +283,7 @@ fn update_message(
 pub fn run(config: ModelServerConfig, bus: BusConfig) -> Result<()> {
     config.validate()?;
     let (model, record) = initial_model(&config)?;
+    let prior = load_prior(&config)?;
     let (store, recovery) = ReplayStore::open(
         &config.data_dir.join("replay"),
         config.segment_records,
@@ -232,10 +294,13 @@ pub fn run(config: ModelServerConfig, bus: BusConfig) -> Result<()> {
         transitions = recovery.records,
         cut_bytes = recovery.truncated_bytes,
         invalid = recovery.invalid_records,
+        skipped_spans = recovery.skipped_spans,
+        skipped_bytes = recovery.skipped_bytes,
         version = record.version,
+        prior_transitions = prior.as_ref().map_or(0, ReplayBuffer::len),
         "replay set and model loaded"
     );
-    runtime()?.block_on(serve(config, bus, model, record, store))
+    runtime()?.block_on(serve(config, bus, model, record, store, prior))
 }
 
 async fn serve(
@@ -244,22 +309,17 @@ async fn serve(
     model: DynamicsModel,
     record: ServedRecord,
     store: ReplayStore,
+    prior: Option<ReplayBuffer>,
 ) -> Result<()> {
     let session = bus.open().await?;
     let stats = Arc::new(ServiceStats::new("model-server", "model-server", ""));
     let mut stamper = Stamper::new("model-server");
-    let update = update_message(
-        &mut stamper,
-        &model,
-        record.version,
-        None,
-        store.len() as u64,
-        0.0,
-    )?;
+    let update = update_message(&mut stamper, &model, &record, None, store.len() as u64, 0.0)?;
     stats.set("model_version", record.version as f64);
     stats.set("replay_transitions", store.len() as f64);
     let server = Arc::new(Server {
         config,
+        epoch: record.epoch,
         store: Mutex::new(store),
         served: Mutex::new(Served { model, update }),
         stats: stats.clone(),
@@ -267,6 +327,7 @@ async fn serve(
         latest_damage: Mutex::new(None),
         served_walk: Mutex::new(None),
         attempts: Mutex::new(0),
+        prior,
         stop: AtomicBool::new(false),
     });
 
@@ -338,6 +399,7 @@ async fn serve(
         .map_err(|e| anyhow!("declaring {}: {e}", keys::MODEL_UPDATE))?;
     let _token = announce(&session, stats.clone(), Duration::from_secs(1)).await?;
     tracing::info!(
+        epoch = server.epoch,
         version = server
             .served
             .lock()
@@ -469,7 +531,7 @@ impl Server {
             .lock()
             .unwrap_or_else(|p| p.into_inner())
             .snapshot();
-        let (train, holdout) = replay_buffers(&snapshot, self.config.holdout_every);
+        let (mut train, holdout) = replay_buffers(&snapshot, self.config.holdout_every);
         if holdout.is_empty() {
             tracing::info!("no held-out chunk yet: waiting for more data before retraining");
             return Ok(None);
@@ -478,6 +540,16 @@ impl Server {
             let served = self.served.lock().unwrap_or_else(|p| p.into_inner());
             (served.model.clone(), served.update.version)
         };
+        let stream_transitions = train.len();
+        if let Some(prior) = &self.prior {
+            // A new draw per retrain, reproducible from the served version and the attempt.
+            let attempt = *self.attempts.lock().unwrap_or_else(|p| p.into_inner());
+            let mut rng = ChaCha8Rng::seed_from_u64((version << 20) ^ attempt);
+            let wanted = (stream_transitions as f64 * self.config.prior_per_new).round() as usize;
+            train
+                .extend(&prior.sample_segments(wanted, &mut rng))
+                .context("adding the prior replay")?;
+        }
         // The served model's scores, taken from its copy before that copy trains.
         let scale = delta_scale(&holdout);
         let horizon = self.config.judge_horizon;
@@ -542,7 +614,7 @@ impl Server {
         }
         let damage_spec = judged_damage.to_string();
         tracing::info!(
-            attempt, train = train.len(), holdout = holdout.len(), epochs = report.epochs_run, mse_before = before.mse, mse_after = after.mse,
+            attempt, train = train.len(), stream = stream_transitions, prior = train.len() - stream_transitions, holdout = holdout.len(), epochs = report.epochs_run, mse_before = before.mse, mse_after = after.mse,
             rollout_mse_before = judged_before, rollout_mse_after = judged_after, horizon,
             walk_before = walk_before.as_ref().map(|w| w.score), walk_after = walk_after.as_ref().map(|w| w.score),
             falls_before = walk_before.as_ref().map(|w| w.falls), falls_after = walk_after.as_ref().map(|w| w.falls),
@@ -577,22 +649,21 @@ impl Server {
                 .map(|_| damage_spec.clone())
                 .unwrap_or_default(),
         };
+        let record = ServedRecord {
+            epoch: self.epoch,
+            version,
+            holdout_mse: Some(after.mse),
+            checkpoint: format!("model-v{version:06}.safetensors"),
+        };
         let update = update_message(
             stamper,
             &candidate,
-            version,
+            &record,
             Some(validation),
             snapshot.len() as u64,
             seconds,
         )?;
-        self.persist(
-            &candidate,
-            &ServedRecord {
-                version,
-                holdout_mse: Some(after.mse),
-                checkpoint: format!("model-v{version:06}.safetensors"),
-            },
-        )?;
+        self.persist(&candidate, &record)?;
         if let Some(walk) = walk_after {
             *self.served_walk.lock().unwrap_or_else(|p| p.into_inner()) =
                 Some((version, damage, walk));
@@ -651,5 +722,49 @@ impl Server {
             let _ = std::fs::remove_file(dir.join(previous.checkpoint));
         }
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_fresh_data_folder_gets_a_new_epoch_and_a_kept_one_keeps_its_own() {
+        let dir = tempfile::tempdir().unwrap();
+        let config = ModelServerConfig {
+            data_dir: dir.path().to_path_buf(),
+            initial_checkpoint: None,
+            model: ModelConfig {
+                hidden: vec![8],
+                weight_decay: vec![0.0; 2],
+                ..ModelConfig::default()
+            },
+            ..ModelServerConfig::default()
+        };
+        let before = now_epoch();
+        let (model, fresh) = initial_model(&config).unwrap();
+        assert!(fresh.epoch >= before && fresh.version == 0, "{fresh:?}");
+        // A published model: the record names its epoch, and a restart serves under it.
+        let model_dir = model_dir(&config);
+        std::fs::create_dir_all(&model_dir).unwrap();
+        std::fs::write(
+            model_dir.join("model-v000002.safetensors"),
+            checkpoint::to_bytes(&model).unwrap(),
+        )
+        .unwrap();
+        let record = |epoch: Option<u64>| {
+            let epoch = epoch.map_or(String::new(), |e| format!(r#""epoch": {e}, "#));
+            format!(
+                r#"{{{epoch}"version": 2, "holdout_mse": null, "checkpoint": "model-v000002.safetensors"}}"#
+            )
+        };
+        std::fs::write(model_dir.join("current.json"), record(Some(42))).unwrap();
+        let (_, kept) = initial_model(&config).unwrap();
+        assert_eq!((kept.epoch, kept.version), (42, 2));
+        // A record from before epochs: a new epoch, which orders after the planners' 0.
+        std::fs::write(model_dir.join("current.json"), record(None)).unwrap();
+        let (_, old) = initial_model(&config).unwrap();
+        assert!(old.epoch >= before && old.version == 2, "{old:?}");
     }
 }

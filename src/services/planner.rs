@@ -181,9 +181,48 @@ pub fn phase_error(since_arrival: f64, phase: f64, period: f64) -> f64 {
 /// Phase errors below this are left alone (scheduling noise).
 const PHASE_TOLERANCE_S: f64 = 0.003;
 
-/// A model ready for planning, with the version the model-server gave it.
+/// No model-server publishes 2^53 models: a larger version is forged or corrupt, and accepting
+/// it would make every later honest update look old.
+pub const MAX_MODEL_VERSION: u64 = 1 << 53;
+/// A model-server's epoch is its start time (unix ms): one more than an hour ahead of this
+/// planner's clock is forged or from a broken clock, and would hide every later epoch.
+pub const MAX_EPOCH_AHEAD_MS: u64 = 3_600_000;
+
+/// Whether `update` replaces the model held, `held` = (epoch, version) (None: no model yet).
+/// Updates are ordered by epoch, then version: a model-server restarted on an empty folder (a
+/// new epoch, versions from 1) is heard; within an epoch only a newer version counts. Versions and
+/// epochs no honest model-server can send are refused with an error.
+pub fn update_is_newer(
+    held: Option<(u64, u64)>,
+    update: &proto::ModelUpdate,
+    now_ms: u64,
+) -> Result<bool, BusError> {
+    if update.version > MAX_MODEL_VERSION {
+        return Err(BusError::Invalid(format!(
+            "model version {} is beyond any model-server's count (at most 2^53)",
+            update.version
+        )));
+    }
+    if update.epoch > now_ms.saturating_add(MAX_EPOCH_AHEAD_MS) {
+        return Err(BusError::Invalid(format!(
+            "model epoch {} ms is more than an hour ahead of this planner's clock ({now_ms} ms)",
+            update.epoch
+        )));
+    }
+    Ok(held.is_none_or(|held| (update.epoch, update.version) > held))
+}
+
+fn unix_ms() -> u64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_millis() as u64)
+}
+
+/// A model ready for planning, with the epoch and version the model-server gave it.
 #[derive(Clone)]
 pub struct VersionedModel {
+    /// The publishing model-server's epoch (0: a checkpoint loaded from a file).
+    pub epoch: u64,
     pub version: u64,
     pub particles: Arc<dyn ParticleModel + Send>,
     /// The same ensemble, for the damage estimator's likelihoods.
@@ -203,7 +242,8 @@ pub fn model_of_update(
             update.version
         ))
     })?;
-    let model = versioned(model, update.version)?;
+    let mut model = versioned(model, update.version)?;
+    model.epoch = update.epoch;
     planner.validate(model.particles.members()).map_err(|e| {
         BusError::Invalid(format!(
             "model version {} does not fit the planner: {e}",
@@ -230,6 +270,7 @@ fn versioned(model: DynamicsModel, version: u64) -> Result<VersionedModel, BusEr
     }
     let ensemble = FastEnsemble::from_model(&model);
     Ok(VersionedModel {
+        epoch: 0,
         version,
         particles: Arc::new(EnsembleParticles::new(ensemble.clone())),
         ensemble: Arc::new(ensemble),
@@ -535,13 +576,14 @@ async fn serve(
 
 fn offer_model(shared: &Shared, update: proto::ModelUpdate) -> Result<(), BusError> {
     let _one_at_a_time = shared.model_swap.lock().unwrap_or_else(|p| p.into_inner());
-    let current = shared.models.latest().map(|(_, m)| m.version);
-    if current.is_some_and(|v| update.version <= v) {
+    let held = shared.models.latest().map(|(_, m)| (m.epoch, m.version));
+    if !update_is_newer(held, &update, unix_ms())? {
         shared.stats.incr("model_updates_ignored");
         return Ok(());
     }
     let model = model_of_update(&update, &shared.planner_config)?;
     tracing::info!(
+        epoch = update.epoch,
         version = update.version,
         mse = update.validation.as_ref().map(|v| v.mse),
         "new model"
@@ -961,6 +1003,44 @@ mod tests {
             ..Default::default()
         };
         assert!(model_of_update(&garbage, &walking).is_err());
+    }
+
+    #[test]
+    fn updates_are_ordered_by_epoch_then_version_and_forged_ones_are_refused() {
+        let now = 1_765_000_000_000u64;
+        let update = |epoch: u64, version: u64| proto::ModelUpdate {
+            epoch,
+            version,
+            ..Default::default()
+        };
+        let newer = |held, u: &proto::ModelUpdate| update_is_newer(held, u, now).unwrap();
+        // Nothing held: anything honest is taken.
+        assert!(newer(None, &update(now, 1)));
+        // The same server: only a newer version.
+        assert!(newer(Some((now, 3)), &update(now, 4)));
+        assert!(!newer(Some((now, 3)), &update(now, 3)));
+        assert!(!newer(Some((now, 3)), &update(now, 2)));
+        // A model-server restarted on an empty folder: version 1 again, a later epoch. Before
+        // epochs, every planner ignored it for good.
+        assert!(newer(Some((now - 60_000, 41)), &update(now, 1)));
+        // An older server still publishing is not heard over the newer one.
+        assert!(!newer(Some((now, 1)), &update(now - 60_000, 41)));
+        // A checkpoint from a file (epoch 0) gives way to any model-server.
+        assert!(newer(Some((0, 0)), &update(now, 1)));
+        // Forged: u64::MAX would make every later honest version look old; an epoch far in the
+        // future would hide every later model-server.
+        for forged in [
+            update(now, u64::MAX),
+            update(u64::MAX, 2),
+            update(now + 7_200_000, 2),
+        ] {
+            let error = update_is_newer(Some((now, 3)), &forged, now).unwrap_err();
+            assert!(matches!(error, BusError::Invalid(_)), "{error}");
+        }
+        assert!(
+            newer(Some((now, 3)), &update(now + 60_000, 1)),
+            "a minute of clock skew is fine"
+        );
     }
 
     #[test]

@@ -1,7 +1,10 @@
-//! The model-server's replay set on disk: append-only segment files of length-delimited
-//! `Transition` messages (the wire format itself, so any protobuf reader can inspect them), and the
-//! newest `capacity` transitions in memory. A restart reads every segment back; a record cut off by
-//! a crash is cut from the file (and reported), everything before it is kept.
+//! The model-server's replay set on disk: append-only segment files of framed `Transition`
+//! messages, and the newest `capacity` transitions in memory. A record is
+//! `"HBR1" | payload length (u32 LE) | CRC-32 of the payload (u32 LE) | payload` (the payload is
+//! the protobuf wire format itself, so any protobuf reader can inspect it). A restart reads every
+//! segment back: a damaged record is skipped and the reader finds the next whole one (a frame
+//! whose CRC checks), a record cut off by a crash at the end is cut from the file; both are
+//! reported. Segments written before framing (`.pb`, length-delimited messages) are still read.
 
 use std::collections::VecDeque;
 use std::fs::{self, File, OpenOptions};
@@ -29,6 +32,56 @@ pub struct Recovery {
     pub truncated_bytes: u64,
     /// Records on disk that failed the checks (kept on disk, not loaded).
     pub invalid_records: usize,
+    /// Damaged stretches skipped inside segments (a bad CRC, a broken frame), and their bytes:
+    /// the whole records after each were still loaded.
+    pub skipped_spans: usize,
+    pub skipped_bytes: u64,
+}
+
+/// Starts every framed record: a reader that lost its place finds the next record by it.
+const RECORD_MAGIC: &[u8; 4] = b"HBR1";
+const RECORD_HEADER: usize = 12;
+/// Larger than any Transition (~1 kB): a longer length field is damage, not a record.
+const MAX_RECORD_BYTES: usize = 1 << 20;
+
+/// `record` framed for a segment file.
+fn frame(payload: &[u8]) -> Vec<u8> {
+    let mut out = Vec::with_capacity(RECORD_HEADER + payload.len());
+    out.extend_from_slice(RECORD_MAGIC);
+    out.extend_from_slice(&(payload.len() as u32).to_le_bytes());
+    out.extend_from_slice(&crc32fast::hash(payload).to_le_bytes());
+    out.extend_from_slice(payload);
+    out
+}
+
+/// The whole record starting exactly at `at`, as (payload range), if the frame and CRC check.
+fn record_at(bytes: &[u8], at: usize) -> Option<std::ops::Range<usize>> {
+    let header = bytes.get(at..at + RECORD_HEADER)?;
+    if &header[..4] != RECORD_MAGIC {
+        return None;
+    }
+    let len = u32::from_le_bytes(header[4..8].try_into().ok()?) as usize;
+    let crc = u32::from_le_bytes(header[8..12].try_into().ok()?);
+    let payload = at + RECORD_HEADER..at + RECORD_HEADER + len;
+    if len > MAX_RECORD_BYTES || payload.end > bytes.len() {
+        return None;
+    }
+    (crc32fast::hash(&bytes[payload.clone()]) == crc).then_some(payload)
+}
+
+/// The next whole record at or after `from`: (where its frame starts, its payload).
+fn next_record(bytes: &[u8], from: usize) -> Option<(usize, std::ops::Range<usize>)> {
+    let mut at = from;
+    while at + RECORD_HEADER <= bytes.len() {
+        if let Some(payload) = record_at(bytes, at) {
+            return Some((at, payload));
+        }
+        // The next place the magic appears (a false match inside a payload fails its CRC).
+        at += 1 + bytes[at + 1..]
+            .windows(RECORD_MAGIC.len())
+            .position(|w| w == RECORD_MAGIC)?;
+    }
+    None
 }
 
 struct SegmentFile {
@@ -47,7 +100,19 @@ pub struct ReplayStore {
 }
 
 fn segment_name(index: u64) -> String {
-    format!("segment-{index:08}.pb")
+    format!("segment-{index:08}.rec")
+}
+
+/// Segment files: framed (`.rec`) and, from before framing, length-delimited (`.pb`).
+fn segment_index(path: &Path) -> Option<(u64, bool)> {
+    let name = path.file_name()?.to_str()?;
+    let rest = name.strip_prefix("segment-")?;
+    let (index, framed) = match (rest.strip_suffix(".rec"), rest.strip_suffix(".pb")) {
+        (Some(index), _) => (index, true),
+        (_, Some(index)) => (index, false),
+        _ => return None,
+    };
+    Some((index.parse().ok()?, framed))
 }
 
 impl ReplayStore {
@@ -60,17 +125,12 @@ impl ReplayStore {
         }
         fs::create_dir_all(dir)
             .with_context(|| format!("creating the replay folder {}", dir.display()))?;
-        let mut indices: Vec<(u64, PathBuf)> = fs::read_dir(dir)
+        let mut indices: Vec<(u64, bool, PathBuf)> = fs::read_dir(dir)
             .with_context(|| format!("listing {}", dir.display()))?
             .filter_map(|entry| entry.ok().map(|e| e.path()))
             .filter_map(|path| {
-                let name = path.file_name()?.to_str()?;
-                let index = name
-                    .strip_prefix("segment-")?
-                    .strip_suffix(".pb")?
-                    .parse()
-                    .ok()?;
-                Some((index, path))
+                let (index, framed) = segment_index(&path)?;
+                Some((index, framed, path))
             })
             .collect();
         indices.sort();
@@ -81,21 +141,64 @@ impl ReplayStore {
             segments: VecDeque::new(),
             writer: None,
             memory: VecDeque::new(),
-            next_segment: indices.last().map_or(0, |(i, _)| i + 1),
+            next_segment: indices.last().map_or(0, |(i, _, _)| i + 1),
         };
         let mut recovery = Recovery::default();
-        for (_, path) in indices {
-            let (records, cut, invalid) = store.load_segment(&path)?;
+        for (_, framed, path) in indices {
+            let records = if framed {
+                store.load_framed_segment(&path, &mut recovery)?
+            } else {
+                let (records, cut, invalid) = store.load_segment(&path)?;
+                recovery.truncated_bytes += cut;
+                recovery.invalid_records += invalid;
+                records
+            };
             recovery.segments += 1;
             recovery.records += records;
-            recovery.truncated_bytes += cut;
-            recovery.invalid_records += invalid;
             store.segments.push_back(SegmentFile { path, records });
         }
         store.enforce_capacity()?;
         Ok((store, recovery))
     }
 
+    /// Reads a framed segment, skipping damaged stretches and cutting a torn end; returns the
+    /// records read (valid or not, as they count towards the segment's size).
+    fn load_framed_segment(&mut self, path: &Path, recovery: &mut Recovery) -> Result<usize> {
+        let bytes =
+            fs::read(path).with_context(|| format!("reading replay segment {}", path.display()))?;
+        let (mut at, mut records) = (0, 0);
+        while let Some((start, payload)) = next_record(&bytes, at) {
+            if start > at {
+                recovery.skipped_spans += 1;
+                recovery.skipped_bytes += (start - at) as u64;
+                tracing::warn!(segment = %path.display(), offset = at, skipped_bytes = start - at, "damaged replay records skipped");
+            }
+            records += 1;
+            match proto::Transition::decode(&bytes[payload.clone()])
+                .map_err(|e| e.to_string())
+                .and_then(|m| transition_of(&m).map_err(|e| e.to_string()))
+            {
+                Ok(t) => self.remember(t),
+                Err(_) => recovery.invalid_records += 1,
+            }
+            at = payload.end;
+        }
+        if at < bytes.len() {
+            // No whole record after `at`: a record torn by a crash, or damage up to the end.
+            let cut = (bytes.len() - at) as u64;
+            tracing::warn!(segment = %path.display(), kept_bytes = at, cut_bytes = cut, "replay segment ends without a whole record: cutting it");
+            let file = OpenOptions::new()
+                .write(true)
+                .open(path)
+                .with_context(|| format!("opening {} to cut it", path.display()))?;
+            file.set_len(at as u64)
+                .with_context(|| format!("cutting {}", path.display()))?;
+            recovery.truncated_bytes += cut;
+        }
+        Ok(records)
+    }
+
+    /// Reads a length-delimited segment written before framing: the first bad record ends it.
     fn load_segment(&mut self, path: &Path) -> Result<(usize, u64, usize)> {
         let bytes =
             fs::read(path).with_context(|| format!("reading replay segment {}", path.display()))?;
@@ -156,7 +259,7 @@ impl ReplayStore {
             .back_mut()
             .expect("a segment was just started");
         writer
-            .write_all(&message.encode_length_delimited_to_vec())
+            .write_all(&frame(&message.encode_to_vec()))
             .and_then(|_| writer.flush())
             .with_context(|| format!("appending to {}", segment.path.display()))?;
         segment.records += 1;
@@ -322,12 +425,92 @@ mod tests {
         let last = dir.path().join(segment_name(2));
         let mut bytes = fs::read(&last).unwrap();
         let whole = bytes.len();
-        bytes.extend_from_slice(&messages[0].encode_length_delimited_to_vec()[..40]);
+        bytes.extend_from_slice(&frame(&messages[0].encode_to_vec())[..40]);
         fs::write(&last, &bytes).unwrap();
         let (store, recovery) = ReplayStore::open(dir.path(), 10, 1000).unwrap();
         assert_eq!((recovery.records, recovery.truncated_bytes), (25, 40));
         assert_eq!(fs::metadata(&last).unwrap().len() as usize, whole);
         assert_eq!(store.len(), 25);
+    }
+
+    #[test]
+    fn a_damaged_record_is_skipped_and_the_records_after_it_are_kept() {
+        let dir = tempfile::tempdir().unwrap();
+        let messages = transitions(10);
+        {
+            let (mut store, _) = ReplayStore::open(dir.path(), 100, 1000).unwrap();
+            for m in &messages {
+                store.append(m, transition_of(m).unwrap()).unwrap();
+            }
+        }
+        let path = dir.path().join(segment_name(0));
+        let mut bytes = fs::read(&path).unwrap();
+        // Where each record starts (their lengths differ with the headers' varints).
+        let starts: Vec<usize> = messages
+            .iter()
+            .scan(0, |at, m| {
+                let start = *at;
+                *at += frame(&m.encode_to_vec()).len();
+                Some(start)
+            })
+            .collect();
+        // A flipped bit inside record 3's payload, and record 6's frame header overwritten.
+        bytes[starts[3] + RECORD_HEADER + 17] ^= 0x10;
+        bytes[starts[6]..starts[6] + 6].copy_from_slice(b"\0\0\0\0\0\0");
+        fs::write(&path, &bytes).unwrap();
+        let (store, recovery) = ReplayStore::open(dir.path(), 100, 1000).unwrap();
+        // Before framing, recovery cut the segment at record 3: 7 transitions lost.
+        assert_eq!(
+            (
+                recovery.records,
+                recovery.skipped_spans,
+                recovery.truncated_bytes
+            ),
+            (8, 2, 0),
+            "{recovery:?}"
+        );
+        let steps: Vec<u64> = store.snapshot().iter().map(|t| t.step).collect();
+        assert_eq!(steps, [0, 1, 2, 4, 5, 7, 8, 9]);
+        assert!(store
+            .snapshot()
+            .iter()
+            .all(|t| *t == transition_of(&messages[t.step as usize]).unwrap()));
+        assert_eq!(
+            fs::metadata(&path).unwrap().len() as usize,
+            bytes.len(),
+            "only a torn end is cut"
+        );
+    }
+
+    #[test]
+    fn segments_written_before_framing_are_still_read() {
+        let dir = tempfile::tempdir().unwrap();
+        let messages = transitions(6);
+        let legacy: Vec<u8> = messages[..4]
+            .iter()
+            .flat_map(|m| m.encode_length_delimited_to_vec())
+            .collect();
+        fs::write(dir.path().join("segment-00000000.pb"), legacy).unwrap();
+        {
+            let (mut store, recovery) = ReplayStore::open(dir.path(), 100, 1000).unwrap();
+            assert_eq!((recovery.segments, recovery.records), (1, 4));
+            for m in &messages[4..] {
+                store.append(m, transition_of(m).unwrap()).unwrap();
+            }
+        }
+        assert!(
+            dir.path().join(segment_name(1)).exists(),
+            "new records go to a framed segment"
+        );
+        let (store, recovery) = ReplayStore::open(dir.path(), 100, 1000).unwrap();
+        assert_eq!((recovery.segments, recovery.records), (2, 6));
+        assert_eq!(
+            store.snapshot(),
+            messages
+                .iter()
+                .map(|m| transition_of(m).unwrap())
+                .collect::<Vec<_>>()
+        );
     }
 
     #[test]
