@@ -13,6 +13,7 @@ pub mod experiment;
 pub mod identify;
 pub mod model;
 pub mod plan;
+pub mod record;
 pub mod report;
 pub mod services;
 pub mod sim;

@@ -769,3 +769,207 @@ fn an_estimating_planner_names_the_dead_motor_from_the_transitions_and_follows_a
         }
     });
 }
+
+/// PyPI's MCAP reader (pure-Python wheels, unpacked once under the test target folder, as
+/// deploy/setup does for MuJoCo): the reader no one here wrote.
+fn python_mcap_reader() -> std::path::PathBuf {
+    let dir = Path::new(env!("CARGO_TARGET_TMPDIR")).join("python-mcap");
+    if !dir.join("mcap_protobuf").is_dir() {
+        let wheels = dir.join("wheels");
+        let download = std::process::Command::new("python3")
+            .args([
+                "-m",
+                "pip",
+                "download",
+                "--quiet",
+                "--no-deps",
+                "--only-binary=:all:",
+                "--dest",
+            ])
+            .arg(&wheels)
+            .args([
+                "mcap==1.6.0",
+                "mcap-protobuf-support==0.6.0",
+                "protobuf==6.33.2",
+            ])
+            .status()
+            .expect("python3 with pip is needed (as for deploy/setup)");
+        assert!(
+            download.success(),
+            "pip download of the Python MCAP reader failed"
+        );
+        let unpack = std::process::Command::new("python3")
+            .arg("-c")
+            .arg("import sys, zipfile, pathlib; [zipfile.ZipFile(w).extractall(sys.argv[2]) for w in pathlib.Path(sys.argv[1]).glob('*.whl')]")
+            .arg(&wheels)
+            .arg(&dir)
+            .status()
+            .unwrap();
+        assert!(unpack.success());
+    }
+    dir
+}
+
+#[test]
+fn a_recording_of_the_bus_reads_back_in_rust_and_python_and_replays_whole() {
+    let _serial = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
+    let ports = Ports::free().unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let file = dir.path().join("run.mcap");
+    // The recorder first, in the model-server's slot (no model-server: the planner plans with
+    // the shipped checkpoint), so that it sees the sim's first damage event.
+    let mut recorder = spawn(
+        "recorder",
+        &ports,
+        MODEL_SERVER,
+        dir.path(),
+        &["record", "--out", file.to_str().unwrap(), "--for-s", "12"],
+    );
+    std::thread::sleep(Duration::from_millis(1500));
+    let mut sim = spawn("sim", &ports, SIM, dir.path(), &["sim", "--robot", "r0"]);
+    let mut planner = spawn(
+        "planner",
+        &ports,
+        PLANNER,
+        dir.path(),
+        &["planner", "--robot", "r0", "--checkpoint", CHECKPOINT],
+    );
+    runtime().block_on(async {
+        let _probe = probe_once_acting(&ports, &mut [&mut sim, &mut planner], 25).await;
+        let reply = client::inject_fault(
+            &ports.client(),
+            "r0",
+            FaultChange::Break {
+                motor: 4,
+                fault: MotorFault::Dead,
+            },
+            Duration::from_secs(5),
+        )
+        .await
+        .unwrap();
+        assert!(reply.accepted, "{}", reply.error);
+    });
+    recorder.wait_for_exit(Duration::from_secs(30)).unwrap();
+    drop((sim, planner));
+
+    // Read back with the mcap crate: every message decodes as its key's type.
+    let recording = hobble::record::read_recording(&std::fs::read(&file).unwrap()).unwrap();
+    assert!(recording.truncated.is_none());
+    let mut counts = std::collections::BTreeMap::<String, u64>::new();
+    for message in &recording.messages {
+        assert_eq!(
+            keys::message_type(&message.key),
+            Some(message.message_type.as_str())
+        );
+        hobble::record::check_payload(&message.message_type, &message.payload).unwrap();
+        *counts.entry(message.key.clone()).or_insert(0) += 1;
+    }
+    println!("recorded: {counts:?}");
+    let count = |key: &str| counts.get(key).copied().unwrap_or(0);
+    // ~8 s of a 25 Hz robot after the planner's start; stats at 1 Hz per service.
+    assert!(count("hobble/r0/state") >= 100, "{counts:?}");
+    assert!(count("hobble/r0/action") >= 50, "{counts:?}");
+    assert!(count("hobble/r0/transition") >= 100, "{counts:?}");
+    assert!(
+        count("hobble/r0/damage") >= 1,
+        "the fault's damage event: {counts:?}"
+    );
+    assert!(count("hobble/service/sim-r0/stats") >= 5, "{counts:?}");
+    let damage = recording
+        .messages
+        .iter()
+        .rfind(|m| m.key == "hobble/r0/damage")
+        .map(|m| decode::<proto::DamageEvent>(&m.payload).unwrap())
+        .unwrap();
+    assert_eq!(damage.damage[4], 0.0, "{damage:?}");
+
+    // Read back with PyPI's reader, decoding from the schemas in the file alone.
+    let reader = python_mcap_reader();
+    let output = std::process::Command::new("python3")
+        .arg(concat!(env!("CARGO_MANIFEST_DIR"), "/tests/mcap_read.py"))
+        .arg(&file)
+        .env("PYTHONPATH", &reader)
+        .output()
+        .unwrap();
+    assert!(
+        output.status.success(),
+        "{}",
+        String::from_utf8_lossy(&output.stderr)
+    );
+    let python: std::collections::BTreeMap<String, u64> =
+        serde_json::from_slice(&output.stdout).unwrap();
+    assert_eq!(python, counts, "the Python reader decoded a different set");
+
+    // Replayed into a fresh bus, a probe sees every state, action and damage event again.
+    let replay_ports = Ports::free().unwrap();
+    runtime().block_on(async {
+        let probe = Probe::open(&replay_ports.client()).await.unwrap();
+        let mut replayer = spawn(
+            "replay",
+            &replay_ports,
+            SIM,
+            dir.path(),
+            &[
+                "replay",
+                file.to_str().unwrap(),
+                "--speed",
+                "4",
+                "--delay-s",
+                "2",
+            ],
+        );
+        replayer.wait_for_exit(Duration::from_secs(30)).unwrap();
+        tokio::time::sleep(Duration::from_millis(500)).await;
+        let replayed = {
+            let seen = probe.seen();
+            (
+                seen.states.len() as u64,
+                seen.actions.len() as u64,
+                seen.damage.len() as u64,
+            )
+        };
+        assert_eq!(
+            replayed,
+            (
+                count("hobble/r0/state"),
+                count("hobble/r0/action"),
+                count("hobble/r0/damage")
+            ),
+            "replayed"
+        );
+        // And a model-server trains from it: every recorded transition joins its replay set.
+        let data = dir.path().join("model-server");
+        let mut server = spawn(
+            "model-server",
+            &replay_ports,
+            MODEL_SERVER,
+            dir.path(),
+            &[
+                "model-server",
+                "--data-dir",
+                data.to_str().unwrap(),
+                "--checkpoint",
+                CHECKPOINT,
+                "--min-transitions",
+                "1000000",
+                "--replay",
+                file.to_str().unwrap(),
+            ],
+        );
+        let stored = count("hobble/r0/transition") as f64;
+        probe
+            .wait_for(
+                "the imported transitions in the model-server's stats",
+                Duration::from_secs(30),
+                &mut [&mut server],
+                |s| {
+                    s.stats
+                        .get("model-server")
+                        .and_then(|st| st.gauges.get("replay_transitions"))
+                        == Some(&stored)
+                },
+            )
+            .await
+            .unwrap();
+    });
+}

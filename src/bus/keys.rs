@@ -44,6 +44,29 @@ pub fn alive(instance: &str) -> String {
     format!("hobble/service/{instance}/alive")
 }
 
+/// The protobuf message (`hobble.v1.*`) that travels on `key`, for recorders and replayers;
+/// None for keys that carry none of hobble's (queryables' replies, liveliness tokens, others).
+pub fn message_type(key: &str) -> Option<&'static str> {
+    let parts: Vec<&str> = key.split('/').collect();
+    match parts.as_slice() {
+        ["hobble", "model", "update"] => Some("hobble.v1.ModelUpdate"),
+        ["hobble", "service", instance, "stats"] if validate_name("", instance).is_ok() => {
+            Some("hobble.v1.ServiceStats")
+        }
+        ["hobble", robot, kind] if validate_name("", robot).is_ok() => match *kind {
+            "state" => Some("hobble.v1.State"),
+            "action" => Some("hobble.v1.Action"),
+            "transition" => Some("hobble.v1.Transition"),
+            "damage" => Some("hobble.v1.DamageEvent"),
+            "damage_estimate" => Some("hobble.v1.DamageEstimate"),
+            "fault" => Some("hobble.v1.FaultCommand"),
+            "reward" => Some("hobble.v1.RewardSpec"),
+            _ => None,
+        },
+        _ => None,
+    }
+}
+
 /// The `<robot>` (or `<instance>`) segment of a per-robot (per-service) key.
 pub fn robot_of(key: &str) -> Option<&str> {
     let mut parts = key.split('/');

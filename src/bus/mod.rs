@@ -17,6 +17,10 @@ pub mod stats;
 #[allow(clippy::all)]
 pub mod proto {
     include!(concat!(env!("OUT_DIR"), "/hobble.v1.rs"));
+
+    /// proto/'s FileDescriptorSet (protobuf-encoded), as MCAP's protobuf profile wants it.
+    pub const FILE_DESCRIPTOR_SET: &[u8] =
+        include_bytes!(concat!(env!("OUT_DIR"), "/hobble.v1.fds"));
 }
 
 /// The `Header.schema_version` this build writes and accepts.

@@ -55,6 +55,10 @@ pub enum Command {
     Reward(services::RewardArgs),
     /// Live view of every robot and service on the bus.
     Monitor(services::MonitorArgs),
+    /// Record the bus to an MCAP file (Foxglove and any MCAP reader decode it from the file).
+    Record(services::RecordArgs),
+    /// Republish an MCAP recording with its original timing.
+    Replay(services::ReplayArgs),
 }
 
 pub fn run(cli: Cli) -> Result<()> {
@@ -72,6 +76,8 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Fault(args) => services::run_fault(args),
         Command::Reward(args) => services::run_reward(args),
         Command::Monitor(args) => services::run_monitor(args),
+        Command::Record(args) => services::run_record(args),
+        Command::Replay(args) => services::run_replay(args),
     }
 }
 

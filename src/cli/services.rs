@@ -178,6 +178,10 @@ pub struct ModelServerArgs {
     /// Prior transitions per stream transition in each fine-tune.
     #[arg(long)]
     pub prior_per_new: Option<f64>,
+    /// MCAP recordings (`hobble record`) whose transitions join the replay set at start
+    /// (repeatable): train from yesterday's data.
+    #[arg(long)]
+    pub replay: Vec<PathBuf>,
 }
 
 pub fn run_model_server(args: ModelServerArgs) -> Result<()> {
@@ -211,7 +215,7 @@ pub fn run_model_server(args: ModelServerArgs) -> Result<()> {
     if let Some(ratio) = args.prior_per_new {
         server.prior_per_new = ratio;
     }
-    services::model_server::run(server, bus)
+    services::model_server::run(server, bus, &args.replay)
 }
 
 #[derive(Debug, Clone, Copy, clap::ValueEnum)]
@@ -382,4 +386,90 @@ pub fn run_monitor(args: MonitorArgs) -> Result<()> {
         args.plain,
         args.stats,
     ))
+}
+
+#[derive(Debug, clap::Args)]
+pub struct RecordArgs {
+    #[command(flatten)]
+    pub bus: BusArgs,
+    /// The MCAP file to write (replaced if it exists).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// What to record: a zenoh key expression.
+    #[arg(long, default_value = "hobble/**")]
+    pub keys: String,
+    /// Stop after this many seconds (default: at Ctrl-C or SIGTERM).
+    #[arg(long)]
+    pub for_s: Option<f64>,
+    /// Close and flush a chunk this often: what a killed recorder loses at most.
+    #[arg(long, default_value_t = 1.0)]
+    pub flush_s: f64,
+}
+
+pub fn run_record(args: RecordArgs) -> Result<()> {
+    let (_, bus) = args.bus.load()?;
+    let seconds = |name: &str, s: f64| {
+        if s.is_finite() && s > 0.0 {
+            Ok(Duration::from_secs_f64(s))
+        } else {
+            Err(anyhow::anyhow!(
+                "--{name} must be a positive number of seconds, not {s}"
+            ))
+        }
+    };
+    let options = services::record::RecordOptions {
+        out: args.out.clone(),
+        keys: args.keys,
+        duration: args.for_s.map(|s| seconds("for-s", s)).transpose()?,
+        flush_every: seconds("flush-s", args.flush_s)?,
+    };
+    let report = services::record::record(&bus, options)?;
+    report.print(&args.out);
+    if let Some(error) = report.write_error {
+        anyhow::bail!(
+            "the recording stopped early: {error}; {} is readable up to its last flushed chunk",
+            args.out.display()
+        );
+    }
+    Ok(())
+}
+
+#[derive(Debug, clap::Args)]
+pub struct ReplayArgs {
+    #[command(flatten)]
+    pub bus: BusArgs,
+    /// An MCAP recording of `hobble record`.
+    pub file: PathBuf,
+    /// Playback speed (2 = twice as fast as recorded).
+    #[arg(long, default_value_t = 1.0)]
+    pub speed: f64,
+    /// Only the keys that intersect this key expression.
+    #[arg(long, default_value = "hobble/**")]
+    pub keys: String,
+    /// Seconds between joining the bus and the first message (subscribers discover the replayer).
+    #[arg(long, default_value_t = 1.0)]
+    pub delay_s: f64,
+}
+
+pub fn run_replay(args: ReplayArgs) -> Result<()> {
+    let (_, bus) = args.bus.load()?;
+    let report = services::record::replay(
+        &bus,
+        services::record::ReplayOptions {
+            file: args.file.clone(),
+            speed: args.speed,
+            keys: args.keys,
+            delay: Duration::try_from_secs_f64(args.delay_s)
+                .map_err(|e| anyhow!("--delay-s {}: {e}", args.delay_s))?,
+        },
+    )?;
+    println!(
+        "replayed {} messages from {}",
+        report.values().sum::<u64>(),
+        args.file.display()
+    );
+    for (key, n) in &report {
+        println!("  {key}: {n}");
+    }
+    Ok(())
 }

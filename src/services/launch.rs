@@ -119,6 +119,27 @@ impl ServiceProcess {
     pub fn log_text(&self) -> String {
         std::fs::read_to_string(&self.log).unwrap_or_default()
     }
+
+    /// Waits for a process that ends by itself (a recorder with `--for-s`); an error if it is
+    /// still running after `timeout` or exits unsuccessfully.
+    pub fn wait_for_exit(&mut self, timeout: Duration) -> Result<()> {
+        let began = Instant::now();
+        while began.elapsed() < timeout {
+            if let Some(status) = self.child.try_wait()? {
+                if status.success() {
+                    return Ok(());
+                }
+                bail!(
+                    "{} exited ({status}); log:
+{}",
+                    self.name,
+                    self.log_text()
+                );
+            }
+            std::thread::sleep(Duration::from_millis(50));
+        }
+        bail!("{} still running after {timeout:?}", self.name)
+    }
 }
 
 impl Drop for ServiceProcess {

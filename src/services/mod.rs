@@ -13,6 +13,7 @@ pub mod mailbox;
 pub mod model_server;
 pub mod monitor;
 pub mod planner;
+pub mod record;
 pub mod replay_store;
 pub mod sim;
 pub mod walk;

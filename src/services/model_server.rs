@@ -280,15 +280,54 @@ fn update_message(
     })
 }
 
-pub fn run(config: ModelServerConfig, bus: BusConfig) -> Result<()> {
+/// Adds the transitions of MCAP recordings (`hobble record`) to the replay set, as if they had
+/// just arrived on the bus: training on yesterday's data. Returns (added, refused).
+fn import_recordings(store: &mut ReplayStore, files: &[PathBuf]) -> Result<(usize, usize)> {
+    let (mut total_added, mut total_refused) = (0, 0);
+    for file in files {
+        let (mut added, mut refused) = (0, 0);
+        let bytes = std::fs::read(file).with_context(|| format!("reading {}", file.display()))?;
+        let recording = crate::record::read_recording(&bytes)
+            .with_context(|| format!("{} is not a readable MCAP recording", file.display()))?;
+        if let Some(reason) = &recording.truncated {
+            tracing::warn!(file = %file.display(), reason, "the recording ends early: importing what it holds");
+        }
+        for message in recording
+            .messages
+            .iter()
+            .filter(|m| m.message_type == "hobble.v1.Transition")
+        {
+            let checked = decode::<proto::Transition>(&message.payload)
+                .and_then(|t| transition_of(&t).map(|c| (t, c)));
+            match checked {
+                Ok((transition, checked)) => {
+                    store.append(&transition, checked)?;
+                    added += 1;
+                }
+                Err(e) => {
+                    refused += 1;
+                    tracing::debug!(error = %e, key = %message.key, "recorded transition refused");
+                }
+            }
+        }
+        tracing::info!(file = %file.display(), added, refused, "recording imported");
+        total_added += added;
+        total_refused += refused;
+    }
+    Ok((total_added, total_refused))
+}
+
+/// Runs the model-server; `recordings` are MCAP files whose transitions join the replay set first.
+pub fn run(config: ModelServerConfig, bus: BusConfig, recordings: &[PathBuf]) -> Result<()> {
     config.validate()?;
     let (model, record) = initial_model(&config)?;
     let prior = load_prior(&config)?;
-    let (store, recovery) = ReplayStore::open(
+    let (mut store, recovery) = ReplayStore::open(
         &config.data_dir.join("replay"),
         config.segment_records,
         config.capacity,
     )?;
+    let (imported, import_refused) = import_recordings(&mut store, recordings)?;
     tracing::info!(
         segments = recovery.segments,
         transitions = recovery.records,
@@ -298,6 +337,8 @@ pub fn run(config: ModelServerConfig, bus: BusConfig) -> Result<()> {
         skipped_bytes = recovery.skipped_bytes,
         version = record.version,
         prior_transitions = prior.as_ref().map_or(0, ReplayBuffer::len),
+        imported,
+        import_refused,
         "replay set and model loaded"
     );
     runtime()?.block_on(serve(config, bus, model, record, store, prior))
