@@ -15,7 +15,8 @@ use crate::model::{
     StateLayout,
 };
 use crate::plan::{
-    EnsembleParticles, EpisodeModel, GrbalEpisode, RebalEpisode, RecurrentParticles, StaticModel,
+    DamageSource, EnsembleParticles, EpisodeModel, GrbalEpisode, RebalEpisode, RecurrentParticles,
+    StaticModel,
 };
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
@@ -23,6 +24,11 @@ use crate::plan::{
 pub enum Method {
     /// Probabilistic ensemble + damage vector + future-trajectory enhancement (the paper's method).
     Proposed,
+    /// The proposed model, trained the same way (collecting robots are told their damage), but
+    /// evaluated without the truth: the planner conditions the model on the damage estimator's
+    /// vector (`identify`, from the episode's transitions alone, starting healthy). With the
+    /// same seed it trains exactly `proposed`'s model, so the comparison isolates the estimate.
+    ProposedEstimated,
     /// Ablation: one-step loss (M = 1).
     NoFuture,
     /// Ablation: the model does not see the damage vector.
@@ -39,9 +45,10 @@ pub enum Method {
 }
 
 impl Method {
-    pub fn all() -> [Method; 6] {
+    pub fn all() -> [Method; 7] {
         [
             Method::Proposed,
+            Method::ProposedEstimated,
             Method::NoFuture,
             Method::NoDamageInfo,
             Method::VanillaDm,
@@ -53,6 +60,7 @@ impl Method {
     pub fn name(self) -> &'static str {
         match self {
             Method::Proposed => "proposed",
+            Method::ProposedEstimated => "proposed-estimated",
             Method::NoFuture => "no-future",
             Method::NoDamageInfo => "no-damage-info",
             Method::VanillaDm => "vanilla-dm",
@@ -66,7 +74,7 @@ impl Method {
     pub fn model_config(self, base: &ModelConfig) -> ModelConfig {
         let mut config = base.clone();
         match self {
-            Method::Proposed => {
+            Method::Proposed | Method::ProposedEstimated => {
                 config.kind = ModelKind::Pe;
                 config.use_damage = true;
             }
@@ -91,6 +99,15 @@ impl Method {
             }
         }
         config
+    }
+
+    /// Where the evaluation episodes' planner takes the damage vector from (collection always
+    /// uses the truth, as the paper's training robots are told their damage).
+    pub fn evaluation_damage_source(self) -> DamageSource {
+        match self {
+            Method::ProposedEstimated => DamageSource::Estimated,
+            _ => DamageSource::True,
+        }
     }
 
     /// A fresh learner for this method. `model` comes from [`Method::model_config`]; GrBAL and
@@ -119,11 +136,13 @@ impl Method {
                     model: RecurrentModel::new(config, layout)?,
                 })
             }
-            Method::Proposed | Method::NoFuture | Method::NoDamageInfo | Method::VanillaDm => {
-                Box::new(EnsembleLearner {
-                    model: DynamicsModel::new(model, layout)?,
-                })
-            }
+            Method::Proposed
+            | Method::ProposedEstimated
+            | Method::NoFuture
+            | Method::NoDamageInfo
+            | Method::VanillaDm => Box::new(EnsembleLearner {
+                model: DynamicsModel::new(model, layout)?,
+            }),
         })
     }
 }
@@ -165,6 +184,11 @@ pub trait Learner: Send {
     fn episode_model(&self) -> Box<dyn EpisodeModel>;
     fn save(&self, path: &Path) -> Result<(), ModelError>;
     fn load(&mut self, path: &Path) -> Result<(), ModelError>;
+    /// The probabilistic ensemble with the current weights, for the damage estimator (None for
+    /// models that are not one).
+    fn ensemble(&self) -> Option<Arc<FastEnsemble>> {
+        None
+    }
 }
 
 fn config_mismatch(path: &Path) -> ModelError {
@@ -194,6 +218,10 @@ impl Learner for EnsembleLearner {
         Box::new(StaticModel(Arc::new(EnsembleParticles::new(
             FastEnsemble::from_model(&self.model),
         ))))
+    }
+
+    fn ensemble(&self) -> Option<Arc<FastEnsemble>> {
+        Some(Arc::new(FastEnsemble::from_model(&self.model)))
     }
 
     fn save(&self, path: &Path) -> Result<(), ModelError> {

@@ -61,6 +61,28 @@ fn smoke_config_runs_train_experiment_and_report() {
             assert_eq!(rows.len(), 6, "{method} seed {seed}");
         }
     }
+    // proposed-estimated trains proposed's model (collection is told the truth) and differs only
+    // in planning its evaluation episodes with the estimate.
+    for seed in [0, 1, 2] {
+        let read =
+            |method| std::fs::read(run_dir(&exp, method, seed).join("model.safetensors")).unwrap();
+        let (proposed, estimated) = (read(Method::Proposed), read(Method::ProposedEstimated));
+        // The same tensors, bit for bit (the headers' key order may differ).
+        let tensors = |bytes| {
+            let file = safetensors::SafeTensors::deserialize(bytes).unwrap();
+            let mut named: Vec<(String, Vec<u8>)> = file
+                .tensors()
+                .into_iter()
+                .map(|(name, view)| (name, view.data().to_vec()))
+                .collect();
+            named.sort();
+            named
+        };
+        assert!(
+            tensors(&proposed) == tensors(&estimated),
+            "seed {seed}: the two methods trained different models"
+        );
+    }
     let report = crate::report::experiment::write_report(&exp).unwrap();
     for file in [
         "reward_curves_train.png",
@@ -69,13 +91,14 @@ fn smoke_config_runs_train_experiment_and_report() {
         "trajectories_vanilla-dm.png",
         "trajectories_grbal.png",
         "trajectories_rebal.png",
+        "trajectories_proposed-estimated.png",
     ] {
         let bytes = std::fs::read(exp.join(file)).unwrap();
         assert_eq!(&bytes[1..4], b"PNG", "{file}");
     }
     let summary = std::fs::read_to_string(exp.join("summary.md")).unwrap();
     assert!(summary.contains("unseen / training") && summary.contains("Welch"));
-    assert_eq!(report.t_tests.len(), 5, "proposed vs the five others");
+    assert_eq!(report.t_tests.len(), 6, "proposed vs the six others");
     assert!(report
         .t_tests
         .iter()
@@ -83,7 +106,7 @@ fn smoke_config_runs_train_experiment_and_report() {
     let curves = std::fs::read_to_string(exp.join("curves.csv")).unwrap();
     assert_eq!(
         curves.lines().count(),
-        1 + 6 * 2 * 2,
+        1 + 7 * 2 * 2,
         "header + methods x splits x iterations"
     );
     let _: serde_json::Value =

@@ -19,8 +19,9 @@ use super::config::{Exploration, ResolvedConfig};
 use super::store::{self, MetricRow, Progress, RunFiles};
 use crate::atomic_file;
 use crate::evaluate::run_episode;
+use crate::identify::IdentifyConfig;
 use crate::model::{ReplayBuffer, StateLayout};
-use crate::plan::MpcPolicy;
+use crate::plan::{DamageSource, MpcPolicy};
 use crate::sim::{
     rollout_observed, Damage, NoisyTrot, Policy, QuadrupedEnv, RandomPolicy, TrotGait,
 };
@@ -172,6 +173,13 @@ pub fn train(
                 planner.seed = mix(seed, 1_000_000 + iteration as u64, case as u64);
                 let mut mpc =
                     MpcPolicy::adaptive(planner, learner.episode_model(), &config.reward, dt)?;
+                let source = config.method.evaluation_damage_source();
+                if source == DamageSource::Estimated {
+                    let estimator = learner
+                        .ensemble()
+                        .map(|ensemble| (ensemble, IdentifyConfig::default()));
+                    mpc.set_damage_source(source, estimator)?;
+                }
                 let eval_seed = mix(seed, 2_000_000, case as u64);
                 // Measured as `hobble evaluate` measures: a fall resets the robot and the
                 // episode goes on.
