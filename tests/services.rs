@@ -21,10 +21,10 @@ const CHECKPOINT: &str = concat!(
 /// The sim's control rate.
 const RATE_HZ: f64 = 25.0;
 /// Healthy, then with a dead motor: seconds watched, and the distance along +x the robot must
-/// cover in them without a fall. Measured with the shipped model on the bus, 5 runs: healthy
-/// 15.7-16.5 m in 20 s (0.8 m/s; `hobble evaluate` in lockstep walks 1.17 m/s, results/walking),
-/// then with motor 4 (hl_hip) dead 5.6-6.9 m with no fall in four, -0.7 m (standing, no fall) in
-/// the fifth.
+/// cover in them without a fall. Measured with the shipped model on the bus, 6 runs: healthy
+/// 15.7-16.9 m in 20 s (0.8 m/s; `hobble evaluate` in lockstep walks 1.17 m/s, results/walking),
+/// then with motor 4 (hl_hip) dead 5.6-6.9 m with no fall in four, standing (-0.7 and 0.0 m, no
+/// fall) in two.
 const HEALTHY_S: u64 = 20;
 const MIN_HEALTHY_M: f64 = 13.0;
 const DAMAGED_S: u64 = 20;
@@ -198,8 +198,8 @@ fn end_to_end_states_flow_actions_answer_and_a_fault_is_survived() {
         // hl_hip, a training damage (configs/damage_sets.toml): the one dead motor the shipped
         // model walks with in `hobble evaluate` (26.8 m in 60 s, no fall, results/walking). The
         // distance is printed, not asserted: on the bus the robot walked 5.6-6.9 m in four runs
-        // and stood (-0.7 m) in a fifth, so a bound would fail one run in five; the issue's "set
-        // distance with a dead motor" is not met reliably yet. The heading turns more than in
+        // and stood (-0.7, 0.0 m) in two, so a bound would fail one run in three; the issue's
+        // "set distance with a dead motor" is not met reliably yet. The heading turns more than in
         // lockstep (26-55° in 20 s against 10°/min).
         assert!(
             damaged.falls <= 1,
