@@ -479,30 +479,7 @@ impl ParticleModel for DeclaredIntegrator {
         batch: &ParticleBatch<'_>,
         out: &mut ParticleStep<'_>,
     ) -> Result<(), ModelError> {
-        let ParticleBatch {
-            context: c,
-            states: s,
-            latent: l,
-            actions: a,
-            rows_per_member: rows,
-            noise_seed: seed,
-            ..
-        } = *batch;
-        let (n, nl) = (&mut *out.next, &mut *out.next_latent);
-        DoubleIntegrator { dt: 0.1 }.propagate(
-            &ParticleBatch {
-                context: c,
-                states: s,
-                latent: l,
-                actions: a,
-                rows_per_member: rows,
-                noise_seed: seed,
-            },
-            &mut ParticleStep {
-                next: &mut *n,
-                next_latent: &mut *nl,
-            },
-        )
+        DoubleIntegrator { dt: 0.1 }.propagate(batch, out)
     }
 }
 
@@ -639,36 +616,17 @@ impl ParticleModel for FallingWalker {
         batch: &ParticleBatch<'_>,
         out: &mut ParticleStep<'_>,
     ) -> Result<(), ModelError> {
-        let ParticleBatch {
-            context: c,
-            states: s,
-            latent: l,
-            actions: a,
-            rows_per_member: rows,
-            noise_seed: seed,
-            ..
-        } = *batch;
-        let (n, nl) = (&mut *out.next, &mut *out.next_latent);
         ToyWalker {
             members: 2,
             dt: 0.04,
             nan_above: None,
         }
-        .propagate(
-            &ParticleBatch {
-                context: c,
-                states: s,
-                latent: l,
-                actions: a,
-                rows_per_member: rows,
-                noise_seed: seed,
-            },
-            &mut ParticleStep {
-                next: &mut *n,
-                next_latent: &mut *nl,
-            },
-        )?;
-        for (next, action) in n.chunks_exact_mut(26).zip(a.chunks_exact(8)) {
+        .propagate(batch, out)?;
+        for (next, action) in out
+            .next
+            .chunks_exact_mut(26)
+            .zip(batch.actions.chunks_exact(8))
+        {
             if action[0] > self.fall_above {
                 next[2] = 0.05;
             }

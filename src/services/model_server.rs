@@ -25,7 +25,7 @@ use super::replay_store::{replay_buffers, ReplayStore};
 use super::{announce, runtime, shutdown_signal, spawn_worker, worker_result};
 use crate::atomic_file;
 use crate::bus::codec::{transition_of, CheckedTransition};
-use crate::bus::{decode, keys, proto, BusConfig, ServiceStats, Stamper};
+use crate::bus::{decode, keys, proto, BusConfig, BusError, ServiceStats, Stamper};
 use crate::evaluate::{walk_score, WalkJudgeConfig, WalkScore};
 use crate::experiment::store::load_replay;
 use crate::model::evaluate::{delta_scale, holdout_error, rollout_error};
@@ -280,6 +280,23 @@ fn update_message(
     })
 }
 
+/// A Transition from `key`, decoded and checked (sizes, finiteness, and the robot it names is the
+/// key's): what the bus subscriber and a recording's import both store.
+fn checked_transition(
+    key: &str,
+    payload: &[u8],
+) -> Result<(proto::Transition, CheckedTransition), BusError> {
+    let message = decode::<proto::Transition>(payload)?;
+    let checked = transition_of(&message)?;
+    if keys::robot_of(key) != Some(checked.robot.as_str()) {
+        return Err(BusError::WrongRobot {
+            got: checked.robot.clone(),
+            expected: keys::robot_of(key).unwrap_or("?").into(),
+        });
+    }
+    Ok((message, checked))
+}
+
 /// Adds the transitions of MCAP recordings (`hobble record`) to the replay set, as if they had
 /// just arrived on the bus: training on yesterday's data. Returns (added, refused).
 fn import_recordings(store: &mut ReplayStore, files: &[PathBuf]) -> Result<(usize, usize)> {
@@ -297,9 +314,7 @@ fn import_recordings(store: &mut ReplayStore, files: &[PathBuf]) -> Result<(usiz
             .iter()
             .filter(|m| m.message_type == "hobble.v1.Transition")
         {
-            let checked = decode::<proto::Transition>(&message.payload)
-                .and_then(|t| transition_of(&t).map(|c| (t, c)));
-            match checked {
+            match checked_transition(&message.key, &message.payload) {
                 Ok((transition, checked)) => {
                     store.append(&transition, checked)?;
                     added += 1;
@@ -389,18 +404,7 @@ async fn serve(
             .declare_subscriber(keys::ALL_TRANSITIONS)
             .callback(move |sample| {
                 let key = sample.key_expr().as_str();
-                let checked =
-                    decode::<proto::Transition>(&sample.payload().to_bytes()).and_then(|m| {
-                        let t = transition_of(&m)?;
-                        if keys::robot_of(key) != Some(t.robot.as_str()) {
-                            return Err(crate::bus::BusError::WrongRobot {
-                                got: t.robot.clone(),
-                                expected: keys::robot_of(key).unwrap_or("?").into(),
-                            });
-                        }
-                        Ok((m, t))
-                    });
-                match checked {
+                match checked_transition(key, &sample.payload().to_bytes()) {
                     Ok(received) => {
                         if let Err(TrySendError::Full(_)) = queue.try_send(received) {
                             server.stats.incr("transitions_dropped");

@@ -391,6 +391,12 @@ mod tests {
             .collect()
     }
 
+    fn append_all(store: &mut ReplayStore, messages: &[proto::Transition]) {
+        for m in messages {
+            store.append(m, transition_of(m).unwrap()).unwrap();
+        }
+    }
+
     #[test]
     fn a_restart_loses_nothing_and_a_torn_record_is_cut() {
         let dir = tempfile::tempdir().unwrap();
@@ -398,9 +404,7 @@ mod tests {
         {
             let (mut store, recovery) = ReplayStore::open(dir.path(), 10, 1000).unwrap();
             assert_eq!(recovery, Recovery::default());
-            for m in &messages {
-                store.append(m, transition_of(m).unwrap()).unwrap();
-            }
+            append_all(&mut store, &messages);
             assert_eq!(store.len(), 25);
         }
         let (store, recovery) = ReplayStore::open(dir.path(), 10, 1000).unwrap();
@@ -439,9 +443,7 @@ mod tests {
         let messages = transitions(10);
         {
             let (mut store, _) = ReplayStore::open(dir.path(), 100, 1000).unwrap();
-            for m in &messages {
-                store.append(m, transition_of(m).unwrap()).unwrap();
-            }
+            append_all(&mut store, &messages);
         }
         let path = dir.path().join(segment_name(0));
         let mut bytes = fs::read(&path).unwrap();
@@ -494,9 +496,7 @@ mod tests {
         {
             let (mut store, recovery) = ReplayStore::open(dir.path(), 100, 1000).unwrap();
             assert_eq!((recovery.segments, recovery.records), (1, 4));
-            for m in &messages[4..] {
-                store.append(m, transition_of(m).unwrap()).unwrap();
-            }
+            append_all(&mut store, &messages[4..]);
         }
         assert!(
             dir.path().join(segment_name(1)).exists(),
@@ -518,9 +518,7 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let messages = transitions(35);
         let (mut store, _) = ReplayStore::open(dir.path(), 10, 15).unwrap();
-        for m in &messages {
-            store.append(m, transition_of(m).unwrap()).unwrap();
-        }
+        append_all(&mut store, &messages);
         assert_eq!(store.len(), 15);
         let files = fs::read_dir(dir.path()).unwrap().count();
         assert_eq!(files, 2, "segments 2 and 3 hold the newest 15");
