@@ -15,7 +15,7 @@ use crate::identify::IdentifyConfig;
 use crate::model::{checkpoint, FastEnsemble};
 use crate::plan::{
     DamageSource, EnsembleParticles, EpisodeModel, MpcPolicy, Objective, PlannerConfig, RewardSpec,
-    StaticModel,
+    SimulatorEpisode, SimulatorModel, StaticModel,
 };
 use crate::sim::{
     Damage, DamageSets, EnvConfig, Observation, Policy, QuadrupedEnv, TrajectoryPoint, TrotGait,
@@ -32,6 +32,10 @@ pub enum ControllerKind {
     Gait,
     /// The zero action: hold the stand pose.
     Stand,
+    /// CEM model-predictive control with the simulator itself as the model (perfect dynamics,
+    /// `plan::simulator`): what the planner, reward and prior can do when the model is not the
+    /// limit. A probe, not a controller a robot could run.
+    Oracle,
 }
 
 impl ControllerKind {
@@ -40,6 +44,7 @@ impl ControllerKind {
             Self::Mpc => "mpc",
             Self::Gait => "gait",
             Self::Stand => "stand",
+            Self::Oracle => "oracle",
         }
     }
 }
@@ -613,6 +618,33 @@ impl Evaluation {
                         &mut break_motors,
                     )?
                 };
+                (metrics, path, policy.failed_plans)
+            }
+            ControllerKind::Oracle => {
+                let model = Arc::new(SimulatorModel::new(
+                    &self.spec.env,
+                    rayon::current_num_threads(),
+                )?);
+                let mut planner = self.planner.clone();
+                planner.seed = splitmix(episode_seed, 7);
+                let mut policy = MpcPolicy::adaptive(
+                    planner,
+                    Box::new(SimulatorEpisode::new(model.clone())),
+                    &self.spec.reward,
+                    dt,
+                )?;
+                let mut before_step = |step: u64, env: &mut QuadrupedEnv| {
+                    break_motors(step, env);
+                    model.observe_robot(env);
+                };
+                let (metrics, path) = run_episode_with(
+                    &mut env,
+                    &mut policy,
+                    self.spec.seconds,
+                    episode_seed,
+                    heading,
+                    &mut before_step,
+                )?;
                 (metrics, path, policy.failed_plans)
             }
             ControllerKind::Gait => {

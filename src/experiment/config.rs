@@ -39,6 +39,24 @@ pub struct RunConfig {
     /// goes; exploring robots keep showing the model the trot's neighbourhood under each damage,
     /// where the residual planner searches, at a fraction of a planned episode's cost.
     pub exploration_robots: usize,
+    /// Robots per iteration that collect with the simulator itself as the planner's model
+    /// (`plan::simulator`: perfect dynamics, a privileged teacher as in teacher-student
+    /// locomotion training), on the training set's damaged cases in turn. They show the model
+    /// the robot walking under a damage, which neither the planner's own episodes (falls,
+    /// standing) nor the exploration around the trot do. Training only: no evaluation and no
+    /// service plans with the simulator. About 6x slower than real time on 2 cores with the
+    /// `walking` preset.
+    pub teacher_robots: usize,
+    /// A replay snapshot (e.g. `assets/replay/walking-46k.safetensors`) whose transitions the
+    /// run starts with, before iteration 0's.
+    pub initial_replay: Option<PathBuf>,
+    /// A checkpoint of this run's model config to start from (fine-tuning); iteration 0's
+    /// planning robots then plan with it instead of exploring.
+    pub initial_checkpoint: Option<PathBuf>,
+    /// Fit on every transition and its left-right mirror image (`sim::mirror`). The training
+    /// set's motors mirror onto the unseen ones, so a model fitted this way has seen every single
+    /// motor damaged: label its results as such.
+    pub mirror_augmentation: bool,
 }
 
 /// Iteration 0's data collection.
@@ -65,6 +83,10 @@ impl Default for RunConfig {
             exploration: Exploration::Random,
             exploration_std: 0.3,
             exploration_robots: 0,
+            teacher_robots: 0,
+            initial_replay: None,
+            initial_checkpoint: None,
+            mirror_augmentation: false,
         }
     }
 }

@@ -172,6 +172,96 @@ fn resume_after_an_interruption_gives_the_uninterrupted_results() {
     );
 }
 
+/// A fine-tune starts from another run's transitions and weights, and its teacher robots (MPC on
+/// the simulator) add episodes of the training set's damaged cases.
+#[test]
+fn a_fine_tune_starts_from_a_run_and_adds_teacher_episodes() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut config = smoke();
+    config.run.iterations = 1;
+    let first = dir.path().join("first");
+    train(&config, &first, false, &mut |_| ControlFlow::Continue(())).unwrap();
+    let before = store::load_replay(&first.join("replay.safetensors"), usize::MAX).unwrap();
+
+    config.run.teacher_robots = 2;
+    config.run.path_length = 8;
+    config.run.initial_replay = Some(first.join("replay.safetensors"));
+    config.run.initial_checkpoint = Some(first.join("model.safetensors"));
+    let second = dir.path().join("second");
+    train(&config, &second, false, &mut |_| ControlFlow::Continue(())).unwrap();
+    let after = store::load_replay(&second.join("replay.safetensors"), usize::MAX).unwrap();
+    assert!(
+        after.len() > before.len(),
+        "{} vs {}",
+        after.len(),
+        before.len()
+    );
+    let teachers: Vec<_> = after
+        .segments()
+        .iter()
+        .filter(|s| s.episode >= 2_000_000)
+        .collect();
+    assert_eq!(teachers.len(), 2, "one segment per teacher robot");
+    for segment in teachers {
+        assert!(
+            segment.context.contains(&0.0),
+            "teachers collect under a damage: {:?}",
+            segment.context
+        );
+    }
+    // The run's first segments are the initial replay's, unchanged.
+    assert_eq!(after.segments()[0].states, before.segments()[0].states);
+
+    // A checkpoint of another model config is refused with its path named.
+    config.model.hidden = vec![8];
+    config.model.weight_decay = vec![1e-4, 1e-4];
+    config.run.initial_replay = None;
+    let error = train(&config, &dir.path().join("third"), false, &mut |_| {
+        ControlFlow::Continue(())
+    })
+    .unwrap_err();
+    assert!(
+        format!("{error:#}").contains("initial_checkpoint"),
+        "{error:#}"
+    );
+}
+
+#[test]
+fn mirror_augmentation_adds_each_segment_s_mirror_image() {
+    use crate::sim::mirror::{mirror_motor_values, mirror_state};
+    let mut replay = crate::model::ReplayBuffer::new(26, 8, 8);
+    let state = |k: f32| -> Vec<f32> { (0..26).map(|i| i as f32 * 0.1 + k).collect() };
+    let mut damage = vec![1.0f32; 8];
+    damage[1] = 0.0;
+    for t in 0..3 {
+        let action: Vec<f32> = (0..8).map(|m| (m + t) as f32 * 0.1).collect();
+        replay
+            .push(
+                7,
+                &state(t as f32),
+                &action,
+                &state(t as f32 + 1.0),
+                &damage,
+            )
+            .unwrap();
+    }
+    let out = trainer::with_mirror_images(&replay).unwrap();
+    assert_eq!(out.len(), 6);
+    let [original, image] = out.segments() else {
+        panic!("one segment and its image: {:?}", out.segments().len());
+    };
+    assert_eq!(original, &replay.segments()[0]);
+    assert_eq!(image.episode, 7 | (1 << 63));
+    // Motor 1 (fl_knee) dead becomes motor 3 (fr_knee) dead.
+    assert_eq!(image.context, mirror_motor_values(&damage));
+    assert_eq!(image.context[3], 0.0);
+    assert_eq!(&image.states[26..52], mirror_state(&state(1.0)).as_slice());
+    assert_eq!(
+        &image.actions[..8],
+        mirror_motor_values(&original.actions[..8]).as_slice()
+    );
+}
+
 fn copy_dir(from: &Path, to: &Path) {
     std::fs::create_dir_all(to).unwrap();
     for entry in std::fs::read_dir(from).unwrap() {

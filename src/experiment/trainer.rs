@@ -8,6 +8,7 @@
 
 use std::ops::ControlFlow;
 use std::path::Path;
+use std::sync::Arc;
 use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
@@ -21,7 +22,8 @@ use crate::atomic_file;
 use crate::evaluate::run_episode;
 use crate::identify::IdentifyConfig;
 use crate::model::{ReplayBuffer, StateLayout};
-use crate::plan::{DamageSource, MpcPolicy};
+use crate::plan::{DamageSource, MpcPolicy, SimulatorEpisode, SimulatorModel};
+use crate::sim::mirror::{mirror_motor_values, mirror_state};
 use crate::sim::{
     rollout_observed, Damage, NoisyTrot, Policy, QuadrupedEnv, RandomPolicy, TrotGait,
 };
@@ -100,7 +102,27 @@ pub fn train(
             "{} already holds a run; pass --resume to continue it or choose another folder",
             out.display()
         ),
-        _ => atomic_file::write(&files.config(), resolved_toml.as_bytes())?,
+        _ => {
+            atomic_file::write(&files.config(), resolved_toml.as_bytes())?;
+            if let Some(path) = &config.run.initial_replay {
+                let initial = store::load_replay(path, usize::MAX)
+                    .with_context(|| format!("loading `run.initial_replay` {}", path.display()))?;
+                if (initial.state_dim, initial.action_dim, initial.context_dim)
+                    != (layout.state_dim, layout.action_dim, layout.context_dim)
+                {
+                    bail!(
+                        "`run.initial_replay` {} holds transitions of another shape",
+                        path.display()
+                    );
+                }
+                replay = initial;
+            }
+            if let Some(path) = &config.run.initial_checkpoint {
+                learner.load(path).with_context(|| {
+                    format!("loading `run.initial_checkpoint` {}", path.display())
+                })?;
+            }
+        }
     }
 
     let mut env = QuadrupedEnv::new(config.env.clone())?;
@@ -122,7 +144,8 @@ pub fn train(
             let pick = mix(seed, episode, 1) as usize % config.damage.train.len();
             env.set_damage(config.damage.train[pick].clone());
             let episode_seed = mix(seed, episode, 2);
-            if iteration == 0 || robot >= config.run.robots {
+            let have_model = iteration > 0 || config.run.initial_checkpoint.is_some();
+            if !have_model || robot >= config.run.robots {
                 let mut explorer: Box<dyn Policy> = match config.run.exploration {
                     Exploration::Random => Box::new(RandomPolicy::new(episode_seed)),
                     Exploration::NoisyTrot => Box::new(NoisyTrot::new(
@@ -158,9 +181,51 @@ pub fn train(
                 )?;
             }
         }
+        let damaged: Vec<&Damage> = config
+            .damage
+            .train
+            .iter()
+            .filter(|d| !d.is_healthy())
+            .collect();
+        for teacher in 0..config.run.teacher_robots {
+            let episode = (2_000_000 + iteration * config.run.teacher_robots + teacher) as u64;
+            let Some(&damage) = damaged.get((episode as usize) % damaged.len().max(1)) else {
+                bail!("`run.teacher_robots` needs a damaged case in the training set");
+            };
+            env.set_damage(damage.clone());
+            let episode_seed = mix(seed, episode, 2);
+            let simulator = Arc::new(SimulatorModel::new(
+                &config.env,
+                rayon::current_num_threads(),
+            )?);
+            let mut planner = config.planner.clone();
+            planner.seed = mix(seed, episode, 3);
+            let mut mpc = MpcPolicy::adaptive(
+                planner,
+                Box::new(SimulatorEpisode::new(simulator.clone())),
+                &config.reward,
+                dt,
+            )?;
+            collect_teacher_episode(
+                &mut env,
+                &mut mpc,
+                &simulator,
+                config.run.path_length,
+                episode_seed,
+                &mut replay,
+                episode,
+            )?;
+        }
         // Retrain on everything.
+        let mirrored;
+        let fit_data = if config.run.mirror_augmentation {
+            mirrored = with_mirror_images(&replay)?;
+            &mirrored
+        } else {
+            &replay
+        };
         let fit = learner
-            .fit(&replay)
+            .fit(fit_data)
             .with_context(|| format!("retraining in iteration {iteration}"))?;
         // Evaluate.
         let last = iteration + 1 == config.run.iterations;
@@ -306,6 +371,70 @@ fn collect_episode(
         },
     )?;
     Ok(pushed?)
+}
+
+/// As [`collect_episode`], with MPC on the simulator: before each plan the simulator copies
+/// take the robot's physics state and condition.
+fn collect_teacher_episode(
+    env: &mut QuadrupedEnv,
+    mpc: &mut MpcPolicy,
+    simulator: &SimulatorModel,
+    steps: u64,
+    seed: u64,
+    replay: &mut ReplayBuffer,
+    episode: u64,
+) -> Result<()> {
+    let f32s = |v: &[f64]| v.iter().map(|&x| x as f32).collect::<Vec<f32>>();
+    let mut observation = env.reset(seed);
+    let start_x = observation.state[0];
+    mpc.reset(seed);
+    let mut fell = false;
+    for step in 0..steps {
+        simulator.observe_robot(env);
+        let action = mpc.act(&observation, step);
+        let result = env.step(&action)?;
+        replay.push(
+            episode,
+            &f32s(&observation.state),
+            &f32s(&action),
+            &f32s(&result.observation.state),
+            &f32s(&observation.damage),
+        )?;
+        observation = result.observation;
+        if result.done {
+            fell = true;
+            break;
+        }
+    }
+    tracing::info!(
+        damage = %env.damage(),
+        steps = env.steps(),
+        distance_x_m = format!("{:.2}", observation.state[0] - start_x),
+        fell,
+        "teacher episode collected"
+    );
+    Ok(())
+}
+
+/// Every segment of `replay`, then its mirror image (`sim::mirror`) under the episode id with the
+/// top bit set.
+pub(crate) fn with_mirror_images(replay: &ReplayBuffer) -> Result<ReplayBuffer> {
+    let (s, a) = (replay.state_dim, replay.action_dim);
+    let mut out = replay.clone();
+    for segment in replay.segments() {
+        let context = mirror_motor_values(&segment.context);
+        let states: Vec<Vec<f32>> = segment.states.chunks_exact(s).map(mirror_state).collect();
+        for (t, action) in segment.actions.chunks_exact(a).enumerate() {
+            out.push(
+                segment.episode | (1 << 63),
+                &states[t],
+                &mirror_motor_values(action),
+                &states[t + 1],
+                &context,
+            )?;
+        }
+    }
+    Ok(out)
 }
 
 /// A damage's evaluation-file name stem, as `train` writes it.

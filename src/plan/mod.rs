@@ -4,6 +4,7 @@
 //! - [`particles`]: the seam to the model ("advance a batch of particles one step");
 //! - [`adaptive`]: models that adapt along an episode (GrBAL, ReBAL) behind one trait;
 //! - [`reward`]: reward specs and their compiled, batched form;
+//! - [`simulator`]: the simulator itself as the model (perfect dynamics, a probe of the planner);
 //! - [`cem`]: the Cross-Entropy Method planner (TS-inf / TS1 particles, warm start);
 //! - [`mpc`]: the planner as a `sim::Policy`.
 
@@ -12,12 +13,14 @@ pub mod cem;
 pub mod mpc;
 pub mod particles;
 pub mod reward;
+pub mod simulator;
 
 pub use adaptive::{EpisodeModel, GrbalEpisode, RebalEpisode, RecurrentParticles, StaticModel};
 pub use cem::{ActionPrior, CemPlanner, Plan, PlanError, PlannerConfig, Propagation};
 pub use mpc::{DamageSource, MpcPolicy};
 pub use particles::{EnsembleParticles, ParticleBatch, ParticleModel, ParticleStep};
 pub use reward::{Objective, QuadrupedReward, Reward, RewardSpec};
+pub use simulator::{SimulatorEpisode, SimulatorModel};
 
 #[cfg(test)]
 mod tests;

@@ -348,6 +348,36 @@ impl QuadrupedEnv {
         (self.data.qpos().to_vec(), self.data.qvel().to_vec())
     }
 
+    /// Puts the robot in the physics state `(qpos, qvel)` (MuJoCo's full vectors, as
+    /// [`Self::physics_state`] gives them): the simulator as a planning model
+    /// (`plan::simulator`) rolls copies of the robot forward from the real one's state. The
+    /// damage is not touched; see [`Self::copy_condition_from`].
+    pub fn set_physics_state(&mut self, qpos: &[f64], qvel: &[f64]) -> Result<(), SimError> {
+        let (nq, nv) = (self.data.qpos().len(), self.data.qvel().len());
+        if qpos.len() != nq || qvel.len() != nv {
+            return Err(SimError::Config(format!(
+                "a physics state needs {nq} positions and {nv} velocities, got {} and {}",
+                qpos.len(),
+                qvel.len()
+            )));
+        }
+        self.data.qpos_mut().copy_from_slice(qpos);
+        self.data.qvel_mut().copy_from_slice(qvel);
+        Ok(())
+    }
+
+    /// Gives this robot `other`'s damage, with its locked joints held at the same angles.
+    pub fn copy_condition_from(&mut self, other: &QuadrupedEnv) {
+        self.damage = other.damage.clone();
+        for motor in 0..NUM_MOTORS {
+            let lock = self.motors[motor].lock_constraint;
+            let offset = other.data.model().eq_data()[lock][0];
+            // SAFETY: as in `apply_locks`: only a joint constraint's numeric offset changes.
+            unsafe { self.data.model_mut().eq_data_mut()[lock][0] = offset };
+            self.data.eq_active_mut()[lock] = other.data.eq_active()[lock];
+        }
+    }
+
     /// The current observation. Reads only MuJoCo's state (qpos, qvel), never derived quantities,
     /// so it is valid straight after `step()` without a `forward()`.
     pub fn observe(&self) -> Observation {

@@ -3,6 +3,7 @@
 
 pub mod damage;
 pub mod env;
+pub mod mirror;
 pub mod observation;
 pub mod policy;
 pub mod rollout;
