@@ -36,6 +36,10 @@ pub enum ControllerKind {
     /// `plan::simulator`): what the planner, reward and prior can do when the model is not the
     /// limit. A probe, not a controller a robot could run.
     Oracle,
+    /// `oracle` started each plan from what the paper's 26-value state holds: the torso's angular
+    /// velocity, which the state leaves out, taken as zero. A probe of what a learned model of
+    /// that state cannot know.
+    OracleObserved,
 }
 
 impl ControllerKind {
@@ -45,6 +49,7 @@ impl ControllerKind {
             Self::Gait => "gait",
             Self::Stand => "stand",
             Self::Oracle => "oracle",
+            Self::OracleObserved => "oracle-observed",
         }
     }
 }
@@ -620,11 +625,12 @@ impl Evaluation {
                 };
                 (metrics, path, policy.failed_plans)
             }
-            ControllerKind::Oracle => {
-                let model = Arc::new(SimulatorModel::new(
-                    &self.spec.env,
-                    rayon::current_num_threads(),
-                )?);
+            ControllerKind::Oracle | ControllerKind::OracleObserved => {
+                let mut model = SimulatorModel::new(&self.spec.env, rayon::current_num_threads())?;
+                if controller == ControllerKind::OracleObserved {
+                    model = model.hiding_angular_velocity();
+                }
+                let model = Arc::new(model);
                 let mut planner = self.planner.clone();
                 planner.seed = splitmix(episode_seed, 7);
                 let mut policy = MpcPolicy::adaptive(

@@ -111,6 +111,11 @@ pub struct PlannerConfig {
     /// (1 - gait_momentum) * this plan's`; it is what the robot executes. Averages the elites'
     /// sampling noise over ~1 / (1 - gait_momentum) plans.
     pub gait_momentum: f64,
+    /// A candidate's score is the mean return of its worst `score_quantile` share of particles
+    /// (a CVaR); 1 is the paper's Eq. 4, the mean over all particles. Below 1 the planner is
+    /// risk-averse: with 5 members and 0.2, a candidate on which one member predicts a fall
+    /// scores as that fall, so the search stays where the members agree the robot stands.
+    pub score_quantile: f64,
     pub seed: u64,
 }
 
@@ -139,6 +144,7 @@ impl PlannerConfig {
             residual_cost: 0.0,
             gait_std: 0.2,
             gait_momentum: 0.8,
+            score_quantile: 1.0,
             seed: 0,
         }
     }
@@ -256,6 +262,9 @@ impl PlannerConfig {
         }
         if !(self.residual_cost.is_finite() && self.residual_cost >= 0.0) {
             return Err("`residual_cost` must be finite and non-negative".into());
+        }
+        if !(self.score_quantile > 0.0 && self.score_quantile <= 1.0) {
+            return Err("`score_quantile` must be in (0, 1]".into());
         }
         if !(self.gait_std.is_finite() && self.gait_std > 0.0) {
             return Err("`gait_std` must be positive".into());
@@ -488,6 +497,9 @@ impl CemPlanner {
             seconds: 0.0,
             gait_modulation: Vec::new(),
         };
+        let worst_particles = ((cfg.score_quantile * p as f64).ceil() as usize).clamp(1, p);
+        let mut by_candidate = vec![0.0f32; if worst_particles < p { n * p } else { 0 }];
+        let mut filled = vec![0usize; if worst_particles < p { n } else { 0 }];
         let mut order: Vec<usize> = (0..n).collect();
         let mut permutation: Vec<usize> = (0..p).collect();
         // TS1: each candidate's permutation of its particle slots for the next step, back to back.
@@ -582,8 +594,30 @@ impl CemPlanner {
 
             // Score = mean over particles of the summed reward; non-finite scores never win.
             scores.iter_mut().for_each(|s| *s = 0.0);
-            for (r, total) in returns.iter().enumerate() {
-                scores[candidate_of[r]] += total / p as f32;
+            if worst_particles == p {
+                for (r, total) in returns.iter().enumerate() {
+                    scores[candidate_of[r]] += total / p as f32;
+                }
+            } else {
+                // CVaR: each candidate's p returns side by side, the worst ones averaged; a
+                // non-finite return makes the score non-finite (invalid), as in the mean.
+                filled.iter_mut().for_each(|f| *f = 0);
+                for (r, &total) in returns.iter().enumerate() {
+                    let c = candidate_of[r];
+                    by_candidate[c * p + filled[c]] = total;
+                    filled[c] += 1;
+                }
+                for (score, particle_returns) in
+                    scores.iter_mut().zip(by_candidate.chunks_exact_mut(p))
+                {
+                    *score = if particle_returns.iter().all(|v| v.is_finite()) {
+                        particle_returns.sort_unstable_by(f32::total_cmp);
+                        particle_returns[..worst_particles].iter().sum::<f32>()
+                            / worst_particles as f32
+                    } else {
+                        f32::NAN
+                    };
+                }
             }
             if cfg.residual_cost > 0.0 {
                 let weight = cfg.residual_cost as f32;

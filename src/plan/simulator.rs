@@ -24,6 +24,9 @@ pub struct SimulatorModel {
     /// The real robot's physics state at the last [`Self::observe_robot`], qpos then qvel.
     robot_state: Mutex<Vec<f32>>,
     physics_dim: usize,
+    /// Start the particles with the torso's angular velocity at zero: from what the paper's
+    /// 26-value state holds, which leaves it out.
+    hide_angular_velocity: bool,
 }
 
 impl SimulatorModel {
@@ -38,7 +41,15 @@ impl SimulatorModel {
             copies,
             robot_state: Mutex::new(vec![0.0; physics_dim]),
             physics_dim,
+            hide_angular_velocity: false,
         })
+    }
+
+    /// Particles start with the torso's angular velocity at zero (the rest of the physics state
+    /// as the robot's): a probe of what the 26-value state leaves out.
+    pub fn hiding_angular_velocity(mut self) -> Self {
+        self.hide_angular_velocity = true;
+        self
     }
 
     /// Reads the real robot before a plan: its physics state (the particles' start) and its
@@ -49,7 +60,10 @@ impl SimulatorModel {
                 .unwrap_or_else(PoisonError::into_inner)
                 .copy_condition_from(robot);
         }
-        let (qpos, qvel) = robot.physics_state();
+        let (qpos, mut qvel) = robot.physics_state();
+        if self.hide_angular_velocity {
+            qvel[3..6].iter_mut().for_each(|w| *w = 0.0);
+        }
         let mut state = self
             .robot_state
             .lock()

@@ -1000,3 +1000,75 @@ fn a_modulated_prior_learns_a_gait_offset_that_persists_across_plans() {
         )
     );
 }
+
+/// Two members that disagree about pushing hard: member 0 says an action above 0.5 triples the
+/// push, member 1 says it does nothing. State [x, v], one action.
+struct Disagreeing;
+
+impl ParticleModel for Disagreeing {
+    fn state_dim(&self) -> usize {
+        2
+    }
+    fn action_dim(&self) -> usize {
+        1
+    }
+    fn members(&self) -> usize {
+        2
+    }
+    fn stochastic(&self) -> bool {
+        false
+    }
+    fn propagate(
+        &self,
+        batch: &ParticleBatch<'_>,
+        out: &mut ParticleStep<'_>,
+    ) -> Result<(), ModelError> {
+        let dt = 0.1;
+        for (r, ((n, s), &a)) in out
+            .next
+            .chunks_exact_mut(2)
+            .zip(batch.states.chunks_exact(2))
+            .zip(batch.actions)
+            .enumerate()
+        {
+            let member = r / batch.rows_per_member;
+            let push = match (member, a > 0.5) {
+                (_, false) => a,
+                (0, true) => 3.0 * a,
+                (_, true) => 0.0,
+            };
+            n[1] = s[1] + dt * push;
+            n[0] = s[0] + dt * n[1];
+        }
+        Ok(())
+    }
+}
+
+#[test]
+fn a_score_quantile_below_one_plans_for_the_worst_members() {
+    let reward = Velocity { dt: 0.1 };
+    let first_action = |score_quantile: f64| {
+        let config = PlannerConfig {
+            score_quantile,
+            ..small(6, 4, 3)
+        };
+        CemPlanner::new(config, 1, 2)
+            .unwrap()
+            .plan(&Disagreeing, &reward, &[0.0, 0.0], &[])
+            .unwrap()
+            .action[0]
+    };
+    // The mean over members (the paper's score) follows the optimistic member ...
+    let mean = first_action(1.0);
+    assert!(mean > 0.7, "mean score: {mean}");
+    // ... the worst of the two (CVaR at 0.5) stays where both agree pushing helps.
+    let worst = first_action(0.5);
+    assert!((0.3..=0.55).contains(&worst), "worst-member score: {worst}");
+    assert!(PlannerConfig {
+        score_quantile: 0.0,
+        ..PlannerConfig::paper()
+    }
+    .validate(2)
+    .unwrap_err()
+    .contains("score_quantile"));
+}
