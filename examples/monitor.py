@@ -3,6 +3,10 @@
 
     pip install "eclipse-zenoh==1.10.*" protobuf grpcio-tools
     python3 examples/monitor.py [--connect tcp/127.0.0.1:7448] [--seconds 10]
+                                [--credentials deploy/credentials]
+
+With --credentials (the file deploy/setup writes; deploy/up's bus needs it) it authenticates as
+the read-only `monitor` user.
 
 Compiles proto/hobble/v1/*.proto with grpcio-tools' bundled protoc into a temporary folder, then
 prints every robot's position, speed and damage once a second, and any dropped-message counts the
@@ -10,6 +14,7 @@ services report. Nothing here is hobble-specific beyond the key expressions (ARC
 """
 import argparse
 import glob
+import json
 import os
 import sys
 import tempfile
@@ -35,6 +40,8 @@ def main():
     parser = argparse.ArgumentParser()
     parser.add_argument("--connect", action="append", default=None)
     parser.add_argument("--seconds", type=float, default=None)
+    parser.add_argument("--credentials", default=None,
+                        help="user:password file; authenticates as the read-only `monitor` user")
     args = parser.parse_args()
     robot_pb2, stats_pb2 = load_schema()
 
@@ -43,6 +50,13 @@ def main():
     config.insert_json5("scouting/multicast/enabled", "false")
     endpoints = args.connect or ["tcp/127.0.0.1:7447", "tcp/127.0.0.1:7448", "tcp/127.0.0.1:7449"]
     config.insert_json5("connect/endpoints", str(endpoints).replace("'", '"'))
+    if args.credentials:
+        with open(args.credentials) as f:
+            users = dict(line.strip().split(":", 1) for line in f if line.strip())
+        if "monitor" not in users:
+            sys.exit(f"{args.credentials} has no `monitor` user")
+        usrpwd = {"user": "monitor", "password": users["monitor"]}
+        config.insert_json5("transport/auth/usrpwd", json.dumps(usrpwd))
     robots, services = {}, {}
 
     def on_state(sample):

@@ -969,3 +969,154 @@ fn a_recording_of_the_bus_reads_back_in_rust_and_python_and_replays_whole() {
             .unwrap();
     });
 }
+
+/// The bus with credentials (deploy/'s default): nothing joins without them, the monitor user
+/// reads but breaks nothing, and only a planner's actions reach the sim.
+#[test]
+fn with_credentials_the_monitor_breaks_nothing_and_only_a_planner_drives_the_robot() {
+    use hobble::bus::access::Role;
+    use hobble::bus::codec::fault_command;
+    use hobble::bus::BusConfig;
+    use std::os::unix::fs::PermissionsExt;
+
+    let _serial = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
+    let dir = tempfile::tempdir().unwrap();
+    let credentials = dir.path().join("credentials");
+    let lines: String = Role::ALL
+        .iter()
+        .map(|r| format!("{}:test-{}\n", r.user(), r.user()))
+        .collect();
+    std::fs::write(&credentials, lines).unwrap();
+    std::fs::set_permissions(&credentials, std::fs::Permissions::from_mode(0o600)).unwrap();
+    let ports = Ports::free().unwrap();
+    // The sim alone: whatever drives it comes from the test.
+    let mut sim = spawn(
+        "sim",
+        &ports,
+        SIM,
+        dir.path(),
+        &[
+            "sim",
+            "--robot",
+            "r0",
+            "--credentials",
+            credentials.to_str().unwrap(),
+        ],
+    );
+    let as_role = |role: Role| BusConfig {
+        credentials: Some(credentials.clone()),
+        role: Some(role),
+        ..ports.client()
+    };
+    runtime().block_on(async {
+        let probe = Probe::open(&as_role(Role::Monitor)).await.unwrap();
+        probe
+            .wait_for("states", Duration::from_secs(30), &mut [&mut sim], |s| {
+                s.states.len() >= 25 && s.stats.contains_key("sim-r0")
+            })
+            .await
+            .unwrap();
+        let started = Instant::now();
+        let dead = FaultChange::Break {
+            motor: 0,
+            fault: MotorFault::Dead,
+        };
+
+        // No credentials: no connection, so no fault.
+        let error = client::inject_fault(&ports.client(), "r0", dead, Duration::from_secs(2))
+            .await
+            .unwrap_err();
+        assert!(
+            error.to_string().contains("no hobble service reachable"),
+            "{error}"
+        );
+        // The monitor user: its fault query never reaches the sim, nor does a put.
+        let error =
+            client::inject_fault(&as_role(Role::Monitor), "r0", dead, Duration::from_secs(3))
+                .await
+                .unwrap_err();
+        assert!(error.to_string().contains("no sim answered"), "{error}");
+        let monitor = as_role(Role::Monitor).open().await.unwrap();
+        let command = fault_command(Stamper::new("monitor").header(), "r0", dead);
+        for _ in 0..5 {
+            monitor
+                .put(keys::fault("r0"), command.encode_to_vec())
+                .await
+                .unwrap();
+        }
+
+        // Actions: an operator posing as a planner is dropped, a planner's arrive.
+        let action = |stamper: &mut Stamper| proto::Action {
+            header: Some(stamper.header()),
+            robot_id: "r0".into(),
+            state_sequence: 0,
+            commands: vec![0.0; 8],
+            model_version: 1,
+            plan_state_sequence: 0,
+        };
+        let received = |probe: &Probe| {
+            probe.seen().stats["sim-r0"]
+                .counters
+                .get("actions_received")
+                .copied()
+                .unwrap_or(0)
+        };
+        let foreign = as_role(Role::Operator).open().await.unwrap();
+        let mut stamper = Stamper::new("foreign");
+        for _ in 0..50 {
+            foreign
+                .put(keys::action("r0"), action(&mut stamper).encode_to_vec())
+                .await
+                .unwrap();
+            tokio::time::sleep(Duration::from_millis(10)).await;
+        }
+        tokio::time::sleep(Duration::from_secs(2)).await;
+        assert_eq!(
+            received(&probe),
+            0,
+            "the operator's actions reached the sim"
+        );
+        let planner = as_role(Role::Planner).open().await.unwrap();
+        let mut stamper = Stamper::new("planner");
+        for _ in 0..50 {
+            planner
+                .put(keys::action("r0"), action(&mut stamper).encode_to_vec())
+                .await
+                .unwrap();
+            tokio::time::sleep(Duration::from_millis(10)).await;
+        }
+        probe
+            .wait_for(
+                "the planner's actions counted",
+                Duration::from_secs(5),
+                &mut [&mut sim],
+                |s| {
+                    s.stats["sim-r0"]
+                        .counters
+                        .get("actions_received")
+                        .is_some_and(|&n| n > 0)
+                },
+            )
+            .await
+            .unwrap();
+
+        // The robot's damage never changed, and the operator's fault is answered.
+        {
+            let seen = probe.seen();
+            let states: Vec<_> = seen.states_since(started).collect();
+            assert!(states.len() > 50, "{} states", states.len());
+            assert!(
+                states.iter().all(|s| s.damage.iter().all(|&h| h == 1.0)),
+                "a refused fault changed the damage"
+            );
+            assert!(seen.damage.iter().all(|d| d.cause != "fault command"));
+        }
+        let reply =
+            client::inject_fault(&as_role(Role::Operator), "r0", dead, Duration::from_secs(5))
+                .await
+                .unwrap();
+        assert!(reply.accepted, "{}", reply.error);
+        assert_eq!(reply.damage[0], 0.0);
+        sim.check_running().unwrap();
+    });
+}

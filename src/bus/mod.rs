@@ -6,8 +6,10 @@
 //! - [`codec`]: decode + validate (schema version, dimensions, finiteness, motor indices) and the
 //!   conversions between messages and hobble's own types;
 //! - [`stats`]: counters, gauges and latency percentiles a service publishes as `ServiceStats`;
+//! - [`access`]: user/password authentication and the role ACL;
 //! - [`session`]: zenoh configuration (deploy/zenoh.json5 plus endpoint overrides) and peer checks.
 
+pub mod access;
 pub mod codec;
 pub mod keys;
 pub mod session;

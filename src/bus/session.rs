@@ -8,6 +8,8 @@ use std::time::{Duration, Instant};
 use anyhow::{anyhow, Context, Result};
 use serde::{Deserialize, Serialize};
 
+use super::access::{self, Role};
+
 /// deploy/zenoh.json5, compiled in: the default when no file is given.
 pub const DEFAULT_ZENOH_CONFIG: &str = include_str!("../../deploy/zenoh.json5");
 
@@ -22,6 +24,13 @@ pub struct BusConfig {
     /// Endpoints to connect to (replace the file's). This process's own listen endpoints are
     /// dropped from the list, so one list can serve every service.
     pub connect: Vec<String>,
+    /// The credentials file (`user:password` lines, mode 0600; `deploy/setup` writes
+    /// `deploy/credentials`): when set, the session authenticates as `role` and enforces the
+    /// role ACL (`bus::access`). Unset: no authentication, anyone who reaches the endpoint may do
+    /// anything (the default for tests and single-user experiments).
+    pub credentials: Option<PathBuf>,
+    /// The role this process authenticates as; each command sets its own (`--role` replaces it).
+    pub role: Option<Role>,
 }
 
 impl BusConfig {
@@ -64,6 +73,15 @@ impl BusConfig {
                     &serde_json::to_string(list).expect("strings serialise"),
                 )
                 .map_err(|e| anyhow!("zenoh config `{key}` = {list:?}: {e}"))?;
+        }
+        if let Some(path) = &self.credentials {
+            let role = self.role.ok_or_else(|| {
+                anyhow!(
+                    "credentials {} given but no role to authenticate as",
+                    path.display()
+                )
+            })?;
+            access::apply(&mut config, &access::load_credentials(path, role)?)?;
         }
         Ok(config)
     }

@@ -6,6 +6,7 @@ use std::time::Duration;
 
 use anyhow::{anyhow, bail, Result};
 
+use crate::bus::access::Role;
 use crate::bus::codec::FaultChange;
 use crate::bus::BusConfig;
 use crate::plan::reward::Objective;
@@ -30,12 +31,24 @@ pub struct BusArgs {
     /// Endpoint to connect to (repeatable).
     #[arg(long)]
     pub connect: Vec<String>,
+    /// Credentials file (`user:password` lines, mode 0600; `deploy/setup` writes
+    /// deploy/credentials): authenticate and enforce the role ACL (ARCHITECTURE.md, "Access").
+    #[arg(long)]
+    pub credentials: Option<PathBuf>,
+    /// The role to authenticate as (default: the command's own: sim, planner, model-server;
+    /// operator for fault and reward; monitor for monitor and record; sim for replay).
+    #[arg(long, value_enum)]
+    pub role: Option<Role>,
 }
 
 impl BusArgs {
-    fn load(&self) -> Result<(ServicesConfig, BusConfig)> {
+    fn load(&self, role: Role) -> Result<(ServicesConfig, BusConfig)> {
         let config = ServicesConfig::load(self.config.as_deref())?;
         let mut bus = config.bus.clone();
+        bus.role = Some(self.role.unwrap_or(role));
+        if self.credentials.is_some() {
+            bus.credentials = self.credentials.clone();
+        }
         if self.zenoh_config.is_some() {
             bus.zenoh_config = self.zenoh_config.clone();
         }
@@ -80,7 +93,7 @@ pub struct SimArgs {
 }
 
 pub fn run_sim(args: SimArgs) -> Result<()> {
-    let (config, bus) = args.bus.load()?;
+    let (config, bus) = args.bus.load(Role::Sim)?;
     let mut sim = config.sim;
     if let Some(robot) = args.robot {
         sim.robot = robot;
@@ -121,7 +134,7 @@ pub struct PlannerArgs {
 }
 
 pub fn run_planner(args: PlannerArgs) -> Result<()> {
-    let (config, bus) = args.bus.load()?;
+    let (config, bus) = args.bus.load(Role::Planner)?;
     let mut planner = config.planner;
     if let Some(robot) = args.robot {
         planner.robot = robot;
@@ -185,7 +198,7 @@ pub struct ModelServerArgs {
 }
 
 pub fn run_model_server(args: ModelServerArgs) -> Result<()> {
-    let (config, bus) = args.bus.load()?;
+    let (config, bus) = args.bus.load(Role::ModelServer)?;
     let mut server = config.model_server;
     if let Some(dir) = args.data_dir {
         server.data_dir = dir;
@@ -260,7 +273,7 @@ fn motor_of(text: &str) -> Result<usize> {
 }
 
 pub fn run_fault(args: FaultArgs) -> Result<()> {
-    let (_, bus) = args.bus.load()?;
+    let (_, bus) = args.bus.load(Role::Operator)?;
     let motor = args.motor.as_deref().map(motor_of).transpose()?;
     let change = if args.heal {
         FaultChange::Heal { motor }
@@ -333,7 +346,7 @@ pub struct RewardArgs {
 }
 
 pub fn run_reward(args: RewardArgs) -> Result<()> {
-    let (_, bus) = args.bus.load()?;
+    let (_, bus) = args.bus.load(Role::Operator)?;
     let objective = match (args.speed, args.heading) {
         (Some(speed), heading) => Objective::TargetSpeed {
             speed,
@@ -377,7 +390,7 @@ pub struct MonitorArgs {
 }
 
 pub fn run_monitor(args: MonitorArgs) -> Result<()> {
-    let (_, bus) = args.bus.load()?;
+    let (_, bus) = args.bus.load(Role::Monitor)?;
     let duration = args.for_s.map(Duration::from_secs_f64);
     services::runtime()?.block_on(monitor::run(
         &bus,
@@ -407,7 +420,7 @@ pub struct RecordArgs {
 }
 
 pub fn run_record(args: RecordArgs) -> Result<()> {
-    let (_, bus) = args.bus.load()?;
+    let (_, bus) = args.bus.load(Role::Monitor)?;
     let seconds = |name: &str, s: f64| {
         if s.is_finite() && s > 0.0 {
             Ok(Duration::from_secs_f64(s))
@@ -452,7 +465,7 @@ pub struct ReplayArgs {
 }
 
 pub fn run_replay(args: ReplayArgs) -> Result<()> {
-    let (_, bus) = args.bus.load()?;
+    let (_, bus) = args.bus.load(Role::Sim)?;
     let report = services::record::replay(
         &bus,
         services::record::ReplayOptions {

@@ -13,7 +13,15 @@ use crate::plan::RewardSpec;
 async fn connect(bus: &BusConfig, timeout: Duration) -> Result<zenoh::Session> {
     let session = bus.open().await?;
     if !wait_for_peers(&session, timeout).await {
-        bail!("no hobble service reachable on the bus within {timeout:?} (is `deploy/up` running? endpoints: {:?})", bus_endpoints(bus));
+        let hint = if bus.credentials.is_none() {
+            "; deploy/up's bus refuses sessions without `--credentials deploy/credentials`"
+        } else {
+            "; or the credentials are not the bus's"
+        };
+        bail!(
+            "no hobble service reachable on the bus within {timeout:?} (is `deploy/up` running? endpoints: {:?}{hint})",
+            bus_endpoints(bus)
+        );
     }
     Ok(session)
 }

@@ -48,9 +48,8 @@ impl Ports {
     /// For a tool or probe that only connects.
     pub fn client(&self) -> BusConfig {
         BusConfig {
-            zenoh_config: None,
-            listen: Vec::new(),
             connect: self.all(),
+            ..BusConfig::default()
         }
     }
 }
