@@ -1,7 +1,9 @@
 //! Algorithm 1 in process: each iteration, robots with damages drawn from the training set collect
-//! an episode (the exploration policy in iteration 0, the CEM planner after, and the exploration
-//! policy again for `exploration_robots` more), the model retrains on all data, and the planner
-//! with the current model is evaluated on training and unseen damages.
+//! an episode (the exploration policy in iteration 0, the CEM planner after, the exploration
+//! policy again for `exploration_robots` more, and MPC on the simulator for `teacher_robots`), the
+//! model retrains on all data (with their mirror images under `mirror_augmentation`), and the
+//! planner with the current model is evaluated on training and unseen damages. A run may start
+//! from another's transitions and weights (`initial_replay`, `initial_checkpoint`).
 //!
 //! Every random choice derives from (seed, iteration, robot or case), so an iteration does the same
 //! whether it follows its predecessor in the same process or in a resumed one.
