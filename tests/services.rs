@@ -1070,12 +1070,6 @@ fn with_credentials_the_monitor_breaks_nothing_and_only_a_planner_drives_the_rob
                 .unwrap();
             tokio::time::sleep(Duration::from_millis(10)).await;
         }
-        tokio::time::sleep(Duration::from_secs(2)).await;
-        assert_eq!(
-            received(&probe),
-            0,
-            "the operator's actions reached the sim"
-        );
         let planner = as_role(Role::Planner).open().await.unwrap();
         let mut stamper = Stamper::new("planner");
         for _ in 0..50 {
@@ -1088,17 +1082,24 @@ fn with_credentials_the_monitor_breaks_nothing_and_only_a_planner_drives_the_rob
         probe
             .wait_for(
                 "the planner's actions counted",
-                Duration::from_secs(5),
+                Duration::from_secs(10),
                 &mut [&mut sim],
                 |s| {
                     s.stats["sim-r0"]
                         .counters
                         .get("actions_received")
-                        .is_some_and(|&n| n > 0)
+                        .is_some_and(|&n| n >= 50)
                 },
             )
             .await
             .unwrap();
+        // Exactly the planner's 50: none of the operator's 50, sent before them, was counted.
+        tokio::time::sleep(Duration::from_millis(1500)).await;
+        assert_eq!(
+            received(&probe),
+            50,
+            "the operator's actions reached the sim"
+        );
 
         // The robot's damage never changed, and the operator's fault is answered.
         {
