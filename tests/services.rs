@@ -1061,23 +1061,16 @@ fn with_credentials_the_monitor_breaks_nothing_and_only_a_planner_drives_the_rob
                 .copied()
                 .unwrap_or(0)
         };
-        let foreign = as_role(Role::Operator).open().await.unwrap();
-        let mut stamper = Stamper::new("foreign");
-        for _ in 0..50 {
-            foreign
-                .put(keys::action("r0"), action(&mut stamper).encode_to_vec())
-                .await
-                .unwrap();
-            tokio::time::sleep(Duration::from_millis(10)).await;
-        }
-        let planner = as_role(Role::Planner).open().await.unwrap();
-        let mut stamper = Stamper::new("planner");
-        for _ in 0..50 {
-            planner
-                .put(keys::action("r0"), action(&mut stamper).encode_to_vec())
-                .await
-                .unwrap();
-            tokio::time::sleep(Duration::from_millis(10)).await;
+        for role in [Role::Operator, Role::Planner] {
+            let session = as_role(role).open().await.unwrap();
+            let mut stamper = Stamper::new(role.user());
+            for _ in 0..50 {
+                session
+                    .put(keys::action("r0"), action(&mut stamper).encode_to_vec())
+                    .await
+                    .unwrap();
+                tokio::time::sleep(Duration::from_millis(10)).await;
+            }
         }
         probe
             .wait_for(

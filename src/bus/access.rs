@@ -86,7 +86,8 @@ pub fn load_credentials(path: &Path, role: Role) -> Result<Credentials> {
         .with_context(|| format!("reading the credentials file {}", path.display()))?;
     let mut password = None;
     for (number, line) in text.lines().enumerate() {
-        if line.trim().is_empty() {
+        let line = line.trim_end();
+        if line.is_empty() {
             continue;
         }
         let Some((user, secret)) = line.split_once(':') else {

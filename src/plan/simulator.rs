@@ -291,6 +291,23 @@ mod tests {
         }
         // The locked hind knee stayed where it was locked; the copy held it there too.
         assert!((states[10 + 5] as f64 - robot.observe().state[10 + 5]).abs() < 1e-3);
+
+        // The `oracle-observed` probe's copy starts with the torso's angular velocity at zero
+        // (qvel[3..6], after the 15 positions), the rest as the robot's.
+        let observed = SimulatorModel::new(&config, 1)
+            .unwrap()
+            .hiding_angular_velocity();
+        observed.observe_robot(&robot);
+        let (full, hidden) = (model_state_of(&robot), observed.robot_state());
+        assert!(full[15 + 3..15 + 6].iter().any(|w| w.abs() > 1e-4));
+        assert_eq!(&hidden[15 + 3..15 + 6], &[0.0; 3]);
+        assert_eq!(&hidden[..15 + 3], &full[..15 + 3]);
+        assert_eq!(&hidden[15 + 6..], &full[15 + 6..]);
+    }
+
+    fn model_state_of(robot: &QuadrupedEnv) -> Vec<f32> {
+        let (qpos, qvel) = robot.physics_state();
+        qpos.iter().chain(&qvel).map(|&v| v as f32).collect()
     }
 
     #[test]
@@ -300,42 +317,28 @@ mod tests {
         let states = vec![0.0; STATE_DIM];
         let latent = model.robot_state();
         let mut actions = vec![0.0; NUM_MOTORS];
-        let (mut next, mut next_latent) = (vec![0.0; STATE_DIM], vec![0.0; l]);
+        let (mut next, mut next_latent) = (vec![0.0f32; STATE_DIM], vec![0.0f32; l]);
         let short = vec![0.0; l - 1];
-        let error = model
-            .propagate(
+        let mut step = |latent: &[f32], actions: &[f32], next: &mut [f32]| {
+            model.propagate(
                 &ParticleBatch {
                     context: &[],
                     states: &states,
-                    latent: &short,
-                    actions: &actions,
+                    latent,
+                    actions,
                     rows_per_member: 1,
                     noise_seed: None,
                 },
                 &mut ParticleStep {
-                    next: &mut next,
+                    next,
                     next_latent: &mut next_latent,
                 },
             )
-            .unwrap_err();
+        };
+        let error = step(&short, &actions, &mut next).unwrap_err();
         assert!(error.to_string().contains("recurrent state"), "{error}");
         actions[3] = f32::NAN;
-        model
-            .propagate(
-                &ParticleBatch {
-                    context: &[],
-                    states: &states,
-                    latent: &latent,
-                    actions: &actions,
-                    rows_per_member: 1,
-                    noise_seed: None,
-                },
-                &mut ParticleStep {
-                    next: &mut next,
-                    next_latent: &mut next_latent,
-                },
-            )
-            .unwrap();
+        step(&latent, &actions, &mut next).unwrap();
         assert!(next.iter().all(|v| v.is_nan()));
     }
 }
