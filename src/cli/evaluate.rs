@@ -55,6 +55,10 @@ pub struct EvaluateArgs {
     /// Start healthy and break the case's motors at a random time in A..B s: `--fault-after 3,8`.
     #[arg(long, value_name = "A,B")]
     pub fault_after: Option<String>,
+    /// Also write physics.csv: MuJoCo's full qpos and qvel at every control step of every
+    /// episode (for rendering or an exact replay).
+    #[arg(long)]
+    pub full_state: bool,
     /// Output folder: episodes.csv, summary.json, paths.png.
     #[arg(long)]
     pub out: PathBuf,
@@ -136,6 +140,9 @@ pub fn spec_of(args: &EvaluateArgs) -> Result<EvaluateSpec> {
     }
     if let Some(seconds) = args.seconds {
         spec.seconds = seconds;
+    }
+    if args.full_state {
+        spec.full_state = true;
     }
     if args.no_gait {
         spec.with_gait = false;

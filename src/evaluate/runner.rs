@@ -94,6 +94,10 @@ pub struct EvaluateSpec {
     /// `[a, b]`: the robot starts healthy and the case's damage begins at a time drawn uniformly
     /// in [a, b] s per episode (from its seed); unset: damaged from the first step.
     pub fault_after_s: Option<[f64; 2]>,
+    /// Also keep MuJoCo's full qpos and qvel at every control step of every episode
+    /// (`physics.csv`): what a renderer or an exact replay needs, which paths.csv's torso
+    /// positions are not.
+    pub full_state: bool,
 }
 
 impl Default for EvaluateSpec {
@@ -116,6 +120,7 @@ impl Default for EvaluateSpec {
             damage_source: DamageSource::True,
             identify: IdentifyConfig::default(),
             fault_after_s: None,
+            full_state: false,
         }
     }
 }
@@ -308,6 +313,18 @@ pub struct EpisodeRecord {
     /// The torso's path until the first fall, one point per control step.
     #[serde(skip)]
     pub path: Vec<TrajectoryPoint>,
+    /// `full_state`: the physics state before every control step and after the last.
+    #[serde(skip)]
+    pub physics: Vec<PhysicsPoint>,
+}
+
+/// MuJoCo's full state at one time of an episode (free joint first, then the hinges in motor
+/// order), as `QuadrupedEnv::physics_state` gives it.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PhysicsPoint {
+    pub t: f64,
+    pub qpos: Vec<f64>,
+    pub qvel: Vec<f64>,
 }
 
 /// The damage estimator over one episode. Times count from the fault (`fault_after_s`; else
@@ -575,9 +592,20 @@ impl Evaluation {
             env.set_damage(damage.clone());
         }
         let fault = damage.clone();
-        let mut break_motors = move |step: u64, env: &mut QuadrupedEnv| {
+        let mut physics = Vec::new();
+        let full_state = self.spec.full_state;
+        // Before each control step: break the motors at the fault step, keep the physics state.
+        let mut break_motors = |step: u64, env: &mut QuadrupedEnv| {
             if Some(step) == fault_step {
                 env.set_damage(fault.clone());
+            }
+            if full_state {
+                let (qpos, qvel) = env.physics_state();
+                physics.push(PhysicsPoint {
+                    t: (step - 1) as f64 * dt,
+                    qpos,
+                    qvel,
+                });
             }
         };
         let mut identification = None;
@@ -679,7 +707,17 @@ impl Evaluation {
                 (metrics, path, 0)
             }
         };
+        if full_state {
+            let (qpos, qvel) = env.physics_state();
+            let steps = (self.spec.seconds / dt).round();
+            physics.push(PhysicsPoint {
+                t: steps * dt,
+                qpos,
+                qvel,
+            });
+        }
         Ok(EpisodeRecord {
+            physics,
             controller: controller.name().into(),
             damage: damage.to_string(),
             split: split.clone(),
@@ -705,5 +743,64 @@ impl Evaluation {
             }
         }
         Ok(records)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// `full_state` keeps the physics before every control step and after the last: the torso's
+    /// position in it is the path's, and a fresh robot put in a kept state and stepped with the
+    /// trot's action lands on the next kept state.
+    #[test]
+    fn full_state_keeps_every_step_s_physics() {
+        let spec = EvaluateSpec {
+            controller: ControllerKind::Gait,
+            damage: vec![Damage::dead(&[2]).unwrap()],
+            seeds: vec![0],
+            seconds: 1.0,
+            with_gait: false,
+            full_state: true,
+            ..EvaluateSpec::default()
+        };
+        let evaluation = Evaluation::new(spec).unwrap();
+        let record = evaluation.episode(ControllerKind::Gait, 0, 0).unwrap();
+        assert_eq!(record.physics.len(), 26, "25 control steps and the end");
+        assert_eq!(record.metrics.falls, 0);
+        for (point, physics) in record.path.iter().zip(&record.physics) {
+            assert!((point.t - physics.t).abs() < 1e-9);
+            assert_eq!(point.x, physics.qpos[0]);
+            assert_eq!(point.y, physics.qpos[1]);
+        }
+        let mut env = QuadrupedEnv::new(EnvConfig::default()).unwrap();
+        env.set_damage(Damage::dead(&[2]).unwrap());
+        let k = 10;
+        let (before, after) = (&record.physics[k], &record.physics[k + 1]);
+        env.set_physics_state(&before.qpos, &before.qvel).unwrap();
+        let gait = TrotGait {
+            control_period: env.control_period(),
+            ..TrotGait::default()
+        };
+        env.step(&gait.action_at(k as u64)).unwrap();
+        let (qpos, _) = env.physics_state();
+        for (a, b) in qpos.iter().zip(&after.qpos) {
+            assert!((a - b).abs() < 1e-9, "{a} vs {b}");
+        }
+
+        let dir = tempfile::tempdir().unwrap();
+        let summary = crate::evaluate::EvaluationSummary {
+            model: None,
+            cases: crate::evaluate::summarise(std::slice::from_ref(&record)),
+            spec: evaluation.spec.clone(),
+            episodes: vec![record],
+        };
+        crate::evaluate::summary::write(dir.path(), &summary).unwrap();
+        let text = std::fs::read_to_string(dir.path().join("physics.csv")).unwrap();
+        let mut lines = text.lines();
+        let header: Vec<&str> = lines.next().unwrap().split(',').collect();
+        assert_eq!(header.len(), 4 + 15 + 14);
+        assert_eq!(header[4], "qpos0");
+        assert_eq!(lines.count(), 26);
     }
 }

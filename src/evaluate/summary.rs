@@ -135,6 +135,9 @@ pub fn table(cases: &[CaseSummary]) -> String {
 pub fn write(dir: &Path, summary: &EvaluationSummary) -> Result<()> {
     std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     write_paths(&dir.join("paths.csv"), summary)?;
+    if summary.episodes.iter().any(|e| !e.physics.is_empty()) {
+        write_physics(&dir.join("physics.csv"), summary)?;
+    }
     let mut csv = csv::Writer::from_writer(Vec::new());
     for record in &summary.episodes {
         let m = &record.metrics;
@@ -226,6 +229,34 @@ struct PathRow {
     x: f64,
     y: f64,
     z: f64,
+}
+
+/// `full_state`: every episode's physics state at every control step, one row each:
+/// controller, damage, seed, t, then `qpos0..` and `qvel0..` (MuJoCo's order).
+fn write_physics(path: &Path, summary: &EvaluationSummary) -> Result<()> {
+    let mut csv = csv::Writer::from_writer(Vec::new());
+    let Some(first) = summary.episodes.iter().find_map(|e| e.physics.first()) else {
+        return Ok(());
+    };
+    let mut header: Vec<String> = ["controller", "damage", "seed", "t"]
+        .map(String::from)
+        .to_vec();
+    header.extend((0..first.qpos.len()).map(|i| format!("qpos{i}")));
+    header.extend((0..first.qvel.len()).map(|i| format!("qvel{i}")));
+    csv.write_record(&header)?;
+    for record in &summary.episodes {
+        for p in &record.physics {
+            let mut row = vec![
+                record.controller.clone(),
+                record.damage.clone(),
+                record.seed.to_string(),
+                p.t.to_string(),
+            ];
+            row.extend(p.qpos.iter().chain(&p.qvel).map(|v| v.to_string()));
+            csv.write_record(&row)?;
+        }
+    }
+    atomic_file::write(path, &csv.into_inner()?)
 }
 
 /// The first seed's paths until the first fall, every 5th control step (0.2 s), for paths.png.
