@@ -16,7 +16,13 @@ import sys
 out, inputs = sys.argv[1], sys.argv[2:]
 summaries = [json.load(open(os.path.join(d, "summary.json"))) for d in inputs]
 merged = summaries[0]
-specs = [{k: v for k, v in s["spec"].items() if k != "seeds"} for s in summaries]
+# A key newer than some input's binary is absent there; it counts as equal when the newer spec
+# holds it off (false, empty or unset), as every new spec key defaults to.
+keys = set().union(*(s["spec"] for s in summaries)) - {"seeds"}
+optional = {k for k in keys if any(k not in s["spec"] for s in summaries)}
+if any(s["spec"].get(k) not in (None, False, [], {}) for s in summaries for k in optional):
+    sys.exit("merge_evaluations: a spec key missing from some input is set in another")
+specs = [{k: v for k, v in s["spec"].items() if k in keys - optional} for s in summaries]
 if any(spec != specs[0] for spec in specs) or any(s["model"] != merged["model"] for s in summaries):
     sys.exit("merge_evaluations: the inputs differ in more than their seeds")
 order = {}
