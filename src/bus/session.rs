@@ -30,6 +30,8 @@ pub struct BusConfig {
     /// anything (the default for tests and single-user experiments).
     pub credentials: Option<PathBuf>,
     /// The role this process authenticates as; each command sets its own (`--role` replaces it).
+    /// Not a file key: one services file serves every role.
+    #[serde(skip)]
     pub role: Option<Role>,
 }
 
