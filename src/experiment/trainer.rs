@@ -23,11 +23,12 @@ use super::store::{self, MetricRow, Progress, RunFiles};
 use crate::atomic_file;
 use crate::evaluate::run_episode;
 use crate::identify::IdentifyConfig;
-use crate::model::{ReplayBuffer, StateLayout};
+use crate::model::{ReplayBuffer, ReplayError, StateLayout};
 use crate::plan::{DamageSource, MpcPolicy, SimulatorEpisode, SimulatorModel};
 use crate::sim::mirror::{mirror_motor_values, mirror_state};
 use crate::sim::{
-    rollout_observed, Damage, NoisyTrot, Policy, QuadrupedEnv, RandomPolicy, TrotGait,
+    rollout_observed, Damage, NoisyTrot, Observation, Policy, QuadrupedEnv, RandomPolicy,
+    StepResult, TrotGait,
 };
 
 /// Reported after each finished iteration.
@@ -353,7 +354,6 @@ fn collect_episode(
     replay: &mut ReplayBuffer,
     episode: u64,
 ) -> Result<()> {
-    let f32s = |v: &[f64]| v.iter().map(|&x| x as f32).collect::<Vec<f32>>();
     let mut pushed = Ok(());
     rollout_observed(
         env,
@@ -362,17 +362,29 @@ fn collect_episode(
         seed,
         &mut |observation, action, result| {
             if pushed.is_ok() {
-                pushed = replay.push(
-                    episode,
-                    &f32s(&observation.state),
-                    &f32s(action),
-                    &f32s(&result.observation.state),
-                    &f32s(&observation.damage),
-                );
+                pushed = push_transition(replay, episode, observation, action, result);
             }
         },
     )?;
     Ok(pushed?)
+}
+
+/// One control step of a collecting robot into `replay`, as the model trains on it (f32).
+fn push_transition(
+    replay: &mut ReplayBuffer,
+    episode: u64,
+    observation: &Observation,
+    action: &[f64],
+    result: &StepResult,
+) -> Result<(), ReplayError> {
+    let f32s = |v: &[f64]| v.iter().map(|&x| x as f32).collect::<Vec<f32>>();
+    replay.push(
+        episode,
+        &f32s(&observation.state),
+        &f32s(action),
+        &f32s(&result.observation.state),
+        &f32s(&observation.damage),
+    )
 }
 
 /// As [`collect_episode`], with MPC on the simulator: before each plan the simulator copies
@@ -386,7 +398,6 @@ fn collect_teacher_episode(
     replay: &mut ReplayBuffer,
     episode: u64,
 ) -> Result<()> {
-    let f32s = |v: &[f64]| v.iter().map(|&x| x as f32).collect::<Vec<f32>>();
     let mut observation = env.reset(seed);
     let start_x = observation.state[0];
     mpc.reset(seed);
@@ -395,13 +406,7 @@ fn collect_teacher_episode(
         simulator.observe_robot(env);
         let action = mpc.act(&observation, step);
         let result = env.step(&action)?;
-        replay.push(
-            episode,
-            &f32s(&observation.state),
-            &f32s(&action),
-            &f32s(&result.observation.state),
-            &f32s(&observation.damage),
-        )?;
+        push_transition(replay, episode, &observation, &action, &result)?;
         observation = result.observation;
         if result.done {
             fell = true;
