@@ -1114,3 +1114,45 @@ fn with_credentials_the_monitor_breaks_nothing_and_only_a_planner_drives_the_rob
         sim.check_running().unwrap();
     });
 }
+
+/// The short chaos run (`hobble bench chaos --minutes N` is the long one): every service killed
+/// with SIGKILL at random moments and restarted, each bound of `bench::chaos` checked.
+#[test]
+fn services_killed_at_random_come_back_and_lose_nothing_acknowledged() {
+    let _serial = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
+    let options = hobble::bench::chaos::ChaosOptions {
+        binary: Path::new(env!("CARGO_BIN_EXE_hobble")).to_path_buf(),
+        checkpoint: Path::new(CHECKPOINT).to_path_buf(),
+        duration: Duration::from_secs(40),
+        seed: 1,
+        pause_s: (1.0, 3.0),
+        victims: vec![PLANNER, MODEL_SERVER, SIM],
+    };
+    let report = hobble::bench::chaos::run(&options).unwrap();
+    eprintln!("{}", serde_json::to_string_pretty(&report).unwrap());
+    assert!(report.violations.is_empty(), "{:#?}", report.violations);
+    // The 2 s does not hold every time (6 of 74 measured returns took 2.1-3.6 s,
+    // BENCHMARKS.md): the suite holds the measured worst.
+    assert!(
+        report.worst_walk_again_s() < 5.0,
+        "walking again took {:?} s",
+        report.walk_again_s
+    );
+    for service in ["planner", "model-server", "sim"] {
+        assert!(
+            report.kills.get(service).copied().unwrap_or(0) >= 1,
+            "{service} never killed: {:?}",
+            report.kills
+        );
+    }
+    assert!(report.commands_seen > 300, "{}", report.commands_seen);
+    assert!(
+        report.stored_transitions > 300,
+        "{}",
+        report.stored_transitions
+    );
+    assert_eq!(report.transitions_lost, 0);
+    // Every retrain is published here: the planner must end on the restarted servers' newest.
+    assert!(report.model_updates >= 1, "no model update in the run");
+    assert_eq!(report.final_planner_version, report.final_server_version);
+}

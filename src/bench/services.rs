@@ -51,13 +51,21 @@ pub struct ServicesBenchReport {
     pub retrain_s: f64,
 }
 
-fn quantile(samples: &[f64], q: f64) -> f64 {
+/// |interval - period| between consecutive arrivals, ms.
+pub(crate) fn interval_jitter_ms(arrivals: &[Instant], period_ms: f64) -> Vec<f64> {
+    arrivals
+        .windows(2)
+        .map(|w| (w[1].duration_since(w[0]).as_secs_f64() * 1e3 - period_ms).abs())
+        .collect()
+}
+
+pub(crate) fn quantile(samples: &[f64], q: f64) -> f64 {
     let mut p = Percentiles::new(samples.len().max(1));
     samples.iter().for_each(|&v| p.push(v));
     p.quantile(q).unwrap_or(f64::NAN)
 }
 
-fn gauge(stats: Option<&proto::ServiceStats>, name: &str) -> f64 {
+pub(crate) fn gauge(stats: Option<&proto::ServiceStats>, name: &str) -> f64 {
     stats
         .and_then(|s| s.gauges.get(name))
         .copied()
@@ -136,10 +144,8 @@ pub fn run(
             }
         }
         let period_ms = 40.0;
-        let jitter: Vec<f64> = actions
-            .windows(2)
-            .map(|w| (w[1].0.duration_since(w[0].0).as_secs_f64() * 1e3 - period_ms).abs())
-            .collect();
+        let arrivals: Vec<Instant> = actions.iter().map(|(t, _)| *t).collect();
+        let jitter = interval_jitter_ms(&arrivals, period_ms);
         let planner_stats = seen.stats.get("planner-r0");
         let counter = |name: &str| {
             planner_stats

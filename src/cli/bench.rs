@@ -1,4 +1,4 @@
-use anyhow::Result;
+use anyhow::{Context, Result};
 
 #[derive(Debug, clap::Args)]
 pub struct BenchArgs {
@@ -89,6 +89,41 @@ pub enum BenchTarget {
         #[arg(long, default_value = "assets/models/quadruped-pe.safetensors")]
         checkpoint: std::path::PathBuf,
     },
+    /// N lockstep sims on scripted actions feed one model-server while a robot runs in real
+    /// time with its planner: ingestion rate and latency, transitions lost, the real-time
+    /// robot's action rate and jitter, memory at the start and end (a soak with --minutes 30).
+    Load {
+        /// Print one JSON object instead of a table.
+        #[arg(long)]
+        json: bool,
+        #[arg(long, default_value_t = 8)]
+        sims: usize,
+        #[arg(long, default_value_t = 2.0)]
+        minutes: f64,
+        #[arg(long, default_value = "assets/models/quadruped-pe.safetensors")]
+        checkpoint: std::path::PathBuf,
+    },
+    /// The three services killed with SIGKILL at random moments and restarted, for N minutes:
+    /// watchdog delay, recovery times, transitions lost, bad commands applied.
+    Chaos {
+        /// Print one JSON object instead of a table.
+        #[arg(long)]
+        json: bool,
+        #[arg(long, default_value_t = 5.0)]
+        minutes: f64,
+        /// Seeds which service dies when.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// The services to kill, in turn.
+        #[arg(
+            long,
+            value_delimiter = ',',
+            default_value = "planner,model-server,sim"
+        )]
+        services: Vec<String>,
+        #[arg(long, default_value = "assets/models/quadruped-pe.safetensors")]
+        checkpoint: std::path::PathBuf,
+    },
 }
 
 pub fn run(args: BenchArgs) -> Result<()> {
@@ -116,6 +151,66 @@ pub fn run(args: BenchArgs) -> Result<()> {
             }
             if report.panics() > 0 {
                 anyhow::bail!("{} inputs made a handler panic", report.panics());
+            }
+            Ok(())
+        }
+        BenchTarget::Load {
+            json,
+            sims,
+            minutes,
+            checkpoint,
+        } => {
+            let options = crate::bench::load::LoadOptions {
+                binary: std::env::current_exe()?,
+                checkpoint,
+                sims,
+                duration: std::time::Duration::from_secs_f64(minutes * 60.0),
+                warm_up: std::time::Duration::from_secs(60),
+            };
+            let r = crate::bench::load::run(&options)?;
+            if json {
+                println!("{}", serde_json::to_string(&r)?);
+            } else {
+                print_load(&r);
+            }
+            Ok(())
+        }
+        BenchTarget::Chaos {
+            json,
+            minutes,
+            seed,
+            services,
+            checkpoint,
+        } => {
+            let victims = services
+                .iter()
+                .map(|name| {
+                    crate::bench::chaos::slot_of(name).with_context(|| {
+                        format!("--services: `{name}` is not planner, model-server or sim")
+                    })
+                })
+                .collect::<Result<Vec<_>>>()?;
+            let options = crate::bench::chaos::ChaosOptions {
+                victims,
+                binary: std::env::current_exe()?,
+                checkpoint,
+                duration: std::time::Duration::from_secs_f64(minutes * 60.0),
+                seed,
+                pause_s: (2.0, 6.0),
+            };
+            let r = crate::bench::chaos::run(&options)?;
+            if json {
+                println!("{}", serde_json::to_string(&r)?);
+            } else {
+                print_chaos(&r);
+            }
+            if !r.violations.is_empty() || r.slow_recoveries > 0 {
+                anyhow::bail!(
+                    "{} bounds did not hold, {} recoveries slower than {} s",
+                    r.violations.len(),
+                    r.slow_recoveries,
+                    crate::bench::chaos::WALK_AGAIN_BOUND_S
+                );
             }
             Ok(())
         }
@@ -309,5 +404,87 @@ pub fn run(args: BenchArgs) -> Result<()> {
             }
             Ok(())
         }
+    }
+}
+
+fn print_chaos(r: &crate::bench::chaos::ChaosReport) {
+    use crate::bench::chaos::{STOP_COMMANDING_BOUND_MS, WALK_AGAIN_BOUND_S, WATCHDOG_BOUND_MS};
+    let kills: Vec<String> = r.kills.iter().map(|(k, n)| format!("{k} {n}")).collect();
+    println!(
+        "hobble bench chaos ({:.0} s, seed {}): {} kills survived ({})",
+        r.seconds,
+        r.seed,
+        r.kills_total(),
+        kills.join(", ")
+    );
+    println!(
+        "  commands applied      {} seen, {} non-finite or outside [-1, 1]",
+        r.commands_seen, r.bad_commands
+    );
+    println!(
+        "  watchdog              worst {:.0} ms after the planner's death (bound {WATCHDOG_BOUND_MS}), {} kills",
+        r.worst_watchdog_ms(),
+        r.watchdog_delay_ms.len()
+    );
+    println!(
+        "  planner back          worst {:.1} s to its first action; walking again worst {:.2} s after it, {} of {} within {WALK_AGAIN_BOUND_S} s",
+        r.worst_restart_s(),
+        r.worst_walk_again_s(),
+        r.walk_again_s.len() as u32 - r.slow_recoveries,
+        r.walk_again_s.len()
+    );
+    println!(
+        "  sim dead              the planner's last action worst {:.0} ms after (bound {STOP_COMMANDING_BOUND_MS})",
+        r.worst_actions_after_sim_death_ms()
+    );
+    println!(
+        "  model-server back     {} restarts, {} transitions lost, planner on its model after {} of them",
+        r.acknowledged.len(),
+        r.transitions_lost,
+        r.model_pickups
+    );
+    println!(
+        "  replay folder         {} transitions in {} episodes, {} interleaved, {} duplicated",
+        r.stored_transitions, r.stored_episodes, r.interleaved_episodes, r.duplicate_steps
+    );
+    println!(
+        "  models                {} updates published; at the end the server serves version {}, the planner plans with {}",
+        r.model_updates, r.final_server_version, r.final_planner_version
+    );
+    for v in &r.violations {
+        println!("  VIOLATED: {v}");
+    }
+}
+
+fn print_load(r: &crate::bench::load::LoadReport) {
+    println!(
+        "hobble bench load ({:.0} s measured, {} lockstep sims + 1 real-time robot, one model-server)",
+        r.seconds, r.lockstep_sims
+    );
+    println!(
+        "  ingestion             {:.0} transitions/s stored, publish -> written p50 {:.1} ms p99 {:.1} ms",
+        r.ingest_per_s, r.ingest_latency_ms_p50, r.ingest_latency_ms_p99
+    );
+    println!(
+        "  lost                  {} steps missing in {} stored episodes ({} transitions on disk); queues dropped: sims {}, model-server {}",
+        r.transitions_lost, r.stored_episodes, r.transitions_stored, r.transitions_dropped_by_sims, r.transitions_dropped_by_server
+    );
+    println!(
+        "  lockstep sims         {:.0} steps/s together",
+        r.lockstep_steps_per_s
+    );
+    println!(
+        "  real-time robot       {:.1} actions/s, |interval - 40 ms| p50 {:.1} ms p99 {:.1} ms; planner's control jitter p99 {:.1} ms, {} missed deadlines, {} watchdog trips",
+        r.realtime_actions_per_s, r.action_jitter_ms_p50, r.action_jitter_ms_p99, r.control_jitter_ms_p99, r.deadline_misses, r.watchdog_trips
+    );
+    let mut names: Vec<&String> = r.rss_mib_start.keys().collect();
+    names.sort();
+    for name in names {
+        println!(
+            "  memory {:<15} {:.0} MiB after the warm-up, {:.0} MiB at the end",
+            name,
+            r.rss_mib_start[name],
+            r.rss_mib_end.get(name).copied().unwrap_or(f64::NAN)
+        );
     }
 }

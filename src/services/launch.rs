@@ -37,6 +37,18 @@ impl Ports {
         Ok(Ports(ports))
     }
 
+    /// `n` more free loopback ports (extra processes that listen too).
+    pub fn free_many(n: usize) -> Result<Vec<u16>> {
+        let listeners = (0..n)
+            .map(|_| TcpListener::bind("127.0.0.1:0"))
+            .collect::<std::io::Result<Vec<_>>>()
+            .context("finding free ports")?;
+        listeners
+            .iter()
+            .map(|l| Ok(l.local_addr()?.port()))
+            .collect()
+    }
+
     pub fn endpoint(&self, slot: usize) -> String {
         format!("tcp/127.0.0.1:{}", self.0[slot])
     }
@@ -71,10 +83,24 @@ impl ServiceProcess {
         log_dir: &Path,
         args: &[&str],
     ) -> Result<Self> {
+        Self::start(binary, name, ports, Some(slot), log_dir, args)
+    }
+
+    fn start(
+        binary: &Path,
+        name: &str,
+        ports: &Ports,
+        slot: Option<usize>,
+        log_dir: &Path,
+        args: &[&str],
+    ) -> Result<Self> {
         let log = log_dir.join(format!("{name}.log"));
         let out = File::create(&log).with_context(|| format!("creating {}", log.display()))?;
         let mut command = Command::new(binary);
-        command.args(args).arg("--listen").arg(ports.endpoint(slot));
+        command.args(args);
+        if let Some(slot) = slot {
+            command.arg("--listen").arg(ports.endpoint(slot));
+        }
         for endpoint in ports.all() {
             command.arg("--connect").arg(endpoint);
         }
@@ -92,6 +118,22 @@ impl ServiceProcess {
             log,
             child,
         })
+    }
+
+    /// Starts `binary args... --connect <every slot>` with no `--listen` slot: for processes
+    /// beyond the three slots (a load test's extra sims pass their own `--listen` in `args`).
+    pub fn spawn_connecting(
+        binary: &Path,
+        name: &str,
+        ports: &Ports,
+        log_dir: &Path,
+        args: &[&str],
+    ) -> Result<Self> {
+        Self::start(binary, name, ports, None, log_dir, args)
+    }
+
+    pub fn pid(&self) -> u32 {
+        self.child.id()
     }
 
     /// An error with the log's tail if the process has exited.
@@ -113,6 +155,16 @@ impl ServiceProcess {
             );
         }
         Ok(())
+    }
+
+    /// SIGKILL, as a crash would: no shutdown code runs. Returns when the process is gone.
+    pub fn kill(&mut self) -> Result<Instant> {
+        let at = Instant::now();
+        self.child
+            .kill()
+            .with_context(|| format!("killing {}", self.name))?;
+        self.child.wait()?;
+        Ok(at)
     }
 
     pub fn log_text(&self) -> String {
@@ -160,6 +212,34 @@ pub struct Seen {
     pub updates: Vec<(Instant, u64, Option<proto::ValidationMetrics>)>,
     /// Every DamageEstimate of a planner with `damage_source = "estimated"`.
     pub estimates: Vec<(Instant, proto::DamageEstimate)>,
+    /// Every Transition, summarised (the full messages would hold two States each).
+    pub transitions: Vec<(Instant, TransitionSeen)>,
+}
+
+/// What a probe keeps of a Transition.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TransitionSeen {
+    /// The sim applied its safe action (the watchdog had tripped).
+    pub safe_action: bool,
+    /// Every applied command finite and within [-1, 1].
+    pub commands_in_range: bool,
+    pub episode: u64,
+    pub episode_step: u64,
+}
+
+impl TransitionSeen {
+    fn of(message: &proto::Transition) -> Self {
+        let state = message.state.as_ref();
+        Self {
+            safe_action: message.safe_action,
+            commands_in_range: message
+                .action
+                .iter()
+                .all(|a| a.is_finite() && a.abs() <= 1.0),
+            episode: state.map_or(0, |s| s.episode),
+            episode_step: state.map_or(0, |s| s.episode_step),
+        }
+    }
 }
 
 impl Seen {
@@ -184,8 +264,8 @@ impl Seen {
     }
 }
 
-/// A bus session that records states, actions, damage events and estimates, stats and model
-/// updates.
+/// A bus session that records states, actions, transitions, damage events and estimates, stats
+/// and model updates.
 pub struct Probe {
     pub session: zenoh::Session,
     seen: Arc<Mutex<Seen>>,
@@ -197,7 +277,14 @@ impl Probe {
         let session = bus.open().await?;
         let seen = Arc::new(Mutex::new(Seen::default()));
         type Handler = fn(&mut Seen, &str, &[u8]);
-        let handlers: [(&str, Handler); 6] = [
+        let handlers: [(&str, Handler); 7] = [
+            (keys::ALL_TRANSITIONS, |s, _, b| {
+                s.transitions.extend(
+                    decode::<proto::Transition>(b)
+                        .ok()
+                        .map(|m| (Instant::now(), TransitionSeen::of(&m))),
+                )
+            }),
             (keys::ALL_STATES, |s, _, b| {
                 s.states.extend(decode(b).ok().map(|m| (Instant::now(), m)))
             }),

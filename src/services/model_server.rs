@@ -25,7 +25,7 @@ use super::replay_store::{replay_buffers, ReplayStore};
 use super::{announce, runtime, shutdown_signal, spawn_worker, worker_result};
 use crate::atomic_file;
 use crate::bus::codec::{transition_of, CheckedTransition};
-use crate::bus::{decode, keys, proto, BusConfig, BusError, ServiceStats, Stamper};
+use crate::bus::{decode, keys, proto, BusConfig, BusError, Percentiles, ServiceStats, Stamper};
 use crate::evaluate::{walk_score, WalkJudgeConfig, WalkScore};
 use crate::experiment::store::load_replay;
 use crate::model::evaluate::{delta_scale, holdout_error, rollout_error};
@@ -43,6 +43,9 @@ pub enum Judge {
     /// Its open-loop error over `judge_horizon` held-out steps beats the served model's. Cheap,
     /// but a better predictor can walk worse (results/adaptation-rollout-judge).
     Rollout,
+    /// Every retrained model is published. For chaos and soak runs (`hobble bench chaos`), where
+    /// a steady stream of new versions is what is tested; never a deployment's choice.
+    Always,
 }
 
 /// `[model_server]` in configs/services.toml.
@@ -68,7 +71,9 @@ pub struct ModelServerConfig {
     /// One 50-step chunk in this many is held out to compare the new model with the old.
     pub holdout_every: u64,
     /// Epochs per retrain (replaces the checkpoint's setting; online retrains start from the
-    /// weights in service, so few are needed).
+    /// weights in service, so few are needed). 0, allowed only with `judge = "always"`,
+    /// publishes the served weights as each new version: the update path exercised with the
+    /// model unchanged (`hobble bench chaos`).
     pub epochs: usize,
     /// Threads for training: leave cores to the sim and the planner.
     pub train_threads: usize,
@@ -122,7 +127,6 @@ impl ModelServerConfig {
             ("capacity", self.capacity),
             ("segment_records", self.segment_records),
             ("retrain_every_transitions", self.retrain_every_transitions),
-            ("epochs", self.epochs),
             ("train_threads", self.train_threads),
             ("judge_horizon", self.judge_horizon),
         ];
@@ -130,6 +134,11 @@ impl ModelServerConfig {
             if value == 0 {
                 return Err(anyhow!("[model_server] {key} must be positive"));
             }
+        }
+        if self.epochs == 0 && self.judge != Judge::Always {
+            return Err(anyhow!(
+                "[model_server] epochs must be positive (0 only with judge = \"always\")"
+            ));
         }
         if self.holdout_every < 2 {
             return Err(anyhow!("[model_server] holdout_every must be at least 2"));
@@ -373,6 +382,9 @@ async fn serve(
     let update = update_message(&mut stamper, &model, &record, None, store.len() as u64, 0.0)?;
     stats.set("model_version", record.version as f64);
     stats.set("replay_transitions", store.len() as f64);
+    // What the folder held when this process started (recovered + imported): a restart's
+    // measure of what survived (`hobble bench chaos`).
+    stats.set("replay_at_start", store.len() as f64);
     let server = Arc::new(Server {
         config,
         epoch: record.epoch,
@@ -483,16 +495,35 @@ const INGEST_QUEUE: usize = 2000;
 impl Server {
     /// Writes queued transitions until the server stops, then what is left in the queue.
     fn writer_loop(&self, pending: &Receiver<(proto::Transition, CheckedTransition)>) {
+        // The sim's publish stamp -> written: how long a transition waits to be acknowledged
+        // (the sim and the model-server share a clock on one host; across hosts it includes
+        // their clock offset).
+        let mut latency = Percentiles::new(2048);
+        let mut written = 0u64;
+        let mut write = |message: &proto::Transition, transition| {
+            self.ingest(message, transition);
+            let stamp = message.header.as_ref().map_or(0, |h| h.stamp_unix_ns);
+            latency.push((crate::bus::codec::unix_ns() - stamp) as f64 / 1e6);
+            written += 1;
+            if written.is_multiple_of(64) {
+                for (name, q) in [
+                    ("ingest_latency_ms_p50", 0.5),
+                    ("ingest_latency_ms_p99", 0.99),
+                ] {
+                    self.stats.set(name, latency.quantile(q).unwrap_or(0.0));
+                }
+            }
+        };
         loop {
             match pending.recv_timeout(Duration::from_millis(100)) {
-                Ok((message, transition)) => self.ingest(&message, transition),
+                Ok((message, transition)) => write(&message, transition),
                 Err(RecvTimeoutError::Timeout) if self.stop.load(Ordering::Relaxed) => break,
                 Err(RecvTimeoutError::Timeout) => {}
                 Err(RecvTimeoutError::Disconnected) => break,
             }
         }
         while let Ok((message, transition)) = pending.try_recv() {
-            self.ingest(&message, transition);
+            write(&message, transition);
         }
     }
 
@@ -614,14 +645,20 @@ impl Server {
             }
             _ => None,
         };
-        candidate.config.epochs = self.config.epochs;
         // A trained model keeps its input statistics; an untrained one (version 0) gets them from the data.
-        let report = if version == 0 {
-            fit(&mut candidate, &train)
+        let epochs_run = if self.config.epochs == 0 {
+            // `judge = "always"` with 0 epochs: the served weights (and config) again, as a new
+            // version.
+            0
+        } else if version == 0 {
+            candidate.config.epochs = self.config.epochs;
+            fit(&mut candidate, &train).context("fitting")?.epochs_run
         } else {
+            candidate.config.epochs = self.config.epochs;
             fine_tune(&mut candidate, &train)
-        }
-        .context("fitting")?;
+                .context("fitting")?
+                .epochs_run
+        };
         let after = holdout_error(&candidate, &holdout, &scale)?;
         let rollout_after =
             rollout_before.and_then(|_| rollout_error(&candidate, &holdout, &scale, horizon).ok());
@@ -659,7 +696,7 @@ impl Server {
         }
         let damage_spec = judged_damage.to_string();
         tracing::info!(
-            attempt, train = train.len(), stream = stream_transitions, prior = train.len() - stream_transitions, holdout = holdout.len(), epochs = report.epochs_run, mse_before = before.mse, mse_after = after.mse,
+            attempt, train = train.len(), stream = stream_transitions, prior = train.len() - stream_transitions, holdout = holdout.len(), epochs = epochs_run, mse_before = before.mse, mse_after = after.mse,
             rollout_mse_before = judged_before, rollout_mse_after = judged_after, horizon,
             walk_before = walk_before.as_ref().map(|w| w.score), walk_after = walk_after.as_ref().map(|w| w.score),
             falls_before = walk_before.as_ref().map(|w| w.falls), falls_after = walk_after.as_ref().map(|w| w.falls),
@@ -667,7 +704,7 @@ impl Server {
         );
         let accepted = match (&walk_before, &walk_after) {
             (Some(served), Some(candidate)) => candidate.at_least(served),
-            _ if self.config.judge == Judge::Walk => true,
+            _ if matches!(self.config.judge, Judge::Walk | Judge::Always) => true,
             _ => judged_after < judged_before,
         };
         if !accepted {
@@ -675,6 +712,7 @@ impl Server {
             match self.config.judge {
                 Judge::Walk => tracing::info!(version, damage = %damage_spec, "the retrained model walks worse than the served one: version {version} stays"),
                 Judge::Rollout => tracing::info!(version, "the retrained model does not predict the held-out data better over the horizon: version {version} stays"),
+                Judge::Always => unreachable!("`always` accepts every model"),
             }
             return Ok(None);
         }
