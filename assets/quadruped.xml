@@ -21,6 +21,10 @@
 <mujoco model="hobble_quadruped">
   <compiler angle="radian" autolimits="true"/>
   <option timestep="0.004" integrator="implicitfast" gravity="0 0 -9.81"/>
+  <!-- Rendering only (`hobble render`): no effect on the physics. -->
+  <visual>
+    <global offwidth="1280" offheight="720"/>
+  </visual>
 
   <default>
     <joint type="hinge" axis="0 1 0" damping="0.3" armature="0.01" frictionloss="0.4"/>
@@ -41,16 +45,19 @@
   </default>
 
   <asset>
+    <texture type="skybox" builtin="gradient" rgb1="0.55 0.7 0.88" rgb2="0.95 0.96 1" width="256" height="256"/>
     <texture name="grid" type="2d" builtin="checker" width="256" height="256" rgb1="0.82 0.82 0.8" rgb2="0.62 0.62 0.6"/>
-    <material name="grid" texture="grid" texrepeat="40 40" reflectance="0.05"/>
+    <material name="grid" texture="grid" texrepeat="40 40"/>
   </asset>
 
   <worldbody>
-    <light pos="0 0 4" dir="0 0 -1" directional="true"/>
+    <light pos="0 0 4" dir="0 0 -1" directional="true" castshadow="false" diffuse="0.35 0.35 0.35"/>
     <geom name="floor" type="plane" size="50 50 0.1" material="grid" friction="1.0 0.02 0.005"/>
 
     <body name="torso" pos="0 0 0.38">
       <freejoint name="root"/>
+      <!-- Follows the torso so that its shadow stays inside the shadow map (rendering only). -->
+      <light name="follow" mode="trackcom" directional="true" pos="0.5 0.5 3" dir="-0.15 -0.15 -1" diffuse="0.4 0.4 0.4"/>
       <geom name="torso" type="box" size="0.24 0.15 0.045" mass="4.0" rgba="0.85 0.55 0.2 1"/>
       <site name="imu" pos="0 0 0" size="0.01"/>
 

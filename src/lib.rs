@@ -14,6 +14,7 @@ pub mod identify;
 pub mod model;
 pub mod plan;
 pub mod record;
+pub mod render;
 pub mod report;
 pub mod services;
 pub mod sim;

@@ -4,6 +4,7 @@
 mod bench;
 mod evaluate;
 mod figure1;
+mod render;
 mod rollout;
 mod services;
 mod train;
@@ -59,6 +60,8 @@ pub enum Command {
     Record(services::RecordArgs),
     /// Republish an MCAP recording with its original timing.
     Replay(services::ReplayArgs),
+    /// A video of a run (physics.csv or an MCAP recording): GIF, or MP4/WebM through ffmpeg.
+    Render(render::RenderArgs),
 }
 
 pub fn run(cli: Cli) -> Result<()> {
@@ -78,6 +81,7 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Monitor(args) => services::run_monitor(args),
         Command::Record(args) => services::run_record(args),
         Command::Replay(args) => services::run_replay(args),
+        Command::Render(args) => render::run(args),
     }
 }
 

@@ -15,6 +15,9 @@ pub mod summary;
 pub use judge::{walk_score, WalkJudgeConfig, WalkScore};
 pub use metrics::{Pose, WalkMetrics, WalkTracker};
 pub use runner::{
-    run_episode, run_episode_with, ControllerKind, EpisodeRecord, EvaluateSpec, Evaluation,
+    run_episode, run_episode_keeping_physics, run_episode_with, ControllerKind, EpisodeRecord,
+    EvaluateSpec, Evaluation, PhysicsPoint,
 };
-pub use summary::{summarise, table, CaseSummary, EvaluationSummary, Spread};
+pub use summary::{
+    physics_csv, summarise, table, CaseSummary, EvaluationSummary, PhysicsEpisode, Spread,
+};

@@ -325,6 +325,40 @@ pub struct PhysicsPoint {
     pub t: f64,
     pub qpos: Vec<f64>,
     pub qvel: Vec<f64>,
+    /// The damage in effect from this time on (1 healthy, 0 dead or locked): with
+    /// `fault_after_s` it changes mid-episode.
+    pub health: [f64; NUM_MOTORS],
+}
+
+impl PhysicsPoint {
+    /// `env`'s state and damage now, at episode time `t`.
+    pub fn of(env: &QuadrupedEnv, t: f64) -> Self {
+        let (qpos, qvel) = env.physics_state();
+        Self {
+            t,
+            qpos,
+            qvel,
+            health: env.damage().health_vector(),
+        }
+    }
+}
+
+/// [`run_episode`] keeping the physics state before every control step and after the last.
+pub fn run_episode_keeping_physics(
+    env: &mut QuadrupedEnv,
+    policy: &mut dyn Policy,
+    seconds: f64,
+    seed: u64,
+    heading_deg: f64,
+) -> Result<(WalkMetrics, Vec<TrajectoryPoint>, Vec<PhysicsPoint>)> {
+    let dt = env.control_period();
+    let mut physics = Vec::new();
+    let (metrics, path) =
+        run_episode_with(env, policy, seconds, seed, heading_deg, &mut |step, env| {
+            physics.push(PhysicsPoint::of(env, (step - 1) as f64 * dt));
+        })?;
+    physics.push(PhysicsPoint::of(env, (seconds / dt).round() * dt));
+    Ok((metrics, path, physics))
 }
 
 /// The damage estimator over one episode. Times count from the fault (`fault_after_s`; else
@@ -600,12 +634,7 @@ impl Evaluation {
                 env.set_damage(fault.clone());
             }
             if full_state {
-                let (qpos, qvel) = env.physics_state();
-                physics.push(PhysicsPoint {
-                    t: (step - 1) as f64 * dt,
-                    qpos,
-                    qvel,
-                });
+                physics.push(PhysicsPoint::of(env, (step - 1) as f64 * dt));
             }
         };
         let mut identification = None;
@@ -708,13 +737,8 @@ impl Evaluation {
             }
         };
         if full_state {
-            let (qpos, qvel) = env.physics_state();
             let steps = (self.spec.seconds / dt).round();
-            physics.push(PhysicsPoint {
-                t: steps * dt,
-                qpos,
-                qvel,
-            });
+            physics.push(PhysicsPoint::of(&env, steps * dt));
         }
         Ok(EpisodeRecord {
             physics,
@@ -799,8 +823,30 @@ mod tests {
         let text = std::fs::read_to_string(dir.path().join("physics.csv")).unwrap();
         let mut lines = text.lines();
         let header: Vec<&str> = lines.next().unwrap().split(',').collect();
-        assert_eq!(header.len(), 4 + 15 + 14);
-        assert_eq!(header[4], "qpos0");
+        assert_eq!(header.len(), 4 + 15 + 14 + 8);
+        assert_eq!((header[4], header[40]), ("qpos0", "health7"));
         assert_eq!(lines.count(), 26);
+        // `hobble render` reads it back pose for pose.
+        let clips = crate::render::sources::physics_clips(
+            &dir.path().join("physics.csv"),
+            &crate::render::sources::EpisodeFilter::default(),
+        )
+        .unwrap();
+        assert_eq!((clips.len(), clips[0].poses.len()), (1, 26));
+        assert_eq!(clips[0].poses[7].qpos, summary.episodes[0].physics[7].qpos);
+        assert_eq!(clips[0].poses[7].health[2], 0.0);
+
+        // A fault mid-episode shows in the damage kept with each step's physics.
+        let spec = EvaluateSpec {
+            fault_after_s: Some([0.4, 0.4]),
+            ..evaluation.spec.clone()
+        };
+        let record = Evaluation::new(spec)
+            .unwrap()
+            .episode(ControllerKind::Gait, 0, 0)
+            .unwrap();
+        let motor_2: Vec<f64> = record.physics.iter().map(|p| p.health[2]).collect();
+        assert_eq!(motor_2[..10], [1.0; 10], "healthy until 0.4 s");
+        assert!(motor_2[10..].iter().all(|&h| h == 0.0), "dead from 0.4 s");
     }
 }

@@ -6,7 +6,7 @@ use std::path::Path;
 use anyhow::{Context, Result};
 use serde::{Deserialize, Serialize};
 
-use super::runner::{EpisodeRecord, EvaluateSpec};
+use super::runner::{EpisodeRecord, EvaluateSpec, PhysicsPoint};
 use crate::atomic_file;
 use crate::report::plot::{plot_ground_panels, PathSeries};
 use crate::sim::TrajectoryPoint;
@@ -232,31 +232,65 @@ struct PathRow {
 }
 
 /// `full_state`: every episode's physics state at every control step, one row each:
-/// controller, damage, seed, t, then `qpos0..` and `qvel0..` (MuJoCo's order).
+/// controller, damage, seed, t, then `qpos0..` and `qvel0..` (MuJoCo's order), then `health0..7`
+/// (the damage in effect, motor order).
 fn write_physics(path: &Path, summary: &EvaluationSummary) -> Result<()> {
-    let mut csv = csv::Writer::from_writer(Vec::new());
-    let Some(first) = summary.episodes.iter().find_map(|e| e.physics.first()) else {
-        return Ok(());
+    let episodes: Vec<PhysicsEpisode> = summary
+        .episodes
+        .iter()
+        .map(|r| PhysicsEpisode {
+            controller: &r.controller,
+            damage: &r.damage,
+            seed: r.seed,
+            points: &r.physics,
+        })
+        .collect();
+    if let Some(bytes) = physics_csv(&episodes)? {
+        atomic_file::write(path, &bytes)?;
+    }
+    Ok(())
+}
+
+/// One episode's physics for [`physics_csv`].
+pub struct PhysicsEpisode<'a> {
+    pub controller: &'a str,
+    pub damage: &'a str,
+    pub seed: u64,
+    pub points: &'a [PhysicsPoint],
+}
+
+/// physics.csv's bytes (`hobble render --physics` reads them); `None` without any point.
+pub fn physics_csv(episodes: &[PhysicsEpisode]) -> Result<Option<Vec<u8>>> {
+    let Some(first) = episodes.iter().find_map(|e| e.points.first()) else {
+        return Ok(None);
     };
+    let mut csv = csv::Writer::from_writer(Vec::new());
     let mut header: Vec<String> = ["controller", "damage", "seed", "t"]
         .map(String::from)
         .to_vec();
     header.extend((0..first.qpos.len()).map(|i| format!("qpos{i}")));
     header.extend((0..first.qvel.len()).map(|i| format!("qvel{i}")));
+    header.extend((0..first.health.len()).map(|i| format!("health{i}")));
     csv.write_record(&header)?;
-    for record in &summary.episodes {
-        for p in &record.physics {
+    for episode in episodes {
+        for p in episode.points {
             let mut row = vec![
-                record.controller.clone(),
-                record.damage.clone(),
-                record.seed.to_string(),
+                episode.controller.to_string(),
+                episode.damage.to_string(),
+                episode.seed.to_string(),
                 p.t.to_string(),
             ];
-            row.extend(p.qpos.iter().chain(&p.qvel).map(|v| v.to_string()));
+            row.extend(
+                p.qpos
+                    .iter()
+                    .chain(&p.qvel)
+                    .chain(&p.health)
+                    .map(|v| v.to_string()),
+            );
             csv.write_record(&row)?;
         }
     }
-    atomic_file::write(path, &csv.into_inner()?)
+    Ok(Some(csv.into_inner()?))
 }
 
 /// The first seed's paths until the first fall, every 5th control step (0.2 s), for paths.png.

@@ -57,6 +57,21 @@ pub struct RunConfig {
     /// set's motors mirror onto the unseen ones, so a model fitted this way has seen every single
     /// motor damaged: label its results as such.
     pub mirror_augmentation: bool,
+    /// Which evaluations also keep MuJoCo's full state (qpos, qvel, damage) at every control
+    /// step, as `<trajectory>.physics.csv` beside each trajectory (the format of `hobble
+    /// evaluate --full-state`, so that `hobble render --physics` draws it): `last` (default,
+    /// the final iteration's: Fig. 5's episodes), `all`, or `none`. About 40 numbers a step.
+    pub full_state: FullState,
+}
+
+/// `run.full_state`.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum FullState {
+    None,
+    #[default]
+    Last,
+    All,
 }
 
 /// Iteration 0's data collection.
@@ -87,6 +102,7 @@ impl Default for RunConfig {
             initial_replay: None,
             initial_checkpoint: None,
             mirror_augmentation: false,
+            full_state: FullState::Last,
         }
     }
 }

@@ -83,6 +83,28 @@ fn smoke_config_runs_train_experiment_and_report() {
             "seed {seed}: the two methods trained different models"
         );
     }
+    // The final evaluation keeps the full state (`run.full_state = "last"`), in the format
+    // `hobble render --physics` reads.
+    let trajectories = run_dir(&exp, Method::Proposed, 0).join("trajectories");
+    let last = std::fs::read_dir(&trajectories)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .max()
+        .unwrap();
+    let physics: Vec<_> = std::fs::read_dir(&last)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .filter(|p| p.to_string_lossy().ends_with(".physics.csv"))
+        .collect();
+    assert!(!physics.is_empty(), "no physics.csv in {}", last.display());
+    let clips = crate::render::sources::physics_clips(&physics[0], &Default::default()).unwrap();
+    assert_eq!(clips.len(), 1);
+    assert!(
+        clips[0].title.starts_with("proposed "),
+        "{}",
+        clips[0].title
+    );
+    assert!(clips[0].poses.len() > 2);
     let report = crate::report::experiment::write_report(&exp).unwrap();
     for file in [
         "reward_curves_train.png",

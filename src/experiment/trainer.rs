@@ -18,10 +18,10 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
-use super::config::{Exploration, ResolvedConfig};
+use super::config::{Exploration, FullState, ResolvedConfig};
 use super::store::{self, MetricRow, Progress, RunFiles};
 use crate::atomic_file;
-use crate::evaluate::run_episode;
+use crate::evaluate::{physics_csv, run_episode, run_episode_keeping_physics, PhysicsEpisode};
 use crate::identify::IdentifyConfig;
 use crate::model::{ReplayBuffer, ReplayError, StateLayout};
 use crate::plan::{DamageSource, MpcPolicy, SimulatorEpisode, SimulatorModel};
@@ -252,13 +252,29 @@ pub fn train(
                 // Measured as `hobble evaluate` measures: a fall resets the robot and the
                 // episode goes on.
                 let seconds = config.run.eval_path_length as f64 * dt;
-                let (walk, points) = run_episode(
-                    &mut env,
-                    &mut mpc,
-                    seconds,
-                    eval_seed,
-                    config.reward.heading_deg(),
-                )?;
+                let keep_physics = match config.run.full_state {
+                    FullState::All => true,
+                    FullState::Last => last,
+                    FullState::None => false,
+                };
+                let (walk, points, physics) = if keep_physics {
+                    run_episode_keeping_physics(
+                        &mut env,
+                        &mut mpc,
+                        seconds,
+                        eval_seed,
+                        config.reward.heading_deg(),
+                    )?
+                } else {
+                    let (walk, points) = run_episode(
+                        &mut env,
+                        &mut mpc,
+                        seconds,
+                        eval_seed,
+                        config.reward.heading_deg(),
+                    )?;
+                    (walk, points, Vec::new())
+                };
                 new_rows.push(MetricRow {
                     iteration,
                     split: split.to_string(),
@@ -277,7 +293,7 @@ pub fn train(
                     mean_speed_m_s: Some(walk.mean_speed_m_s),
                     heading_drift_deg: Some(walk.heading_drift_deg),
                 });
-                trajectories.push((split.to_string(), damage.clone(), points));
+                trajectories.push((split.to_string(), damage.clone(), points, physics));
             }
         }
         let seconds = began.elapsed().as_secs_f64();
@@ -292,15 +308,23 @@ pub fn train(
         if !trajectories.is_empty() {
             let dir = files.trajectories(iteration);
             std::fs::create_dir_all(&dir)?;
-            for (split, damage, points) in &trajectories {
+            for (split, damage, points, physics) in &trajectories {
                 let mut csv = csv::Writer::from_writer(Vec::new());
                 for p in points {
                     csv.serialize(p)?;
                 }
-                atomic_file::write(
-                    &dir.join(trajectory_file_name(split, damage)),
-                    &csv.into_inner()?,
-                )?;
+                let name = trajectory_file_name(split, damage);
+                atomic_file::write(&dir.join(&name), &csv.into_inner()?)?;
+                let episode = PhysicsEpisode {
+                    controller: config.method.name(),
+                    damage: &damage.to_string(),
+                    seed,
+                    points: physics,
+                };
+                if let Some(bytes) = physics_csv(std::slice::from_ref(&episode))? {
+                    let stem = name.trim_end_matches(".csv");
+                    atomic_file::write(&dir.join(format!("{stem}.physics.csv")), &bytes)?;
+                }
             }
         }
         files.write_progress(&Progress {

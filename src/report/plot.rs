@@ -10,7 +10,7 @@ use plotters::style::FontStyle;
 static FONT: &[u8] = include_bytes!("../../assets/fonts/DejaVuSans.ttf");
 static REGISTER_FONT: Once = Once::new();
 
-fn ensure_font() {
+pub(crate) fn ensure_font() {
     REGISTER_FONT.call_once(|| {
         // The font is compiled in and known to parse; failure here is a build defect.
         plotters::style::register_font("sans-serif", FontStyle::Normal, FONT)

@@ -440,7 +440,8 @@ fn validate_config(config: &EnvConfig) -> Result<(), SimError> {
     Ok(())
 }
 
-fn load_model(asset: Option<&Path>) -> Result<(MjModel, String), SimError> {
+/// The MJCF at `asset` (`None`: the embedded quadruped) and a name for it in errors.
+pub(crate) fn load_model(asset: Option<&Path>) -> Result<(MjModel, String), SimError> {
     match asset {
         None => {
             let name = "the embedded assets/quadruped.xml".to_string();

@@ -1,0 +1,191 @@
+//! MuJoCo's offscreen renderer (headless EGL) looking at the robot: one picture per pose, the
+//! camera following the torso, the links of broken motors painted red as in the paper's Fig. 1.
+
+use std::path::Path;
+
+use mujoco_rs::prelude::*;
+use mujoco_rs::renderer::MjRenderer;
+
+use super::{Image, RobotPose};
+use crate::sim::env::load_model;
+use crate::sim::{MOTOR_NAMES, NUM_MOTORS};
+
+/// Where the camera sits relative to the torso.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct CameraView {
+    /// Distance from the point looked at, m.
+    pub distance: f64,
+    /// Degrees about the vertical, MuJoCo's convention: the camera looks along (cos, sin) of it,
+    /// so 90 looks along +y from the robot's right side (it walks left to right across the
+    /// picture) and -90 from its left side.
+    pub azimuth: f64,
+    /// Degrees above the horizon, negative looking down.
+    pub elevation: f64,
+    /// Height of the point looked at, m: fixed, so the torso's bobbing moves the robot in the
+    /// picture and not the world.
+    pub lookat_height: f64,
+}
+
+impl Default for CameraView {
+    fn default() -> Self {
+        Self {
+            distance: 2.2,
+            azimuth: 120.0,
+            elevation: -25.0,
+            lookat_height: 0.2,
+        }
+    }
+}
+
+/// Colour of a link whose motor is at health 0 (dead or locked).
+const BROKEN_RGBA: [f32; 4] = [0.9, 0.08, 0.08, 1.0];
+
+/// The robot's MJCF with a renderer attached.
+pub struct SceneRenderer {
+    data: MjData<Box<MjModel>>,
+    renderer: MjRenderer,
+    view: CameraView,
+    /// Per motor: the geoms of the link it drives (the thigh for a hip, the calf and foot for a
+    /// knee) with their own colours.
+    motor_geoms: [Vec<(usize, [f32; 4])>; NUM_MOTORS],
+    /// Per motor: its hinge's address in qpos.
+    motor_qpos: [usize; NUM_MOTORS],
+    width: usize,
+    height: usize,
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum RenderError {
+    #[error("loading the robot for rendering: {0}")]
+    Model(#[from] crate::sim::SimError),
+    #[error("{0}")]
+    Robot(String),
+    #[error(
+        "MuJoCo's offscreen renderer (EGL) did not start: {0}. Headless rendering needs an EGL \
+         driver, e.g. Debian's libegl1 + libgl1-mesa-dri"
+    )]
+    Renderer(String),
+    #[error(
+        "a {width}x{height} picture is larger than the model's offscreen buffer \
+         ({max_width}x{max_height}, <visual><global offwidth offheight> in the MJCF)"
+    )]
+    TooLarge {
+        width: usize,
+        height: usize,
+        max_width: usize,
+        max_height: usize,
+    },
+    #[error("a pose has {got} positions, the robot has {expected}")]
+    PoseSize { got: usize, expected: usize },
+}
+
+impl SceneRenderer {
+    /// `asset`: the MJCF the run simulated (`None`: the quadruped compiled into hobble).
+    pub fn new(
+        asset: Option<&Path>,
+        width: usize,
+        height: usize,
+        view: CameraView,
+    ) -> Result<Self, RenderError> {
+        let (model, source) = load_model(asset)?;
+        let global = &model.vis().global;
+        let (max_width, max_height) = (global.offwidth as usize, global.offheight as usize);
+        if width == 0 || height == 0 || width > max_width || height > max_height {
+            return Err(RenderError::TooLarge {
+                width,
+                height,
+                max_width,
+                max_height,
+            });
+        }
+        let mut motor_qpos = [0; NUM_MOTORS];
+        let mut motor_geoms: [Vec<(usize, [f32; 4])>; NUM_MOTORS] = Default::default();
+        for (motor, name) in MOTOR_NAMES.iter().enumerate() {
+            let joint = model
+                .name_to_id(MjtObjBase::mjOBJ_JOINT, name)
+                .ok_or_else(|| RenderError::Robot(format!("{source} has no joint `{name}`")))?;
+            motor_qpos[motor] = model.jnt_qposadr()[joint] as usize;
+            let body = model.jnt_bodyid()[joint];
+            motor_geoms[motor] = (0..model.ngeom() as usize)
+                .filter(|&g| model.geom_bodyid()[g] == body)
+                .map(|g| (g, model.geom_rgba()[g]))
+                .collect();
+        }
+        let mut camera = MjvCamera::new_free(&model);
+        camera.type_ = MjtCamera::mjCAMERA_FREE as i32;
+        let renderer = MjRenderer::builder()
+            .width(width as u32)
+            .height(height as u32)
+            .camera(camera)
+            .build(&model)
+            .map_err(|e| RenderError::Renderer(e.to_string()))?;
+        Ok(Self {
+            data: MjData::new(Box::new(model)),
+            renderer,
+            view,
+            motor_geoms,
+            motor_qpos,
+            width,
+            height,
+        })
+    }
+
+    pub fn size(&self) -> (usize, usize) {
+        (self.width, self.height)
+    }
+
+    /// MuJoCo's qpos for a state in hobble's observation layout (torso position, orientation
+    /// wxyz, hinge angles in motor order), as the bus carries it.
+    pub fn qpos_of_observation(&self, state: &[f64]) -> Vec<f64> {
+        let mut qpos = self.data.model().qpos0().to_vec();
+        qpos[..7].copy_from_slice(&state[..7]);
+        for motor in 0..NUM_MOTORS {
+            qpos[self.motor_qpos[motor]] = state[crate::sim::observation::JOINT_POS][motor];
+        }
+        qpos
+    }
+
+    /// Draws `pose`: the robot in it, its broken motors' links red (blended for a weak motor),
+    /// the camera on the torso.
+    pub fn render(&mut self, pose: &RobotPose) -> Result<Image, RenderError> {
+        let nq = self.data.qpos().len();
+        if pose.qpos.len() != nq {
+            return Err(RenderError::PoseSize {
+                got: pose.qpos.len(),
+                expected: nq,
+            });
+        }
+        self.data.qpos_mut().copy_from_slice(&pose.qpos);
+        self.data.qvel_mut().fill(0.0);
+        for (motor, geoms) in self.motor_geoms.iter().enumerate() {
+            let broken = (1.0 - pose.health[motor].clamp(0.0, 1.0)) as f32;
+            for &(geom, own) in geoms {
+                let rgba = std::array::from_fn(|i| own[i] + (BROKEN_RGBA[i] - own[i]) * broken);
+                // SAFETY: only a geom's colour changes; no size, index or address does.
+                unsafe { self.data.model_mut() }.geom_rgba_mut()[geom] = rgba;
+            }
+        }
+        self.data.forward();
+        let camera = self.renderer.camera_mut();
+        camera.lookat = [pose.qpos[0], pose.qpos[1], self.view.lookat_height];
+        camera.distance = self.view.distance;
+        camera.azimuth = self.view.azimuth;
+        camera.elevation = self.view.elevation;
+        self.renderer
+            .sync_data(&mut self.data)
+            .map_err(|e| RenderError::Renderer(e.to_string()))?;
+        self.renderer
+            .render()
+            .map_err(|e| RenderError::Renderer(e.to_string()))?;
+        let rgb = self
+            .renderer
+            .rgb_flat()
+            .ok_or_else(|| RenderError::Renderer("RGB rendering is off".into()))?
+            .to_vec();
+        Ok(Image {
+            width: self.width,
+            height: self.height,
+            rgb,
+        })
+    }
+}
