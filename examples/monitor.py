@@ -6,7 +6,9 @@
                                 [--credentials deploy/credentials]
 
 With --credentials (the file deploy/setup writes; deploy/up's bus needs it) it authenticates as
-the read-only `monitor` user.
+the read-only `monitor` user; deploy/'s access list keeps `hobble/service/**` from that user, so
+the services' dropped-message counts are not printed then. tests/services.rs runs this file
+against an authenticated sim.
 
 Compiles proto/hobble/v1/*.proto with grpcio-tools' bundled protoc into a temporary folder, then
 prints every robot's position, speed and damage once a second, and any dropped-message counts the

@@ -970,6 +970,38 @@ fn a_recording_of_the_bus_reads_back_in_rust_and_python_and_replays_whole() {
     });
 }
 
+/// PyPI's zenoh, protobuf and grpcio-tools (binary wheels, installed once under the test target
+/// folder with `pip install --target`): what examples/monitor.py needs.
+fn python_zenoh() -> std::path::PathBuf {
+    let dir = Path::new(env!("CARGO_TARGET_TMPDIR")).join("python-zenoh");
+    if !dir.join("zenoh").is_dir() || !dir.join("grpc_tools").is_dir() {
+        let install = std::process::Command::new("python3")
+            .args([
+                "-m",
+                "pip",
+                "install",
+                "--quiet",
+                "--disable-pip-version-check",
+                "--only-binary=:all:",
+                "--target",
+            ])
+            .arg(&dir)
+            .args([
+                "eclipse-zenoh==1.10.0",
+                "protobuf==6.33.2",
+                "grpcio==1.76.0",
+                "grpcio-tools==1.76.0",
+            ])
+            .status()
+            .expect("python3 with pip is needed (as for deploy/setup)");
+        assert!(
+            install.success(),
+            "pip install of Python zenoh for examples/monitor.py failed"
+        );
+    }
+    dir
+}
+
 /// The bus with credentials (deploy/'s default): nothing joins without them, the monitor user
 /// reads but breaks nothing, and only a planner's actions reach the sim.
 #[test]
@@ -1113,6 +1145,40 @@ fn with_credentials_the_monitor_breaks_nothing_and_only_a_planner_drives_the_rob
         assert_eq!(reply.damage[0], 0.0);
         sim.check_running().unwrap();
     });
+
+    // examples/monitor.py, authenticated as the monitor user with Python's zenoh, sees the
+    // robot and its dead motor; without credentials it sees nothing.
+    let python = python_zenoh();
+    let monitor_py = |credentials: Option<&Path>| {
+        let mut command = std::process::Command::new("python3");
+        command
+            .arg(concat!(env!("CARGO_MANIFEST_DIR"), "/examples/monitor.py"))
+            .args(["--connect", &ports.endpoint(SIM), "--seconds", "4"])
+            .env("PYTHONPATH", &python);
+        if let Some(file) = credentials {
+            command.arg("--credentials").arg(file);
+        }
+        let output = command.output().unwrap();
+        assert!(
+            output.status.success(),
+            "examples/monitor.py: {}",
+            String::from_utf8_lossy(&output.stderr)
+        );
+        String::from_utf8_lossy(&output.stdout).into_owned()
+    };
+    let seen = monitor_py(Some(&credentials));
+    let lines: Vec<&str> = seen.lines().filter(|l| l.starts_with("r0: step")).collect();
+    assert!(lines.len() >= 2, "examples/monitor.py printed: {seen}");
+    assert!(
+        lines.iter().all(|l| l.ends_with("damaged motors [0]")),
+        "examples/monitor.py printed: {seen}"
+    );
+    let unauthenticated = monitor_py(None);
+    assert!(
+        !unauthenticated.contains("r0:"),
+        "without credentials examples/monitor.py printed: {unauthenticated}"
+    );
+    sim.check_running().unwrap();
 }
 
 /// The short chaos run (`hobble bench chaos --minutes N` is the long one): every service killed
