@@ -492,6 +492,13 @@ async fn serve(
 /// Transitions checked and waiting for the replay writer: 80 s of one robot at 25 Hz.
 const INGEST_QUEUE: usize = 2000;
 
+/// Publish stamp -> now, in ms. The stamp is the sender's: saturating, so that a hostile or
+/// skewed one (i64::MIN, far in the future) gives an extreme sample instead of an overflow panic
+/// on the writer thread.
+fn ingest_latency_ms(stamp_unix_ns: i64, now_unix_ns: i64) -> f64 {
+    now_unix_ns.saturating_sub(stamp_unix_ns) as f64 / 1e6
+}
+
 impl Server {
     /// Writes queued transitions until the server stops, then what is left in the queue.
     fn writer_loop(&self, pending: &Receiver<(proto::Transition, CheckedTransition)>) {
@@ -503,7 +510,7 @@ impl Server {
         let mut write = |message: &proto::Transition, transition| {
             self.ingest(message, transition);
             let stamp = message.header.as_ref().map_or(0, |h| h.stamp_unix_ns);
-            latency.push((crate::bus::codec::unix_ns() - stamp) as f64 / 1e6);
+            latency.push(ingest_latency_ms(stamp, crate::bus::codec::unix_ns()));
             written += 1;
             if written.is_multiple_of(64) {
                 for (name, q) in [
@@ -811,6 +818,13 @@ impl Server {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_hostile_publish_stamp_gives_an_extreme_latency_not_a_panic() {
+        assert_eq!(ingest_latency_ms(1_000_000, 3_500_000), 2.5);
+        assert_eq!(ingest_latency_ms(i64::MIN, 0), i64::MAX as f64 / 1e6);
+        assert_eq!(ingest_latency_ms(i64::MAX, -1), i64::MIN as f64 / 1e6);
+    }
 
     #[test]
     fn a_fresh_data_folder_gets_a_new_epoch_and_a_kept_one_keeps_its_own() {
