@@ -125,6 +125,21 @@ fn smoke_config_runs_train_experiment_and_report() {
         .t_tests
         .iter()
         .all(|t| (0.0..=1.0).contains(&t.p_value)));
+    // One sample per seed: 3 seeds, on reward, distance and falls (new runs have all three).
+    assert!(summary.contains("one sample per seed"));
+    assert_eq!(report.seed_comparisons.len(), 3 * 6);
+    for c in &report.seed_comparisons {
+        assert_eq!((c.proposed.seeds, c.other.seeds), (3, 3), "{c:?}");
+        for p in [c.welch_p, c.mann_whitney_p].into_iter().flatten() {
+            assert!((0.0..=1.0).contains(&p), "{c:?}");
+        }
+        if let Some((low, high)) = c.ci95 {
+            assert!(
+                low <= c.difference + 1e-9 && c.difference <= high + 1e-9,
+                "{c:?}"
+            );
+        }
+    }
     let curves = std::fs::read_to_string(exp.join("curves.csv")).unwrap();
     assert_eq!(
         curves.lines().count(),

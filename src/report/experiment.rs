@@ -1,5 +1,6 @@
-//! `hobble report DIR`: reward curves (Fig. 3/4), final trajectories (Fig. 5), Welch t-tests of the
-//! last five test rewards (Table II) and `summary.md`, from the runs that `hobble experiment` wrote.
+//! `hobble report DIR`: reward curves (Fig. 3/4), final trajectories (Fig. 5), seed-level method
+//! comparisons (Welch, Mann-Whitney U, bootstrap interval, effect size, detectable difference),
+//! the paper's form of Table II and `summary.md`, from the runs that `hobble experiment` wrote.
 
 use std::collections::BTreeMap;
 use std::fmt::Write as _;
@@ -10,7 +11,10 @@ use serde::Serialize;
 
 use super::plot::{plot_curves, plot_ground_panels, CurveSeries, PathSeries};
 use crate::atomic_file;
-use crate::experiment::stats::welch_t_test;
+use crate::experiment::stats::{
+    bootstrap_mean_difference, hedges_g, mann_whitney_u, minimum_detectable_difference, pooled_std,
+    welch_t_test,
+};
 use crate::experiment::store::{read_metrics, MetricRow};
 use crate::experiment::Method;
 use crate::sim::TrajectoryPoint;
@@ -19,6 +23,37 @@ use crate::sim::TrajectoryPoint;
 const TEST_SPLITS: [&str; 2] = ["test_single", "test_pair"];
 /// Table II compares the last this-many evaluated iterations.
 const LAST_ITERATIONS: usize = 5;
+/// The seed-level comparisons' bootstrap: resamples and the fixed seed that makes a redraw equal.
+const BOOTSTRAP_RESAMPLES: usize = 10_000;
+const BOOTSTRAP_SEED: u64 = 0x5eed;
+/// The detectable difference is stated at this test level and power.
+const ALPHA: f64 = 0.05;
+const POWER: f64 = 0.8;
+
+/// A quantity compared between methods with one sample per seed.
+struct SeedMetric {
+    name: &'static str,
+    splits: &'static [&'static str],
+    value: fn(&MetricRow) -> Option<f64>,
+}
+
+const SEED_METRICS: [SeedMetric; 3] = [
+    SeedMetric {
+        name: "unseen-damage reward",
+        splits: &TEST_SPLITS,
+        value: |r| Some(r.episode_reward),
+    },
+    SeedMetric {
+        name: "unseen-damage distance before the first fall (m)",
+        splits: &TEST_SPLITS,
+        value: |r| Some(r.distance_x),
+    },
+    SeedMetric {
+        name: "unseen-damage falls per minute",
+        splits: &TEST_SPLITS,
+        value: |r| r.falls_per_minute,
+    },
+];
 
 struct Run {
     method: Method,
@@ -48,9 +83,42 @@ pub struct TTestRow {
     pub samples: (usize, usize),
 }
 
+/// Mean, standard deviation and count of one method's per-seed samples.
+#[derive(Debug, Clone, Serialize)]
+pub struct SampleSummary {
+    pub mean: f64,
+    pub std: f64,
+    pub seeds: usize,
+}
+
+/// Proposed vs one method on one quantity, one sample per seed (its mean over the last
+/// iterations and the test cases).
+#[derive(Debug, Clone, Serialize)]
+pub struct SeedComparison {
+    pub metric: String,
+    pub method: String,
+    pub proposed: SampleSummary,
+    pub other: SampleSummary,
+    /// mean(proposed) - mean(other).
+    pub difference: f64,
+    /// 95% percentile bootstrap interval of the difference.
+    pub ci95: Option<(f64, f64)>,
+    pub hedges_g: Option<f64>,
+    pub welch_p: Option<f64>,
+    pub mann_whitney_p: Option<f64>,
+    /// The rank test's p came from the exact null distribution (no ties).
+    pub mann_whitney_exact: Option<bool>,
+    /// The smallest true difference a two-sided t-test at 0.05 detects with 80% power at these
+    /// sample sizes and the pooled spread.
+    pub detectable_difference: Option<f64>,
+}
+
 #[derive(Debug, Clone, Serialize)]
 pub struct Report {
     pub curves: Vec<CurvePoint>,
+    /// One sample per seed: the comparison to read.
+    pub seed_comparisons: Vec<SeedComparison>,
+    /// The paper's form of Table II: iterations x seeds as if independent (they are not).
     pub t_tests: Vec<TTestRow>,
     pub files: Vec<String>,
 }
@@ -92,15 +160,100 @@ fn discover(dir: &Path) -> Result<Vec<Run>> {
 
 /// Mean episode reward per evaluated iteration of one run over the rows of the given splits.
 fn per_iteration(rows: &[MetricRow], splits: &[&str]) -> BTreeMap<usize, f64> {
-    let mut sums: BTreeMap<usize, (f64, usize)> = BTreeMap::new();
+    per_iteration_of(rows, splits, |r| Some(r.episode_reward))
+        .into_iter()
+        .filter_map(|(i, v)| v.map(|v| (i, v)))
+        .collect()
+}
+
+/// The mean of `value` per evaluated iteration over the rows of the given splits; `None` for an
+/// iteration where a row lacks the value.
+fn per_iteration_of(
+    rows: &[MetricRow],
+    splits: &[&str],
+    value: impl Fn(&MetricRow) -> Option<f64>,
+) -> BTreeMap<usize, Option<f64>> {
+    let mut sums: BTreeMap<usize, Option<(f64, usize)>> = BTreeMap::new();
     for r in rows.iter().filter(|r| splits.contains(&r.split.as_str())) {
-        let e = sums.entry(r.iteration).or_default();
-        e.0 += r.episode_reward;
-        e.1 += 1;
+        let entry = sums.entry(r.iteration).or_insert(Some((0.0, 0)));
+        *entry = match (*entry, value(r)) {
+            (Some((sum, n)), Some(v)) => Some((sum + v, n + 1)),
+            _ => None,
+        };
     }
     sums.into_iter()
-        .map(|(i, (s, n))| (i, s / n as f64))
+        .map(|(i, sum)| (i, sum.map(|(s, n)| s / n as f64)))
         .collect()
+}
+
+/// One run's sample for a seed-level comparison: the mean over its last `LAST_ITERATIONS`
+/// evaluated iterations of the per-iteration mean over the metric's splits. `None` when an
+/// iteration lacks the value (runs made before that metric existed).
+fn seed_sample(rows: &[MetricRow], metric: &SeedMetric) -> Option<f64> {
+    let per = per_iteration_of(rows, metric.splits, metric.value);
+    let last: Vec<Option<f64>> = per.into_values().rev().take(LAST_ITERATIONS).collect();
+    if last.is_empty() {
+        return None;
+    }
+    let known: Vec<f64> = last.iter().copied().collect::<Option<_>>()?;
+    Some(known.iter().sum::<f64>() / known.len() as f64)
+}
+
+/// Proposed vs `other` on one quantity: every seed of either method one sample.
+fn compare_seeds(metric: &str, method: Method, proposed: &[f64], other: &[f64]) -> SeedComparison {
+    let summary = |x: &[f64]| {
+        let (mean, std) = mean_std(x);
+        SampleSummary {
+            mean,
+            std,
+            seeds: x.len(),
+        }
+    };
+    let (p, o) = (summary(proposed), summary(other));
+    let rank = mann_whitney_u(proposed, other);
+    SeedComparison {
+        metric: metric.into(),
+        method: method.to_string(),
+        difference: p.mean - o.mean,
+        ci95: bootstrap_mean_difference(proposed, other, 0.95, BOOTSTRAP_RESAMPLES, BOOTSTRAP_SEED)
+            .map(|ci| (ci.low, ci.high)),
+        hedges_g: hedges_g(proposed, other),
+        welch_p: welch_t_test(proposed, other).map(|t| t.p_value),
+        mann_whitney_p: rank.as_ref().map(|r| r.p_value),
+        mann_whitney_exact: rank.map(|r| r.exact),
+        detectable_difference: pooled_std(proposed, other).and_then(|sd| {
+            minimum_detectable_difference(proposed.len(), other.len(), sd, ALPHA, POWER)
+        }),
+        proposed: p,
+        other: o,
+    }
+}
+
+/// Every method against proposed on every seed metric that all their runs have.
+fn seed_comparisons(runs: &[Run], methods: &[Method]) -> Vec<SeedComparison> {
+    let mut rows = Vec::new();
+    if !methods.contains(&Method::Proposed) {
+        return rows;
+    }
+    let samples = |method: Method, metric: &SeedMetric| -> Option<Vec<f64>> {
+        runs.iter()
+            .filter(|r| r.method == method)
+            .map(|r| seed_sample(&r.rows, metric))
+            .collect()
+    };
+    for metric in &SEED_METRICS {
+        let Some(proposed) = samples(Method::Proposed, metric) else {
+            continue;
+        };
+        for &method in methods.iter().filter(|m| **m != Method::Proposed) {
+            if let Some(other) = samples(method, metric) {
+                if !proposed.is_empty() && !other.is_empty() {
+                    rows.push(compare_seeds(metric.name, method, &proposed, &other));
+                }
+            }
+        }
+    }
+    rows
 }
 
 fn mean_std(values: &[f64]) -> (f64, f64) {
@@ -112,6 +265,61 @@ fn mean_std(values: &[f64]) -> (f64, f64) {
         0.0
     };
     (mean, var.sqrt())
+}
+
+fn write_seed_comparisons(md: &mut String, rows: &[SeedComparison]) -> Result<()> {
+    writeln!(md, "\n## Proposed vs each method, one sample per seed\n")?;
+    writeln!(md, "A seed's sample is its mean over the last {LAST_ITERATIONS} evaluated iterations and the unseen damage cases. Difference = proposed - method, with a 95% percentile bootstrap interval ({BOOTSTRAP_RESAMPLES} resamples); g = Hedges' g; Welch = Welch's t-test; U = Mann-Whitney U (exact when there are no ties, else normal with tie correction), both two-sided; detectable = the smallest true difference a t-test at {ALPHA} finds with {:.0}% power at these seeds and the pooled spread.\n", POWER * 100.0)?;
+    if rows.is_empty() {
+        writeln!(md, "No comparison: proposed and at least one other method each need a seed with every metric.")?;
+        return Ok(());
+    }
+    let smallest_rank_p = rows
+        .iter()
+        .filter(|r| r.mann_whitney_exact == Some(true))
+        .map(|r| {
+            let (m, n) = (r.proposed.seeds as u64, r.other.seeds as u64);
+            2.0 / binomial(m + n, m)
+        })
+        .fold(f64::NAN, f64::min);
+    if smallest_rank_p.is_finite() {
+        writeln!(
+            md,
+            "With these seeds the smallest p the rank test can give is {smallest_rank_p:.4}.\n"
+        )?;
+    }
+    writeln!(md, "| quantity | method | proposed (mean ± sd, seeds) | method (mean ± sd, seeds) | difference [95% CI] | g | Welch p | U p | detectable |")?;
+    writeln!(md, "|---|---|---|---|---|---|---|---|---|")?;
+    let opt = |v: Option<f64>, digits: usize| v.map_or("-".into(), |v| format!("{v:.digits$}"));
+    for r in rows {
+        let ci = r
+            .ci95
+            .map_or("-".into(), |(lo, hi)| format!("[{lo:.2}, {hi:.2}]"));
+        writeln!(
+            md,
+            "| {} | {} | {:.2} ± {:.2} ({}) | {:.2} ± {:.2} ({}) | {:.2} {ci} | {} | {} | {}{} | {} |",
+            r.metric,
+            r.method,
+            r.proposed.mean,
+            r.proposed.std,
+            r.proposed.seeds,
+            r.other.mean,
+            r.other.std,
+            r.other.seeds,
+            r.difference,
+            opt(r.hedges_g, 2),
+            opt(r.welch_p, 4),
+            opt(r.mann_whitney_p, 4),
+            if r.mann_whitney_exact == Some(false) { " (approx.)" } else { "" },
+            opt(r.detectable_difference, 2),
+        )?;
+    }
+    Ok(())
+}
+
+/// C(n, k) as a float (exact for the seed counts an experiment has).
+fn binomial(n: u64, k: u64) -> f64 {
+    (0..k.min(n - k)).fold(1.0, |acc, i| acc * (n - i) as f64 / (i + 1) as f64)
 }
 
 fn read_trajectory(path: &Path) -> Result<Vec<(f64, f64)>> {
@@ -247,7 +455,12 @@ pub fn write_report(dir: &Path) -> Result<Report> {
         }
     }
 
-    // Table II: Welch t-test of the last five test rewards (per seed and iteration), proposed vs each.
+    let seed_comparisons = seed_comparisons(&runs, &methods);
+
+    // Table II in the paper's form: Welch t-test of the last five test rewards, every seed and
+    // iteration counted as a sample. Iterations of one run are not independent (the same model
+    // retrained on a growing data set), so its p-values are too small; kept to compare with the
+    // paper, labelled as such.
     let last_test = |method: Method| -> Vec<f64> {
         runs.iter()
             .filter(|r| r.method == method)
@@ -352,7 +565,9 @@ pub fn write_report(dir: &Path) -> Result<Report> {
         };
         writeln!(md, "| {method} | {train:.2} | {unseen:.2} | {ratio} |")?;
     }
-    writeln!(md, "\n## Welch t-test, last {LAST_ITERATIONS} test rewards (per seed and iteration), proposed vs each (Table II)\n")?;
+    write_seed_comparisons(&mut md, &seed_comparisons)?;
+    writeln!(md, "\n## Table II in the paper's form: Welch t-test of the last {LAST_ITERATIONS} test rewards, every seed and iteration a sample\n")?;
+    writeln!(md, "Iterations of one training run are not independent samples, so these p-values are too small; read the seed-level table above.\n")?;
     writeln!(
         md,
         "| method | proposed mean | method mean | t | df | p (two-sided) | samples |"
@@ -373,6 +588,7 @@ pub fn write_report(dir: &Path) -> Result<Report> {
     files.push("summary.md".into());
     let report = Report {
         curves,
+        seed_comparisons,
         t_tests,
         files,
     };
@@ -381,4 +597,57 @@ pub fn write_report(dir: &Path) -> Result<Report> {
         serde_json::to_string_pretty(&report)?.as_bytes(),
     )?;
     Ok(report)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn row(iteration: usize, split: &str, reward: f64, falls: Option<f64>) -> MetricRow {
+        MetricRow {
+            iteration,
+            split: split.into(),
+            damage: "0:dead".into(),
+            seed: 0,
+            episode_reward: reward,
+            distance_x: reward / 10.0,
+            lateral_drift: 0.0,
+            fell: false,
+            model_validation_nll: None,
+            falls: None,
+            falls_per_minute: falls,
+            time_to_first_fall_s: None,
+            distance_before_first_fall_m: None,
+            mean_speed_m_s: None,
+            heading_drift_deg: None,
+            wall_seconds: 0.0,
+        }
+    }
+
+    /// A seed's sample averages the test cases of each of its last five iterations, ignores the
+    /// training split and older iterations, and is absent when a row lacks the value.
+    #[test]
+    fn a_seed_sample_is_the_mean_of_its_last_iterations_over_the_test_cases() {
+        let mut rows = Vec::new();
+        for iteration in 0..8 {
+            let base = iteration as f64;
+            rows.push(row(iteration, "train", 1000.0, Some(0.0)));
+            rows.push(row(iteration, "test_single", base, Some(1.0)));
+            rows.push(row(iteration, "test_pair", base + 2.0, Some(3.0)));
+        }
+        // Iterations 3..=7: per-iteration means 4, 5, 6, 7, 8.
+        assert_eq!(seed_sample(&rows, &SEED_METRICS[0]), Some(6.0));
+        assert_eq!(seed_sample(&rows, &SEED_METRICS[1]), Some(0.6));
+        assert_eq!(seed_sample(&rows, &SEED_METRICS[2]), Some(2.0));
+        rows.push(row(7, "test_pair", 0.0, None));
+        assert_eq!(seed_sample(&rows, &SEED_METRICS[2]), None);
+        assert_eq!(seed_sample(&[], &SEED_METRICS[0]), None);
+    }
+
+    #[test]
+    fn binomial_counts_orderings() {
+        assert_eq!(binomial(10, 5), 252.0);
+        assert_eq!(binomial(6, 3), 20.0);
+        assert_eq!(binomial(4, 0), 1.0);
+    }
 }
