@@ -31,6 +31,10 @@ pub struct ExperimentArgs {
     /// Output folder: one run per <method>/seed-<s>; complete runs are kept, others resume.
     #[arg(long)]
     pub out: PathBuf,
+    /// Run only the open-loop trot reference (`OUT/trot/`), e.g. beside committed runs made
+    /// before it existed (whose folders keep no progress marker, so the methods would retrain).
+    #[arg(long)]
+    pub references_only: bool,
 }
 
 #[derive(Debug, clap::Args)]
@@ -95,6 +99,9 @@ pub fn run_train(args: TrainArgs) -> Result<()> {
 
 pub fn run_experiment(args: ExperimentArgs) -> Result<()> {
     let config = ExperimentConfig::load(&args.config)?;
+    if args.references_only {
+        return crate::experiment::reference::run_trot_reference(&config, &args.out);
+    }
     let runs = (config.experiment.methods.len() * config.experiment.seeds.len()) as u64;
     let bar = bar(runs * config.run.iterations as u64);
     let iterations = config.run.iterations as u64;

@@ -1,5 +1,6 @@
 //! `hobble experiment`: every method x seed as its own training run, in `OUT/<method>/seed-<s>/`.
-//! Runs already complete are kept; interrupted ones resume.
+//! Runs already complete are kept; interrupted ones resume. The open-loop trot reference runs on
+//! the same cases and seeds into `OUT/trot/seed-<s>/`.
 
 use std::path::{Path, PathBuf};
 
@@ -44,5 +45,5 @@ pub fn run_comparison(
             })?;
         }
     }
-    Ok(())
+    super::reference::run_trot_reference(config, out)
 }

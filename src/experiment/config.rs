@@ -110,7 +110,7 @@ impl Default for RunConfig {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct ExperimentSection {
-    /// Methods compared by `hobble experiment`.
+    /// Methods compared by `hobble experiment` (default: all but `oracle`).
     pub methods: Vec<Method>,
     /// Seeds per method (the paper: 3).
     pub seeds: Vec<u64>,
@@ -119,7 +119,7 @@ pub struct ExperimentSection {
 impl Default for ExperimentSection {
     fn default() -> Self {
         Self {
-            methods: Method::all().to_vec(),
+            methods: Method::compared(),
             seeds: vec![0, 1, 2],
         }
     }

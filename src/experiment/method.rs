@@ -18,6 +18,7 @@ use crate::plan::{
     DamageSource, EnsembleParticles, EpisodeModel, GrbalEpisode, RebalEpisode, RecurrentParticles,
     StaticModel,
 };
+use crate::sim::{Damage, DamageSets};
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
@@ -42,10 +43,13 @@ pub enum Method {
     /// Baseline: an LSTM dynamics model whose hidden state runs along the episode (no damage
     /// vector).
     Rebal,
+    /// Reference: the proposed method with the unseen damages among its collecting robots'
+    /// damages, so nothing it is evaluated on is unseen: the upper bound of generalisation.
+    Oracle,
 }
 
 impl Method {
-    pub fn all() -> [Method; 7] {
+    pub fn all() -> [Method; 8] {
         [
             Method::Proposed,
             Method::ProposedEstimated,
@@ -54,7 +58,28 @@ impl Method {
             Method::VanillaDm,
             Method::Grbal,
             Method::Rebal,
+            Method::Oracle,
         ]
+    }
+
+    /// The methods `hobble experiment` compares when the config names none: every method but the
+    /// oracle reference, which a config asks for by name.
+    pub fn compared() -> Vec<Method> {
+        Method::all()
+            .into_iter()
+            .filter(|m| *m != Method::Oracle)
+            .collect()
+    }
+
+    /// The damages this method's collecting robots draw from: the training set, and for the
+    /// oracle the unseen singles and pairs as well.
+    pub fn collection_damages(self, sets: &DamageSets) -> Vec<Damage> {
+        let mut damages = sets.train.clone();
+        if self == Method::Oracle {
+            damages.extend(sets.test_single.iter().cloned());
+            damages.extend(sets.test_pair.iter().cloned());
+        }
+        damages
     }
 
     pub fn name(self) -> &'static str {
@@ -66,6 +91,7 @@ impl Method {
             Method::VanillaDm => "vanilla-dm",
             Method::Grbal => "grbal",
             Method::Rebal => "rebal",
+            Method::Oracle => "oracle",
         }
     }
 
@@ -74,7 +100,7 @@ impl Method {
     pub fn model_config(self, base: &ModelConfig) -> ModelConfig {
         let mut config = base.clone();
         match self {
-            Method::Proposed | Method::ProposedEstimated => {
+            Method::Proposed | Method::ProposedEstimated | Method::Oracle => {
                 config.kind = ModelKind::Pe;
                 config.use_damage = true;
             }
@@ -140,7 +166,8 @@ impl Method {
             | Method::ProposedEstimated
             | Method::NoFuture
             | Method::NoDamageInfo
-            | Method::VanillaDm => Box::new(EnsembleLearner {
+            | Method::VanillaDm
+            | Method::Oracle => Box::new(EnsembleLearner {
                 model: DynamicsModel::new(model, layout)?,
             }),
         })

@@ -6,6 +6,7 @@
 pub mod comparison;
 pub mod config;
 pub mod method;
+pub mod reference;
 pub mod stats;
 pub mod store;
 pub mod trainer;

@@ -9,7 +9,9 @@ use safetensors::tensor::{Dtype, SafeTensors, TensorView};
 use serde::{Deserialize, Serialize};
 
 use crate::atomic_file;
+use crate::evaluate::WalkMetrics;
 use crate::model::ReplayBuffer;
+use crate::sim::Damage;
 
 /// One evaluation episode of one iteration: a row of `metrics.csv`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -44,6 +46,40 @@ pub struct MetricRow {
     pub heading_drift_deg: Option<f64>,
     /// Wall seconds of the whole iteration (collection + training + evaluation).
     pub wall_seconds: f64,
+}
+
+impl MetricRow {
+    /// The row of one evaluation episode measured by `hobble evaluate`'s tracker (wall seconds are
+    /// filled in when the iteration ends). The reward is the paper's: x velocity summed until the
+    /// first fall.
+    pub fn of_walk(
+        iteration: usize,
+        split: &str,
+        damage: &Damage,
+        seed: u64,
+        walk: &WalkMetrics,
+        dt: f64,
+        model_validation_nll: Option<f64>,
+    ) -> Self {
+        Self {
+            iteration,
+            split: split.to_string(),
+            damage: damage.to_string(),
+            seed,
+            episode_reward: walk.distance_before_first_fall_m / dt,
+            distance_x: walk.distance_before_first_fall_m,
+            lateral_drift: walk.lateral_drift_m,
+            fell: walk.falls > 0,
+            model_validation_nll,
+            wall_seconds: 0.0,
+            falls: Some(walk.falls),
+            falls_per_minute: Some(walk.falls_per_minute),
+            time_to_first_fall_s: walk.time_to_first_fall_s,
+            distance_before_first_fall_m: Some(walk.distance_before_first_fall_m),
+            mean_speed_m_s: Some(walk.mean_speed_m_s),
+            heading_drift_deg: Some(walk.heading_drift_deg),
+        }
+    }
 }
 
 /// Marks how far a run got; written last in each iteration.

@@ -61,6 +61,26 @@ fn smoke_config_runs_train_experiment_and_report() {
             assert_eq!(rows.len(), 6, "{method} seed {seed}");
         }
     }
+    // The trot reference: the methods' evaluation cases and reset seeds, at the last iteration.
+    for seed in [0, 1, 2] {
+        let trot = read_metrics(&reference::trot_dir(&exp, seed).join("metrics.csv")).unwrap();
+        let proposed = read_metrics(&run_dir(&exp, Method::Proposed, seed).join("metrics.csv"))
+            .unwrap()
+            .into_iter()
+            .filter(|r| r.iteration == 1)
+            .collect::<Vec<_>>();
+        let case = |r: &store::MetricRow| (r.iteration, r.split.clone(), r.damage.clone());
+        assert_eq!(
+            trot.iter().map(case).collect::<Vec<_>>(),
+            proposed.iter().map(case).collect::<Vec<_>>()
+        );
+        assert!(trot
+            .iter()
+            .all(|r| r.distance_x.is_finite() && r.falls.is_some()));
+        // Re-run in process: the same rows (seeded resets, a deterministic gait).
+        let again = reference::trot_rows(&config.for_run(Method::Proposed, seed)).unwrap();
+        assert_eq!(again.into_iter().map(|(r, _)| r).collect::<Vec<_>>(), trot);
+    }
     // proposed-estimated trains proposed's model (collection is told the truth) and differs only
     // in planning its evaluation episodes with the estimate.
     for seed in [0, 1, 2] {
@@ -120,14 +140,19 @@ fn smoke_config_runs_train_experiment_and_report() {
     }
     let summary = std::fs::read_to_string(exp.join("summary.md")).unwrap();
     assert!(summary.contains("unseen / training") && summary.contains("Welch"));
-    assert_eq!(report.t_tests.len(), 6, "proposed vs the six others");
+    assert_eq!(report.t_tests.len(), 7, "proposed vs the seven others");
     assert!(report
         .t_tests
         .iter()
         .all(|t| (0.0..=1.0).contains(&t.p_value)));
     // One sample per seed: 3 seeds, on reward, distance and falls (new runs have all three).
     assert!(summary.contains("one sample per seed"));
-    assert_eq!(report.seed_comparisons.len(), 3 * 6);
+    assert!(summary.contains("trot (reference)"));
+    assert_eq!(
+        report.seed_comparisons.len(),
+        3 * 8,
+        "3 metrics x (7 methods + the trot)"
+    );
     for c in &report.seed_comparisons {
         assert_eq!((c.proposed.seeds, c.other.seeds), (3, 3), "{c:?}");
         for p in [c.welch_p, c.mann_whitney_p].into_iter().flatten() {
@@ -143,7 +168,7 @@ fn smoke_config_runs_train_experiment_and_report() {
     let curves = std::fs::read_to_string(exp.join("curves.csv")).unwrap();
     assert_eq!(
         curves.lines().count(),
-        1 + 7 * 2 * 2,
+        1 + 8 * 2 * 2,
         "header + methods x splits x iterations"
     );
     let _: serde_json::Value =
@@ -395,4 +420,31 @@ fn invalid_configs_name_the_problem() {
         ExperimentConfig::load(&config_path(name))
             .unwrap_or_else(|e| panic!("shipped {name}: {e}"));
     }
+}
+
+/// The oracle collects under every damage it is evaluated on; every other method under the
+/// training set alone, and the default comparison leaves the oracle out.
+#[test]
+fn only_the_oracle_collects_under_the_unseen_damages() {
+    let config = smoke();
+    let sets = &config.damage;
+    let oracle = Method::Oracle.collection_damages(sets);
+    for damage in sets
+        .train
+        .iter()
+        .chain(&sets.test_single)
+        .chain(&sets.test_pair)
+    {
+        assert!(
+            oracle.contains(damage),
+            "the oracle never collects under {damage}"
+        );
+    }
+    for method in Method::all().into_iter().filter(|m| *m != Method::Oracle) {
+        assert_eq!(method.collection_damages(sets), sets.train, "{method}");
+    }
+    assert!(!config::ExperimentSection::default()
+        .methods
+        .contains(&Method::Oracle));
+    assert_eq!("oracle".parse::<Method>().unwrap(), Method::Oracle);
 }

@@ -50,6 +50,12 @@ pub struct RunSummary {
     pub resumed_from: Option<usize>,
 }
 
+/// The reset seed of evaluation case `case` in a run with this seed: the same in every iteration
+/// and for every method, and for the trot reference (`experiment::reference`).
+pub(crate) fn evaluation_seed(seed: u64, case: usize) -> u64 {
+    mix(seed, 2_000_000, case as u64)
+}
+
 fn mix(seed: u64, a: u64, b: u64) -> u64 {
     let mut rng = ChaCha8Rng::seed_from_u64(
         seed ^ a.wrapping_mul(0x9e37_79b9_7f4a_7c15) ^ b.wrapping_mul(0xc2b2_ae3d_27d4_eb4f),
@@ -132,6 +138,7 @@ pub fn train(
     let dt = env.control_period();
     let seed = config.run.seed;
     let eval_cases = config.eval_cases();
+    let collection_damages = config.method.collection_damages(&config.damage);
     for iteration in start..config.run.iterations {
         let began = Instant::now();
         // Collect.
@@ -144,8 +151,8 @@ pub fn train(
             } else {
                 1_000_000 + iteration * config.run.exploration_robots + robot - config.run.robots
             } as u64;
-            let pick = mix(seed, episode, 1) as usize % config.damage.train.len();
-            env.set_damage(config.damage.train[pick].clone());
+            let pick = mix(seed, episode, 1) as usize % collection_damages.len();
+            env.set_damage(collection_damages[pick].clone());
             let episode_seed = mix(seed, episode, 2);
             let have_model = iteration > 0 || config.run.initial_checkpoint.is_some();
             if !have_model || robot >= config.run.robots {
@@ -184,9 +191,7 @@ pub fn train(
                 )?;
             }
         }
-        let damaged: Vec<&Damage> = config
-            .damage
-            .train
+        let damaged: Vec<&Damage> = collection_damages
             .iter()
             .filter(|d| !d.is_healthy())
             .collect();
@@ -248,7 +253,7 @@ pub fn train(
                         .map(|ensemble| (ensemble, IdentifyConfig::default()));
                     mpc.set_damage_source(source, estimator)?;
                 }
-                let eval_seed = mix(seed, 2_000_000, case as u64);
+                let eval_seed = evaluation_seed(seed, case);
                 // Measured as `hobble evaluate` measures: a fall resets the robot and the
                 // episode goes on.
                 let seconds = config.run.eval_path_length as f64 * dt;
@@ -275,24 +280,15 @@ pub fn train(
                     )?;
                     (walk, points, Vec::new())
                 };
-                new_rows.push(MetricRow {
+                new_rows.push(MetricRow::of_walk(
                     iteration,
-                    split: split.to_string(),
-                    damage: damage.to_string(),
+                    split,
+                    damage,
                     seed,
-                    episode_reward: walk.distance_before_first_fall_m / dt,
-                    distance_x: walk.distance_before_first_fall_m,
-                    lateral_drift: walk.lateral_drift_m,
-                    fell: walk.falls > 0,
-                    model_validation_nll: fit.validation_nll,
-                    wall_seconds: 0.0,
-                    falls: Some(walk.falls),
-                    falls_per_minute: Some(walk.falls_per_minute),
-                    time_to_first_fall_s: walk.time_to_first_fall_s,
-                    distance_before_first_fall_m: Some(walk.distance_before_first_fall_m),
-                    mean_speed_m_s: Some(walk.mean_speed_m_s),
-                    heading_drift_deg: Some(walk.heading_drift_deg),
-                });
+                    &walk,
+                    dt,
+                    fit.validation_nll,
+                ));
                 trajectories.push((split.to_string(), damage.clone(), points, physics));
             }
         }

@@ -11,6 +11,7 @@ use serde::Serialize;
 
 use super::plot::{plot_curves, plot_ground_panels, CurveSeries, PathSeries};
 use crate::atomic_file;
+use crate::experiment::reference::TROT_DIR;
 use crate::experiment::stats::{
     bootstrap_mean_difference, hedges_g, mann_whitney_u, minimum_detectable_difference, pooled_std,
     welch_t_test,
@@ -21,6 +22,8 @@ use crate::sim::TrajectoryPoint;
 
 /// Test splits: the unseen damages.
 const TEST_SPLITS: [&str; 2] = ["test_single", "test_pair"];
+/// How the open-loop trot reference (`experiment::reference`) is named in the tables.
+const TROT_LABEL: &str = "trot (reference)";
 /// Table II compares the last this-many evaluated iterations.
 const LAST_ITERATIONS: usize = 5;
 /// The seed-level comparisons' bootstrap: resamples and the fixed seed that makes a redraw equal.
@@ -56,7 +59,10 @@ const SEED_METRICS: [SeedMetric; 3] = [
 ];
 
 struct Run {
-    method: Method,
+    /// The method, or `None` for the open-loop trot reference.
+    method: Option<Method>,
+    /// The method's name, or `trot (reference)`.
+    label: String,
     seed: u64,
     dir: PathBuf,
     rows: Vec<MetricRow>,
@@ -125,8 +131,12 @@ pub struct Report {
 
 fn discover(dir: &Path) -> Result<Vec<Run>> {
     let mut runs = Vec::new();
-    for method in Method::all() {
-        let method_dir = dir.join(method.name());
+    let entries = Method::all()
+        .into_iter()
+        .map(|m| (Some(m), m.name(), m.to_string()))
+        .chain([(None, TROT_DIR, TROT_LABEL.to_string())]);
+    for (method, folder, label) in entries {
+        let method_dir = dir.join(folder);
         let Ok(entries) = std::fs::read_dir(&method_dir) else {
             continue;
         };
@@ -145,6 +155,7 @@ fn discover(dir: &Path) -> Result<Vec<Run>> {
             if metrics.exists() {
                 runs.push(Run {
                     method,
+                    label: label.clone(),
                     seed,
                     rows: read_metrics(&metrics)?,
                     dir: path,
@@ -152,7 +163,7 @@ fn discover(dir: &Path) -> Result<Vec<Run>> {
             }
         }
     }
-    if runs.is_empty() {
+    if runs.iter().all(|r| r.method.is_none()) {
         bail!("no runs found under {} (expected <method>/seed-<n>/metrics.csv from `hobble experiment`)", dir.display());
     }
     Ok(runs)
@@ -200,7 +211,7 @@ fn seed_sample(rows: &[MetricRow], metric: &SeedMetric) -> Option<f64> {
 }
 
 /// Proposed vs `other` on one quantity: every seed of either method one sample.
-fn compare_seeds(metric: &str, method: Method, proposed: &[f64], other: &[f64]) -> SeedComparison {
+fn compare_seeds(metric: &str, method: &str, proposed: &[f64], other: &[f64]) -> SeedComparison {
     let summary = |x: &[f64]| {
         let (mean, std) = mean_std(x);
         SampleSummary {
@@ -235,20 +246,25 @@ fn seed_comparisons(runs: &[Run], methods: &[Method]) -> Vec<SeedComparison> {
     if !methods.contains(&Method::Proposed) {
         return rows;
     }
-    let samples = |method: Method, metric: &SeedMetric| -> Option<Vec<f64>> {
+    let samples = |label: &str, metric: &SeedMetric| -> Option<Vec<f64>> {
         runs.iter()
-            .filter(|r| r.method == method)
+            .filter(|r| r.label == label)
             .map(|r| seed_sample(&r.rows, metric))
             .collect()
     };
     for metric in &SEED_METRICS {
-        let Some(proposed) = samples(Method::Proposed, metric) else {
+        let Some(proposed) = samples(Method::Proposed.name(), metric) else {
             continue;
         };
-        for &method in methods.iter().filter(|m| **m != Method::Proposed) {
-            if let Some(other) = samples(method, metric) {
+        let others = methods
+            .iter()
+            .filter(|m| **m != Method::Proposed)
+            .map(|m| m.to_string())
+            .chain([TROT_LABEL.to_string()]);
+        for label in others {
+            if let Some(other) = samples(&label, metric) {
                 if !proposed.is_empty() && !other.is_empty() {
-                    rows.push(compare_seeds(metric.name, method, &proposed, &other));
+                    rows.push(compare_seeds(metric.name, &label, &proposed, &other));
                 }
             }
         }
@@ -336,7 +352,7 @@ fn read_trajectory(path: &Path) -> Result<Vec<(f64, f64)>> {
 pub fn write_report(dir: &Path) -> Result<Report> {
     let runs = discover(dir)?;
     let methods: Vec<Method> = {
-        let mut m: Vec<Method> = runs.iter().map(|r| r.method).collect();
+        let mut m: Vec<Method> = runs.iter().filter_map(|r| r.method).collect();
         m.dedup();
         m
     };
@@ -349,7 +365,7 @@ pub fn write_report(dir: &Path) -> Result<Report> {
         for &method in &methods {
             let per_seed: Vec<BTreeMap<usize, f64>> = runs
                 .iter()
-                .filter(|r| r.method == method)
+                .filter(|r| r.method == Some(method))
                 .map(|r| per_iteration(&r.rows, &splits))
                 .collect();
             let iterations: Vec<usize> = per_seed
@@ -410,7 +426,7 @@ pub fn write_report(dir: &Path) -> Result<Report> {
         for split in ["train", "test_single", "test_pair"] {
             let mut series = Vec::new();
             let mut damage_label = String::new();
-            for run in runs.iter().filter(|r| r.method == method) {
+            for run in runs.iter().filter(|r| r.method == Some(method)) {
                 let Some(last) = run.rows.iter().map(|r| r.iteration).max() else {
                     continue;
                 };
@@ -463,7 +479,7 @@ pub fn write_report(dir: &Path) -> Result<Report> {
     // paper, labelled as such.
     let last_test = |method: Method| -> Vec<f64> {
         runs.iter()
-            .filter(|r| r.method == method)
+            .filter(|r| r.method == Some(method))
             .flat_map(|r| {
                 let per = per_iteration(&r.rows, &TEST_SPLITS);
                 let n = per.len();
@@ -498,7 +514,7 @@ pub fn write_report(dir: &Path) -> Result<Report> {
     writeln!(
         md,
         "Runs: {} ({} methods). Regenerate with `hobble report {}`.\n",
-        runs.len(),
+        runs.iter().filter(|r| r.method.is_some()).count(),
         methods.len(),
         dir.display()
     )?;
@@ -507,9 +523,14 @@ pub fn write_report(dir: &Path) -> Result<Report> {
     writeln!(md, "| method | damage split | damage | distance before 1st fall m | falls/min | first fall s (runs that fell) | lateral drift m | fell (runs) |")?;
     writeln!(md, "|---|---|---|---|---|---|---|---|")?;
     let mut ratios = Vec::new();
-    for &method in &methods {
+    let labels = methods.iter().map(|m| m.to_string()).chain(
+        runs.iter()
+            .any(|r| r.method.is_none())
+            .then(|| TROT_LABEL.to_string()),
+    );
+    for method in labels {
         let mut by_case: BTreeMap<(String, String), Vec<&MetricRow>> = BTreeMap::new();
-        for run in runs.iter().filter(|r| r.method == method) {
+        for run in runs.iter().filter(|r| r.label == method) {
             let Some(last) = run.rows.iter().map(|r| r.iteration).max() else {
                 continue;
             };
