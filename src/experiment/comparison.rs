@@ -26,6 +26,8 @@ pub fn run_comparison(
         &out.join("experiment.resolved.toml"),
         toml::to_string(config)?.as_bytes(),
     )?;
+    // The trot first: it takes seconds, and a long comparison cut short already has it.
+    super::reference::run_trot_reference(config, out)?;
     for &method in &config.experiment.methods {
         for &seed in &config.experiment.seeds {
             let dir = run_dir(out, method, seed);
@@ -45,5 +47,5 @@ pub fn run_comparison(
             })?;
         }
     }
-    super::reference::run_trot_reference(config, out)
+    Ok(())
 }

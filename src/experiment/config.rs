@@ -28,6 +28,10 @@ pub struct RunConfig {
     pub eval_every: usize,
     /// How many damages of each set to evaluate on (first ones in file order); 0 = all.
     pub eval_cases_per_split: usize,
+    /// The last this-many iterations evaluate on every damage of every set, whatever
+    /// `eval_cases_per_split` says (0 = off): cheap curves from a few cases, and final
+    /// comparisons over all of them.
+    pub eval_all_cases_last: usize,
     /// Seed of the run; `experiment` overrides it per seed.
     pub seed: u64,
     /// What collects iteration 0's data, before there is a model.
@@ -94,6 +98,7 @@ impl Default for RunConfig {
             eval_path_length: 1000,
             eval_every: 1,
             eval_cases_per_split: 0,
+            eval_all_cases_last: 0,
             seed: 0,
             exploration: Exploration::Random,
             exploration_std: 0.3,
@@ -307,13 +312,38 @@ impl ResolvedConfig {
         config
     }
 
-    /// The evaluation cases: (split name, damage), training cases first.
-    pub fn eval_cases(&self) -> Vec<(&'static str, Damage)> {
+    /// Whether iteration `iteration` evaluates: every `eval_every`, the last, and the last
+    /// `eval_all_cases_last`.
+    pub fn evaluates(&self, iteration: usize) -> bool {
+        let iterations = self.run.iterations;
+        iteration + 1 == iterations
+            || (iteration + 1).is_multiple_of(self.run.eval_every)
+            || iteration + self.run.eval_all_cases_last >= iterations
+    }
+
+    /// The evaluation cases of iteration `iteration`: (split name, damage), training cases first;
+    /// every case in the last `eval_all_cases_last` iterations.
+    pub fn eval_cases_at(&self, iteration: usize) -> Vec<(&'static str, Damage)> {
+        let all = iteration + self.run.eval_all_cases_last >= self.run.iterations;
+        self.eval_cases_limited(if all {
+            0
+        } else {
+            self.run.eval_cases_per_split
+        })
+    }
+
+    /// The evaluation cases of the final iteration.
+    pub fn final_eval_cases(&self) -> Vec<(&'static str, Damage)> {
+        self.eval_cases_at(self.run.iterations.saturating_sub(1))
+    }
+
+    /// The first `per_split` cases of each set (0 = all), training cases first.
+    fn eval_cases_limited(&self, per_split: usize) -> Vec<(&'static str, Damage)> {
         let take = |cases: &[Damage]| -> Vec<Damage> {
-            let n = if self.run.eval_cases_per_split == 0 {
+            let n = if per_split == 0 {
                 cases.len()
             } else {
-                self.run.eval_cases_per_split.min(cases.len())
+                per_split.min(cases.len())
             };
             cases[..n].to_vec()
         };

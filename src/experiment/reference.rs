@@ -26,7 +26,7 @@ pub fn trot_dir(out: &Path, seed: u64) -> PathBuf {
     out.join(TROT_DIR).join(format!("seed-{seed}"))
 }
 
-/// The trot on every evaluation case of `config` (its `run.seed`), one row per case.
+/// The trot on every final evaluation case of `config` (its `run.seed`), one row per case.
 pub fn trot_rows(
     config: &ResolvedConfig,
 ) -> Result<Vec<(MetricRow, Vec<crate::sim::TrajectoryPoint>)>> {
@@ -36,7 +36,7 @@ pub fn trot_rows(
     let last_iteration = config.run.iterations.saturating_sub(1);
     let seed = config.run.seed;
     let mut rows = Vec::new();
-    for (case, (split, damage)) in config.eval_cases().iter().enumerate() {
+    for (case, (split, damage)) in config.final_eval_cases().iter().enumerate() {
         env.set_damage(damage.clone());
         let mut trot = TrotGait {
             control_period: dt,

@@ -448,3 +448,24 @@ fn only_the_oracle_collects_under_the_unseen_damages() {
         .contains(&Method::Oracle));
     assert_eq!("oracle".parse::<Method>().unwrap(), Method::Oracle);
 }
+
+/// `run.eval_all_cases_last`: the last iterations evaluate every case, earlier ones
+/// `eval_cases_per_split` of each set, and they evaluate even off the `eval_every` grid.
+#[test]
+fn the_last_iterations_evaluate_every_case() {
+    let mut config = smoke();
+    config.run.iterations = 6;
+    config.run.eval_every = 4;
+    config.run.eval_cases_per_split = 1;
+    config.run.eval_all_cases_last = 2;
+    let all =
+        config.damage.train.len() + config.damage.test_single.len() + config.damage.test_pair.len();
+    let evaluated: Vec<usize> = (0..6).filter(|&i| config.evaluates(i)).collect();
+    assert_eq!(evaluated, vec![3, 4, 5]);
+    assert_eq!(config.eval_cases_at(3).len(), 3);
+    assert_eq!(config.eval_cases_at(4).len(), all);
+    assert_eq!(config.final_eval_cases(), config.eval_cases_at(5));
+    config.run.eval_all_cases_last = 0;
+    assert_eq!(config.final_eval_cases().len(), 3);
+    assert_eq!((0..6).filter(|&i| config.evaluates(i)).count(), 2);
+}

@@ -137,7 +137,6 @@ pub fn train(
     let mut env = QuadrupedEnv::new(config.env.clone())?;
     let dt = env.control_period();
     let seed = config.run.seed;
-    let eval_cases = config.eval_cases();
     let collection_damages = config.method.collection_damages(&config.damage);
     for iteration in start..config.run.iterations {
         let began = Instant::now();
@@ -239,8 +238,8 @@ pub fn train(
         let last = iteration + 1 == config.run.iterations;
         let mut new_rows = Vec::new();
         let mut trajectories = Vec::new();
-        if last || (iteration + 1) % config.run.eval_every == 0 {
-            for (case, (split, damage)) in eval_cases.iter().enumerate() {
+        if config.evaluates(iteration) {
+            for (case, (split, damage)) in config.eval_cases_at(iteration).iter().enumerate() {
                 env.set_damage(damage.clone());
                 let mut planner = config.planner.clone();
                 planner.seed = mix(seed, 1_000_000 + iteration as u64, case as u64);

@@ -2,7 +2,7 @@
 //! comparisons (Welch, Mann-Whitney U, bootstrap interval, effect size, detectable difference),
 //! the paper's form of Table II and `summary.md`, from the runs that `hobble experiment` wrote.
 
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, BTreeSet};
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 
@@ -198,11 +198,28 @@ fn per_iteration_of(
 }
 
 /// One run's sample for a seed-level comparison: the mean over its last `LAST_ITERATIONS`
-/// evaluated iterations of the per-iteration mean over the metric's splits. `None` when an
-/// iteration lacks the value (runs made before that metric existed).
+/// evaluated iterations of the per-iteration mean over the metric's splits, counting only
+/// iterations that evaluated the final iteration's cases (`run.eval_all_cases_last` evaluates
+/// every case at the end and fewer before). `None` when an iteration lacks the value (runs made
+/// before that metric existed).
 fn seed_sample(rows: &[MetricRow], metric: &SeedMetric) -> Option<f64> {
+    let in_splits = |r: &&MetricRow| metric.splits.contains(&r.split.as_str());
+    let mut cases: BTreeMap<usize, BTreeSet<(&str, &str)>> = BTreeMap::new();
+    for r in rows.iter().filter(in_splits) {
+        cases
+            .entry(r.iteration)
+            .or_default()
+            .insert((r.split.as_str(), r.damage.as_str()));
+    }
+    let final_cases = cases.values().next_back()?.clone();
     let per = per_iteration_of(rows, metric.splits, metric.value);
-    let last: Vec<Option<f64>> = per.into_values().rev().take(LAST_ITERATIONS).collect();
+    let last: Vec<Option<f64>> = per
+        .into_iter()
+        .rev()
+        .take_while(|(iteration, _)| cases.get(iteration) == Some(&final_cases))
+        .take(LAST_ITERATIONS)
+        .map(|(_, value)| value)
+        .collect();
     if last.is_empty() {
         return None;
     }
@@ -660,6 +677,16 @@ mod tests {
         assert_eq!(seed_sample(&rows, &SEED_METRICS[0]), Some(6.0));
         assert_eq!(seed_sample(&rows, &SEED_METRICS[1]), Some(0.6));
         assert_eq!(seed_sample(&rows, &SEED_METRICS[2]), Some(2.0));
+        // Earlier iterations that evaluated other cases do not count: here only 6 and 7 have the
+        // final iteration's two cases.
+        let mut fewer: Vec<MetricRow> = rows
+            .iter()
+            .filter(|r| r.iteration >= 6 || r.split != "test_pair")
+            .cloned()
+            .collect();
+        assert_eq!(seed_sample(&fewer, &SEED_METRICS[0]), Some(7.5));
+        fewer.retain(|r| r.iteration != 7);
+        assert_eq!(seed_sample(&fewer, &SEED_METRICS[0]), Some(7.0));
         rows.push(row(7, "test_pair", 0.0, None));
         assert_eq!(seed_sample(&rows, &SEED_METRICS[2]), None);
         assert_eq!(seed_sample(&[], &SEED_METRICS[0]), None);
