@@ -29,6 +29,12 @@ pub struct BusConfig {
     /// role ACL (`bus::access`). Unset: no authentication, anyone who reaches the endpoint may do
     /// anything (the default for tests and single-user experiments).
     pub credentials: Option<PathBuf>,
+    /// A folder of TLS files as `deploy/make-tls` writes them (ca.pem, node.pem, node.key):
+    /// `tls/HOST:PORT` endpoints then run mutual TLS with them: this node presents node.pem when
+    /// it listens and when it connects, and accepts only peers whose certificate ca.pem signed.
+    /// Unset: a `tls/` endpoint has no certificate to offer and cannot be used. TLS encrypts and
+    /// authenticates the link; `credentials` and the role ACL still decide what a peer may do.
+    pub tls: Option<PathBuf>,
     /// The role this process authenticates as; each command sets its own (`--role` replaces it).
     /// Not a file key: one services file serves every role.
     #[serde(skip)]
@@ -76,6 +82,9 @@ impl BusConfig {
                 )
                 .map_err(|e| anyhow!("zenoh config `{key}` = {list:?}: {e}"))?;
         }
+        if let Some(dir) = &self.tls {
+            apply_tls(&mut config, dir)?;
+        }
         if let Some(path) = &self.credentials {
             let role = self.role.ok_or_else(|| {
                 anyhow!(
@@ -96,6 +105,44 @@ impl BusConfig {
     }
 }
 
+/// The TLS files of `dir` (`deploy/make-tls`), each checked to exist, as zenoh's
+/// `transport/link/tls` settings with mutual TLS on.
+fn apply_tls(config: &mut zenoh::Config, dir: &std::path::Path) -> Result<()> {
+    let file = |name: &str| -> Result<String> {
+        let path = dir.join(name);
+        if !path.is_file() {
+            anyhow::bail!(
+                "TLS folder {}: {name} is missing (deploy/make-tls {} writes it)",
+                dir.display(),
+                dir.display()
+            );
+        }
+        path.to_str()
+            .map(str::to_owned)
+            .ok_or_else(|| anyhow!("TLS file {} is not valid UTF-8", path.display()))
+    };
+    let (ca, certificate, key) = (file("ca.pem")?, file("node.pem")?, file("node.key")?);
+    for (key_name, value) in [
+        ("root_ca_certificate", &ca),
+        ("listen_certificate", &certificate),
+        ("listen_private_key", &key),
+        ("connect_certificate", &certificate),
+        ("connect_private_key", &key),
+    ] {
+        let full = format!("transport/link/tls/{key_name}");
+        config
+            .insert_json5(
+                &full,
+                &serde_json::to_string(value).expect("strings serialise"),
+            )
+            .map_err(|e| anyhow!("zenoh config `{full}`: {e}"))?;
+    }
+    config
+        .insert_json5("transport/link/tls/enable_mtls", "true")
+        .map_err(|e| anyhow!("zenoh config `transport/link/tls/enable_mtls`: {e}"))?;
+    Ok(())
+}
+
 /// Waits until the session is connected to at least one peer or router. `zenoh::open` succeeds
 /// without any, so a tool that must reach a service checks this first.
 pub async fn wait_for_peers(session: &zenoh::Session, timeout: Duration) -> bool {
@@ -110,5 +157,99 @@ pub async fn wait_for_peers(session: &zenoh::Session, timeout: Duration) -> bool
             return false;
         }
         tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::path::Path;
+    use std::sync::{Arc, Mutex};
+
+    fn make_tls(dir: &Path) {
+        let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("deploy/make-tls");
+        let status = std::process::Command::new(script)
+            .arg(dir)
+            .stderr(std::process::Stdio::null())
+            .status()
+            .expect("running deploy/make-tls (needs bash and openssl)");
+        assert!(status.success(), "deploy/make-tls failed");
+    }
+
+    /// Mutual TLS on loopback with certificates from deploy/make-tls: a peer with a certificate
+    /// from the same CA connects and its data arrives; a peer with another CA's certificate, one
+    /// with no TLS files, and a plain TCP peer on the TLS port do not connect.
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn only_peers_signed_by_the_bus_ca_connect_over_tls() {
+        let ours = tempfile::tempdir().unwrap();
+        let foreign = tempfile::tempdir().unwrap();
+        make_tls(ours.path());
+        make_tls(foreign.path());
+        let port = std::net::TcpListener::bind("127.0.0.1:0")
+            .unwrap()
+            .local_addr()
+            .unwrap()
+            .port();
+        let endpoint = format!("tls/127.0.0.1:{port}");
+        let listener = BusConfig {
+            listen: vec![endpoint.clone()],
+            connect: Vec::new(),
+            tls: Some(ours.path().to_path_buf()),
+            ..BusConfig::default()
+        }
+        .open()
+        .await
+        .unwrap();
+        let received: Arc<Mutex<Vec<String>>> = Arc::default();
+        let sink = received.clone();
+        let _subscriber = listener
+            .declare_subscriber("hobble/tls-test")
+            .callback(move |sample| {
+                let text = String::from_utf8_lossy(&sample.payload().to_bytes()).to_string();
+                sink.lock().unwrap().push(text);
+            })
+            .await
+            .unwrap();
+        let peer = |tls: Option<&Path>, endpoint: &str| BusConfig {
+            connect: vec![endpoint.to_string()],
+            tls: tls.map(Path::to_path_buf),
+            ..BusConfig::default()
+        };
+
+        let stranger = peer(Some(foreign.path()), &endpoint).open().await.unwrap();
+        assert!(!wait_for_peers(&stranger, Duration::from_secs(2)).await);
+        let bare = peer(None, &endpoint).open().await.unwrap();
+        assert!(!wait_for_peers(&bare, Duration::from_secs(1)).await);
+        let plain = peer(None, &format!("tcp/127.0.0.1:{port}"))
+            .open()
+            .await
+            .unwrap();
+        assert!(!wait_for_peers(&plain, Duration::from_secs(1)).await);
+        for session in [&stranger, &bare, &plain] {
+            session.put("hobble/tls-test", "intruder").await.unwrap();
+        }
+
+        let friend = peer(Some(ours.path()), &endpoint).open().await.unwrap();
+        assert!(wait_for_peers(&friend, Duration::from_secs(5)).await);
+        let deadline = Instant::now() + Duration::from_secs(5);
+        while received.lock().unwrap().is_empty() && Instant::now() < deadline {
+            friend.put("hobble/tls-test", "hello").await.unwrap();
+            tokio::time::sleep(Duration::from_millis(100)).await;
+        }
+        let received = received.lock().unwrap().clone();
+        assert!(received.iter().any(|m| m == "hello"), "{received:?}");
+        assert!(!received.iter().any(|m| m == "intruder"), "{received:?}");
+    }
+
+    #[test]
+    fn a_tls_folder_without_its_files_is_a_clear_error() {
+        let dir = tempfile::tempdir().unwrap();
+        let error = BusConfig {
+            tls: Some(dir.path().to_path_buf()),
+            ..BusConfig::default()
+        }
+        .zenoh_config()
+        .unwrap_err();
+        assert!(error.to_string().contains("ca.pem is missing"), "{error}");
     }
 }

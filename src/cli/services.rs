@@ -35,6 +35,10 @@ pub struct BusArgs {
     /// deploy/credentials): authenticate and enforce the role ACL (ARCHITECTURE.md, "Access").
     #[arg(long)]
     pub credentials: Option<PathBuf>,
+    /// TLS folder (`deploy/make-tls DIR`: ca.pem, node.pem, node.key): mutual TLS on `tls/`
+    /// endpoints (ARCHITECTURE.md, "Access").
+    #[arg(long)]
+    pub tls: Option<PathBuf>,
     /// The role to authenticate as (default: the command's own: sim, planner, model-server;
     /// operator for fault and reward; monitor for monitor and record; sim for replay).
     #[arg(long, value_enum)]
@@ -51,6 +55,9 @@ impl BusArgs {
         }
         if self.zenoh_config.is_some() {
             bus.zenoh_config = self.zenoh_config.clone();
+        }
+        if self.tls.is_some() {
+            bus.tls = self.tls.clone();
         }
         if !self.listen.is_empty() {
             bus.listen = self.listen.clone();
