@@ -266,11 +266,7 @@ mod tests {
             .map(|r| format!("{}:pw-{}", r.user(), r.user()))
             .collect();
         let path = write(dir.path(), &(lines.join("\n") + "\n"), 0o600);
-        let port = std::net::TcpListener::bind("127.0.0.1:0")
-            .unwrap()
-            .local_addr()
-            .unwrap()
-            .port();
+        let port = crate::bus::session::free_loopback_ports(1).unwrap()[0];
         let endpoint = format!("tcp/127.0.0.1:{port}");
         let node = |role: Option<Role>, credentials: Option<PathBuf>, listen: bool| BusConfig {
             listen: if listen {

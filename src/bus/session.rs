@@ -143,6 +143,19 @@ fn apply_tls(config: &mut zenoh::Config, dir: &std::path::Path) -> Result<()> {
     Ok(())
 }
 
+/// `n` distinct free loopback TCP ports, found by binding port 0 (all held at once, so no two are
+/// the same), for processes and tests that must choose their listen endpoints.
+pub fn free_loopback_ports(n: usize) -> Result<Vec<u16>> {
+    let listeners = (0..n)
+        .map(|_| std::net::TcpListener::bind("127.0.0.1:0"))
+        .collect::<std::io::Result<Vec<_>>>()
+        .context("finding free loopback ports")?;
+    listeners
+        .iter()
+        .map(|l| Ok(l.local_addr()?.port()))
+        .collect()
+}
+
 /// Waits until the session is connected to at least one peer or router. `zenoh::open` succeeds
 /// without any, so a tool that must reach a service checks this first.
 pub async fn wait_for_peers(session: &zenoh::Session, timeout: Duration) -> bool {
@@ -185,11 +198,7 @@ mod tests {
         let foreign = tempfile::tempdir().unwrap();
         make_tls(ours.path());
         make_tls(foreign.path());
-        let port = std::net::TcpListener::bind("127.0.0.1:0")
-            .unwrap()
-            .local_addr()
-            .unwrap()
-            .port();
+        let port = free_loopback_ports(1).unwrap()[0];
         let endpoint = format!("tls/127.0.0.1:{port}");
         let listener = BusConfig {
             listen: vec![endpoint.clone()],

@@ -14,10 +14,9 @@ use anyhow::{Context, Result};
 
 use super::config::ResolvedConfig;
 use super::store::{self, MetricRow};
-use super::trainer::{evaluation_seed, trajectory_file_name};
-use crate::atomic_file;
+use super::trainer::evaluation_seed;
 use crate::evaluate::run_episode;
-use crate::sim::{QuadrupedEnv, TrotGait};
+use crate::sim::{Damage, QuadrupedEnv, TrajectoryPoint, TrotGait};
 
 /// The reference's folder under an experiment's output, beside the methods' folders.
 pub const TROT_DIR: &str = "trot";
@@ -26,10 +25,11 @@ pub fn trot_dir(out: &Path, seed: u64) -> PathBuf {
     out.join(TROT_DIR).join(format!("seed-{seed}"))
 }
 
-/// The trot on every final evaluation case of `config` (its `run.seed`), one row per case.
+/// The trot on every final evaluation case of `config` (its `run.seed`): per case its row, its
+/// damage and its path until the first fall.
 pub fn trot_rows(
     config: &ResolvedConfig,
-) -> Result<Vec<(MetricRow, Vec<crate::sim::TrajectoryPoint>)>> {
+) -> Result<Vec<(MetricRow, Damage, Vec<TrajectoryPoint>)>> {
     let mut env = QuadrupedEnv::new(config.env.clone())?;
     let dt = env.control_period();
     let seconds = config.run.eval_path_length as f64 * dt;
@@ -52,6 +52,7 @@ pub fn trot_rows(
         .with_context(|| format!("the trot reference under {damage}"))?;
         rows.push((
             MetricRow::of_walk(last_iteration, split, damage, seed, &walk, dt, None),
+            damage.clone(),
             path,
         ));
     }
@@ -70,24 +71,13 @@ pub fn run_trot_reference(config: &ResolvedConfig, out: &Path) -> Result<()> {
         let mut run_config = config.clone();
         run_config.run.seed = seed;
         let rows = trot_rows(&run_config)?;
-        let dir = run_dir.join("trajectories").join(format!(
-            "iter-{:03}",
-            run_config.run.iterations.saturating_sub(1)
-        ));
+        let dir = store::trajectories_dir(&run_dir, run_config.run.iterations.saturating_sub(1));
         std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
-        for (row, path) in &rows {
-            let damage = row.damage.parse().map_err(|e| anyhow::anyhow!("{e}"))?;
-            let mut csv = csv::Writer::from_writer(Vec::new());
-            for point in path {
-                csv.serialize(point)?;
-            }
-            atomic_file::write(
-                &dir.join(trajectory_file_name(&row.split, &damage)),
-                &csv.into_inner()?,
-            )?;
+        for (row, damage, path) in &rows {
+            store::write_trajectory(&dir, &row.split, damage, path)?;
         }
         // The metrics last: their presence marks the seed complete.
-        let rows: Vec<MetricRow> = rows.into_iter().map(|(row, _)| row).collect();
+        let rows: Vec<MetricRow> = rows.into_iter().map(|(row, _, _)| row).collect();
         store::write_metrics(&metrics, &rows)?;
     }
     Ok(())

@@ -130,6 +130,15 @@ pub fn mann_whitney_u(a: &[f64], b: &[f64]) -> Option<MannWhitney> {
     })
 }
 
+/// The smallest two-sided p the exact Mann-Whitney test can give for samples of sizes m and n
+/// (no ties): both extreme orderings out of C(m+n, m), so at 5 vs 5 it is 2 / 252, whatever the
+/// data.
+pub fn smallest_exact_p(m: usize, n: usize) -> f64 {
+    let (m, n) = (m as u64, n as u64);
+    let orderings = (0..m.min(n)).fold(1.0, |acc, i| acc * (m + n - i) as f64 / (i + 1) as f64);
+    (2.0 / orderings).min(1.0)
+}
+
 /// How many of the C(m+n, m) orderings of m and n distinct values give U = 0, 1, ..., m*n:
 /// the recursion f(m, n, u) = f(m-1, n, u-n) + f(m, n-1, u), built up over n.
 fn u_null_counts(m: usize, n: usize) -> Vec<f64> {
@@ -322,6 +331,9 @@ mod tests {
             "symmetric"
         );
         assert_eq!(u_null_counts(3, 0), vec![1.0]);
+        assert_eq!(smallest_exact_p(5, 5), 2.0 / 252.0);
+        assert_eq!(smallest_exact_p(3, 3), 0.1);
+        assert_eq!(smallest_exact_p(4, 0), 1.0);
     }
 
     /// Effect size and power: Hedges' g as numpy computes it by hand; the detectable difference at

@@ -11,7 +11,7 @@ use serde::{Deserialize, Serialize};
 use crate::atomic_file;
 use crate::evaluate::WalkMetrics;
 use crate::model::ReplayBuffer;
-use crate::sim::Damage;
+use crate::sim::{Damage, TrajectoryPoint};
 
 /// One evaluation episode of one iteration: a row of `metrics.csv`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -82,6 +82,30 @@ impl MetricRow {
     }
 }
 
+/// Where a run folder keeps an iteration's evaluation paths (also the trot reference's).
+pub fn trajectories_dir(run_dir: &Path, iteration: usize) -> PathBuf {
+    run_dir
+        .join("trajectories")
+        .join(format!("iter-{iteration:03}"))
+}
+
+/// Writes one evaluation path as `<dir>/<trajectory_file_name>` (CSV of `TrajectoryPoint`s) and
+/// returns the file name.
+pub fn write_trajectory(
+    dir: &Path,
+    split: &str,
+    damage: &Damage,
+    points: &[TrajectoryPoint],
+) -> Result<String> {
+    let mut csv = csv::Writer::from_writer(Vec::new());
+    for point in points {
+        csv.serialize(point)?;
+    }
+    let name = super::trainer::trajectory_file_name(split, damage);
+    atomic_file::write(&dir.join(&name), &csv.into_inner()?)?;
+    Ok(name)
+}
+
 /// Marks how far a run got; written last in each iteration.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Progress {
@@ -124,9 +148,7 @@ impl RunFiles {
             .join(format!("iter-{iteration:03}.safetensors"))
     }
     pub fn trajectories(&self, iteration: usize) -> PathBuf {
-        self.dir
-            .join("trajectories")
-            .join(format!("iter-{iteration:03}"))
+        trajectories_dir(&self.dir, iteration)
     }
 
     pub fn read_progress(&self) -> Result<Option<Progress>> {

@@ -79,7 +79,10 @@ fn smoke_config_runs_train_experiment_and_report() {
             .all(|r| r.distance_x.is_finite() && r.falls.is_some()));
         // Re-run in process: the same rows (seeded resets, a deterministic gait).
         let again = reference::trot_rows(&config.for_run(Method::Proposed, seed)).unwrap();
-        assert_eq!(again.into_iter().map(|(r, _)| r).collect::<Vec<_>>(), trot);
+        assert_eq!(
+            again.into_iter().map(|(r, _, _)| r).collect::<Vec<_>>(),
+            trot
+        );
     }
     // proposed-estimated trains proposed's model (collection is told the truth) and differs only
     // in planning its evaluation episodes with the estimate.

@@ -304,12 +304,7 @@ pub fn train(
             let dir = files.trajectories(iteration);
             std::fs::create_dir_all(&dir)?;
             for (split, damage, points, physics) in &trajectories {
-                let mut csv = csv::Writer::from_writer(Vec::new());
-                for p in points {
-                    csv.serialize(p)?;
-                }
-                let name = trajectory_file_name(split, damage);
-                atomic_file::write(&dir.join(&name), &csv.into_inner()?)?;
+                let name = store::write_trajectory(&dir, split, damage, points)?;
                 let episode = PhysicsEpisode {
                     controller: config.method.name(),
                     damage: &damage.to_string(),

@@ -14,7 +14,7 @@ use crate::atomic_file;
 use crate::experiment::reference::TROT_DIR;
 use crate::experiment::stats::{
     bootstrap_mean_difference, hedges_g, mann_whitney_u, minimum_detectable_difference, pooled_std,
-    welch_t_test,
+    smallest_exact_p, welch_t_test,
 };
 use crate::experiment::store::{read_metrics, MetricRow};
 use crate::experiment::Method;
@@ -310,10 +310,7 @@ fn write_seed_comparisons(md: &mut String, rows: &[SeedComparison]) -> Result<()
     let smallest_rank_p = rows
         .iter()
         .filter(|r| r.mann_whitney_exact == Some(true))
-        .map(|r| {
-            let (m, n) = (r.proposed.seeds as u64, r.other.seeds as u64);
-            2.0 / binomial(m + n, m)
-        })
+        .map(|r| smallest_exact_p(r.proposed.seeds, r.other.seeds))
         .fold(f64::NAN, f64::min);
     if smallest_rank_p.is_finite() {
         writeln!(
@@ -348,11 +345,6 @@ fn write_seed_comparisons(md: &mut String, rows: &[SeedComparison]) -> Result<()
         )?;
     }
     Ok(())
-}
-
-/// C(n, k) as a float (exact for the seed counts an experiment has).
-fn binomial(n: u64, k: u64) -> f64 {
-    (0..k.min(n - k)).fold(1.0, |acc, i| acc * (n - i) as f64 / (i + 1) as f64)
 }
 
 fn read_trajectory(path: &Path) -> Result<Vec<(f64, f64)>> {
@@ -690,12 +682,5 @@ mod tests {
         rows.push(row(7, "test_pair", 0.0, None));
         assert_eq!(seed_sample(&rows, &SEED_METRICS[2]), None);
         assert_eq!(seed_sample(&[], &SEED_METRICS[0]), None);
-    }
-
-    #[test]
-    fn binomial_counts_orderings() {
-        assert_eq!(binomial(10, 5), 252.0);
-        assert_eq!(binomial(6, 3), 20.0);
-        assert_eq!(binomial(4, 0), 1.0);
     }
 }

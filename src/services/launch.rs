@@ -4,7 +4,6 @@
 
 use std::collections::BTreeMap;
 use std::fs::File;
-use std::net::TcpListener;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::sync::{Arc, Mutex, MutexGuard};
@@ -12,6 +11,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::{anyhow, bail, Context, Result};
 
+use crate::bus::session::free_loopback_ports;
 use crate::bus::{decode, keys, proto, BusConfig};
 
 /// One slot per service: model-server, sim, planner.
@@ -26,27 +26,13 @@ pub struct Ports(pub [u16; SLOTS]);
 
 impl Ports {
     pub fn free() -> Result<Self> {
-        let listeners = (0..SLOTS)
-            .map(|_| TcpListener::bind("127.0.0.1:0"))
-            .collect::<std::io::Result<Vec<_>>>()
-            .context("finding free ports")?;
-        let mut ports = [0; SLOTS];
-        for (port, listener) in ports.iter_mut().zip(&listeners) {
-            *port = listener.local_addr()?.port();
-        }
-        Ok(Ports(ports))
+        let ports = free_loopback_ports(SLOTS)?;
+        Ok(Ports(ports.try_into().expect("one port per slot")))
     }
 
     /// `n` more free loopback ports (extra processes that listen too).
     pub fn free_many(n: usize) -> Result<Vec<u16>> {
-        let listeners = (0..n)
-            .map(|_| TcpListener::bind("127.0.0.1:0"))
-            .collect::<std::io::Result<Vec<_>>>()
-            .context("finding free ports")?;
-        listeners
-            .iter()
-            .map(|l| Ok(l.local_addr()?.port()))
-            .collect()
+        free_loopback_ports(n)
     }
 
     pub fn endpoint(&self, slot: usize) -> String {
