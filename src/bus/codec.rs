@@ -224,7 +224,13 @@ pub fn observation_of(message: &proto::State) -> Result<Observation, BusError> {
         )));
     }
     let damage = damage_vector_of("damage", &message.damage)?;
-    Ok(Observation { state, damage })
+    // The State message does not carry the torso's angular velocity (yet): models of
+    // `StateSet::AngularVelocity` are refused by the services.
+    Ok(Observation {
+        state,
+        damage,
+        angular_velocity: None,
+    })
 }
 
 fn damage_vector_of(field: &'static str, values: &[f64]) -> Result<[f64; NUM_MOTORS], BusError> {

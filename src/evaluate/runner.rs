@@ -271,12 +271,9 @@ pub fn load_model(spec: &EvaluateSpec) -> Result<(ModelFactory, String)> {
         }
     };
     let method: Method = config.method;
-    let mut learner = method.learner(
-        config.model_config(),
-        &config.grbal,
-        &config.rebal,
-        crate::model::StateLayout::quadruped(),
-    )?;
+    let model_config = config.model_config();
+    let layout = crate::model::StateLayout::quadruped_with(model_config.state);
+    let mut learner = method.learner(model_config, &config.grbal, &config.rebal, layout)?;
     let path = files.checkpoint(iteration);
     learner
         .load(&path)

@@ -327,6 +327,46 @@ fn mirror_augmentation_adds_each_segment_s_mirror_image() {
     );
 }
 
+#[test]
+fn a_model_of_the_angular_velocity_state_trains_mirrors_and_plans() {
+    use crate::sim::observation::ANG_VEL;
+    use crate::sim::StateSet;
+    let dir = tempfile::tempdir().unwrap();
+    let mut config = smoke();
+    config.model.state = StateSet::AngularVelocity;
+    config.run.iterations = 1;
+    config.run.mirror_augmentation = true;
+    let out = dir.path().join("train");
+    train(&config, &out, false, &mut |_| ControlFlow::Continue(())).unwrap();
+    let model = crate::model::checkpoint::load(&out.join("model.safetensors")).unwrap();
+    assert_eq!(model.layout.state_dim, 29);
+    assert_eq!(model.config.state, StateSet::AngularVelocity);
+    // The replay holds the simulator's angular velocity: the robot turns and sways while it
+    // collects, so the three numbers after the paper's 26 are not all zero.
+    let replay = store::load_replay(&out.join("replay.safetensors"), usize::MAX).unwrap();
+    assert_eq!(replay.state_dim, 29);
+    let segment = &replay.segments()[0];
+    let spin: f32 = segment
+        .states
+        .chunks_exact(29)
+        .map(|s| s[ANG_VEL].iter().map(|v| v.abs()).sum::<f32>())
+        .sum();
+    assert!(spin > 0.1, "the replay's angular velocities sum to {spin}");
+    // The planner feeds it the 29 numbers of a simulator observation.
+    let mut env = crate::sim::QuadrupedEnv::new(crate::sim::EnvConfig::default()).unwrap();
+    let observation = env.reset(3);
+    let mut mpc = crate::plan::MpcPolicy::new(
+        config.planner.clone(),
+        std::sync::Arc::new(crate::plan::EnsembleParticles::new(
+            crate::model::FastEnsemble::from_model(&model),
+        )),
+        &config.reward,
+        env.control_period(),
+    )
+    .unwrap();
+    assert!(mpc.plan(&observation, 0).is_ok());
+}
+
 fn copy_dir(from: &Path, to: &Path) {
     std::fs::create_dir_all(to).unwrap();
     for entry in std::fs::read_dir(from).unwrap() {

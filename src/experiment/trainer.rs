@@ -23,11 +23,11 @@ use super::store::{self, MetricRow, Progress, RunFiles};
 use crate::atomic_file;
 use crate::evaluate::{physics_csv, run_episode, run_episode_keeping_physics, PhysicsEpisode};
 use crate::identify::IdentifyConfig;
-use crate::model::{ReplayBuffer, ReplayError, StateLayout};
+use crate::model::{ReplayBuffer, StateLayout};
 use crate::plan::{DamageSource, MpcPolicy, SimulatorEpisode, SimulatorModel};
 use crate::sim::mirror::{mirror_motor_values, mirror_state};
 use crate::sim::{
-    rollout_observed, Damage, NoisyTrot, Observation, Policy, QuadrupedEnv, RandomPolicy,
+    rollout_observed, Damage, NoisyTrot, Observation, Policy, QuadrupedEnv, RandomPolicy, StateSet,
     StepResult, TrotGait,
 };
 
@@ -74,7 +74,7 @@ pub fn train(
     config.validate().map_err(anyhow::Error::msg)?;
     let files = RunFiles::new(out)?;
     let resolved_toml = toml::to_string(config).context("serialising the resolved config")?;
-    let layout = StateLayout::quadruped();
+    let layout = StateLayout::quadruped_with(config.model.state);
     let mut learner = config.method.learner(
         config.model_config(),
         &config.grbal,
@@ -380,25 +380,33 @@ fn collect_episode(
             }
         },
     )?;
-    Ok(pushed?)
+    pushed
 }
 
-/// One control step of a collecting robot into `replay`, as the model trains on it (f32).
+/// One control step of a collecting robot into `replay`, as the model trains on it (f32): the
+/// model state whose length the replay holds (`StateSet`).
 fn push_transition(
     replay: &mut ReplayBuffer,
     episode: u64,
     observation: &Observation,
     action: &[f64],
     result: &StepResult,
-) -> Result<(), ReplayError> {
+) -> Result<()> {
     let f32s = |v: &[f64]| v.iter().map(|&x| x as f32).collect::<Vec<f32>>();
+    let set = StateSet::of_dim(replay.state_dim)
+        .with_context(|| format!("no model state has {} numbers", replay.state_dim))?;
+    let model_state = |o: &Observation| {
+        o.model_state(set)
+            .with_context(|| format!("the observation lacks the `{set}` state"))
+    };
     replay.push(
         episode,
-        &f32s(&observation.state),
+        &model_state(observation)?,
         &f32s(action),
-        &f32s(&result.observation.state),
+        &model_state(&result.observation)?,
         &f32s(&observation.damage),
-    )
+    )?;
+    Ok(())
 }
 
 /// As [`collect_episode`], with MPC on the simulator: before each plan the simulator copies

@@ -24,6 +24,9 @@ pub struct ModelConfig {
     pub hidden: Vec<usize>,
     /// Feed the motors' damage vector to the model (the paper's contribution). Default true.
     pub use_damage: bool,
+    /// The state the model sees and predicts: `paper` (default, 26 numbers) or
+    /// `angular_velocity` (the paper's 26, then the torso's angular velocity: 29).
+    pub state: crate::sim::StateSet,
     /// M of the future-trajectory loss (Eq. 2): windows of M steps rolled out on the model's own
     /// predicted means. 1 = the plain one-step model. Default 5.
     pub future_steps: usize,
@@ -57,6 +60,7 @@ impl Default for ModelConfig {
             ensemble_size: 5,
             hidden: vec![200; 4],
             use_damage: true,
+            state: crate::sim::StateSet::Paper,
             future_steps: 5,
             learning_rate: 1e-3,
             batch_size: 256,

@@ -4,7 +4,8 @@
 //! the input (walking on flat ground does not depend on where the robot is), the orientation is
 //! fed as the raw unit quaternion (4 numbers, continuous along a trajectory because MuJoCo
 //! integrates it), and every other state number is fed as is. The model predicts the change of
-//! all 26 numbers; after adding it the quaternion is renormalised to unit length.
+//! all 26 numbers; after adding it the quaternion is renormalised to unit length. With
+//! `StateSet::AngularVelocity` the torso's angular velocity follows as 3 more inputs and outputs.
 
 use serde::{Deserialize, Serialize};
 
@@ -24,10 +25,16 @@ pub struct StateLayout {
 }
 
 impl StateLayout {
-    /// hobble's quadruped: 26 state numbers, 8 motors, 8-long damage vector.
+    /// hobble's quadruped with the paper's state: 26 state numbers, 8 motors, 8-long damage
+    /// vector.
     pub fn quadruped() -> Self {
+        Self::quadruped_with(crate::sim::StateSet::Paper)
+    }
+
+    /// hobble's quadruped with the model state `set` (26 or 29 numbers).
+    pub fn quadruped_with(set: crate::sim::StateSet) -> Self {
         Self {
-            state_dim: crate::sim::STATE_DIM,
+            state_dim: set.dim(),
             action_dim: crate::sim::NUM_MOTORS,
             context_dim: crate::sim::NUM_MOTORS,
             dropped_inputs: vec![0, 1],

@@ -282,6 +282,8 @@ pub enum PlanError {
     Config(String),
     #[error("state has {got} values, the model expects {expected}")]
     StateDimension { got: usize, expected: usize },
+    #[error("the model sees the `{0}` state, which the observation does not carry")]
+    StateUnavailable(crate::sim::StateSet),
     #[error("state contains a non-finite value at index {0}")]
     StateNotFinite(usize),
     #[error("action prior has {got} values, expected {expected} (horizon x action size) or none")]

@@ -10,7 +10,7 @@ use super::particles::ParticleModel;
 use super::reward::{QuadrupedReward, RewardSpec};
 use crate::identify::{DamageEstimate, DamageEstimator, IdentifyConfig};
 use crate::model::FastEnsemble;
-use crate::sim::{Observation, Policy, TrotGait, NUM_MOTORS};
+use crate::sim::{Observation, Policy, StateSet, TrotGait, NUM_MOTORS};
 
 /// Where the damage vector the model is conditioned on comes from.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, clap::ValueEnum)]
@@ -37,6 +37,9 @@ struct Identification {
 pub struct MpcPolicy {
     planner: CemPlanner,
     model: Box<dyn EpisodeModel>,
+    /// Which observation numbers the model sees, from its state length (the paper's 26 when the
+    /// length is neither set's: the planner then refuses the state with the lengths).
+    state_set: StateSet,
     /// The last acted-on state and the action returned for it, until the next observation
     /// completes the transition.
     pending: Option<(Vec<f32>, Vec<f32>)>,
@@ -76,9 +79,13 @@ impl MpcPolicy {
         reward: &RewardSpec,
         control_period: f64,
     ) -> Result<Self, PlanError> {
-        let (action_dim, members) = {
+        let (action_dim, members, state_dim) = {
             let (particles, _) = model.current()?;
-            (particles.action_dim(), particles.members())
+            (
+                particles.action_dim(),
+                particles.members(),
+                particles.state_dim(),
+            )
         };
         let gait = config.prior.is_trot().then(|| TrotGait {
             control_period,
@@ -89,6 +96,7 @@ impl MpcPolicy {
         Ok(Self {
             planner,
             model,
+            state_set: StateSet::of_dim(state_dim).unwrap_or_default(),
             pending: None,
             reward,
             control_period,
@@ -144,6 +152,7 @@ impl MpcPolicy {
             .config()
             .validate(model.members())
             .map_err(PlanError::Config)?;
+        self.state_set = StateSet::of_dim(model.state_dim()).unwrap_or_default();
         self.model = Box::new(StaticModel(model));
         Ok(())
     }
@@ -156,7 +165,7 @@ impl MpcPolicy {
     /// Plans from `observation`, made `step` control steps into the episode (the gait prior's
     /// phase).
     pub fn plan(&mut self, observation: &Observation, step: u64) -> Result<Plan, PlanError> {
-        let state: Vec<f32> = observation.state.iter().map(|&v| v as f32).collect();
+        let state = self.model_state(observation)?;
         let context: Vec<f32> = match self.damage_source {
             DamageSource::True => observation.damage.iter().map(|&v| v as f32).collect(),
             DamageSource::Estimated => self
@@ -181,10 +190,19 @@ impl MpcPolicy {
             .plan_around(model, &self.reward, &state, latent, &context, &self.prior)
     }
 
+    /// The state the model sees in `observation`.
+    fn model_state(&self, observation: &Observation) -> Result<Vec<f32>, PlanError> {
+        observation
+            .model_state(self.state_set)
+            .ok_or(PlanError::StateUnavailable(self.state_set))
+    }
+
     /// Tells the model the transition that ends in `observation` (when the policy acted before).
     fn observe(&mut self, observation: &Observation) {
         if let Some((state, action)) = self.pending.take() {
-            let next: Vec<f32> = observation.state.iter().map(|&v| v as f32).collect();
+            let Ok(next) = self.model_state(observation) else {
+                return;
+            };
             if let Err(error) = self.model.observe(&state, &action, &next) {
                 tracing::warn!(%error, "the model could not take in the last transition");
             }
@@ -218,8 +236,10 @@ impl Policy for MpcPolicy {
                 [0.0; NUM_MOTORS]
             }
         };
-        let state = observation.state.iter().map(|&v| v as f32).collect();
-        self.pending = Some((state, action.iter().map(|&v| v as f32).collect()));
+        self.pending = self
+            .model_state(observation)
+            .ok()
+            .map(|state| (state, action.iter().map(|&v| v as f32).collect()));
         action
     }
 

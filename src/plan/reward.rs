@@ -209,15 +209,18 @@ fn forward_axis(q: &[f32]) -> (f32, f32) {
     (1.0 - 2.0 * (y * y + z * z), 2.0 * (x * y + w * z))
 }
 
-const STATE_DIM: usize = crate::sim::STATE_DIM;
 const _: () = assert!(JOINT_POS.start == 10 && QUAT.start == 3);
 
 impl Reward for QuadrupedReward {
     fn accumulate(&self, states: &[f32], actions: &[f32], next_states: &[f32], out: &mut [f32]) {
         let action_dim = actions.len() / out.len().max(1);
+        // The paper's 26 numbers lead every model state (`sim::StateSet`); the reward reads only
+        // those, whatever follows them.
+        let state_dim = states.len() / out.len().max(1);
+        debug_assert!(state_dim >= crate::sim::STATE_DIM);
         for (r, reward) in out.iter_mut().enumerate() {
-            let s = &states[r * STATE_DIM..(r + 1) * STATE_DIM];
-            let n = &next_states[r * STATE_DIM..(r + 1) * STATE_DIM];
+            let s = &states[r * state_dim..(r + 1) * state_dim];
+            let n = &next_states[r * state_dim..(r + 1) * state_dim];
             // Mean velocity over the control period, as the environment's own reward.
             let speed = ((n[0] - s[0]) * self.direction.0 + (n[1] - s[1]) * self.direction.1)
                 * self.inverse_dt;
@@ -262,12 +265,52 @@ mod tests {
     use super::*;
 
     fn state(x: f32, y: f32, z: f32, quat: [f32; 4]) -> Vec<f32> {
-        let mut s = vec![0.0; STATE_DIM];
+        let mut s = vec![0.0; crate::sim::STATE_DIM];
         s[0] = x;
         s[1] = y;
         s[2] = z;
         s[3..7].copy_from_slice(&quat);
         s
+    }
+
+    #[test]
+    fn the_angular_velocity_after_the_paper_state_does_not_change_the_reward() {
+        let tilted = [0.95, 0.2, 0.1, 0.2];
+        let rows = [
+            (
+                state(0.0, 0.0, 0.35, [1.0, 0.0, 0.0, 0.0]),
+                state(0.03, 0.01, 0.33, tilted),
+            ),
+            (
+                state(0.5, 0.2, 0.3, tilted),
+                state(0.49, 0.25, 0.2, [0.7, 0.7, 0.1, 0.0]),
+            ),
+        ];
+        let extend = |s: &[f32], omega: f32| {
+            let mut e = s.to_vec();
+            e.extend([omega, -omega, 2.0 * omega]);
+            e
+        };
+        let reward = RewardSpec::walking(Objective::ForwardVelocity)
+            .compile(0.04)
+            .unwrap();
+        let actions = vec![0.1; 16];
+        let (mut paper, mut extended) = ([0.0; 2], [0.0; 2]);
+        let flat = |f: &dyn Fn(usize) -> Vec<f32>| (0..2).flat_map(f).collect::<Vec<f32>>();
+        reward.accumulate(
+            &flat(&|r| rows[r].0.clone()),
+            &actions,
+            &flat(&|r| rows[r].1.clone()),
+            &mut paper,
+        );
+        reward.accumulate(
+            &flat(&|r| extend(&rows[r].0, 3.0)),
+            &actions,
+            &flat(&|r| extend(&rows[r].1, -5.0)),
+            &mut extended,
+        );
+        assert_eq!(paper, extended);
+        assert!(paper[0] != paper[1]);
     }
 
     #[test]

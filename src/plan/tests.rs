@@ -197,6 +197,7 @@ fn changing_the_reward_spec_between_plans_reverses_the_motion() {
     let mut observation = Observation {
         state: [0.0; 26],
         damage: [1.0; 8],
+        angular_velocity: None,
     };
     observation.state[2] = 0.35;
     observation.state[3] = 1.0;
@@ -567,6 +568,7 @@ fn the_policy_tells_an_episode_model_every_transition_and_the_start_of_each_epis
     let mut observation = Observation {
         state: [0.0; 26],
         damage: [1.0; 8],
+        angular_velocity: None,
     };
     observation.state[3] = 1.0;
     let mut actions = Vec::new();
@@ -821,6 +823,7 @@ fn the_walking_preset_plans_around_the_trot() {
     let mut observation = Observation {
         state: [0.0; 26],
         damage: [1.0; 8],
+        angular_velocity: None,
     };
     observation.state[2] = 0.3;
     observation.state[3] = 1.0;
@@ -1071,4 +1074,66 @@ fn a_score_quantile_below_one_plans_for_the_worst_members() {
     .validate(2)
     .unwrap_err()
     .contains("score_quantile"));
+}
+
+/// A 29-number (`StateSet::AngularVelocity`) point mass whose x velocity is action 0 times the
+/// sign of the state's angular-velocity x: only a planner that feeds the model the observed
+/// angular velocity can tell which way to push.
+struct SpinSteeredWalker;
+
+impl ParticleModel for SpinSteeredWalker {
+    fn state_dim(&self) -> usize {
+        29
+    }
+    fn action_dim(&self) -> usize {
+        8
+    }
+    fn members(&self) -> usize {
+        1
+    }
+    fn propagate(
+        &self,
+        batch: &ParticleBatch<'_>,
+        out: &mut ParticleStep<'_>,
+    ) -> Result<(), ModelError> {
+        let ParticleBatch {
+            states, actions, ..
+        } = *batch;
+        out.next.copy_from_slice(states);
+        for (n, a) in out.next.chunks_exact_mut(29).zip(actions.chunks_exact(8)) {
+            n[0] += 0.04 * a[0] * n[26].signum();
+        }
+        Ok(())
+    }
+}
+
+#[test]
+fn a_model_of_the_extended_state_plans_from_the_observed_angular_velocity() {
+    use crate::sim::{Observation, Policy, StateSet};
+    let mut mpc = MpcPolicy::new(
+        small(4, 4, 5),
+        Arc::new(SpinSteeredWalker),
+        &RewardSpec::default(),
+        0.04,
+    )
+    .unwrap();
+    let mut observation = Observation {
+        state: [0.0; 26],
+        damage: [1.0; 8],
+        angular_velocity: None,
+    };
+    observation.state[3] = 1.0;
+    match mpc.plan(&observation, 0) {
+        Err(PlanError::StateUnavailable(StateSet::AngularVelocity)) => {}
+        other => panic!("a state without the angular velocity must be refused, got {other:?}"),
+    }
+    observation.angular_velocity = Some([1.0, 0.0, 0.0]);
+    let forward = mpc.plan(&observation, 0).unwrap().action[0];
+    mpc.reset(0);
+    observation.angular_velocity = Some([-1.0, 0.0, 0.0]);
+    let backward = mpc.plan(&observation, 0).unwrap().action[0];
+    assert!(
+        forward > 0.3 && backward < -0.3,
+        "the push follows the spin's sign: {forward} and {backward}"
+    );
 }

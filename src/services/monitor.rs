@@ -455,6 +455,7 @@ mod tests {
         let mut observation = Observation {
             state: [0.0; 26],
             damage: [1.0; NUM_MOTORS],
+            angular_velocity: None,
         };
         observation.state[2] = 0.3;
         observation.state[3] = 1.0;
@@ -484,6 +485,7 @@ mod tests {
         let mut observation = Observation {
             state: [0.0; 26],
             damage: [1.0; NUM_MOTORS],
+            angular_velocity: None,
         };
         observation.state[2] = 0.3;
         observation.state[3] = 1.0;

@@ -263,8 +263,10 @@ fn versioned(model: DynamicsModel, version: u64) -> Result<VersionedModel, BusEr
             expected.context_dim,
         )
     {
+        // A model of `StateSet::AngularVelocity` (29 numbers) is refused here too: the bus's
+        // State message does not carry the torso's angular velocity.
         return Err(BusError::Invalid(format!(
-            "the model predicts {} state / {} action / {} damage numbers; the quadruped has {} / {} / {}",
+            "the model predicts {} state / {} action / {} damage numbers; the quadruped on the bus has {} / {} / {} (the paper's state: the services carry no angular velocity)",
             got.state_dim, got.action_dim, got.context_dim, expected.state_dim, expected.action_dim, expected.context_dim
         )));
     }

@@ -394,6 +394,7 @@ impl QuadrupedEnv {
         Observation {
             state,
             damage: self.damage.health_vector(),
+            angular_velocity: Some([qvel[3], qvel[4], qvel[5]]),
         }
     }
 

@@ -9,7 +9,7 @@
 //! a result measured with them tests the symmetry, not the paper's generalisation.
 
 use super::damage::NUM_MOTORS;
-use super::observation::{JOINT_POS, JOINT_VEL, LIN_VEL, POS, QUAT, STATE_DIM};
+use super::observation::{ANG_VEL, JOINT_POS, JOINT_VEL, LIN_VEL, POS, QUAT, STATE_DIM};
 
 /// The motor each motor becomes in the mirror image (fl <-> fr, hl <-> hr).
 pub const MIRROR_MOTOR: [usize; NUM_MOTORS] = [2, 3, 0, 1, 6, 7, 4, 5];
@@ -20,9 +20,13 @@ pub fn mirror_motor_values<T: Copy>(values: &[T]) -> Vec<T> {
     MIRROR_MOTOR.iter().map(|&m| values[m]).collect()
 }
 
-/// The mirror image of a 26-value state (layout: `sim::observation`).
+/// The mirror image of a model state (layout: `sim::observation`): the paper's 26 values, or 29
+/// with the torso's angular velocity.
 pub fn mirror_state<T: Copy + std::ops::Neg<Output = T>>(state: &[T]) -> Vec<T> {
-    assert_eq!(state.len(), STATE_DIM, "a full state");
+    assert!(
+        state.len() == STATE_DIM || state.len() == ANG_VEL.end,
+        "a full state"
+    );
     let mut out = state.to_vec();
     out[POS.start + 1] = -state[POS.start + 1];
     // Under a reflection the rotation axis, a pseudovector, becomes (-x, y, -z): roll and yaw
@@ -30,6 +34,10 @@ pub fn mirror_state<T: Copy + std::ops::Neg<Output = T>>(state: &[T]) -> Vec<T> 
     out[QUAT.start + 1] = -state[QUAT.start + 1];
     out[QUAT.start + 3] = -state[QUAT.start + 3];
     out[LIN_VEL.start + 1] = -state[LIN_VEL.start + 1];
+    if state.len() == ANG_VEL.end {
+        out[ANG_VEL.start] = -state[ANG_VEL.start];
+        out[ANG_VEL.start + 2] = -state[ANG_VEL.start + 2];
+    }
     for (motor, &from) in MIRROR_MOTOR.iter().enumerate() {
         out[JOINT_POS.start + motor] = state[JOINT_POS.start + from];
         out[JOINT_VEL.start + motor] = state[JOINT_VEL.start + from];
@@ -100,21 +108,26 @@ mod tests {
                 .step(&mirror_motor_values(&action))
                 .unwrap()
                 .observation;
-            let expected = mirror_state(&original.state);
-            for (i, (a, b)) in image.state.iter().zip(&expected).enumerate() {
-                let error = (a - b).abs();
+            // The extended state (with the torso's angular velocity) mirrors as the physics does.
+            let set = crate::sim::StateSet::AngularVelocity;
+            let expected = mirror_state(&original.model_state(set).unwrap());
+            let got = image.model_state(set).unwrap();
+            for (i, (a, b)) in got.iter().zip(&expected).enumerate() {
+                let error = f64::from((a - b).abs());
                 worst = worst.max(error);
-                assert!(error < 1e-6, "step {t}, state {i}: {a} vs {b}");
+                assert!(error < 1e-5, "step {t}, state {i}: {a} vs {b}");
             }
             assert_eq!(image.damage.to_vec(), mirror_motor_values(&original.damage));
         }
-        assert!(worst < 1e-6);
+        assert!(worst < 1e-5);
     }
 
     #[test]
     fn mirroring_twice_is_the_identity() {
-        let state: Vec<f32> = (0..STATE_DIM).map(|i| i as f32 * 0.5 - 3.0).collect();
-        assert_eq!(mirror_state(&mirror_state(&state)), state);
+        for dim in [STATE_DIM, ANG_VEL.end] {
+            let state: Vec<f32> = (0..dim).map(|i| i as f32 * 0.5 - 3.0).collect();
+            assert_eq!(mirror_state(&mirror_state(&state)), state);
+        }
         let motors: Vec<f32> = (0..NUM_MOTORS).map(|i| i as f32).collect();
         assert_eq!(mirror_motor_values(&mirror_motor_values(&motors)), motors);
         // The left front hip (0) becomes the right front hip (2), the left hind knee (5) the

@@ -10,6 +10,6 @@ pub mod rollout;
 
 pub use damage::{Damage, DamageSets, MotorFault, MOTOR_NAMES, NUM_MOTORS};
 pub use env::{EnvConfig, QuadrupedEnv, SimError, StepInfo, StepResult, Termination};
-pub use observation::{Observation, STATE_DIM};
+pub use observation::{Observation, StateSet, STATE_DIM};
 pub use policy::{NoisyTrot, Policy, RandomPolicy, TrotGait};
 pub use rollout::{rollout, rollout_observed, RolloutSummary, Trajectory, TrajectoryPoint};

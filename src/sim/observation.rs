@@ -5,6 +5,11 @@
 //! `[7..10]` torso linear velocity (world frame), `[10..18]` joint angles, `[18..26]` joint
 //! velocities, joints in motor order. The damage vector (1 = healthy) is a separate field so that a
 //! model may use it or not.
+//!
+//! The paper's state leaves out the torso's angular velocity. The simulator observes it too
+//! ([`Observation::angular_velocity`]), and [`StateSet::AngularVelocity`] appends it (3 more
+//! floats, `[26..29]`) to the state a model sees: with it the planner with a perfect model keeps
+//! a robot with a dead knee upright, without it it does not (RESULTS.md, `oracle-observed`).
 
 use nalgebra::{Quaternion, UnitQuaternion, Vector3};
 use serde::{Deserialize, Serialize};
@@ -18,6 +23,45 @@ pub const QUAT: std::ops::Range<usize> = 3..7;
 pub const LIN_VEL: std::ops::Range<usize> = 7..10;
 pub const JOINT_POS: std::ops::Range<usize> = 10..18;
 pub const JOINT_VEL: std::ops::Range<usize> = 18..26;
+/// Where [`StateSet::AngularVelocity`] puts the torso's angular velocity in a model's state.
+pub const ANG_VEL: std::ops::Range<usize> = STATE_DIM..STATE_DIM + 3;
+
+/// Which numbers of an observation form the state a dynamics model sees and predicts.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum StateSet {
+    /// The paper's 26 numbers ([`Observation::state`]).
+    #[default]
+    Paper,
+    /// The paper's 26, then the torso's angular velocity in the torso frame (29).
+    AngularVelocity,
+}
+
+impl StateSet {
+    /// Length of the model state.
+    pub fn dim(self) -> usize {
+        match self {
+            Self::Paper => STATE_DIM,
+            Self::AngularVelocity => ANG_VEL.end,
+        }
+    }
+
+    /// The set whose model state has `dim` numbers.
+    pub fn of_dim(dim: usize) -> Option<Self> {
+        [Self::Paper, Self::AngularVelocity]
+            .into_iter()
+            .find(|set| set.dim() == dim)
+    }
+}
+
+impl std::fmt::Display for StateSet {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            Self::Paper => "paper",
+            Self::AngularVelocity => "angular_velocity",
+        })
+    }
+}
 
 /// One observation: the 26-float state plus the damage vector.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -25,6 +69,10 @@ pub struct Observation {
     pub state: [f64; STATE_DIM],
     /// 1 = healthy, 0 = dead or locked, k for a motor at fraction k of its torque.
     pub damage: [f64; NUM_MOTORS],
+    /// The torso's angular velocity in the torso frame (rad/s; MuJoCo's free-joint qvel[3..6]),
+    /// outside the paper's state. `None` where the source does not carry it (the bus's State).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub angular_velocity: Option<[f64; 3]>,
 }
 
 impl Observation {
@@ -62,6 +110,19 @@ impl Observation {
     pub fn body_velocity(&self) -> Vector3<f64> {
         self.orientation()
             .inverse_transform_vector(&self.linear_velocity())
+    }
+
+    /// The state a model of `set` sees, as f32; `None` when `set` needs the angular velocity and
+    /// this observation does not carry it.
+    pub fn model_state(&self, set: StateSet) -> Option<Vec<f32>> {
+        let paper = self.state.iter().map(|&v| v as f32);
+        match set {
+            StateSet::Paper => Some(paper.collect()),
+            StateSet::AngularVelocity => {
+                let omega = self.angular_velocity?;
+                Some(paper.chain(omega.iter().map(|&v| v as f32)).collect())
+            }
+        }
     }
 
     /// The state with the damage vector appended (34 floats), as the model sees it when the damage
@@ -104,6 +165,7 @@ mod tests {
         Observation {
             state,
             damage: [1.0; NUM_MOTORS],
+            angular_velocity: None,
         }
     }
 
@@ -125,5 +187,21 @@ mod tests {
                 .len(),
             STATE_DIM + NUM_MOTORS
         );
+    }
+
+    #[test]
+    fn the_model_state_appends_the_angular_velocity_only_when_asked_and_carried() {
+        let mut obs = observation_with(UnitQuaternion::identity(), Vector3::new(0.5, 0.0, 0.0));
+        assert_eq!(obs.model_state(StateSet::Paper).unwrap().len(), STATE_DIM);
+        assert_eq!(obs.model_state(StateSet::AngularVelocity), None);
+        obs.angular_velocity = Some([0.25, -1.5, 3.0]);
+        let extended = obs.model_state(StateSet::AngularVelocity).unwrap();
+        assert_eq!(extended.len(), 29);
+        assert_eq!(&extended[ANG_VEL], &[0.25, -1.5, 3.0]);
+        assert_eq!(extended[LIN_VEL.start], 0.5);
+        for set in [StateSet::Paper, StateSet::AngularVelocity] {
+            assert_eq!(StateSet::of_dim(set.dim()), Some(set));
+        }
+        assert_eq!(StateSet::of_dim(27), None);
     }
 }
