@@ -111,7 +111,7 @@ fn observation() -> Observation {
     let mut observation = Observation {
         state: [0.0; 26],
         damage: [1.0; NUM_MOTORS],
-        angular_velocity: None,
+        angular_velocity: Some([0.1, -0.2, 0.05]),
     };
     observation.state[2] = 0.3;
     observation.state[3] = 1.0;
@@ -135,13 +135,14 @@ fn hostile_state(rng: &mut ChaCha8Rng) -> proto::State {
     let mut stamper = Stamper::new("fuzz");
     let mut state = valid_state(&mut stamper);
     state.header = header(&mut stamper, rng);
-    match rng.gen_range(0..7) {
+    match rng.gen_range(0..8) {
         0 => hostile_len(rng, &mut state.position),
         1 => hostile_len(rng, &mut state.orientation_wxyz),
         2 => state.orientation_wxyz = vec![0.0; 4],
         3 => hostile_len(rng, &mut state.joint_positions),
         4 => hostile_len(rng, &mut state.joint_velocities),
         5 => hostile_len(rng, &mut state.damage),
+        6 => hostile_len(rng, &mut state.angular_velocity),
         _ => hostile_len(rng, &mut state.linear_velocity),
     }
     if rng.gen_bool(0.2) {

@@ -196,6 +196,9 @@ pub fn state_message(
         joint_velocities: s[JOINT_VEL].to_vec(),
         damage: observation.damage.to_vec(),
         fallen: meta.fallen,
+        angular_velocity: observation
+            .angular_velocity
+            .map_or_else(Vec::new, |omega| omega.to_vec()),
     }
 }
 
@@ -224,12 +227,18 @@ pub fn observation_of(message: &proto::State) -> Result<Observation, BusError> {
         )));
     }
     let damage = damage_vector_of("damage", &message.damage)?;
-    // The State message does not carry the torso's angular velocity (yet): models of
-    // `StateSet::AngularVelocity` are refused by the services.
+    // Optional: a sender that does not observe it sends none.
+    let angular_velocity = if message.angular_velocity.is_empty() {
+        None
+    } else {
+        finite_exact("angular_velocity", &message.angular_velocity, 3)?;
+        let omega = &message.angular_velocity;
+        Some([omega[0], omega[1], omega[2]])
+    };
     Ok(Observation {
         state,
         damage,
-        angular_velocity: None,
+        angular_velocity,
     })
 }
 
@@ -560,6 +569,27 @@ mod tests {
         let mut nan = message.clone();
         nan.linear_velocity[1] = f64::NAN;
         assert_eq!(observation_of(&nan).unwrap_err().reason(), "not_finite");
+        // The angular velocity is optional, but when sent it is 3 finite numbers.
+        assert!(observation.angular_velocity.is_some());
+        let mut without = message.clone();
+        without.angular_velocity.clear();
+        assert_eq!(observation_of(&without).unwrap().angular_velocity, None);
+        let mut two = message.clone();
+        two.angular_velocity.pop();
+        assert_eq!(
+            observation_of(&two),
+            Err(BusError::Dimension {
+                field: "angular_velocity",
+                got: 2,
+                expected: 3
+            })
+        );
+        let mut spin_nan = message.clone();
+        spin_nan.angular_velocity[2] = f64::INFINITY;
+        assert_eq!(
+            observation_of(&spin_nan).unwrap_err().reason(),
+            "not_finite"
+        );
         let mut old = message;
         old.header.as_mut().unwrap().schema_version = 0;
         assert_eq!(

@@ -263,10 +263,11 @@ fn versioned(model: DynamicsModel, version: u64) -> Result<VersionedModel, BusEr
             expected.context_dim,
         )
     {
-        // A model of `StateSet::AngularVelocity` (29 numbers) is refused here too: the bus's
-        // State message does not carry the torso's angular velocity.
+        // A model of `StateSet::AngularVelocity` (29 numbers) is refused here too: the State
+        // message carries the angular velocity, but the replay store and the model-server's
+        // retraining keep the paper's 26 numbers only.
         return Err(BusError::Invalid(format!(
-            "the model predicts {} state / {} action / {} damage numbers; the quadruped on the bus has {} / {} / {} (the paper's state: the services carry no angular velocity)",
+            "the model predicts {} state / {} action / {} damage numbers; the quadruped on the bus has {} / {} / {} (the services train and serve models of the paper's state only)",
             got.state_dim, got.action_dim, got.context_dim, expected.state_dim, expected.action_dim, expected.context_dim
         )));
     }
