@@ -70,7 +70,8 @@ pub struct Observation {
     /// 1 = healthy, 0 = dead or locked, k for a motor at fraction k of its torque.
     pub damage: [f64; NUM_MOTORS],
     /// The torso's angular velocity in the torso frame (rad/s; MuJoCo's free-joint qvel[3..6]),
-    /// outside the paper's state. `None` where the source does not carry it (the bus's State).
+    /// outside the paper's state. `None` where the source does not carry it (a State message
+    /// from a sender that does not observe it).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub angular_velocity: Option<[f64; 3]>,
 }
