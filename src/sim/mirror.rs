@@ -9,7 +9,7 @@
 //! a result measured with them tests the symmetry, not the paper's generalisation.
 
 use super::damage::NUM_MOTORS;
-use super::observation::{ANG_VEL, JOINT_POS, JOINT_VEL, LIN_VEL, POS, QUAT, STATE_DIM};
+use super::observation::{StateSet, ANG_VEL, JOINT_POS, JOINT_VEL, LIN_VEL, POS, QUAT};
 
 /// The motor each motor becomes in the mirror image (fl <-> fr, hl <-> hr).
 pub const MIRROR_MOTOR: [usize; NUM_MOTORS] = [2, 3, 0, 1, 6, 7, 4, 5];
@@ -23,10 +23,7 @@ pub fn mirror_motor_values<T: Copy>(values: &[T]) -> Vec<T> {
 /// The mirror image of a model state (layout: `sim::observation`): the paper's 26 values, or 29
 /// with the torso's angular velocity.
 pub fn mirror_state<T: Copy + std::ops::Neg<Output = T>>(state: &[T]) -> Vec<T> {
-    assert!(
-        state.len() == STATE_DIM || state.len() == ANG_VEL.end,
-        "a full state"
-    );
+    let set = StateSet::of_dim(state.len()).expect("a full model state");
     let mut out = state.to_vec();
     out[POS.start + 1] = -state[POS.start + 1];
     // Under a reflection the rotation axis, a pseudovector, becomes (-x, y, -z): roll and yaw
@@ -34,7 +31,7 @@ pub fn mirror_state<T: Copy + std::ops::Neg<Output = T>>(state: &[T]) -> Vec<T> 
     out[QUAT.start + 1] = -state[QUAT.start + 1];
     out[QUAT.start + 3] = -state[QUAT.start + 3];
     out[LIN_VEL.start + 1] = -state[LIN_VEL.start + 1];
-    if state.len() == ANG_VEL.end {
+    if set == StateSet::AngularVelocity {
         out[ANG_VEL.start] = -state[ANG_VEL.start];
         out[ANG_VEL.start + 2] = -state[ANG_VEL.start + 2];
     }
@@ -68,6 +65,7 @@ pub fn mirror_physics_state(qpos: &[f64], qvel: &[f64]) -> (Vec<f64>, Vec<f64>) 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::sim::observation::STATE_DIM;
     use crate::sim::{Damage, EnvConfig, MotorFault, QuadrupedEnv};
 
     /// The symmetry the augmentation relies on, checked on the physics: the mirror image of a
