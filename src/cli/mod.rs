@@ -62,6 +62,10 @@ pub enum Command {
     Replay(services::ReplayArgs),
     /// A video of a run (physics.csv or an MCAP recording): GIF, or MP4/WebM through ffmpeg.
     Render(render::RenderArgs),
+    /// A MuJoCo viewer window showing one robot live from its states on the bus, broken
+    /// motors red (feature `viewer`).
+    #[cfg(feature = "viewer")]
+    View(services::ViewArgs),
 }
 
 pub fn run(cli: Cli) -> Result<()> {
@@ -82,6 +86,8 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Record(args) => services::run_record(args),
         Command::Replay(args) => services::run_replay(args),
         Command::Render(args) => render::run(args),
+        #[cfg(feature = "viewer")]
+        Command::View(args) => services::run_view(args),
     }
 }
 

@@ -408,6 +408,48 @@ pub fn run_monitor(args: MonitorArgs) -> Result<()> {
     ))
 }
 
+#[cfg(feature = "viewer")]
+#[derive(Debug, clap::Args)]
+pub struct ViewArgs {
+    #[command(flatten)]
+    pub bus: BusArgs,
+    /// The robot to show.
+    #[arg(long, default_value = "r0")]
+    pub robot: String,
+    /// The MJCF the sim runs (default: the quadruped compiled into hobble).
+    #[arg(long)]
+    pub asset: Option<PathBuf>,
+    /// Close the window after this many seconds (default: when it is closed).
+    #[arg(long)]
+    pub for_s: Option<f64>,
+    /// Frames drawn per second, at most. Under a software GL (Xvfb or no GPU: Mesa's llvmpipe)
+    /// a 1280x720 frame costs about 0.2 CPU-seconds; lower it on a small machine that also runs
+    /// the planner.
+    #[arg(long, default_value_t = 30.0)]
+    pub fps: f64,
+}
+
+#[cfg(feature = "viewer")]
+pub fn run_view(args: ViewArgs) -> Result<()> {
+    let (_, bus) = args.bus.load(Role::Monitor)?;
+    let duration = match args.for_s {
+        Some(s) if s.is_finite() && s > 0.0 => Some(Duration::from_secs_f64(s)),
+        Some(s) => anyhow::bail!("--for-s must be a positive number of seconds, not {s}"),
+        None => None,
+    };
+    // The report is logged by the viewer itself.
+    services::view::run(
+        &bus,
+        &services::view::ViewOptions {
+            robot: args.robot,
+            asset: args.asset,
+            duration,
+            fps: args.fps,
+        },
+    )?;
+    Ok(())
+}
+
 #[derive(Debug, clap::Args)]
 pub struct RecordArgs {
     #[command(flatten)]

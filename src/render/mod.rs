@@ -6,7 +6,8 @@
 //!   MCAP recording of the bus (`hobble record`);
 //! - [`scene`]: one picture per pose;
 //! - [`caption`]: the overlay, drawn into the picture;
-//! - [`video`]: GIF (pure Rust, the default) or MP4/WebM through ffmpeg when it is installed.
+//! - [`video`]: GIF (pure Rust, the default) or MP4/WebM through ffmpeg when it is installed;
+//! - [`viewer`] (feature `viewer`): a live MuJoCo viewer window for `hobble view`.
 //!
 //! Several clips (e.g. Fig. 1's nine trot runs) play side by side in one video, in a grid.
 
@@ -14,10 +15,12 @@ pub mod caption;
 pub mod scene;
 pub mod sources;
 pub mod video;
+#[cfg(feature = "viewer")]
+pub mod viewer;
 
 use crate::sim::NUM_MOTORS;
 
-pub use scene::{CameraView, RenderError, SceneRenderer};
+pub use scene::{CameraView, LinkColour, RenderError, RobotLinks, SceneRenderer};
 pub use video::{open_video, FrameSink, VideoError};
 
 /// An RGB picture, rows top to bottom, 3 bytes per pixel.

@@ -1,5 +1,6 @@
 //! MuJoCo's offscreen renderer (headless EGL) looking at the robot: one picture per pose, the
 //! camera following the torso, the links of broken motors painted red as in the paper's Fig. 1.
+//! [`RobotLinks`] (which geoms and hinges belong to which motor) serves the live viewer too.
 
 use std::path::Path;
 
@@ -40,16 +41,88 @@ impl Default for CameraView {
 /// Colour of a link whose motor is at health 0 (dead or locked).
 const BROKEN_RGBA: [f32; 4] = [0.9, 0.08, 0.08, 1.0];
 
-/// The robot's MJCF with a renderer attached.
-pub struct SceneRenderer {
-    data: MjData<Box<MjModel>>,
-    renderer: MjRenderer,
-    view: CameraView,
+/// Where each motor's hinge and link are in the robot's MJCF: what the offscreen renderer and
+/// the live viewer need to pose the robot from a bus state and to paint its broken motors.
+#[derive(Debug, Clone)]
+pub struct RobotLinks {
     /// Per motor: the geoms of the link it drives (the thigh for a hip, the calf and foot for a
     /// knee) with their own colours.
     motor_geoms: [Vec<(usize, [f32; 4])>; NUM_MOTORS],
     /// Per motor: its hinge's address in qpos.
     motor_qpos: [usize; NUM_MOTORS],
+    /// The model's reference pose, for the qpos entries a state does not give.
+    qpos0: Vec<f64>,
+}
+
+impl RobotLinks {
+    /// `source` names the MJCF in errors.
+    pub fn of(model: &MjModel, source: &str) -> Result<Self, RenderError> {
+        let mut motor_qpos = [0; NUM_MOTORS];
+        let mut motor_geoms: [Vec<(usize, [f32; 4])>; NUM_MOTORS] = Default::default();
+        for (motor, name) in MOTOR_NAMES.iter().enumerate() {
+            let joint = model
+                .name_to_id(MjtObjBase::mjOBJ_JOINT, name)
+                .ok_or_else(|| RenderError::Robot(format!("{source} has no joint `{name}`")))?;
+            motor_qpos[motor] = model.jnt_qposadr()[joint] as usize;
+            let body = model.jnt_bodyid()[joint];
+            motor_geoms[motor] = (0..model.ngeom() as usize)
+                .filter(|&g| model.geom_bodyid()[g] == body)
+                .map(|g| (g, model.geom_rgba()[g]))
+                .collect();
+        }
+        Ok(Self {
+            motor_geoms,
+            motor_qpos,
+            qpos0: model.qpos0().to_vec(),
+        })
+    }
+
+    /// MuJoCo's qpos for a state in hobble's observation layout (torso position, orientation
+    /// wxyz, hinge angles in motor order), as the bus carries it.
+    pub fn qpos_of_observation(&self, state: &[f64]) -> Vec<f64> {
+        let mut qpos = self.qpos0.clone();
+        qpos[..7].copy_from_slice(&state[..7]);
+        for motor in 0..NUM_MOTORS {
+            qpos[self.motor_qpos[motor]] = state[crate::sim::observation::JOINT_POS][motor];
+        }
+        qpos
+    }
+
+    /// Every link geom with its colour at `health`: its own, blended toward red as the motor
+    /// weakens (red at health 0, dead or locked).
+    pub fn link_colours<'a>(
+        &'a self,
+        health: &'a [f64; NUM_MOTORS],
+    ) -> impl Iterator<Item = LinkColour> + 'a {
+        self.motor_geoms
+            .iter()
+            .zip(health)
+            .flat_map(|(geoms, &health)| {
+                let broken = (1.0 - health.clamp(0.0, 1.0)) as f32;
+                geoms.iter().map(move |&(geom, own)| LinkColour {
+                    geom,
+                    rgba: std::array::from_fn(|i| own[i] + (BROKEN_RGBA[i] - own[i]) * broken),
+                    broken: broken > 0.0,
+                })
+            })
+    }
+}
+
+/// One link geom's colour for a damage vector.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct LinkColour {
+    pub geom: usize,
+    pub rgba: [f32; 4],
+    /// Whether its motor is anything but healthy.
+    pub broken: bool,
+}
+
+/// The robot's MJCF with a renderer attached.
+pub struct SceneRenderer {
+    data: MjData<Box<MjModel>>,
+    renderer: MjRenderer,
+    view: CameraView,
+    links: RobotLinks,
     width: usize,
     height: usize,
 }
@@ -75,6 +148,8 @@ pub enum RenderError {
         max_width: usize,
         max_height: usize,
     },
+    #[error("the viewer window: {0}")]
+    Viewer(String),
     #[error("a pose has {got} positions, the robot has {expected}")]
     PoseSize { got: usize, expected: usize },
 }
@@ -98,19 +173,7 @@ impl SceneRenderer {
                 max_height,
             });
         }
-        let mut motor_qpos = [0; NUM_MOTORS];
-        let mut motor_geoms: [Vec<(usize, [f32; 4])>; NUM_MOTORS] = Default::default();
-        for (motor, name) in MOTOR_NAMES.iter().enumerate() {
-            let joint = model
-                .name_to_id(MjtObjBase::mjOBJ_JOINT, name)
-                .ok_or_else(|| RenderError::Robot(format!("{source} has no joint `{name}`")))?;
-            motor_qpos[motor] = model.jnt_qposadr()[joint] as usize;
-            let body = model.jnt_bodyid()[joint];
-            motor_geoms[motor] = (0..model.ngeom() as usize)
-                .filter(|&g| model.geom_bodyid()[g] == body)
-                .map(|g| (g, model.geom_rgba()[g]))
-                .collect();
-        }
+        let links = RobotLinks::of(&model, &source)?;
         let mut camera = MjvCamera::new_free(&model);
         camera.type_ = MjtCamera::mjCAMERA_FREE as i32;
         let renderer = MjRenderer::builder()
@@ -123,8 +186,7 @@ impl SceneRenderer {
             data: MjData::new(Box::new(model)),
             renderer,
             view,
-            motor_geoms,
-            motor_qpos,
+            links,
             width,
             height,
         })
@@ -134,15 +196,10 @@ impl SceneRenderer {
         (self.width, self.height)
     }
 
-    /// MuJoCo's qpos for a state in hobble's observation layout (torso position, orientation
-    /// wxyz, hinge angles in motor order), as the bus carries it.
+    /// MuJoCo's qpos for a state in hobble's observation layout
+    /// ([`RobotLinks::qpos_of_observation`]).
     pub fn qpos_of_observation(&self, state: &[f64]) -> Vec<f64> {
-        let mut qpos = self.data.model().qpos0().to_vec();
-        qpos[..7].copy_from_slice(&state[..7]);
-        for motor in 0..NUM_MOTORS {
-            qpos[self.motor_qpos[motor]] = state[crate::sim::observation::JOINT_POS][motor];
-        }
-        qpos
+        self.links.qpos_of_observation(state)
     }
 
     /// Draws `pose`: the robot in it, its broken motors' links red (blended for a weak motor),
@@ -157,13 +214,9 @@ impl SceneRenderer {
         }
         self.data.qpos_mut().copy_from_slice(&pose.qpos);
         self.data.qvel_mut().fill(0.0);
-        for (motor, geoms) in self.motor_geoms.iter().enumerate() {
-            let broken = (1.0 - pose.health[motor].clamp(0.0, 1.0)) as f32;
-            for &(geom, own) in geoms {
-                let rgba = std::array::from_fn(|i| own[i] + (BROKEN_RGBA[i] - own[i]) * broken);
-                // SAFETY: only a geom's colour changes; no size, index or address does.
-                unsafe { self.data.model_mut() }.geom_rgba_mut()[geom] = rgba;
-            }
+        for link in self.links.link_colours(&pose.health) {
+            // SAFETY: only a geom's colour changes; no size, index or address does.
+            unsafe { self.data.model_mut() }.geom_rgba_mut()[link.geom] = link.rgba;
         }
         self.data.forward();
         let camera = self.renderer.camera_mut();

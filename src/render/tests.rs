@@ -246,3 +246,62 @@ fn a_hostile_physics_file_is_refused_with_its_row_and_column() {
     std::fs::write(&path, format!("{header}\ngait,none,0,0,0,0,0.3,1,0,0,0\n")).unwrap();
     assert!(sources::physics_clips(&path, &filter).is_err(), "no seed 4");
 }
+
+/// ffprobe's codec, size and decoded frame count of a video file's first stream.
+fn probe_video(path: &std::path::Path) -> (String, usize, usize, usize) {
+    let out = std::process::Command::new("ffprobe")
+        .args(["-v", "error", "-select_streams", "v:0", "-count_frames"])
+        .args([
+            "-show_entries",
+            "stream=codec_name,width,height,nb_read_frames",
+        ])
+        .args(["-of", "csv=p=0"])
+        .arg(path)
+        .output()
+        .expect("running ffprobe (Debian: apt-get install ffmpeg; deploy/test does)");
+    assert!(out.status.success(), "ffprobe: {out:?}");
+    let text = String::from_utf8(out.stdout).unwrap();
+    let fields: Vec<&str> = text.trim().split(',').collect();
+    assert_eq!(fields.len(), 4, "ffprobe said `{text}`");
+    let number = |i: usize| fields[i].parse::<usize>().unwrap();
+    (fields[0].to_string(), number(1), number(2), number(3))
+}
+
+#[test]
+fn one_second_renders_to_mp4_and_webm_through_ffmpeg_with_every_frame() {
+    assert!(
+        video::ffmpeg_available(),
+        "ffmpeg is not on the PATH (Debian: apt-get install ffmpeg; deploy/test does)"
+    );
+    // An odd width: yuv420p needs even sizes, and the sink pads by a pixel.
+    let (width, height) = (161, 120);
+    let mut scene = SceneRenderer::new(None, width, height, CameraView::default()).unwrap();
+    let clip = Clip {
+        title: "gait".into(),
+        poses: trot_poses(1.0, [1.0; NUM_MOTORS]),
+    };
+    let timing = Timing {
+        fps: 25.0,
+        from_s: 0.0,
+        for_s: None,
+    };
+    let dir = tempfile::tempdir().unwrap();
+    for (file, codec) in [("walk.mp4", "h264"), ("walk.webm", "vp9")] {
+        let path = dir.path().join(file);
+        let mut sink = open_video(&path, width, height, timing.fps).unwrap();
+        let frames = render_clips(
+            std::slice::from_ref(&clip),
+            timing,
+            &mut scene,
+            sink.as_mut(),
+        )
+        .unwrap();
+        sink.finish().unwrap();
+        assert_eq!(frames, 26, "0 to 1 s at 25 fps, both ends");
+        assert_eq!(
+            probe_video(&path),
+            (codec.to_string(), width + 1, height, 26),
+            "{file}"
+        );
+    }
+}

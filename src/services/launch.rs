@@ -69,7 +69,7 @@ impl ServiceProcess {
         log_dir: &Path,
         args: &[&str],
     ) -> Result<Self> {
-        Self::start(binary, name, ports, Some(slot), log_dir, args)
+        Self::start(binary, name, ports, Some(slot), log_dir, args, &[])
     }
 
     fn start(
@@ -79,6 +79,7 @@ impl ServiceProcess {
         slot: Option<usize>,
         log_dir: &Path,
         args: &[&str],
+        env: &[(&str, &str)],
     ) -> Result<Self> {
         let log = log_dir.join(format!("{name}.log"));
         let out = File::create(&log).with_context(|| format!("creating {}", log.display()))?;
@@ -93,6 +94,7 @@ impl ServiceProcess {
         command
             .env("RUST_BACKTRACE", "0")
             .env("RUST_LOG", "info,zenoh=warn")
+            .envs(env.iter().copied())
             .stdin(Stdio::null())
             .stdout(Stdio::null())
             .stderr(out);
@@ -115,7 +117,19 @@ impl ServiceProcess {
         log_dir: &Path,
         args: &[&str],
     ) -> Result<Self> {
-        Self::start(binary, name, ports, None, log_dir, args)
+        Self::start(binary, name, ports, None, log_dir, args, &[])
+    }
+
+    /// As [`Self::spawn_connecting`], with environment variables set (e.g. a viewer's DISPLAY).
+    pub fn spawn_connecting_with_env(
+        binary: &Path,
+        name: &str,
+        ports: &Ports,
+        log_dir: &Path,
+        args: &[&str],
+        env: &[(&str, &str)],
+    ) -> Result<Self> {
+        Self::start(binary, name, ports, None, log_dir, args, env)
     }
 
     pub fn pid(&self) -> u32 {

@@ -16,6 +16,8 @@ pub mod planner;
 pub mod record;
 pub mod replay_store;
 pub mod sim;
+#[cfg(feature = "viewer")]
+pub mod view;
 pub mod walk;
 
 use std::sync::Arc;
