@@ -117,6 +117,24 @@ pub struct LinkColour {
     pub broken: bool,
 }
 
+/// Puts the robot at `qpos`, still (qvel 0); the caller runs `forward()` when the colours are
+/// set. A pose of the wrong size is refused.
+pub(super) fn put_at_rest(
+    data: &mut MjData<Box<MjModel>>,
+    qpos: &[f64],
+) -> Result<(), RenderError> {
+    let nq = data.qpos().len();
+    if qpos.len() != nq {
+        return Err(RenderError::PoseSize {
+            got: qpos.len(),
+            expected: nq,
+        });
+    }
+    data.qpos_mut().copy_from_slice(qpos);
+    data.qvel_mut().fill(0.0);
+    Ok(())
+}
+
 /// The robot's MJCF with a renderer attached.
 pub struct SceneRenderer {
     data: MjData<Box<MjModel>>,
@@ -205,15 +223,7 @@ impl SceneRenderer {
     /// Draws `pose`: the robot in it, its broken motors' links red (blended for a weak motor),
     /// the camera on the torso.
     pub fn render(&mut self, pose: &RobotPose) -> Result<Image, RenderError> {
-        let nq = self.data.qpos().len();
-        if pose.qpos.len() != nq {
-            return Err(RenderError::PoseSize {
-                got: pose.qpos.len(),
-                expected: nq,
-            });
-        }
-        self.data.qpos_mut().copy_from_slice(&pose.qpos);
-        self.data.qvel_mut().fill(0.0);
+        put_at_rest(&mut self.data, &pose.qpos)?;
         for link in self.links.link_colours(&pose.health) {
             // SAFETY: only a geom's colour changes; no size, index or address does.
             unsafe { self.data.model_mut() }.geom_rgba_mut()[link.geom] = link.rgba;

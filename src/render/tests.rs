@@ -24,6 +24,20 @@ fn trot_poses(seconds: f64, health: [f64; NUM_MOTORS]) -> Vec<RobotPose> {
     poses
 }
 
+/// `clip` into the video file `path` (its type by the extension); the frame count.
+fn render_to_file(
+    path: &std::path::Path,
+    clip: &Clip,
+    timing: Timing,
+    scene: &mut SceneRenderer,
+) -> usize {
+    let (width, height) = scene.size();
+    let mut sink = open_video(path, width, height, timing.fps).unwrap();
+    let frames = render_clips(std::slice::from_ref(clip), timing, scene, sink.as_mut()).unwrap();
+    sink.finish().unwrap();
+    frames
+}
+
 fn differing_pixels(a: &Image, b: &Image) -> usize {
     a.rgb
         .chunks(3)
@@ -47,15 +61,7 @@ fn two_seconds_render_to_a_gif_of_every_control_step_with_the_robot_in_view() {
         from_s: 0.0,
         for_s: None,
     };
-    let mut sink = open_video(&path, width, height, timing.fps).unwrap();
-    let frames = render_clips(
-        std::slice::from_ref(&clip),
-        timing,
-        &mut scene,
-        sink.as_mut(),
-    )
-    .unwrap();
-    sink.finish().unwrap();
+    let frames = render_to_file(&path, &clip, timing, &mut scene);
     assert_eq!(frames, 51, "0 to 2 s at 25 fps, both ends");
     assert!(!path.with_extension("gif.part").exists());
 
@@ -288,15 +294,7 @@ fn one_second_renders_to_mp4_and_webm_through_ffmpeg_with_every_frame() {
     let dir = tempfile::tempdir().unwrap();
     for (file, codec) in [("walk.mp4", "h264"), ("walk.webm", "vp9")] {
         let path = dir.path().join(file);
-        let mut sink = open_video(&path, width, height, timing.fps).unwrap();
-        let frames = render_clips(
-            std::slice::from_ref(&clip),
-            timing,
-            &mut scene,
-            sink.as_mut(),
-        )
-        .unwrap();
-        sink.finish().unwrap();
+        let frames = render_to_file(&path, &clip, timing, &mut scene);
         assert_eq!(frames, 26, "0 to 1 s at 25 fps, both ends");
         assert_eq!(
             probe_video(&path),

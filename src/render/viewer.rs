@@ -11,7 +11,7 @@ use std::path::Path;
 use mujoco_rs::prelude::*;
 use mujoco_rs::viewer::MjViewer;
 
-use super::scene::RobotLinks;
+use super::scene::{put_at_rest, RobotLinks};
 use super::{CameraView, RenderError, RobotPose};
 use crate::sim::env::load_model;
 
@@ -82,15 +82,7 @@ impl LiveViewer {
     }
 
     fn pose(&mut self, pose: &RobotPose) -> Result<(), RenderError> {
-        let nq = self.data.qpos().len();
-        if pose.qpos.len() != nq {
-            return Err(RenderError::PoseSize {
-                got: pose.qpos.len(),
-                expected: nq,
-            });
-        }
-        self.data.qpos_mut().copy_from_slice(&pose.qpos);
-        self.data.qvel_mut().fill(0.0);
+        put_at_rest(&mut self.data, &pose.qpos)?;
         self.data.forward();
         let model = self.data.model();
         let covers: Vec<_> = self
