@@ -408,6 +408,15 @@ pub fn run_monitor(args: MonitorArgs) -> Result<()> {
     ))
 }
 
+/// A `--{name}` flag's seconds as a Duration; zero, negative or not finite is refused.
+fn seconds(name: &str, s: f64) -> Result<Duration> {
+    if s.is_finite() && s > 0.0 {
+        Ok(Duration::from_secs_f64(s))
+    } else {
+        bail!("--{name} must be a positive number of seconds, not {s}")
+    }
+}
+
 #[cfg(feature = "viewer")]
 #[derive(Debug, clap::Args)]
 pub struct ViewArgs {
@@ -432,11 +441,7 @@ pub struct ViewArgs {
 #[cfg(feature = "viewer")]
 pub fn run_view(args: ViewArgs) -> Result<()> {
     let (_, bus) = args.bus.load(Role::Monitor)?;
-    let duration = match args.for_s {
-        Some(s) if s.is_finite() && s > 0.0 => Some(Duration::from_secs_f64(s)),
-        Some(s) => anyhow::bail!("--for-s must be a positive number of seconds, not {s}"),
-        None => None,
-    };
+    let duration = args.for_s.map(|s| seconds("for-s", s)).transpose()?;
     // The report is logged by the viewer itself.
     services::view::run(
         &bus,
@@ -470,15 +475,6 @@ pub struct RecordArgs {
 
 pub fn run_record(args: RecordArgs) -> Result<()> {
     let (_, bus) = args.bus.load(Role::Monitor)?;
-    let seconds = |name: &str, s: f64| {
-        if s.is_finite() && s > 0.0 {
-            Ok(Duration::from_secs_f64(s))
-        } else {
-            Err(anyhow::anyhow!(
-                "--{name} must be a positive number of seconds, not {s}"
-            ))
-        }
-    };
     let options = services::record::RecordOptions {
         out: args.out.clone(),
         keys: args.keys,
