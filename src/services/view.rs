@@ -39,8 +39,8 @@ pub struct ViewReport {
 
 #[derive(Debug, Default)]
 struct Latest {
+    /// The newest pose not drawn yet (a frame takes it).
     pose: Option<RobotPose>,
-    fresh: bool,
     received: u64,
     refused: u64,
 }
@@ -75,7 +75,6 @@ pub fn run(bus: &BusConfig, options: &ViewOptions) -> Result<ViewReport> {
                 match pose {
                     Ok((observation, t)) => {
                         latest.received += 1;
-                        latest.fresh = true;
                         latest.pose = Some(RobotPose {
                             t,
                             qpos: links.qpos_of_observation(&observation.state),
@@ -105,12 +104,7 @@ pub fn run(bus: &BusConfig, options: &ViewOptions) -> Result<ViewReport> {
             break Ok(());
         }
         let started = Instant::now();
-        let pose = {
-            let mut latest = lock(&latest);
-            std::mem::take(&mut latest.fresh)
-                .then(|| latest.pose.clone())
-                .flatten()
-        };
+        let pose = lock(&latest).pose.take();
         if let Some(pose) = &pose {
             shown += 1;
             if damage != Some(pose.health) {
