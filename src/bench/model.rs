@@ -1,4 +1,5 @@
-//! Model speed: (a) ensemble gradient steps/s at batch 256 per member, (b) inference rows/s and
+//! Model speed: (a) ensemble gradient steps/s at batch 256 per member on the hand-written
+//! gradient path and on burn's autodiff, each with and without gathering the batch, (b) inference rows/s and
 //! GFLOP/s at the planning shape (B members x 800 rows through the whole MLP) on the fast path and,
 //! for comparison, through burn, and (c) this machine's fp32 GEMM ceiling on the same layer shapes
 //! through the `gemm` crate with its AVX-512 kernels and threads, taking the best of two ways of
@@ -15,6 +16,7 @@ use serde::Serialize;
 
 use crate::model::ensemble::NetShape;
 use crate::model::fast::{block_rows, matmul, matmul_with};
+use crate::model::train::{GradientPath, StepRate};
 use crate::model::{train, DynamicsModel, FastEnsemble, ModelConfig, ReplayBuffer, StateLayout};
 
 #[derive(Debug, Clone, Serialize)]
@@ -24,11 +26,30 @@ pub struct ModelBenchReport {
     pub hidden: Vec<usize>,
     pub input_dim: usize,
     pub flops_per_row: f64,
-    /// Gradient steps/s, one-step loss (M = 1), batch 256 per member.
-    pub train_steps_per_s: f64,
-    /// Gradient steps/s with the future-trajectory loss at the configured default M.
-    pub train_steps_per_s_future: f64,
+    pub training: TrainingBench,
+    /// Inference and the GEMM ceiling; absent with `--train-only`.
+    pub inference: Option<InferenceBench>,
+    pub threads: usize,
+}
+
+/// Training speed, batch 256 per member, the paper's network.
+#[derive(Debug, Clone, Serialize)]
+pub struct TrainingBench {
+    /// The hand-written path (what `fit` runs), one-step loss (M = 1).
+    pub plain_one_step: StepRate,
+    /// The hand-written path with the future-trajectory loss at the configured default M.
+    pub plain_future: StepRate,
+    /// burn's autodiff, the reference, M = 1 and M = future_steps.
+    pub burn_one_step: StepRate,
+    pub burn_future: StepRate,
     pub future_steps: usize,
+    /// The plain path's raw one-step rate in GFLOP/s, counting a step as 3x the forward pass's
+    /// FLOPs (forward, weight gradients, input gradients) over every member's batch.
+    pub plain_one_step_gflops: f64,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct InferenceBench {
     /// Fast-path inference: model rows (one member, one row) per second.
     pub infer_rows_per_s: f64,
     pub infer_gflops: f64,
@@ -40,7 +61,6 @@ pub struct ModelBenchReport {
     pub infer_fraction_of_ceiling: f64,
     /// GEMM throughput on a square 1024^3 product (the machine's large-matrix peak).
     pub gemm_1024_gflops: f64,
-    pub threads: usize,
 }
 
 fn best_of<F: FnMut()>(repeats: usize, mut f: F) -> f64 {
@@ -78,7 +98,14 @@ fn synthetic_replay(transitions: usize) -> ReplayBuffer {
     replay
 }
 
-pub fn run(rows_per_member: usize, repeats: usize) -> Result<ModelBenchReport> {
+/// Training and (unless `train_only`) inference speed; `train_steps` timed steps per M = 1
+/// measurement (a quarter of them at M), long enough for a profiler with `--train-only`.
+pub fn run(
+    rows_per_member: usize,
+    repeats: usize,
+    train_steps: usize,
+    train_only: bool,
+) -> Result<ModelBenchReport> {
     let config = ModelConfig::default();
     let layout = StateLayout::quadruped();
     let shape: NetShape = DynamicsModel::net_shape(&config, &layout);
@@ -87,7 +114,6 @@ pub fn run(rows_per_member: usize, repeats: usize) -> Result<ModelBenchReport> {
 
     // (a) training.
     let replay = synthetic_replay(4000);
-    let train_steps = 20;
     let one_step = DynamicsModel::new(
         ModelConfig {
             future_steps: 1,
@@ -95,14 +121,62 @@ pub fn run(rows_per_member: usize, repeats: usize) -> Result<ModelBenchReport> {
         },
         layout.clone(),
     )?;
-    let train_steps_per_s = train::gradient_step_rate(&one_step, &replay, train_steps)
-        .context("timing one-step training")?;
     let future = DynamicsModel::new(config.clone(), layout.clone())?;
-    let train_steps_per_s_future = train::gradient_step_rate(&future, &replay, train_steps / 4)
-        .context("timing M-step training")?;
+    let rate = |model: &DynamicsModel, steps: usize, path: GradientPath| {
+        train::gradient_step_rate(model, &replay, steps, path).with_context(|| {
+            format!(
+                "timing {} training at M = {}",
+                path.name(),
+                model.config.future_steps
+            )
+        })
+    };
+    let plain_one_step = rate(&one_step, train_steps, GradientPath::Plain)?;
+    let plain_future = rate(&future, train_steps / 4, GradientPath::Plain)?;
+    let (burn_one_step, burn_future) = if train_only {
+        (StepRate::default(), StepRate::default())
+    } else {
+        (
+            rate(&one_step, train_steps, GradientPath::Burn)?,
+            rate(&future, train_steps / 4, GradientPath::Burn)?,
+        )
+    };
+    let step_flops = 3.0 * shape.flops_per_row() * (members * config.batch_size) as f64;
+    let training = TrainingBench {
+        plain_one_step,
+        plain_future,
+        burn_one_step,
+        burn_future,
+        future_steps: config.future_steps,
+        plain_one_step_gflops: step_flops * plain_one_step.raw_steps_per_s / 1e9,
+    };
+    let inference = if train_only {
+        None
+    } else {
+        Some(inference(&shape, &future, rows_per_member, repeats))
+    };
+    Ok(ModelBenchReport {
+        members,
+        rows_per_member,
+        hidden: shape.hidden.clone(),
+        input_dim: shape.input_dim,
+        flops_per_row: shape.flops_per_row(),
+        training,
+        inference,
+        threads,
+    })
+}
 
+fn inference(
+    shape: &NetShape,
+    future: &DynamicsModel,
+    rows_per_member: usize,
+    repeats: usize,
+) -> InferenceBench {
+    let members = shape.members;
+    let threads = rayon::current_num_threads();
     // (b) inference at the planning shape.
-    let fast = FastEnsemble::from_model(&future);
+    let fast = FastEnsemble::from_model(future);
     let mut rng = ChaCha8Rng::seed_from_u64(1);
     let inputs: Vec<f32> = (0..members * rows_per_member * shape.input_dim)
         .map(|_| rng.gen_range(-1.0..1.0))
@@ -131,7 +205,7 @@ pub fn run(rows_per_member: usize, repeats: usize) -> Result<ModelBenchReport> {
     };
 
     // (c) the GEMM ceiling on the same layer shapes.
-    let ceiling_gflops = gemm_ceiling_gflops(&shape, rows_per_member, repeats);
+    let ceiling_gflops = gemm_ceiling_gflops(shape, rows_per_member, repeats);
 
     let n = 1024;
     let a: Vec<f32> = (0..n * n).map(|_| rng.gen_range(-1.0..1.0)).collect();
@@ -141,23 +215,14 @@ pub fn run(rows_per_member: usize, repeats: usize) -> Result<ModelBenchReport> {
     });
 
     let infer_gflops = flops / fast_seconds / 1e9;
-    Ok(ModelBenchReport {
-        members,
-        rows_per_member,
-        hidden: shape.hidden.clone(),
-        input_dim: shape.input_dim,
-        flops_per_row: shape.flops_per_row(),
-        train_steps_per_s,
-        train_steps_per_s_future,
-        future_steps: config.future_steps,
+    InferenceBench {
         infer_rows_per_s: total_rows / fast_seconds,
         infer_gflops,
         burn_infer_gflops: flops / burn_seconds / 1e9,
         ceiling_gflops,
         infer_fraction_of_ceiling: infer_gflops / ceiling_gflops,
         gemm_1024_gflops: 2.0 * (n * n * n) as f64 / square / 1e9,
-        threads,
-    })
+    }
 }
 
 /// The best fp32 GEMM throughput this machine gives on the network's layer shapes for

@@ -31,6 +31,13 @@ pub enum BenchTarget {
         /// Timed repetitions; the best is reported.
         #[arg(long, default_value_t = 20)]
         repeats: usize,
+        /// Timed gradient steps per M = 1 training measurement (a quarter of them at M).
+        #[arg(long, default_value_t = 20)]
+        train_steps: usize,
+        /// Time only the hand-written training path (for a profiler: `perf record -g hobble
+        /// bench model --train-only --train-steps 400`).
+        #[arg(long)]
+        train_only: bool,
     },
     /// CEM replan time and throughput at the paper, realtime-cpu and walking presets.
     Plan {
@@ -300,8 +307,13 @@ pub fn run(args: BenchArgs) -> Result<()> {
             json,
             rows,
             repeats,
+            train_steps,
+            train_only,
         } => {
-            let r = crate::bench::model::run(rows, repeats)?;
+            if train_steps < 4 {
+                anyhow::bail!("--train-steps must be at least 4 (a quarter of them run at M > 1)");
+            }
+            let r = crate::bench::model::run(rows, repeats, train_steps, train_only)?;
             if json {
                 println!("{}", serde_json::to_string(&r)?);
             } else {
@@ -309,23 +321,41 @@ pub fn run(args: BenchArgs) -> Result<()> {
                     "hobble bench model ({} members x {} rows, hidden {:?}, input {}, {} threads)",
                     r.members, r.rows_per_member, r.hidden, r.input_dim, r.threads
                 );
-                println!("  training (batch 256/member)  {:>8.1} steps/s (M = 1), {:>8.1} steps/s (M = {})", r.train_steps_per_s, r.train_steps_per_s_future, r.future_steps);
+                let t = &r.training;
+                let line = |what: &str, m: usize, rate: &crate::model::train::StepRate| {
+                    println!(
+                        "  training {what:<6} M = {m}      {:>8.1} steps/s, {:>8.1} steps/s without gathering the batch",
+                        rate.steps_per_s, rate.raw_steps_per_s
+                    )
+                };
+                line("plain", 1, &t.plain_one_step);
+                line("plain", t.future_steps, &t.plain_future);
+                if !train_only {
+                    line("burn", 1, &t.burn_one_step);
+                    line("burn", t.future_steps, &t.burn_future);
+                }
                 println!(
-                    "  inference, fast path         {:>8.0} rows/s = {:>6.1} GFLOP/s",
-                    r.infer_rows_per_s, r.infer_gflops
+                    "  training plain, M = 1        {:>8.1} GFLOP/s (3x the forward FLOPs per step)",
+                    t.plain_one_step_gflops
                 );
-                println!(
-                    "  inference, burn (Flex)       {:>8.1} GFLOP/s",
-                    r.burn_infer_gflops
-                );
-                println!(
-                    "  GEMM ceiling, same shapes    {:>8.1} GFLOP/s   (1024^3: {:.1} GFLOP/s)",
-                    r.ceiling_gflops, r.gemm_1024_gflops
-                );
-                println!(
-                    "  fast path / ceiling          {:>8.1} %",
-                    100.0 * r.infer_fraction_of_ceiling
-                );
+                if let Some(i) = &r.inference {
+                    println!(
+                        "  inference, fast path         {:>8.0} rows/s = {:>6.1} GFLOP/s",
+                        i.infer_rows_per_s, i.infer_gflops
+                    );
+                    println!(
+                        "  inference, burn (Flex)       {:>8.1} GFLOP/s",
+                        i.burn_infer_gflops
+                    );
+                    println!(
+                        "  GEMM ceiling, same shapes    {:>8.1} GFLOP/s   (1024^3: {:.1} GFLOP/s)",
+                        i.ceiling_gflops, i.gemm_1024_gflops
+                    );
+                    println!(
+                        "  fast path / ceiling          {:>8.1} %",
+                        100.0 * i.infer_fraction_of_ceiling
+                    );
+                }
             }
             Ok(())
         }

@@ -4,7 +4,8 @@
 //!
 //! Why not burn: on this 2-core machine burn's whole-ensemble forward pass reached 31-47 GFLOP/s
 //! against ~200 for `gemm` on the same shapes (its element-wise ops run on one thread and its
-//! `silu` is slow); see BENCHMARKS.md. Burn stays for training (autodiff, Adam), and this path is
+//! `silu` is slow); see BENCHMARKS.md. Training has its own hand-written path ([`super::backprop`]);
+//! burn's network stays the reference and the checkpoint format, and this path is
 //! tested to agree with burn's forward pass.
 //!
 //! Two exact rewrites make the pass cheaper: the input normalisation is folded into the first
@@ -83,6 +84,35 @@ impl PlainNet {
             layers,
             output_dim: net.output_dim,
             bounds,
+        }
+    }
+
+    /// These weights as a burn network on `device` (the inverse of [`PlainNet::of`]).
+    pub fn to_net(&self, device: &burn::prelude::Device) -> EnsembleNet {
+        use burn::module::Param;
+        use burn::prelude::{Tensor, TensorData};
+        let tensor = |values: &[f32], dims: [usize; 3]| {
+            Param::from_tensor(Tensor::<3>::from_data(
+                TensorData::new(values.to_vec(), dims),
+                device,
+            ))
+        };
+        let b = self.members;
+        let d = self.output_dim;
+        EnsembleNet {
+            weights: self
+                .layers
+                .iter()
+                .map(|l| tensor(&l.weights, [b, l.input, l.output]))
+                .collect(),
+            biases: self
+                .layers
+                .iter()
+                .map(|l| tensor(&l.biases, [b, 1, l.output]))
+                .collect(),
+            max_logvar: self.bounds.as_ref().map(|(max, _)| tensor(max, [1, 1, d])),
+            min_logvar: self.bounds.as_ref().map(|(_, min)| tensor(min, [1, 1, d])),
+            output_dim: d,
         }
     }
 }
@@ -509,7 +539,7 @@ fn ln_1_to_2(m: f32) -> f32 {
 
 /// softplus(x) = ln(1 + e^x) = max(x, 0) + ln(1 + e^-|x|), vectorisable.
 #[inline(always)]
-fn fast_softplus(x: f32) -> f32 {
+pub(crate) fn fast_softplus(x: f32) -> f32 {
     x.max(0.0) + ln_1_to_2(1.0 + fast_exp(-x.abs()))
 }
 
@@ -558,6 +588,7 @@ macro_rules! with_widest_simd {
         }
     };
 }
+pub(crate) use with_widest_simd;
 
 with_widest_simd! {
     /// [`bias_swish`] without the AVX-512 intrinsics (AVX2 or baseline).

@@ -8,12 +8,15 @@
 //! - [`replay`]: experience grouped in segments of constant episode and damage;
 //! - [`ensemble`]: the burn network (batched [B, in, out] weights);
 //! - [`train`]: the NLL / M-step loss, bootstrap, Adam, early stopping;
+//! - [`backprop`]: that loss's gradients by hand over gemm, and Adam (the training path; burn's
+//!   autodiff is its reference);
 //! - [`dynamics`]: the trained artifact and its reference prediction;
 //! - [`fast`]: the gemm-based inference path the planner uses;
 //! - [`checkpoint`]: safetensors save / load;
 //! - [`grbal`]: the GrBAL baseline (MAML meta-training, run-time SGD adaptation);
 //! - [`rebal`]: the ReBAL baseline (LSTM dynamics, truncated BPTT, plain-array cell).
 
+pub mod backprop;
 pub mod checkpoint;
 pub mod config;
 pub mod dynamics;

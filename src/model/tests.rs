@@ -478,3 +478,47 @@ fn training_is_deterministic_for_a_seed() {
     assert_eq!(norm_a, norm_b);
     assert!(a == b, "same seed must give identical weights");
 }
+
+#[test]
+fn the_hand_written_gradient_path_follows_burns_loss_curve() {
+    // Same seed, same batches, same Adam: the two gradient paths differ only in rounding (and the
+    // plain path's polynomial exp, relative error < 1e-6), so whole training runs (8 epochs of
+    // mini-batches, then early stopping's choice) must agree closely.
+    let replay = NoisyLinear::record(8, 80, 11);
+    for (kind, future_steps) in [
+        (ModelKind::Pe, 1),
+        (ModelKind::Pe, 3),
+        (ModelKind::Vanilla, 2),
+    ] {
+        let run = |path| {
+            let config = ModelConfig {
+                kind,
+                ..small_config(3, future_steps, false, 8)
+            };
+            let mut model = DynamicsModel::new(config, StateLayout::plain(2, 1, 0)).unwrap();
+            train::fit_on(&mut model, &replay, path).unwrap()
+        };
+        let plain = run(train::GradientPath::Plain);
+        let burn = run(train::GradientPath::Burn);
+        let worst = plain
+            .train_loss
+            .iter()
+            .chain(&plain.validation_loss)
+            .zip(burn.train_loss.iter().chain(&burn.validation_loss))
+            .map(|(a, b)| ((a - b) / b.abs().max(1e-3)).abs())
+            .fold(0.0f64, f64::max);
+        // Measured: 1.7e-6 at most (PE, M = 1).
+        assert!(
+            worst < 2e-5,
+            "{kind:?} M = {future_steps}: loss curves differ by {worst:.2e} (plain {:?}, burn {:?})",
+            plain.train_loss,
+            burn.train_loss
+        );
+        assert_eq!(plain.best_epoch, burn.best_epoch);
+        let (a, b) = (plain.validation_nll.unwrap(), burn.validation_nll.unwrap());
+        assert!(
+            (a - b).abs() < 2e-5 * b.abs().max(1.0),
+            "validation NLL {a} against {b}"
+        );
+    }
+}

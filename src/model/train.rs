@@ -17,10 +17,12 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
+use super::backprop::{self, LossConstants, PlainAdam, PlainBatch};
 use super::config::ModelConfig;
 use super::dynamics::{cpu_device, DynamicsModel};
 use super::ensemble::EnsembleNet;
 use super::error::ModelError;
+use super::fast::PlainNet;
 use super::layout::StateLayout;
 use super::normalizer::Normalizer;
 use super::replay::{ReplayBuffer, WindowStart};
@@ -374,41 +376,231 @@ pub(crate) fn scalar(t: &Tensor<1>) -> f64 {
         .expect("float scalar")[0]
 }
 
-/// One gradient step on the windows `picks[b]` for each member b; returns the updated network and
-/// the batch's fit loss (before weight decay and bound penalty).
-fn train_step(
-    net: EnsembleNet,
-    optimizer: &mut ModuleOptimizer,
-    ctx: &LossContext,
-    config: &ModelConfig,
-    replay: &ReplayBuffer,
-    picks: &[&[WindowStart]],
-    device: &Device,
-) -> (EnsembleNet, f64) {
-    let batch = gather(
-        replay,
-        picks,
-        config.future_steps,
-        config.use_damage,
-        device,
-    );
-    let (fit_loss, _, _) = ctx.rollout_loss(&net, &batch);
-    let mut loss = fit_loss.clone() + net.weight_decay_loss(&config.weight_decay);
-    if let Some(spread) = net.logvar_bound_spread() {
-        loss = loss + spread.mul_scalar(config.logvar_bound_penalty);
-    }
-    let value = scalar(&fit_loss);
-    let grads = GradientsParams::from_grads(loss.backward(), &net);
-    (optimizer.step(config.learning_rate, net, grads), value)
+/// Which code computes a training step: the hand-written gradients over gemm ([`backprop`], the
+/// default) or burn's autodiff (the reference the tests hold the first to).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum GradientPath {
+    Plain,
+    Burn,
 }
 
-/// Gradient steps per second at the model's batch size and M (for `hobble bench model`): batches
-/// are gathered and stepped exactly as in `fit`.
+impl GradientPath {
+    pub fn name(self) -> &'static str {
+        match self {
+            GradientPath::Plain => "plain",
+            GradientPath::Burn => "burn",
+        }
+    }
+}
+
+/// A network being trained, with its optimiser, on one of the two gradient paths. (One per fit,
+/// moved once per step: the variants' size difference costs nothing worth a box.)
+#[allow(clippy::large_enum_variant)]
+enum Trainer {
+    Burn {
+        net: EnsembleNet,
+        optimizer: ModuleOptimizer,
+        ctx: LossContext,
+        device: Device,
+    },
+    Plain {
+        net: PlainNet,
+        adam: PlainAdam,
+        constants: LossConstants,
+    },
+}
+
+/// A batch gathered for one of the paths.
+#[allow(clippy::large_enum_variant)]
+enum GatheredBatch {
+    Burn(WindowBatch),
+    Plain(PlainBatch),
+}
+
+impl Trainer {
+    fn new(
+        path: GradientPath,
+        model: &DynamicsModel,
+        input_norm: &Normalizer,
+        target_norm: &Normalizer,
+    ) -> Self {
+        match path {
+            GradientPath::Burn => {
+                let device = cpu_device().autodiff();
+                Trainer::Burn {
+                    ctx: LossContext::new(&model.layout, input_norm, target_norm, &device),
+                    net: model.net.clone().to_device(&device).train(),
+                    optimizer: AdamConfig::new().init(),
+                    device,
+                }
+            }
+            GradientPath::Plain => {
+                let net = PlainNet::of(&model.net);
+                Trainer::Plain {
+                    adam: PlainAdam::new(&net),
+                    net,
+                    constants: LossConstants::new(
+                        &model.layout,
+                        model.config.use_damage,
+                        input_norm,
+                        target_norm,
+                    ),
+                }
+            }
+        }
+    }
+
+    fn gather(
+        &self,
+        replay: &ReplayBuffer,
+        picks: &[&[WindowStart]],
+        config: &ModelConfig,
+    ) -> GatheredBatch {
+        match self {
+            Trainer::Burn { device, .. } => GatheredBatch::Burn(gather(
+                replay,
+                picks,
+                config.future_steps,
+                config.use_damage,
+                device,
+            )),
+            Trainer::Plain { .. } => GatheredBatch::Plain(gather_plain(
+                replay,
+                picks,
+                config.future_steps,
+                config.use_damage,
+            )),
+        }
+    }
+
+    /// One gradient step on the windows `picks[b]` for each member b; returns the batch's fit
+    /// loss (before weight decay and bound penalty).
+    fn step(self, config: &ModelConfig, batch: &GatheredBatch) -> (Self, f64) {
+        match (self, batch) {
+            (
+                Trainer::Burn {
+                    net,
+                    mut optimizer,
+                    ctx,
+                    device,
+                },
+                GatheredBatch::Burn(batch),
+            ) => {
+                let (fit_loss, _, _) = ctx.rollout_loss(&net, batch);
+                let mut loss = fit_loss.clone() + net.weight_decay_loss(&config.weight_decay);
+                if let Some(spread) = net.logvar_bound_spread() {
+                    loss = loss + spread.mul_scalar(config.logvar_bound_penalty);
+                }
+                let value = scalar(&fit_loss);
+                let grads = GradientsParams::from_grads(loss.backward(), &net);
+                let net = optimizer.step(config.learning_rate, net, grads);
+                (
+                    Trainer::Burn {
+                        net,
+                        optimizer,
+                        ctx,
+                        device,
+                    },
+                    value,
+                )
+            }
+            (
+                Trainer::Plain {
+                    mut net,
+                    mut adam,
+                    constants,
+                },
+                GatheredBatch::Plain(batch),
+            ) => {
+                let (value, mut grads) = backprop::loss_and_gradients(&net, &constants, batch);
+                backprop::add_regularisers(
+                    &net,
+                    &mut grads,
+                    &config.weight_decay,
+                    config.logvar_bound_penalty,
+                );
+                adam.step(config.learning_rate, &mut net, &grads);
+                (
+                    Trainer::Plain {
+                        net,
+                        adam,
+                        constants,
+                    },
+                    value,
+                )
+            }
+            _ => unreachable!("a batch is gathered by the trainer that steps on it"),
+        }
+    }
+
+    /// The current weights as an inference network.
+    fn snapshot(&self) -> EnsembleNet {
+        match self {
+            Trainer::Burn { net, .. } => net.valid(),
+            Trainer::Plain { net, .. } => net.to_net(&cpu_device()),
+        }
+    }
+}
+
+/// Gathers windows into plain arrays for [`backprop`]. `picks[b]` lists member b's windows.
+fn gather_plain(
+    replay: &ReplayBuffer,
+    picks: &[&[WindowStart]],
+    steps: usize,
+    use_context: bool,
+) -> PlainBatch {
+    let (members, rows) = (picks.len(), picks[0].len());
+    let (s, a, c) = (replay.state_dim, replay.action_dim, replay.context_dim);
+    let mut batch = PlainBatch {
+        members,
+        rows,
+        steps,
+        states: Vec::with_capacity(members * (steps + 1) * rows * s),
+        actions: Vec::with_capacity(members * steps * rows * a),
+        contexts: Vec::with_capacity(if use_context { members * rows * c } else { 0 }),
+    };
+    for member in picks {
+        for i in 0..=steps {
+            for w in member.iter() {
+                batch
+                    .states
+                    .extend_from_slice(replay.state(w.segment, w.step + i));
+            }
+        }
+        for i in 0..steps {
+            for w in member.iter() {
+                batch
+                    .actions
+                    .extend_from_slice(replay.action(w.segment, w.step + i));
+            }
+        }
+        if use_context {
+            for w in member.iter() {
+                batch.contexts.extend_from_slice(replay.context(w.segment));
+            }
+        }
+    }
+    batch
+}
+
+/// Training speed for `hobble bench model`, at the model's batch size and M.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize)]
+pub struct StepRate {
+    /// Gradient steps/s as in `fit`: gathering the batch from the replay buffer included.
+    pub steps_per_s: f64,
+    /// Gradient steps/s on batches gathered beforehand (the step alone, as PyTorch peers time it).
+    pub raw_steps_per_s: f64,
+}
+
+/// Gradient steps per second on `path` (for `hobble bench model`): batches are gathered and
+/// stepped exactly as in `fit`, and separately stepped on batches gathered in advance.
 pub fn gradient_step_rate(
     model: &DynamicsModel,
     replay: &ReplayBuffer,
     steps: usize,
-) -> Result<f64, ModelError> {
+    path: GradientPath,
+) -> Result<StepRate, ModelError> {
     let config = model.config.clone();
     let windows = replay.windows(config.future_steps);
     if windows.len() < config.batch_size {
@@ -418,11 +610,9 @@ pub fn gradient_step_rate(
             needed: config.batch_size,
         });
     }
-    let device = cpu_device().autodiff();
+    let steps = steps.max(1);
     let (input_norm, target_norm) = fit_normalizers(model, replay);
-    let ctx = LossContext::new(&model.layout, &input_norm, &target_norm, &device);
-    let mut net = model.net.clone().to_device(&device).train();
-    let mut optimizer = AdamConfig::new().init();
+    let mut trainer = Trainer::new(path, model, &input_norm, &target_norm);
     let picks_for = |k: usize| -> Vec<&[WindowStart]> {
         (0..config.members())
             .map(|b| {
@@ -432,34 +622,40 @@ pub fn gradient_step_rate(
             })
             .collect()
     };
-    (net, _) = train_step(
-        net,
-        &mut optimizer,
-        &ctx,
-        &config,
-        replay,
-        &picks_for(0),
-        &device,
-    );
+    let warm_up = trainer.gather(replay, &picks_for(0), &config);
+    (trainer, _) = trainer.step(&config, &warm_up);
     let began = Instant::now();
-    for k in 1..=steps.max(1) {
-        (net, _) = train_step(
-            net,
-            &mut optimizer,
-            &ctx,
-            &config,
-            replay,
-            &picks_for(k),
-            &device,
-        );
+    for k in 1..=steps {
+        let batch = trainer.gather(replay, &picks_for(k), &config);
+        (trainer, _) = trainer.step(&config, &batch);
     }
-    Ok(steps.max(1) as f64 / began.elapsed().as_secs_f64())
+    let steps_per_s = steps as f64 / began.elapsed().as_secs_f64();
+    let batches: Vec<GatheredBatch> = (1..=steps)
+        .map(|k| trainer.gather(replay, &picks_for(k), &config))
+        .collect();
+    let began = Instant::now();
+    for batch in &batches {
+        (trainer, _) = trainer.step(&config, batch);
+    }
+    Ok(StepRate {
+        steps_per_s,
+        raw_steps_per_s: steps as f64 / began.elapsed().as_secs_f64(),
+    })
 }
 
 /// Trains `model` on everything in `replay`, continuing from its current weights; refits the
 /// normalisers first. Keeps the weights of the best validation epoch.
 pub fn fit(model: &mut DynamicsModel, replay: &ReplayBuffer) -> Result<TrainReport, ModelError> {
-    fit_with(model, replay, true)
+    fit_with(model, replay, true, GradientPath::Plain)
+}
+
+/// [`fit`] on a chosen gradient path (the tests and benches compare the two).
+pub fn fit_on(
+    model: &mut DynamicsModel,
+    replay: &ReplayBuffer,
+    path: GradientPath,
+) -> Result<TrainReport, ModelError> {
+    fit_with(model, replay, true, path)
 }
 
 /// Like [`fit`], but keeps the model's normalisers: for fine-tuning a trained model on a little
@@ -469,13 +665,14 @@ pub fn fine_tune(
     model: &mut DynamicsModel,
     replay: &ReplayBuffer,
 ) -> Result<TrainReport, ModelError> {
-    fit_with(model, replay, false)
+    fit_with(model, replay, false, GradientPath::Plain)
 }
 
 fn fit_with(
     model: &mut DynamicsModel,
     replay: &ReplayBuffer,
     refit_normalizers: bool,
+    path: GradientPath,
 ) -> Result<TrainReport, ModelError> {
     let began = Instant::now();
     let config = model.config.clone();
@@ -507,8 +704,6 @@ fn fit_with(
     } else {
         (model.input_norm.clone(), model.target_norm.clone())
     };
-    let train_device = cpu_device().autodiff();
-    let ctx = LossContext::new(&layout, &input_norm, &target_norm, &train_device);
     let eval_ctx = LossContext::new(&layout, &input_norm, &target_norm, &cpu_device());
 
     let members = config.members();
@@ -525,8 +720,7 @@ fn fit_with(
         })
         .collect();
 
-    let mut net = model.net.clone().to_device(&train_device).train();
-    let mut optimizer = AdamConfig::new().init();
+    let mut trainer = Trainer::new(path, model, &input_norm, &target_norm);
     let mut report = TrainReport {
         epochs_run: 0,
         best_epoch: 0,
@@ -550,16 +744,9 @@ fn fit_with(
         for start in (0..train.len()).step_by(batch_size) {
             let end = (start + batch_size).min(train.len());
             let picks: Vec<&[WindowStart]> = orders.iter().map(|o| &o[start..end]).collect();
+            let batch = trainer.gather(replay, &picks, &config);
             let value;
-            (net, value) = train_step(
-                net,
-                &mut optimizer,
-                &ctx,
-                &config,
-                replay,
-                &picks,
-                &train_device,
-            );
+            (trainer, value) = trainer.step(&config, &batch);
             if !value.is_finite() {
                 return Err(ModelError::Diverged(format!(
                     "loss became {value} in epoch {epoch}"
@@ -575,7 +762,7 @@ fn fit_with(
             epoch_loss / batches as f64
         } else {
             let (loss, _, _) = evaluate(
-                &net.valid(),
+                &trainer.snapshot(),
                 &eval_ctx,
                 replay,
                 &validation,
@@ -585,12 +772,12 @@ fn fit_with(
             report.validation_loss.push(loss);
             loss
         };
-        if stopping.should_stop(epoch, score, || net.clone()) {
+        if stopping.should_stop(epoch, score, || trainer.snapshot()) {
             break;
         }
     }
     report.best_epoch = stopping.best_epoch();
-    model.net = stopping.into_best().valid();
+    model.net = stopping.into_best();
     model.input_norm = input_norm;
     model.target_norm = target_norm;
     model.fits += 1;
@@ -611,4 +798,74 @@ fn fit_with(
     }
     report.wall_seconds = began.elapsed().as_secs_f64();
     Ok(report)
+}
+
+/// burn's autodiff loss and gradients of one batch, as plain arrays: the reference that
+/// [`backprop`]'s hand-written gradients are tested against.
+#[cfg(test)]
+pub(crate) fn burn_loss_and_gradients(
+    model: &DynamicsModel,
+    replay: &ReplayBuffer,
+    picks: &[&[WindowStart]],
+    input_norm: &Normalizer,
+    target_norm: &Normalizer,
+) -> (f64, PlainNet) {
+    use super::ensemble::tensor_values;
+    use super::fast::PlainLayer;
+    let device = cpu_device().autodiff();
+    let ctx = LossContext::new(&model.layout, input_norm, target_norm, &device);
+    let net = model.net.clone().to_device(&device).train();
+    let batch = gather(
+        replay,
+        picks,
+        model.config.future_steps,
+        model.config.use_damage,
+        &device,
+    );
+    let (loss, _, _) = ctx.rollout_loss(&net, &batch);
+    let value = scalar(&loss);
+    let grads = loss.backward();
+    let values = |p: &burn::module::Param<Tensor<3>>| {
+        tensor_values(
+            &p.val()
+                .grad(&grads)
+                .expect("every parameter has a gradient"),
+        )
+        .0
+    };
+    let layers = net
+        .weights
+        .iter()
+        .zip(&net.biases)
+        .map(|(w, b)| PlainLayer {
+            input: w.dims()[1],
+            output: w.dims()[2],
+            weights: values(w),
+            biases: values(b),
+        })
+        .collect();
+    let bounds = match (&net.max_logvar, &net.min_logvar) {
+        (Some(max), Some(min)) => Some((values(max), values(min))),
+        _ => None,
+    };
+    (
+        value,
+        PlainNet {
+            members: net.members(),
+            layers,
+            output_dim: net.output_dim,
+            bounds,
+        },
+    )
+}
+
+/// [`gather_plain`] for the tests of [`backprop`].
+#[cfg(test)]
+pub(crate) fn gather_plain_for_tests(
+    replay: &ReplayBuffer,
+    picks: &[&[WindowStart]],
+    steps: usize,
+    use_context: bool,
+) -> PlainBatch {
+    gather_plain(replay, picks, steps, use_context)
 }
