@@ -47,8 +47,10 @@ pub struct ServicesBenchReport {
     /// Last transition published -> ModelUpdate received; `None` if no update came (the
     /// retrained model was not better on held-out data).
     pub model_update_turnaround_s: Option<f64>,
-    /// The model-server's own time for that retrain (fit + held-out comparison).
+    /// The model-server's own time for that retrain (fit + the judge).
     pub retrain_s: f64,
+    /// Of which the fit (fine-tune) alone.
+    pub fit_s: f64,
 }
 
 /// |interval - period| between consecutive arrivals, ms.
@@ -176,6 +178,7 @@ pub fn run(
             turnaround_transitions,
             model_update_turnaround_s: None,
             retrain_s: f64::NAN,
+            fit_s: f64::NAN,
         })
     })?;
     drop((sim, planner));
@@ -241,7 +244,7 @@ pub fn run(
         ],
     )?;
     let transitions = recorded_transitions(turnaround_transitions)?;
-    let (turnaround, retrain_s) = runtime.block_on(async {
+    let (turnaround, retrain_s, fit_s) = runtime.block_on(async {
         let probe = Probe::open(&ports3.client()).await?;
         probe
             .wait_for(
@@ -279,13 +282,16 @@ pub fn run(
             .updates
             .first()
             .map(|(t, _, _)| t.duration_since(sent).as_secs_f64());
+        let stats = seen.stats.get("model-server");
         Ok::<_, anyhow::Error>((
             turnaround,
-            gauge(seen.stats.get("model-server"), "last_retrain_s"),
+            gauge(stats, "last_retrain_s"),
+            gauge(stats, "last_fit_s"),
         ))
     })?;
     report.model_update_turnaround_s = turnaround;
     report.retrain_s = retrain_s;
+    report.fit_s = fit_s;
     Ok(report)
 }
 

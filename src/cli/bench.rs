@@ -268,8 +268,8 @@ pub fn run(args: BenchArgs) -> Result<()> {
                 );
                 println!("  lockstep              {:.1} steps/s = {:.2}x real time (sim waits for each action)", r.lockstep_steps_per_s, r.lockstep_realtime_factor);
                 match r.model_update_turnaround_s {
-                    Some(s) => println!("  model update          {:.1} s from the last of {} transitions to the new version (retrain {:.1} s)", s, r.turnaround_transitions, r.retrain_s),
-                    None => println!("  model update          none: the retrained model was not better (retrain {:.1} s on {} transitions)", r.retrain_s, r.turnaround_transitions),
+                    Some(s) => println!("  model update          {:.1} s from the last of {} transitions to the new version (retrain {:.1} s, of which the fit {:.2} s)", s, r.turnaround_transitions, r.retrain_s, r.fit_s),
+                    None => println!("  model update          none: the retrained model was not better (retrain {:.1} s, of which the fit {:.2} s, on {} transitions)", r.retrain_s, r.fit_s, r.turnaround_transitions),
                 }
             }
             Ok(())

@@ -653,18 +653,19 @@ impl Server {
             _ => None,
         };
         // A trained model keeps its input statistics; an untrained one (version 0) gets them from the data.
-        let epochs_run = if self.config.epochs == 0 {
+        let (epochs_run, fit_seconds) = if self.config.epochs == 0 {
             // `judge = "always"` with 0 epochs: the served weights (and config) again, as a new
             // version.
-            0
-        } else if version == 0 {
-            candidate.config.epochs = self.config.epochs;
-            fit(&mut candidate, &train).context("fitting")?.epochs_run
+            (0, 0.0)
         } else {
             candidate.config.epochs = self.config.epochs;
-            fine_tune(&mut candidate, &train)
-                .context("fitting")?
-                .epochs_run
+            let report = if version == 0 {
+                fit(&mut candidate, &train)
+            } else {
+                fine_tune(&mut candidate, &train)
+            }
+            .context("fitting")?;
+            (report.epochs_run, report.wall_seconds)
         };
         let after = holdout_error(&candidate, &holdout, &scale)?;
         let rollout_after =
@@ -696,6 +697,8 @@ impl Server {
         let seconds = began.elapsed().as_secs_f64();
         self.stats.incr("retrains");
         self.stats.set("last_retrain_s", seconds);
+        // The fit alone: the rest of a retrain is the judge (walking episodes or held-out rollouts).
+        self.stats.set("last_fit_s", fit_seconds);
         self.stats.set("holdout_mse", after.mse);
         self.stats.set("holdout_rollout_mse", judged_after);
         if let Some(walk) = &walk_after {
