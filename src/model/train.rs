@@ -7,6 +7,10 @@
 //! model's predicted state before it. Gradients flow through the whole rollout. M = 1 is the
 //! ordinary one-step loss. Like PETS, the objective is mean-over-batch-and-dimensions, summed over
 //! members, of `(target - mean)^2 / var + log var` in normalised target units.
+//!
+//! Each step's loss and gradients come from [`backprop`] (written out by hand over gemm, ~3x
+//! faster than autodiff here) unless [`GradientPath::Burn`] asks for burn's autodiff, which the
+//! tests use as the reference for the first.
 
 use std::time::Instant;
 
