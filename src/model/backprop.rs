@@ -168,7 +168,10 @@ pub fn loss_and_gradients(
         .collect();
     // One gradient accumulator per thread (not per task): the tasks are equal, so at most one
     // contiguous run of them per thread balances the load, and only `threads` accumulators are
-    // zeroed and summed.
+    // zeroed and summed. The runs' boundaries depend only on the task and thread counts (rayon
+    // halves a range until the minimum length stops it), and each run is summed in order, so a
+    // step's result does not depend on which thread took which run: training repeats exactly
+    // for a seed and a thread count.
     let threads = rayon::current_num_threads().max(1);
     let run = tasks.len().div_ceil(threads);
     tasks
