@@ -39,9 +39,9 @@ pub struct TrainingBench {
     pub plain_one_step: StepRate,
     /// The hand-written path with the future-trajectory loss at the configured default M.
     pub plain_future: StepRate,
-    /// burn's autodiff, the reference, M = 1 and M = future_steps.
-    pub burn_one_step: StepRate,
-    pub burn_future: StepRate,
+    /// burn's autodiff, the reference, M = 1 and M = future_steps (not run with `--train-only`).
+    pub burn_one_step: Option<StepRate>,
+    pub burn_future: Option<StepRate>,
     pub future_steps: usize,
     /// The plain path's raw one-step rate in GFLOP/s, counting a step as 3x the forward pass's
     /// FLOPs (forward, weight gradients, input gradients) over every member's batch.
@@ -134,11 +134,11 @@ pub fn run(
     let plain_one_step = rate(&one_step, train_steps, GradientPath::Plain)?;
     let plain_future = rate(&future, train_steps / 4, GradientPath::Plain)?;
     let (burn_one_step, burn_future) = if train_only {
-        (StepRate::default(), StepRate::default())
+        (None, None)
     } else {
         (
-            rate(&one_step, train_steps, GradientPath::Burn)?,
-            rate(&future, train_steps / 4, GradientPath::Burn)?,
+            Some(rate(&one_step, train_steps, GradientPath::Burn)?),
+            Some(rate(&future, train_steps / 4, GradientPath::Burn)?),
         )
     };
     let step_flops = 3.0 * shape.flops_per_row() * (members * config.batch_size) as f64;

@@ -330,9 +330,9 @@ pub fn run(args: BenchArgs) -> Result<()> {
                 };
                 line("plain", 1, &t.plain_one_step);
                 line("plain", t.future_steps, &t.plain_future);
-                if !train_only {
-                    line("burn", 1, &t.burn_one_step);
-                    line("burn", t.future_steps, &t.burn_future);
+                if let (Some(one), Some(future)) = (&t.burn_one_step, &t.burn_future) {
+                    line("burn", 1, one);
+                    line("burn", t.future_steps, future);
                 }
                 println!(
                     "  training plain, M = 1        {:>8.1} GFLOP/s (3x the forward FLOPs per step)",

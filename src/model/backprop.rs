@@ -18,22 +18,20 @@
 
 use rayon::prelude::*;
 
-use super::fast::{fast_exp, fast_softplus, PlainLayer, PlainNet};
+use super::fast::{fast_exp, fast_softplus, gemm_strided, PlainLayer, PlainNet};
 use super::layout::StateLayout;
 use super::normalizer::Normalizer;
 
 /// Everything of the loss that is not a weight: normalisers and where the state feeds the input.
 #[derive(Debug, Clone)]
 pub struct LossConstants {
+    layout: StateLayout,
     kept: Vec<usize>,
+    use_context: bool,
     input_mean: Vec<f32>,
     input_std: Vec<f32>,
     target_mean: Vec<f32>,
     target_std: Vec<f32>,
-    quaternion: Option<usize>,
-    state_dim: usize,
-    action_dim: usize,
-    context_dim: usize,
 }
 
 impl LossConstants {
@@ -44,15 +42,13 @@ impl LossConstants {
         target_norm: &Normalizer,
     ) -> Self {
         Self {
+            layout: layout.clone(),
             kept: layout.kept_inputs(),
+            use_context,
             input_mean: input_norm.mean.clone(),
             input_std: input_norm.std.clone(),
             target_mean: target_norm.mean.clone(),
             target_std: target_norm.std.clone(),
-            quaternion: layout.quaternion,
-            state_dim: layout.state_dim,
-            action_dim: layout.action_dim,
-            context_dim: if use_context { layout.context_dim } else { 0 },
         }
     }
 }
@@ -70,11 +66,6 @@ pub struct PlainBatch {
 }
 
 impl PlainBatch {
-    fn state(&self, s: usize, member: usize, step: usize, row: usize) -> &[f32] {
-        let at = ((member * (self.steps + 1) + step) * self.rows + row) * s;
-        &self.states[at..at + s]
-    }
-
     /// `rows` consecutive rows' states at one step, [rows][S].
     fn states_of(&self, s: usize, member: usize, step: usize, first: usize, rows: usize) -> &[f32] {
         let at = ((member * (self.steps + 1) + step) * self.rows + first) * s;
@@ -141,10 +132,16 @@ fn arrays(net: &PlainNet) -> Vec<&[f32]> {
     out
 }
 
-/// Row blocks per member so that every core gets about three tasks.
+/// Row blocks per member: the fewest for which the (member, block) tasks split evenly into one
+/// run per thread (5 members on 2 threads: 2 blocks, 5 tasks a thread). More blocks would only
+/// make the GEMMs smaller: a thread's run shares one gradient accumulator.
 fn blocks_per_member(rows: usize, members: usize) -> usize {
     let threads = rayon::current_num_threads().max(1);
-    (3 * threads).div_ceil(members.max(1)).clamp(1, rows.max(1))
+    let (mut a, mut b) = (members.max(1), threads);
+    while b > 0 {
+        (a, b) = (b, a % b);
+    }
+    (threads / a).clamp(1, rows.max(1))
 }
 
 /// The M-step objective of `batch` under `net` (summed over members, as burn's loss) and its
@@ -166,31 +163,31 @@ pub fn loss_and_gradients(
                 .map(move |first| (member, first, per_block.min(batch.rows - first)))
         })
         .collect();
-    // One gradient accumulator per thread (not per task): the tasks are equal, so at most one
-    // contiguous run of them per thread balances the load, and only `threads` accumulators are
-    // zeroed and summed. The runs' boundaries depend only on the task and thread counts (rayon
-    // halves a range until the minimum length stops it), and each run is summed in order, so a
-    // step's result does not depend on which thread took which run: training repeats exactly
-    // for a seed and a thread count.
+    // One run of consecutive tasks per thread, each with one gradient accumulator (not one per
+    // task: fewer buffers to zero and sum), summed in order: a step's result depends on the task
+    // and thread counts, not on which thread took which run, so training repeats exactly for a
+    // seed and a thread count.
     let threads = rayon::current_num_threads().max(1);
-    let run = tasks.len().div_ceil(threads);
-    tasks
-        .into_par_iter()
-        .with_min_len(run)
-        .fold(
-            || (0.0, zeros_like(net)),
-            |(loss, mut grads), task| {
-                let part = block_gradients(net, constants, batch, task, &mut grads);
-                (loss + part, grads)
-            },
-        )
-        .reduce_with(|(loss_a, mut a), (loss_b, b)| {
-            for (x, y) in arrays_mut(&mut a).into_iter().zip(arrays(&b)) {
-                add_into(x, y);
-            }
-            (loss_a + loss_b, a)
+    let runs: Vec<(f64, PlainNet)> = tasks
+        .par_chunks(tasks.len().div_ceil(threads))
+        .map(|run| {
+            let mut grads = zeros_like(net);
+            let loss = run
+                .iter()
+                .map(|&task| block_gradients(net, constants, batch, task, &mut grads))
+                .sum();
+            (loss, grads)
         })
-        .expect("at least one task")
+        .collect();
+    let mut runs = runs.into_iter();
+    let (mut loss, mut grads) = runs.next().expect("at least one task");
+    for (run_loss, run_grads) in runs {
+        loss += run_loss;
+        for (into, from) in arrays_mut(&mut grads).into_iter().zip(arrays(&run_grads)) {
+            add_into(into, from);
+        }
+    }
+    (loss, grads)
 }
 
 /// Adds the gradients of PETS's regularisers: per-layer weight decay `decay_l ||W_l||^2 / 2` and
@@ -433,54 +430,6 @@ super::fast::with_widest_simd! {
     ) => fit_row_backward_portable
 }
 
-/// c (m x n) = [c +] a (m x k) b (k x n), the operands given by row and column strides, so that
-/// transposes are read in place.
-#[allow(clippy::too_many_arguments)]
-fn gemm_strided(
-    (m, n, k): (usize, usize, usize),
-    c: &mut [f32],
-    accumulate: bool,
-    a: &[f32],
-    (a_rs, a_cs): (usize, usize),
-    b: &[f32],
-    (b_rs, b_cs): (usize, usize),
-) {
-    if m == 0 || n == 0 || k == 0 {
-        return;
-    }
-    assert!(
-        c.len() >= m * n
-            && a.len() > (m - 1) * a_rs + (k - 1) * a_cs
-            && b.len() > (k - 1) * b_rs + (n - 1) * b_cs,
-        "gemm operand sizes"
-    );
-    // SAFETY: the assert keeps every element the strides address inside its slice; `c` is
-    // exclusively borrowed and does not alias `a` or `b`.
-    unsafe {
-        gemm::gemm(
-            m,
-            n,
-            k,
-            c.as_mut_ptr(),
-            1,
-            n as isize,
-            accumulate,
-            a.as_ptr(),
-            a_cs as isize,
-            a_rs as isize,
-            b.as_ptr(),
-            b_cs as isize,
-            b_rs as isize,
-            1.0,
-            1.0,
-            false,
-            false,
-            false,
-            gemm::Parallelism::None,
-        );
-    }
-}
-
 /// Forward and backward through the whole rollout for rows `first..first + rows` of `member`:
 /// adds the gradients into `grads` and returns the rows' share of the loss.
 fn block_gradients(
@@ -490,7 +439,8 @@ fn block_gradients(
     (member, first, rows): (usize, usize, usize),
     grads: &mut PlainNet,
 ) -> f64 {
-    let (s_dim, a_dim, c_dim) = (c.state_dim, c.action_dim, c.context_dim);
+    let layout = &c.layout;
+    let (s_dim, a_dim, c_dim) = (layout.state_dim, layout.action_dim, layout.context_dim);
     let d = net.output_dim;
     debug_assert_eq!(d, s_dim, "the model predicts the state change");
     let steps = batch.steps;
@@ -508,26 +458,21 @@ fn block_gradients(
         |l: usize| &layers[l].biases[member * layers[l].output..(member + 1) * layers[l].output];
 
     // Forward.
-    let mut predicted: Vec<f32> = (0..rows)
-        .flat_map(|r| batch.state(s_dim, member, 0, first + r).iter().copied())
-        .collect();
+    let mut predicted = batch.states_of(s_dim, member, 0, first, rows).to_vec();
     let mut caches: Vec<StepCache> = Vec::with_capacity(steps);
     let mut loss = 0.0f64;
     let mut output = scratch(rows * out_dim);
     for step in 0..steps {
         let mut input = scratch(rows * in_dim);
         for (r, x) in input.chunks_exact_mut(in_dim).enumerate() {
-            let p = &predicted[r * s_dim..(r + 1) * s_dim];
-            let mut k = 0;
-            for &i in &c.kept {
-                x[k] = p[i];
-                k += 1;
-            }
-            if c_dim > 0 {
-                x[k..k + c_dim].copy_from_slice(batch.context(c_dim, member, first + r));
-                k += c_dim;
-            }
-            x[k..k + a_dim].copy_from_slice(batch.action(a_dim, member, step, first + r));
+            layout.write_input(
+                &c.kept,
+                &predicted[r * s_dim..(r + 1) * s_dim],
+                c.use_context
+                    .then(|| batch.context(c_dim, member, first + r)),
+                batch.action(a_dim, member, step, first + r),
+                x,
+            );
             x.iter_mut()
                 .zip(&c.input_mean)
                 .zip(&c.input_std)
@@ -547,6 +492,7 @@ fn block_gradients(
                     (fan_in, 1),
                     weights_of(l),
                     (fan_out, 1),
+                    gemm::Parallelism::None,
                 );
                 for row in output.chunks_exact_mut(fan_out) {
                     add_into(row, biases_of(l));
@@ -561,6 +507,7 @@ fn block_gradients(
                     (fan_in, 1),
                     weights_of(l),
                     (fan_out, 1),
+                    gemm::Parallelism::None,
                 );
                 let mut slope = scratch(rows * fan_out);
                 bias_swish_slope(&mut z, biases_of(l), &mut slope);
@@ -607,7 +554,7 @@ fn block_gradients(
         let step_loss = sum(&terms) as f64;
         recycle([terms]);
         let mut quaternion = Vec::new();
-        if let Some(q) = c.quaternion {
+        if let Some(q) = layout.quaternion {
             quaternion.reserve(rows * 4);
             for p in predicted.chunks_exact_mut(s_dim) {
                 quaternion.extend_from_slice(&p[q..q + 4]);
@@ -653,7 +600,7 @@ fn block_gradients(
     for step in (0..steps).rev() {
         let cache = &caches[step];
         // Through the renormalisation: y = q / (|q| + eps).
-        if let Some(q) = c.quaternion {
+        if let Some(q) = layout.quaternion {
             if step + 1 < steps {
                 for (g, raw) in grad_next
                     .chunks_exact_mut(s_dim)
@@ -711,6 +658,7 @@ fn block_gradients(
                 (1, fan_in),
                 &delta,
                 (fan_out, 1),
+                gemm::Parallelism::None,
             );
             for row in delta.chunks_exact(fan_out) {
                 add_into(biases[l], row);
@@ -728,6 +676,7 @@ fn block_gradients(
                 (fan_out, 1),
                 weights_of(l),
                 (1, fan_out),
+                gemm::Parallelism::None,
             );
             if l > 0 {
                 scale_by(&mut under, &cache.hidden_slope[l - 1]);
@@ -818,7 +767,7 @@ mod tests {
 
     use super::*;
     use crate::model::replay::ReplayBuffer;
-    use crate::model::train::{burn_loss_and_gradients, gather_plain_for_tests};
+    use crate::model::train::{burn_loss_and_gradients, gather_plain};
     use crate::model::{DynamicsModel, ModelConfig, ModelKind};
 
     /// Random quadruped-shaped episodes (unit quaternions, damage vectors of 0s and 1s).
@@ -896,7 +845,7 @@ mod tests {
         let (want_loss, want) =
             burn_loss_and_gradients(&model, &replay, &picks, &input_norm, &target_norm);
         let constants = LossConstants::new(&layout, config.use_damage, &input_norm, &target_norm);
-        let batch = gather_plain_for_tests(&replay, &picks, future_steps, config.use_damage);
+        let batch = gather_plain(&replay, &picks, future_steps, config.use_damage);
         let (got_loss, got) = loss_and_gradients(&PlainNet::of(&model.net), &constants, &batch);
         assert!(
             ((got_loss - want_loss) / want_loss).abs() < 1e-5,

@@ -465,12 +465,33 @@ pub fn matmul_with(
     c: &mut [f32],
     parallelism: gemm::Parallelism,
 ) {
+    gemm_strided((m, n, k), c, false, a, (k, 1), b, (n, 1), parallelism);
+}
+
+/// c (m x n) = [c +] a (m x k) b (k x n), the operands given by row and column strides, so that
+/// transposes are read in place. Every product in hobble goes through here.
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn gemm_strided(
+    (m, n, k): (usize, usize, usize),
+    c: &mut [f32],
+    accumulate: bool,
+    a: &[f32],
+    (a_rs, a_cs): (usize, usize),
+    b: &[f32],
+    (b_rs, b_cs): (usize, usize),
+    parallelism: gemm::Parallelism,
+) {
+    if m == 0 || n == 0 || k == 0 {
+        return;
+    }
     assert!(
-        a.len() >= m * k && b.len() >= k * n && c.len() >= m * n,
-        "matmul operand sizes"
+        c.len() >= m * n
+            && a.len() > (m - 1) * a_rs + (k - 1) * a_cs
+            && b.len() > (k - 1) * b_rs + (n - 1) * b_cs,
+        "gemm operand sizes"
     );
-    // SAFETY: the asserts above keep every access of the m x k, k x n and m x n row-major
-    // operands inside their slices; `c` is exclusively borrowed and does not alias `a` or `b`.
+    // SAFETY: the assert keeps every element the strides address inside its slice; `c` is
+    // exclusively borrowed and does not alias `a` or `b`.
     unsafe {
         gemm::gemm(
             m,
@@ -479,14 +500,14 @@ pub fn matmul_with(
             c.as_mut_ptr(),
             1,
             n as isize,
-            false,
+            accumulate,
             a.as_ptr(),
-            1,
-            k as isize,
+            a_cs as isize,
+            a_rs as isize,
             b.as_ptr(),
-            1,
-            n as isize,
-            0.0,
+            b_cs as isize,
+            b_rs as isize,
+            1.0,
             1.0,
             false,
             false,

@@ -211,6 +211,7 @@ impl LossContext {
 }
 
 /// Gathers windows into tensors. `picks[b]` lists the windows member b trains on in this batch.
+/// The windows are read once, by [`gather_plain`]; this only regroups them by step.
 fn gather(
     replay: &ReplayBuffer,
     picks: &[&[WindowStart]],
@@ -218,32 +219,28 @@ fn gather(
     use_context: bool,
     device: &Device,
 ) -> WindowBatch {
-    let b = picks.len();
-    let n = picks[0].len();
+    let plain = gather_plain(replay, picks, steps, use_context);
+    let (b, n) = (plain.members, plain.rows);
     let (s, a, c) = (replay.state_dim, replay.action_dim, replay.context_dim);
-    let mut states: Vec<Vec<f32>> = (0..=steps).map(|_| Vec::with_capacity(b * n * s)).collect();
-    let mut actions: Vec<Vec<f32>> = (0..steps).map(|_| Vec::with_capacity(b * n * a)).collect();
-    let mut context = Vec::with_capacity(if use_context { b * n * c } else { 0 });
-    for member in picks {
-        for w in member.iter() {
-            for (i, buffer) in states.iter_mut().enumerate() {
-                buffer.extend_from_slice(replay.state(w.segment, w.step + i));
-            }
-            for (i, buffer) in actions.iter_mut().enumerate() {
-                buffer.extend_from_slice(replay.action(w.segment, w.step + i));
-            }
-            if use_context {
-                context.extend_from_slice(replay.context(w.segment));
-            }
-        }
-    }
-    let tensor = |v: Vec<f32>, width: usize| {
-        Tensor::<3>::from_data(TensorData::new(v, [b, n, width]), device)
+    // `values` is [B][count][N][width]; step i of it as a [B, N, width] tensor.
+    let step_of = |values: &[f32], count: usize, width: usize, i: usize| {
+        let data: Vec<f32> = (0..b)
+            .flat_map(|m| {
+                let at = (m * count + i) * n * width;
+                values[at..at + n * width].iter().copied()
+            })
+            .collect();
+        Tensor::<3>::from_data(TensorData::new(data, [b, n, width]), device)
     };
     WindowBatch {
-        states: states.into_iter().map(|v| tensor(v, s)).collect(),
-        actions: actions.into_iter().map(|v| tensor(v, a)).collect(),
-        context: use_context.then(|| tensor(context, c)),
+        states: (0..=steps)
+            .map(|i| step_of(&plain.states, steps + 1, s, i))
+            .collect(),
+        actions: (0..steps)
+            .map(|i| step_of(&plain.actions, steps, a, i))
+            .collect(),
+        context: use_context
+            .then(|| Tensor::<3>::from_data(TensorData::new(plain.contexts, [b, n, c]), device)),
     }
 }
 
@@ -382,8 +379,7 @@ pub(crate) fn scalar(t: &Tensor<1>) -> f64 {
 
 /// Which code computes a training step: the hand-written gradients over gemm ([`backprop`], the
 /// default) or burn's autodiff (the reference the tests hold the first to).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "kebab-case")]
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum GradientPath {
     Plain,
     Burn,
@@ -548,7 +544,7 @@ impl Trainer {
 }
 
 /// Gathers windows into plain arrays for [`backprop`]. `picks[b]` lists member b's windows.
-fn gather_plain(
+pub(crate) fn gather_plain(
     replay: &ReplayBuffer,
     picks: &[&[WindowStart]],
     steps: usize,
@@ -589,7 +585,7 @@ fn gather_plain(
 }
 
 /// Training speed for `hobble bench model`, at the model's batch size and M.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 pub struct StepRate {
     /// Gradient steps/s as in `fit`: gathering the batch from the replay buffer included.
     pub steps_per_s: f64,
@@ -762,11 +758,13 @@ fn fit_with(
         }
         report.epochs_run = epoch;
         report.train_loss.push(epoch_loss / batches as f64);
+        // This epoch's weights, to validate and, if best, to keep.
+        let weights = trainer.snapshot();
         let score = if validation.is_empty() {
             epoch_loss / batches as f64
         } else {
             let (loss, _, _) = evaluate(
-                &trainer.snapshot(),
+                &weights,
                 &eval_ctx,
                 replay,
                 &validation,
@@ -776,7 +774,7 @@ fn fit_with(
             report.validation_loss.push(loss);
             loss
         };
-        if stopping.should_stop(epoch, score, || trainer.snapshot()) {
+        if stopping.should_stop(epoch, score, || weights) {
             break;
         }
     }
@@ -861,15 +859,4 @@ pub(crate) fn burn_loss_and_gradients(
             bounds,
         },
     )
-}
-
-/// [`gather_plain`] for the tests of [`backprop`].
-#[cfg(test)]
-pub(crate) fn gather_plain_for_tests(
-    replay: &ReplayBuffer,
-    picks: &[&[WindowStart]],
-    steps: usize,
-    use_context: bool,
-) -> PlainBatch {
-    gather_plain(replay, picks, steps, use_context)
 }
