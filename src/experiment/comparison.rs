@@ -8,7 +8,7 @@ use anyhow::Result;
 
 use super::config::ResolvedConfig;
 use super::method::Method;
-use super::store::RunFiles;
+use super::store::{self, RunFiles};
 use super::trainer::{train, IterationReport};
 
 pub fn run_dir(out: &Path, method: Method, seed: u64) -> PathBuf {
@@ -41,6 +41,13 @@ pub fn run_comparison(
                 continue;
             }
             let run_config = config.for_run(method, seed);
+            // Committed results keep metrics, config and trajectories but not the progress
+            // marker, replay or checkpoints: such a run is complete by its metrics. (One whose
+            // metrics stop short cannot be resumed; `train` refuses to overwrite it.)
+            if progress.is_none() && store::complete_by_metrics(&files, &run_config)? {
+                tracing::info!(%method, seed, "complete by its metrics.csv (no progress marker), kept");
+                continue;
+            }
             train(&run_config, &dir, progress.is_some(), &mut |report| {
                 on_iteration(method, seed, report);
                 std::ops::ControlFlow::Continue(())

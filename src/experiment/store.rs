@@ -8,6 +8,7 @@ use anyhow::{bail, Context, Result};
 use safetensors::tensor::{Dtype, SafeTensors, TensorView};
 use serde::{Deserialize, Serialize};
 
+use super::config::ResolvedConfig;
 use crate::atomic_file;
 use crate::evaluate::WalkMetrics;
 use crate::model::ReplayBuffer;
@@ -169,6 +170,24 @@ impl RunFiles {
             serde_json::to_string_pretty(progress)?.as_bytes(),
         )
     }
+}
+
+/// Whether the run in `files` is complete by its metrics alone: its resolved config is
+/// `config`'s and metrics.csv holds the final iteration (written once per iteration, after its
+/// evaluation). For runs whose progress marker is gone, as in committed results.
+pub fn complete_by_metrics(files: &RunFiles, config: &ResolvedConfig) -> Result<bool> {
+    if !files.metrics().is_file() || !files.config().is_file() {
+        return Ok(false);
+    }
+    let previous = std::fs::read_to_string(files.config())
+        .with_context(|| format!("reading {}", files.config().display()))?;
+    if previous != toml::to_string(config).context("serialising the resolved config")? {
+        return Ok(false);
+    }
+    let last = config.run.iterations.saturating_sub(1);
+    Ok(read_metrics(&files.metrics())?
+        .iter()
+        .any(|row| row.iteration >= last))
 }
 
 pub fn write_metrics(path: &Path, rows: &[MetricRow]) -> Result<()> {

@@ -176,6 +176,69 @@ fn smoke_config_runs_train_experiment_and_report() {
     );
     let _: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(exp.join("report.json")).unwrap()).unwrap();
+
+    // Committed results keep metrics, config and trajectories, not the progress marker, replay or
+    // checkpoints. Running the experiment again over them keeps a complete run as it is and
+    // refuses to overwrite one that stops short (it once restarted both from scratch).
+    let committed = |method, seed| {
+        let dir = run_dir(&exp, method, seed);
+        for file in ["progress.json", "replay.safetensors", "model.safetensors"] {
+            std::fs::remove_file(dir.join(file)).unwrap();
+        }
+        std::fs::remove_dir_all(dir.join("checkpoints")).unwrap();
+        dir
+    };
+    let complete = committed(Method::Proposed, 0);
+    let metrics_before = std::fs::read(complete.join("metrics.csv")).unwrap();
+    let mut iterations_run = Vec::new();
+    run_comparison(&config, &exp, &mut |method, seed, _| {
+        iterations_run.push((method, seed))
+    })
+    .unwrap();
+    assert_eq!(iterations_run, vec![], "every run was complete");
+    assert_eq!(
+        std::fs::read(complete.join("metrics.csv")).unwrap(),
+        metrics_before
+    );
+
+    let short = committed(Method::Proposed, 1);
+    let mut rows = read_metrics(&short.join("metrics.csv")).unwrap();
+    rows.retain(|r| r.iteration == 0);
+    store::write_metrics(&short.join("metrics.csv"), &rows).unwrap();
+    let short_metrics = std::fs::read(short.join("metrics.csv")).unwrap();
+    let error = run_comparison(&config, &exp, &mut |_, _, _| {}).unwrap_err();
+    assert!(
+        error.to_string().contains("no progress marker")
+            && error.to_string().contains(&short.display().to_string()),
+        "{error:#}"
+    );
+    assert_eq!(
+        std::fs::read(short.join("metrics.csv")).unwrap(),
+        short_metrics
+    );
+
+    // The report leaves the unfinished run out of every table, and says so.
+    let report = crate::report::experiment::write_report(&exp).unwrap();
+    assert_eq!(report.unfinished.len(), 1, "{:?}", report.unfinished);
+    let unfinished = &report.unfinished[0];
+    assert_eq!(
+        (
+            unfinished.label.as_str(),
+            unfinished.seed,
+            unfinished.last_iteration
+        ),
+        ("proposed", 1, Some(0))
+    );
+    assert!(report
+        .seed_comparisons
+        .iter()
+        .all(|c| c.proposed.seeds == 2));
+    let summary = std::fs::read_to_string(exp.join("summary.md")).unwrap();
+    assert!(
+        summary
+            .contains("left out of every table and figure:** proposed seed 1 (iteration 0 of 0-1)"),
+        "{summary}"
+    );
 }
 
 #[test]

@@ -111,6 +111,12 @@ pub fn train(
             "{} already holds a run; pass --resume to continue it or choose another folder",
             out.display()
         ),
+        (_, None) if files.metrics().exists() => bail!(
+            "{} holds metrics.csv but no progress marker (progress.json): results of an earlier \
+             run (committed results keep no marker, replay or checkpoints) that cannot be \
+             resumed and that this run would overwrite; move the folder away to run it again",
+            out.display()
+        ),
         _ => {
             atomic_file::write(&files.config(), resolved_toml.as_bytes())?;
             if let Some(path) = &config.run.initial_replay {

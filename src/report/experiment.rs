@@ -126,10 +126,47 @@ pub struct Report {
     pub seed_comparisons: Vec<SeedComparison>,
     /// The paper's form of Table II: iterations x seeds as if independent (they are not).
     pub t_tests: Vec<TTestRow>,
+    /// Runs left out because they have not reached the last iteration.
+    pub unfinished: Vec<UnfinishedRun>,
     pub files: Vec<String>,
 }
 
-fn discover(dir: &Path) -> Result<Vec<Run>> {
+/// The iterations every run of the experiment in `dir` is meant to finish
+/// (`experiment.resolved.toml`'s `run.iterations`); `None` without that file.
+fn planned_iterations(dir: &Path) -> Result<Option<usize>> {
+    let path = dir.join("experiment.resolved.toml");
+    if !path.is_file() {
+        return Ok(None);
+    }
+    let text =
+        std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
+    let value: toml::Value =
+        toml::from_str(&text).with_context(|| format!("parsing {}", path.display()))?;
+    let iterations = value
+        .get("run")
+        .and_then(|run| run.get("iterations"))
+        .and_then(toml::Value::as_integer)
+        .with_context(|| format!("{} has no integer run.iterations", path.display()))?;
+    Ok(Some(usize::try_from(iterations).with_context(|| {
+        format!("{}: run.iterations {iterations}", path.display())
+    })?))
+}
+
+/// A run that has not reached the experiment's last iteration (still running, or cut short):
+/// left out of every table and figure, and listed in summary.md.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct UnfinishedRun {
+    pub label: String,
+    pub seed: u64,
+    /// The last iteration in its metrics.csv (`None`: no rows yet).
+    pub last_iteration: Option<usize>,
+    pub iterations: usize,
+}
+
+/// The runs under `dir`, and those left out because they have not finished.
+fn discover(dir: &Path) -> Result<(Vec<Run>, Vec<UnfinishedRun>)> {
+    let planned = planned_iterations(dir)?;
+    let mut unfinished = Vec::new();
     let mut runs = Vec::new();
     let entries = Method::all()
         .into_iter()
@@ -153,20 +190,34 @@ fn discover(dir: &Path) -> Result<Vec<Run>> {
         for (seed, path) in seeds {
             let metrics = path.join("metrics.csv");
             if metrics.exists() {
+                let rows = read_metrics(&metrics)?;
+                let last_iteration = rows.iter().map(|r| r.iteration).max();
+                if let Some(iterations) = planned {
+                    if last_iteration.is_none_or(|last| last + 1 < iterations) {
+                        unfinished.push(UnfinishedRun {
+                            label: label.clone(),
+                            seed,
+                            last_iteration,
+                            iterations,
+                        });
+                        continue;
+                    }
+                }
                 runs.push(Run {
                     method,
                     label: label.clone(),
                     seed,
-                    rows: read_metrics(&metrics)?,
+                    rows,
                     dir: path,
                 });
             }
         }
     }
     if runs.iter().all(|r| r.method.is_none()) {
-        bail!("no runs found under {} (expected <method>/seed-<n>/metrics.csv from `hobble experiment`)", dir.display());
+        bail!("no finished runs under {} (expected <method>/seed-<n>/metrics.csv from `hobble experiment`{})", dir.display(),
+            if unfinished.is_empty() { String::new() } else { format!("; {} unfinished", unfinished.len()) });
     }
-    Ok(runs)
+    Ok((runs, unfinished))
 }
 
 /// Mean episode reward per evaluated iteration of one run over the rows of the given splits.
@@ -359,7 +410,7 @@ fn read_trajectory(path: &Path) -> Result<Vec<(f64, f64)>> {
 }
 
 pub fn write_report(dir: &Path) -> Result<Report> {
-    let runs = discover(dir)?;
+    let (runs, unfinished) = discover(dir)?;
     let methods: Vec<Method> = {
         let mut m: Vec<Method> = runs.iter().filter_map(|r| r.method).collect();
         m.dedup();
@@ -527,6 +578,26 @@ pub fn write_report(dir: &Path) -> Result<Report> {
         methods.len(),
         dir.display()
     )?;
+    if !unfinished.is_empty() {
+        let list: Vec<String> = unfinished
+            .iter()
+            .map(|u| match u.last_iteration {
+                Some(last) => format!(
+                    "{} seed {} (iteration {} of 0-{})",
+                    u.label,
+                    u.seed,
+                    last,
+                    u.iterations - 1
+                ),
+                None => format!("{} seed {} (no iteration yet)", u.label, u.seed),
+            })
+            .collect();
+        writeln!(
+            md,
+            "**Unfinished, left out of every table and figure:** {}.\n",
+            list.join(", ")
+        )?;
+    }
     writeln!(md, "## Walking with the final model (mean over seeds)\n")?;
     writeln!(md, "Distance is along +x before the first fall; falls per minute count the resets of the whole episode (runs made before these metrics show `-`).\n")?;
     writeln!(md, "| method | damage split | damage | distance before 1st fall m | falls/min | first fall s (runs that fell) | lateral drift m | fell (runs) |")?;
@@ -620,6 +691,7 @@ pub fn write_report(dir: &Path) -> Result<Report> {
         curves,
         seed_comparisons,
         t_tests,
+        unfinished,
         files,
     };
     atomic_file::write(
