@@ -16,5 +16,6 @@ pub mod plan;
 pub mod record;
 pub mod render;
 pub mod report;
+pub mod robot;
 pub mod services;
 pub mod sim;

@@ -386,3 +386,45 @@ fn evaluate_with_the_estimated_damage_names_a_training_damage_and_records_when()
         String::from_utf8_lossy(&output.stderr)
     );
 }
+
+#[test]
+fn robot_prints_the_quadruped_and_names_the_element_of_an_mjcf_it_cannot_drive() {
+    let output = hobble().arg("robot").output().unwrap();
+    let stdout = String::from_utf8_lossy(&output.stdout);
+    assert!(
+        output.status.success(),
+        "{}",
+        String::from_utf8_lossy(&output.stderr)
+    );
+    assert!(stdout.contains("motors: 8"), "{stdout}");
+    assert!(stdout.contains("state: 26 numbers"), "{stdout}");
+    assert!(stdout.contains("model input 40"), "{stdout}");
+    let rows: Vec<&str> = stdout.lines().filter(|l| l.contains("_hip ")).collect();
+    assert_eq!(rows.len(), 4, "{stdout}");
+
+    // A robot whose actuator drives a slide joint: refused, naming actuator and joint.
+    let dir = tempfile::tempdir().unwrap();
+    let mjcf = dir.path().join("slider.xml");
+    std::fs::write(
+        &mjcf,
+        "<mujoco><worldbody><body name='torso'><freejoint/><geom size='0.1'/>\
+         <body name='leg'><joint name='piston' type='slide'/><geom size='0.05'/></body>\
+         </body></worldbody><actuator><motor name='push' joint='piston'/></actuator></mujoco>",
+    )
+    .unwrap();
+    std::fs::write(dir.path().join("slider.toml"), "action_scale = 0.5\n").unwrap();
+    let output = hobble().arg("robot").arg(&mjcf).output().unwrap();
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert!(!output.status.success());
+    assert!(
+        stderr.contains("actuator `push` drives joint `piston`, a slide joint"),
+        "{stderr}"
+    );
+    assert!(!stderr.contains("panicked"), "{stderr}");
+
+    // No sidecar beside it: the missing file is named.
+    std::fs::remove_file(dir.path().join("slider.toml")).unwrap();
+    let output = hobble().arg("robot").arg(&mjcf).output().unwrap();
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert!(stderr.contains("slider.toml: cannot read it"), "{stderr}");
+}

@@ -5,6 +5,7 @@ mod bench;
 mod evaluate;
 mod figure1;
 mod render;
+mod robot;
 mod rollout;
 mod services;
 mod train;
@@ -34,6 +35,9 @@ pub enum Command {
     Evaluate(evaluate::EvaluateArgs),
     /// Run one episode with a fixed controller and write trajectory.csv + summary.json.
     Rollout(rollout::RolloutArgs),
+    /// What hobble reads from a robot's MJCF and sidecar TOML (torso, motors, state layout), or
+    /// the element that stops it.
+    Robot(robot::RobotArgs),
     /// Reproduce the paper's Fig. 1: the open-loop gait, healthy and with each single dead motor.
     Figure1(figure1::Figure1Args),
     /// Measure a hot path against this machine's ceiling.
@@ -72,6 +76,7 @@ pub fn run(cli: Cli) -> Result<()> {
     match cli.command {
         Command::Evaluate(args) => evaluate::run(args),
         Command::Rollout(args) => rollout::run(args),
+        Command::Robot(args) => robot::run(args),
         Command::Figure1(args) => figure1::run(args),
         Command::Bench(args) => bench::run(args),
         Command::Train(args) => train::run_train(args),

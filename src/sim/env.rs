@@ -15,6 +15,7 @@ use serde::{Deserialize, Serialize};
 
 use super::damage::{Damage, MotorFault, MOTOR_NAMES, NUM_MOTORS};
 use super::observation::{Observation, STATE_DIM};
+use crate::robot::{RobotDescription, RobotError, RobotSidecar};
 
 /// The quadruped MJCF shipped with hobble, compiled into the binary so that it always loads.
 pub const EMBEDDED_QUADRUPED_XML: &str = include_str!("../../assets/quadruped.xml");
@@ -83,6 +84,8 @@ pub enum SimError {
     ActionNotFinite { motor: usize, value: f64 },
     #[error("invalid environment config: {0}")]
     Config(String),
+    #[error(transparent)]
+    Robot(#[from] RobotError),
 }
 
 /// Why an episode ended.
@@ -131,6 +134,8 @@ pub struct QuadrupedEnv {
     data: MjData<Box<MjModel>>,
     config: EnvConfig,
     motors: [MotorSlots; NUM_MOTORS],
+    /// The MJCF keyframe an episode starts from (the sidecar's `stand_keyframe`).
+    stand_keyframe: usize,
     damage: Damage,
     rng: ChaCha8Rng,
     clamped_total: u64,
@@ -143,12 +148,13 @@ impl QuadrupedEnv {
     pub fn new(config: EnvConfig) -> Result<Self, SimError> {
         validate_config(&config)?;
         let (model, source_name) = load_model(config.asset.as_deref())?;
-        let motors = locate_motors(&model, &source_name)?;
+        let (motors, stand_keyframe) = locate_motors(&model, &source_name)?;
         let data = MjData::new(Box::new(model));
         let mut env = Self {
             data,
             config,
             motors,
+            stand_keyframe,
             damage: Damage::none(),
             rng: ChaCha8Rng::seed_from_u64(0),
             clamped_total: 0,
@@ -191,7 +197,7 @@ impl QuadrupedEnv {
     pub fn reset(&mut self, seed: u64) -> Observation {
         self.rng = ChaCha8Rng::seed_from_u64(seed);
         self.data
-            .reset_keyframe(0)
+            .reset_keyframe(self.stand_keyframe)
             .expect("asset validated to have the stand keyframe");
         let joint_noise = self.config.reset_joint_noise;
         let velocity_noise = self.config.reset_velocity_noise;
@@ -468,60 +474,50 @@ pub(crate) fn load_model(asset: Option<&Path>) -> Result<(MjModel, String), SimE
     }
 }
 
-/// Finds each motor's joint, actuator and lock constraint by name, and checks the structure the
-/// environment relies on (a free-floating torso first, one hinge and one motor per motor name).
-fn locate_motors(model: &MjModel, source_name: &str) -> Result<[MotorSlots; NUM_MOTORS], SimError> {
+/// Reads the asset as a robot ([`RobotDescription`]: a free-floating torso, one torque actuator
+/// per hinge, a stand keyframe) and checks that it is the quadruped, the only robot the
+/// environment drives yet (issue 18): its 8 motors by name and in order, each lockable. Returns
+/// each motor's slots and the stand keyframe's index.
+fn locate_motors(
+    model: &MjModel,
+    source_name: &str,
+) -> Result<([MotorSlots; NUM_MOTORS], usize), SimError> {
     let mismatch = |message: String| SimError::AssetMismatch {
         source_name: source_name.to_string(),
         message,
     };
-    if model.nu() as usize != NUM_MOTORS {
+    let sidecar = RobotSidecar::embedded_quadruped()?;
+    let robot = RobotDescription::from_model(model, source_name, &sidecar)?;
+    let names = robot.motor_names();
+    if names != MOTOR_NAMES {
         return Err(mismatch(format!(
-            "it has {} actuators, hobble's quadruped has {NUM_MOTORS}",
-            model.nu()
+            "its motors are [{}]; the environment drives only the quadruped's {NUM_MOTORS} \
+             motors [{}], in that order",
+            names.join(", "),
+            MOTOR_NAMES.join(", ")
         )));
     }
-    if model.nq() as usize != 7 + NUM_MOTORS || model.nv() as usize != 6 + NUM_MOTORS {
-        return Err(mismatch(format!(
-            "expected a free joint plus {NUM_MOTORS} hinges (nq 15, nv 14), found nq {} nv {}",
-            model.nq(),
-            model.nv()
-        )));
-    }
-    if model.nkey() < 1 {
-        return Err(mismatch("it has no `stand` keyframe".into()));
-    }
-    let mut slots = Vec::with_capacity(NUM_MOTORS);
-    for (motor, name) in MOTOR_NAMES.iter().enumerate() {
-        let joint = model
-            .name_to_id(MjtObjBase::mjOBJ_JOINT, name)
-            .ok_or_else(|| mismatch(format!("no joint named `{name}`")))?;
-        let actuator = model
-            .name_to_id(MjtObjBase::mjOBJ_ACTUATOR, name)
-            .ok_or_else(|| mismatch(format!("no actuator named `{name}`")))?;
-        if actuator != motor {
-            return Err(mismatch(format!(
-                "actuator `{name}` is number {actuator}, expected {motor}"
-            )));
-        }
-        let lock_name = format!("lock_{name}");
-        let lock_constraint = model
-            .name_to_id(MjtObjBase::mjOBJ_EQUALITY, &lock_name)
-            .ok_or_else(|| mismatch(format!("no equality constraint named `{lock_name}`")))?;
-        let gear = model.actuator_gear()[actuator][0];
-        if !(gear.is_finite() && gear > 0.0) {
-            return Err(mismatch(format!(
-                "actuator `{name}` has gear {gear}, expected a positive torque scale"
-            )));
-        }
-        slots.push(MotorSlots {
-            qpos: model.jnt_qposadr()[joint] as usize,
-            dof: model.jnt_dofadr()[joint] as usize,
-            lock_constraint,
-            gear,
-        });
-    }
-    Ok(slots.try_into().expect("one slot per motor"))
+    let slots: Vec<MotorSlots> = robot
+        .motors
+        .iter()
+        .map(|motor| {
+            let lock_constraint = motor.lock_constraint.ok_or_else(|| {
+                mismatch(format!(
+                    "no disabled joint equality constraint holds joint `{}` alone; a locked \
+                     motor `{}` is simulated by enabling one",
+                    motor.joint, motor.name
+                ))
+            })?;
+            Ok(MotorSlots {
+                qpos: motor.qpos,
+                dof: motor.dof,
+                lock_constraint,
+                gear: motor.gear,
+            })
+        })
+        .collect::<Result<_, SimError>>()?;
+    let slots = slots.try_into().expect("one slot per motor name");
+    Ok((slots, robot.stand_keyframe))
 }
 
 #[cfg(test)]
@@ -746,8 +742,46 @@ mod tests {
         })
         .err()
         .unwrap();
-        assert!(matches!(err, SimError::AssetMismatch { .. }), "{err}");
+        assert!(
+            matches!(err, SimError::Robot(RobotError::NoActuators { .. })),
+            "{err}"
+        );
         assert!(err.to_string().contains("actuators"), "{err}");
+
+        // A robot, but not the quadruped: refused with its motors named.
+        let one_leg = dir.path().join("one-leg.xml");
+        std::fs::write(
+            &one_leg,
+            "<mujoco><worldbody><body name='torso'><freejoint/><geom size='0.1'/>\
+             <body name='leg'><joint name='hip' type='hinge'/><geom size='0.05'/></body>\
+             </body></worldbody><actuator><motor name='hip_motor' joint='hip'/></actuator>\
+             <keyframe><key name='stand'/></keyframe></mujoco>",
+        )
+        .unwrap();
+        let err = QuadrupedEnv::new(EnvConfig {
+            asset: Some(one_leg),
+            ..EnvConfig::default()
+        })
+        .err()
+        .unwrap();
+        assert!(matches!(err, SimError::AssetMismatch { .. }), "{err}");
+        assert!(err.to_string().contains("[hip_motor]"), "{err}");
+
+        // The quadruped without its lock on fr_knee: it could not simulate a locked motor.
+        let unlockable = dir.path().join("unlockable.xml");
+        let xml = EMBEDDED_QUADRUPED_XML.replace(
+            r#"<joint name="lock_fr_knee" joint1="fr_knee" active="false"/>"#,
+            "",
+        );
+        assert_ne!(xml, EMBEDDED_QUADRUPED_XML);
+        std::fs::write(&unlockable, xml).unwrap();
+        let err = QuadrupedEnv::new(EnvConfig {
+            asset: Some(unlockable),
+            ..EnvConfig::default()
+        })
+        .err()
+        .unwrap();
+        assert!(err.to_string().contains("`fr_knee`"), "{err}");
 
         let bad = EnvConfig {
             frame_skip: 0,

@@ -1,0 +1,114 @@
+//! The TOML beside a robot's MJCF: what the MJCF cannot say. Motors are named, never numbered, so
+//! the file stays right when actuators are reordered.
+
+use std::collections::BTreeMap;
+use std::path::Path;
+
+use serde::{Deserialize, Serialize};
+
+use super::RobotError;
+
+/// The quadruped's sidecar, compiled into hobble beside its MJCF.
+pub const EMBEDDED_QUADRUPED_SIDECAR: &str = include_str!("../../assets/quadruped.toml");
+
+/// A robot's sidecar TOML (`assets/quadruped.toml` documents every key).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RobotSidecar {
+    /// Where this sidecar was read from, for messages (not a key of the file).
+    #[serde(skip)]
+    pub source_name: String,
+    /// The MJCF keyframe whose joint angles are the stand pose (the zero action's joint targets).
+    #[serde(default = "default_stand_keyframe")]
+    pub stand_keyframe: String,
+    /// Joint-target change for an action of +-1, rad: one number for every motor, or a table by
+    /// motor name.
+    pub action_scale: PerMotor,
+}
+
+fn default_stand_keyframe() -> String {
+    "stand".into()
+}
+
+/// One number for every motor, or one per motor by name.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(untagged)]
+pub enum PerMotor {
+    All(f64),
+    Each(BTreeMap<String, f64>),
+}
+
+impl RobotSidecar {
+    /// Parses a sidecar; `source_name` names it in errors.
+    pub fn parse(text: &str, source_name: &str) -> Result<Self, RobotError> {
+        let mut sidecar: Self = toml::from_str(text).map_err(|e| RobotError::Sidecar {
+            sidecar: source_name.to_string(),
+            message: e.to_string(),
+        })?;
+        sidecar.source_name = source_name.to_string();
+        Ok(sidecar)
+    }
+
+    /// Reads and parses a sidecar file.
+    pub fn read(path: &Path) -> Result<Self, RobotError> {
+        let source_name = path.display().to_string();
+        let text = std::fs::read_to_string(path).map_err(|e| RobotError::Sidecar {
+            sidecar: source_name.clone(),
+            message: format!("cannot read it: {e}"),
+        })?;
+        Self::parse(&text, &source_name)
+    }
+
+    /// The quadruped's sidecar compiled into hobble.
+    pub fn embedded_quadruped() -> Result<Self, RobotError> {
+        Self::parse(
+            EMBEDDED_QUADRUPED_SIDECAR,
+            "the embedded assets/quadruped.toml",
+        )
+    }
+
+    /// The action scale of each of `motors`, in their order. A table must name every motor and
+    /// nothing else; every scale must be finite and positive.
+    pub(super) fn action_scale_for(&self, motors: &[&str]) -> Result<Vec<f64>, RobotError> {
+        let table = "action_scale";
+        let scales: Vec<f64> = match &self.action_scale {
+            PerMotor::All(scale) => vec![*scale; motors.len()],
+            PerMotor::Each(by_name) => {
+                if let Some(name) = by_name.keys().find(|name| !motors.contains(&name.as_str())) {
+                    return Err(RobotError::UnknownMotor {
+                        sidecar: self.source_name.clone(),
+                        table: table.into(),
+                        name: name.clone(),
+                        motors: motors.join(", "),
+                    });
+                }
+                motors
+                    .iter()
+                    .map(|motor| {
+                        by_name
+                            .get(*motor)
+                            .copied()
+                            .ok_or_else(|| RobotError::MissingMotor {
+                                sidecar: self.source_name.clone(),
+                                table: table.into(),
+                                motor: motor.to_string(),
+                            })
+                    })
+                    .collect::<Result<_, _>>()?
+            }
+        };
+        if let Some((motor, &value)) = motors
+            .iter()
+            .zip(&scales)
+            .find(|(_, v)| !(v.is_finite() && **v > 0.0))
+        {
+            return Err(RobotError::BadActionScale {
+                sidecar: self.source_name.clone(),
+                table: table.into(),
+                motor: motor.to_string(),
+                value,
+            });
+        }
+        Ok(scales)
+    }
+}

@@ -1,0 +1,301 @@
+use super::*;
+use crate::sim::{EnvConfig, MOTOR_NAMES, NUM_MOTORS, STATE_DIM};
+
+/// A one-legged robot: a free torso, a hip and a knee, two motors, a stand keyframe, a lock on
+/// the hip. `body`, `actuators` and `extra` splice in the variations the tests need.
+fn mjcf(body: &str, actuators: &str, extra: &str) -> String {
+    format!(
+        r#"<mujoco>
+  <compiler angle="radian"/>
+  <worldbody>
+    <body name="torso" pos="0 0 0.4">
+      <freejoint name="root"/>
+      <geom type="box" size="0.1 0.1 0.03" mass="2"/>
+      {body}
+    </body>
+  </worldbody>
+  <equality><joint name="lock_hip" joint1="hip" active="false"/></equality>
+  <actuator>{actuators}</actuator>
+  {extra}
+</mujoco>"#
+    )
+}
+
+const LEG: &str = r#"<body name="thigh" pos="0.1 0 0">
+        <joint name="hip" type="hinge" axis="0 1 0" range="-1 1"/>
+        <geom type="capsule" size="0.02" fromto="0 0 0 0 0 -0.2" mass="0.3"/>
+        <body name="calf" pos="0 0 -0.2">
+          <joint name="knee" type="hinge" axis="0 1 0"/>
+          <geom type="capsule" size="0.02" fromto="0 0 0 0 0 -0.2" mass="0.2"/>
+        </body>
+      </body>"#;
+const MOTORS: &str = r#"<motor name="hip_motor" joint="hip" gear="5"/><motor name="knee_motor" joint="knee" gear="3"/>"#;
+const STAND: &str = r#"<keyframe><key name="stand" qpos="0 0 0.4 1 0 0 0 0.5 -1.0"/></keyframe>"#;
+
+fn sidecar(text: &str) -> RobotSidecar {
+    RobotSidecar::parse(text, "test.toml").unwrap()
+}
+
+fn describe(xml: &str, sidecar_text: &str) -> Result<RobotDescription, RobotError> {
+    let model = MjModel::from_xml_string(xml).expect("the test MJCF compiles");
+    RobotDescription::from_model(&model, "test.xml", &sidecar(sidecar_text))
+}
+
+#[test]
+fn the_quadrupeds_description_agrees_with_the_constants_the_rest_of_hobble_still_uses() {
+    let robot = RobotDescription::quadruped().unwrap();
+    assert_eq!(robot.torso, "torso");
+    assert_eq!(robot.motor_names(), MOTOR_NAMES.to_vec());
+    assert_eq!(robot.motor_count(), NUM_MOTORS);
+    assert_eq!(robot.state_dim(StateSet::Paper), STATE_DIM);
+    for set in [StateSet::Paper, StateSet::AngularVelocity] {
+        assert_eq!(robot.state_dim(set), set.dim());
+        assert_eq!(robot.state_layout(set), StateLayout::quadruped_with(set));
+    }
+    let ranges = robot.state_ranges();
+    use crate::sim::observation as obs;
+    assert_eq!(
+        (ranges.position, ranges.quaternion, ranges.linear_velocity),
+        (obs::POS, obs::QUAT, obs::LIN_VEL)
+    );
+    assert_eq!(
+        (
+            ranges.joint_angles,
+            ranges.joint_velocities,
+            ranges.angular_velocity
+        ),
+        (obs::JOINT_POS, obs::JOINT_VEL, obs::ANG_VEL)
+    );
+    // The environment's defaults are the description's (stand keyframe, sidecar scale).
+    let defaults = EnvConfig::default();
+    for (i, motor) in robot.motors.iter().enumerate() {
+        assert_eq!(motor.stand, defaults.stand_pose[i], "{}", motor.name);
+        assert_eq!(
+            motor.action_scale, defaults.action_scale[i],
+            "{}",
+            motor.name
+        );
+        assert_eq!(motor.gear, 8.0);
+        assert_eq!(motor.joint, motor.name);
+        assert_eq!(motor.qpos, 7 + i);
+        assert_eq!(motor.dof, 6 + i);
+        assert!(
+            motor.lock_constraint.is_some(),
+            "{} can be locked",
+            motor.name
+        );
+    }
+    assert_eq!(robot.motors[0].range, Some((-0.7, 1.9)));
+    assert_eq!(robot.motors[1].range, Some((-2.5, -0.15)));
+}
+
+#[test]
+fn a_small_robot_is_read_in_actuator_order_with_its_own_sizes() {
+    let robot = describe(
+        &mjcf(LEG, MOTORS, STAND),
+        "action_scale = { knee_motor = 0.4, hip_motor = 0.6 }",
+    )
+    .unwrap();
+    assert_eq!(robot.motor_names(), vec!["hip_motor", "knee_motor"]);
+    let hip = &robot.motors[0];
+    assert_eq!(
+        (hip.joint.as_str(), hip.gear, hip.stand, hip.action_scale),
+        ("hip", 5.0, 0.5, 0.6)
+    );
+    assert_eq!(hip.range, Some((-1.0, 1.0)));
+    assert!(hip.lock_constraint.is_some());
+    let knee = &robot.motors[1];
+    assert_eq!(
+        (knee.stand, knee.action_scale, knee.range),
+        (-1.0, 0.4, None)
+    );
+    assert_eq!(knee.lock_constraint, None, "no constraint holds the knee");
+    assert_eq!(robot.state_dim(StateSet::Paper), 14);
+    let layout = robot.state_layout(StateSet::AngularVelocity);
+    assert_eq!(
+        (layout.state_dim, layout.action_dim, layout.context_dim),
+        (17, 2, 2)
+    );
+    layout.validate().unwrap();
+
+    // Swapping the actuators swaps the motors, and a table keyed by name follows them.
+    let swapped = r#"<motor name="knee_motor" joint="knee" gear="3"/><motor name="hip_motor" joint="hip" gear="5"/>"#;
+    let robot = describe(
+        &mjcf(LEG, swapped, STAND),
+        "action_scale = { knee_motor = 0.4, hip_motor = 0.6 }",
+    )
+    .unwrap();
+    assert_eq!(robot.motor_names(), vec!["knee_motor", "hip_motor"]);
+    assert_eq!(robot.motors[0].action_scale, 0.4);
+    assert_eq!(
+        robot.motors[0].qpos, 8,
+        "the knee's angle follows the hip's in qpos"
+    );
+}
+
+/// The error's message, which must name `element`.
+fn refused(xml: &str, sidecar_text: &str, element: &str) -> RobotError {
+    let error = describe(xml, sidecar_text).expect_err("must be refused");
+    let message = error.to_string();
+    assert!(
+        message.contains(element),
+        "`{message}` should name `{element}`"
+    );
+    error
+}
+
+#[test]
+fn an_mjcf_without_a_free_floating_torso_is_refused_by_name() {
+    let fixed = mjcf(LEG, MOTORS, STAND).replace(r#"<freejoint name="root"/>"#, "");
+    let stand = r#"<keyframe><key name="stand" qpos="0.5 -1.0"/></keyframe>"#;
+    let fixed = fixed.replace(STAND, stand);
+    assert!(matches!(
+        refused(&fixed, "action_scale = 0.5", "free joint"),
+        RobotError::NoFreeJoint { .. }
+    ));
+
+    // Two floating bodies: which is the torso?
+    let twins = mjcf(LEG, MOTORS, STAND).replace(
+        "</worldbody>",
+        r#"<body name="ball" pos="1 0 0.2"><freejoint name="loose"/><geom size="0.05"/></body></worldbody>"#,
+    );
+    let twins = twins.replace("0.5 -1.0", "0.5 -1.0 1 0 0.2 1 0 0 0");
+    let error = refused(&twins, "action_scale = 0.5", "loose");
+    assert!(
+        matches!(error, RobotError::SeveralFreeJoints { .. }),
+        "{error}"
+    );
+
+    // A free joint below the top level never reaches the description: MuJoCo refuses it, which
+    // is why the torso is always a root body.
+    let nested = LEG.replace(
+        r#"<joint name="knee" type="hinge" axis="0 1 0"/>"#,
+        r#"<freejoint name="loose"/>"#,
+    );
+    let Err(error) = MjModel::from_xml_string(&mjcf(
+        &nested,
+        r#"<motor name="hip_motor" joint="hip"/>"#,
+        "",
+    )) else {
+        panic!("MuJoCo refuses a nested free joint");
+    };
+    assert!(
+        format!("{error:?}").contains("free joint can only be used on top level"),
+        "{error:?}"
+    );
+}
+
+#[test]
+fn actuators_that_are_not_named_torque_sources_on_their_own_hinge_are_refused_by_name() {
+    let scale = "action_scale = 0.5";
+    assert!(matches!(
+        refused(&mjcf(LEG, "", STAND), scale, "no actuators"),
+        RobotError::NoActuators { .. }
+    ));
+    let slide = LEG.replace(
+        r#"<joint name="knee" type="hinge" axis="0 1 0"/>"#,
+        r#"<joint name="knee" type="slide" axis="0 0 1"/>"#,
+    );
+    let error = refused(&mjcf(&slide, MOTORS, STAND), scale, "knee_motor");
+    assert!(
+        matches!(&error, RobotError::NotAHinge { joint, kind, .. } if joint == "knee" && kind == "slide"),
+        "{error}"
+    );
+    let ball = LEG.replace(
+        r#"<joint name="knee" type="hinge" axis="0 1 0"/>"#,
+        r#"<joint name="knee" type="ball"/>"#,
+    );
+    let error = refused(
+        &mjcf(
+            &ball,
+            MOTORS,
+            r#"<keyframe><key name="stand" qpos="0 0 0.4 1 0 0 0 0.5 1 0 0 0"/></keyframe>"#,
+        ),
+        scale,
+        "ball",
+    );
+    assert!(matches!(error, RobotError::NotAHinge { .. }), "{error}");
+
+    let unnamed = r#"<motor name="hip_motor" joint="hip"/><motor joint="knee"/>"#;
+    let error = refused(&mjcf(LEG, unnamed, STAND), scale, "actuator #1");
+    assert!(
+        matches!(error, RobotError::UnnamedActuator { index: 1, .. }),
+        "{error}"
+    );
+
+    let shared = r#"<motor name="hip_motor" joint="hip"/><motor name="hip_too" joint="hip"/><motor name="knee_motor" joint="knee"/>"#;
+    let error = refused(&mjcf(LEG, shared, STAND), scale, "hip_too");
+    assert!(matches!(error, RobotError::SharedJoint { .. }), "{error}");
+
+    let passive = r#"<motor name="hip_motor" joint="hip"/>"#;
+    let error = refused(&mjcf(LEG, passive, STAND), scale, "knee");
+    assert!(matches!(error, RobotError::PassiveJoint { .. }), "{error}");
+
+    let reversed =
+        r#"<motor name="hip_motor" joint="hip" gear="-2"/><motor name="knee_motor" joint="knee"/>"#;
+    let error = refused(&mjcf(LEG, reversed, STAND), scale, "hip_motor");
+    assert!(matches!(error, RobotError::BadGear { .. }), "{error}");
+
+    let tendon = r#"<tendon><fixed name="tie"><joint joint="hip" coef="1"/></fixed></tendon>"#;
+    let on_tendon = r#"<motor name="hip_motor" joint="hip"/><motor name="knee_motor" joint="knee"/><motor name="pull" tendon="tie"/>"#;
+    let error = refused(
+        &mjcf(LEG, on_tendon, &format!("{tendon}{STAND}")),
+        scale,
+        "pull",
+    );
+    assert!(
+        matches!(&error, RobotError::NotAJointActuator { transmission, .. } if transmission == "tendon"),
+        "{error}"
+    );
+}
+
+#[test]
+fn a_missing_or_impossible_stand_pose_is_refused_by_name() {
+    let scale = "action_scale = 0.5";
+    let error = refused(&mjcf(LEG, MOTORS, ""), scale, "stand");
+    assert!(
+        matches!(error, RobotError::MissingKeyframe { .. }),
+        "{error}"
+    );
+    let error = refused(
+        &mjcf(LEG, MOTORS, STAND),
+        "stand_keyframe = \"crouch\"\naction_scale = 0.5",
+        "crouch",
+    );
+    assert!(
+        matches!(error, RobotError::MissingKeyframe { .. }),
+        "{error}"
+    );
+    let outside = STAND.replace("0.5 -1.0", "1.5 -1.0");
+    let error = refused(&mjcf(LEG, MOTORS, &outside), scale, "hip");
+    assert!(matches!(error, RobotError::BadStandPose { .. }), "{error}");
+}
+
+#[test]
+fn a_sidecar_that_names_other_motors_or_bad_scales_is_refused_by_name() {
+    let xml = mjcf(LEG, MOTORS, STAND);
+    let error = refused(
+        &xml,
+        "action_scale = { hip_motor = 0.5, knee_motor = 0.5, tail = 0.5 }",
+        "tail",
+    );
+    assert!(matches!(error, RobotError::UnknownMotor { .. }), "{error}");
+    let error = refused(&xml, "action_scale = { hip_motor = 0.5 }", "knee_motor");
+    assert!(matches!(error, RobotError::MissingMotor { .. }), "{error}");
+    for bad in ["0.0", "-0.3", "nan", "inf"] {
+        let error = refused(&xml, &format!("action_scale = {bad}"), "hip_motor");
+        assert!(
+            matches!(error, RobotError::BadActionScale { .. }),
+            "{error}"
+        );
+    }
+    for text in [
+        "",
+        "action_scale = \"wide\"",
+        "action_scale = 0.5\nstance = 1",
+    ] {
+        let error = RobotSidecar::parse(text, "odd.toml").expect_err(text);
+        assert!(matches!(error, RobotError::Sidecar { .. }), "{error}");
+        assert!(error.to_string().starts_with("odd.toml: "), "{error}");
+    }
+}
