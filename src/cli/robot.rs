@@ -2,10 +2,10 @@
 
 use std::path::PathBuf;
 
-use anyhow::{anyhow, Context, Result};
-use mujoco_rs::prelude::MjModel;
+use anyhow::{Context, Result};
 
 use crate::robot::{RobotDescription, RobotSidecar};
+use crate::sim::env::load_model;
 use crate::sim::StateSet;
 
 #[derive(Debug, clap::Args)]
@@ -23,18 +23,14 @@ pub fn run(args: RobotArgs) -> Result<()> {
     let robot = match &args.mjcf {
         None => RobotDescription::quadruped()?,
         Some(mjcf) => {
-            if !mjcf.is_file() {
-                return Err(anyhow!("MJCF {} does not exist", mjcf.display()));
-            }
+            let (model, source_name) = load_model(Some(mjcf))?;
             let sidecar_path = args
                 .sidecar
                 .clone()
                 .unwrap_or_else(|| mjcf.with_extension("toml"));
             let sidecar = RobotSidecar::read(&sidecar_path)?;
-            let model = MjModel::from_xml(mjcf)
-                .map_err(|e| anyhow!("MuJoCo could not load {}: {e}", mjcf.display()))?;
-            RobotDescription::from_model(&model, &mjcf.display().to_string(), &sidecar)
-                .with_context(|| format!("reading {} as a robot", mjcf.display()))?
+            RobotDescription::from_model(&model, &source_name, &sidecar)
+                .with_context(|| format!("reading {source_name} as a robot"))?
         }
     };
     print!("{}", summary(&robot));

@@ -20,7 +20,9 @@ use mujoco_rs::prelude::*;
 pub use sidecar::{PerMotor, RobotSidecar, EMBEDDED_QUADRUPED_SIDECAR};
 
 use crate::model::StateLayout;
-use crate::sim::StateSet;
+use crate::sim::env::load_model;
+use crate::sim::observation::{LIN_VEL, POS, QUAT};
+use crate::sim::{SimError, StateSet};
 
 /// Why an MJCF (with its sidecar) does not describe a robot hobble can drive. Every variant names
 /// the element at fault.
@@ -325,17 +327,10 @@ impl RobotDescription {
 
     /// The shipped quadruped: `assets/quadruped.xml` (compiled into hobble) with
     /// `assets/quadruped.toml`.
-    pub fn quadruped() -> Result<Self, RobotError> {
-        let source_name = "the embedded assets/quadruped.xml";
-        let model =
-            MjModel::from_xml_string(crate::sim::env::EMBEDDED_QUADRUPED_XML).map_err(|e| {
-                RobotError::Sidecar {
-                    sidecar: source_name.into(),
-                    message: format!("MuJoCo could not load it: {e}"),
-                }
-            })?;
+    pub fn quadruped() -> Result<Self, SimError> {
+        let (model, source_name) = load_model(None)?;
         let sidecar = RobotSidecar::embedded_quadruped()?;
-        Self::from_model(&model, source_name, &sidecar)
+        Ok(Self::from_model(&model, &source_name, &sidecar)?)
     }
 
     /// Number of motors: the action's and the damage vector's length.
@@ -351,11 +346,12 @@ impl RobotDescription {
     /// Where each part of the state lies.
     pub fn state_ranges(&self) -> StateRanges {
         let n = self.motor_count();
-        let joints = 10;
+        // The torso's part is every robot's; the joints follow it.
+        let joints = LIN_VEL.end;
         StateRanges {
-            position: 0..3,
-            quaternion: 3..7,
-            linear_velocity: 7..10,
+            position: POS,
+            quaternion: QUAT,
+            linear_velocity: LIN_VEL,
             joint_angles: joints..joints + n,
             joint_velocities: joints + n..joints + 2 * n,
             angular_velocity: joints + 2 * n..joints + 2 * n + 3,

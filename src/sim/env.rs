@@ -711,23 +711,23 @@ mod tests {
 
     #[test]
     fn missing_or_invalid_assets_are_clear_errors() {
-        let missing = EnvConfig {
-            asset: Some("/nonexistent/robot.xml".into()),
-            ..EnvConfig::default()
+        // The error of an environment on `asset`, which must not load.
+        let refusal = |asset: PathBuf| {
+            QuadrupedEnv::new(EnvConfig {
+                asset: Some(asset),
+                ..EnvConfig::default()
+            })
+            .err()
+            .expect("the asset must be refused")
         };
-        let err = QuadrupedEnv::new(missing).err().unwrap();
+        let err = refusal("/nonexistent/robot.xml".into());
         assert!(matches!(err, SimError::AssetMissing(_)), "{err}");
         assert!(err.to_string().contains("/nonexistent/robot.xml"));
 
         let dir = tempfile::tempdir().unwrap();
         let broken = dir.path().join("broken.xml");
         std::fs::write(&broken, "<mujoco><worldbody><body></mujoco>").unwrap();
-        let err = QuadrupedEnv::new(EnvConfig {
-            asset: Some(broken),
-            ..EnvConfig::default()
-        })
-        .err()
-        .unwrap();
+        let err = refusal(broken);
         assert!(matches!(err, SimError::AssetInvalid { .. }), "{err}");
 
         let other = dir.path().join("other.xml");
@@ -736,12 +736,7 @@ mod tests {
             "<mujoco><worldbody><body><freejoint/><geom size='0.1'/></body></worldbody></mujoco>",
         )
         .unwrap();
-        let err = QuadrupedEnv::new(EnvConfig {
-            asset: Some(other),
-            ..EnvConfig::default()
-        })
-        .err()
-        .unwrap();
+        let err = refusal(other);
         assert!(
             matches!(err, SimError::Robot(RobotError::NoActuators { .. })),
             "{err}"
@@ -758,12 +753,7 @@ mod tests {
              <keyframe><key name='stand'/></keyframe></mujoco>",
         )
         .unwrap();
-        let err = QuadrupedEnv::new(EnvConfig {
-            asset: Some(one_leg),
-            ..EnvConfig::default()
-        })
-        .err()
-        .unwrap();
+        let err = refusal(one_leg);
         assert!(matches!(err, SimError::AssetMismatch { .. }), "{err}");
         assert!(err.to_string().contains("[hip_motor]"), "{err}");
 
@@ -775,12 +765,7 @@ mod tests {
         );
         assert_ne!(xml, EMBEDDED_QUADRUPED_XML);
         std::fs::write(&unlockable, xml).unwrap();
-        let err = QuadrupedEnv::new(EnvConfig {
-            asset: Some(unlockable),
-            ..EnvConfig::default()
-        })
-        .err()
-        .unwrap();
+        let err = refusal(unlockable);
         assert!(err.to_string().contains("`fr_knee`"), "{err}");
 
         let bad = EnvConfig {
