@@ -2,6 +2,7 @@
 //! arguments here and calls into the library; nothing below this layer reads argv or prints.
 
 mod bench;
+mod damage_probe;
 mod evaluate;
 mod figure1;
 mod render;
@@ -38,6 +39,9 @@ pub enum Command {
     /// What hobble reads from a robot's MJCF and sidecar TOML (torso, motors, state layout), or
     /// the element that stops it.
     Robot(robot::RobotArgs),
+    /// What the damage vector tells trained models: one-step and rollout errors on fresh data
+    /// under every damage case, with the true and the all-healthy vector.
+    DamageProbe(damage_probe::DamageProbeArgs),
     /// Reproduce the paper's Fig. 1: the open-loop gait, healthy and with each single dead motor.
     Figure1(figure1::Figure1Args),
     /// Measure a hot path against this machine's ceiling.
@@ -77,6 +81,7 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Evaluate(args) => evaluate::run(args),
         Command::Rollout(args) => rollout::run(args),
         Command::Robot(args) => robot::run(args),
+        Command::DamageProbe(args) => damage_probe::run(args),
         Command::Figure1(args) => figure1::run(args),
         Command::Bench(args) => bench::run(args),
         Command::Train(args) => train::run_train(args),

@@ -41,6 +41,10 @@ pub struct ExperimentArgs {
 pub struct ReportArgs {
     /// A folder written by `hobble experiment` or `hobble evaluate`.
     pub dir: PathBuf,
+    /// Another experiment folder of the same recipe: its runs of methods DIR lacks join the
+    /// tables and tests (e.g. `--include results/standard` beside a method run on its own).
+    #[arg(long)]
+    pub include: Vec<PathBuf>,
 }
 
 fn bar(total: u64) -> ProgressBar {
@@ -127,9 +131,15 @@ pub fn run_experiment(args: ExperimentArgs) -> Result<()> {
 
 pub fn run_report(args: ReportArgs) -> Result<()> {
     let files = if crate::evaluate::summary::is_evaluation(&args.dir) {
+        if !args.include.is_empty() {
+            anyhow::bail!(
+                "--include joins experiment folders; {} is an evaluation",
+                args.dir.display()
+            );
+        }
         crate::evaluate::summary::redraw(&args.dir)?
     } else {
-        crate::report::experiment::write_report(&args.dir)?.files
+        crate::report::experiment::write_report_including(&args.dir, &args.include)?.files
     };
     for file in &files {
         println!("{}", args.dir.join(file).display());

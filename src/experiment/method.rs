@@ -46,10 +46,15 @@ pub enum Method {
     /// Reference: the proposed method with the unseen damages among its collecting robots'
     /// damages, so nothing it is evaluated on is unseen: the upper bound of generalisation.
     Oracle,
+    /// Beyond the paper: the proposed method fitted on every transition and its left-right
+    /// mirror image (`sim::mirror`: state, action and damage vector mirrored together). The
+    /// training motors {1, 2, 4, 7} mirror onto the unseen {3, 0, 6, 5}, so this uses known
+    /// morphology: its "unseen" single motors are seen in mirror, and it is reported apart.
+    ProposedMirror,
 }
 
 impl Method {
-    pub fn all() -> [Method; 8] {
+    pub fn all() -> [Method; 9] {
         [
             Method::Proposed,
             Method::ProposedEstimated,
@@ -59,16 +64,24 @@ impl Method {
             Method::Grbal,
             Method::Rebal,
             Method::Oracle,
+            Method::ProposedMirror,
         ]
     }
 
     /// The methods `hobble experiment` compares when the config names none: every method but the
-    /// oracle reference, which a config asks for by name.
+    /// oracle reference and the mirror variant, which a config asks for by name (neither is a
+    /// test of generalisation to unseen damage).
     pub fn compared() -> Vec<Method> {
         Method::all()
             .into_iter()
-            .filter(|m| *m != Method::Oracle)
+            .filter(|m| !matches!(m, Method::Oracle | Method::ProposedMirror))
             .collect()
+    }
+
+    /// Whether this method fits its model on the data and their mirror images (as
+    /// `run.mirror_augmentation` asks of any method).
+    pub fn fits_mirror_images(self) -> bool {
+        self == Method::ProposedMirror
     }
 
     /// The damages this method's collecting robots draw from: the training set, and for the
@@ -92,6 +105,7 @@ impl Method {
             Method::Grbal => "grbal",
             Method::Rebal => "rebal",
             Method::Oracle => "oracle",
+            Method::ProposedMirror => "proposed-mirror",
         }
     }
 
@@ -100,7 +114,10 @@ impl Method {
     pub fn model_config(self, base: &ModelConfig) -> ModelConfig {
         let mut config = base.clone();
         match self {
-            Method::Proposed | Method::ProposedEstimated | Method::Oracle => {
+            Method::Proposed
+            | Method::ProposedEstimated
+            | Method::Oracle
+            | Method::ProposedMirror => {
                 config.kind = ModelKind::Pe;
                 config.use_damage = true;
             }
@@ -167,7 +184,8 @@ impl Method {
             | Method::NoFuture
             | Method::NoDamageInfo
             | Method::VanillaDm
-            | Method::Oracle => Box::new(EnsembleLearner {
+            | Method::Oracle
+            | Method::ProposedMirror => Box::new(EnsembleLearner {
                 model: DynamicsModel::new(model, layout)?,
             }),
         })

@@ -5,6 +5,7 @@
 
 pub mod comparison;
 pub mod config;
+pub mod damage_probe;
 pub mod method;
 pub mod reference;
 pub mod stats;

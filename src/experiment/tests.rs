@@ -105,6 +105,32 @@ fn smoke_config_runs_train_experiment_and_report() {
             tensors(&proposed) == tensors(&estimated),
             "seed {seed}: the two methods trained different models"
         );
+        // proposed-mirror collects what proposed collects in iteration 0 (both explore) and
+        // fits on those transitions and their mirror images: the same data, another model.
+        let checkpoint = |method: Method| {
+            std::fs::read(
+                run_dir(&exp, method, seed)
+                    .join("checkpoints")
+                    .join("iter-000.safetensors"),
+            )
+            .unwrap()
+        };
+        let replay = |method: Method| {
+            store::load_replay(
+                &run_dir(&exp, method, seed).join("replay.safetensors"),
+                usize::MAX,
+            )
+            .unwrap()
+        };
+        assert_eq!(
+            replay(Method::Proposed).segments()[0],
+            replay(Method::ProposedMirror).segments()[0],
+            "seed {seed}: iteration 0's first robot collected different data"
+        );
+        assert!(
+            tensors(&checkpoint(Method::Proposed)) != tensors(&checkpoint(Method::ProposedMirror)),
+            "seed {seed}: proposed-mirror fitted proposed's model: no mirror images"
+        );
     }
     // The final evaluation keeps the full state (`run.full_state = "last"`), in the format
     // `hobble render --physics` reads.
@@ -143,7 +169,7 @@ fn smoke_config_runs_train_experiment_and_report() {
     }
     let summary = std::fs::read_to_string(exp.join("summary.md")).unwrap();
     assert!(summary.contains("unseen / training") && summary.contains("Welch"));
-    assert_eq!(report.t_tests.len(), 7, "proposed vs the seven others");
+    assert_eq!(report.t_tests.len(), 8, "proposed vs the eight others");
     assert!(report
         .t_tests
         .iter()
@@ -153,8 +179,8 @@ fn smoke_config_runs_train_experiment_and_report() {
     assert!(summary.contains("trot (reference)"));
     assert_eq!(
         report.seed_comparisons.len(),
-        3 * 8,
-        "3 metrics x (7 methods + the trot)"
+        3 * 9,
+        "3 metrics x (8 methods + the trot)"
     );
     for c in &report.seed_comparisons {
         assert_eq!((c.proposed.seeds, c.other.seeds), (3, 3), "{c:?}");
@@ -171,7 +197,7 @@ fn smoke_config_runs_train_experiment_and_report() {
     let curves = std::fs::read_to_string(exp.join("curves.csv")).unwrap();
     assert_eq!(
         curves.lines().count(),
-        1 + 8 * 2 * 2,
+        1 + 9 * 2 * 2,
         "header + methods x splits x iterations"
     );
     let _: serde_json::Value =
@@ -239,6 +265,45 @@ fn smoke_config_runs_train_experiment_and_report() {
             .contains("left out of every table and figure:** proposed seed 1 (iteration 0 of 0-1)"),
         "{summary}"
     );
+
+    // A method run into a folder of its own is compared with the main folder's runs through
+    // `--include`, when both ran the same recipe.
+    let alone = dir.path().join("alone");
+    copy_dir(
+        &exp.join(Method::NoFuture.name()),
+        &alone.join(Method::NoFuture.name()),
+    );
+    let recipe = std::fs::read_to_string(exp.join("experiment.resolved.toml")).unwrap();
+    std::fs::write(alone.join("experiment.resolved.toml"), &recipe).unwrap();
+    let report =
+        crate::report::experiment::write_report_including(&alone, std::slice::from_ref(&exp))
+            .unwrap();
+    let against: Vec<&str> = report.t_tests.iter().map(|t| t.method.as_str()).collect();
+    assert!(against.contains(&"no-future"), "{against:?}");
+    assert_eq!(
+        report.unfinished.len(),
+        1,
+        "the included folder's unfinished run"
+    );
+    assert!(report
+        .seed_comparisons
+        .iter()
+        .all(|c| c.proposed.seeds == 2));
+    let summary = std::fs::read_to_string(alone.join("summary.md")).unwrap();
+    assert!(
+        summary.contains(&format!("--include {}", exp.display()))
+            && summary.contains("Runs of proposed, proposed-estimated"),
+        "{summary}"
+    );
+    std::fs::write(
+        alone.join("experiment.resolved.toml"),
+        recipe.replace("iterations = 2", "iterations = 3"),
+    )
+    .unwrap();
+    let error =
+        crate::report::experiment::write_report_including(&alone, std::slice::from_ref(&exp))
+            .unwrap_err();
+    assert!(error.to_string().contains("different recipes"), "{error:#}");
 }
 
 #[test]
@@ -574,4 +639,101 @@ fn the_last_iterations_evaluate_every_case() {
     config.run.eval_all_cases_last = 0;
     assert_eq!(config.final_eval_cases().len(), 3);
     assert_eq!((0..6).filter(|&i| config.evaluates(i)).count(), 2);
+}
+
+/// The damage probe on a model fitted to the training damages alone, scored on fresh data: the
+/// true vector predicts a training damage better than the all-healthy one, and for a motor never
+/// damaged in training it changes the prediction by next to nothing (its input entry was constant
+/// in training, so nothing fitted its weights), which is what `hobble damage-probe` measures on
+/// the standard run's models.
+#[test]
+fn the_damage_probe_finds_the_vector_informative_for_training_motors_and_inert_for_unseen() {
+    use super::damage_probe::{
+        collect_probe_data, damage_inputs, pooled_scale, probe_cases, probe_model, with_context,
+        ProbeSpec,
+    };
+    use crate::model::{fit, DynamicsModel, ModelConfig, StateLayout};
+    use crate::sim::{DamageSets, EnvConfig, StateSet};
+
+    let sets = DamageSets::load(&config_path("damage_sets.toml")).unwrap();
+    let env = EnvConfig::default();
+    let spec = ProbeSpec {
+        episodes: 3,
+        seconds: 10.0,
+        ..ProbeSpec::default()
+    };
+    let cases = probe_cases(&sets);
+    let training: Vec<_> = cases
+        .iter()
+        .filter(|(split, _)| *split == "train")
+        .cloned()
+        .collect();
+    let collected = collect_probe_data(&env, &training, StateSet::Paper, &spec).unwrap();
+    let mut data = collected[0].data.clone();
+    for case in &collected[1..] {
+        data.extend(&case.data).unwrap();
+    }
+    let config = ModelConfig {
+        ensemble_size: 2,
+        hidden: vec![128, 128],
+        weight_decay: vec![2.5e-5, 5e-5, 1e-4],
+        future_steps: 1,
+        batch_size: 64,
+        epochs: 60,
+        patience: 0,
+        ..ModelConfig::default()
+    };
+    let mut model =
+        DynamicsModel::new(config, StateLayout::quadruped_with(StateSet::Paper)).unwrap();
+    fit(&mut model, &data).unwrap();
+
+    let fresh = collect_probe_data(
+        &env,
+        &cases,
+        StateSet::Paper,
+        &ProbeSpec { seed: 1, ..spec },
+    )
+    .unwrap();
+    // The healthy context replaces the vector and nothing else.
+    let healthy = with_context(&fresh[1].data, &[1.0; 8]).unwrap();
+    assert_eq!(healthy.len(), fresh[1].data.len());
+    assert!(healthy.segments().iter().all(|s| s.context == [1.0; 8]));
+    assert_eq!(
+        healthy.segments()[0].states,
+        fresh[1].data.segments()[0].states
+    );
+
+    let scale = pooled_scale(&fresh).unwrap();
+    let rows = probe_model(&model, "fitted", &fresh, &scale, 5).unwrap();
+    let report: Vec<String> = rows
+        .iter()
+        .map(|r| format!("{} {}: {:+.3}", r.split, r.damage, r.one_step_gain()))
+        .collect();
+    for row in &rows {
+        match row.split.as_str() {
+            "train" if row.damage == "none" => assert_eq!(row.mse_true, row.mse_healthy),
+            "train" => assert!(row.one_step_gain() > 0.1, "{report:#?}"),
+            "test_single" => assert!(row.one_step_gain().abs() < 0.005, "{report:#?}"),
+            _ => {}
+        }
+    }
+    // Why: the training set breaks motors 1, 2, 4 and 7 only; the other entries never varied, and
+    // their first-layer weights were left to weight decay.
+    let inputs = damage_inputs(&model, "fitted");
+    let varied: Vec<usize> = inputs
+        .iter()
+        .filter(|i| i.varied_in_training)
+        .map(|i| i.motor)
+        .collect();
+    assert_eq!(varied, [1, 2, 4, 7]);
+    let norms = |varied: bool| -> Vec<f64> {
+        inputs
+            .iter()
+            .filter(|i| i.varied_in_training == varied)
+            .map(|i| i.first_layer_norm)
+            .collect()
+    };
+    // Measured: 1.35-1.81 for the varied entries, 0.026-0.028 for the constant ones.
+    assert!(norms(true).iter().all(|&n| n > 1.0), "{inputs:#?}");
+    assert!(norms(false).iter().all(|&n| n < 0.05), "{inputs:#?}");
 }

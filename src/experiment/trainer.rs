@@ -56,7 +56,7 @@ pub(crate) fn evaluation_seed(seed: u64, case: usize) -> u64 {
     mix(seed, 2_000_000, case as u64)
 }
 
-fn mix(seed: u64, a: u64, b: u64) -> u64 {
+pub(crate) fn mix(seed: u64, a: u64, b: u64) -> u64 {
     let mut rng = ChaCha8Rng::seed_from_u64(
         seed ^ a.wrapping_mul(0x9e37_79b9_7f4a_7c15) ^ b.wrapping_mul(0xc2b2_ae3d_27d4_eb4f),
     );
@@ -231,7 +231,7 @@ pub fn train(
         }
         // Retrain on everything.
         let mirrored;
-        let fit_data = if config.run.mirror_augmentation {
+        let fit_data = if config.run.mirror_augmentation || config.method.fits_mirror_images() {
             mirrored = with_mirror_images(&replay)?;
             &mirrored
         } else {
@@ -366,7 +366,7 @@ pub fn train(
 }
 
 /// One episode of `policy` from a seeded reset, recorded into `replay` as episode `episode`.
-fn collect_episode(
+pub(crate) fn collect_episode(
     env: &mut QuadrupedEnv,
     policy: &mut dyn Policy,
     steps: u64,

@@ -409,8 +409,60 @@ fn read_trajectory(path: &Path) -> Result<Vec<(f64, f64)>> {
     Ok(points.iter().map(|p| (p.x - x0, p.y - y0)).collect())
 }
 
+/// The experiment's resolved config without its `[experiment]` section (which methods and seeds
+/// ran): what two folders must share for their runs to be compared.
+fn recipe(dir: &Path) -> Result<toml::Value> {
+    let path = dir.join("experiment.resolved.toml");
+    let text =
+        std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
+    let mut value: toml::Value =
+        toml::from_str(&text).with_context(|| format!("parsing {}", path.display()))?;
+    if let Some(table) = value.as_table_mut() {
+        table.remove("experiment");
+    }
+    Ok(value)
+}
+
+/// The runs under `dir`, then those of methods `dir` lacks from each folder in `include` (the
+/// same recipe, e.g. a method run later into its own folder), in `Method::all()` order.
+fn discover_with(dir: &Path, include: &[PathBuf]) -> Result<(Vec<Run>, Vec<UnfinishedRun>)> {
+    for other in include {
+        if recipe(dir)? != recipe(other)? {
+            bail!(
+                "{} and {} ran different recipes (their experiment.resolved.toml differ outside \
+                 [experiment]); their runs cannot be compared",
+                dir.display(),
+                other.display()
+            );
+        }
+    }
+    let (mut runs, mut unfinished) = discover(dir)?;
+    for other in include {
+        let present: Vec<Option<Method>> = runs.iter().map(|r| r.method).collect();
+        let (more, more_unfinished) = discover(other)?;
+        let new = |method: Option<Method>| method.is_some() && !present.contains(&method);
+        runs.extend(more.into_iter().filter(|r| new(r.method)));
+        unfinished.extend(more_unfinished.into_iter().filter(|u| {
+            let method = u.label.parse::<Method>().ok();
+            new(method)
+        }));
+    }
+    let order = |method: Option<Method>| {
+        method.map_or(usize::MAX, |m| {
+            Method::all().iter().position(|&x| x == m).unwrap_or(0)
+        })
+    };
+    runs.sort_by_key(|r| (order(r.method), r.seed));
+    Ok((runs, unfinished))
+}
+
 pub fn write_report(dir: &Path) -> Result<Report> {
-    let (runs, unfinished) = discover(dir)?;
+    write_report_including(dir, &[])
+}
+
+/// [`write_report`] with the runs of methods `dir` lacks taken from the folders in `include`.
+pub fn write_report_including(dir: &Path, include: &[PathBuf]) -> Result<Report> {
+    let (runs, unfinished) = discover_with(dir, include)?;
     let methods: Vec<Method> = {
         let mut m: Vec<Method> = runs.iter().filter_map(|r| r.method).collect();
         m.dedup();
@@ -573,11 +625,31 @@ pub fn write_report(dir: &Path) -> Result<Report> {
     writeln!(md, "# Experiment summary\n")?;
     writeln!(
         md,
-        "Runs: {} ({} methods). Regenerate with `hobble report {}`.\n",
+        "Runs: {} ({} methods). Regenerate with `hobble report {}{}`.\n",
         runs.iter().filter(|r| r.method.is_some()).count(),
         methods.len(),
-        dir.display()
+        dir.display(),
+        include
+            .iter()
+            .map(|d| format!(" --include {}", d.display()))
+            .collect::<String>()
     )?;
+    for other in include {
+        let taken: Vec<String> = methods
+            .iter()
+            .filter(|m| {
+                runs.iter()
+                    .any(|r| r.method == Some(**m) && r.dir.starts_with(other))
+            })
+            .map(|m| m.to_string())
+            .collect();
+        writeln!(
+            md,
+            "Runs of {} are those of {} (the same recipe).\n",
+            taken.join(", "),
+            other.display()
+        )?;
+    }
     if !unfinished.is_empty() {
         let list: Vec<String> = unfinished
             .iter()
