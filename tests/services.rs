@@ -157,6 +157,28 @@ fn end_to_end_states_flow_actions_answer_and_a_fault_is_survived() {
             healthy.distance_before_first_fall_m
         );
 
+        // The sim announces its robot: the sizes every client checks against.
+        let spec = client::robot_spec(&ports.client(), "r0", Duration::from_secs(5))
+            .await
+            .unwrap();
+        assert_eq!(spec.motor_names, hobble::sim::MOTOR_NAMES.to_vec());
+        assert_eq!(spec.state_dim, hobble::sim::STATE_DIM);
+        assert_eq!(spec.source, "the embedded assets/quadruped.xml");
+        // The planner asked it too, and plans with a model that fits it.
+        probe
+            .wait_for(
+                "the planner's robot spec",
+                Duration::from_secs(5),
+                &mut [&mut planner],
+                |s| {
+                    s.stats.get("planner-r0").is_some_and(|st| {
+                        st.gauges.get("robot_motors") == Some(&(hobble::sim::NUM_MOTORS as f64))
+                    })
+                },
+            )
+            .await
+            .unwrap();
+
         // A dead motor, injected through the queryable: a reply, then a DamageEvent.
         let motor = 4;
         let reply = client::inject_fault(

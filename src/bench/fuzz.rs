@@ -21,7 +21,8 @@ use serde::Serialize;
 
 use crate::bus::codec::{
     commands_of, damage_estimate_message, damage_of, estimated_damage_of, fault_of, observation_of,
-    reward_spec_of, state_message, transition_of, BusError, EstimateMeta, StateMeta,
+    reward_spec_of, robot_spec_message, robot_spec_of, state_message, transition_of, BusError,
+    EstimateMeta, StateMeta,
 };
 use crate::bus::{decode, proto, Stamper};
 use crate::identify::DamageEstimate;
@@ -290,6 +291,43 @@ fn valid_estimate(stamper: &mut Stamper) -> proto::DamageEstimate {
     damage_estimate_message(stamper.header(), "r0", &estimate, meta)
 }
 
+fn valid_robot_spec(stamper: &mut Stamper) -> proto::RobotSpec {
+    let quadruped = crate::robot::RobotDescription::quadruped().expect("the builtin quadruped");
+    robot_spec_message(stamper.header(), "r0", &quadruped)
+}
+
+/// The quadruped's spec with its lists cut, grown or poisoned and its numbers changed.
+fn hostile_robot_spec(rng: &mut ChaCha8Rng) -> Vec<u8> {
+    let mut stamper = Stamper::new("fuzz");
+    let mut spec = valid_robot_spec(&mut stamper);
+    spec.header = header(&mut stamper, rng);
+    match rng.gen_range(0..5) {
+        0 => spec
+            .motor_names
+            .truncate(rng.gen_range(0..spec.motor_names.len())),
+        1 => {
+            let i = rng.gen_range(0..spec.motor_names.len());
+            spec.motor_names[i] = match rng.gen_range(0..3) {
+                0 => String::new(),
+                1 => spec.motor_names[0].clone(),
+                _ => "x".repeat(rng.gen_range(60..100)),
+            };
+        }
+        2 => spec.state_dim = rng.gen(),
+        3 => {
+            let i = rng.gen_range(0..spec.stand_pose.len());
+            spec.stand_pose[i] = [f64::NAN, f64::INFINITY, 1e300][rng.gen_range(0..3)];
+        }
+        _ => {
+            let i = rng.gen_range(0..spec.action_scale.len());
+            spec.action_scale[i] = [0.0, -1.0, f64::NAN][rng.gen_range(0..3)];
+            spec.stand_pose
+                .truncate(rng.gen_range(0..=spec.stand_pose.len()));
+        }
+    }
+    spec.encode_to_vec()
+}
+
 /// A small real checkpoint (a 5-member ensemble of 8-unit layers), for model updates.
 fn small_checkpoint() -> Vec<u8> {
     let config = ModelConfig {
@@ -456,6 +494,18 @@ fn targets() -> Vec<Target> {
                 let update: proto::ModelUpdate = decode(b)?;
                 update_is_newer(Some((0, 0)), &update, FUZZ_NOW_MS)?;
                 model_of_update(&update, &planner).map(drop)
+            }),
+        },
+        Target {
+            name: "RobotSpec",
+            examples: vec![valid_robot_spec(&mut stamper).encode_to_vec()],
+            hostile: hostile_robot_spec,
+            // The planner's checks: the spec, then a model against it.
+            handle: Box::new(|b| {
+                let shape = robot_spec_of(&decode(b)?)?;
+                shape
+                    .check_model(&StateLayout::quadruped())
+                    .map_err(BusError::Invalid)
             }),
         },
         Target {

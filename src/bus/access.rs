@@ -12,6 +12,7 @@
 //! | `hobble/*/action`, `hobble/*/damage_estimate` | `planner` only |
 //! | `hobble/model/update` (put), `hobble/model/latest` (reply) | `model-server` only |
 //! | `hobble/*/state`, `hobble/*/transition`, `hobble/*/damage` | `sim` only |
+//! | `hobble/*/spec` (reply; anyone may query) | `sim` only |
 //! | anything (put, delete, reply) | never `monitor`, which only reads (and may query) |
 //!
 //! The ACL is enforced by the receiver: a refused message is dropped by the node it reaches, so
@@ -151,7 +152,7 @@ pub fn acl() -> serde_json::Value {
             .map(|r| r.user())
             .collect()
     };
-    let owned: [OwnedKeys; 5] = [
+    let owned: [OwnedKeys; 6] = [
         (
             "operator-commands",
             vec!["hobble/*/fault", "hobble/*/reward"],
@@ -180,6 +181,12 @@ pub fn acl() -> serde_json::Value {
             "sim-outputs",
             vec!["hobble/*/state", "hobble/*/transition", "hobble/*/damage"],
             vec!["put", "delete"],
+            vec![Role::Sim],
+        ),
+        (
+            "sim-spec",
+            vec!["hobble/*/spec"],
+            vec!["put", "delete", "reply"],
             vec![Role::Sim],
         ),
     ];

@@ -10,7 +10,9 @@ use prost::Message;
 use super::proto;
 use super::SCHEMA_VERSION;
 use crate::identify::DamageEstimate;
+use crate::model::StateLayout;
 use crate::plan::reward::{Objective, RewardSpec};
+use crate::robot::RobotDescription;
 use crate::sim::observation::{JOINT_POS, JOINT_VEL, LIN_VEL, POS, QUAT, STATE_DIM};
 use crate::sim::{Damage, MotorFault, Observation, MOTOR_NAMES, NUM_MOTORS};
 
@@ -82,7 +84,8 @@ versioned!(
     proto::FaultReply,
     proto::RewardSpec,
     proto::ModelUpdate,
-    proto::ServiceStats
+    proto::ServiceStats,
+    proto::RobotSpec
 );
 
 /// Decodes a message and checks its schema version.
@@ -165,6 +168,97 @@ pub fn check_robot(got: &str, expected: &str) -> Result<(), BusError> {
             expected: expected.into(),
         })
     }
+}
+
+/// The sim's answer on `hobble/<robot>/spec`: the robot its asset describes.
+pub fn robot_spec_message(
+    header: proto::Header,
+    robot: &str,
+    description: &RobotDescription,
+) -> proto::RobotSpec {
+    proto::RobotSpec {
+        header: Some(header),
+        robot_id: robot.into(),
+        source: description.source_name.clone(),
+        torso: description.torso.clone(),
+        motor_names: description.motors.iter().map(|m| m.name.clone()).collect(),
+        state_dim: description.state_dim(crate::sim::StateSet::Paper) as u32,
+        stand_pose: description.motors.iter().map(|m| m.stand).collect(),
+        action_scale: description.motors.iter().map(|m| m.action_scale).collect(),
+    }
+}
+
+/// A robot as a client needs it from its RobotSpec: the motors' names in order and the state's
+/// length, checked against each other.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RobotShape {
+    pub robot_id: String,
+    pub source: String,
+    pub motor_names: Vec<String>,
+    /// The paper's model state: 10 + 2 x motors.
+    pub state_dim: usize,
+}
+
+impl RobotShape {
+    pub fn motors(&self) -> usize {
+        self.motor_names.len()
+    }
+
+    /// Whether a dynamics model of `layout` predicts this robot: its state, action and damage
+    /// vector lengths, or what differs.
+    pub fn check_model(&self, layout: &StateLayout) -> Result<(), String> {
+        let expected = (self.state_dim, self.motors(), self.motors());
+        let got = (layout.state_dim, layout.action_dim, layout.context_dim);
+        if got == expected {
+            return Ok(());
+        }
+        Err(format!(
+            "the model predicts {} state / {} action / {} damage numbers; robot `{}` ({}, {} motors) has {} / {} / {}",
+            got.0, got.1, got.2, self.robot_id, self.source, self.motors(), expected.0, expected.1, expected.2
+        ))
+    }
+}
+
+/// The robot in a RobotSpec, with every field checked: named, distinct motors, a state of
+/// 10 + 2 x motors numbers, and a finite stand pose and positive action scale per motor.
+pub fn robot_spec_of(message: &proto::RobotSpec) -> Result<RobotShape, BusError> {
+    let names = &message.motor_names;
+    if names.is_empty() {
+        return Err(BusError::Invalid("a robot spec with no motors".into()));
+    }
+    for (index, name) in names.iter().enumerate() {
+        if name.is_empty() || name.len() > 64 {
+            return Err(BusError::Invalid(format!(
+                "motor {index}'s name must have 1 to 64 characters"
+            )));
+        }
+        if names[..index].contains(name) {
+            return Err(BusError::Invalid(format!("two motors are named `{name}`")));
+        }
+    }
+    let motors = names.len();
+    let state_dim = 10 + 2 * motors;
+    if message.state_dim as usize != state_dim {
+        return Err(BusError::Dimension {
+            field: "state_dim",
+            got: message.state_dim as usize,
+            expected: state_dim,
+        });
+    }
+    finite_exact("stand_pose", &message.stand_pose, motors)?;
+    finite_exact("action_scale", &message.action_scale, motors)?;
+    if let Some(index) = message.action_scale.iter().position(|&s| s <= 0.0) {
+        return Err(BusError::Invalid(format!(
+            "`action_scale[{index}]` is {}: it must be positive",
+            message.action_scale[index]
+        )));
+    }
+    Ok(RobotShape {
+        robot_id: message.robot_id.clone(),
+        source: message.source.clone(),
+        motor_names: names.clone(),
+        state_dim,
+    })
 }
 
 /// What the sim knows besides the observation when it publishes a state.
@@ -682,5 +776,42 @@ mod tests {
         assert!(reward_spec_of(&bad).is_err());
         bad.objective = 0;
         assert!(reward_spec_of(&bad).is_err());
+    }
+
+    /// The sim's RobotSpec carries its asset's robot; a client reads the sizes from it and refuses a
+    /// model of another robot, and a malformed spec is named.
+    #[test]
+    fn a_robot_spec_carries_the_robot_and_refuses_models_of_another() {
+        let quadruped = RobotDescription::quadruped().unwrap();
+        let shape = robot_spec_of(&robot_spec_message(header(), "r0", &quadruped)).unwrap();
+        assert_eq!(shape.motor_names, MOTOR_NAMES.to_vec());
+        assert_eq!((shape.state_dim, shape.motors()), (STATE_DIM, NUM_MOTORS));
+        assert!(shape.check_model(&StateLayout::quadruped()).is_ok());
+
+        let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("assets/hexapod.xml");
+        let (model, source) = crate::sim::env::load_model(Some(&path)).unwrap();
+        let sidecar = crate::robot::RobotSidecar::read(&path.with_extension("toml")).unwrap();
+        let hexapod = RobotDescription::from_model(&model, &source, &sidecar).unwrap();
+        let spec = robot_spec_message(header(), "hex", &hexapod);
+        let six_legs = robot_spec_of(&decode(&spec.encode_to_vec()).unwrap()).unwrap();
+        assert_eq!((six_legs.state_dim, six_legs.motors()), (34, 12));
+        let error = six_legs.check_model(&StateLayout::quadruped()).unwrap_err();
+        assert!(
+            error.contains("26 state / 8 action / 8 damage") && error.contains("34 / 12 / 12"),
+            "{error}"
+        );
+
+        let refused = |change: &dyn Fn(&mut proto::RobotSpec)| {
+            let mut bad = robot_spec_message(header(), "r0", &quadruped);
+            change(&mut bad);
+            robot_spec_of(&bad).unwrap_err().to_string()
+        };
+        assert!(refused(&|m| m.motor_names.clear()).contains("no motors"));
+        assert!(refused(&|m| m.motor_names[3] = "fl_hip".into()).contains("`fl_hip`"));
+        assert!(refused(&|m| m.motor_names[1] = String::new()).contains("motor 1"));
+        assert!(refused(&|m| m.state_dim = 29).contains("state_dim"));
+        assert!(refused(&|m| m.stand_pose.pop().map(drop).unwrap_or(())).contains("stand_pose"));
+        assert!(refused(&|m| m.stand_pose[2] = f64::NAN).contains("stand_pose[2]"));
+        assert!(refused(&|m| m.action_scale[5] = 0.0).contains("action_scale[5]"));
     }
 }

@@ -1,5 +1,5 @@
 //! Key expressions. Per robot:
-//! `hobble/<robot>/{state,action,damage,fault,reward,transition,damage_estimate}`;
+//! `hobble/<robot>/{state,action,damage,fault,reward,transition,damage_estimate,spec}`;
 //! shared: `hobble/model/update`, `hobble/model/latest`; per service instance:
 //! `hobble/service/<instance>/stats` and the liveliness token `hobble/service/<instance>/alive`.
 
@@ -33,6 +33,9 @@ pub fn reward(robot: &str) -> String {
 }
 pub fn transition(robot: &str) -> String {
     format!("hobble/{robot}/transition")
+}
+pub fn spec(robot: &str) -> String {
+    format!("hobble/{robot}/spec")
 }
 pub fn damage_estimate(robot: &str) -> String {
     format!("hobble/{robot}/damage_estimate")

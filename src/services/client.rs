@@ -1,11 +1,12 @@
-//! The operator's side: inject a fault and get the sim's reply, change a robot's reward.
+//! The operator's side: inject a fault and get the sim's reply, change a robot's reward, ask a
+//! robot's spec.
 
 use std::time::Duration;
 
 use anyhow::{anyhow, bail, Result};
 use prost::Message;
 
-use crate::bus::codec::{fault_command, reward_message, FaultChange};
+use crate::bus::codec::{fault_command, reward_message, robot_spec_of, FaultChange, RobotShape};
 use crate::bus::session::wait_for_peers;
 use crate::bus::{decode, keys, proto, BusConfig, Stamper};
 use crate::plan::RewardSpec;
@@ -94,4 +95,44 @@ pub async fn set_reward(
     tokio::time::sleep(Duration::from_millis(300)).await;
     session.close().await.map_err(|e| anyhow!("{e}"))?;
     Ok(())
+}
+
+/// Asks `hobble/<robot>/spec` on an open session and checks the sim's answer.
+pub async fn query_robot_spec(
+    session: &zenoh::Session,
+    robot: &str,
+    timeout: Duration,
+) -> Result<RobotShape> {
+    let key = keys::spec(robot);
+    let replies = session
+        .get(&key)
+        .timeout(timeout)
+        .await
+        .map_err(|e| anyhow!("querying {key}: {e}"))?;
+    let reply = replies
+        .recv_async()
+        .await
+        .map_err(|_| anyhow!("no sim answered on {key} within {timeout:?}"))?;
+    let sample = reply.result().map_err(|e| {
+        anyhow!(
+            "the sim replied with an error: {}",
+            String::from_utf8_lossy(&e.payload().to_bytes())
+        )
+    })?;
+    let spec: proto::RobotSpec = decode(&sample.payload().to_bytes())
+        .map_err(|e| anyhow!("the robot spec on {key} does not decode: {e}"))?;
+    let shape = robot_spec_of(&spec).map_err(|e| anyhow!("the robot spec on {key}: {e}"))?;
+    if shape.robot_id != robot {
+        bail!("{key} answered for robot `{}`", shape.robot_id);
+    }
+    Ok(shape)
+}
+
+/// Connects and asks robot `robot`'s spec.
+pub async fn robot_spec(bus: &BusConfig, robot: &str, timeout: Duration) -> Result<RobotShape> {
+    keys::validate_name("robot id", robot).map_err(|e| anyhow!(e))?;
+    let session = connect(bus, timeout).await?;
+    let shape = query_robot_spec(&session, robot, timeout).await;
+    session.close().await.map_err(|e| anyhow!("{e}"))?;
+    shape
 }

@@ -23,12 +23,13 @@ use prost::Message;
 use serde::{Deserialize, Serialize};
 use zenoh::Wait;
 
+use super::client::query_robot_spec;
 use super::mailbox::Mailbox;
 use super::sim::Clock;
 use super::{announce, runtime, shutdown_signal, spawn_worker, worker_result};
 use crate::bus::codec::{
     check_robot, damage_estimate_message, damage_of, observation_of, reward_spec_of, transition_of,
-    CheckedTransition, EstimateMeta,
+    CheckedTransition, EstimateMeta, RobotShape,
 };
 use crate::bus::{decode, keys, proto, BusConfig, BusError, Percentiles, ServiceStats, Stamper};
 use crate::identify::{DamageEstimator, IdentifyConfig};
@@ -227,6 +228,8 @@ pub struct VersionedModel {
     pub particles: Arc<dyn ParticleModel + Send>,
     /// The same ensemble, for the damage estimator's likelihoods.
     pub ensemble: Arc<FastEnsemble>,
+    /// The sizes it predicts, checked against the robot's spec.
+    pub layout: StateLayout,
 }
 
 /// Decodes a ModelUpdate's checkpoint and checks that it fits hobble's quadruped and `planner`
@@ -273,6 +276,7 @@ fn versioned(model: DynamicsModel, version: u64) -> Result<VersionedModel, BusEr
     }
     let ensemble = FastEnsemble::from_model(&model);
     Ok(VersionedModel {
+        layout: model.layout.clone(),
         epoch: 0,
         version,
         particles: Arc::new(EnsembleParticles::new(ensemble.clone())),
@@ -302,6 +306,8 @@ struct Shared {
     pending_updates: Mailbox<proto::ModelUpdate>,
     /// The preset with its overrides, checked at start.
     planner_config: PlannerConfig,
+    /// The robot as its sim describes it (`hobble/<robot>/spec`), once it has answered.
+    robot_spec: Mailbox<RobotShape>,
     stop: AtomicBool,
 }
 
@@ -343,6 +349,7 @@ async fn serve(
         model_swap: Mutex::new(()),
         pending_updates: Mailbox::new(),
         planner_config: config.planner_config()?,
+        robot_spec: Mailbox::new(),
         stop: AtomicBool::new(false),
     });
     shared.rewards.put(config.reward.clone());
@@ -511,6 +518,39 @@ async fn serve(
         });
     }
 
+    // Ask the sim which robot it simulates until it answers: models are then checked against
+    // the robot's sizes, not against this build's constants.
+    {
+        let (shared, session, robot) = (shared.clone(), session.clone(), robot.clone());
+        tokio::spawn(async move {
+            let period = Duration::from_secs_f64(shared.config.model_query_period_s);
+            while !shared.stop.load(Ordering::Relaxed) {
+                match query_robot_spec(&session, &robot, period).await {
+                    Ok(shape) => {
+                        tracing::info!(
+                            source = shape.source,
+                            motors = shape.motors(),
+                            state_dim = shape.state_dim,
+                            "robot spec"
+                        );
+                        if let Some((_, model)) = shared.models.latest() {
+                            if let Err(e) = shape.check_model(&model.layout) {
+                                tracing::error!(error = %e, "the served model does not fit the robot: no plans until one that fits arrives");
+                            }
+                        }
+                        shared.stats.set("robot_motors", shape.motors() as f64);
+                        shared.robot_spec.put(shape);
+                        break;
+                    }
+                    Err(e) => {
+                        tracing::info!(error = %e, "no robot spec yet: waiting for the sim");
+                        tokio::time::sleep(period).await;
+                    }
+                }
+            }
+        });
+    }
+
     let _loader = {
         let shared = shared.clone();
         spawn_worker("model-loader", move || {
@@ -585,6 +625,11 @@ fn offer_model(shared: &Shared, update: proto::ModelUpdate) -> Result<(), BusErr
         return Ok(());
     }
     let model = model_of_update(&update, &shared.planner_config)?;
+    if let Some((_, shape)) = shared.robot_spec.latest() {
+        shape
+            .check_model(&model.layout)
+            .map_err(|e| BusError::Invalid(format!("model version {}: {e}", update.version)))?;
+    }
     tracing::info!(
         epoch = update.epoch,
         version = update.version,
@@ -615,6 +660,8 @@ fn planning_loop(shared: &Shared, publisher: &zenoh::pubsub::Publisher<'static>)
     let mut model_version = 0;
     let mut estimate_seen = 0;
     let mut last_planned: Option<(u64, u64)> = None;
+    let mut model_layout = StateLayout::quadruped();
+    let mut warned_misfit: Option<(u64, u64)> = None;
     while !shared.stop.load(Ordering::Relaxed) {
         let Some((version, mut state)) = shared
             .states
@@ -655,7 +702,10 @@ fn planning_loop(shared: &Shared, publisher: &zenoh::pubsub::Publisher<'static>)
                 }
             };
             match installed {
-                Ok(()) => model_version = model.version,
+                Ok(()) => {
+                    model_version = model.version;
+                    model_layout = model.layout.clone();
+                }
                 Err(e) => {
                     shared.stats.incr("models_refused");
                     tracing::warn!(error = %e, version = model.version, "model refused by the planner; keeping the one in use");
@@ -666,6 +716,18 @@ fn planning_loop(shared: &Shared, publisher: &zenoh::pubsub::Publisher<'static>)
             shared.stats.incr("states_without_model");
             continue;
         };
+        // A model that does not fit the robot its sim announced plans nothing (a checkpoint
+        // loaded before the spec arrived; updates are refused in `offer_model`).
+        if let Some((spec_version, shape)) = shared.robot_spec.latest() {
+            if let Err(e) = shape.check_model(&model_layout) {
+                shared.stats.incr("states_model_misfits_robot");
+                if warned_misfit != Some((model_version, spec_version)) {
+                    warned_misfit = Some((model_version, spec_version));
+                    tracing::error!(error = %e, "not planning: the model does not fit the robot");
+                }
+                continue;
+            }
+        }
         if let Some((v, reward)) = shared.rewards.latest().filter(|(v, _)| *v > reward_seen) {
             reward_seen = v;
             if let Err(e) = policy.set_reward(&reward) {

@@ -15,7 +15,8 @@ use zenoh::Wait;
 
 use super::{announce, runtime, shutdown_signal, spawn_worker, worker_result};
 use crate::bus::codec::{
-    check_robot, commands_of, fault_of, motor_statuses, state_message, FaultChange, StateMeta,
+    check_robot, commands_of, fault_of, motor_statuses, robot_spec_message, state_message,
+    FaultChange, StateMeta,
 };
 use crate::bus::{decode, keys, proto, BusConfig, BusError, ServiceStats, Stamper};
 use crate::sim::{Damage, EnvConfig, Observation, QuadrupedEnv, SimError, NUM_MOTORS};
@@ -165,6 +166,11 @@ impl SimCore {
     /// Episodes begun since start (0 during the first).
     pub fn episodes_since_start(&self) -> u64 {
         self.episode
+    }
+
+    /// The robot this sim simulates (its RobotSpec on the bus).
+    pub fn robot(&self) -> &crate::robot::RobotDescription {
+        self.env.robot()
     }
 
     pub fn config(&self) -> &SimServiceConfig {
@@ -465,6 +471,30 @@ async fn serve(core: SimCore, bus: BusConfig) -> Result<()> {
                     .await
                 {
                     tracing::warn!(error = %e, "could not send a fault reply");
+                }
+            }
+        });
+    }
+
+    // The robot's description, for every client that checks its vectors against the robot
+    // rather than against constants (any role may ask; only a sim may answer).
+    let spec_key = keys::spec(&robot);
+    let spec_queryable = session
+        .declare_queryable(&spec_key)
+        .await
+        .map_err(|e| anyhow!("declaring the queryable {spec_key}: {e}"))?;
+    {
+        let description = core.robot().clone();
+        let robot = robot.clone();
+        tokio::spawn(async move {
+            let mut stamper = Stamper::new(format!("sim-{robot}"));
+            while let Ok(query) = spec_queryable.recv_async().await {
+                let spec = robot_spec_message(stamper.header(), &robot, &description);
+                if let Err(e) = query
+                    .reply(query.key_expr().clone(), spec.encode_to_vec())
+                    .await
+                {
+                    tracing::warn!(error = %e, "could not send the robot spec");
                 }
             }
         });

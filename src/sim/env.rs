@@ -136,6 +136,8 @@ pub struct QuadrupedEnv {
     motors: [MotorSlots; NUM_MOTORS],
     /// The MJCF keyframe an episode starts from (the sidecar's `stand_keyframe`).
     stand_keyframe: usize,
+    /// What the asset says about the robot (announced on the bus as its RobotSpec).
+    robot: RobotDescription,
     damage: Damage,
     rng: ChaCha8Rng,
     clamped_total: u64,
@@ -148,13 +150,14 @@ impl QuadrupedEnv {
     pub fn new(config: EnvConfig) -> Result<Self, SimError> {
         validate_config(&config)?;
         let (model, source_name) = load_model(config.asset.as_deref())?;
-        let (motors, stand_keyframe) = locate_motors(&model, &source_name)?;
+        let (motors, robot) = locate_motors(&model, &source_name)?;
         let data = MjData::new(Box::new(model));
         let mut env = Self {
             data,
             config,
             motors,
-            stand_keyframe,
+            stand_keyframe: robot.stand_keyframe,
+            robot,
             damage: Damage::none(),
             rng: ChaCha8Rng::seed_from_u64(0),
             clamped_total: 0,
@@ -167,6 +170,11 @@ impl QuadrupedEnv {
 
     pub fn config(&self) -> &EnvConfig {
         &self.config
+    }
+
+    /// The robot this environment simulates, as its asset and sidecar describe it.
+    pub fn robot(&self) -> &RobotDescription {
+        &self.robot
     }
 
     /// Seconds of simulated time per control step.
@@ -477,11 +485,11 @@ pub(crate) fn load_model(asset: Option<&Path>) -> Result<(MjModel, String), SimE
 /// Reads the asset as a robot ([`RobotDescription`]: a free-floating torso, one torque actuator
 /// per hinge, a stand keyframe) and checks that it is the quadruped, the only robot the
 /// environment drives yet (issue 18): its 8 motors by name and in order, each lockable. Returns
-/// each motor's slots and the stand keyframe's index.
+/// each motor's slots and the description.
 fn locate_motors(
     model: &MjModel,
     source_name: &str,
-) -> Result<([MotorSlots; NUM_MOTORS], usize), SimError> {
+) -> Result<([MotorSlots; NUM_MOTORS], RobotDescription), SimError> {
     let mismatch = |message: String| SimError::AssetMismatch {
         source_name: source_name.to_string(),
         message,
@@ -517,7 +525,7 @@ fn locate_motors(
         })
         .collect::<Result<_, SimError>>()?;
     let slots = slots.try_into().expect("one slot per motor name");
-    Ok((slots, robot.stand_keyframe))
+    Ok((slots, robot))
 }
 
 #[cfg(test)]
