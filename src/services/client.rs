@@ -35,6 +35,34 @@ fn bus_endpoints(bus: &BusConfig) -> Vec<String> {
         .unwrap_or_default()
 }
 
+/// Queries `key` (with `payload`) and returns the first reply's bytes; `hint` follows the
+/// message when nobody answers in time.
+async fn first_reply(
+    session: &zenoh::Session,
+    key: &str,
+    payload: Option<Vec<u8>>,
+    timeout: Duration,
+    hint: &str,
+) -> Result<Vec<u8>> {
+    let query = session.get(key).timeout(timeout);
+    let replies = match payload {
+        Some(bytes) => query.payload(bytes).await,
+        None => query.await,
+    }
+    .map_err(|e| anyhow!("querying {key}: {e}"))?;
+    let reply = replies
+        .recv_async()
+        .await
+        .map_err(|_| anyhow!("no sim answered on {key} within {timeout:?}: {hint}"))?;
+    let sample = reply.result().map_err(|e| {
+        anyhow!(
+            "the sim replied with an error: {}",
+            String::from_utf8_lossy(&e.payload().to_bytes())
+        )
+    })?;
+    Ok(sample.payload().to_bytes().into_owned())
+}
+
 /// Sends a FaultCommand as a query on `hobble/<robot>/fault` and returns the sim's reply.
 pub async fn inject_fault(
     bus: &BusConfig,
@@ -46,21 +74,16 @@ pub async fn inject_fault(
     let session = connect(bus, timeout).await?;
     let command = fault_command(Stamper::new("cli-fault").header(), robot, change);
     let key = keys::fault(robot);
-    let replies = session
-        .get(&key)
-        .payload(command.encode_to_vec())
-        .timeout(timeout)
-        .await
-        .map_err(|e| anyhow!("querying {key}: {e}"))?;
-    let reply = replies.recv_async().await.map_err(|_| anyhow!("no sim answered on {key} within {timeout:?}: is robot `{robot}` running? (`hobble monitor` lists the robots)"))?;
-    let sample = reply.result().map_err(|e| {
-        anyhow!(
-            "the sim replied with an error: {}",
-            String::from_utf8_lossy(&e.payload().to_bytes())
-        )
-    })?;
-    let message: proto::FaultReply = decode(&sample.payload().to_bytes())
-        .map_err(|e| anyhow!("the sim's reply does not decode: {e}"))?;
+    let bytes = first_reply(
+        &session,
+        &key,
+        Some(command.encode_to_vec()),
+        timeout,
+        &format!("is robot `{robot}` running? (`hobble monitor` lists the robots)"),
+    )
+    .await?;
+    let message: proto::FaultReply =
+        decode(&bytes).map_err(|e| anyhow!("the sim's reply does not decode: {e}"))?;
     session.close().await.map_err(|e| anyhow!("{e}"))?;
     Ok(message)
 }
@@ -104,23 +127,9 @@ pub async fn query_robot_spec(
     timeout: Duration,
 ) -> Result<RobotShape> {
     let key = keys::spec(robot);
-    let replies = session
-        .get(&key)
-        .timeout(timeout)
-        .await
-        .map_err(|e| anyhow!("querying {key}: {e}"))?;
-    let reply = replies
-        .recv_async()
-        .await
-        .map_err(|_| anyhow!("no sim answered on {key} within {timeout:?}"))?;
-    let sample = reply.result().map_err(|e| {
-        anyhow!(
-            "the sim replied with an error: {}",
-            String::from_utf8_lossy(&e.payload().to_bytes())
-        )
-    })?;
-    let spec: proto::RobotSpec = decode(&sample.payload().to_bytes())
-        .map_err(|e| anyhow!("the robot spec on {key} does not decode: {e}"))?;
+    let bytes = first_reply(session, &key, None, timeout, "is its sim running?").await?;
+    let spec: proto::RobotSpec =
+        decode(&bytes).map_err(|e| anyhow!("the robot spec on {key} does not decode: {e}"))?;
     let shape = robot_spec_of(&spec).map_err(|e| anyhow!("the robot spec on {key}: {e}"))?;
     if shape.robot_id != robot {
         bail!("{key} answered for robot `{}`", shape.robot_id);
