@@ -13,7 +13,7 @@ use crate::sim::{DamageSets, EnvConfig};
 #[derive(Debug, clap::Args)]
 pub struct DamageProbeArgs {
     /// Model checkpoints (safetensors), e.g. a run's model.safetensors; repeat the flag for more.
-    /// Each is labelled by its path's last two folders (`proposed/seed-0`).
+    /// Each is labelled by its path's last three folders (`standard/proposed/seed-0`).
     #[arg(long = "checkpoint", required = true)]
     pub checkpoints: Vec<PathBuf>,
     #[arg(long, default_value = "configs/damage_sets.toml")]
@@ -35,18 +35,28 @@ pub struct DamageProbeArgs {
     pub out: PathBuf,
 }
 
-fn label_of(path: &Path) -> String {
-    let folders: Vec<String> = path
-        .parent()
-        .into_iter()
-        .flat_map(|p| p.iter().rev().take(2))
-        .map(|s| s.to_string_lossy().into_owned())
-        .collect();
-    match folders.as_slice() {
-        [seed, method] => format!("{method}/{seed}"),
-        [one] => one.clone(),
-        _ => path.display().to_string(),
-    }
+/// A model's label: its path's last three folders (`standard/proposed/seed-0`), or the whole path
+/// when that is shorter or would name two checkpoints alike.
+fn labels(paths: &[PathBuf]) -> Vec<String> {
+    let short = |path: &Path| -> Option<String> {
+        let parent = path.parent()?;
+        let parts: Vec<String> = parent
+            .iter()
+            .rev()
+            .take(3)
+            .map(|s| s.to_string_lossy().into_owned())
+            .collect();
+        (parts.len() == 3).then(|| parts.into_iter().rev().collect::<Vec<_>>().join("/"))
+    };
+    let shorts: Vec<Option<String>> = paths.iter().map(|p| short(p)).collect();
+    paths
+        .iter()
+        .zip(&shorts)
+        .map(|(path, label)| match label {
+            Some(l) if shorts.iter().filter(|o| o.as_ref() == Some(l)).count() == 1 => l.clone(),
+            _ => path.display().to_string(),
+        })
+        .collect()
 }
 
 pub fn run(args: DamageProbeArgs) -> Result<()> {
@@ -65,10 +75,11 @@ pub fn run(args: DamageProbeArgs) -> Result<()> {
     let models = args
         .checkpoints
         .iter()
-        .map(|path| {
+        .zip(labels(&args.checkpoints))
+        .map(|(path, label)| {
             checkpoint::load(path)
                 .with_context(|| format!("loading checkpoint {}", path.display()))
-                .map(|model| (label_of(path), model))
+                .map(|model| (label, model))
         })
         .collect::<Result<Vec<_>>>()?;
     let state = models[0].1.config.state;
@@ -102,12 +113,12 @@ pub fn run(args: DamageProbeArgs) -> Result<()> {
         spec.horizon
     );
     println!(
-        "{:<24} {:<12} {:<16} {:>9} {:>9} {:>8} {:>9} {:>9} {:>8}",
+        "{:<40} {:<12} {:<16} {:>9} {:>9} {:>8} {:>9} {:>9} {:>8}",
         "model", "split", "damage", "1-step T", "1-step H", "gain", "roll T", "roll H", "gain"
     );
     for r in &rows {
         println!(
-            "{:<24} {:<12} {:<16} {:>9.4} {:>9.4} {:>+8.3} {:>9.4} {:>9.4} {:>+8.3}",
+            "{:<40} {:<12} {:<16} {:>9.4} {:>9.4} {:>+8.3} {:>9.4} {:>9.4} {:>+8.3}",
             r.model,
             r.split,
             r.damage,
@@ -122,7 +133,7 @@ pub fn run(args: DamageProbeArgs) -> Result<()> {
     println!();
     for g in &gains {
         println!(
-            "{:<24} {:<12} mean gain one-step {:+.3}, rollout {:+.3}; true vector better in {}/{} cases",
+            "{:<40} {:<12} mean gain one-step {:+.3}, rollout {:+.3}; true vector better in {}/{} cases",
             g.model, g.split, g.mean_one_step_gain, g.mean_rollout_gain, g.true_better_one_step, g.rows
         );
     }
@@ -140,7 +151,7 @@ pub fn run(args: DamageProbeArgs) -> Result<()> {
                 .join(" ")
         };
         println!(
-            "{label:<24} first-layer weight norm of the damage entries: varied in training [{}], \
+            "{label:<40} first-layer weight norm of the damage entries: varied in training [{}], \
              constant in training [{}]",
             list(true),
             list(false)
