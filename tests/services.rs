@@ -246,6 +246,15 @@ fn garbage(seed: &mut u64, len: usize) -> Vec<u8> {
         .collect()
 }
 
+/// Puts garbage of 0 to 300 bytes on every key of `topics`.
+async fn put_garbage(session: &zenoh::Session, topics: &[String], seed: &mut u64) {
+    for key in topics {
+        for len in [0, 1, 7, 64, 300] {
+            session.put(key, garbage(seed, len)).await.unwrap();
+        }
+    }
+}
+
 #[test]
 fn garbage_on_every_topic_is_counted_and_every_service_lives_on() {
     let _serial = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
@@ -265,15 +274,7 @@ fn garbage_on_every_topic_is_counted_and_every_service_lives_on() {
             keys::MODEL_UPDATE.to_string(),
         ];
         let mut seed = 11;
-        for key in &topics {
-            for len in [0, 1, 7, 64, 300] {
-                probe
-                    .session
-                    .put(key, garbage(&mut seed, len))
-                    .await
-                    .unwrap();
-            }
-        }
+        put_garbage(&probe.session, &topics, &mut seed).await;
         // Well-formed but wrong: a NaN command, an old schema version, an unknown motor.
         let mut stamper = Stamper::new("test");
         let nan = proto::Action {
@@ -282,11 +283,6 @@ fn garbage_on_every_topic_is_counted_and_every_service_lives_on() {
             commands: vec![f64::NAN; 8],
             ..Default::default()
         };
-        probe
-            .session
-            .put(keys::action("r0"), nan.encode_to_vec())
-            .await
-            .unwrap();
         let mut old = proto::RewardSpec {
             header: Some(stamper.header()),
             robot_id: "r0".into(),
@@ -294,11 +290,16 @@ fn garbage_on_every_topic_is_counted_and_every_service_lives_on() {
             ..Default::default()
         };
         old.header.as_mut().unwrap().schema_version = 0;
-        probe
-            .session
-            .put(keys::reward("r0"), old.encode_to_vec())
-            .await
-            .unwrap();
+        let wrong = [
+            (keys::action("r0"), nan.encode_to_vec()),
+            (keys::reward("r0"), old.encode_to_vec()),
+        ];
+        let put_wrong = || async {
+            for (key, bytes) in &wrong {
+                probe.session.put(key, bytes.clone()).await.unwrap();
+            }
+        };
+        put_wrong().await;
         let reply = client::inject_fault(
             &ports.client(),
             "r0",
@@ -346,31 +347,44 @@ fn garbage_on_every_topic_is_counted_and_every_service_lives_on() {
                     .any(|(k, v)| k.starts_with(topic) && *v > 0)
             })
         };
-        probe
-            .wait_for(
-                "error counts in every service's stats",
-                Duration::from_secs(10),
-                &mut [&mut server, &mut sim, &mut planner],
-                |s| {
-                    counted(s, "sim-r0", &keys::action("r0"))
-                        && counted(s, "sim-r0", &keys::fault("r0"))
-                        && counted(s, "planner-r0", &keys::state("r0"))
-                        && counted(s, "planner-r0", &keys::damage("r0"))
-                        && counted(s, "planner-r0", &keys::reward("r0"))
-                        && counted(s, "planner-r0", keys::MODEL_UPDATE)
-                        && counted(s, "model-server", &keys::transition("r0"))
-                },
-            )
-            .await
-            .unwrap();
-        {
-            let seen = probe.seen();
-            assert!(seen.stats["planner-r0"]
-                .errors
-                .contains_key(&format!("{}/schema_version", keys::reward("r0"))));
-            assert!(seen.stats["sim-r0"]
-                .errors
-                .contains_key(&format!("{}/not_finite", keys::action("r0"))));
+        let every_service_counted = |s: &Seen| {
+            counted(s, "sim-r0", &keys::action("r0"))
+                && counted(s, "sim-r0", &keys::fault("r0"))
+                && counted(s, "planner-r0", &keys::state("r0"))
+                && counted(s, "planner-r0", &keys::damage("r0"))
+                && counted(s, "planner-r0", &keys::reward("r0"))
+                && counted(s, "planner-r0", keys::MODEL_UPDATE)
+                && counted(s, "model-server", &keys::transition("r0"))
+                && s.stats.get("planner-r0").is_some_and(|st| {
+                    st.errors
+                        .contains_key(&format!("{}/schema_version", keys::reward("r0")))
+                })
+                && s.stats.get("sim-r0").is_some_and(|st| {
+                    st.errors
+                        .contains_key(&format!("{}/not_finite", keys::action("r0")))
+                })
+        };
+        // A put reaches only the subscribers this session has learnt of: once in a full suite
+        // run none of the first round reached the sim and the model-server though the planner's
+        // actions flowed, so the bad input goes out again until every service has counted it
+        // (the NaN command and the old schema version by name).
+        for round in 1.. {
+            let waited = probe
+                .wait_for(
+                    "error counts in every service's stats",
+                    Duration::from_secs(4),
+                    &mut [&mut server, &mut sim, &mut planner],
+                    every_service_counted,
+                )
+                .await;
+            match waited {
+                Ok(()) => break,
+                Err(e) if round == 3 => panic!("{e:#}"),
+                Err(_) => {
+                    put_garbage(&probe.session, &topics, &mut seed).await;
+                    put_wrong().await;
+                }
+            }
         }
         let after = Instant::now();
         tokio::time::sleep(Duration::from_secs(2)).await;
