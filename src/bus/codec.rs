@@ -12,9 +12,9 @@ use super::SCHEMA_VERSION;
 use crate::identify::DamageEstimate;
 use crate::model::StateLayout;
 use crate::plan::reward::{Objective, RewardSpec};
-use crate::robot::RobotDescription;
+use crate::robot::{RobotDescription, StateRanges};
 use crate::sim::observation::{JOINT_POS, JOINT_VEL, LIN_VEL, POS, QUAT, STATE_DIM};
-use crate::sim::{Damage, MotorFault, Observation, MOTOR_NAMES, NUM_MOTORS};
+use crate::sim::{Damage, MotorFault, Observation, StateSet, MOTOR_NAMES, NUM_MOTORS};
 
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum BusError {
@@ -182,7 +182,7 @@ pub fn robot_spec_message(
         source: description.source_name.clone(),
         torso: description.torso.clone(),
         motor_names: description.motors.iter().map(|m| m.name.clone()).collect(),
-        state_dim: description.state_dim(crate::sim::StateSet::Paper) as u32,
+        state_dim: description.state_dim(StateSet::Paper) as u32,
         stand_pose: description.motors.iter().map(|m| m.stand).collect(),
         action_scale: description.motors.iter().map(|m| m.action_scale).collect(),
     }
@@ -237,7 +237,7 @@ pub fn robot_spec_of(message: &proto::RobotSpec) -> Result<RobotShape, BusError>
         }
     }
     let motors = names.len();
-    let state_dim = 10 + 2 * motors;
+    let state_dim = StateRanges::for_motors(motors).state_dim(StateSet::Paper);
     if message.state_dim as usize != state_dim {
         return Err(BusError::Dimension {
             field: "state_dim",

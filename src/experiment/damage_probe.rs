@@ -142,9 +142,8 @@ pub fn collect_probe_data(
     Ok(out)
 }
 
-/// The unit every model's errors are measured in: the per-dimension std of the state change over
-/// all cases' data pooled.
-pub fn pooled_scale(cases: &[ProbeCase]) -> Result<Vec<f32>> {
+/// Every case's transitions in one buffer.
+pub fn pooled_data(cases: &[ProbeCase]) -> Result<ReplayBuffer> {
     let Some(first) = cases.first() else {
         bail!("no probe data");
     };
@@ -152,20 +151,13 @@ pub fn pooled_scale(cases: &[ProbeCase]) -> Result<Vec<f32>> {
     for case in &cases[1..] {
         pooled.extend(&case.data)?;
     }
-    Ok(delta_scale(&pooled))
+    Ok(pooled)
 }
 
-/// `replay` with every segment's context replaced by `context`.
-pub fn with_context(replay: &ReplayBuffer, context: &[f32]) -> Result<ReplayBuffer> {
-    let (s, a) = (replay.state_dim, replay.action_dim);
-    let mut out = ReplayBuffer::new(s, a, replay.context_dim);
-    for segment in replay.segments() {
-        let states: Vec<&[f32]> = segment.states.chunks_exact(s).collect();
-        for (t, action) in segment.actions.chunks_exact(a).enumerate() {
-            out.push(segment.episode, states[t], action, states[t + 1], context)?;
-        }
-    }
-    Ok(out)
+/// The unit every model's errors are measured in: the per-dimension std of the state change over
+/// all cases' data pooled.
+pub fn pooled_scale(cases: &[ProbeCase]) -> Result<Vec<f32>> {
+    Ok(delta_scale(&pooled_data(cases)?))
 }
 
 /// Scores `model` on every case with the true and the all-healthy damage vector.
@@ -184,7 +176,9 @@ pub fn probe_model(
             model.layout.state_dim,
             case.data.state_dim
         );
-        let healthy = with_context(&case.data, &vec![1.0; case.data.context_dim])?;
+        let healthy = case
+            .data
+            .with_context_replaced(&vec![1.0; case.data.context_dim])?;
         let context = |what: &str| format!("scoring {label} under {} ({what})", case.damage);
         let one_true = holdout_error(model, &case.data, scale).with_context(|| context("true"))?;
         let one_healthy =

@@ -649,7 +649,7 @@ fn the_last_iterations_evaluate_every_case() {
 #[test]
 fn the_damage_probe_finds_the_vector_informative_for_training_motors_and_inert_for_unseen() {
     use super::damage_probe::{
-        collect_probe_data, damage_inputs, pooled_scale, probe_cases, probe_model, with_context,
+        collect_probe_data, damage_inputs, pooled_data, pooled_scale, probe_cases, probe_model,
         ProbeSpec,
     };
     use crate::model::{fit, DynamicsModel, ModelConfig, StateLayout};
@@ -669,10 +669,7 @@ fn the_damage_probe_finds_the_vector_informative_for_training_motors_and_inert_f
         .cloned()
         .collect();
     let collected = collect_probe_data(&env, &training, StateSet::Paper, &spec).unwrap();
-    let mut data = collected[0].data.clone();
-    for case in &collected[1..] {
-        data.extend(&case.data).unwrap();
-    }
+    let data = pooled_data(&collected).unwrap();
     let config = ModelConfig {
         ensemble_size: 2,
         hidden: vec![128, 128],
@@ -695,7 +692,7 @@ fn the_damage_probe_finds_the_vector_informative_for_training_motors_and_inert_f
     )
     .unwrap();
     // The healthy context replaces the vector and nothing else.
-    let healthy = with_context(&fresh[1].data, &[1.0; 8]).unwrap();
+    let healthy = fresh[1].data.with_context_replaced(&[1.0; 8]).unwrap();
     assert_eq!(healthy.len(), fresh[1].data.len());
     assert!(healthy.segments().iter().all(|s| s.context == [1.0; 8]));
     assert_eq!(

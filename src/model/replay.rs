@@ -155,6 +155,17 @@ impl ReplayBuffer {
         &self.segments[segment].context
     }
 
+    /// The same transitions, in the same segments, with every segment's context replaced by
+    /// `context` (e.g. the all-healthy damage vector, to ask what the model makes of the truth).
+    pub fn with_context_replaced(&self, context: &[f32]) -> Result<Self, ReplayError> {
+        check("context", context, self.context_dim)?;
+        let mut out = self.clone();
+        for segment in &mut out.segments {
+            segment.context = context.to_vec();
+        }
+        Ok(out)
+    }
+
     /// Adds all of `other`'s segments (same dimensions required).
     pub fn extend(&mut self, other: &ReplayBuffer) -> Result<(), ReplayError> {
         if (other.state_dim, other.action_dim, other.context_dim)

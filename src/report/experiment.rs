@@ -426,14 +426,17 @@ fn recipe(dir: &Path) -> Result<toml::Value> {
 /// The runs under `dir`, then those of methods `dir` lacks from each folder in `include` (the
 /// same recipe, e.g. a method run later into its own folder), in `Method::all()` order.
 fn discover_with(dir: &Path, include: &[PathBuf]) -> Result<(Vec<Run>, Vec<UnfinishedRun>)> {
-    for other in include {
-        if recipe(dir)? != recipe(other)? {
-            bail!(
-                "{} and {} ran different recipes (their experiment.resolved.toml differ outside \
-                 [experiment]); their runs cannot be compared",
-                dir.display(),
-                other.display()
-            );
+    if !include.is_empty() {
+        let ours = recipe(dir)?;
+        for other in include {
+            if recipe(other)? != ours {
+                bail!(
+                    "{} and {} ran different recipes (their experiment.resolved.toml differ \
+                     outside [experiment]); their runs cannot be compared",
+                    dir.display(),
+                    other.display()
+                );
+            }
         }
     }
     let (mut runs, mut unfinished) = discover(dir)?;

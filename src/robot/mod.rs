@@ -158,6 +158,30 @@ pub struct StateRanges {
     pub angular_velocity: std::ops::Range<usize>,
 }
 
+impl StateRanges {
+    /// The ranges of a robot with `motors` motors: the torso's part is every robot's, the joints
+    /// follow it.
+    pub fn for_motors(motors: usize) -> Self {
+        let (joints, n) = (LIN_VEL.end, motors);
+        StateRanges {
+            position: POS,
+            quaternion: QUAT,
+            linear_velocity: LIN_VEL,
+            joint_angles: joints..joints + n,
+            joint_velocities: joints + n..joints + 2 * n,
+            angular_velocity: joints + 2 * n..joints + 2 * n + 3,
+        }
+    }
+
+    /// Length of the model state of `set`.
+    pub fn state_dim(&self, set: StateSet) -> usize {
+        match set {
+            StateSet::Paper => self.joint_velocities.end,
+            StateSet::AngularVelocity => self.angular_velocity.end,
+        }
+    }
+}
+
 impl RobotDescription {
     /// Reads the robot from a compiled MJCF and its sidecar. `source_name` names the MJCF in
     /// errors.
@@ -345,26 +369,12 @@ impl RobotDescription {
 
     /// Where each part of the state lies.
     pub fn state_ranges(&self) -> StateRanges {
-        let n = self.motor_count();
-        // The torso's part is every robot's; the joints follow it.
-        let joints = LIN_VEL.end;
-        StateRanges {
-            position: POS,
-            quaternion: QUAT,
-            linear_velocity: LIN_VEL,
-            joint_angles: joints..joints + n,
-            joint_velocities: joints + n..joints + 2 * n,
-            angular_velocity: joints + 2 * n..joints + 2 * n + 3,
-        }
+        StateRanges::for_motors(self.motor_count())
     }
 
     /// Length of the model state of `set`.
     pub fn state_dim(&self, set: StateSet) -> usize {
-        let ranges = self.state_ranges();
-        match set {
-            StateSet::Paper => ranges.joint_velocities.end,
-            StateSet::AngularVelocity => ranges.angular_velocity.end,
-        }
+        self.state_ranges().state_dim(set)
     }
 
     /// How this robot's state becomes model input: the torso's x and y are left out (walking on

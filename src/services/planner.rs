@@ -533,11 +533,6 @@ async fn serve(
                             state_dim = shape.state_dim,
                             "robot spec"
                         );
-                        if let Some((_, model)) = shared.models.latest() {
-                            if let Err(e) = shape.check_model(&model.layout) {
-                                tracing::error!(error = %e, "the served model does not fit the robot: no plans until one that fits arrives");
-                            }
-                        }
                         shared.stats.set("robot_motors", shape.motors() as f64);
                         shared.robot_spec.put(shape);
                         break;
@@ -661,7 +656,9 @@ fn planning_loop(shared: &Shared, publisher: &zenoh::pubsub::Publisher<'static>)
     let mut estimate_seen = 0;
     let mut last_planned: Option<(u64, u64)> = None;
     let mut model_layout = StateLayout::quadruped();
-    let mut warned_misfit: Option<(u64, u64)> = None;
+    // The robot's spec once the sim has answered, and whether the installed model fits it:
+    // decided when either changes, not on every state.
+    let (mut robot, mut spec_seen, mut misfit) = (None::<RobotShape>, 0, None::<String>);
     while !shared.stop.load(Ordering::Relaxed) {
         let Some((version, mut state)) = shared
             .states
@@ -705,6 +702,12 @@ fn planning_loop(shared: &Shared, publisher: &zenoh::pubsub::Publisher<'static>)
                 Ok(()) => {
                     model_version = model.version;
                     model_layout = model.layout.clone();
+                    misfit = robot
+                        .as_ref()
+                        .and_then(|r| r.check_model(&model_layout).err());
+                    if let Some(e) = &misfit {
+                        tracing::error!(error = %e, "not planning: the model does not fit the robot");
+                    }
                 }
                 Err(e) => {
                     shared.stats.incr("models_refused");
@@ -718,15 +721,17 @@ fn planning_loop(shared: &Shared, publisher: &zenoh::pubsub::Publisher<'static>)
         };
         // A model that does not fit the robot its sim announced plans nothing (a checkpoint
         // loaded before the spec arrived; updates are refused in `offer_model`).
-        if let Some((spec_version, shape)) = shared.robot_spec.latest() {
-            if let Err(e) = shape.check_model(&model_layout) {
-                shared.stats.incr("states_model_misfits_robot");
-                if warned_misfit != Some((model_version, spec_version)) {
-                    warned_misfit = Some((model_version, spec_version));
-                    tracing::error!(error = %e, "not planning: the model does not fit the robot");
-                }
-                continue;
+        if let Some((v, shape)) = shared.robot_spec.wait_newer(spec_seen, Duration::ZERO) {
+            spec_seen = v;
+            misfit = shape.check_model(&model_layout).err();
+            if let Some(e) = &misfit {
+                tracing::error!(error = %e, "not planning: the model does not fit the robot");
             }
+            robot = Some(shape);
+        }
+        if misfit.is_some() {
+            shared.stats.incr("states_model_misfits_robot");
+            continue;
         }
         if let Some((v, reward)) = shared.rewards.latest().filter(|(v, _)| *v > reward_seen) {
             reward_seen = v;
