@@ -428,3 +428,83 @@ fn robot_prints_the_quadruped_and_names_the_element_of_an_mjcf_it_cannot_drive()
     let stderr = String::from_utf8_lossy(&output.stderr);
     assert!(stderr.contains("slider.toml: cannot read it"), "{stderr}");
 }
+
+/// The hexapod through the binary: `hobble robot` reads its 12 motors, tripod gait and mirror,
+/// and `hobble evaluate --asset` walks it with its gait; a motor it lacks is refused by number.
+#[test]
+fn the_hexapod_is_described_and_evaluated_from_its_asset() {
+    let output = hobble()
+        .args(["robot", "assets/hexapod.xml"])
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&output.stdout);
+    assert!(
+        output.status.success(),
+        "{}",
+        String::from_utf8_lossy(&output.stderr)
+    );
+    assert!(stdout.contains("motors: 12"), "{stdout}");
+    assert!(stdout.contains("state: 34 numbers"), "{stdout}");
+    assert!(stdout.contains("mr_hip + mr_knee at 0;"), "{stdout}");
+    assert!(stdout.contains("ml_hip <-> mr_hip"), "{stdout}");
+
+    let dir = tempfile::tempdir().unwrap();
+    let evaluate = |damage: &str, out: &str| {
+        hobble()
+            .args([
+                "evaluate",
+                "--asset",
+                "assets/hexapod.xml",
+                "--controller",
+                "gait",
+            ])
+            .args([
+                "--no-gait",
+                "--damage",
+                damage,
+                "--seeds",
+                "1",
+                "--seconds",
+                "4",
+            ])
+            .arg("--out")
+            .arg(dir.path().join(out))
+            .output()
+            .unwrap()
+    };
+    let output = evaluate("none;11", "gait");
+    assert!(
+        output.status.success(),
+        "{}",
+        String::from_utf8_lossy(&output.stderr)
+    );
+    let summary: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(dir.path().join("gait/summary.json")).unwrap(),
+    )
+    .unwrap();
+    let healthy = summary["cases"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|c| c["controller"] == "gait" && c["damage"] == "none")
+        .expect("the healthy case");
+    // Measured: 0.52 m/s, no falls (20 s episodes, 5 seeds: 10.42 +- 0.02 m).
+    let distance = healthy["distance_before_first_fall_m"]["mean"]
+        .as_f64()
+        .unwrap();
+    assert!(
+        distance > 1.6,
+        "the hexapod's tripod walked {distance} m in 4 s"
+    );
+    assert_eq!(healthy["episodes_without_fall"], 1, "{healthy}");
+    assert_eq!(
+        healthy["split"], "custom",
+        "not labelled by the quadruped's sets"
+    );
+
+    let output = evaluate("12", "bad");
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert!(!output.status.success());
+    assert!(stderr.contains("unknown motor index 12"), "{stderr}");
+    assert!(!stderr.contains("panicked"), "{stderr}");
+}

@@ -162,7 +162,7 @@ fn end_to_end_states_flow_actions_answer_and_a_fault_is_survived() {
             .await
             .unwrap();
         assert_eq!(spec.motor_names, hobble::sim::MOTOR_NAMES.to_vec());
-        assert_eq!(spec.state_dim, hobble::sim::STATE_DIM);
+        assert_eq!(spec.state_dim, 26);
         assert_eq!(spec.source, "the embedded assets/quadruped.xml");
         // The planner asked it too, and plans with a model that fits it.
         probe

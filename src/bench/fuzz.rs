@@ -110,8 +110,8 @@ fn header(stamper: &mut Stamper, rng: &mut ChaCha8Rng) -> Option<proto::Header> 
 
 fn observation() -> Observation {
     let mut observation = Observation {
-        state: [0.0; 26],
-        damage: [1.0; NUM_MOTORS],
+        state: vec![0.0; 26],
+        damage: vec![1.0; NUM_MOTORS],
         angular_velocity: Some([0.1, -0.2, 0.05]),
     };
     observation.state[2] = 0.3;

@@ -18,7 +18,7 @@ use super::services::{interval_jitter_ms, quantile};
 use crate::bus::{decode, keys, proto, Stamper};
 use crate::services::launch::{Ports, ServiceProcess, MODEL_SERVER, PLANNER, SIM};
 use crate::services::replay_store::ReplayStore;
-use crate::sim::TrotGait;
+use crate::sim::Gait;
 
 #[derive(Debug, Clone)]
 pub struct LoadOptions {
@@ -208,10 +208,7 @@ async fn scripted_driver(
         publishers.insert(robot.clone(), (publisher, Stamper::new("bench-load")));
     }
     let publishers = Mutex::new(publishers);
-    let gait = TrotGait {
-        control_period: 0.04,
-        ..TrotGait::default()
-    };
+    let gait = Gait::for_robot(&crate::robot::RobotDescription::quadruped()?, 0.04)?;
     session
         .declare_subscriber(keys::ALL_STATES)
         .callback(move |sample| {

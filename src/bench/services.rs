@@ -13,7 +13,7 @@ use serde::Serialize;
 use crate::bus::codec::{state_message, StateMeta};
 use crate::bus::{keys, proto, Percentiles, Stamper};
 use crate::services::launch::{Ports, Probe, ServiceProcess, MODEL_SERVER, PLANNER, SIM};
-use crate::sim::{EnvConfig, Policy, QuadrupedEnv, RandomPolicy};
+use crate::sim::{EnvConfig, Policy, RandomPolicy, RobotEnv};
 
 #[derive(Debug, Clone, Serialize)]
 pub struct ServicesBenchReport {
@@ -297,7 +297,7 @@ pub fn run(
 
 /// `n` transitions of random actions from the simulator, as the sim would publish them.
 fn recorded_transitions(n: usize) -> Result<Vec<proto::Transition>> {
-    let mut env = QuadrupedEnv::new(EnvConfig::default())?;
+    let mut env = RobotEnv::new(EnvConfig::default())?;
     let mut policy = RandomPolicy::new(7);
     let mut stamper = Stamper::new("bench");
     let (mut episode, mut step) = (0u64, 0u64);

@@ -1,4 +1,4 @@
-//! Environment overhead: control steps/s of `QuadrupedEnv` against raw `mj_step` on the same model
+//! Environment overhead: control steps/s of `RobotEnv` against raw `mj_step` on the same model
 //! and the very same physics. The environment drives the trot while recording the motor commands of
 //! every physics step; the raw loop then replays those commands from the same initial state with
 //! nothing but `mj_step`, so both loops integrate identical contacts and the difference is exactly
@@ -11,7 +11,7 @@ use mujoco_rs::prelude::*;
 use serde::Serialize;
 
 use crate::sim::env::EMBEDDED_QUADRUPED_XML;
-use crate::sim::{EnvConfig, Policy, QuadrupedEnv, TrotGait};
+use crate::sim::{EnvConfig, Gait, Policy, RobotEnv};
 
 #[derive(Debug, Clone, Serialize)]
 pub struct SimBenchReport {
@@ -37,11 +37,8 @@ pub fn run(control_steps: u64, repeats: usize) -> Result<SimBenchReport> {
         "control_steps and repeats must be positive"
     );
     let config = EnvConfig::default();
-    let mut env = QuadrupedEnv::new(config.clone()).context("loading the quadruped")?;
-    let mut gait = TrotGait {
-        control_period: env.control_period(),
-        ..TrotGait::default()
-    };
+    let mut env = RobotEnv::new(config.clone()).context("loading the quadruped")?;
+    let mut gait = Gait::for_env(&env)?;
 
     let mut best_env = f64::INFINITY;
     let mut commands = Vec::new();

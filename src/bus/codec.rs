@@ -13,7 +13,7 @@ use crate::identify::DamageEstimate;
 use crate::model::StateLayout;
 use crate::plan::reward::{Objective, RewardSpec};
 use crate::robot::{RobotDescription, StateRanges};
-use crate::sim::observation::{JOINT_POS, JOINT_VEL, LIN_VEL, POS, QUAT, STATE_DIM};
+use crate::sim::observation::{LIN_VEL, POS, QUAT};
 use crate::sim::{Damage, MotorFault, Observation, StateSet, MOTOR_NAMES, NUM_MOTORS};
 
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
@@ -286,8 +286,8 @@ pub fn state_message(
         position: s[POS].to_vec(),
         orientation_wxyz: s[QUAT].to_vec(),
         linear_velocity: s[LIN_VEL].to_vec(),
-        joint_positions: s[JOINT_POS].to_vec(),
-        joint_velocities: s[JOINT_VEL].to_vec(),
+        joint_positions: s[observation.ranges().joint_angles].to_vec(),
+        joint_velocities: s[observation.ranges().joint_velocities].to_vec(),
         damage: observation.damage.to_vec(),
         fallen: meta.fallen,
         angular_velocity: observation
@@ -298,13 +298,22 @@ pub fn state_message(
 
 /// The observation in a State, with every field checked.
 pub fn observation_of(message: &proto::State) -> Result<Observation, BusError> {
-    let mut state = [0.0; STATE_DIM];
+    let ranges = StateRanges::for_motors(NUM_MOTORS);
+    let mut state = vec![0.0; ranges.joint_velocities.end];
     for (field, values, range) in [
         ("position", &message.position, POS),
         ("orientation_wxyz", &message.orientation_wxyz, QUAT),
         ("linear_velocity", &message.linear_velocity, LIN_VEL),
-        ("joint_positions", &message.joint_positions, JOINT_POS),
-        ("joint_velocities", &message.joint_velocities, JOINT_VEL),
+        (
+            "joint_positions",
+            &message.joint_positions,
+            ranges.joint_angles,
+        ),
+        (
+            "joint_velocities",
+            &message.joint_velocities,
+            ranges.joint_velocities,
+        ),
     ] {
         finite_exact(field, values, range.len())?;
         state[range].copy_from_slice(values);
@@ -331,7 +340,7 @@ pub fn observation_of(message: &proto::State) -> Result<Observation, BusError> {
     };
     Ok(Observation {
         state,
-        damage,
+        damage: damage.to_vec(),
         angular_velocity,
     })
 }
@@ -630,7 +639,7 @@ pub fn reward_spec_of(message: &proto::RewardSpec) -> Result<RewardSpec, BusErro
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::sim::{EnvConfig, QuadrupedEnv};
+    use crate::sim::{EnvConfig, RobotEnv};
 
     fn header() -> proto::Header {
         Stamper::new("test").header()
@@ -638,7 +647,7 @@ mod tests {
 
     #[test]
     fn a_state_survives_the_round_trip_and_bad_states_are_named() {
-        let mut env = QuadrupedEnv::new(EnvConfig::default()).unwrap();
+        let mut env = RobotEnv::new(EnvConfig::default()).unwrap();
         let observation = env.reset(1);
         let meta = StateMeta {
             sim_time_s: 0.0,
@@ -751,10 +760,10 @@ mod tests {
             fault: MotorFault::Weak(0.5),
         }
         .apply(&Damage::none());
-        assert_eq!(damaged.health_vector()[5], 0.5);
+        assert_eq!(damaged.health_vector(NUM_MOTORS)[5], 0.5);
         let event = proto::DamageEvent {
             header: Some(header()),
-            damage: damaged.health_vector().to_vec(),
+            damage: damaged.health_vector(NUM_MOTORS),
             faults: motor_statuses(&damaged),
             ..Default::default()
         };
@@ -785,7 +794,7 @@ mod tests {
         let quadruped = RobotDescription::quadruped().unwrap();
         let shape = robot_spec_of(&robot_spec_message(header(), "r0", &quadruped)).unwrap();
         assert_eq!(shape.motor_names, MOTOR_NAMES.to_vec());
-        assert_eq!((shape.state_dim, shape.motors()), (STATE_DIM, NUM_MOTORS));
+        assert_eq!((shape.state_dim, shape.motors()), (26, NUM_MOTORS));
         assert!(shape.check_model(&StateLayout::quadruped()).is_ok());
 
         let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("assets/hexapod.xml");

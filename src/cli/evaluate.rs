@@ -59,6 +59,10 @@ pub struct EvaluateArgs {
     /// episode (for rendering or an exact replay).
     #[arg(long)]
     pub full_state: bool,
+    /// The robot: an MJCF with its sidecar TOML beside it (e.g. assets/hexapod.xml) instead of
+    /// the built-in quadruped (the spec's `env.asset`).
+    #[arg(long)]
+    pub asset: Option<PathBuf>,
     /// Output folder: episodes.csv, summary.json, paths.png.
     #[arg(long)]
     pub out: PathBuf,
@@ -143,6 +147,9 @@ pub fn spec_of(args: &EvaluateArgs) -> Result<EvaluateSpec> {
     }
     if args.full_state {
         spec.full_state = true;
+    }
+    if let Some(asset) = &args.asset {
+        spec.env.asset = Some(asset.clone());
     }
     if args.no_gait {
         spec.with_gait = false;

@@ -5,9 +5,7 @@ use anyhow::{Context, Result};
 use super::EnvArgs;
 use crate::atomic_file::write as write_atomic;
 use crate::report::plot::{plot_ground_paths, PathSeries};
-use crate::sim::{
-    rollout, Damage, QuadrupedEnv, RolloutSummary, TrotGait, MOTOR_NAMES, NUM_MOTORS,
-};
+use crate::sim::{rollout, Damage, Gait, RobotEnv, RolloutSummary};
 
 #[derive(Debug, clap::Args)]
 pub struct Figure1Args {
@@ -26,13 +24,13 @@ pub struct Figure1Args {
 /// Runs the healthy robot and each single dead motor under the same open-loop trot, all from the
 /// same seeded start, and draws every torso path from (0, 0).
 pub fn run(args: Figure1Args) -> Result<()> {
-    let mut env = QuadrupedEnv::new(args.env.load()?)?;
+    let mut env = RobotEnv::new(args.env.load()?)?;
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("creating {}", args.out.display()))?;
     let cases: Vec<(String, Damage)> = std::iter::once(("healthy".to_string(), Damage::none()))
-        .chain((0..NUM_MOTORS).map(|m| {
+        .chain(env.robot().motors.iter().enumerate().map(|(m, motor)| {
             (
-                format!("motor {m} ({}) dead", MOTOR_NAMES[m]),
+                format!("motor {m} ({}) dead", motor.name),
                 Damage::dead(&[m]).expect("valid motor"),
             )
         }))
@@ -40,11 +38,8 @@ pub fn run(args: Figure1Args) -> Result<()> {
     let mut series = Vec::new();
     let mut summaries: Vec<RolloutSummary> = Vec::new();
     for (label, damage) in cases {
-        env.set_damage(damage.clone());
-        let mut gait = TrotGait {
-            control_period: env.control_period(),
-            ..TrotGait::default()
-        };
+        env.set_damage(damage.clone())?;
+        let mut gait = Gait::for_env(&env)?;
         let trajectory = rollout(&mut env, &mut gait, args.steps, args.seed)?;
         let (x0, y0) = (trajectory.points[0].x, trajectory.points[0].y);
         series.push(PathSeries {

@@ -96,5 +96,34 @@ fn summary(robot: &RobotDescription) -> String {
         layout.context_dim,
         layout.action_dim
     );
+    let name = |motor: usize| robot.motors[motor].name.as_str();
+    if robot.gait.is_empty() {
+        let _ = writeln!(out, "gait: none (no `gait` in the sidecar)");
+    } else {
+        let legs: Vec<String> = robot
+            .gait
+            .iter()
+            .map(|leg| format!("{} + {} at {}", name(leg.hip), name(leg.knee), leg.phase))
+            .collect();
+        let _ = writeln!(
+            out,
+            "gait (hip + knee at phase, cycles): {}",
+            legs.join("; ")
+        );
+    }
+    match &robot.mirror {
+        None => {
+            let _ = writeln!(out, "mirror: none (no `mirror` in the sidecar)");
+        }
+        Some(map) => {
+            let pairs: Vec<String> = map
+                .iter()
+                .enumerate()
+                .filter(|&(motor, &image)| motor < image)
+                .map(|(motor, &image)| format!("{} <-> {}", name(motor), name(image)))
+                .collect();
+            let _ = writeln!(out, "mirror: {}", pairs.join(", "));
+        }
+    }
     out
 }

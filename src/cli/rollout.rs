@@ -4,13 +4,11 @@ use anyhow::{Context, Result};
 
 use super::EnvArgs;
 use crate::atomic_file::write as write_atomic;
-use crate::sim::{
-    rollout, Damage, Policy, QuadrupedEnv, RandomPolicy, Trajectory, TrotGait, NUM_MOTORS,
-};
+use crate::sim::{rollout, Damage, Gait, Policy, RandomPolicy, RobotEnv, Trajectory};
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
 pub enum ControllerKind {
-    /// The open-loop trot (TrotGait defaults).
+    /// The open-loop trot (Gait defaults).
     Gait,
     /// Uniform random actions.
     Random,
@@ -40,20 +38,17 @@ pub struct RolloutArgs {
 struct Stand;
 
 impl Policy for Stand {
-    fn act(&mut self, _: &crate::sim::Observation, _: u64) -> [f64; NUM_MOTORS] {
-        [0.0; NUM_MOTORS]
+    fn act(&mut self, observation: &crate::sim::Observation, _: u64) -> Vec<f64> {
+        vec![0.0; observation.motor_count()]
     }
 }
 
 pub fn run(args: RolloutArgs) -> Result<()> {
     let config = args.env.load()?;
-    let mut env = QuadrupedEnv::new(config)?;
-    env.set_damage(args.damage.clone());
+    let mut env = RobotEnv::new(config)?;
+    env.set_damage(args.damage.clone())?;
     let mut policy: Box<dyn Policy> = match args.controller {
-        ControllerKind::Gait => Box::new(TrotGait {
-            control_period: env.control_period(),
-            ..TrotGait::default()
-        }),
+        ControllerKind::Gait => Box::new(Gait::for_env(&env)?),
         ControllerKind::Random => Box::new(RandomPolicy::new(args.seed)),
         ControllerKind::Stand => Box::new(Stand),
     };

@@ -12,7 +12,7 @@ use super::metrics::WalkMetrics;
 use super::runner::{run_episode, splitmix};
 use crate::model::{DynamicsModel, FastEnsemble};
 use crate::plan::{EnsembleParticles, MpcPolicy, Objective, PlannerConfig, RewardSpec};
-use crate::sim::{Damage, EnvConfig, QuadrupedEnv};
+use crate::sim::{Damage, EnvConfig, RobotEnv};
 
 /// `[model_server.walk_judge]`: how a candidate model's walking is measured. The planner and the
 /// reward should be the planner service's, so that the judge measures the walk it will serve.
@@ -101,9 +101,9 @@ pub fn walk_score(
         Arc::new(EnsembleParticles::new(FastEnsemble::from_model(model)));
     let mut episodes = Vec::with_capacity(config.seeds.len());
     for &seed in &config.seeds {
-        let mut env =
-            QuadrupedEnv::new(EnvConfig::default()).context("walk judge: making the sim")?;
-        env.set_damage(damage.clone());
+        let mut env = RobotEnv::new(EnvConfig::default()).context("walk judge: making the sim")?;
+        env.set_damage(damage.clone())
+            .context("walk judge: the damage to judge under")?;
         let episode_seed = splitmix(seed, 0x6a75_6467);
         let mut planner = planner.clone();
         planner.seed = splitmix(episode_seed, 7);
@@ -111,6 +111,7 @@ pub fn walk_score(
             planner,
             particles.clone(),
             &config.reward,
+            env.robot(),
             env.control_period(),
         )?;
         let (metrics, _) = run_episode(

@@ -18,8 +18,7 @@ use crate::plan::{
     SimulatorEpisode, SimulatorModel, StaticModel,
 };
 use crate::sim::{
-    Damage, DamageSets, EnvConfig, Observation, Policy, QuadrupedEnv, TrajectoryPoint, TrotGait,
-    NUM_MOTORS,
+    Damage, DamageSets, EnvConfig, Gait, Observation, Policy, RobotEnv, TrajectoryPoint, NUM_MOTORS,
 };
 
 /// Which controller drives the robot.
@@ -28,7 +27,8 @@ use crate::sim::{
 pub enum ControllerKind {
     /// CEM model-predictive control with a learned model.
     Mpc,
-    /// The open-loop trot (`TrotGait` defaults): what doing nothing smart gives.
+    /// The robot's open-loop gait (`sim::Gait`; the quadruped trots): what doing nothing smart
+    /// gives.
     Gait,
     /// The zero action: hold the stand pose.
     Stand,
@@ -148,8 +148,13 @@ impl EvaluateSpec {
     /// listed twice is run once. No case at all means the healthy robot.
     pub fn cases(&self) -> Result<Vec<Case>> {
         let mut cases: Vec<Case> = Vec::new();
-        // The sets label the cases (train / test_single / test_pair) whenever the file is there.
-        let sets = if self.splits.is_empty() && !self.damage_sets.is_file() {
+        // The sets label the cases (train / test_single / test_pair) whenever the file is there;
+        // the default file is the quadruped's, so another robot's cases take labels only from
+        // sets named for it.
+        let default_sets = self.damage_sets == EvaluateSpec::default().damage_sets;
+        let sets = if self.splits.is_empty()
+            && (!self.damage_sets.is_file() || (default_sets && self.env.asset.is_some()))
+        {
             None
         } else {
             Some(DamageSets::load(&self.damage_sets)?)
@@ -272,7 +277,7 @@ pub fn load_model(spec: &EvaluateSpec) -> Result<(ModelFactory, String)> {
     };
     let method: Method = config.method;
     let model_config = config.model_config();
-    let layout = crate::model::StateLayout::quadruped_with(model_config.state);
+    let layout = crate::sim::env::describe(&config.env)?.state_layout(model_config.state);
     let mut learner = method.learner(model_config, &config.grbal, &config.rebal, layout)?;
     let path = files.checkpoint(iteration);
     learner
@@ -316,7 +321,7 @@ pub struct EpisodeRecord {
 }
 
 /// MuJoCo's full state at one time of an episode (free joint first, then the hinges in motor
-/// order), as `QuadrupedEnv::physics_state` gives it.
+/// order), as `RobotEnv::physics_state` gives it.
 #[derive(Debug, Clone, PartialEq)]
 pub struct PhysicsPoint {
     pub t: f64,
@@ -324,25 +329,25 @@ pub struct PhysicsPoint {
     pub qvel: Vec<f64>,
     /// The damage in effect from this time on (1 healthy, 0 dead or locked): with
     /// `fault_after_s` it changes mid-episode.
-    pub health: [f64; NUM_MOTORS],
+    pub health: Vec<f64>,
 }
 
 impl PhysicsPoint {
     /// `env`'s state and damage now, at episode time `t`.
-    pub fn of(env: &QuadrupedEnv, t: f64) -> Self {
+    pub fn of(env: &RobotEnv, t: f64) -> Self {
         let (qpos, qvel) = env.physics_state();
         Self {
             t,
             qpos,
             qvel,
-            health: env.damage().health_vector(),
+            health: env.damage().health_vector(env.motor_count()),
         }
     }
 }
 
 /// [`run_episode`] keeping the physics state before every control step and after the last.
 pub fn run_episode_keeping_physics(
-    env: &mut QuadrupedEnv,
+    env: &mut RobotEnv,
     policy: &mut dyn Policy,
     seconds: f64,
     seed: u64,
@@ -399,7 +404,7 @@ struct Identified<'a> {
 }
 
 impl Policy for Identified<'_> {
-    fn act(&mut self, observation: &Observation, step: u64) -> [f64; NUM_MOTORS] {
+    fn act(&mut self, observation: &Observation, step: u64) -> Vec<f64> {
         let action = self.policy.act(observation, step);
         self.steps += 1;
         // The estimate after this act saw the transitions up to the current observation, made
@@ -473,8 +478,8 @@ impl<'a> Identified<'a> {
 struct Stand;
 
 impl Policy for Stand {
-    fn act(&mut self, _: &Observation, _: u64) -> [f64; NUM_MOTORS] {
-        [0.0; NUM_MOTORS]
+    fn act(&mut self, observation: &Observation, _: u64) -> Vec<f64> {
+        vec![0.0; observation.motor_count()]
     }
 }
 
@@ -489,7 +494,7 @@ pub fn splitmix(seed: u64, salt: u64) -> u64 {
 /// episode goes on. `act` gets the steps since the last reset, as the gait prior's phase.
 /// Returns the metrics and the path until the first fall.
 pub fn run_episode(
-    env: &mut QuadrupedEnv,
+    env: &mut RobotEnv,
     policy: &mut dyn Policy,
     seconds: f64,
     seed: u64,
@@ -501,12 +506,12 @@ pub fn run_episode(
 /// [`run_episode`] with `before_step(step, env)` called before each control step (1-based): e.g.
 /// to break a motor mid-episode.
 pub fn run_episode_with(
-    env: &mut QuadrupedEnv,
+    env: &mut RobotEnv,
     policy: &mut dyn Policy,
     seconds: f64,
     seed: u64,
     heading_deg: f64,
-    before_step: &mut dyn FnMut(u64, &mut QuadrupedEnv),
+    before_step: &mut dyn FnMut(u64, &mut RobotEnv),
 ) -> Result<(WalkMetrics, Vec<TrajectoryPoint>)> {
     let dt = env.control_period();
     let steps = (seconds / dt).round() as u64;
@@ -610,8 +615,11 @@ impl Evaluation {
     ) -> Result<EpisodeRecord> {
         let began = std::time::Instant::now();
         let Case { damage, split } = &self.cases[case];
-        let mut env = QuadrupedEnv::new(self.spec.env.clone())?;
+        let mut env = RobotEnv::new(self.spec.env.clone())?;
         let dt = env.control_period();
+        damage
+            .check_motors(env.motor_count())
+            .with_context(|| format!("damage case `{damage}`"))?;
         let episode_seed = splitmix(seed, 1 + case as u64);
         let heading = self.spec.reward.heading_deg();
         // Damaged from the start, or from the control step (1-based) drawn from the episode seed.
@@ -620,15 +628,16 @@ impl Evaluation {
             ((a + (b - a) * u) / dt).round() as u64 + 1
         });
         if fault_step.is_none() {
-            env.set_damage(damage.clone());
+            env.set_damage(damage.clone())?;
         }
         let fault = damage.clone();
         let mut physics = Vec::new();
         let full_state = self.spec.full_state;
         // Before each control step: break the motors at the fault step, keep the physics state.
-        let mut break_motors = |step: u64, env: &mut QuadrupedEnv| {
+        let mut break_motors = |step: u64, env: &mut RobotEnv| {
             if Some(step) == fault_step {
-                env.set_damage(fault.clone());
+                env.set_damage(fault.clone())
+                    .expect("the case's motors were checked against this robot above");
             }
             if full_state {
                 physics.push(PhysicsPoint::of(env, (step - 1) as f64 * dt));
@@ -643,7 +652,8 @@ impl Evaluation {
                     .context("no model loaded for the mpc controller")?;
                 let mut planner = self.planner.clone();
                 planner.seed = splitmix(episode_seed, 7);
-                let mut policy = MpcPolicy::adaptive(planner, factory(), &self.spec.reward, dt)?;
+                let mut policy =
+                    MpcPolicy::adaptive(planner, factory(), &self.spec.reward, env.robot(), dt)?;
                 policy.set_damage_source(
                     self.spec.damage_source,
                     self.estimator_model
@@ -653,7 +663,13 @@ impl Evaluation {
                 let (metrics, path) = if self.spec.damage_source == DamageSource::Estimated {
                     let mut watched = Identified::new(
                         &mut policy,
-                        damage.health_vector().map(|h| h as f32),
+                        damage
+                            .health_vector(NUM_MOTORS)
+                            .iter()
+                            .map(|&h| h as f32)
+                            .collect::<Vec<_>>()
+                            .try_into()
+                            .expect("set_damage_source accepts only the quadruped's motors"),
                         fault_step.unwrap_or(0),
                         dt,
                     );
@@ -691,9 +707,10 @@ impl Evaluation {
                     planner,
                     Box::new(SimulatorEpisode::new(model.clone())),
                     &self.spec.reward,
+                    env.robot(),
                     dt,
                 )?;
-                let mut before_step = |step: u64, env: &mut QuadrupedEnv| {
+                let mut before_step = |step: u64, env: &mut RobotEnv| {
                     break_motors(step, env);
                     model.observe_robot(env);
                 };
@@ -708,12 +725,10 @@ impl Evaluation {
                 (metrics, path, policy.failed_plans)
             }
             ControllerKind::Gait => {
+                let mut gait = Gait::for_env(&env)?;
                 let (metrics, path) = run_episode_with(
                     &mut env,
-                    &mut TrotGait {
-                        control_period: dt,
-                        ..TrotGait::default()
-                    },
+                    &mut gait,
                     self.spec.seconds,
                     episode_seed,
                     heading,
@@ -794,15 +809,12 @@ mod tests {
             assert_eq!(point.x, physics.qpos[0]);
             assert_eq!(point.y, physics.qpos[1]);
         }
-        let mut env = QuadrupedEnv::new(EnvConfig::default()).unwrap();
-        env.set_damage(Damage::dead(&[2]).unwrap());
+        let mut env = RobotEnv::new(EnvConfig::default()).unwrap();
+        env.set_damage(Damage::dead(&[2]).unwrap()).unwrap();
         let k = 10;
         let (before, after) = (&record.physics[k], &record.physics[k + 1]);
         env.set_physics_state(&before.qpos, &before.qvel).unwrap();
-        let gait = TrotGait {
-            control_period: env.control_period(),
-            ..TrotGait::default()
-        };
+        let gait = Gait::for_env(&env).unwrap();
         env.step(&gait.action_at(k as u64)).unwrap();
         let (qpos, _) = env.physics_state();
         for (a, b) in qpos.iter().zip(&after.qpos) {

@@ -84,7 +84,7 @@ pub enum FullState {
 pub enum Exploration {
     /// Uniform random actions (the paper's Algorithm 1).
     Random,
-    /// The trot plus smooth noise (`sim::NoisyTrot`, correlation 0.8): data around a gait that
+    /// The trot plus smooth noise (`sim::NoisyGait`, correlation 0.8): data around a gait that
     /// walks, for the walking recipe.
     NoisyTrot,
 }
@@ -256,6 +256,12 @@ impl ExperimentConfig {
             damage,
         };
         resolved.validate()?;
+        // The damage sets name motors by number: they must be the robot's.
+        let robot = crate::sim::env::describe(&resolved.env).map_err(|e| format!("[env]: {e}"))?;
+        resolved
+            .damage
+            .check_motors(robot.motor_count())
+            .map_err(|e| format!("damage sets for {}: {e}", robot.source_name))?;
         Ok(resolved)
     }
 }

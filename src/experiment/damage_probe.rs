@@ -19,8 +19,8 @@ use serde::{Deserialize, Serialize};
 use super::trainer::{collect_episode, mix};
 use crate::model::evaluate::{delta_scale, holdout_error, rollout_error};
 use crate::model::fast::PlainNet;
-use crate::model::{DynamicsModel, ReplayBuffer, StateLayout};
-use crate::sim::{Damage, DamageSets, EnvConfig, NoisyTrot, QuadrupedEnv, StateSet, TrotGait};
+use crate::model::{DynamicsModel, ReplayBuffer};
+use crate::sim::{Damage, DamageSets, EnvConfig, Gait, NoisyGait, RobotEnv, StateSet};
 
 /// How much data to collect and how far to roll out.
 #[derive(Debug, Clone, PartialEq)]
@@ -104,7 +104,7 @@ pub fn collect_probe_data(
     state: StateSet,
     spec: &ProbeSpec,
 ) -> Result<Vec<ProbeCase>> {
-    let mut sim = QuadrupedEnv::new(env.clone())?;
+    let mut sim = RobotEnv::new(env.clone())?;
     let dt = sim.control_period();
     let steps = (spec.seconds / dt).round();
     ensure!(
@@ -113,23 +113,16 @@ pub fn collect_probe_data(
         spec.seconds
     );
     let steps = steps as u64;
-    let layout = StateLayout::quadruped_with(state);
+    let layout = sim.robot().state_layout(state);
     let mut out = Vec::with_capacity(cases.len());
     for (index, (split, damage)) in cases.iter().enumerate() {
-        sim.set_damage(damage.clone());
+        sim.set_damage(damage.clone())?;
         let mut data = ReplayBuffer::new(layout.state_dim, layout.action_dim, layout.context_dim);
         for episode in 0..spec.episodes {
             let id = (index * spec.episodes + episode) as u64;
             let seed = mix(spec.seed, id, 7);
-            let mut explorer = NoisyTrot::new(
-                TrotGait {
-                    control_period: dt,
-                    ..TrotGait::default()
-                },
-                spec.exploration_std,
-                0.8,
-                seed,
-            );
+            let mut explorer =
+                NoisyGait::new(Gait::for_env(&sim)?, spec.exploration_std, 0.8, seed);
             collect_episode(&mut sim, &mut explorer, steps, seed, &mut data, id)
                 .with_context(|| format!("collecting probe data under {damage}"))?;
         }

@@ -1,4 +1,4 @@
-//! A reference row the paper lacks: the open-loop trot (`TrotGait` defaults) on the same
+//! A reference row the paper lacks: the open-loop trot (`Gait` defaults) on the same
 //! evaluation cases and reset seeds as the methods, measured the same way. It is what doing
 //! nothing smart gives, so a method that does not beat it has learned nothing useful about
 //! walking. (The other reference, the oracle ensemble, trains, so it is a method:
@@ -16,7 +16,7 @@ use super::config::ResolvedConfig;
 use super::store::{self, MetricRow};
 use super::trainer::evaluation_seed;
 use crate::evaluate::run_episode;
-use crate::sim::{Damage, QuadrupedEnv, TrajectoryPoint, TrotGait};
+use crate::sim::{Damage, Gait, RobotEnv, TrajectoryPoint};
 
 /// The reference's folder under an experiment's output, beside the methods' folders.
 pub const TROT_DIR: &str = "trot";
@@ -30,18 +30,15 @@ pub fn trot_dir(out: &Path, seed: u64) -> PathBuf {
 pub fn trot_rows(
     config: &ResolvedConfig,
 ) -> Result<Vec<(MetricRow, Damage, Vec<TrajectoryPoint>)>> {
-    let mut env = QuadrupedEnv::new(config.env.clone())?;
+    let mut env = RobotEnv::new(config.env.clone())?;
     let dt = env.control_period();
     let seconds = config.run.eval_path_length as f64 * dt;
     let last_iteration = config.run.iterations.saturating_sub(1);
     let seed = config.run.seed;
     let mut rows = Vec::new();
     for (case, (split, damage)) in config.final_eval_cases().iter().enumerate() {
-        env.set_damage(damage.clone());
-        let mut trot = TrotGait {
-            control_period: dt,
-            ..TrotGait::default()
-        };
+        env.set_damage(damage.clone())?;
+        let mut trot = Gait::for_env(&env)?;
         let (walk, path) = run_episode(
             &mut env,
             &mut trot,

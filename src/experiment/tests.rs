@@ -421,7 +421,10 @@ fn a_fine_tune_starts_from_a_run_and_adds_teacher_episodes() {
 
 #[test]
 fn mirror_augmentation_adds_each_segment_s_mirror_image() {
-    use crate::sim::mirror::{mirror_motor_values, mirror_state};
+    let mirror = crate::sim::mirror::Mirror::for_robot(
+        &crate::robot::RobotDescription::quadruped().unwrap(),
+    )
+    .unwrap();
     let mut replay = crate::model::ReplayBuffer::new(26, 8, 8);
     let state = |k: f32| -> Vec<f32> { (0..26).map(|i| i as f32 * 0.1 + k).collect() };
     let mut damage = vec![1.0f32; 8];
@@ -438,7 +441,15 @@ fn mirror_augmentation_adds_each_segment_s_mirror_image() {
             )
             .unwrap();
     }
-    let out = trainer::with_mirror_images(&replay).unwrap();
+    let out = trainer::with_mirror_images(&replay, &mirror).unwrap();
+    // A mirror of another robot does not fit this replay.
+    let hexapod = crate::sim::env::describe(&crate::sim::EnvConfig {
+        asset: Some(std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("assets/hexapod.xml")),
+        ..crate::sim::EnvConfig::default()
+    })
+    .unwrap();
+    let other = crate::sim::mirror::Mirror::for_robot(&hexapod).unwrap();
+    assert!(trainer::with_mirror_images(&replay, &other).is_err());
     assert_eq!(out.len(), 6);
     let [original, image] = out.segments() else {
         panic!("one segment and its image: {:?}", out.segments().len());
@@ -446,19 +457,19 @@ fn mirror_augmentation_adds_each_segment_s_mirror_image() {
     assert_eq!(original, &replay.segments()[0]);
     assert_eq!(image.episode, 7 | (1 << 63));
     // Motor 1 (fl_knee) dead becomes motor 3 (fr_knee) dead.
-    assert_eq!(image.context, mirror_motor_values(&damage));
+    assert_eq!(image.context, mirror.motor_values(&damage));
     assert_eq!(image.context[3], 0.0);
-    assert_eq!(&image.states[26..52], mirror_state(&state(1.0)).as_slice());
+    assert_eq!(&image.states[26..52], mirror.state(&state(1.0)).as_slice());
     assert_eq!(
         &image.actions[..8],
-        mirror_motor_values(&original.actions[..8]).as_slice()
+        mirror.motor_values(&original.actions[..8]).as_slice()
     );
 }
 
 #[test]
 fn a_model_of_the_angular_velocity_state_trains_mirrors_and_plans() {
-    use crate::sim::observation::ANG_VEL;
     use crate::sim::StateSet;
+    let angular_velocity = crate::sim::StateRanges::for_motors(8).angular_velocity;
     let dir = tempfile::tempdir().unwrap();
     let mut config = smoke();
     config.model.state = StateSet::AngularVelocity;
@@ -477,11 +488,16 @@ fn a_model_of_the_angular_velocity_state_trains_mirrors_and_plans() {
     let spin: f32 = segment
         .states
         .chunks_exact(29)
-        .map(|s| s[ANG_VEL].iter().map(|v| v.abs()).sum::<f32>())
+        .map(|s| {
+            s[angular_velocity.clone()]
+                .iter()
+                .map(|v| v.abs())
+                .sum::<f32>()
+        })
         .sum();
     assert!(spin > 0.1, "the replay's angular velocities sum to {spin}");
     // The planner feeds it the 29 numbers of a simulator observation.
-    let mut env = crate::sim::QuadrupedEnv::new(crate::sim::EnvConfig::default()).unwrap();
+    let mut env = crate::sim::RobotEnv::new(crate::sim::EnvConfig::default()).unwrap();
     let observation = env.reset(3);
     let mut mpc = crate::plan::MpcPolicy::new(
         config.planner.clone(),
@@ -489,6 +505,7 @@ fn a_model_of_the_angular_velocity_state_trains_mirrors_and_plans() {
             crate::model::FastEnsemble::from_model(&model),
         )),
         &config.reward,
+        env.robot(),
         env.control_period(),
     )
     .unwrap();
@@ -733,4 +750,121 @@ fn the_damage_probe_finds_the_vector_informative_for_training_motors_and_inert_f
     // Measured: 1.35-1.81 for the varied entries, 0.026-0.028 for the constant ones.
     assert!(norms(true).iter().all(|&n| n > 1.0), "{inputs:#?}");
     assert!(norms(false).iter().all(|&n| n < 0.05), "{inputs:#?}");
+}
+
+/// A three-legged robot written here, not in assets/: a torso and three legs (two in front, one
+/// behind), a hip and a knee on each, and the sidecar's tripod-less gait (the front pair in
+/// antiphase, the hind leg with the left one).
+fn three_legged_robot(dir: &Path) -> PathBuf {
+    let legs = [("fl", 0.2, 0.16), ("fr", 0.2, -0.16), ("h", -0.22, 0.0)];
+    let mut bodies = String::new();
+    let (mut locks, mut motors) = (String::new(), String::new());
+    for (leg, x, y) in legs {
+        bodies += &format!(
+            r#"<body name="{leg}_thigh" pos="{x} {y} 0">
+          <joint name="{leg}_hip" range="-0.7 1.9"/>
+          <geom type="capsule" size="0.022" fromto="0 0 0 0 0 -0.2" mass="0.45"/>
+          <body name="{leg}_calf" pos="0 0 -0.2">
+            <joint name="{leg}_knee" range="-2.5 -0.15"/>
+            <geom type="capsule" size="0.016" fromto="0 0 0 0 0 -0.2" mass="0.2"/>
+            <geom type="sphere" size="0.022" pos="0 0 -0.2" mass="0.05"/>
+          </body>
+        </body>"#
+        );
+        for joint in ["hip", "knee"] {
+            locks += &format!(
+                r#"<joint name="lock_{leg}_{joint}" joint1="{leg}_{joint}" active="false"/>"#
+            );
+            motors += &format!(r#"<motor name="{leg}_{joint}" joint="{leg}_{joint}"/>"#);
+        }
+    }
+    let xml = format!(
+        r#"<mujoco model="tripod">
+  <compiler angle="radian" autolimits="true"/>
+  <option timestep="0.004" integrator="implicitfast"/>
+  <default>
+    <joint type="hinge" axis="0 1 0" damping="0.3" armature="0.01" frictionloss="0.4"/>
+    <geom friction="1.0 0.02 0.005" solref="0.01 1"/>
+    <motor ctrlrange="-1 1" ctrllimited="true" gear="8"/>
+    <equality solref="0.005 1"/>
+  </default>
+  <worldbody>
+    <geom name="floor" type="plane" size="20 20 0.1"/>
+    <body name="torso" pos="0 0 0.38">
+      <freejoint name="root"/>
+      <geom type="box" size="0.24 0.15 0.045" mass="3.0"/>
+      {bodies}
+    </body>
+  </worldbody>
+  <contact>
+    <exclude body1="torso" body2="fl_thigh"/><exclude body1="torso" body2="fr_thigh"/>
+    <exclude body1="torso" body2="h_thigh"/>
+  </contact>
+  <equality>{locks}</equality>
+  <actuator>{motors}</actuator>
+  <keyframe><key name="stand" qpos="0 0 0.37 1 0 0 0 0.6 -1.2 0.6 -1.2 0.6 -1.2"/></keyframe>
+</mujoco>"#
+    );
+    let asset = dir.join("tripod.xml");
+    std::fs::write(&asset, xml).unwrap();
+    std::fs::write(
+        dir.join("tripod.toml"),
+        r#"action_scale = 0.7
+gait = [
+    { hip = "fl_hip", knee = "fl_knee", phase = 0.0 },
+    { hip = "fr_hip", knee = "fr_knee", phase = 0.5 },
+    { hip = "h_hip", knee = "h_knee", phase = 0.0 },
+]
+"#,
+    )
+    .unwrap();
+    asset
+}
+
+/// Issue 18: a robot hobble has never seen, from its MJCF and sidecar alone, goes through one
+/// smoke iteration (collect, train, evaluate, the gait reference) with no code change, and the
+/// model takes its sizes from it (6 motors: a 22-number state, 6 actions, 6 damage numbers).
+#[test]
+fn a_three_legged_robot_runs_a_smoke_iteration_from_its_mjcf_alone() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut config = smoke();
+    config.env.asset = Some(three_legged_robot(dir.path()));
+    config.run.iterations = 1;
+    config.damage = crate::sim::DamageSets::from_toml(
+        "train = [\"none\", \"1\"]\ntest_single = [\"5\"]\ntest_pair = [\"0,3\"]\n",
+    )
+    .unwrap();
+    let out = dir.path().join("train");
+    let summary = train(&config, &out, false, &mut |_| ControlFlow::Continue(())).unwrap();
+    assert_eq!(summary.iterations, 1);
+    let model = crate::model::checkpoint::load(&out.join("model.safetensors")).unwrap();
+    let layout = &model.layout;
+    assert_eq!(
+        (layout.state_dim, layout.action_dim, layout.context_dim),
+        (22, 6, 6)
+    );
+    let rows = read_metrics(&out.join("metrics.csv")).unwrap();
+    assert_eq!(
+        rows.len(),
+        3,
+        "one train, one unseen single, one unseen pair case"
+    );
+    assert!(rows.iter().all(|r| r.episode_reward.is_finite()));
+    let pair = rows.iter().find(|r| r.split == "test_pair").unwrap();
+    assert_eq!(pair.damage, "0:dead,3:dead");
+    let references = reference::trot_rows(&config).unwrap();
+    assert_eq!(references.len(), 3);
+
+    // Damage sets that name a motor the robot lacks are refused before anything runs.
+    config.damage =
+        crate::sim::DamageSets::from_toml("train = [\"7\"]\ntest_single = []\ntest_pair = []\n")
+            .unwrap();
+    let error = train(&config, &dir.path().join("bad"), false, &mut |_| {
+        ControlFlow::Continue(())
+    })
+    .unwrap_err();
+    assert!(
+        format!("{error:#}").contains("unknown motor index 7"),
+        "{error:#}"
+    );
 }

@@ -23,12 +23,12 @@ use super::store::{self, MetricRow, Progress, RunFiles};
 use crate::atomic_file;
 use crate::evaluate::{physics_csv, run_episode, run_episode_keeping_physics, PhysicsEpisode};
 use crate::identify::IdentifyConfig;
-use crate::model::{ReplayBuffer, StateLayout};
+use crate::model::ReplayBuffer;
 use crate::plan::{DamageSource, MpcPolicy, SimulatorEpisode, SimulatorModel};
-use crate::sim::mirror::{mirror_motor_values, mirror_state};
+use crate::sim::mirror::Mirror;
 use crate::sim::{
-    rollout_observed, Damage, NoisyTrot, Observation, Policy, QuadrupedEnv, RandomPolicy, StateSet,
-    StepResult, TrotGait,
+    rollout_observed, Damage, Gait, NoisyGait, Observation, Policy, RandomPolicy, RobotEnv,
+    StateSet, StepResult,
 };
 
 /// Reported after each finished iteration.
@@ -74,7 +74,12 @@ pub fn train(
     config.validate().map_err(anyhow::Error::msg)?;
     let files = RunFiles::new(out)?;
     let resolved_toml = toml::to_string(config).context("serialising the resolved config")?;
-    let layout = StateLayout::quadruped_with(config.model.state);
+    let described = crate::sim::env::describe(&config.env)?;
+    config
+        .damage
+        .check_motors(described.motor_count())
+        .map_err(|e| anyhow::anyhow!("damage sets for {}: {e}", described.source_name))?;
+    let layout = described.state_layout(config.model.state);
     let mut learner = config.method.learner(
         config.model_config(),
         &config.grbal,
@@ -140,7 +145,8 @@ pub fn train(
         }
     }
 
-    let mut env = QuadrupedEnv::new(config.env.clone())?;
+    let mut env = RobotEnv::new(config.env.clone())?;
+    let description = env.robot().clone();
     let dt = env.control_period();
     let seed = config.run.seed;
     let collection_damages = config.method.collection_damages(&config.damage);
@@ -157,17 +163,14 @@ pub fn train(
                 1_000_000 + iteration * config.run.exploration_robots + robot - config.run.robots
             } as u64;
             let pick = mix(seed, episode, 1) as usize % collection_damages.len();
-            env.set_damage(collection_damages[pick].clone());
+            env.set_damage(collection_damages[pick].clone())?;
             let episode_seed = mix(seed, episode, 2);
             let have_model = iteration > 0 || config.run.initial_checkpoint.is_some();
             if !have_model || robot >= config.run.robots {
                 let mut explorer: Box<dyn Policy> = match config.run.exploration {
                     Exploration::Random => Box::new(RandomPolicy::new(episode_seed)),
-                    Exploration::NoisyTrot => Box::new(NoisyTrot::new(
-                        TrotGait {
-                            control_period: dt,
-                            ..TrotGait::default()
-                        },
+                    Exploration::NoisyTrot => Box::new(NoisyGait::new(
+                        Gait::for_robot(&description, dt)?,
                         config.run.exploration_std,
                         0.8,
                         episode_seed,
@@ -184,8 +187,13 @@ pub fn train(
             } else {
                 let mut planner = config.planner.clone();
                 planner.seed = mix(seed, episode, 3);
-                let mut mpc =
-                    MpcPolicy::adaptive(planner, learner.episode_model(), &config.reward, dt)?;
+                let mut mpc = MpcPolicy::adaptive(
+                    planner,
+                    learner.episode_model(),
+                    &config.reward,
+                    &description,
+                    dt,
+                )?;
                 collect_episode(
                     &mut env,
                     &mut mpc,
@@ -205,7 +213,7 @@ pub fn train(
             let Some(&damage) = damaged.get((episode as usize) % damaged.len().max(1)) else {
                 bail!("`run.teacher_robots` needs a damaged case in the training set");
             };
-            env.set_damage(damage.clone());
+            env.set_damage(damage.clone())?;
             let episode_seed = mix(seed, episode, 2);
             let simulator = Arc::new(SimulatorModel::new(
                 &config.env,
@@ -217,6 +225,7 @@ pub fn train(
                 planner,
                 Box::new(SimulatorEpisode::new(simulator.clone())),
                 &config.reward,
+                &description,
                 dt,
             )?;
             collect_teacher_episode(
@@ -232,7 +241,7 @@ pub fn train(
         // Retrain on everything.
         let mirrored;
         let fit_data = if config.run.mirror_augmentation || config.method.fits_mirror_images() {
-            mirrored = with_mirror_images(&replay)?;
+            mirrored = with_mirror_images(&replay, &Mirror::for_robot(&description)?)?;
             &mirrored
         } else {
             &replay
@@ -246,11 +255,16 @@ pub fn train(
         let mut trajectories = Vec::new();
         if config.evaluates(iteration) {
             for (case, (split, damage)) in config.eval_cases_at(iteration).iter().enumerate() {
-                env.set_damage(damage.clone());
+                env.set_damage(damage.clone())?;
                 let mut planner = config.planner.clone();
                 planner.seed = mix(seed, 1_000_000 + iteration as u64, case as u64);
-                let mut mpc =
-                    MpcPolicy::adaptive(planner, learner.episode_model(), &config.reward, dt)?;
+                let mut mpc = MpcPolicy::adaptive(
+                    planner,
+                    learner.episode_model(),
+                    &config.reward,
+                    &description,
+                    dt,
+                )?;
                 let source = config.method.evaluation_damage_source();
                 if source == DamageSource::Estimated {
                     let estimator = learner
@@ -367,7 +381,7 @@ pub fn train(
 
 /// One episode of `policy` from a seeded reset, recorded into `replay` as episode `episode`.
 pub(crate) fn collect_episode(
-    env: &mut QuadrupedEnv,
+    env: &mut RobotEnv,
     policy: &mut dyn Policy,
     steps: u64,
     seed: u64,
@@ -399,7 +413,7 @@ fn push_transition(
     result: &StepResult,
 ) -> Result<()> {
     let f32s = |v: &[f64]| v.iter().map(|&x| x as f32).collect::<Vec<f32>>();
-    let set = StateSet::of_dim(replay.state_dim)
+    let set = StateSet::of_dim(replay.state_dim, replay.action_dim)
         .with_context(|| format!("no model state has {} numbers", replay.state_dim))?;
     let model_state = |o: &Observation| {
         o.model_state(set)
@@ -418,7 +432,7 @@ fn push_transition(
 /// As [`collect_episode`], with MPC on the simulator: before each plan the simulator copies
 /// take the robot's physics state and condition.
 fn collect_teacher_episode(
-    env: &mut QuadrupedEnv,
+    env: &mut RobotEnv,
     mpc: &mut MpcPolicy,
     simulator: &SimulatorModel,
     steps: u64,
@@ -453,17 +467,27 @@ fn collect_teacher_episode(
 
 /// Every segment of `replay`, then its mirror image (`sim::mirror`) under the episode id with the
 /// top bit set.
-pub(crate) fn with_mirror_images(replay: &ReplayBuffer) -> Result<ReplayBuffer> {
+pub(crate) fn with_mirror_images(replay: &ReplayBuffer, mirror: &Mirror) -> Result<ReplayBuffer> {
     let (s, a) = (replay.state_dim, replay.action_dim);
+    if a != mirror.motor_count() {
+        bail!(
+            "the replay's actions have {a} numbers; the mirror is a {}-motor robot's",
+            mirror.motor_count()
+        );
+    }
     let mut out = replay.clone();
     for segment in replay.segments() {
-        let context = mirror_motor_values(&segment.context);
-        let states: Vec<Vec<f32>> = segment.states.chunks_exact(s).map(mirror_state).collect();
+        let context = mirror.motor_values(&segment.context);
+        let states: Vec<Vec<f32>> = segment
+            .states
+            .chunks_exact(s)
+            .map(|state| mirror.state(state))
+            .collect();
         for (t, action) in segment.actions.chunks_exact(a).enumerate() {
             out.push(
                 segment.episode | (1 << 63),
                 &states[t],
-                &mirror_motor_values(action),
+                &mirror.motor_values(action),
                 &states[t + 1],
                 &context,
             )?;

@@ -485,7 +485,7 @@ mod tests {
     /// assets/models/quadruped-pe-12k.safetensors) needed 9, 6 and 15 and missed 4.
     #[test]
     fn the_shipped_ensemble_names_training_damages_from_the_sim() {
-        use crate::sim::{Damage, EnvConfig, QuadrupedEnv, TrotGait};
+        use crate::sim::{Damage, EnvConfig, Gait, RobotEnv};
         let model = crate::model::checkpoint::load(std::path::Path::new(
             "assets/models/quadruped-pe.safetensors",
         ))
@@ -493,9 +493,9 @@ mod tests {
         let ensemble = FastEnsemble::from_model(&model);
         let mut named = Vec::new();
         for motor in 0..NUM_MOTORS {
-            let mut env = QuadrupedEnv::new(EnvConfig::default()).unwrap();
-            env.set_damage(Damage::dead(&[motor]).unwrap());
-            let gait = TrotGait::default();
+            let mut env = RobotEnv::new(EnvConfig::default()).unwrap();
+            env.set_damage(Damage::dead(&[motor]).unwrap()).unwrap();
+            let gait = Gait::for_env(&env).unwrap();
             let mut observation = env.reset(11);
             let mut estimator =
                 DamageEstimator::new(IdentifyConfig::default(), [1.0; NUM_MOTORS]).unwrap();

@@ -34,7 +34,7 @@ impl StateLayout {
     /// hobble's quadruped with the model state `set` (26 or 29 numbers).
     pub fn quadruped_with(set: crate::sim::StateSet) -> Self {
         Self {
-            state_dim: set.dim(),
+            state_dim: set.dim(crate::sim::NUM_MOTORS),
             action_dim: crate::sim::NUM_MOTORS,
             context_dim: crate::sim::NUM_MOTORS,
             dropped_inputs: vec![0, 1],

@@ -44,7 +44,7 @@ pub enum ActionPrior {
     /// Candidates are the joint targets themselves (PETS, the paper).
     #[default]
     None,
-    /// Candidates are residuals added to the open-loop trot (`sim::TrotGait` defaults) at each
+    /// Candidates are residuals added to the open-loop trot (`sim::Gait` defaults) at each
     /// planned step's phase; the executed action is their sum, clamped to [-1, 1].
     Trot,
     /// As `Trot`, with a per-joint scale and offset of the trot held over the horizon and searched

@@ -19,7 +19,7 @@ pub use adaptive::{EpisodeModel, GrbalEpisode, RebalEpisode, RecurrentParticles,
 pub use cem::{ActionPrior, CemPlanner, Plan, PlanError, PlannerConfig, Propagation};
 pub use mpc::{DamageSource, MpcPolicy};
 pub use particles::{EnsembleParticles, ParticleBatch, ParticleModel, ParticleStep};
-pub use reward::{Objective, QuadrupedReward, Reward, RewardSpec};
+pub use reward::{LeggedReward, Objective, Reward, RewardSpec};
 pub use simulator::{SimulatorEpisode, SimulatorModel};
 
 #[cfg(test)]

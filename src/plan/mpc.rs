@@ -7,10 +7,11 @@ use serde::{Deserialize, Serialize};
 use super::adaptive::{EpisodeModel, StaticModel};
 use super::cem::{CemPlanner, Plan, PlanError, PlannerConfig};
 use super::particles::ParticleModel;
-use super::reward::{QuadrupedReward, RewardSpec};
+use super::reward::{LeggedReward, RewardSpec};
 use crate::identify::{DamageEstimate, DamageEstimator, IdentifyConfig};
 use crate::model::FastEnsemble;
-use crate::sim::{Observation, Policy, StateSet, TrotGait, NUM_MOTORS};
+use crate::robot::RobotDescription;
+use crate::sim::{Gait, Observation, Policy, StateSet, NUM_MOTORS};
 
 /// Where the damage vector the model is conditioned on comes from.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, clap::ValueEnum)]
@@ -40,13 +41,15 @@ pub struct MpcPolicy {
     /// Which observation numbers the model sees, from its state length (the paper's 26 when the
     /// length is neither set's: the planner then refuses the state with the lengths).
     state_set: StateSet,
+    /// The robot's motor count: the action's and the damage vector's length.
+    motors: usize,
     /// The last acted-on state and the action returned for it, until the next observation
     /// completes the transition.
     pending: Option<(Vec<f32>, Vec<f32>)>,
-    reward: QuadrupedReward,
+    reward: LeggedReward,
     control_period: f64,
     /// The feed-forward gait the candidates are residuals around (`prior = "trot"`).
-    gait: Option<TrotGait>,
+    gait: Option<Gait>,
     /// The prior of the plan being made, [H, A] (reused buffer).
     prior: Vec<f32>,
     /// The damage vector the last plan was conditioned on: when it changes, the carried gait
@@ -63,13 +66,21 @@ pub struct MpcPolicy {
 }
 
 impl MpcPolicy {
+    /// A planner for `robot` (its gait is the `trot` prior) at the given control period.
     pub fn new(
         config: PlannerConfig,
         model: Arc<dyn ParticleModel + Send>,
         reward: &RewardSpec,
+        robot: &RobotDescription,
         control_period: f64,
     ) -> Result<Self, PlanError> {
-        Self::adaptive(config, Box::new(StaticModel(model)), reward, control_period)
+        Self::adaptive(
+            config,
+            Box::new(StaticModel(model)),
+            reward,
+            robot,
+            control_period,
+        )
     }
 
     /// With a model that adapts along the episode.
@@ -77,6 +88,7 @@ impl MpcPolicy {
         config: PlannerConfig,
         mut model: Box<dyn EpisodeModel>,
         reward: &RewardSpec,
+        robot: &RobotDescription,
         control_period: f64,
     ) -> Result<Self, PlanError> {
         let (action_dim, members, state_dim) = {
@@ -87,16 +99,29 @@ impl MpcPolicy {
                 particles.state_dim(),
             )
         };
-        let gait = config.prior.is_trot().then(|| TrotGait {
-            control_period,
-            ..TrotGait::default()
-        });
+        if action_dim != robot.motor_count() {
+            return Err(PlanError::Config(format!(
+                "the model acts on {action_dim} motors; {} has {}",
+                robot.source_name,
+                robot.motor_count()
+            )));
+        }
+        let gait = if config.prior.is_trot() {
+            Some(
+                Gait::for_robot(robot, control_period)
+                    .map_err(|e| PlanError::Config(e.to_string()))?,
+            )
+        } else {
+            None
+        };
+        let motors = robot.motor_count();
         let planner = CemPlanner::new(config, action_dim, members)?;
         let reward = reward.compile(control_period).map_err(PlanError::Config)?;
         Ok(Self {
             planner,
             model,
-            state_set: StateSet::of_dim(state_dim).unwrap_or_default(),
+            state_set: StateSet::of_dim(state_dim, motors).unwrap_or_default(),
+            motors,
             pending: None,
             reward,
             control_period,
@@ -119,6 +144,14 @@ impl MpcPolicy {
         estimator: Option<(Arc<FastEnsemble>, IdentifyConfig)>,
     ) -> Result<(), PlanError> {
         self.identification = match (source, estimator) {
+            // The estimator's candidate vectors are the quadruped's yet (issue 18).
+            (DamageSource::Estimated, Some(_)) if self.motors != NUM_MOTORS => {
+                return Err(PlanError::Config(format!(
+                    "`damage_source = \"estimated\"`: the damage estimator knows only the \
+                     quadruped's {NUM_MOTORS} motors, this robot has {}",
+                    self.motors
+                )))
+            }
             (DamageSource::Estimated, Some((model, config))) => Some(Identification {
                 estimator: DamageEstimator::new(config, [1.0; NUM_MOTORS])
                     .map_err(PlanError::Config)?,
@@ -152,7 +185,7 @@ impl MpcPolicy {
             .config()
             .validate(model.members())
             .map_err(PlanError::Config)?;
-        self.state_set = StateSet::of_dim(model.state_dim()).unwrap_or_default();
+        self.state_set = StateSet::of_dim(model.state_dim(), self.motors).unwrap_or_default();
         self.model = Box::new(StaticModel(model));
         Ok(())
     }
@@ -171,8 +204,8 @@ impl MpcPolicy {
             DamageSource::Estimated => self
                 .last_estimate
                 .as_ref()
-                .map_or(vec![1.0; NUM_MOTORS], |e| e.vector.to_vec()),
-            DamageSource::None => vec![1.0; NUM_MOTORS],
+                .map_or(vec![1.0; self.motors], |e| e.vector.to_vec()),
+            DamageSource::None => vec![1.0; self.motors],
         };
         self.prior.clear();
         if let Some(gait) = &self.gait {
@@ -222,18 +255,18 @@ impl MpcPolicy {
 }
 
 impl Policy for MpcPolicy {
-    fn act(&mut self, observation: &Observation, step: u64) -> [f64; NUM_MOTORS] {
+    fn act(&mut self, observation: &Observation, step: u64) -> Vec<f64> {
         self.observe(observation);
         let action = match self.plan(observation, step) {
             Ok(plan) => {
-                let action = std::array::from_fn(|i| plan.action[i] as f64);
+                let action = plan.action.iter().map(|&a| a as f64).collect();
                 self.last_plan = Some(plan);
                 action
             }
             Err(error) => {
                 self.failed_plans += 1;
                 tracing::warn!(%error, "planning failed; holding the stand pose for this step");
-                [0.0; NUM_MOTORS]
+                vec![0.0; self.motors]
             }
         };
         self.pending = self

@@ -3,7 +3,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::sim::observation::{JOINT_POS, QUAT};
+use crate::sim::observation::{LIN_VEL, QUAT};
 
 /// Scores predicted transitions. Implementations must be pure functions of their inputs.
 pub trait Reward: Sync {
@@ -145,7 +145,7 @@ impl RewardSpec {
     }
 
     /// The reward for hobble's quadruped state layout and a control period of `dt` seconds.
-    pub fn compile(&self, dt: f64) -> Result<QuadrupedReward, String> {
+    pub fn compile(&self, dt: f64) -> Result<LeggedReward, String> {
         self.validate()?;
         if !(dt.is_finite() && dt > 0.0) {
             return Err("the control period must be positive".into());
@@ -157,7 +157,7 @@ impl RewardSpec {
                 (unit(heading_deg), Some(speed as f32))
             }
         };
-        Ok(QuadrupedReward {
+        Ok(LeggedReward {
             direction: (direction.0 as f32, direction.1 as f32),
             target_speed: target,
             inverse_dt: (1.0 / dt) as f32,
@@ -179,9 +179,9 @@ fn unit(heading_deg: f64) -> (f64, f64) {
     (h.cos(), h.sin())
 }
 
-/// A compiled [`RewardSpec`] for the quadruped's 26-float state.
+/// A compiled [`RewardSpec`] for any legged robot's state (it reads only the torso's part).
 #[derive(Debug, Clone, PartialEq)]
-pub struct QuadrupedReward {
+pub struct LeggedReward {
     direction: (f32, f32),
     target_speed: Option<f32>,
     inverse_dt: f32,
@@ -209,15 +209,13 @@ fn forward_axis(q: &[f32]) -> (f32, f32) {
     (1.0 - 2.0 * (y * y + z * z), 2.0 * (x * y + w * z))
 }
 
-const _: () = assert!(JOINT_POS.start == 10 && QUAT.start == 3);
-
-impl Reward for QuadrupedReward {
+impl Reward for LeggedReward {
     fn accumulate(&self, states: &[f32], actions: &[f32], next_states: &[f32], out: &mut [f32]) {
         let action_dim = actions.len() / out.len().max(1);
-        // The paper's 26 numbers lead every model state (`sim::StateSet`); the reward reads only
-        // those, whatever follows them.
+        // The torso's position, orientation and velocity lead every robot's model state
+        // (`sim::observation`); the reward reads only those, so it serves any legged robot.
         let state_dim = states.len() / out.len().max(1);
-        debug_assert!(state_dim >= crate::sim::STATE_DIM);
+        debug_assert!(state_dim >= LIN_VEL.end);
         for (r, reward) in out.iter_mut().enumerate() {
             let s = &states[r * state_dim..(r + 1) * state_dim];
             let n = &next_states[r * state_dim..(r + 1) * state_dim];
@@ -265,7 +263,7 @@ mod tests {
     use super::*;
 
     fn state(x: f32, y: f32, z: f32, quat: [f32; 4]) -> Vec<f32> {
-        let mut s = vec![0.0; crate::sim::STATE_DIM];
+        let mut s = vec![0.0; 26];
         s[0] = x;
         s[1] = y;
         s[2] = z;

@@ -16,14 +16,17 @@ use rayon::prelude::*;
 use super::adaptive::EpisodeModel;
 use super::particles::{ParticleBatch, ParticleModel, ParticleStep};
 use crate::model::ModelError;
-use crate::sim::{EnvConfig, QuadrupedEnv, SimError, NUM_MOTORS, STATE_DIM};
+use crate::sim::{EnvConfig, RobotEnv, SimError, StateSet};
 
 /// Copies of the robot the candidates are rolled out on, one per worker thread.
 pub struct SimulatorModel {
-    copies: Vec<Mutex<QuadrupedEnv>>,
+    copies: Vec<Mutex<RobotEnv>>,
     /// The real robot's physics state at the last [`Self::observe_robot`], qpos then qvel.
     robot_state: Mutex<Vec<f32>>,
     physics_dim: usize,
+    /// The robot's motor count (the action's length) and state length.
+    motors: usize,
+    state_dim: usize,
     /// Start the particles with the torso's angular velocity at zero: from what the paper's
     /// 26-value state holds, which leaves it out.
     hide_angular_velocity: bool,
@@ -33,14 +36,17 @@ impl SimulatorModel {
     /// `workers` copies of the robot `config` describes (at least one).
     pub fn new(config: &EnvConfig, workers: usize) -> Result<Self, SimError> {
         let copies = (0..workers.max(1))
-            .map(|_| QuadrupedEnv::new(config.clone()).map(Mutex::new))
+            .map(|_| RobotEnv::new(config.clone()).map(Mutex::new))
             .collect::<Result<Vec<_>, _>>()?;
         let (qpos, qvel) = copies[0].lock().unwrap().physics_state();
         let physics_dim = qpos.len() + qvel.len();
+        let motors = copies[0].lock().unwrap().motor_count();
         Ok(Self {
             copies,
             robot_state: Mutex::new(vec![0.0; physics_dim]),
             physics_dim,
+            motors,
+            state_dim: StateSet::Paper.dim(motors),
             hide_angular_velocity: false,
         })
     }
@@ -54,7 +60,7 @@ impl SimulatorModel {
 
     /// Reads the real robot before a plan: its physics state (the particles' start) and its
     /// condition (every copy's damage and lock angles).
-    pub fn observe_robot(&self, robot: &QuadrupedEnv) {
+    pub fn observe_robot(&self, robot: &RobotEnv) {
         for copy in &self.copies {
             copy.lock()
                 .unwrap_or_else(PoisonError::into_inner)
@@ -83,11 +89,11 @@ impl SimulatorModel {
 
 impl ParticleModel for SimulatorModel {
     fn state_dim(&self) -> usize {
-        STATE_DIM
+        self.state_dim
     }
 
     fn action_dim(&self) -> usize {
-        NUM_MOTORS
+        self.motors
     }
 
     /// One "member": the physics has no epistemic spread.
@@ -109,7 +115,7 @@ impl ParticleModel for SimulatorModel {
         batch: &ParticleBatch<'_>,
         out: &mut ParticleStep<'_>,
     ) -> Result<(), ModelError> {
-        let (s, l, a) = (STATE_DIM, self.physics_dim, NUM_MOTORS);
+        let (s, l, a) = (self.state_dim, self.physics_dim, self.motors);
         let rows = batch.actions.len() / a;
         for (what, got, expected) in [
             ("state batch", batch.states.len(), rows * s),
@@ -130,7 +136,7 @@ impl ParticleModel for SimulatorModel {
             }
         }
         let per_copy = rows.div_ceil(self.copies.len()).max(1);
-        let nq = l - (NUM_MOTORS + 6);
+        let nq = l - (self.motors + 6);
         out.next
             .par_chunks_mut(per_copy * s)
             .zip(out.next_latent.par_chunks_mut(per_copy * l))
@@ -220,19 +226,22 @@ impl EpisodeModel for SimulatorEpisode {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::sim::{Damage, MotorFault};
+    use crate::sim::{Damage, MotorFault, NUM_MOTORS};
+
+    /// The quadruped's state length.
+    const STATE_DIM: usize = 26;
 
     /// A rollout on the model from the robot's state is the robot's own future, step for step,
     /// also with a dead and a locked motor.
     #[test]
     fn a_rollout_on_the_simulator_model_is_the_robots_future() {
         let config = EnvConfig::default();
-        let mut robot = QuadrupedEnv::new(config.clone()).unwrap();
+        let mut robot = RobotEnv::new(config.clone()).unwrap();
         robot.reset(3);
         let mut damage = Damage::none();
         damage.set(2, Some(MotorFault::Dead)).unwrap();
         damage.set(5, Some(MotorFault::Locked)).unwrap();
-        robot.set_damage(damage);
+        robot.set_damage(damage).unwrap();
         for _ in 0..5 {
             robot.step(&[0.3; NUM_MOTORS]).unwrap();
         }
@@ -305,7 +314,7 @@ mod tests {
         assert_eq!(&hidden[15 + 6..], &full[15 + 6..]);
     }
 
-    fn model_state_of(robot: &QuadrupedEnv) -> Vec<f32> {
+    fn model_state_of(robot: &RobotEnv) -> Vec<f32> {
         let (qpos, qvel) = robot.physics_state();
         qpos.iter().chain(&qvel).map(|&v| v as f32).collect()
     }

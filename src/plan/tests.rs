@@ -193,10 +193,17 @@ fn changing_the_reward_spec_between_plans_reverses_the_motion() {
         dt: 0.04,
         nan_above: None,
     });
-    let mut mpc = MpcPolicy::new(small(8, 10, 3), model, &RewardSpec::heading(0.0), 0.04).unwrap();
+    let mut mpc = MpcPolicy::new(
+        small(8, 10, 3),
+        model,
+        &RewardSpec::heading(0.0),
+        &crate::robot::RobotDescription::quadruped().unwrap(),
+        0.04,
+    )
+    .unwrap();
     let mut observation = Observation {
-        state: [0.0; 26],
-        damage: [1.0; 8],
+        state: vec![0.0; 26],
+        damage: vec![1.0; 8],
         angular_velocity: None,
     };
     observation.state[2] = 0.35;
@@ -305,15 +312,15 @@ fn bad_configs_and_states_are_clear_errors() {
 #[test]
 fn learned_model_plus_cem_walks_the_real_quadruped_forward() {
     use crate::model::{fit, DynamicsModel, FastEnsemble, ModelConfig, ReplayBuffer, StateLayout};
-    use crate::sim::{rollout, rollout_observed, EnvConfig, Policy, QuadrupedEnv, RandomPolicy};
+    use crate::sim::{rollout, rollout_observed, EnvConfig, Policy, RandomPolicy, RobotEnv};
 
     let layout = StateLayout::quadruped();
-    let mut env = QuadrupedEnv::new(EnvConfig::default()).unwrap();
+    let mut env = RobotEnv::new(EnvConfig::default()).unwrap();
     let dt = env.control_period();
     let mut replay = ReplayBuffer::new(layout.state_dim, layout.action_dim, layout.context_dim);
     let mut episode = 0u64;
     let mut record =
-        |env: &mut QuadrupedEnv, policy: &mut dyn Policy, steps: u64, replay: &mut ReplayBuffer| {
+        |env: &mut RobotEnv, policy: &mut dyn Policy, steps: u64, replay: &mut ReplayBuffer| {
             let f = |v: &[f64]| v.iter().map(|&x| x as f32).collect::<Vec<f32>>();
             let trajectory =
                 rollout_observed(env, policy, steps, episode, &mut |obs, action, result| {
@@ -359,8 +366,14 @@ fn learned_model_plus_cem_walks_the_real_quadruped_forward() {
         fit(&mut model, &replay).unwrap();
         let particles: Arc<dyn ParticleModel + Send> =
             Arc::new(EnsembleParticles::new(FastEnsemble::from_model(&model)));
-        let mut mpc =
-            MpcPolicy::new(planner.clone(), particles, &RewardSpec::default(), dt).unwrap();
+        let mut mpc = MpcPolicy::new(
+            planner.clone(),
+            particles,
+            &RewardSpec::default(),
+            env.robot(),
+            dt,
+        )
+        .unwrap();
         walked = record(&mut env, &mut mpc, 100, &mut replay);
         eprintln!(
             "round {round}: MPC walked {walked:.2} m in 100 steps ({} transitions)",
@@ -562,12 +575,13 @@ fn the_policy_tells_an_episode_model_every_transition_and_the_start_of_each_epis
             seen: seen.clone(),
         }),
         &RewardSpec::default(),
+        &crate::robot::RobotDescription::quadruped().unwrap(),
         0.04,
     )
     .unwrap();
     let mut observation = Observation {
-        state: [0.0; 26],
-        damage: [1.0; 8],
+        state: vec![0.0; 26],
+        damage: vec![1.0; 8],
         angular_velocity: None,
     };
     observation.state[3] = 1.0;
@@ -786,7 +800,7 @@ fn a_prior_centres_the_search_and_the_plan_returns_prior_plus_residual() {
 
 #[test]
 fn the_walking_preset_plans_around_the_trot() {
-    use crate::sim::{Observation, Policy, TrotGait};
+    use crate::sim::{Gait, Observation, Policy};
     // A model in which actions do nothing: every candidate scores the same, so the executed
     // action is the trot's own (up to the residual mean's noise).
     struct Inert;
@@ -821,18 +835,20 @@ fn the_walking_preset_plans_around_the_trot() {
         ..walking
     };
     let mut observation = Observation {
-        state: [0.0; 26],
-        damage: [1.0; 8],
+        state: vec![0.0; 26],
+        damage: vec![1.0; 8],
         angular_velocity: None,
     };
     observation.state[2] = 0.3;
     observation.state[3] = 1.0;
-    let gait = TrotGait::default();
+    let gait =
+        Gait::for_robot(&crate::robot::RobotDescription::quadruped().unwrap(), 0.04).unwrap();
     for step in [0, 3, 10] {
         let mut mpc = MpcPolicy::new(
             config.clone(),
             Arc::new(Inert),
             &RewardSpec::walking(Objective::ForwardVelocity),
+            &crate::robot::RobotDescription::quadruped().unwrap(),
             0.04,
         )
         .unwrap();
@@ -840,7 +856,7 @@ fn the_walking_preset_plans_around_the_trot() {
         let trot = gait.action_at(step);
         let gap = action
             .iter()
-            .zip(trot)
+            .zip(&trot)
             .map(|(a, t)| (a - t).abs())
             .fold(0.0, f64::max);
         assert!(gap < 0.12, "step {step}: {action:?} vs the trot {trot:?}");
@@ -1114,12 +1130,13 @@ fn a_model_of_the_extended_state_plans_from_the_observed_angular_velocity() {
         small(4, 4, 5),
         Arc::new(SpinSteeredWalker),
         &RewardSpec::default(),
+        &crate::robot::RobotDescription::quadruped().unwrap(),
         0.04,
     )
     .unwrap();
     let mut observation = Observation {
-        state: [0.0; 26],
-        damage: [1.0; 8],
+        state: vec![0.0; 26],
+        damage: vec![1.0; 8],
         angular_velocity: None,
     };
     observation.state[3] = 1.0;

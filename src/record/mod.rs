@@ -213,11 +213,11 @@ mod tests {
     use super::*;
     use crate::bus::codec::{state_message, StateMeta};
     use crate::bus::Stamper;
-    use crate::sim::{EnvConfig, QuadrupedEnv};
+    use crate::sim::{EnvConfig, RobotEnv};
     use prost::Message;
 
     fn states(n: u64) -> Vec<Vec<u8>> {
-        let mut env = QuadrupedEnv::new(EnvConfig::default()).unwrap();
+        let mut env = RobotEnv::new(EnvConfig::default()).unwrap();
         let observation = env.reset(1);
         let mut stamper = Stamper::new("sim-r0");
         (0..n)

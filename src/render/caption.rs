@@ -17,7 +17,7 @@ fn motor_colour(health: f64) -> RGBColor {
 }
 
 /// The broken motors in words: `healthy`, or `dead/locked: fl_hip; weak: hr_knee 0.50`.
-pub fn damage_words(health: &[f64; NUM_MOTORS]) -> String {
+pub fn damage_words(health: &[f64]) -> String {
     let zero: Vec<&str> = (0..NUM_MOTORS)
         .filter(|&m| health[m] <= 0.0)
         .map(|m| MOTOR_NAMES[m])
@@ -108,7 +108,7 @@ mod tests {
 
     #[test]
     fn the_words_name_broken_and_weak_motors() {
-        let mut health = [1.0; NUM_MOTORS];
+        let mut health = vec![1.0; NUM_MOTORS];
         assert_eq!(damage_words(&health), "healthy");
         health[0] = 0.0;
         health[7] = 0.5;

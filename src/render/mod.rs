@@ -18,8 +18,6 @@ pub mod video;
 #[cfg(feature = "viewer")]
 pub mod viewer;
 
-use crate::sim::NUM_MOTORS;
-
 pub use scene::{CameraView, LinkColour, RenderError, RobotLinks, SceneRenderer};
 pub use video::{open_video, FrameSink, VideoError};
 
@@ -59,7 +57,7 @@ pub struct RobotPose {
     /// MuJoCo's qpos (free joint first).
     pub qpos: Vec<f64>,
     /// Per motor: 1 healthy, 0 dead or locked, k weak(k).
-    pub health: [f64; NUM_MOTORS],
+    pub health: Vec<f64>,
     /// Torso velocity, world frame, m/s.
     pub velocity: [f64; 3],
 }

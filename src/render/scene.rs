@@ -83,17 +83,15 @@ impl RobotLinks {
         let mut qpos = self.qpos0.clone();
         qpos[..7].copy_from_slice(&state[..7]);
         for motor in 0..NUM_MOTORS {
-            qpos[self.motor_qpos[motor]] = state[crate::sim::observation::JOINT_POS][motor];
+            qpos[self.motor_qpos[motor]] =
+                state[crate::sim::StateRanges::for_motors(NUM_MOTORS).joint_angles][motor];
         }
         qpos
     }
 
     /// Every link geom with its colour at `health`: its own, blended toward red as the motor
     /// weakens (red at health 0, dead or locked).
-    pub fn link_colours<'a>(
-        &'a self,
-        health: &'a [f64; NUM_MOTORS],
-    ) -> impl Iterator<Item = LinkColour> + 'a {
+    pub fn link_colours<'a>(&'a self, health: &'a [f64]) -> impl Iterator<Item = LinkColour> + 'a {
         self.motor_geoms
             .iter()
             .zip(health)

@@ -70,9 +70,12 @@ pub fn physics_clips(path: &Path, filter: &EpisodeFilter) -> Result<Vec<Clip>> {
                 .parse::<u64>()
                 .with_context(|| format!("{} row {}: bad seed", path.display(), line + 2))?,
         );
+        // The renderer draws the quadruped (its motors are the damage's).
         let damage: Damage = key
             .1
             .parse()
+            .map_err(anyhow::Error::from)
+            .and_then(|d: Damage| d.check_motors(NUM_MOTORS).map(|()| d).map_err(Into::into))
             .with_context(|| format!("{} row {}: damage `{}`", path.display(), line + 2, key.1))?;
         let wanted = filter.controller.as_ref().is_none_or(|c| *c == key.0)
             && filter.damage.as_ref().is_none_or(|d| *d == damage)
@@ -81,13 +84,13 @@ pub fn physics_clips(path: &Path, filter: &EpisodeFilter) -> Result<Vec<Clip>> {
             continue;
         }
         let health = if health_at.len() == NUM_MOTORS {
-            let mut health = [1.0; NUM_MOTORS];
+            let mut health = vec![1.0; NUM_MOTORS];
             for (m, &i) in health_at.iter().enumerate() {
                 health[m] = number(i)?;
             }
             health
         } else {
-            damage.health_vector()
+            damage.health_vector(NUM_MOTORS)
         };
         let mut velocity = [0.0; 3];
         for (k, &i) in velocity_at.iter().enumerate() {

@@ -1,14 +1,11 @@
 use super::*;
-use crate::sim::{EnvConfig, Policy, QuadrupedEnv, TrotGait};
+use crate::sim::{EnvConfig, Gait, Policy, RobotEnv, NUM_MOTORS};
 
 /// `seconds` of the trot from a reset, one pose per control step (both ends).
-fn trot_poses(seconds: f64, health: [f64; NUM_MOTORS]) -> Vec<RobotPose> {
-    let mut env = QuadrupedEnv::new(EnvConfig::default()).unwrap();
+fn trot_poses(seconds: f64, health: Vec<f64>) -> Vec<RobotPose> {
+    let mut env = RobotEnv::new(EnvConfig::default()).unwrap();
     let mut observation = env.reset(3);
-    let mut gait = TrotGait {
-        control_period: env.control_period(),
-        ..TrotGait::default()
-    };
+    let mut gait = Gait::for_env(&env).unwrap();
     let steps = (seconds / env.control_period()).round() as u64;
     let mut poses = Vec::new();
     for step in 0..=steps {
@@ -16,7 +13,7 @@ fn trot_poses(seconds: f64, health: [f64; NUM_MOTORS]) -> Vec<RobotPose> {
         poses.push(RobotPose {
             t: step as f64 * env.control_period(),
             qpos,
-            health,
+            health: health.clone(),
             velocity: [qvel[0], qvel[1], qvel[2]],
         });
         observation = env.step(&gait.act(&observation, step)).unwrap().observation;
@@ -52,7 +49,7 @@ fn two_seconds_render_to_a_gif_of_every_control_step_with_the_robot_in_view() {
     let mut scene = SceneRenderer::new(None, width, height, CameraView::default()).unwrap();
     let clip = Clip {
         title: "gait".into(),
-        poses: trot_poses(2.0, [1.0; NUM_MOTORS]),
+        poses: trot_poses(2.0, vec![1.0; NUM_MOTORS]),
     };
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("walk.gif");
@@ -99,7 +96,7 @@ fn two_seconds_render_to_a_gif_of_every_control_step_with_the_robot_in_view() {
 #[test]
 fn a_broken_motor_s_link_turns_red() {
     let mut scene = SceneRenderer::new(None, 320, 240, CameraView::default()).unwrap();
-    let healthy = trot_poses(0.4, [1.0; NUM_MOTORS]).pop().unwrap();
+    let healthy = trot_poses(0.4, vec![1.0; NUM_MOTORS]).pop().unwrap();
     let mut broken = healthy.clone();
     broken.health[2] = 0.0; // fr_hip: its thigh
     let (a, b) = (
@@ -120,7 +117,7 @@ fn frames_span_the_longest_clip_and_hold_the_last_pose() {
     let pose = |t: f64| RobotPose {
         t,
         qpos: vec![t; 15],
-        health: [1.0; NUM_MOTORS],
+        health: vec![1.0; NUM_MOTORS],
         velocity: [0.0; 3],
     };
     let short = Clip {
@@ -153,18 +150,15 @@ fn a_recording_s_states_become_poses_with_their_damage_and_sim_time() {
     use prost::Message;
 
     let scene = SceneRenderer::new(None, 64, 48, CameraView::default()).unwrap();
-    let mut env = QuadrupedEnv::new(EnvConfig::default()).unwrap();
+    let mut env = RobotEnv::new(EnvConfig::default()).unwrap();
     let mut observation = env.reset(5);
-    let mut gait = TrotGait {
-        control_period: env.control_period(),
-        ..TrotGait::default()
-    };
+    let mut gait = Gait::for_env(&env).unwrap();
     let mut recorder = McapRecorder::new(std::io::Cursor::new(Vec::new())).unwrap();
     let mut stamper = Stamper::new("sim-r0");
     let mut expected_qpos = Vec::new();
     for step in 0..20u64 {
         if step == 10 {
-            env.set_damage("2:dead".parse().unwrap());
+            env.set_damage("2:dead".parse().unwrap()).unwrap();
             observation = env.observe();
         }
         expected_qpos.push(env.physics_state().0);
@@ -284,7 +278,7 @@ fn one_second_renders_to_mp4_and_webm_through_ffmpeg_with_every_frame() {
     let mut scene = SceneRenderer::new(None, width, height, CameraView::default()).unwrap();
     let clip = Clip {
         title: "gait".into(),
-        poses: trot_poses(1.0, [1.0; NUM_MOTORS]),
+        poses: trot_poses(1.0, vec![1.0; NUM_MOTORS]),
     };
     let timing = Timing {
         fps: 25.0,

@@ -2,12 +2,12 @@
 //! torque actuator per hinge joint, in actuator order), and the sizes that follow from them, the
 //! state layout and the damage vector's length. What an MJCF cannot say (which keyframe is the
 //! stand pose, how far an action moves a joint target) comes from a small TOML beside it
-//! ([`RobotSidecar`], e.g. `assets/quadruped.toml`).
+//! ([`RobotSidecar`], e.g. `assets/quadruped.toml`), as do the open-loop gait's legs and the
+//! left-right mirror.
 //!
-//! This is the first step of issue 18 ("any legged robot from its MJCF"): the environment checks
-//! its asset through this description, and the model's [`StateLayout`] can be derived from it.
-//! The rest of hobble (damage vectors, the planner's reward, the wire format) still uses the
-//! quadruped's constants (`sim::NUM_MOTORS`, `sim::STATE_DIM`); the tests below pin that the
+//! Issue 18 ("any legged robot from its MJCF"): the environment, the planner, the experiment
+//! runner and `hobble evaluate` take their sizes from this description. The bus and the services
+//! still use the quadruped's constants (`sim::NUM_MOTORS`); the tests below pin that the
 //! quadruped's description agrees with them.
 //!
 //! No file or bus I/O beyond reading the sidecar lives here; [`RobotDescription::from_model`] takes
@@ -17,7 +17,7 @@ mod sidecar;
 
 use mujoco_rs::prelude::*;
 
-pub use sidecar::{PerMotor, RobotSidecar, EMBEDDED_QUADRUPED_SIDECAR};
+pub use sidecar::{PerMotor, RobotSidecar, SidecarLeg, EMBEDDED_QUADRUPED_SIDECAR};
 
 use crate::model::StateLayout;
 use crate::sim::env::load_model;
@@ -142,6 +142,22 @@ pub struct RobotDescription {
     pub motors: Vec<Motor>,
     /// Index of the stand keyframe among the MJCF's keyframes.
     pub stand_keyframe: usize,
+    /// The open-loop gait's legs (from the sidecar); empty when the robot has none.
+    pub gait: Vec<GaitLeg>,
+    /// Which motor each motor becomes in the left-right mirror image (from the sidecar); `None`
+    /// when the robot has no mirror symmetry.
+    pub mirror: Option<Vec<usize>>,
+}
+
+/// One leg of the open-loop gait (`sim::Gait`): two motors and when in the stride they swing.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct GaitLeg {
+    /// Index of the motor that swings the leg fore and aft.
+    pub hip: usize,
+    /// Index of the motor that shortens the leg.
+    pub knee: usize,
+    /// Phase in cycles, in [0, 1).
+    pub phase: f64,
 }
 
 /// Where the parts of a robot's state vector lie (the paper's state: torso position,
@@ -337,6 +353,8 @@ impl RobotDescription {
 
         let names: Vec<&str> = motors.iter().map(|m| m.name.as_str()).collect();
         let scales = sidecar.action_scale_for(&names)?;
+        let gait = sidecar.gait_for(&names)?;
+        let mirror = sidecar.mirror_for(&names)?;
         for (motor, scale) in motors.iter_mut().zip(scales) {
             motor.action_scale = scale;
         }
@@ -346,6 +364,8 @@ impl RobotDescription {
             torso: body_name(torso_body),
             motors,
             stand_keyframe,
+            gait,
+            mirror,
         })
     }
 

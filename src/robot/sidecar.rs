@@ -24,6 +24,27 @@ pub struct RobotSidecar {
     /// Joint-target change for an action of +-1, rad: one number for every motor, or a table by
     /// motor name.
     pub action_scale: PerMotor,
+    /// The open-loop gait's legs (`sim::Gait`), each a hip and a knee motor by name and a phase
+    /// in cycles; empty: the robot has no gait.
+    #[serde(default)]
+    pub gait: Vec<SidecarLeg>,
+    /// The left-right mirror (`sim::mirror`): pairs of motors that trade places in the mirror
+    /// image; a motor in no pair stays itself. Absent: the robot has no mirror image.
+    #[serde(default)]
+    pub mirror: Option<Vec<[String; 2]>>,
+}
+
+/// One leg of the gait, as the sidecar names it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SidecarLeg {
+    /// The motor that swings the leg fore and aft.
+    pub hip: String,
+    /// The motor that shortens the leg.
+    pub knee: String,
+    /// When in the stride the leg swings, in cycles (0 <= phase < 1); legs with the same phase
+    /// swing together.
+    pub phase: f64,
 }
 
 fn default_stand_keyframe() -> String {
@@ -110,5 +131,82 @@ impl RobotSidecar {
             });
         }
         Ok(scales)
+    }
+
+    /// The mirror map as motor indices (which motor each motor becomes), when the sidecar has one:
+    /// every name a motor, no motor in two pairs.
+    pub(super) fn mirror_for(&self, motors: &[&str]) -> Result<Option<Vec<usize>>, RobotError> {
+        let Some(pairs) = &self.mirror else {
+            return Ok(None);
+        };
+        let mut map: Vec<usize> = (0..motors.len()).collect();
+        let mut paired = std::collections::BTreeSet::new();
+        for [left, right] in pairs {
+            let mut index = |name: &String| {
+                let index = motors.iter().position(|m| m == name).ok_or_else(|| {
+                    RobotError::UnknownMotor {
+                        sidecar: self.source_name.clone(),
+                        table: "mirror".into(),
+                        name: name.clone(),
+                        motors: motors.join(", "),
+                    }
+                })?;
+                if !paired.insert(index) {
+                    return Err(RobotError::Sidecar {
+                        sidecar: self.source_name.clone(),
+                        message: format!("mirror: motor `{name}` is in more than one pair"),
+                    });
+                }
+                Ok(index)
+            };
+            let (l, r) = (index(left)?, index(right)?);
+            map[l] = r;
+            map[r] = l;
+        }
+        Ok(Some(map))
+    }
+
+    /// The gait's legs as motor indices into `motors`. Every name must be a motor, no motor may
+    /// serve two legs (or be a leg's hip and knee), and every phase must lie in [0, 1).
+    pub(super) fn gait_for(&self, motors: &[&str]) -> Result<Vec<super::GaitLeg>, RobotError> {
+        let mut used = std::collections::BTreeSet::new();
+        let mut legs = Vec::with_capacity(self.gait.len());
+        for leg in &self.gait {
+            let index = |name: &str| {
+                let index = motors.iter().position(|m| *m == name).ok_or_else(|| {
+                    RobotError::UnknownMotor {
+                        sidecar: self.source_name.clone(),
+                        table: "gait".into(),
+                        name: name.to_string(),
+                        motors: motors.join(", "),
+                    }
+                })?;
+                Ok::<_, RobotError>(index)
+            };
+            let (hip, knee) = (index(&leg.hip)?, index(&leg.knee)?);
+            for (motor, name) in [(hip, &leg.hip), (knee, &leg.knee)] {
+                if !used.insert(motor) {
+                    return Err(RobotError::Sidecar {
+                        sidecar: self.source_name.clone(),
+                        message: format!("gait: motor `{name}` serves more than one leg"),
+                    });
+                }
+            }
+            if !(0.0..1.0).contains(&leg.phase) {
+                return Err(RobotError::Sidecar {
+                    sidecar: self.source_name.clone(),
+                    message: format!(
+                        "gait: the leg of `{}` has phase {}; a phase is in cycles, 0 <= phase < 1",
+                        leg.hip, leg.phase
+                    ),
+                });
+            }
+            legs.push(super::GaitLeg {
+                hip,
+                knee,
+                phase: leg.phase,
+            });
+        }
+        Ok(legs)
     }
 }

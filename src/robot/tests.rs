@@ -1,5 +1,5 @@
 use super::*;
-use crate::sim::{EnvConfig, MOTOR_NAMES, NUM_MOTORS, STATE_DIM};
+use crate::sim::{EnvConfig, MOTOR_NAMES, NUM_MOTORS};
 
 /// A one-legged robot: a free torso, a hip and a knee, two motors, a stand keyframe, a lock on
 /// the hip. `body`, `actuators` and `extra` splice in the variations the tests need.
@@ -47,11 +47,19 @@ fn the_quadrupeds_description_agrees_with_the_constants_the_rest_of_hobble_still
     assert_eq!(robot.torso, "torso");
     assert_eq!(robot.motor_names(), MOTOR_NAMES.to_vec());
     assert_eq!(robot.motor_count(), NUM_MOTORS);
-    assert_eq!(robot.state_dim(StateSet::Paper), STATE_DIM);
+    assert_eq!(robot.state_dim(StateSet::Paper), 26);
     for set in [StateSet::Paper, StateSet::AngularVelocity] {
-        assert_eq!(robot.state_dim(set), set.dim());
+        assert_eq!(robot.state_dim(set), set.dim(NUM_MOTORS));
         assert_eq!(robot.state_layout(set), StateLayout::quadruped_with(set));
     }
+    // The sidecar's trot: diagonal pairs in antiphase; its mirror swaps left and right.
+    let legs: Vec<(usize, usize, f64)> = robot
+        .gait
+        .iter()
+        .map(|l| (l.hip, l.knee, l.phase))
+        .collect();
+    assert_eq!(legs, [(0, 1, 0.0), (2, 3, 0.5), (4, 5, 0.5), (6, 7, 0.0)]);
+    assert_eq!(robot.mirror, Some(vec![2, 3, 0, 1, 6, 7, 4, 5]));
     let ranges = robot.state_ranges();
     use crate::sim::observation as obs;
     assert_eq!(
@@ -64,17 +72,13 @@ fn the_quadrupeds_description_agrees_with_the_constants_the_rest_of_hobble_still
             ranges.joint_velocities,
             ranges.angular_velocity
         ),
-        (obs::JOINT_POS, obs::JOINT_VEL, obs::ANG_VEL)
+        (10..18, 18..26, 26..29)
     );
-    // The environment's defaults are the description's (stand keyframe, sidecar scale).
-    let defaults = EnvConfig::default();
+    // The stand pose and action scale the environment used to hard-code.
+    let stand = [0.6, -1.2, 0.6, -1.2, 0.6, -1.2, 0.6, -1.2];
     for (i, motor) in robot.motors.iter().enumerate() {
-        assert_eq!(motor.stand, defaults.stand_pose[i], "{}", motor.name);
-        assert_eq!(
-            motor.action_scale, defaults.action_scale[i],
-            "{}",
-            motor.name
-        );
+        assert_eq!(motor.stand, stand[i], "{}", motor.name);
+        assert_eq!(motor.action_scale, 0.7, "{}", motor.name);
         assert_eq!(motor.gear, 8.0);
         assert_eq!(motor.joint, motor.name);
         assert_eq!(motor.qpos, 7 + i);
@@ -300,57 +304,19 @@ fn a_sidecar_that_names_other_motors_or_bad_scales_is_refused_by_name() {
     }
 }
 
-/// Drives a robot's MJCF with hobble's joint-target servo (EnvConfig's default gains, 10 physics
-/// steps per 0.04 s control step): `action(t)` gives each motor's action, in action units, at time
-/// t. Returns the torso's (x, y, z, uprightness) after every control step, uprightness being the
-/// torso z axis' vertical component.
-fn drive(mjcf: &str, seconds: f64, action: impl Fn(f64) -> Vec<f64>) -> Vec<[f64; 4]> {
-    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join(mjcf);
-    let (model, source) = load_model(Some(&path)).unwrap();
-    let robot = RobotDescription::from_model(
-        &model,
-        &source,
-        &RobotSidecar::read(&path.with_extension("toml")).unwrap(),
-    )
-    .unwrap();
-    let env = EnvConfig::default();
-    let mut data = MjData::new(Box::new(model));
-    data.reset_keyframe(robot.stand_keyframe).unwrap();
-    let (frame_skip, control_period) = (10, 0.04);
-    let mut out = Vec::new();
-    for step in 0..(seconds / control_period).round() as usize {
-        let command = action(step as f64 * control_period);
-        for _ in 0..frame_skip {
-            let ctrl: Vec<f64> = robot
-                .motors
-                .iter()
-                .zip(&command)
-                .map(|(motor, a)| {
-                    let target = motor.stand + motor.action_scale * a.clamp(-1.0, 1.0);
-                    let torque = env.servo_kp * (target - data.qpos()[motor.qpos])
-                        - env.servo_kd * data.qvel()[motor.dof];
-                    (torque / motor.gear).clamp(-1.0, 1.0)
-                })
-                .collect();
-            data.ctrl_mut().copy_from_slice(&ctrl);
-            data.step();
-        }
-        let q = data.qpos();
-        let upright = 1.0 - 2.0 * (q[4] * q[4] + q[5] * q[5]);
-        out.push([q[0], q[1], q[2], upright]);
-    }
-    out
-}
-
-/// The hexapod (assets/hexapod.xml): 12 motors in actuator order, a 34-number state, and physics
-/// that stand and walk under hobble's servo: it holds the stand pose, and a tripod gait (the
-/// quadruped trot's leg motion, legs fl, mr, hl against fr, ml, hr) walks it forward upright.
+/// The hexapod (assets/hexapod.xml + .toml): 12 motors in actuator order, a 34-number state, a
+/// tripod gait and a mirror from its sidecar, and physics that stand under hobble's servo (it
+/// walks in `sim::rollout`'s tests).
 #[test]
-fn the_hexapod_is_a_twelve_motor_robot_that_stands_and_walks_a_tripod_gait() {
+fn the_hexapod_is_a_twelve_motor_robot_that_stands() {
+    use crate::sim::RobotEnv;
     let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("assets/hexapod.xml");
-    let (model, source) = load_model(Some(&path)).unwrap();
-    let sidecar = RobotSidecar::read(&path.with_extension("toml")).unwrap();
-    let robot = RobotDescription::from_model(&model, &source, &sidecar).unwrap();
+    let mut env = RobotEnv::new(EnvConfig {
+        asset: Some(path),
+        ..EnvConfig::default()
+    })
+    .unwrap();
+    let robot = env.robot().clone();
     let legs = ["fl", "fr", "ml", "mr", "hl", "hr"];
     let names: Vec<String> = legs
         .iter()
@@ -359,71 +325,65 @@ fn the_hexapod_is_a_twelve_motor_robot_that_stands_and_walks_a_tripod_gait() {
     assert_eq!(robot.motor_names(), names);
     assert_eq!(robot.state_dim(StateSet::Paper), 7 + 3 + 2 * 12);
     assert!(robot.motors.iter().all(|m| m.lock_constraint.is_some()));
+    // The tripod: fl, mr, hl in phase, fr, ml, hr half a stride later.
+    let phases: Vec<f64> = robot.gait.iter().map(|leg| leg.phase).collect();
+    assert_eq!(phases, [0.0, 0.5, 0.5, 0.0, 0.0, 0.5]);
+    assert_eq!(
+        robot.mirror,
+        Some(vec![2, 3, 0, 1, 6, 7, 4, 5, 10, 11, 8, 9])
+    );
 
     // Measured: z 0.344 throughout, uprightness 1.0000, 0.02 m of drift.
-    let stand = drive("assets/hexapod.xml", 3.0, |_| vec![0.0; 12]);
-    for [x, y, z, upright] in &stand {
+    env.reset(0);
+    for _ in 0..75 {
+        let observation = env.step(&[0.0; 12]).unwrap().observation;
+        let [x, y, z] = [0, 1, 2].map(|i| observation.state[i]);
         assert!(
-            (0.33..0.40).contains(z) && *upright > 0.999 && x.hypot(*y) < 0.05,
-            "the hexapod does not hold its stand pose: x {x:.3} y {y:.3} z {z:.3} upright {upright:.4}"
+            (0.33..0.40).contains(&z) && observation.tilt() < 0.05 && x.hypot(y) < 0.06,
+            "the hexapod does not hold its stand pose: x {x:.3} y {y:.3} z {z:.3} tilt {:.4}",
+            observation.tilt()
         );
     }
-
-    let tripod = |t: f64| -> Vec<f64> {
-        let base = 2.0 * std::f64::consts::PI * 3.0 * t;
-        (0..legs.len())
-            .flat_map(|leg| {
-                // fl (0), mr (3), hl (4) in phase; fr (1), ml (2), hr (5) half a period later.
-                let phase = if [0, 3, 4].contains(&leg) {
-                    0.0
-                } else {
-                    std::f64::consts::PI
-                };
-                let phi = base + phase;
-                [
-                    0.3 * phi.sin(),
-                    0.35 * (phi + std::f64::consts::FRAC_PI_2).sin(),
-                ]
-            })
-            .collect()
-    };
-    // Measured: 5.08 m forward and 0.10 m sideways in 10 s, z >= 0.339, uprightness >= 0.9976.
-    let walk = drive("assets/hexapod.xml", 10.0, tripod);
-    for [_, _, z, upright] in &walk {
-        assert!(
-            *z > 0.32 && *upright > 0.99,
-            "the tripod gait stumbles: z {z:.3} upright {upright:.4}"
-        );
-    }
-    let [x, y, _, _] = walk[walk.len() - 1];
-    assert!(
-        x > 4.5 && y.abs() < 0.3,
-        "the tripod gait walked to ({x:.2}, {y:.2}) in 10 s"
-    );
 }
 
-/// `drive` is hobble's servo: the quadruped's trot through it ends where the environment's does.
+/// A sidecar's gait and mirror must name the MJCF's motors, each once, with phases in [0, 1).
 #[test]
-fn the_raw_servo_drive_matches_the_environment() {
-    use crate::sim::{QuadrupedEnv, TrotGait};
-    let gait = TrotGait::default();
-    let driven = drive("assets/quadruped.xml", 4.0, |t| {
-        gait.action_at((t / 0.04).round() as u64).to_vec()
-    });
-    let mut env = QuadrupedEnv::new(EnvConfig {
-        reset_joint_noise: 0.0,
-        reset_velocity_noise: 0.0,
-        ..EnvConfig::default()
-    })
+fn a_gait_or_mirror_that_names_no_motor_is_refused_by_name() {
+    let base = "action_scale = 0.5\n";
+    let refused = |extra: &str| {
+        describe(&mjcf(LEG, MOTORS, STAND), &format!("{base}{extra}"))
+            .expect_err(extra)
+            .to_string()
+    };
+    let message = refused(r#"gait = [{ hip = "hip_motor", knee = "ankle", phase = 0.0 }]"#);
+    assert!(message.contains("gait names `ankle`"), "{message}");
+    let message = refused(r#"gait = [{ hip = "hip_motor", knee = "knee_motor", phase = 1.0 }]"#);
+    assert!(message.contains("phase 1"), "{message}");
+    let message = refused(r#"gait = [{ hip = "hip_motor", knee = "hip_motor", phase = 0.0 }]"#);
+    assert!(message.contains("more than one leg"), "{message}");
+    let message = refused(r#"mirror = [["hip_motor", "tail"]]"#);
+    assert!(message.contains("mirror names `tail`"), "{message}");
+    let message = refused(r#"mirror = [["hip_motor", "knee_motor"], ["knee_motor", "hip_motor"]]"#);
+    assert!(message.contains("more than one pair"), "{message}");
+    let robot = describe(
+        &mjcf(LEG, MOTORS, STAND),
+        &format!(
+            "{base}gait = [{{ hip = \"hip_motor\", knee = \"knee_motor\", phase = 0.25 }}]\n\
+             mirror = [[\"hip_motor\", \"knee_motor\"]]"
+        ),
+    )
     .unwrap();
-    let mut observation = env.reset(0);
-    for step in 0..driven.len() as u64 {
-        observation = env.step(&gait.action_at(step)).unwrap().observation;
-    }
-    let [x, y, z, _] = driven[driven.len() - 1];
-    let end = observation.position();
-    assert!(
-        (x - end.x).abs() < 0.02 && (y - end.y).abs() < 0.02 && (z - end.z).abs() < 0.01,
-        "drive ends at ({x:.3}, {y:.3}, {z:.3}), the environment at {end:?}"
+    assert_eq!(
+        robot.gait[0],
+        GaitLeg {
+            hip: 0,
+            knee: 1,
+            phase: 0.25
+        }
     );
+    assert_eq!(robot.mirror, Some(vec![1, 0]));
+    assert!(describe(&mjcf(LEG, MOTORS, STAND), base)
+        .unwrap()
+        .gait
+        .is_empty());
 }

@@ -32,7 +32,7 @@ use crate::model::evaluate::{delta_scale, holdout_error, rollout_error};
 use crate::model::{
     checkpoint, fine_tune, fit, DynamicsModel, ModelConfig, ReplayBuffer, StateLayout,
 };
-use crate::sim::{Damage, NUM_MOTORS, STATE_DIM};
+use crate::sim::{Damage, StateSet, NUM_MOTORS};
 
 /// What decides whether a retrained model replaces the one in service.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
@@ -188,9 +188,9 @@ struct Server {
     /// Transitions received since the last retrain began.
     new_transitions: Mutex<(usize, Instant)>,
     /// The damage vector of the latest transition: what the walk judge walks under.
-    latest_damage: Mutex<Option<[f64; NUM_MOTORS]>>,
+    latest_damage: Mutex<Option<Vec<f64>>>,
     /// The served model's walk under a damage vector, until either changes: (version, damage, score).
-    served_walk: Mutex<Option<(u64, [f64; NUM_MOTORS], WalkScore)>>,
+    served_walk: Mutex<Option<(u64, Vec<f64>, WalkScore)>>,
     /// Retrains done, published or not (names the kept candidates).
     attempts: Mutex<u64>,
     /// `prior_replay`, loaded once.
@@ -218,11 +218,11 @@ fn load_prior(config: &ModelServerConfig) -> Result<Option<ReplayBuffer>> {
     let prior = load_replay(path, usize::MAX)
         .with_context(|| format!("[model_server] prior_replay {}", path.display()))?;
     let dims = (prior.state_dim, prior.action_dim, prior.context_dim);
-    if dims != (STATE_DIM, NUM_MOTORS, NUM_MOTORS) {
+    let stream = (StateSet::Paper.dim(NUM_MOTORS), NUM_MOTORS, NUM_MOTORS);
+    if dims != stream {
         return Err(anyhow!(
-            "[model_server] prior_replay {}: state, action and damage dimensions {dims:?}, the stream's are {:?}",
+            "[model_server] prior_replay {}: state, action and damage dimensions {dims:?}, the stream's are {stream:?}",
             path.display(),
-            (STATE_DIM, NUM_MOTORS, NUM_MOTORS)
         ));
     }
     Ok(Some(prior))
@@ -535,7 +535,7 @@ impl Server {
     }
 
     fn ingest(&self, message: &proto::Transition, transition: CheckedTransition) {
-        let damage = transition.next.damage;
+        let damage = transition.next.damage.clone();
         let mut store = self.store.lock().unwrap_or_else(|p| p.into_inner());
         match store.append(message, transition) {
             Ok(()) => self.stats.incr("transitions_stored"),
@@ -643,12 +643,13 @@ impl Server {
             .latest_damage
             .lock()
             .unwrap_or_else(|p| p.into_inner())
-            .unwrap_or([1.0; NUM_MOTORS]);
+            .clone()
+            .unwrap_or_else(|| vec![1.0; NUM_MOTORS]);
         let judged_damage = Damage::from_health_vector(&damage);
         // An untrained model (version 0) has nothing to defend: any trained one replaces it.
         let walk_before = match (self.config.judge, version) {
             (Judge::Walk, 1..) => {
-                Some(self.served_walk(&candidate, version, damage, &judged_damage)?)
+                Some(self.served_walk(&candidate, version, damage.clone(), &judged_damage)?)
             }
             _ => None,
         };
@@ -775,7 +776,7 @@ impl Server {
         &self,
         served: &DynamicsModel,
         version: u64,
-        damage: [f64; NUM_MOTORS],
+        damage: Vec<f64>,
         judged_damage: &Damage,
     ) -> Result<WalkScore> {
         if let Some((v, d, score)) = self

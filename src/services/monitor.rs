@@ -11,7 +11,7 @@ use anyhow::{anyhow, Result};
 use super::walk::StateWalk;
 use crate::bus::codec::{damage_of, estimated_damage_of, observation_of};
 use crate::bus::{decode, keys, proto, BusConfig};
-use crate::sim::{Damage, Observation, MOTOR_NAMES, NUM_MOTORS};
+use crate::sim::{Damage, Observation, MOTOR_NAMES};
 
 /// Robots the monitor keeps a view of; messages about others are counted as rejected.
 const MAX_ROBOTS: usize = 64;
@@ -318,8 +318,8 @@ impl MonitorState {
 
 /// What the robot's damage is. The states' vector is the truth (a monitor started after a fault
 /// has seen no DamageEvent); the last DamageEvent names the modes when it agrees with it.
-fn damage_label(event: &Damage, vector: Option<&[f64; NUM_MOTORS]>) -> String {
-    let Some(vector) = vector.filter(|v| **v != event.health_vector()) else {
+fn damage_label(event: &Damage, vector: Option<&[f64]>) -> String {
+    let Some(vector) = vector.filter(|v| **v != event.health_vector(v.len())) else {
         return if event.is_healthy() {
             "healthy".into()
         } else {
@@ -436,6 +436,7 @@ mod tests {
     use super::*;
     use crate::bus::codec::{state_message, StateMeta};
     use crate::bus::Stamper;
+    use crate::sim::NUM_MOTORS;
     use prost::Message;
 
     #[test]
@@ -453,8 +454,8 @@ mod tests {
         assert_eq!(monitor.rejected, 4);
 
         let mut observation = Observation {
-            state: [0.0; 26],
-            damage: [1.0; NUM_MOTORS],
+            state: vec![0.0; 26],
+            damage: vec![1.0; NUM_MOTORS],
             angular_velocity: None,
         };
         observation.state[2] = 0.3;
@@ -483,8 +484,8 @@ mod tests {
     fn the_planners_estimate_is_shown_beside_the_true_damage() {
         let mut monitor = MonitorState::default();
         let mut observation = Observation {
-            state: [0.0; 26],
-            damage: [1.0; NUM_MOTORS],
+            state: vec![0.0; 26],
+            damage: vec![1.0; NUM_MOTORS],
             angular_velocity: None,
         };
         observation.state[2] = 0.3;

@@ -647,6 +647,9 @@ fn actions_of(sequence: &[f32]) -> Vec<[f64; NUM_MOTORS]> {
 fn planning_loop(shared: &Shared, publisher: &zenoh::pubsub::Publisher<'static>) -> Result<()> {
     let planner_config = shared.planner_config.clone();
     let period = 1.0 / shared.config.control_hz;
+    // The gait prior's legs: the quadruped's (the RobotSpec does not carry a gait yet; a model
+    // for another robot is refused by its dimensions before it gets here).
+    let quadruped = crate::robot::RobotDescription::quadruped()?;
     let deadline = Duration::from_secs_f64(period);
     let lockstep = shared.config.clock == Clock::Lockstep;
     let mut stamper = Stamper::new(format!("planner-{}", shared.config.robot));
@@ -674,9 +677,9 @@ fn planning_loop(shared: &Shared, publisher: &zenoh::pubsub::Publisher<'static>)
                 state.observation.damage = shared
                     .estimates
                     .latest()
-                    .map_or([1.0; NUM_MOTORS], |(_, vector)| vector)
+                    .map_or(vec![1.0; NUM_MOTORS], |(_, vector)| vector.to_vec())
             }
-            DamageSource::None => state.observation.damage = [1.0; NUM_MOTORS],
+            DamageSource::None => state.observation.damage = vec![1.0; NUM_MOTORS],
         }
         if let Some((v, model)) = shared.models.latest().filter(|(v, _)| *v > model_seen) {
             model_seen = v;
@@ -690,6 +693,7 @@ fn planning_loop(shared: &Shared, publisher: &zenoh::pubsub::Publisher<'static>)
                         planner_config.clone(),
                         model.particles.clone(),
                         &reward,
+                        &quadruped,
                         period,
                     )
                     .map(|p| {

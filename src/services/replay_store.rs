@@ -18,7 +18,7 @@ use prost::Message;
 use crate::bus::codec::{transition_of, CheckedTransition};
 use crate::bus::proto;
 use crate::model::ReplayBuffer;
-use crate::sim::{NUM_MOTORS, STATE_DIM};
+use crate::sim::{StateSet, NUM_MOTORS};
 
 /// Transitions per held-out unit: whole runs of 50 steps are held out, so that a validation
 /// sample's neighbours are not in the training data.
@@ -334,8 +334,9 @@ pub fn replay_buffers(
 ) -> (ReplayBuffer, ReplayBuffer) {
     let mut order: Vec<&CheckedTransition> = transitions.iter().collect();
     order.sort_by(|a, b| (&a.robot, a.episode, a.step).cmp(&(&b.robot, b.episode, b.step)));
-    let mut train = ReplayBuffer::new(STATE_DIM, NUM_MOTORS, NUM_MOTORS);
-    let mut holdout = ReplayBuffer::new(STATE_DIM, NUM_MOTORS, NUM_MOTORS);
+    let state_dim = StateSet::Paper.dim(NUM_MOTORS);
+    let mut train = ReplayBuffer::new(state_dim, NUM_MOTORS, NUM_MOTORS);
+    let mut holdout = ReplayBuffer::new(state_dim, NUM_MOTORS, NUM_MOTORS);
     for t in order {
         let episode_key = episode_key(&t.robot, t.episode);
         // Every holdout_every-th chunk, starting at an offset that differs between episodes.
@@ -361,10 +362,10 @@ mod tests {
     use super::*;
     use crate::bus::codec::{state_message, StateMeta};
     use crate::bus::Stamper;
-    use crate::sim::{EnvConfig, QuadrupedEnv};
+    use crate::sim::{EnvConfig, RobotEnv};
 
     fn transitions(n: usize) -> Vec<proto::Transition> {
-        let mut env = QuadrupedEnv::new(EnvConfig::default()).unwrap();
+        let mut env = RobotEnv::new(EnvConfig::default()).unwrap();
         let mut obs = env.reset(3);
         let mut stamper = Stamper::new("test");
         (0..n as u64)

@@ -19,7 +19,7 @@ use crate::bus::codec::{
     FaultChange, StateMeta,
 };
 use crate::bus::{decode, keys, proto, BusConfig, BusError, ServiceStats, Stamper};
-use crate::sim::{Damage, EnvConfig, Observation, QuadrupedEnv, SimError, NUM_MOTORS};
+use crate::sim::{Damage, EnvConfig, Observation, RobotEnv, SimError, NUM_MOTORS};
 
 /// How simulated time advances.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -113,7 +113,7 @@ pub struct StepRecord {
 
 /// The simulator side of a sim service, free of bus code.
 pub struct SimCore {
-    env: QuadrupedEnv,
+    env: RobotEnv,
     config: SimServiceConfig,
     observation: Observation,
     sequence: u64,
@@ -138,8 +138,9 @@ impl SimCore {
             .initial_damage
             .parse()
             .map_err(|e| anyhow!("[sim] initial_damage `{}`: {e}", config.initial_damage))?;
-        let mut env = QuadrupedEnv::new(config.env.clone()).context("[sim] env")?;
-        env.set_damage(damage);
+        let mut env = RobotEnv::new(config.env.clone()).context("[sim] env")?;
+        env.set_damage(damage)
+            .with_context(|| format!("[sim] initial_damage `{}`", config.initial_damage))?;
         let observation = env.reset(config.seed);
         Ok(Self {
             env,
@@ -298,12 +299,13 @@ impl SimCore {
         })
     }
 
-    /// Applies a fault or heal at once (also mid-step-period); returns the damage after it.
-    pub fn apply_fault(&mut self, change: FaultChange) -> Damage {
+    /// Applies a fault or heal at once (also mid-step-period); returns the damage after it. A
+    /// motor the robot lacks is refused and the damage stays as it was.
+    pub fn apply_fault(&mut self, change: FaultChange) -> Result<Damage, SimError> {
         let damage = change.apply(self.env.damage());
-        self.env.set_damage(damage.clone());
-        self.observation.damage = damage.health_vector();
-        damage
+        self.env.set_damage(damage.clone())?;
+        self.observation.damage = damage.health_vector(self.env.motor_count());
+        Ok(damage)
     }
 }
 
@@ -695,7 +697,25 @@ impl PhysicsLoop {
                 sequence,
                 reply,
             } => {
-                let damage = self.core.apply_fault(change);
+                let damage = match self.core.apply_fault(change) {
+                    Ok(damage) => damage,
+                    Err(e) => {
+                        let error = BusError::Invalid(e.to_string());
+                        self.stats
+                            .reject(&keys::fault(&self.core.config().robot), &error);
+                        if let Some(reply) = reply {
+                            let _ = reply.send(proto::FaultReply {
+                                header: Some(self.replies.header()),
+                                robot_id: self.core.config().robot.clone(),
+                                accepted: false,
+                                error: error.to_string(),
+                                damage: self.core.observation.damage.clone(),
+                                command_sequence: sequence,
+                            });
+                        }
+                        return;
+                    }
+                };
                 self.stats.incr("faults_applied");
                 tracing::info!(damage = %damage, "damage changed by a fault command");
                 let cause = if matches!(change, FaultChange::Heal { .. }) {
@@ -710,7 +730,7 @@ impl PhysicsLoop {
                         robot_id: self.core.config().robot.clone(),
                         accepted: true,
                         error: String::new(),
-                        damage: damage.health_vector().to_vec(),
+                        damage: damage.health_vector(self.core.env.motor_count()),
                         command_sequence: sequence,
                     };
                     let _ = reply.send(message);
@@ -803,7 +823,7 @@ impl PhysicsLoop {
         let message = proto::DamageEvent {
             header: Some(self.damage_events.header()),
             robot_id: self.core.config().robot.clone(),
-            damage: damage.health_vector().to_vec(),
+            damage: damage.health_vector(self.core.env.motor_count()),
             faults: motor_statuses(damage),
             cause: cause.into(),
             state_sequence: self.core.sequence(),
@@ -920,17 +940,27 @@ mod tests {
     #[test]
     fn a_fault_changes_the_published_damage_at_once() {
         let mut sim = core(Clock::Realtime);
-        let damage = sim.apply_fault(FaultChange::Break {
-            motor: 3,
+        let damage = sim
+            .apply_fault(FaultChange::Break {
+                motor: 3,
+                fault: MotorFault::Dead,
+            })
+            .unwrap();
+        assert_eq!(damage.fault(3), Some(MotorFault::Dead));
+        // A motor the robot lacks: refused, the damage as it was.
+        let refused = sim.apply_fault(FaultChange::Break {
+            motor: 8,
             fault: MotorFault::Dead,
         });
-        assert_eq!(damage.fault(3), Some(MotorFault::Dead));
+        assert!(refused.is_err(), "{refused:?}");
+        assert_eq!(sim.damage(), &damage);
         assert_eq!(sim.observation().damage[3], 0.0);
         let record = sim.step(Instant::now()).unwrap();
         assert_eq!(record.state.damage[3], 0.0);
         assert_eq!(record.next.damage[3], 0.0);
         assert!(sim
             .apply_fault(FaultChange::Heal { motor: None })
+            .unwrap()
             .is_healthy());
     }
 

@@ -107,8 +107,8 @@ pub fn run(bus: &BusConfig, options: &ViewOptions) -> Result<ViewReport> {
         let pose = lock(&latest).pose.take();
         if let Some(pose) = &pose {
             shown += 1;
-            if damage != Some(pose.health) {
-                damage = Some(pose.health);
+            if damage.as_ref() != Some(&pose.health) {
+                damage = Some(pose.health.clone());
                 tracing::info!(robot = %options.robot, "damage: {}", damage_words(&pose.health));
             }
         }

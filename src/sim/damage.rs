@@ -8,10 +8,12 @@ use std::str::FromStr;
 
 use serde::{Deserialize, Serialize};
 
-/// Number of motors (= actuated joints) of the quadruped.
+/// Number of motors (= actuated joints) of the quadruped shipped in `assets/quadruped.xml`.
+/// Only code that is about that robot uses it (its tests, the shipped checkpoints); everything
+/// else takes the motor count from the robot it drives (`robot::RobotDescription`).
 pub const NUM_MOTORS: usize = 8;
 
-/// Motor names in actuator order; the damage vector uses the same order.
+/// The shipped quadruped's motor names in actuator order (as [`NUM_MOTORS`]: its tests only).
 pub const MOTOR_NAMES: [&str; NUM_MOTORS] = [
     "fl_hip", "fl_knee", "fr_hip", "fr_knee", "hl_hip", "hl_knee", "hr_hip", "hr_knee",
 ];
@@ -57,10 +59,10 @@ impl fmt::Display for MotorFault {
 pub enum DamageSpecError {
     #[error("damage spec is empty (use `none` for a healthy robot)")]
     Empty,
-    #[error("motor index `{0}` in damage spec is not a number (expected 0..{NUM_MOTORS})")]
+    #[error("motor index `{0}` in damage spec is not a number (motors are numbered from 0)")]
     BadIndex(String),
-    #[error("unknown motor index {0}: the quadruped has motors 0..{max} ({names})", max = NUM_MOTORS - 1, names = MOTOR_NAMES.join(", "))]
-    UnknownMotor(usize),
+    #[error("unknown motor index {motor}: the robot has motors 0..{max}", max = motors - 1)]
+    UnknownMotor { motor: usize, motors: usize },
     #[error("unknown fault mode `{mode}` for motor {motor} (expected dead, locked or weak=K)")]
     UnknownMode { motor: usize, mode: String },
     #[error("weak factor `{value}` for motor {motor} must be a number strictly between 0 and 1")]
@@ -91,10 +93,9 @@ impl Damage {
     }
 
     /// Sets (`Some`) or heals (`None`) one motor's fault.
+    /// The motor index is checked against a robot where the damage is applied
+    /// ([`Damage::check_motors`]): a damage spec does not know which robot it is for.
     pub fn set(&mut self, motor: usize, fault: Option<MotorFault>) -> Result<(), DamageSpecError> {
-        if motor >= NUM_MOTORS {
-            return Err(DamageSpecError::UnknownMotor(motor));
-        }
         if let Some(MotorFault::Weak(k)) = fault {
             if !(k > 0.0 && k < 1.0) {
                 return Err(DamageSpecError::BadWeakFactor {
@@ -123,18 +124,30 @@ impl Damage {
         self.faults.iter().map(|(&m, &f)| (m, f))
     }
 
-    /// The paper's damage vector: 1 = healthy, 0 = damaged (weak(k) gives k).
-    pub fn health_vector(&self) -> [f64; NUM_MOTORS] {
-        let mut health = [1.0; NUM_MOTORS];
+    /// Whether every broken motor is one of a robot's `motors` (numbered 0..motors).
+    pub fn check_motors(&self, motors: usize) -> Result<(), DamageSpecError> {
+        match self.faults.keys().find(|&&motor| motor >= motors) {
+            Some(&motor) => Err(DamageSpecError::UnknownMotor { motor, motors }),
+            None => Ok(()),
+        }
+    }
+
+    /// The paper's damage vector for a robot with `motors` motors: 1 = healthy, 0 = damaged
+    /// (weak(k) gives k). Faults of motors the robot lacks are left out; [`Self::check_motors`]
+    /// refuses them where a damage enters.
+    pub fn health_vector(&self, motors: usize) -> Vec<f64> {
+        let mut health = vec![1.0; motors];
         for (motor, fault) in self.faults() {
-            health[motor] = fault.health();
+            if let Some(h) = health.get_mut(motor) {
+                *h = fault.health();
+            }
         }
         health
     }
 
     /// The damage a damage vector stands for, as far as it can tell: 0 is read as a dead motor
     /// (a locked one also reads 0), a value in (0, 1) as weak, anything else as healthy.
-    pub fn from_health_vector(health: &[f64; NUM_MOTORS]) -> Self {
+    pub fn from_health_vector(health: &[f64]) -> Self {
         let mut damage = Self::none();
         for (motor, &h) in health.iter().enumerate() {
             let fault = if h <= 0.0 {
@@ -184,9 +197,6 @@ impl FromStr for Damage {
             let motor: usize = index
                 .parse()
                 .map_err(|_| DamageSpecError::BadIndex(index.to_string()))?;
-            if motor >= NUM_MOTORS {
-                return Err(DamageSpecError::UnknownMotor(motor));
-            }
             let fault = match mode {
                 None => MotorFault::Dead,
                 Some(mode) => parse_mode(motor, mode)?,
@@ -298,6 +308,21 @@ impl DamageSets {
         }
         Ok(sets)
     }
+
+    /// Whether every case names only motors of a robot with `motors` motors.
+    pub fn check_motors(&self, motors: usize) -> Result<(), String> {
+        for (name, cases) in [
+            ("train", &self.train),
+            ("test_single", &self.test_single),
+            ("test_pair", &self.test_pair),
+        ] {
+            for case in cases {
+                case.check_motors(motors)
+                    .map_err(|e| format!("`{name}` case `{case}`: {e}"))?;
+            }
+        }
+        Ok(())
+    }
 }
 
 #[cfg(test)]
@@ -312,23 +337,35 @@ mod tests {
         assert_eq!(damage.fault(1), Some(MotorFault::Weak(0.5)));
         assert_eq!(damage.fault(7), Some(MotorFault::Dead));
         let read =
-            Damage::from_health_vector(&Damage::from_str("3,5:weak=0.5").unwrap().health_vector());
+            Damage::from_health_vector(&Damage::from_str("3,5:weak=0.5").unwrap().health_vector(8));
         assert_eq!(read.to_string(), "3:dead,5:weak=0.5");
-        assert!(Damage::from_health_vector(&[1.0; NUM_MOTORS]).is_healthy());
+        assert!(Damage::from_health_vector(&[1.0; 8]).is_healthy());
         assert_eq!(damage.fault(0), None);
         assert_eq!(
-            damage.health_vector(),
+            damage.health_vector(8),
             [1.0, 0.5, 1.0, 0.0, 1.0, 0.0, 1.0, 0.0]
         );
         let again: Damage = damage.to_string().parse().unwrap();
         assert_eq!(again, damage);
         assert_eq!("none".parse::<Damage>().unwrap(), Damage::none());
-        assert_eq!(Damage::none().health_vector(), [1.0; NUM_MOTORS]);
+        assert_eq!(Damage::none().health_vector(12), [1.0; 12]);
+        // A damage names motors by number; the robot it is applied to decides which exist.
+        let twelfth: Damage = "11".parse().unwrap();
+        assert_eq!(twelfth.check_motors(12), Ok(()));
+        assert_eq!(
+            twelfth.check_motors(8),
+            Err(DamageSpecError::UnknownMotor {
+                motor: 11,
+                motors: 8
+            })
+        );
+        let message = twelfth.check_motors(8).unwrap_err().to_string();
+        assert!(message.contains("unknown motor index 11"), "{message}");
+        assert_eq!(twelfth.health_vector(8), [1.0; 8]);
     }
 
     #[test]
     fn rejects_bad_specs_with_the_reason() {
-        assert_eq!("8".parse::<Damage>(), Err(DamageSpecError::UnknownMotor(8)));
         assert_eq!(
             "x:dead".parse::<Damage>(),
             Err(DamageSpecError::BadIndex("x".into()))
@@ -358,8 +395,6 @@ mod tests {
             Err(DamageSpecError::Duplicate(2))
         );
         assert_eq!("".parse::<Damage>(), Err(DamageSpecError::Empty));
-        let message = "12".parse::<Damage>().unwrap_err().to_string();
-        assert!(message.contains("unknown motor index 12"), "{message}");
     }
 
     #[test]
@@ -376,9 +411,13 @@ mod tests {
             .unwrap_err()
             .contains("unseen"));
         let unknown_motor = "train = [\"9\"]\ntest_single = []\ntest_pair = []\n";
-        assert!(DamageSets::from_toml(unknown_motor)
+        let twelve_motors = DamageSets::from_toml(unknown_motor).unwrap();
+        assert_eq!(twelve_motors.check_motors(12), Ok(()));
+        assert!(twelve_motors
+            .check_motors(8)
             .unwrap_err()
-            .contains("unknown motor index 9"));
+            .contains("`train` case `9:dead`: unknown motor index 9"));
+        sets.check_motors(NUM_MOTORS).unwrap();
         let unknown_key = "train = [\"1\"]\ntest_single = []\ntest_pair = []\nextra = 1\n";
         assert!(DamageSets::from_toml(unknown_key)
             .unwrap_err()

@@ -1,7 +1,8 @@
-//! The quadruped environment: MuJoCo physics, a joint-target servo at physics rate, motor damage,
-//! and the paper's observation and reward.
+//! The environment of any robot hobble can drive (`robot::RobotDescription`: a free-floating torso,
+//! torque motors on hinge joints): MuJoCo physics, a joint-target servo at physics rate, motor
+//! damage, and the paper's observation and reward. The shipped quadruped is the default robot.
 //!
-//! An action is 8 numbers in [-1, 1], one joint target per motor: `target = stand + scale * a`, so
+//! An action is one number in [-1, 1] per motor, a joint target: `target = stand + scale * a`, so
 //! the zero action holds the stand pose. Each physics step a PD servo turns the target into a motor
 //! torque (as a motor driver would), the motor's damage scales that torque (dead/locked: 0,
 //! weak(k): k), and MuJoCo integrates. A control step is `frame_skip` physics steps.
@@ -13,29 +14,37 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
-use super::damage::{Damage, MotorFault, MOTOR_NAMES, NUM_MOTORS};
-use super::observation::{Observation, STATE_DIM};
+use super::damage::{Damage, MotorFault};
+use super::observation::Observation;
 use crate::robot::{RobotDescription, RobotError, RobotSidecar};
 
 /// The quadruped MJCF shipped with hobble, compiled into the binary so that it always loads.
 pub const EMBEDDED_QUADRUPED_XML: &str = include_str!("../../assets/quadruped.xml");
 
-/// Environment settings. Defaults match `assets/quadruped.xml`.
+/// Environment settings. Defaults suit the robots in `assets/`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct EnvConfig {
     /// MJCF file to load; `None` uses the quadruped compiled into hobble.
     pub asset: Option<PathBuf>,
+    /// The robot's sidecar TOML (`robot::RobotSidecar`); `None`: the file beside `asset` with the
+    /// extension `.toml` (e.g. `assets/hexapod.toml`), or the embedded quadruped's.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub sidecar: Option<PathBuf>,
     /// Physics steps per control step (timestep 0.004 s x 10 = 0.04 s control period).
     pub frame_skip: usize,
     /// Servo stiffness, N m per rad of target error.
     pub servo_kp: f64,
     /// Servo damping, N m s per rad.
     pub servo_kd: f64,
-    /// Joint targets for the zero action (the stand pose), rad, motor order.
-    pub stand_pose: [f64; NUM_MOTORS],
-    /// Joint-target change for an action of +-1, rad.
-    pub action_scale: [f64; NUM_MOTORS],
+    /// Joint targets for the zero action (the stand pose), rad, motor order; `None`: the robot's
+    /// (its stand keyframe).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub stand_pose: Option<Vec<f64>>,
+    /// Joint-target change for an action of +-1, rad, motor order; `None`: the robot's (its
+    /// sidecar's `action_scale`).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub action_scale: Option<Vec<f64>>,
     /// Half-width of the uniform noise added to the stand pose's joint angles at reset, rad.
     pub reset_joint_noise: f64,
     /// Half-width of the uniform noise on the initial joint and torso velocities.
@@ -50,11 +59,12 @@ impl Default for EnvConfig {
     fn default() -> Self {
         Self {
             asset: None,
+            sidecar: None,
             frame_skip: 10,
             servo_kp: 30.0,
             servo_kd: 0.8,
-            stand_pose: [0.6, -1.2, 0.6, -1.2, 0.6, -1.2, 0.6, -1.2],
-            action_scale: [0.7, 0.7, 0.7, 0.7, 0.7, 0.7, 0.7, 0.7],
+            stand_pose: None,
+            action_scale: None,
             reset_joint_noise: 0.05,
             reset_velocity_noise: 0.05,
             min_torso_height: 0.12,
@@ -73,15 +83,23 @@ pub enum SimError {
         source_name: String,
         message: String,
     },
-    #[error("{source_name} does not describe hobble's quadruped: {message}")]
+    #[error("{source_name} does not describe a robot hobble can simulate: {message}")]
     AssetMismatch {
         source_name: String,
         message: String,
     },
-    #[error("action has {got} values, expected {NUM_MOTORS} (one per motor)")]
-    ActionLength { got: usize },
-    #[error("action value for motor {motor} ({name}) is {value}: actions must be finite", name = MOTOR_NAMES[*motor])]
-    ActionNotFinite { motor: usize, value: f64 },
+    #[error("{asset} has no sidecar: expected {sidecar} beside it (what the MJCF cannot say: the stand keyframe, the action scale, the gait), or name one with the environment's `sidecar` key")]
+    SidecarMissing { asset: PathBuf, sidecar: PathBuf },
+    #[error("action has {got} values, expected {expected} (one per motor)")]
+    ActionLength { got: usize, expected: usize },
+    #[error("action value for motor {motor} ({name}) is {value}: actions must be finite")]
+    ActionNotFinite {
+        motor: usize,
+        name: String,
+        value: f64,
+    },
+    #[error(transparent)]
+    Damage(#[from] super::damage::DamageSpecError),
     #[error("invalid environment config: {0}")]
     Config(String),
     #[error(transparent)]
@@ -111,7 +129,7 @@ pub struct StepInfo {
     pub termination: Option<Termination>,
 }
 
-/// What [`QuadrupedEnv::step`] returns.
+/// What [`RobotEnv::step`] returns.
 #[derive(Debug, Clone, PartialEq)]
 pub struct StepResult {
     pub observation: Observation,
@@ -130,10 +148,16 @@ struct MotorSlots {
     gear: f64,
 }
 
-pub struct QuadrupedEnv {
+pub struct RobotEnv {
     data: MjData<Box<MjModel>>,
     config: EnvConfig,
-    motors: [MotorSlots; NUM_MOTORS],
+    motors: Vec<MotorSlots>,
+    /// Joint targets of the zero action, rad, per motor (the config's or the robot's).
+    stand_pose: Vec<f64>,
+    /// Joint-target change for an action of +-1, rad, per motor.
+    action_scale: Vec<f64>,
+    /// The servo's torque commands of the current physics step (kept to spare an allocation).
+    ctrl: Vec<f64>,
     /// The MJCF keyframe an episode starts from (the sidecar's `stand_keyframe`).
     stand_keyframe: usize,
     /// What the asset says about the robot (announced on the bus as its RobotSpec).
@@ -143,19 +167,42 @@ pub struct QuadrupedEnv {
     clamped_total: u64,
     steps: u64,
     /// When `Some`, every physics step's motor commands (MuJoCo ctrl) are appended here.
-    motor_command_log: Option<Vec<[f64; NUM_MOTORS]>>,
+    motor_command_log: Option<Vec<Vec<f64>>>,
 }
 
-impl QuadrupedEnv {
+impl RobotEnv {
     pub fn new(config: EnvConfig) -> Result<Self, SimError> {
         validate_config(&config)?;
         let (model, source_name) = load_model(config.asset.as_deref())?;
-        let (motors, robot) = locate_motors(&model, &source_name)?;
+        let sidecar = load_sidecar(&config)?;
+        let (motors, robot) = locate_motors(&model, &source_name, &sidecar)?;
+        let per_motor = |key: &str, values: &Option<Vec<f64>>, robots: Vec<f64>| match values {
+            Some(values) if values.len() != motors.len() => Err(SimError::Config(format!(
+                "`{key}` has {} values; {source_name} has {} motors",
+                values.len(),
+                motors.len()
+            ))),
+            Some(values) => Ok(values.clone()),
+            None => Ok(robots),
+        };
+        let stand_pose = per_motor(
+            "stand_pose",
+            &config.stand_pose,
+            robot.motors.iter().map(|m| m.stand).collect(),
+        )?;
+        let action_scale = per_motor(
+            "action_scale",
+            &config.action_scale,
+            robot.motors.iter().map(|m| m.action_scale).collect(),
+        )?;
         let data = MjData::new(Box::new(model));
         let mut env = Self {
             data,
             config,
+            ctrl: vec![0.0; motors.len()],
             motors,
+            stand_pose,
+            action_scale,
             stand_keyframe: robot.stand_keyframe,
             robot,
             damage: Damage::none(),
@@ -175,6 +222,16 @@ impl QuadrupedEnv {
     /// The robot this environment simulates, as its asset and sidecar describe it.
     pub fn robot(&self) -> &RobotDescription {
         &self.robot
+    }
+
+    /// Number of motors: the action's and the damage vector's length.
+    pub fn motor_count(&self) -> usize {
+        self.motors.len()
+    }
+
+    /// Joint targets of the zero action, rad, per motor.
+    pub fn stand_pose(&self) -> &[f64] {
+        &self.stand_pose
     }
 
     /// Seconds of simulated time per control step.
@@ -209,10 +266,10 @@ impl QuadrupedEnv {
             .expect("asset validated to have the stand keyframe");
         let joint_noise = self.config.reset_joint_noise;
         let velocity_noise = self.config.reset_velocity_noise;
-        for motor in 0..NUM_MOTORS {
+        for motor in 0..self.motors.len() {
             let slots = self.motors[motor];
             let offset = self.rng.gen_range(-1.0..=1.0) * joint_noise;
-            self.data.qpos_mut()[slots.qpos] = self.config.stand_pose[motor] + offset;
+            self.data.qpos_mut()[slots.qpos] = self.stand_pose[motor] + offset;
             self.data.qvel_mut()[slots.dof] = self.rng.gen_range(-1.0..=1.0) * velocity_noise;
         }
         for dof in 0..6 {
@@ -227,14 +284,17 @@ impl QuadrupedEnv {
     }
 
     /// Changes the damage, also mid-episode. A newly locked joint is held at its current angle.
-    pub fn set_damage(&mut self, damage: Damage) {
+    /// A damage to a motor the robot lacks is refused and nothing changes.
+    pub fn set_damage(&mut self, damage: Damage) -> Result<(), SimError> {
+        damage.check_motors(self.motors.len())?;
         let previous = std::mem::replace(&mut self.damage, damage);
         let current = self.damage.clone();
         self.apply_locks(&previous, &current);
+        Ok(())
     }
 
     fn apply_locks(&mut self, previous: &Damage, current: &Damage) {
-        for motor in 0..NUM_MOTORS {
+        for motor in 0..self.motors.len() {
             let was_locked = previous.fault(motor) == Some(MotorFault::Locked);
             let is_locked = current.fault(motor) == Some(MotorFault::Locked);
             let slots = self.motors[motor];
@@ -257,22 +317,28 @@ impl QuadrupedEnv {
     /// Applies one action for one control period. Out-of-range values are clamped and counted;
     /// a wrong length or a non-finite value is an error and the simulation is left untouched.
     pub fn step(&mut self, action: &[f64]) -> Result<StepResult, SimError> {
-        if action.len() != NUM_MOTORS {
-            return Err(SimError::ActionLength { got: action.len() });
+        if action.len() != self.motors.len() {
+            return Err(SimError::ActionLength {
+                got: action.len(),
+                expected: self.motors.len(),
+            });
         }
         if let Some((motor, &value)) = action.iter().enumerate().find(|(_, v)| !v.is_finite()) {
-            return Err(SimError::ActionNotFinite { motor, value });
+            return Err(SimError::ActionNotFinite {
+                motor,
+                name: self.robot.motors[motor].name.clone(),
+                value,
+            });
         }
         let mut clamped_actions = 0;
-        let mut targets = [0.0; NUM_MOTORS];
-        for motor in 0..NUM_MOTORS {
+        let mut targets = vec![0.0; self.motors.len()];
+        for (motor, target) in targets.iter_mut().enumerate() {
             let a = action[motor];
             let clamped = a.clamp(-1.0, 1.0);
             if clamped != a {
                 clamped_actions += 1;
             }
-            targets[motor] =
-                self.config.stand_pose[motor] + self.config.action_scale[motor] * clamped;
+            *target = self.stand_pose[motor] + self.action_scale[motor] * clamped;
         }
         self.clamped_total += clamped_actions as u64;
         Ok(self.advance(Some(&targets), clamped_actions))
@@ -285,11 +351,7 @@ impl QuadrupedEnv {
     }
 
     /// Servoes to `targets` (or applies no torque) for one control period.
-    fn advance(
-        &mut self,
-        targets: Option<&[f64; NUM_MOTORS]>,
-        clamped_actions: usize,
-    ) -> StepResult {
+    fn advance(&mut self, targets: Option<&[f64]>, clamped_actions: usize) -> StepResult {
         let torque_scale = self.torque_scales();
         let x_before = self.data.qpos()[0];
         for _ in 0..self.config.frame_skip {
@@ -316,30 +378,29 @@ impl QuadrupedEnv {
         }
     }
 
-    fn torque_scales(&self) -> [f64; NUM_MOTORS] {
-        let mut scale = [1.0; NUM_MOTORS];
+    fn torque_scales(&self) -> Vec<f64> {
+        let mut scale = vec![1.0; self.motors.len()];
         for (motor, fault) in self.damage.faults() {
             scale[motor] = fault.torque_scale();
         }
         scale
     }
 
-    fn apply_servo(&mut self, targets: &[f64; NUM_MOTORS], torque_scale: &[f64; NUM_MOTORS]) {
+    fn apply_servo(&mut self, targets: &[f64], torque_scale: &[f64]) {
         let (kp, kd) = (self.config.servo_kp, self.config.servo_kd);
-        let mut ctrl = [0.0; NUM_MOTORS];
         {
             let qpos = self.data.qpos();
             let qvel = self.data.qvel();
-            for motor in 0..NUM_MOTORS {
+            for (motor, ctrl) in self.ctrl.iter_mut().enumerate() {
                 let slots = self.motors[motor];
                 let torque = kp * (targets[motor] - qpos[slots.qpos]) - kd * qvel[slots.dof];
                 // The motor saturates at its peak torque first; damage then scales what it delivers.
-                ctrl[motor] = (torque / slots.gear).clamp(-1.0, 1.0) * torque_scale[motor];
+                *ctrl = (torque / slots.gear).clamp(-1.0, 1.0) * torque_scale[motor];
             }
         }
-        self.data.ctrl_mut().copy_from_slice(&ctrl);
+        self.data.ctrl_mut().copy_from_slice(&self.ctrl);
         if let Some(log) = self.motor_command_log.as_mut() {
-            log.push(ctrl);
+            log.push(self.ctrl.clone());
         }
     }
 
@@ -350,7 +411,7 @@ impl QuadrupedEnv {
     }
 
     /// The motor commands recorded since `record_motor_commands(true)`.
-    pub fn take_motor_command_log(&mut self) -> Vec<[f64; NUM_MOTORS]> {
+    pub fn take_motor_command_log(&mut self) -> Vec<Vec<f64>> {
         self.motor_command_log
             .as_mut()
             .map(std::mem::take)
@@ -381,9 +442,9 @@ impl QuadrupedEnv {
     }
 
     /// Gives this robot `other`'s damage, with its locked joints held at the same angles.
-    pub fn copy_condition_from(&mut self, other: &QuadrupedEnv) {
+    pub fn copy_condition_from(&mut self, other: &RobotEnv) {
         self.damage = other.damage.clone();
-        for motor in 0..NUM_MOTORS {
+        for motor in 0..self.motors.len() {
             let lock = self.motors[motor].lock_constraint;
             let offset = other.data.model().eq_data()[lock][0];
             // SAFETY: as in `apply_locks`: only a joint constraint's numeric offset changes.
@@ -397,26 +458,26 @@ impl QuadrupedEnv {
     pub fn observe(&self) -> Observation {
         let qpos = self.data.qpos();
         let qvel = self.data.qvel();
-        let mut state = [0.0; STATE_DIM];
+        let n = self.motors.len();
+        let mut state = vec![0.0; 10 + 2 * n];
         state[0..7].copy_from_slice(&qpos[0..7]);
         state[7..10].copy_from_slice(&qvel[0..3]);
-        for motor in 0..NUM_MOTORS {
-            let slots = self.motors[motor];
+        for (motor, slots) in self.motors.iter().enumerate() {
             state[10 + motor] = qpos[slots.qpos];
-            state[18 + motor] = qvel[slots.dof];
+            state[10 + n + motor] = qvel[slots.dof];
         }
         Observation {
             state,
-            damage: self.damage.health_vector(),
+            damage: self.damage.health_vector(n),
             angular_velocity: Some([qvel[3], qvel[4], qvel[5]]),
         }
     }
 
     /// The torque each motor put on its joint during the last physics step, N m (MuJoCo's
     /// `qfrc_actuator` at the joint's degree of freedom).
-    pub fn motor_torques(&self) -> [f64; NUM_MOTORS] {
+    pub fn motor_torques(&self) -> Vec<f64> {
         let force = self.data.qfrc_actuator();
-        std::array::from_fn(|motor| force[self.motors[motor].dof])
+        self.motors.iter().map(|slots| force[slots.dof]).collect()
     }
 
     fn termination(&self, observation: &Observation) -> Option<Termination> {
@@ -444,8 +505,8 @@ fn validate_config(config: &EnvConfig) -> Result<(), SimError> {
         config.reset_velocity_noise,
     ]
     .iter()
-    .chain(config.stand_pose.iter())
-    .chain(config.action_scale.iter())
+    .chain(config.stand_pose.iter().flatten())
+    .chain(config.action_scale.iter().flatten())
     .all(|v| v.is_finite());
     if !finite || config.servo_kp < 0.0 || config.servo_kd < 0.0 {
         return Err(SimError::Config(
@@ -482,30 +543,48 @@ pub(crate) fn load_model(asset: Option<&Path>) -> Result<(MjModel, String), SimE
     }
 }
 
+/// The robot `config` simulates (its asset and sidecar), without making an environment: what
+/// sizes a model or a damage set for it.
+pub fn describe(config: &EnvConfig) -> Result<RobotDescription, SimError> {
+    let (model, source_name) = load_model(config.asset.as_deref())?;
+    let sidecar = load_sidecar(config)?;
+    Ok(locate_motors(&model, &source_name, &sidecar)?.1)
+}
+
+/// The sidecar of the robot `config` simulates: the named file, the one beside the asset, or
+/// the embedded quadruped's.
+fn load_sidecar(config: &EnvConfig) -> Result<RobotSidecar, SimError> {
+    let path = match (&config.sidecar, &config.asset) {
+        (Some(path), _) => path.clone(),
+        (None, Some(asset)) => {
+            let beside = asset.with_extension("toml");
+            if !beside.is_file() {
+                return Err(SimError::SidecarMissing {
+                    asset: asset.clone(),
+                    sidecar: beside,
+                });
+            }
+            beside
+        }
+        (None, None) => return Ok(RobotSidecar::embedded_quadruped()?),
+    };
+    Ok(RobotSidecar::read(&path)?)
+}
+
 /// Reads the asset as a robot ([`RobotDescription`]: a free-floating torso, one torque actuator
-/// per hinge, a stand keyframe) and checks that it is the quadruped, the only robot the
-/// environment drives yet (issue 18): its 8 motors by name and in order, each lockable. Returns
-/// each motor's slots and the description.
+/// per hinge, a stand keyframe) and checks what the environment needs beyond that: every motor
+/// can be locked. Returns each motor's slots and the description.
 fn locate_motors(
     model: &MjModel,
     source_name: &str,
-) -> Result<([MotorSlots; NUM_MOTORS], RobotDescription), SimError> {
+    sidecar: &RobotSidecar,
+) -> Result<(Vec<MotorSlots>, RobotDescription), SimError> {
     let mismatch = |message: String| SimError::AssetMismatch {
         source_name: source_name.to_string(),
         message,
     };
-    let sidecar = RobotSidecar::embedded_quadruped()?;
-    let robot = RobotDescription::from_model(model, source_name, &sidecar)?;
-    let names = robot.motor_names();
-    if names != MOTOR_NAMES {
-        return Err(mismatch(format!(
-            "its motors are [{}]; the environment drives only the quadruped's {NUM_MOTORS} \
-             motors [{}], in that order",
-            names.join(", "),
-            MOTOR_NAMES.join(", ")
-        )));
-    }
-    let slots: Vec<MotorSlots> = robot
+    let robot = RobotDescription::from_model(model, source_name, sidecar)?;
+    let slots = robot
         .motors
         .iter()
         .map(|motor| {
@@ -524,23 +603,26 @@ fn locate_motors(
             })
         })
         .collect::<Result<_, SimError>>()?;
-    let slots = slots.try_into().expect("one slot per motor name");
     Ok((slots, robot))
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::sim::observation::{JOINT_POS, STATE_DIM};
+    use crate::sim::{MOTOR_NAMES, NUM_MOTORS};
 
-    fn env() -> QuadrupedEnv {
-        QuadrupedEnv::new(EnvConfig::default()).unwrap()
+    /// The quadruped's joint angles in its state.
+    const JOINT_POS: std::ops::Range<usize> = 10..18;
+    const STATE_DIM: usize = 26;
+
+    fn env() -> RobotEnv {
+        RobotEnv::new(EnvConfig::default()).unwrap()
     }
 
-    fn random_actions(seed: u64, steps: usize) -> Vec<[f64; NUM_MOTORS]> {
+    fn random_actions(seed: u64, steps: usize) -> Vec<Vec<f64>> {
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         (0..steps)
-            .map(|_| std::array::from_fn(|_| rng.gen_range(-1.0..=1.0)))
+            .map(|_| (0..NUM_MOTORS).map(|_| rng.gen_range(-1.0..=1.0)).collect())
             .collect()
     }
 
@@ -552,10 +634,15 @@ mod tests {
         assert_eq!(obs.state.len(), STATE_DIM);
         assert_eq!(obs.state.len(), 26);
         assert_eq!(obs.damage, [1.0; NUM_MOTORS]);
+        assert_eq!(env.robot().motor_names(), MOTOR_NAMES);
         assert!((env.control_period() - 0.04).abs() < 1e-12);
-        // Standing upright near the stand pose.
+        // Standing upright near the stand pose, the stand keyframe's.
+        assert_eq!(
+            env.stand_pose(),
+            [0.6, -1.2, 0.6, -1.2, 0.6, -1.2, 0.6, -1.2]
+        );
         assert!(obs.tilt() < 0.1 && obs.state[2] > 0.3);
-        for (angle, stand) in obs.joint_angles().iter().zip(env.config.stand_pose) {
+        for (angle, stand) in obs.joint_angles().iter().zip(env.stand_pose()) {
             assert!((angle - stand).abs() <= 0.05 + 1e-12);
         }
     }
@@ -586,8 +673,12 @@ mod tests {
     fn dead_motor_delivers_exactly_zero_torque() {
         let mut env = env();
         env.reset(4);
-        env.set_damage("3".parse().unwrap());
+        env.set_damage("3".parse().unwrap()).unwrap();
         assert_eq!(env.observe().damage[3], 0.0);
+        // A motor the quadruped lacks is refused, and the damage stays as it was.
+        let err = env.set_damage("2,8".parse().unwrap()).unwrap_err();
+        assert!(err.to_string().contains("unknown motor index 8"), "{err}");
+        assert_eq!(env.damage().to_string(), "3:dead");
         let mut other_torque = 0.0;
         for action in random_actions(5, 50) {
             // Drive the dead motor hard: its command must not matter.
@@ -611,7 +702,7 @@ mod tests {
         let mut weak = env();
         healthy.reset(6);
         weak.reset(6);
-        weak.set_damage("0:weak=0.25".parse().unwrap());
+        weak.set_damage("0:weak=0.25".parse().unwrap()).unwrap();
         let action = [1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0];
         healthy.step(&action).unwrap();
         weak.step(&action).unwrap();
@@ -629,7 +720,7 @@ mod tests {
         for action in random_actions(8, 10) {
             env.step(&action).unwrap();
         }
-        env.set_damage("5:locked".parse().unwrap());
+        env.set_damage("5:locked".parse().unwrap()).unwrap();
         let locked_angle = env.observe().state[JOINT_POS][5];
         let mut worst = 0.0f64;
         for action in random_actions(9, 100) {
@@ -639,7 +730,7 @@ mod tests {
         }
         assert!(worst < 0.02, "locked joint moved {worst} rad");
         // Healing releases it.
-        env.set_damage(Damage::none());
+        env.set_damage(Damage::none()).unwrap();
         let mut moved = 0.0f64;
         for action in random_actions(10, 30) {
             let r = env.step(&action).unwrap();
@@ -655,7 +746,7 @@ mod tests {
     fn same_seed_same_trajectory_and_damage_changes_it() {
         let run = |damage: &str| {
             let mut env = env();
-            env.set_damage(damage.parse().unwrap());
+            env.set_damage(damage.parse().unwrap()).unwrap();
             env.reset(11);
             random_actions(12, 60)
                 .iter()
@@ -696,7 +787,10 @@ mod tests {
         let before = env.observe();
         assert!(matches!(
             env.step(&[0.0; 7]),
-            Err(SimError::ActionLength { got: 7 })
+            Err(SimError::ActionLength {
+                got: 7,
+                expected: 8
+            })
         ));
         let mut nan = [0.0; NUM_MOTORS];
         nan[4] = f64::NAN;
@@ -721,7 +815,7 @@ mod tests {
     fn missing_or_invalid_assets_are_clear_errors() {
         // The error of an environment on `asset`, which must not load.
         let refusal = |asset: PathBuf| {
-            QuadrupedEnv::new(EnvConfig {
+            RobotEnv::new(EnvConfig {
                 asset: Some(asset),
                 ..EnvConfig::default()
             })
@@ -738,7 +832,16 @@ mod tests {
         let err = refusal(broken);
         assert!(matches!(err, SimError::AssetInvalid { .. }), "{err}");
 
+        // An MJCF without its sidecar: refused, naming the file it looked for.
+        let lonely = dir.path().join("lonely.xml");
+        std::fs::write(&lonely, EMBEDDED_QUADRUPED_XML).unwrap();
+        let err = refusal(lonely);
+        assert!(matches!(err, SimError::SidecarMissing { .. }), "{err}");
+        assert!(err.to_string().contains("lonely.toml"), "{err}");
+
+        let sidecar = |xml: &Path| std::fs::write(xml.with_extension("toml"), "action_scale = 0.5");
         let other = dir.path().join("other.xml");
+        sidecar(&other).unwrap();
         std::fs::write(
             &other,
             "<mujoco><worldbody><body><freejoint/><geom size='0.1'/></body></worldbody></mujoco>",
@@ -751,8 +854,9 @@ mod tests {
         );
         assert!(err.to_string().contains("actuators"), "{err}");
 
-        // A robot, but not the quadruped: refused with its motors named.
+        // A robot whose motor cannot be locked: refused, naming the motor.
         let one_leg = dir.path().join("one-leg.xml");
+        sidecar(&one_leg).unwrap();
         std::fs::write(
             &one_leg,
             "<mujoco><worldbody><body name='torso'><freejoint/><geom size='0.1'/>\
@@ -763,7 +867,7 @@ mod tests {
         .unwrap();
         let err = refusal(one_leg);
         assert!(matches!(err, SimError::AssetMismatch { .. }), "{err}");
-        assert!(err.to_string().contains("[hip_motor]"), "{err}");
+        assert!(err.to_string().contains("`hip_motor`"), "{err}");
 
         // The quadruped without its lock on fr_knee: it could not simulate a locked motor.
         let unlockable = dir.path().join("unlockable.xml");
@@ -773,6 +877,7 @@ mod tests {
         );
         assert_ne!(xml, EMBEDDED_QUADRUPED_XML);
         std::fs::write(&unlockable, xml).unwrap();
+        sidecar(&unlockable).unwrap();
         let err = refusal(unlockable);
         assert!(err.to_string().contains("`fr_knee`"), "{err}");
 
@@ -780,6 +885,15 @@ mod tests {
             frame_skip: 0,
             ..EnvConfig::default()
         };
-        assert!(matches!(QuadrupedEnv::new(bad), Err(SimError::Config(_))));
+        assert!(matches!(RobotEnv::new(bad), Err(SimError::Config(_))));
+        let short = EnvConfig {
+            stand_pose: Some(vec![0.0; 7]),
+            ..EnvConfig::default()
+        };
+        let err = RobotEnv::new(short).err().unwrap();
+        assert!(
+            err.to_string().contains("`stand_pose` has 7 values"),
+            "{err}"
+        );
     }
 }

@@ -8,129 +8,202 @@
 //! unseen single motors (3, 0, 6, 5): with mirror images, no single motor is unseen any more, and
 //! a result measured with them tests the symmetry, not the paper's generalisation.
 
-use super::damage::NUM_MOTORS;
-use super::observation::{StateSet, ANG_VEL, JOINT_POS, JOINT_VEL, LIN_VEL, POS, QUAT};
+//! A robot's left-right mirror symmetry. When every joint pitches about the body's y axis and
+//! the MJCF is symmetric about the body's x-z plane (as assets/quadruped.xml and
+//! assets/hexapod.xml are), reflecting a transition across that plane gives another transition the
+//! physics allows: y, roll and yaw change sign, the left and right legs trade places, and every
+//! joint angle keeps its value. Which motor becomes which is the sidecar's `mirror` (pairs of
+//! motor names). Training on mirror images shows the model each damage of the training set on the
+//! other side of the body too.
+//!
+//! The quadruped's training set (`configs/damage_sets.toml`: motors 1, 2, 4, 7) mirrors onto
+//! exactly the unseen single motors (3, 0, 6, 5): with mirror images, no single motor is unseen
+//! any more, and a result measured with them tests the symmetry, not the paper's generalisation.
 
-/// The motor each motor becomes in the mirror image (fl <-> fr, hl <-> hr).
-pub const MIRROR_MOTOR: [usize; NUM_MOTORS] = [2, 3, 0, 1, 6, 7, 4, 5];
+use super::observation::{StateRanges, StateSet, LIN_VEL, POS, QUAT};
+use crate::robot::RobotDescription;
 
-/// Per-motor values (actions, the damage vector) of the mirror image.
-pub fn mirror_motor_values<T: Copy>(values: &[T]) -> Vec<T> {
-    assert_eq!(values.len(), NUM_MOTORS, "one value per motor");
-    MIRROR_MOTOR.iter().map(|&m| values[m]).collect()
+/// Why a robot has no mirror image.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("{robot} has no mirror symmetry: its sidecar TOML lists no `mirror` pairs of motors, which mirror augmentation needs")]
+pub struct NoMirror {
+    pub robot: String,
 }
 
-/// The mirror image of a model state (layout: `sim::observation`): the paper's 26 values, or 29
-/// with the torso's angular velocity.
-pub fn mirror_state<T: Copy + std::ops::Neg<Output = T>>(state: &[T]) -> Vec<T> {
-    let set = StateSet::of_dim(state.len()).expect("a full model state");
-    let mut out = state.to_vec();
-    out[POS.start + 1] = -state[POS.start + 1];
-    // Under a reflection the rotation axis, a pseudovector, becomes (-x, y, -z): roll and yaw
-    // reverse, pitch stays.
-    out[QUAT.start + 1] = -state[QUAT.start + 1];
-    out[QUAT.start + 3] = -state[QUAT.start + 3];
-    out[LIN_VEL.start + 1] = -state[LIN_VEL.start + 1];
-    if set == StateSet::AngularVelocity {
-        out[ANG_VEL.start] = -state[ANG_VEL.start];
-        out[ANG_VEL.start + 2] = -state[ANG_VEL.start + 2];
-    }
-    for (motor, &from) in MIRROR_MOTOR.iter().enumerate() {
-        out[JOINT_POS.start + motor] = state[JOINT_POS.start + from];
-        out[JOINT_VEL.start + motor] = state[JOINT_VEL.start + from];
-    }
-    out
+/// The mirror map of a robot: which motor each motor becomes.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Mirror {
+    motor: Vec<usize>,
+    /// Each motor's joint angle in MuJoCo's qpos, and its velocity in qvel.
+    qpos: Vec<usize>,
+    dof: Vec<usize>,
 }
 
-/// MuJoCo's full (qpos, qvel) of the mirror image: the free joint's position and orientation as
-/// in [`mirror_state`], its angular velocity (a pseudovector) as (-x, y, -z), hinges swapped.
-pub fn mirror_physics_state(qpos: &[f64], qvel: &[f64]) -> (Vec<f64>, Vec<f64>) {
-    assert_eq!(qpos.len(), 7 + NUM_MOTORS);
-    assert_eq!(qvel.len(), 6 + NUM_MOTORS);
-    let mut q = qpos.to_vec();
-    q[1] = -qpos[1];
-    q[4] = -qpos[4];
-    q[6] = -qpos[6];
-    let mut v = qvel.to_vec();
-    v[1] = -qvel[1];
-    v[3] = -qvel[3];
-    v[5] = -qvel[5];
-    for (motor, &from) in MIRROR_MOTOR.iter().enumerate() {
-        q[7 + motor] = qpos[7 + from];
-        v[6 + motor] = qvel[6 + from];
+impl Mirror {
+    /// The robot's mirror (its sidecar's `mirror` pairs).
+    pub fn for_robot(robot: &RobotDescription) -> Result<Self, NoMirror> {
+        let motor = robot.mirror.clone().ok_or_else(|| NoMirror {
+            robot: robot.source_name.clone(),
+        })?;
+        Ok(Self {
+            motor,
+            qpos: robot.motors.iter().map(|m| m.qpos).collect(),
+            dof: robot.motors.iter().map(|m| m.dof).collect(),
+        })
     }
-    (q, v)
+
+    /// The motor `motor` becomes in the mirror image.
+    pub fn motor(&self, motor: usize) -> usize {
+        self.motor[motor]
+    }
+
+    /// The robot's motor count.
+    pub fn motor_count(&self) -> usize {
+        self.motor.len()
+    }
+
+    /// Per-motor values (actions, the damage vector) of the mirror image.
+    pub fn motor_values<T: Copy>(&self, values: &[T]) -> Vec<T> {
+        assert_eq!(values.len(), self.motor.len(), "one value per motor");
+        self.motor.iter().map(|&m| values[m]).collect()
+    }
+
+    /// The mirror image of a model state (layout: `sim::observation`): the paper's values, or
+    /// with the torso's angular velocity appended.
+    pub fn state<T: Copy + std::ops::Neg<Output = T>>(&self, state: &[T]) -> Vec<T> {
+        let n = self.motor.len();
+        let set = StateSet::of_dim(state.len(), n).expect("a full model state");
+        let ranges = StateRanges::for_motors(n);
+        let mut out = state.to_vec();
+        out[POS.start + 1] = -state[POS.start + 1];
+        // Under a reflection the rotation axis, a pseudovector, becomes (-x, y, -z): roll and yaw
+        // reverse, pitch stays.
+        out[QUAT.start + 1] = -state[QUAT.start + 1];
+        out[QUAT.start + 3] = -state[QUAT.start + 3];
+        out[LIN_VEL.start + 1] = -state[LIN_VEL.start + 1];
+        if set == StateSet::AngularVelocity {
+            let omega = ranges.angular_velocity.start;
+            out[omega] = -state[omega];
+            out[omega + 2] = -state[omega + 2];
+        }
+        let (angles, velocities) = (ranges.joint_angles.start, ranges.joint_velocities.start);
+        for (motor, &from) in self.motor.iter().enumerate() {
+            out[angles + motor] = state[angles + from];
+            out[velocities + motor] = state[velocities + from];
+        }
+        out
+    }
+
+    /// MuJoCo's full (qpos, qvel) of the mirror image: the free joint's position and orientation
+    /// as in [`Self::state`], its angular velocity (a pseudovector) as (-x, y, -z), hinges
+    /// swapped. The free joint comes first (`robot::RobotDescription` requires one torso, and
+    /// every other joint is a motor's).
+    pub fn physics_state(&self, qpos: &[f64], qvel: &[f64]) -> (Vec<f64>, Vec<f64>) {
+        let n = self.motor.len();
+        assert_eq!(qpos.len(), 7 + n);
+        assert_eq!(qvel.len(), 6 + n);
+        let mut q = qpos.to_vec();
+        q[1] = -qpos[1];
+        q[4] = -qpos[4];
+        q[6] = -qpos[6];
+        let mut v = qvel.to_vec();
+        v[1] = -qvel[1];
+        v[3] = -qvel[3];
+        v[5] = -qvel[5];
+        for (motor, &from) in self.motor.iter().enumerate() {
+            q[self.qpos[motor]] = qpos[self.qpos[from]];
+            v[self.dof[motor]] = qvel[self.dof[from]];
+        }
+        (q, v)
+    }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::sim::observation::STATE_DIM;
-    use crate::sim::{Damage, EnvConfig, MotorFault, QuadrupedEnv};
+    use crate::sim::{Damage, EnvConfig, MotorFault, RobotEnv, NUM_MOTORS};
+
+    fn quadruped() -> Mirror {
+        Mirror::for_robot(&RobotDescription::quadruped().unwrap()).unwrap()
+    }
 
     /// The symmetry the augmentation relies on, checked on the physics: the mirror image of a
     /// damaged robot's start, driven by the mirrored actions, follows the mirror image of the
     /// original path.
     #[test]
     fn the_mirrored_robot_follows_the_mirror_image() {
-        let mut robot = QuadrupedEnv::new(EnvConfig::default()).unwrap();
-        let mut twin = QuadrupedEnv::new(EnvConfig::default()).unwrap();
+        the_mirrored_robot_follows_the_mirror_image_on(EnvConfig::default());
+        let asset = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("assets/hexapod.xml");
+        the_mirrored_robot_follows_the_mirror_image_on(EnvConfig {
+            asset: Some(asset),
+            ..EnvConfig::default()
+        });
+    }
+
+    fn the_mirrored_robot_follows_the_mirror_image_on(config: EnvConfig) {
+        let mut robot = RobotEnv::new(config.clone()).unwrap();
+        let mut twin = RobotEnv::new(config).unwrap();
+        let mirror = Mirror::for_robot(robot.robot()).unwrap();
+        let motors = robot.motor_count();
         robot.reset(11);
         let mut damage = Damage::none();
         damage.set(1, Some(MotorFault::Dead)).unwrap();
-        robot.set_damage(damage);
+        robot.set_damage(damage).unwrap();
         let mut mirrored = Damage::none();
         mirrored
-            .set(MIRROR_MOTOR[1], Some(MotorFault::Dead))
+            .set(mirror.motor(1), Some(MotorFault::Dead))
             .unwrap();
-        twin.set_damage(mirrored);
+        twin.set_damage(mirrored).unwrap();
         // Some steps first, so that the robot rolls, yaws and moves sideways.
         for t in 0..10 {
-            let action: Vec<f64> = (0..NUM_MOTORS)
+            let action: Vec<f64> = (0..motors)
                 .map(|m| ((t * 5 + m * 3) as f64 * 0.41).sin())
                 .collect();
             robot.step(&action).unwrap();
         }
         let (qpos, qvel) = robot.physics_state();
-        let (mq, mv) = mirror_physics_state(&qpos, &qvel);
+        let (mq, mv) = mirror.physics_state(&qpos, &qvel);
         twin.set_physics_state(&mq, &mv).unwrap();
         let start = robot.observe().state;
         assert!(start[1].abs() > 1e-4 && start[QUAT.start + 3].abs() > 1e-4);
         let mut worst: f64 = 0.0;
         for t in 0..25 {
-            let action: Vec<f64> = (0..NUM_MOTORS)
+            let action: Vec<f64> = (0..motors)
                 .map(|m| ((t * 7 + m) as f64 * 0.37).sin())
                 .collect();
             let original = robot.step(&action).unwrap().observation;
             let image = twin
-                .step(&mirror_motor_values(&action))
+                .step(&mirror.motor_values(&action))
                 .unwrap()
                 .observation;
             // The extended state (with the torso's angular velocity) mirrors as the physics does.
             let set = crate::sim::StateSet::AngularVelocity;
-            let expected = mirror_state(&original.model_state(set).unwrap());
+            let expected = mirror.state(&original.model_state(set).unwrap());
             let got = image.model_state(set).unwrap();
             for (i, (a, b)) in got.iter().zip(&expected).enumerate() {
                 let error = f64::from((a - b).abs());
                 worst = worst.max(error);
                 assert!(error < 1e-5, "step {t}, state {i}: {a} vs {b}");
             }
-            assert_eq!(image.damage.to_vec(), mirror_motor_values(&original.damage));
+            assert_eq!(image.damage, mirror.motor_values(&original.damage));
         }
         assert!(worst < 1e-5);
     }
 
     #[test]
     fn mirroring_twice_is_the_identity() {
-        for dim in [STATE_DIM, ANG_VEL.end] {
+        let mirror = quadruped();
+        for dim in [26, 29] {
             let state: Vec<f32> = (0..dim).map(|i| i as f32 * 0.5 - 3.0).collect();
-            assert_eq!(mirror_state(&mirror_state(&state)), state);
+            assert_eq!(mirror.state(&mirror.state(&state)), state);
         }
         let motors: Vec<f32> = (0..NUM_MOTORS).map(|i| i as f32).collect();
-        assert_eq!(mirror_motor_values(&mirror_motor_values(&motors)), motors);
+        assert_eq!(mirror.motor_values(&mirror.motor_values(&motors)), motors);
         // The left front hip (0) becomes the right front hip (2), the left hind knee (5) the
         // right hind knee (7).
-        assert_eq!(MIRROR_MOTOR[0], 2);
-        assert_eq!(MIRROR_MOTOR[5], 7);
+        assert_eq!(
+            (0..8).map(|m| mirror.motor(m)).collect::<Vec<_>>(),
+            [2, 3, 0, 1, 6, 7, 4, 5]
+        );
     }
 }

@@ -1,56 +1,48 @@
 //! The robot's state as the paper defines it, and the orientation math derived from it.
 //!
-//! Layout of [`Observation::state`] (26 floats):
-//! `[0..3]` torso position (world), `[3..7]` torso orientation quaternion (w, x, y, z),
-//! `[7..10]` torso linear velocity (world frame), `[10..18]` joint angles, `[18..26]` joint
-//! velocities, joints in motor order. The damage vector (1 = healthy) is a separate field so that a
-//! model may use it or not.
+//! Layout of [`Observation::state`] for a robot with `n` motors (`10 + 2n` floats; the
+//! quadruped's 26): `[0..3]` torso position (world), `[3..7]` torso orientation quaternion (w, x,
+//! y, z), `[7..10]` torso linear velocity (world frame), then the `n` joint angles and the `n`
+//! joint velocities, joints in motor order ([`StateRanges`] holds the ranges). The damage vector
+//! (1 = healthy, one number per motor) is a separate field so that a model may use it or not.
 //!
 //! The paper's state leaves out the torso's angular velocity. The simulator observes it too
 //! ([`Observation::angular_velocity`]), and [`StateSet::AngularVelocity`] appends it (3 more
-//! floats, `[26..29]`) to the state a model sees: with it the planner with a perfect model keeps
-//! a robot with a dead knee upright, without it it does not (RESULTS.md, `oracle-observed`).
+//! floats) to the state a model sees: with it the planner with a perfect model keeps a robot with
+//! a dead knee upright, without it it does not (RESULTS.md, `oracle-observed`).
 
 use nalgebra::{Quaternion, UnitQuaternion, Vector3};
 use serde::{Deserialize, Serialize};
 
-use super::damage::NUM_MOTORS;
+pub use crate::robot::StateRanges;
 
-/// Length of the state vector.
-pub const STATE_DIM: usize = 26;
+/// The torso's part of every robot's state: position, orientation, linear velocity.
 pub const POS: std::ops::Range<usize> = 0..3;
 pub const QUAT: std::ops::Range<usize> = 3..7;
 pub const LIN_VEL: std::ops::Range<usize> = 7..10;
-pub const JOINT_POS: std::ops::Range<usize> = 10..18;
-pub const JOINT_VEL: std::ops::Range<usize> = 18..26;
-/// Where [`StateSet::AngularVelocity`] puts the torso's angular velocity in a model's state.
-pub const ANG_VEL: std::ops::Range<usize> = STATE_DIM..STATE_DIM + 3;
 
 /// Which numbers of an observation form the state a dynamics model sees and predicts.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum StateSet {
-    /// The paper's 26 numbers ([`Observation::state`]).
+    /// The paper's numbers ([`Observation::state`]; 26 for the quadruped).
     #[default]
     Paper,
-    /// The paper's 26, then the torso's angular velocity in the torso frame (29).
+    /// The paper's, then the torso's angular velocity in the torso frame (29 for the quadruped).
     AngularVelocity,
 }
 
 impl StateSet {
-    /// Length of the model state.
-    pub fn dim(self) -> usize {
-        match self {
-            Self::Paper => STATE_DIM,
-            Self::AngularVelocity => ANG_VEL.end,
-        }
+    /// Length of the model state of a robot with `motors` motors.
+    pub fn dim(self, motors: usize) -> usize {
+        StateRanges::for_motors(motors).state_dim(self)
     }
 
-    /// The set whose model state has `dim` numbers.
-    pub fn of_dim(dim: usize) -> Option<Self> {
+    /// The set whose model state has `dim` numbers for a robot with `motors` motors.
+    pub fn of_dim(dim: usize, motors: usize) -> Option<Self> {
         [Self::Paper, Self::AngularVelocity]
             .into_iter()
-            .find(|set| set.dim() == dim)
+            .find(|set| set.dim(motors) == dim)
     }
 }
 
@@ -63,12 +55,13 @@ impl std::fmt::Display for StateSet {
     }
 }
 
-/// One observation: the 26-float state plus the damage vector.
+/// One observation: the state (`10 + 2n` floats for `n` motors) plus the damage vector (`n`).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Observation {
-    pub state: [f64; STATE_DIM],
-    /// 1 = healthy, 0 = dead or locked, k for a motor at fraction k of its torque.
-    pub damage: [f64; NUM_MOTORS],
+    pub state: Vec<f64>,
+    /// 1 = healthy, 0 = dead or locked, k for a motor at fraction k of its torque; one number per
+    /// motor, so its length is the robot's motor count.
+    pub damage: Vec<f64>,
     /// The torso's angular velocity in the torso frame (rad/s; MuJoCo's free-joint qvel[3..6]),
     /// outside the paper's state. `None` where the source does not carry it (a State message
     /// from a sender that does not observe it).
@@ -77,6 +70,16 @@ pub struct Observation {
 }
 
 impl Observation {
+    /// The robot's motor count (the damage vector's length).
+    pub fn motor_count(&self) -> usize {
+        self.damage.len()
+    }
+
+    /// Where the parts of this observation's state lie.
+    pub fn ranges(&self) -> StateRanges {
+        StateRanges::for_motors(self.motor_count())
+    }
+
     pub fn position(&self) -> Vector3<f64> {
         Vector3::new(self.state[0], self.state[1], self.state[2])
     }
@@ -90,11 +93,11 @@ impl Observation {
     }
 
     pub fn joint_angles(&self) -> &[f64] {
-        &self.state[JOINT_POS]
+        &self.state[self.ranges().joint_angles]
     }
 
     pub fn joint_velocities(&self) -> &[f64] {
-        &self.state[JOINT_VEL]
+        &self.state[self.ranges().joint_velocities]
     }
 
     /// Heading (yaw) of the torso's forward axis in the ground plane, radians, 0 = +x.
@@ -126,8 +129,8 @@ impl Observation {
         }
     }
 
-    /// The state with the damage vector appended (34 floats), as the model sees it when the damage
-    /// vector is enabled.
+    /// The state with the damage vector appended, as the model sees it when the damage vector is
+    /// enabled.
     pub fn state_with_damage(&self) -> Vec<f64> {
         self.state
             .iter()
@@ -158,14 +161,17 @@ pub fn tilt_of(orientation: &UnitQuaternion<f64>) -> f64 {
 mod tests {
     use super::*;
 
+    const MOTORS: usize = 8;
+    const STATE_DIM: usize = 26;
+
     fn observation_with(orientation: UnitQuaternion<f64>, velocity: Vector3<f64>) -> Observation {
-        let mut state = [0.0; STATE_DIM];
+        let mut state = vec![0.0; STATE_DIM];
         let q = orientation.into_inner();
         state[QUAT].copy_from_slice(&[q.w, q.i, q.j, q.k]);
         state[LIN_VEL].copy_from_slice(velocity.as_slice());
         Observation {
             state,
-            damage: [1.0; NUM_MOTORS],
+            damage: vec![1.0; MOTORS],
             angular_velocity: None,
         }
     }
@@ -186,7 +192,7 @@ mod tests {
             observation_with(rolled, Vector3::zeros())
                 .state_with_damage()
                 .len(),
-            STATE_DIM + NUM_MOTORS
+            STATE_DIM + MOTORS
         );
     }
 
@@ -198,11 +204,14 @@ mod tests {
         obs.angular_velocity = Some([0.25, -1.5, 3.0]);
         let extended = obs.model_state(StateSet::AngularVelocity).unwrap();
         assert_eq!(extended.len(), 29);
-        assert_eq!(&extended[ANG_VEL], &[0.25, -1.5, 3.0]);
+        assert_eq!(&extended[obs.ranges().angular_velocity], &[0.25, -1.5, 3.0]);
         assert_eq!(extended[LIN_VEL.start], 0.5);
-        for set in [StateSet::Paper, StateSet::AngularVelocity] {
-            assert_eq!(StateSet::of_dim(set.dim()), Some(set));
+        for motors in [3, 8, 12] {
+            for set in [StateSet::Paper, StateSet::AngularVelocity] {
+                assert_eq!(StateSet::of_dim(set.dim(motors), motors), Some(set));
+            }
         }
-        assert_eq!(StateSet::of_dim(27), None);
+        assert_eq!(StateSet::dim(StateSet::Paper, 12), 34);
+        assert_eq!(StateSet::of_dim(27, 8), None);
     }
 }

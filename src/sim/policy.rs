@@ -4,27 +4,27 @@
 
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use serde::{Deserialize, Serialize};
 
-use super::damage::NUM_MOTORS;
 use super::observation::Observation;
+use crate::robot::{GaitLeg, RobotDescription};
 
 /// Chooses the next action from the current observation.
 pub trait Policy {
-    /// `step` counts control steps since the episode began.
-    fn act(&mut self, observation: &Observation, step: u64) -> [f64; NUM_MOTORS];
+    /// `step` counts control steps since the episode began. The action has one number per motor.
+    fn act(&mut self, observation: &Observation, step: u64) -> Vec<f64>;
 
     /// Called at the start of each episode.
     fn reset(&mut self, _seed: u64) {}
 }
 
-/// A trot: diagonal leg pairs (fore-left + hind-right, fore-right + hind-left) swing in antiphase.
-/// Each hip follows a sine; each knee follows the same sine a quarter period ahead, so the leg is
-/// long while its foot sweeps backward (stance) and short while it swings forward. It never looks
-/// at the observation: damage leaves the commands unchanged, as in the paper's Fig. 1.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(default, deny_unknown_fields)]
-pub struct TrotGait {
+/// The open-loop gait: each leg's hip follows a sine and its knee the same sine a quarter period
+/// ahead, so the leg is long while its foot sweeps backward (stance) and short while it swings
+/// forward; legs with the same phase swing together (the quadruped trots, its diagonal pairs in
+/// antiphase; the hexapod walks a tripod). Which motors form a leg and each leg's phase come from
+/// the robot's sidecar (`gait`). It never looks at the observation: damage leaves the commands
+/// unchanged, as in the paper's Fig. 1.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Gait {
     /// Stride frequency, Hz.
     pub frequency_hz: f64,
     /// Hip swing amplitude, in action units (1 = the full action range).
@@ -35,79 +35,101 @@ pub struct TrotGait {
     pub knee_phase_lead: f64,
     /// Control period of the environment it drives, s.
     pub control_period: f64,
+    /// The legs: their hip and knee motors and phases.
+    pub legs: Vec<GaitLeg>,
+    /// The robot's motor count (the action's length); motors in no leg hold their stand pose.
+    pub motors: usize,
 }
 
-impl Default for TrotGait {
-    fn default() -> Self {
-        Self {
+/// Why a robot has no open-loop gait.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("{robot} has no gait: its sidecar TOML lists no `gait` legs (hip, knee, phase), which the open-loop gait, gait exploration and the planner's gait prior need")]
+pub struct NoGait {
+    pub robot: String,
+}
+
+impl Gait {
+    /// The robot's gait (its sidecar's legs) at 3 Hz, hip amplitude 0.3, knee 0.35 a quarter
+    /// period ahead, for an environment with the given control period.
+    pub fn for_robot(robot: &RobotDescription, control_period: f64) -> Result<Self, NoGait> {
+        if robot.gait.is_empty() {
+            return Err(NoGait {
+                robot: robot.source_name.clone(),
+            });
+        }
+        Ok(Self {
             frequency_hz: 3.0,
             hip_amplitude: 0.3,
             knee_amplitude: 0.35,
             knee_phase_lead: std::f64::consts::FRAC_PI_2,
-            control_period: 0.04,
-        }
+            control_period,
+            legs: robot.gait.clone(),
+            motors: robot.motor_count(),
+        })
     }
-}
 
-/// Phase offset of each leg (fl, fr, hl, hr) in the trot.
-const LEG_PHASE: [f64; 4] = [0.0, std::f64::consts::PI, std::f64::consts::PI, 0.0];
+    /// The gait of the robot `env` simulates, at its control period.
+    pub fn for_env(env: &super::RobotEnv) -> Result<Self, NoGait> {
+        Self::for_robot(env.robot(), env.control_period())
+    }
 
-impl TrotGait {
-    pub fn action_at(&self, step: u64) -> [f64; NUM_MOTORS] {
+    pub fn action_at(&self, step: u64) -> Vec<f64> {
         let t = step as f64 * self.control_period;
         let base = 2.0 * std::f64::consts::PI * self.frequency_hz * t;
-        let mut action = [0.0; NUM_MOTORS];
-        for (leg, phase) in LEG_PHASE.iter().enumerate() {
-            let phi = base + phase;
-            action[2 * leg] = self.hip_amplitude * phi.sin();
-            action[2 * leg + 1] = self.knee_amplitude * (phi + self.knee_phase_lead).sin();
+        let mut action = vec![0.0; self.motors];
+        for leg in &self.legs {
+            let phi = base + 2.0 * std::f64::consts::PI * leg.phase;
+            action[leg.hip] = self.hip_amplitude * phi.sin();
+            action[leg.knee] = self.knee_amplitude * (phi + self.knee_phase_lead).sin();
         }
         action
     }
 }
 
-impl Policy for TrotGait {
-    fn act(&mut self, _observation: &Observation, step: u64) -> [f64; NUM_MOTORS] {
+impl Policy for Gait {
+    fn act(&mut self, _observation: &Observation, step: u64) -> Vec<f64> {
         self.action_at(step)
     }
 }
 
-/// The trot plus smooth Gaussian noise on every joint target (an AR(1) process, colored noise as
+/// The gait plus smooth Gaussian noise on every joint target (an AR(1) process, colored noise as
 /// in iCEM): exploration around a gait that walks, so that a model trained on it sees walking,
 /// turning and stumbling under each damage, not only a robot flailing on the spot.
 #[derive(Debug, Clone)]
-pub struct NoisyTrot {
-    gait: TrotGait,
+pub struct NoisyGait {
+    gait: Gait,
     /// Stationary standard deviation of the noise, in action units.
     std: f64,
     /// Correlation of the noise from one control step to the next, in [0, 1).
     correlation: f64,
-    noise: [f64; NUM_MOTORS],
+    noise: Vec<f64>,
     rng: ChaCha8Rng,
 }
 
-impl NoisyTrot {
-    pub fn new(gait: TrotGait, std: f64, correlation: f64, seed: u64) -> Self {
+impl NoisyGait {
+    pub fn new(gait: Gait, std: f64, correlation: f64, seed: u64) -> Self {
         Self {
+            noise: vec![0.0; gait.motors],
             gait,
             std,
             correlation: correlation.clamp(0.0, 0.999),
-            noise: [0.0; NUM_MOTORS],
             rng: ChaCha8Rng::seed_from_u64(seed),
         }
     }
 }
 
-impl Policy for NoisyTrot {
-    fn act(&mut self, _observation: &Observation, step: u64) -> [f64; NUM_MOTORS] {
+impl Policy for NoisyGait {
+    fn act(&mut self, _observation: &Observation, step: u64) -> Vec<f64> {
         let innovation = (1.0 - self.correlation * self.correlation).sqrt() * self.std;
-        let trot = self.gait.action_at(step);
-        std::array::from_fn(|i| {
-            let z: f64 =
-                rand_distr::Distribution::sample(&rand_distr::StandardNormal, &mut self.rng);
-            self.noise[i] = self.correlation * self.noise[i] + innovation * z;
-            (trot[i] + self.noise[i]).clamp(-1.0, 1.0)
-        })
+        let gait = self.gait.action_at(step);
+        (0..gait.len())
+            .map(|i| {
+                let z: f64 =
+                    rand_distr::Distribution::sample(&rand_distr::StandardNormal, &mut self.rng);
+                self.noise[i] = self.correlation * self.noise[i] + innovation * z;
+                (gait[i] + self.noise[i]).clamp(-1.0, 1.0)
+            })
+            .collect()
     }
 
     fn reset(&mut self, seed: u64) {
@@ -121,7 +143,8 @@ impl Policy for NoisyTrot {
     }
 }
 
-/// Independent uniform actions in [-1, 1], seeded per episode.
+/// Independent uniform actions in [-1, 1], one per motor of the observed robot, seeded per
+/// episode.
 #[derive(Debug, Clone)]
 pub struct RandomPolicy {
     rng: ChaCha8Rng,
@@ -136,8 +159,10 @@ impl RandomPolicy {
 }
 
 impl Policy for RandomPolicy {
-    fn act(&mut self, _observation: &Observation, _step: u64) -> [f64; NUM_MOTORS] {
-        std::array::from_fn(|_| self.rng.gen_range(-1.0..=1.0))
+    fn act(&mut self, observation: &Observation, _step: u64) -> Vec<f64> {
+        (0..observation.motor_count())
+            .map(|_| self.rng.gen_range(-1.0..=1.0))
+            .collect()
     }
 
     fn reset(&mut self, seed: u64) {

@@ -2,8 +2,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use super::damage::NUM_MOTORS;
-use super::env::{QuadrupedEnv, SimError, StepResult, Termination};
+use super::env::{RobotEnv, SimError, StepResult, Termination};
 use super::observation::Observation;
 use super::policy::Policy;
 
@@ -49,7 +48,7 @@ pub struct Trajectory {
 /// Resets `env` with `seed` (keeping its damage) and runs `policy` for up to `steps` control steps,
 /// stopping early when the episode is done.
 pub fn rollout(
-    env: &mut QuadrupedEnv,
+    env: &mut RobotEnv,
     policy: &mut dyn Policy,
     steps: u64,
     seed: u64,
@@ -60,11 +59,11 @@ pub fn rollout(
 /// As [`rollout`], calling `on_step(observation, action, result)` after every control step (to
 /// record transitions, for instance).
 pub fn rollout_observed(
-    env: &mut QuadrupedEnv,
+    env: &mut RobotEnv,
     policy: &mut dyn Policy,
     steps: u64,
     seed: u64,
-    on_step: &mut dyn FnMut(&Observation, &[f64; NUM_MOTORS], &StepResult),
+    on_step: &mut dyn FnMut(&Observation, &[f64], &StepResult),
 ) -> Result<Trajectory, SimError> {
     let mut observation = env.reset(seed);
     policy.reset(seed);
@@ -120,7 +119,7 @@ pub fn rollout_observed(
 mod tests {
     use super::*;
     use crate::sim::env::EnvConfig;
-    use crate::sim::policy::{RandomPolicy, TrotGait};
+    use crate::sim::policy::{Gait, RandomPolicy};
 
     /// The healthy robot under the open-loop trot: 250 steps = 10 s.
     const GAIT_STEPS: u64 = 250;
@@ -129,8 +128,9 @@ mod tests {
 
     #[test]
     fn healthy_gait_walks_forward_roughly_straight() {
-        let mut env = QuadrupedEnv::new(EnvConfig::default()).unwrap();
-        let trajectory = rollout(&mut env, &mut TrotGait::default(), GAIT_STEPS, 0).unwrap();
+        let mut env = RobotEnv::new(EnvConfig::default()).unwrap();
+        let mut gait = Gait::for_env(&env).unwrap();
+        let trajectory = rollout(&mut env, &mut gait, GAIT_STEPS, 0).unwrap();
         let s = &trajectory.summary;
         assert!(!s.fell, "healthy robot fell: {s:?}");
         assert!(
@@ -151,25 +151,24 @@ mod tests {
 
     #[test]
     fn random_actions_do_not_walk() {
-        let mut env = QuadrupedEnv::new(EnvConfig::default()).unwrap();
-        let gait = rollout(&mut env, &mut TrotGait::default(), GAIT_STEPS, 0).unwrap();
+        let mut env = RobotEnv::new(EnvConfig::default()).unwrap();
+        let mut trot = Gait::for_env(&env).unwrap();
+        let gait = rollout(&mut env, &mut trot, GAIT_STEPS, 0).unwrap();
         let random = rollout(&mut env, &mut RandomPolicy::new(1), GAIT_STEPS, 0).unwrap();
         assert!(random.summary.distance_x.abs() < 0.5 * gait.summary.distance_x);
     }
 
     #[test]
     fn dead_motors_hurt_the_open_loop_gait() {
-        let mut env = QuadrupedEnv::new(EnvConfig::default()).unwrap();
-        let healthy = rollout(&mut env, &mut TrotGait::default(), GAIT_STEPS, 0)
-            .unwrap()
-            .summary;
+        let mut env = RobotEnv::new(EnvConfig::default()).unwrap();
+        let mut gait = Gait::for_env(&env).unwrap();
+        let healthy = rollout(&mut env, &mut gait, GAIT_STEPS, 0).unwrap().summary;
         // Under the same commands, a dead motor makes the robot veer, turn or lose ground.
         let mut hurt = 0;
         for motor in 0..8 {
-            env.set_damage(crate::sim::damage::Damage::dead(&[motor]).unwrap());
-            let s = rollout(&mut env, &mut TrotGait::default(), GAIT_STEPS, 0)
-                .unwrap()
-                .summary;
+            env.set_damage(crate::sim::damage::Damage::dead(&[motor]).unwrap())
+                .unwrap();
+            let s = rollout(&mut env, &mut gait, GAIT_STEPS, 0).unwrap().summary;
             let veered = (s.lateral_drift - healthy.lateral_drift).abs() > 0.3
                 || (s.heading_change_deg - healthy.heading_change_deg).abs() > 20.0;
             let lost = s.distance_x < 0.7 * healthy.distance_x;
@@ -181,5 +180,40 @@ mod tests {
             hurt >= 6,
             "only {hurt} of 8 dead motors visibly changed the walk"
         );
+    }
+
+    /// The hexapod (assets/hexapod.xml + .toml) through the same environment and rollout: 12
+    /// motors, a 34-number state, and its sidecar's tripod gait walks it forward. Measured: see the
+    /// thresholds' comments.
+    #[test]
+    fn the_hexapod_walks_its_tripod_gait_through_the_environment() {
+        let asset = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("assets/hexapod.xml");
+        let mut env = RobotEnv::new(EnvConfig {
+            asset: Some(asset),
+            ..EnvConfig::default()
+        })
+        .unwrap();
+        assert_eq!(env.motor_count(), 12);
+        let observation = env.reset(0);
+        assert_eq!(
+            (observation.state.len(), observation.damage.len()),
+            (34, 12)
+        );
+        let mut gait = Gait::for_env(&env).unwrap();
+        assert_eq!(gait.action_at(3).len(), 12);
+        let healthy = rollout(&mut env, &mut gait, GAIT_STEPS, 0).unwrap().summary;
+        assert!(!healthy.fell, "the healthy hexapod fell: {healthy:?}");
+        assert!(
+            healthy.distance_x > 4.0 && healthy.lateral_drift.abs() < 0.5,
+            "the tripod walked {:.2} m, drifting {:.2} m",
+            healthy.distance_x,
+            healthy.lateral_drift
+        );
+        // Its motors are 0..12 for damage too; a thirteenth is refused.
+        env.set_damage("11:locked,4".parse().unwrap()).unwrap();
+        assert!(env.set_damage("12".parse().unwrap()).is_err());
+        let hurt = rollout(&mut env, &mut gait, GAIT_STEPS, 0).unwrap().summary;
+        assert_eq!(hurt.damage, "4:dead,11:locked");
+        assert_ne!(hurt.distance_x, healthy.distance_x);
     }
 }
