@@ -399,8 +399,16 @@ fn robot_prints_the_quadruped_and_names_the_element_of_an_mjcf_it_cannot_drive()
     assert!(stdout.contains("motors: 8"), "{stdout}");
     assert!(stdout.contains("state: 26 numbers"), "{stdout}");
     assert!(stdout.contains("model input 40"), "{stdout}");
-    let rows: Vec<&str> = stdout.lines().filter(|l| l.contains("_hip ")).collect();
+    // The motor table's rows: an index, then the name.
+    let rows: Vec<&str> = stdout
+        .lines()
+        .filter(|l| l.trim_start().starts_with(char::is_numeric) && l.contains("_hip "))
+        .collect();
     assert_eq!(rows.len(), 4, "{stdout}");
+    assert!(
+        stdout.contains("gait (hip + knee at phase, cycles): fl_hip + fl_knee at 0;"),
+        "{stdout}"
+    );
 
     // A robot whose actuator drives a slide joint: refused, naming actuator and joint.
     let dir = tempfile::tempdir().unwrap();

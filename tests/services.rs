@@ -235,6 +235,112 @@ fn end_to_end_states_flow_actions_answer_and_a_fault_is_survived() {
     });
 }
 
+/// The hexapod on the bus (issue 18): the sim runs assets/hexapod.xml and announces its 12
+/// motors; the model-server serves the hexapod's checkpoint (results/hexapod) for that robot; the
+/// planner plans for the announced robot (its tripod gait prior) and drives it with 12 commands;
+/// a fault names motors 0..11, and a thirteenth is refused with the reason.
+#[test]
+fn the_hexapod_runs_on_the_bus_from_its_asset() {
+    let _serial = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
+    let dir = tempfile::tempdir().unwrap();
+    let ports = Ports::free().unwrap();
+    let asset = concat!(env!("CARGO_MANIFEST_DIR"), "/assets/hexapod.xml");
+    let checkpoint = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/assets/models/hexapod-pe.safetensors"
+    );
+    let data = dir.path().join("model-server");
+    let mut server = spawn(
+        "model-server",
+        &ports,
+        MODEL_SERVER,
+        dir.path(),
+        &[
+            "model-server",
+            "--data-dir",
+            data.to_str().unwrap(),
+            "--asset",
+            asset,
+            "--checkpoint",
+            checkpoint,
+            "--min-transitions",
+            "1000000",
+        ],
+    );
+    let mut sim = spawn(
+        "sim",
+        &ports,
+        SIM,
+        dir.path(),
+        &["sim", "--robot", "r0", "--asset", asset],
+    );
+    let mut planner = spawn(
+        "planner",
+        &ports,
+        PLANNER,
+        dir.path(),
+        &["planner", "--robot", "r0"],
+    );
+    runtime().block_on(async {
+        let probe = probe_once_acting(&ports, &mut [&mut server, &mut sim, &mut planner], 10).await;
+        let spec = client::robot_spec(&ports.client(), "r0", Duration::from_secs(5))
+            .await
+            .unwrap();
+        assert_eq!((spec.motors(), spec.state_dim), (12, 34));
+        assert_eq!(spec.gait.len(), 6, "the tripod's legs");
+        let window = Instant::now();
+        tokio::time::sleep(Duration::from_secs(HEXAPOD_S)).await;
+        {
+            let seen = probe.seen();
+            assert!(seen
+                .actions
+                .iter()
+                .all(|(_, a)| a.model_version == 1 && a.commands.len() == 12));
+            let state = observation_of(&seen.states.last().unwrap().1).unwrap();
+            assert_eq!(state.motor_count(), 12);
+            let walk = seen.walk_since(window);
+            println!("the hexapod, healthy, {HEXAPOD_S} s: {walk:?}");
+            assert_eq!(walk.falls, 0, "the hexapod fell: {walk:?}");
+        }
+        let planner_motors = probe
+            .seen()
+            .stats
+            .get("planner-r0")
+            .and_then(|st| st.gauges.get("robot_motors").copied());
+        assert_eq!(planner_motors, Some(12.0));
+
+        let bus = ports.client();
+        let fault = |motor| {
+            client::inject_fault(
+                &bus,
+                "r0",
+                FaultChange::Break {
+                    motor,
+                    fault: MotorFault::Dead,
+                },
+                Duration::from_secs(5),
+            )
+        };
+        let reply = fault(11).await.unwrap();
+        assert!(reply.accepted, "fault refused: {}", reply.error);
+        assert_eq!(reply.damage.len(), 12);
+        assert_eq!(reply.damage[11], 0.0);
+        let refused = fault(12).await.unwrap();
+        assert!(!refused.accepted);
+        assert!(
+            refused.error.contains("unknown motor 12"),
+            "{}",
+            refused.error
+        );
+        for s in [&mut server, &mut sim, &mut planner] {
+            s.check_running().unwrap();
+        }
+    });
+}
+
+/// Seconds the hexapod is watched on the bus.
+const HEXAPOD_S: u64 = 10;
+
 fn garbage(seed: &mut u64, len: usize) -> Vec<u8> {
     (0..len)
         .map(|_| {

@@ -442,7 +442,7 @@ fn targets() -> Vec<Target> {
             handle: Box::new(|b| {
                 let m: proto::Action = decode(b)?;
                 crate::bus::codec::check_robot(&m.robot_id, "r0")?;
-                commands_of(&m).map(drop)
+                commands_of(&m, NUM_MOTORS).map(drop)
             }),
         },
         Target {
@@ -455,7 +455,7 @@ fn targets() -> Vec<Target> {
             name: "FaultCommand",
             examples: vec![hostile_fault(&mut ChaCha8Rng::seed_from_u64(2))],
             hostile: hostile_fault,
-            handle: Box::new(|b| fault_of(&decode(b)?).map(drop)),
+            handle: Box::new(|b| fault_of(&decode(b)?, NUM_MOTORS).map(drop)),
         },
         Target {
             name: "DamageEvent",

@@ -12,9 +12,10 @@ use super::SCHEMA_VERSION;
 use crate::identify::DamageEstimate;
 use crate::model::StateLayout;
 use crate::plan::reward::{Objective, RewardSpec};
-use crate::robot::{RobotDescription, StateRanges};
+use crate::plan::PlannedRobot;
+use crate::robot::{GaitLeg, RobotDescription, StateRanges};
 use crate::sim::observation::{LIN_VEL, POS, QUAT};
-use crate::sim::{Damage, MotorFault, Observation, StateSet, MOTOR_NAMES, NUM_MOTORS};
+use crate::sim::{Damage, MotorFault, Observation, StateSet};
 
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum BusError {
@@ -38,8 +39,8 @@ pub enum BusError {
     },
     #[error("message is for robot `{got}`, this is robot `{expected}`")]
     WrongRobot { got: String, expected: String },
-    #[error("unknown motor {0}: motors are 0..{max} ({names})", max = NUM_MOTORS - 1, names = MOTOR_NAMES.join(", "))]
-    UnknownMotor(u32),
+    #[error("unknown motor {motor}: the robot has motors 0..{max}", max = motors.saturating_sub(1))]
+    UnknownMotor { motor: u32, motors: usize },
     #[error("{0}")]
     Invalid(String),
 }
@@ -54,7 +55,7 @@ impl BusError {
             BusError::Dimension { .. } => "dimension",
             BusError::NotFinite { .. } => "not_finite",
             BusError::WrongRobot { .. } => "wrong_robot",
-            BusError::UnknownMotor(_) => "unknown_motor",
+            BusError::UnknownMotor { .. } => "unknown_motor",
             BusError::Invalid(_) => "invalid",
         }
     }
@@ -185,6 +186,15 @@ pub fn robot_spec_message(
         state_dim: description.state_dim(StateSet::Paper) as u32,
         stand_pose: description.motors.iter().map(|m| m.stand).collect(),
         action_scale: description.motors.iter().map(|m| m.action_scale).collect(),
+        gait: description
+            .gait
+            .iter()
+            .map(|leg| proto::GaitLeg {
+                hip: leg.hip as u32,
+                knee: leg.knee as u32,
+                phase: leg.phase,
+            })
+            .collect(),
     }
 }
 
@@ -197,11 +207,22 @@ pub struct RobotShape {
     pub motor_names: Vec<String>,
     /// The paper's model state: 10 + 2 x motors.
     pub state_dim: usize,
+    /// The open-loop gait's legs (the planner's `trot` prior); empty: none.
+    pub gait: Vec<GaitLeg>,
 }
 
 impl RobotShape {
     pub fn motors(&self) -> usize {
         self.motor_names.len()
+    }
+
+    /// What a planner needs of this robot.
+    pub fn planned(&self) -> PlannedRobot {
+        PlannedRobot {
+            name: format!("robot `{}` ({})", self.robot_id, self.source),
+            motors: self.motors(),
+            gait: self.gait.clone(),
+        }
     }
 
     /// Whether a dynamics model of `layout` predicts this robot: its state, action and damage
@@ -253,11 +274,41 @@ pub fn robot_spec_of(message: &proto::RobotSpec) -> Result<RobotShape, BusError>
             message.action_scale[index]
         )));
     }
+    let mut gait = Vec::with_capacity(message.gait.len());
+    let mut used = vec![false; motors];
+    for (index, leg) in message.gait.iter().enumerate() {
+        for motor in [leg.hip, leg.knee] {
+            let motor = motor as usize;
+            if motor >= motors {
+                return Err(BusError::UnknownMotor {
+                    motor: motor as u32,
+                    motors,
+                });
+            }
+            if std::mem::replace(&mut used[motor], true) {
+                return Err(BusError::Invalid(format!(
+                    "`gait[{index}]`: motor {motor} serves more than one leg"
+                )));
+            }
+        }
+        if !(0.0..1.0).contains(&leg.phase) {
+            return Err(BusError::Invalid(format!(
+                "`gait[{index}].phase` is {}: a phase is in cycles, 0 <= phase < 1",
+                leg.phase
+            )));
+        }
+        gait.push(GaitLeg {
+            hip: leg.hip as usize,
+            knee: leg.knee as usize,
+            phase: leg.phase,
+        });
+    }
     Ok(RobotShape {
         robot_id: message.robot_id.clone(),
         source: message.source.clone(),
         motor_names: names.clone(),
         state_dim,
+        gait,
     })
 }
 
@@ -296,9 +347,21 @@ pub fn state_message(
     }
 }
 
-/// The observation in a State, with every field checked.
+/// Most motors a message may carry: bounds what a hostile sender can make a receiver allocate
+/// (and no legged robot comes near it).
+pub const MAX_MOTORS: usize = 256;
+
+/// The observation in a State, with every field checked. A State carries its robot's motor count
+/// (one damage number, joint angle and joint velocity per motor, every list as long); a receiver
+/// that knows its robot checks the count against it ([`Observation::motor_count`]).
 pub fn observation_of(message: &proto::State) -> Result<Observation, BusError> {
-    let ranges = StateRanges::for_motors(NUM_MOTORS);
+    let motors = message.damage.len();
+    if motors == 0 || motors > MAX_MOTORS {
+        return Err(BusError::Invalid(format!(
+            "`damage` has {motors} entries: a state carries one per motor, 1 to {MAX_MOTORS}"
+        )));
+    }
+    let ranges = StateRanges::for_motors(motors);
     let mut state = vec![0.0; ranges.joint_velocities.end];
     for (field, values, range) in [
         ("position", &message.position, POS),
@@ -329,7 +392,7 @@ pub fn observation_of(message: &proto::State) -> Result<Observation, BusError> {
             "orientation_wxyz has norm {norm:.4}, expected a unit quaternion"
         )));
     }
-    let damage = damage_vector_of("damage", &message.damage)?;
+    let damage = damage_vector_of("damage", &message.damage, motors)?;
     // Optional: a sender that does not observe it sends none.
     let angular_velocity = if message.angular_velocity.is_empty() {
         None
@@ -340,26 +403,32 @@ pub fn observation_of(message: &proto::State) -> Result<Observation, BusError> {
     };
     Ok(Observation {
         state,
-        damage: damage.to_vec(),
+        damage,
         angular_velocity,
     })
 }
 
-fn damage_vector_of(field: &'static str, values: &[f64]) -> Result<[f64; NUM_MOTORS], BusError> {
-    finite_exact(field, values, NUM_MOTORS)?;
+/// A damage vector of `motors` entries, each finite and in [0, 1].
+fn damage_vector_of(
+    field: &'static str,
+    values: &[f64],
+    motors: usize,
+) -> Result<Vec<f64>, BusError> {
+    finite_exact(field, values, motors)?;
     if let Some(i) = values.iter().position(|v| !(0.0..=1.0).contains(v)) {
         return Err(BusError::Invalid(format!(
             "`{field}[{i}]` is {}: damage entries lie in [0, 1]",
             values[i]
         )));
     }
-    Ok(std::array::from_fn(|i| values[i]))
+    Ok(values.to_vec())
 }
 
-/// The commands of an Action, checked: 8 finite numbers (the sim clamps them into [-1, 1]).
-pub fn commands_of(message: &proto::Action) -> Result<[f64; NUM_MOTORS], BusError> {
-    finite_exact("commands", &message.commands, NUM_MOTORS)?;
-    Ok(std::array::from_fn(|i| message.commands[i]))
+/// The commands of an Action for a robot with `motors` motors, checked: one finite number per
+/// motor (the sim clamps them into [-1, 1]).
+pub fn commands_of(message: &proto::Action, motors: usize) -> Result<Vec<f64>, BusError> {
+    finite_exact("commands", &message.commands, motors)?;
+    Ok(message.commands.clone())
 }
 
 /// A checked Transition: (state, action, next state) as the replay set stores them.
@@ -369,8 +438,15 @@ pub struct CheckedTransition {
     pub episode: u64,
     pub step: u64,
     pub state: Observation,
-    pub action: [f64; NUM_MOTORS],
+    pub action: Vec<f64>,
     pub next: Observation,
+}
+
+impl CheckedTransition {
+    /// The robot's motor count (the action's and each damage vector's length).
+    pub fn motor_count(&self) -> usize {
+        self.action.len()
+    }
 }
 
 pub fn transition_of(message: &proto::Transition) -> Result<CheckedTransition, BusError> {
@@ -384,7 +460,9 @@ pub fn transition_of(message: &proto::Transition) -> Result<CheckedTransition, B
         .ok_or_else(|| BusError::Invalid("transition without `next_state`".into()))?;
     let state = observation_of(state_msg)?;
     let next = observation_of(next_msg)?;
-    finite_exact("action", &message.action, NUM_MOTORS)?;
+    let motors = state.motor_count();
+    finite_exact("next_state.damage", &next.damage, motors)?;
+    finite_exact("action", &message.action, motors)?;
     if state_msg.episode != next_msg.episode {
         return Err(BusError::Invalid(
             "transition crosses an episode boundary".into(),
@@ -395,7 +473,7 @@ pub fn transition_of(message: &proto::Transition) -> Result<CheckedTransition, B
         episode: state_msg.episode,
         step: state_msg.episode_step,
         state,
-        action: std::array::from_fn(|i| message.action[i]),
+        action: message.action.clone(),
         next,
     })
 }
@@ -419,19 +497,20 @@ impl FaultChange {
         match self {
             FaultChange::Break { motor, fault } => next
                 .set(motor, Some(fault))
-                .expect("motor index checked by fault_of"),
-            FaultChange::Heal { motor: Some(motor) } => next
-                .set(motor, None)
-                .expect("motor index checked by fault_of"),
+                .expect("set checks only the weak factor, which fault_of checked"),
+            FaultChange::Heal { motor: Some(motor) } => {
+                next.set(motor, None).expect("healing checks nothing")
+            }
             FaultChange::Heal { motor: None } => next = Damage::none(),
         }
         next
     }
 }
 
-pub fn fault_of(message: &proto::FaultCommand) -> Result<FaultChange, BusError> {
+/// What a FaultCommand for a robot with `motors` motors asks for, checked.
+pub fn fault_of(message: &proto::FaultCommand, motors: usize) -> Result<FaultChange, BusError> {
     let motor = match message.motor {
-        Some(m) if m as usize >= NUM_MOTORS => return Err(BusError::UnknownMotor(m)),
+        Some(m) if m as usize >= motors => return Err(BusError::UnknownMotor { motor: m, motors }),
         m => m.map(|m| m as usize),
     };
     let mode = proto::FaultMode::try_from(message.mode)
@@ -500,15 +579,15 @@ fn mode_of(fault: MotorFault) -> (proto::FaultMode, f64) {
     }
 }
 
-/// The broken motors of `damage`, as DamageEvent lists them.
-pub fn motor_statuses(damage: &Damage) -> Vec<proto::MotorStatus> {
+/// The broken motors of `damage`, as DamageEvent lists them (`names`: the robot's motors).
+pub fn motor_statuses(damage: &Damage, names: &[&str]) -> Vec<proto::MotorStatus> {
     damage
         .faults()
         .map(|(motor, fault)| {
             let (mode, weak_factor) = mode_of(fault);
             proto::MotorStatus {
                 motor: motor as u32,
-                name: MOTOR_NAMES[motor].into(),
+                name: names.get(motor).copied().unwrap_or_default().into(),
                 mode: mode as i32,
                 weak_factor,
             }
@@ -516,13 +595,23 @@ pub fn motor_statuses(damage: &Damage) -> Vec<proto::MotorStatus> {
         .collect()
 }
 
-/// The damage a DamageEvent describes, rebuilt from its fault list.
+/// The damage a DamageEvent describes, rebuilt from its fault list; its damage vector gives the
+/// robot's motor count.
 pub fn damage_of(message: &proto::DamageEvent) -> Result<Damage, BusError> {
-    damage_vector_of("damage", &message.damage)?;
+    let motors = message.damage.len();
+    if motors == 0 || motors > MAX_MOTORS {
+        return Err(BusError::Invalid(format!(
+            "`damage` has {motors} entries: one per motor, 1 to {MAX_MOTORS}"
+        )));
+    }
+    damage_vector_of("damage", &message.damage, motors)?;
     let mut damage = Damage::none();
     for status in &message.faults {
-        if status.motor as usize >= NUM_MOTORS {
-            return Err(BusError::UnknownMotor(status.motor));
+        if status.motor as usize >= motors {
+            return Err(BusError::UnknownMotor {
+                motor: status.motor,
+                motors,
+            });
         }
         let fault = match proto::FaultMode::try_from(status.mode) {
             Ok(proto::FaultMode::Dead) => MotorFault::Dead,
@@ -572,8 +661,14 @@ pub fn damage_estimate_message(
 }
 
 /// The estimated damage vector of a DamageEstimate, checked like a State's.
-pub fn estimated_damage_of(message: &proto::DamageEstimate) -> Result<[f64; NUM_MOTORS], BusError> {
-    damage_vector_of("damage", &message.damage)
+pub fn estimated_damage_of(message: &proto::DamageEstimate) -> Result<Vec<f64>, BusError> {
+    let motors = message.damage.len();
+    if motors == 0 || motors > MAX_MOTORS {
+        return Err(BusError::Invalid(format!(
+            "`damage` has {motors} entries: one per motor, 1 to {MAX_MOTORS}"
+        )));
+    }
+    damage_vector_of("damage", &message.damage, motors)
 }
 
 pub fn reward_message(header: proto::Header, robot: &str, spec: &RewardSpec) -> proto::RewardSpec {
@@ -640,6 +735,7 @@ pub fn reward_spec_of(message: &proto::RewardSpec) -> Result<RewardSpec, BusErro
 mod tests {
     use super::*;
     use crate::sim::{EnvConfig, RobotEnv};
+    use crate::sim::{MOTOR_NAMES, NUM_MOTORS};
 
     fn header() -> proto::Header {
         Stamper::new("test").header()
@@ -721,9 +817,9 @@ mod tests {
                 assert!(observation_of(&state).is_err());
             }
             if let Ok(action) = decode::<proto::Action>(&bytes) {
-                assert!(commands_of(&action).is_err());
+                assert!(commands_of(&action, NUM_MOTORS).is_err());
             }
-            let _ = decode::<proto::FaultCommand>(&bytes).map(|f| fault_of(&f));
+            let _ = decode::<proto::FaultCommand>(&bytes).map(|f| fault_of(&f, NUM_MOTORS));
         }
         assert_eq!(decode::<proto::Action>(&[]), Err(BusError::MissingHeader));
     }
@@ -738,21 +834,28 @@ mod tests {
             weak_factor: k,
         };
         assert_eq!(
-            fault_of(&cmd(Some(3), proto::FaultMode::Dead, 0.0)),
+            fault_of(&cmd(Some(3), proto::FaultMode::Dead, 0.0), NUM_MOTORS),
             Ok(FaultChange::Break {
                 motor: 3,
                 fault: MotorFault::Dead
             })
         );
         assert_eq!(
-            fault_of(&cmd(Some(8), proto::FaultMode::Dead, 0.0)),
-            Err(BusError::UnknownMotor(8))
+            fault_of(&cmd(Some(8), proto::FaultMode::Dead, 0.0), NUM_MOTORS),
+            Err(BusError::UnknownMotor {
+                motor: 8,
+                motors: 8
+            })
         );
-        assert!(fault_of(&cmd(None, proto::FaultMode::Locked, 0.0)).is_err());
-        assert!(fault_of(&cmd(Some(1), proto::FaultMode::Weak, 1.5)).is_err());
-        assert!(fault_of(&cmd(Some(1), proto::FaultMode::Unspecified, 0.0)).is_err());
+        assert!(fault_of(&cmd(None, proto::FaultMode::Locked, 0.0), NUM_MOTORS).is_err());
+        assert!(fault_of(&cmd(Some(1), proto::FaultMode::Weak, 1.5), NUM_MOTORS).is_err());
+        assert!(fault_of(
+            &cmd(Some(1), proto::FaultMode::Unspecified, 0.0),
+            NUM_MOTORS
+        )
+        .is_err());
         assert_eq!(
-            fault_of(&cmd(None, proto::FaultMode::Heal, 0.0)),
+            fault_of(&cmd(None, proto::FaultMode::Heal, 0.0), NUM_MOTORS),
             Ok(FaultChange::Heal { motor: None })
         );
         let damaged = FaultChange::Break {
@@ -764,7 +867,7 @@ mod tests {
         let event = proto::DamageEvent {
             header: Some(header()),
             damage: damaged.health_vector(NUM_MOTORS),
-            faults: motor_statuses(&damaged),
+            faults: motor_statuses(&damaged, &MOTOR_NAMES),
             ..Default::default()
         };
         assert_eq!(damage_of(&event).unwrap(), damaged);

@@ -172,7 +172,13 @@ mod tests {
         let stats = ServiceStats::new("sim", "sim-r0", "r0");
         stats.reject("hobble/r0/action", &BusError::MissingHeader);
         stats.reject("hobble/r0/action", &BusError::MissingHeader);
-        stats.reject("hobble/r0/fault", &BusError::UnknownMotor(9));
+        stats.reject(
+            "hobble/r0/fault",
+            &BusError::UnknownMotor {
+                motor: 9,
+                motors: 8,
+            },
+        );
         let snapshot = stats.snapshot(super::super::Stamper::new("t").header());
         assert_eq!(snapshot.errors["hobble/r0/action/missing_header"], 2);
         assert_eq!(snapshot.errors["hobble/r0/fault/unknown_motor"], 1);

@@ -4,7 +4,7 @@
 use std::path::PathBuf;
 use std::time::Duration;
 
-use anyhow::{anyhow, bail, Result};
+use anyhow::{anyhow, bail, Context, Result};
 
 use crate::bus::access::Role;
 use crate::bus::codec::FaultChange;
@@ -14,7 +14,7 @@ use crate::plan::RewardSpec;
 use crate::services::config::ServicesConfig;
 use crate::services::sim::Clock;
 use crate::services::{self, client, monitor};
-use crate::sim::{MotorFault, MOTOR_NAMES};
+use crate::sim::MotorFault;
 
 /// Where to meet the bus (replaces the config file's `[bus]` keys that are given).
 #[derive(Debug, Clone, clap::Args)]
@@ -97,6 +97,10 @@ pub struct SimArgs {
     pub damage: Option<String>,
     #[arg(long)]
     pub seed: Option<u64>,
+    /// The robot to simulate: an MJCF with its sidecar TOML beside it (e.g. assets/hexapod.xml;
+    /// default: the quadruped). Its RobotSpec tells the other services.
+    #[arg(long)]
+    pub asset: Option<PathBuf>,
 }
 
 pub fn run_sim(args: SimArgs) -> Result<()> {
@@ -113,6 +117,9 @@ pub fn run_sim(args: SimArgs) -> Result<()> {
     }
     if let Some(seed) = args.seed {
         sim.seed = seed;
+    }
+    if args.asset.is_some() {
+        sim.env.asset = args.asset;
     }
     services::sim::run(sim, bus)
 }
@@ -174,6 +181,10 @@ pub struct ModelServerArgs {
     /// Model to serve before the first retrain.
     #[arg(long)]
     pub checkpoint: Option<PathBuf>,
+    /// The robot the models are for, as the sim's --asset (an MJCF with its sidecar beside it;
+    /// default: the quadruped): the stream's sizes and what the walk judge simulates.
+    #[arg(long)]
+    pub asset: Option<PathBuf>,
     /// Retrain after this many new transitions.
     #[arg(long)]
     pub retrain_every: Option<usize>,
@@ -212,6 +223,9 @@ pub fn run_model_server(args: ModelServerArgs) -> Result<()> {
     }
     if args.checkpoint.is_some() {
         server.initial_checkpoint = args.checkpoint;
+    }
+    if args.asset.is_some() {
+        server.env.asset = args.asset;
     }
     if let Some(n) = args.retrain_every {
         server.retrain_every_transitions = n;
@@ -266,22 +280,35 @@ pub struct FaultArgs {
     pub timeout_s: f64,
 }
 
-/// A motor given as an index or a name. Range checks stay with the sim, which answers them.
-fn motor_of(text: &str) -> Result<usize> {
+/// A motor given as an index or a name; a name is looked up in the robot's spec, which its sim
+/// answers. Range checks stay with the sim, which answers them.
+fn motor_of(text: &str, bus: &BusConfig, robot: &str, timeout: Duration) -> Result<usize> {
     if let Ok(index) = text.parse::<usize>() {
         return Ok(index);
     }
-    MOTOR_NAMES.iter().position(|n| *n == text).ok_or_else(|| {
-        anyhow!(
-            "unknown motor `{text}`: use 0..7 or one of {}",
-            MOTOR_NAMES.join(", ")
-        )
-    })
+    let spec = services::runtime()?
+        .block_on(client::robot_spec(bus, robot, timeout))
+        .with_context(|| format!("looking up motor `{text}` in robot {robot}'s spec"))?;
+    spec.motor_names
+        .iter()
+        .position(|n| n == text)
+        .ok_or_else(|| {
+            anyhow!(
+                "unknown motor `{text}`: robot {robot} has motors 0..{} ({})",
+                spec.motors().saturating_sub(1),
+                spec.motor_names.join(", ")
+            )
+        })
 }
 
 pub fn run_fault(args: FaultArgs) -> Result<()> {
     let (_, bus) = args.bus.load(Role::Operator)?;
-    let motor = args.motor.as_deref().map(motor_of).transpose()?;
+    let timeout = Duration::from_secs_f64(args.timeout_s);
+    let motor = args
+        .motor
+        .as_deref()
+        .map(|text| motor_of(text, &bus, &args.robot, timeout))
+        .transpose()?;
     let change = if args.heal {
         FaultChange::Heal { motor }
     } else {
@@ -299,7 +326,6 @@ pub fn run_fault(args: FaultArgs) -> Result<()> {
         };
         FaultChange::Break { motor, fault }
     };
-    let timeout = Duration::from_secs_f64(args.timeout_s);
     let reply =
         services::runtime()?.block_on(client::inject_fault(&bus, &args.robot, change, timeout))?;
     if !reply.accepted {

@@ -86,10 +86,12 @@ impl WalkScore {
 }
 
 /// Walks `model` under `damage` for the judge's episodes. Deterministic for a given model.
+/// `env` is the robot to walk (its MJCF and sidecar).
 pub fn walk_score(
     model: &DynamicsModel,
     damage: &Damage,
     config: &WalkJudgeConfig,
+    env: &EnvConfig,
 ) -> Result<WalkScore> {
     config
         .validate()
@@ -101,7 +103,7 @@ pub fn walk_score(
         Arc::new(EnsembleParticles::new(FastEnsemble::from_model(model)));
     let mut episodes = Vec::with_capacity(config.seeds.len());
     for &seed in &config.seeds {
-        let mut env = RobotEnv::new(EnvConfig::default()).context("walk judge: making the sim")?;
+        let mut env = RobotEnv::new(env.clone()).context("walk judge: making the sim")?;
         env.set_damage(damage.clone())
             .context("walk judge: the damage to judge under")?;
         let episode_seed = splitmix(seed, 0x6a75_6467);
@@ -161,8 +163,8 @@ mod tests {
             ..WalkJudgeConfig::default()
         };
         let healthy = Damage::none();
-        let walks = walk_score(&shipped, &healthy, &config).unwrap();
-        let blind = walk_score(&untrained, &healthy, &config).unwrap();
+        let walks = walk_score(&shipped, &healthy, &config, &EnvConfig::default()).unwrap();
+        let blind = walk_score(&untrained, &healthy, &config, &EnvConfig::default()).unwrap();
         assert!(
             walks.falls == 0.0 && walks.distance_m > 1.5,
             "the shipped model walks: {walks:?}"
@@ -173,7 +175,9 @@ mod tests {
         );
         // Same model, same seeds: the same score (the rule compares like with like).
         assert_eq!(
-            walk_score(&shipped, &healthy, &config).unwrap().score,
+            walk_score(&shipped, &healthy, &config, &EnvConfig::default())
+                .unwrap()
+                .score,
             walks.score
         );
         assert!(WalkJudgeConfig {

@@ -17,7 +17,7 @@ pub mod simulator;
 
 pub use adaptive::{EpisodeModel, GrbalEpisode, RebalEpisode, RecurrentParticles, StaticModel};
 pub use cem::{ActionPrior, CemPlanner, Plan, PlanError, PlannerConfig, Propagation};
-pub use mpc::{DamageSource, MpcPolicy};
+pub use mpc::{DamageSource, MpcPolicy, PlannedRobot};
 pub use particles::{EnsembleParticles, ParticleBatch, ParticleModel, ParticleStep};
 pub use reward::{LeggedReward, Objective, Reward, RewardSpec};
 pub use simulator::{SimulatorEpisode, SimulatorModel};

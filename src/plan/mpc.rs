@@ -10,7 +10,7 @@ use super::particles::ParticleModel;
 use super::reward::{LeggedReward, RewardSpec};
 use crate::identify::{DamageEstimate, DamageEstimator, IdentifyConfig};
 use crate::model::FastEnsemble;
-use crate::robot::RobotDescription;
+use crate::robot::{GaitLeg, RobotDescription};
 use crate::sim::{Gait, Observation, Policy, StateSet, NUM_MOTORS};
 
 /// Where the damage vector the model is conditioned on comes from.
@@ -24,6 +24,27 @@ pub enum DamageSource {
     Estimated,
     /// Always healthy: the model is told nothing.
     None,
+}
+
+/// What the planner needs to know of the robot it plans for: its motor count and its open-loop
+/// gait (the `trot` prior's legs). From a `RobotDescription` in process, from the sim's
+/// RobotSpec on the bus (`bus::codec::RobotShape::planned`).
+#[derive(Debug, Clone, PartialEq)]
+pub struct PlannedRobot {
+    /// For messages.
+    pub name: String,
+    pub motors: usize,
+    pub gait: Vec<GaitLeg>,
+}
+
+impl From<&RobotDescription> for PlannedRobot {
+    fn from(robot: &RobotDescription) -> Self {
+        Self {
+            name: robot.source_name.clone(),
+            motors: robot.motor_count(),
+            gait: robot.gait.clone(),
+        }
+    }
 }
 
 /// The estimator and the model it scores transitions with.
@@ -71,7 +92,7 @@ impl MpcPolicy {
         config: PlannerConfig,
         model: Arc<dyn ParticleModel + Send>,
         reward: &RewardSpec,
-        robot: &RobotDescription,
+        robot: impl Into<PlannedRobot>,
         control_period: f64,
     ) -> Result<Self, PlanError> {
         Self::adaptive(
@@ -88,9 +109,10 @@ impl MpcPolicy {
         config: PlannerConfig,
         mut model: Box<dyn EpisodeModel>,
         reward: &RewardSpec,
-        robot: &RobotDescription,
+        robot: impl Into<PlannedRobot>,
         control_period: f64,
     ) -> Result<Self, PlanError> {
+        let robot: PlannedRobot = robot.into();
         let (action_dim, members, state_dim) = {
             let (particles, _) = model.current()?;
             (
@@ -99,22 +121,26 @@ impl MpcPolicy {
                 particles.state_dim(),
             )
         };
-        if action_dim != robot.motor_count() {
+        if action_dim != robot.motors {
             return Err(PlanError::Config(format!(
                 "the model acts on {action_dim} motors; {} has {}",
-                robot.source_name,
-                robot.motor_count()
+                robot.name, robot.motors
             )));
         }
         let gait = if config.prior.is_trot() {
             Some(
-                Gait::for_robot(robot, control_period)
-                    .map_err(|e| PlanError::Config(e.to_string()))?,
+                Gait::for_legs(
+                    &robot.name,
+                    robot.gait.clone(),
+                    robot.motors,
+                    control_period,
+                )
+                .map_err(|e| PlanError::Config(e.to_string()))?,
             )
         } else {
             None
         };
-        let motors = robot.motor_count();
+        let motors = robot.motors;
         let planner = CemPlanner::new(config, action_dim, members)?;
         let reward = reward.compile(control_period).map_err(PlanError::Config)?;
         Ok(Self {

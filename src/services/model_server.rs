@@ -29,10 +29,9 @@ use crate::bus::{decode, keys, proto, BusConfig, BusError, Percentiles, ServiceS
 use crate::evaluate::{walk_score, WalkJudgeConfig, WalkScore};
 use crate::experiment::store::load_replay;
 use crate::model::evaluate::{delta_scale, holdout_error, rollout_error};
-use crate::model::{
-    checkpoint, fine_tune, fit, DynamicsModel, ModelConfig, ReplayBuffer, StateLayout,
-};
-use crate::sim::{Damage, StateSet, NUM_MOTORS};
+use crate::model::{checkpoint, fine_tune, fit, DynamicsModel, ModelConfig, ReplayBuffer};
+use crate::robot::RobotDescription;
+use crate::sim::{Damage, EnvConfig, StateSet};
 
 /// What decides whether a retrained model replaces the one in service.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
@@ -84,6 +83,10 @@ pub struct ModelServerConfig {
     pub judge: Judge,
     /// How `judge = "walk"` walks both models.
     pub walk_judge: WalkJudgeConfig,
+    /// The robot the models are for, as the sim's `[sim] env` names it (its MJCF and sidecar;
+    /// default: the quadruped): the stream's sizes, an untrained model's layout, what the walk
+    /// judge simulates. A checkpoint or a transition of another robot is refused.
+    pub env: EnvConfig,
     /// Keep every retrained model, published or not, in `<data_dir>/model/candidates`
     /// (for `deploy/adapt`, which walks the rejected ones too).
     pub keep_candidates: bool,
@@ -114,6 +117,7 @@ impl Default for ModelServerConfig {
             judge_horizon: 15,
             judge: Judge::Walk,
             walk_judge: WalkJudgeConfig::default(),
+            env: EnvConfig::default(),
             keep_candidates: false,
             prior_replay: None,
             prior_per_new: 1.0,
@@ -180,6 +184,8 @@ struct Served {
 
 struct Server {
     config: ModelServerConfig,
+    /// The robot's motor count: every transition's action and damage vector length.
+    motors: usize,
     /// Every update this process publishes carries it (kept in `current.json`).
     epoch: u64,
     store: Mutex<ReplayStore>,
@@ -210,15 +216,15 @@ fn model_dir(config: &ModelServerConfig) -> PathBuf {
     config.data_dir.join("model")
 }
 
-/// `prior_replay`, checked against the quadruped's dimensions (the stream's).
-fn load_prior(config: &ModelServerConfig) -> Result<Option<ReplayBuffer>> {
+/// `prior_replay`, checked against the robot's dimensions (the stream's).
+fn load_prior(config: &ModelServerConfig, motors: usize) -> Result<Option<ReplayBuffer>> {
     let Some(path) = &config.prior_replay else {
         return Ok(None);
     };
     let prior = load_replay(path, usize::MAX)
         .with_context(|| format!("[model_server] prior_replay {}", path.display()))?;
     let dims = (prior.state_dim, prior.action_dim, prior.context_dim);
-    let stream = (StateSet::Paper.dim(NUM_MOTORS), NUM_MOTORS, NUM_MOTORS);
+    let stream = (StateSet::Paper.dim(motors), motors, motors);
     if dims != stream {
         return Err(anyhow!(
             "[model_server] prior_replay {}: state, action and damage dimensions {dims:?}, the stream's are {stream:?}",
@@ -228,9 +234,45 @@ fn load_prior(config: &ModelServerConfig) -> Result<Option<ReplayBuffer>> {
     Ok(Some(prior))
 }
 
+/// The model to serve at start (see [`initial_model_of`]), refused when it does not fit `robot`.
+fn initial_model(
+    config: &ModelServerConfig,
+    robot: &RobotDescription,
+) -> Result<(DynamicsModel, ServedRecord)> {
+    let (model, record) = initial_model_of(config, robot)?;
+    let expected = robot.state_layout(model.config.state);
+    let got = &model.layout;
+    if (got.state_dim, got.action_dim, got.context_dim)
+        != (
+            expected.state_dim,
+            expected.action_dim,
+            expected.context_dim,
+        )
+    {
+        return Err(anyhow!(
+            "[model_server] the model to serve predicts {} state / {} action / {} damage numbers; \
+             {} ({} motors) has {} / {} / {} (set `initial_checkpoint` to a model of this robot, \
+             or none to start untrained)",
+            got.state_dim,
+            got.action_dim,
+            got.context_dim,
+            robot.source_name,
+            robot.motor_count(),
+            expected.state_dim,
+            expected.action_dim,
+            expected.context_dim
+        ));
+    }
+    Ok((model, record))
+}
+
 /// The model to serve at start: the one this server last published, else the initial
-/// checkpoint, else an untrained one (version 0: planners wait for version 1).
-fn initial_model(config: &ModelServerConfig) -> Result<(DynamicsModel, ServedRecord)> {
+/// checkpoint, else an untrained one of the robot's layout (version 0: planners wait for
+/// version 1).
+fn initial_model_of(
+    config: &ModelServerConfig,
+    robot: &RobotDescription,
+) -> Result<(DynamicsModel, ServedRecord)> {
     let dir = model_dir(config);
     let record_path = dir.join("current.json");
     if record_path.exists() {
@@ -259,7 +301,7 @@ fn initial_model(config: &ModelServerConfig) -> Result<(DynamicsModel, ServedRec
             ))
         }
         None => Ok((
-            DynamicsModel::new(config.model.clone(), StateLayout::quadruped())?,
+            DynamicsModel::new(config.model.clone(), robot.state_layout(config.model.state))?,
             ServedRecord {
                 epoch: now_epoch(),
                 version: 0,
@@ -294,9 +336,17 @@ fn update_message(
 fn checked_transition(
     key: &str,
     payload: &[u8],
+    motors: usize,
 ) -> Result<(proto::Transition, CheckedTransition), BusError> {
     let message = decode::<proto::Transition>(payload)?;
     let checked = transition_of(&message)?;
+    if checked.motor_count() != motors {
+        return Err(BusError::Dimension {
+            field: "action",
+            got: checked.motor_count(),
+            expected: motors,
+        });
+    }
     if keys::robot_of(key) != Some(checked.robot.as_str()) {
         return Err(BusError::WrongRobot {
             got: checked.robot.clone(),
@@ -308,7 +358,11 @@ fn checked_transition(
 
 /// Adds the transitions of MCAP recordings (`hobble record`) to the replay set, as if they had
 /// just arrived on the bus: training on yesterday's data. Returns (added, refused).
-fn import_recordings(store: &mut ReplayStore, files: &[PathBuf]) -> Result<(usize, usize)> {
+fn import_recordings(
+    store: &mut ReplayStore,
+    files: &[PathBuf],
+    motors: usize,
+) -> Result<(usize, usize)> {
     let (mut total_added, mut total_refused) = (0, 0);
     for file in files {
         let (mut added, mut refused) = (0, 0);
@@ -323,7 +377,7 @@ fn import_recordings(store: &mut ReplayStore, files: &[PathBuf]) -> Result<(usiz
             .iter()
             .filter(|m| m.message_type == "hobble.v1.Transition")
         {
-            match checked_transition(&message.key, &message.payload) {
+            match checked_transition(&message.key, &message.payload, motors) {
                 Ok((transition, checked)) => {
                     store.append(&transition, checked)?;
                     added += 1;
@@ -344,14 +398,16 @@ fn import_recordings(store: &mut ReplayStore, files: &[PathBuf]) -> Result<(usiz
 /// Runs the model-server; `recordings` are MCAP files whose transitions join the replay set first.
 pub fn run(config: ModelServerConfig, bus: BusConfig, recordings: &[PathBuf]) -> Result<()> {
     config.validate()?;
-    let (model, record) = initial_model(&config)?;
-    let prior = load_prior(&config)?;
+    let robot = crate::sim::env::describe(&config.env).context("[model_server] env: the robot")?;
+    let (model, record) = initial_model(&config, &robot)?;
+    let prior = load_prior(&config, robot.motor_count())?;
     let (mut store, recovery) = ReplayStore::open(
         &config.data_dir.join("replay"),
         config.segment_records,
         config.capacity,
     )?;
-    let (imported, import_refused) = import_recordings(&mut store, recordings)?;
+    let (imported, import_refused) =
+        import_recordings(&mut store, recordings, robot.motor_count())?;
     tracing::info!(
         segments = recovery.segments,
         transitions = recovery.records,
@@ -377,6 +433,8 @@ async fn serve(
     prior: Option<ReplayBuffer>,
 ) -> Result<()> {
     let session = bus.open().await?;
+    // The robot's motor count (`initial_model` checked the model against the robot).
+    let motors = model.layout.action_dim;
     let stats = Arc::new(ServiceStats::new("model-server", "model-server", ""));
     let mut stamper = Stamper::new("model-server");
     let update = update_message(&mut stamper, &model, &record, None, store.len() as u64, 0.0)?;
@@ -387,6 +445,7 @@ async fn serve(
     stats.set("replay_at_start", store.len() as f64);
     let server = Arc::new(Server {
         config,
+        motors,
         epoch: record.epoch,
         store: Mutex::new(store),
         served: Mutex::new(Served { model, update }),
@@ -416,7 +475,7 @@ async fn serve(
             .declare_subscriber(keys::ALL_TRANSITIONS)
             .callback(move |sample| {
                 let key = sample.key_expr().as_str();
-                match checked_transition(key, &sample.payload().to_bytes()) {
+                match checked_transition(key, &sample.payload().to_bytes(), motors) {
                     Ok(received) => {
                         if let Err(TrySendError::Full(_)) = queue.try_send(received) {
                             server.stats.incr("transitions_dropped");
@@ -614,7 +673,8 @@ impl Server {
             .lock()
             .unwrap_or_else(|p| p.into_inner())
             .snapshot();
-        let (mut train, holdout) = replay_buffers(&snapshot, self.config.holdout_every);
+        let (mut train, holdout) =
+            replay_buffers(&snapshot, self.config.holdout_every, self.motors);
         if holdout.is_empty() {
             tracing::info!("no held-out chunk yet: waiting for more data before retraining");
             return Ok(None);
@@ -644,7 +704,7 @@ impl Server {
             .lock()
             .unwrap_or_else(|p| p.into_inner())
             .clone()
-            .unwrap_or_else(|| vec![1.0; NUM_MOTORS]);
+            .unwrap_or_else(|| vec![1.0; self.motors]);
         let judged_damage = Damage::from_health_vector(&damage);
         // An untrained model (version 0) has nothing to defend: any trained one replaces it.
         let walk_before = match (self.config.judge, version) {
@@ -690,8 +750,13 @@ impl Server {
         };
         let walk_after = match walk_before {
             Some(_) => Some(
-                walk_score(&candidate, &judged_damage, &self.config.walk_judge)
-                    .context("walking the retrained model")?,
+                walk_score(
+                    &candidate,
+                    &judged_damage,
+                    &self.config.walk_judge,
+                    &self.config.env,
+                )
+                .context("walking the retrained model")?,
             ),
             None => None,
         };
@@ -789,8 +854,13 @@ impl Server {
                 return Ok(score.clone());
             }
         }
-        let score = walk_score(served, judged_damage, &self.config.walk_judge)
-            .context("walking the served model")?;
+        let score = walk_score(
+            served,
+            judged_damage,
+            &self.config.walk_judge,
+            &self.config.env,
+        )
+        .context("walking the served model")?;
         self.stats.set("served_walk_score", score.score);
         *self.served_walk.lock().unwrap_or_else(|p| p.into_inner()) =
             Some((version, damage, score.clone()));
@@ -844,7 +914,26 @@ mod tests {
             ..ModelServerConfig::default()
         };
         let before = now_epoch();
-        let (model, fresh) = initial_model(&config).unwrap();
+        let quadruped = RobotDescription::quadruped().unwrap();
+        let (model, fresh) = initial_model(&config, &quadruped).unwrap();
+        // The quadruped's model is no hexapod's: refused, naming both.
+        let hexapod = crate::sim::env::describe(&EnvConfig {
+            asset: Some(
+                std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("assets/hexapod.xml"),
+            ),
+            ..EnvConfig::default()
+        })
+        .unwrap();
+        let shipped = ModelServerConfig {
+            initial_checkpoint: Some(
+                std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+                    .join("assets/models/quadruped-pe.safetensors"),
+            ),
+            ..config.clone()
+        };
+        let error = format!("{:#}", initial_model(&shipped, &hexapod).unwrap_err());
+        assert!(error.contains("26 state / 8 action / 8 damage"), "{error}");
+        assert!(error.contains("has 34 / 12 / 12"), "{error}");
         assert!(fresh.epoch >= before && fresh.version == 0, "{fresh:?}");
         // A published model: the record names its epoch, and a restart serves under it.
         let model_dir = model_dir(&config);
@@ -861,11 +950,11 @@ mod tests {
             )
         };
         std::fs::write(model_dir.join("current.json"), record(Some(42))).unwrap();
-        let (_, kept) = initial_model(&config).unwrap();
+        let (_, kept) = initial_model(&config, &quadruped).unwrap();
         assert_eq!((kept.epoch, kept.version), (42, 2));
         // A record from before epochs: a new epoch, which orders after the planners' 0.
         std::fs::write(model_dir.join("current.json"), record(None)).unwrap();
-        let (_, old) = initial_model(&config).unwrap();
+        let (_, old) = initial_model(&config, &quadruped).unwrap();
         assert!(old.epoch >= before && old.version == 2, "{old:?}");
     }
 }

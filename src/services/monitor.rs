@@ -11,7 +11,7 @@ use anyhow::{anyhow, Result};
 use super::walk::StateWalk;
 use crate::bus::codec::{damage_of, estimated_damage_of, observation_of};
 use crate::bus::{decode, keys, proto, BusConfig};
-use crate::sim::{Damage, Observation, MOTOR_NAMES};
+use crate::sim::{Damage, Observation};
 
 /// Robots the monitor keeps a view of; messages about others are counted as rejected.
 const MAX_ROBOTS: usize = 64;
@@ -28,6 +28,8 @@ struct RobotView {
     state: Option<(Observation, u64, Instant)>,
     /// The last DamageEvent's damage (it names the modes; the states carry only the vector).
     damage: Damage,
+    /// Motor names by index, as DamageEvents have named the broken ones.
+    motor_names: std::collections::BTreeMap<usize, String>,
     /// Falls and the current episode's distance along +x, from the states.
     walk: StateWalk,
     actions: VecDeque<Instant>,
@@ -78,11 +80,16 @@ impl MonitorState {
 
     fn on_damage(&mut self, key: &str, bytes: &[u8]) {
         match decode::<proto::DamageEvent>(bytes)
-            .and_then(|m| damage_of(&m))
+            .and_then(|m| Ok((damage_of(&m)?, m)))
             .ok()
-            .and_then(|damage| Some((damage, self.robot(key)?)))
+            .and_then(|parsed| Some((parsed, self.robot(key)?)))
         {
-            Some((damage, view)) => view.damage = damage,
+            Some(((damage, message), view)) => {
+                view.damage = damage;
+                for status in message.faults {
+                    view.motor_names.insert(status.motor as usize, status.name);
+                }
+            }
             None => self.rejected += 1,
         }
     }
@@ -246,8 +253,8 @@ impl MonitorState {
                 .model_version
                 .map_or("-".to_string(), |v| format!("v{v}"));
             let mut damage = view.state.as_ref().map_or_else(
-                || damage_label(&view.damage, None),
-                |(obs, _, _)| damage_label(&view.damage, Some(&obs.damage)),
+                || damage_label(&view.damage, None, &view.motor_names),
+                |(obs, _, _)| damage_label(&view.damage, Some(&obs.damage), &view.motor_names),
             );
             if let Some((estimate, margin, since)) = &view.estimate {
                 let _ = write!(
@@ -318,7 +325,12 @@ impl MonitorState {
 
 /// What the robot's damage is. The states' vector is the truth (a monitor started after a fault
 /// has seen no DamageEvent); the last DamageEvent names the modes when it agrees with it.
-fn damage_label(event: &Damage, vector: Option<&[f64]>) -> String {
+/// `names`: the motors' names where known.
+fn damage_label(
+    event: &Damage,
+    vector: Option<&[f64]>,
+    names: &std::collections::BTreeMap<usize, String>,
+) -> String {
     let Some(vector) = vector.filter(|v| **v != event.health_vector(v.len())) else {
         return if event.is_healthy() {
             "healthy".into()
@@ -331,10 +343,13 @@ fn damage_label(event: &Damage, vector: Option<&[f64]>) -> String {
         .enumerate()
         .filter(|(_, &h)| h < 1.0)
         .map(|(motor, &h)| {
+            let name = names
+                .get(&motor)
+                .map_or_else(String::new, |name| format!(" ({name})"));
             if h == 0.0 {
-                format!("{motor}:off ({})", MOTOR_NAMES[motor])
+                format!("{motor}:off{name}")
             } else {
-                format!("{motor}:weak={h} ({})", MOTOR_NAMES[motor])
+                format!("{motor}:weak={h}{name}")
             }
         })
         .collect();
@@ -514,9 +529,10 @@ mod tests {
         };
         monitor.on_estimate("hobble/r0/damage_estimate", &estimate.encode_to_vec());
         let view = monitor.render(Instant::now());
-        // The truth (from the states: motor 6 off) and the planner's wrong estimate, side by side.
+        // The truth (from the states: motor 6 off; no DamageEvent has named it) and the
+        // planner's wrong estimate, side by side.
         assert!(
-            view.contains("6:off (hr_hip) | est. 4:dead (margin 12 nats, held 3.2 s)"),
+            view.contains("6:off | est. 4:dead (margin 12 nats, held 3.2 s)"),
             "{view}"
         );
         // An estimate with a value outside [0, 1] is refused.

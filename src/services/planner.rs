@@ -143,14 +143,14 @@ pub struct ReceivedState {
 pub struct CurrentPlan {
     pub state_sequence: u64,
     pub episode: u64,
-    pub actions: Vec<[f64; NUM_MOTORS]>,
+    pub actions: Vec<Vec<f64>>,
     pub model_version: u64,
 }
 
 /// What the control loop publishes for one tick.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, PartialEq)]
 pub struct ControlDecision {
-    pub commands: [f64; NUM_MOTORS],
+    pub commands: Vec<f64>,
     /// How many steps into its plan (0: the plan was made from the newest state).
     pub offset: u64,
     /// The plan ran out: its last action is held.
@@ -163,11 +163,7 @@ pub fn control_decision(plan: &CurrentPlan, newest: u64) -> ControlDecision {
     let last = plan.actions.len().saturating_sub(1);
     let index = (offset as usize).min(last);
     ControlDecision {
-        commands: plan
-            .actions
-            .get(index)
-            .copied()
-            .unwrap_or([0.0; NUM_MOTORS]),
+        commands: plan.actions.get(index).cloned().unwrap_or_default(),
         offset,
         beyond_horizon: offset as usize > last,
     }
@@ -257,21 +253,18 @@ pub fn model_of_update(
 }
 
 fn versioned(model: DynamicsModel, version: u64) -> Result<VersionedModel, BusError> {
-    let expected = StateLayout::quadruped();
+    // Any robot's model, of the paper's state: one damage number per motor, and a state of
+    // 10 + 2 x motors. A model of `StateSet::AngularVelocity` is refused here: the State message
+    // carries the angular velocity, but the replay store and the model-server's retraining keep
+    // the paper's numbers only. Whether the model fits the robot on the bus is the RobotSpec's to
+    // say (`offer_model`, the planning loop).
     let got = &model.layout;
-    if (got.state_dim, got.action_dim, got.context_dim)
-        != (
-            expected.state_dim,
-            expected.action_dim,
-            expected.context_dim,
-        )
-    {
-        // A model of `StateSet::AngularVelocity` (29 numbers) is refused here too: the State
-        // message carries the angular velocity, but the replay store and the model-server's
-        // retraining keep the paper's 26 numbers only.
+    let motors = got.action_dim;
+    let paper = crate::sim::StateSet::Paper.dim(motors);
+    if (got.state_dim, got.context_dim) != (paper, motors) {
         return Err(BusError::Invalid(format!(
-            "the model predicts {} state / {} action / {} damage numbers; the quadruped on the bus has {} / {} / {} (the services train and serve models of the paper's state only)",
-            got.state_dim, got.action_dim, got.context_dim, expected.state_dim, expected.action_dim, expected.context_dim
+            "the model predicts {} state / {} action / {} damage numbers; a {motors}-motor robot's model on the bus has {paper} / {motors} / {motors} (the services train and serve models of the paper's state only)",
+            got.state_dim, got.action_dim, got.context_dim
         )));
     }
     let ensemble = FastEnsemble::from_model(&model);
@@ -296,7 +289,7 @@ struct Shared {
     /// Bumped when the damage changes: the warm start belongs to the old robot.
     damage_changes: Mailbox<()>,
     /// `estimated`: the estimator's held damage vector, put when it changes.
-    estimates: Mailbox<[f64; NUM_MOTORS]>,
+    estimates: Mailbox<Vec<f64>>,
     plans: Mailbox<CurrentPlan>,
     stats: Arc<ServiceStats>,
     plan_latency: Mutex<(Percentiles, Percentiles)>,
@@ -637,19 +630,17 @@ fn offer_model(shared: &Shared, update: proto::ModelUpdate) -> Result<(), BusErr
     Ok(())
 }
 
-fn actions_of(sequence: &[f32]) -> Vec<[f64; NUM_MOTORS]> {
+/// A plan's action sequence ([H, motors], flat) as one action per step.
+fn actions_of(sequence: &[f32], motors: usize) -> Vec<Vec<f64>> {
     sequence
-        .chunks_exact(NUM_MOTORS)
-        .map(|a| std::array::from_fn(|i| a[i] as f64))
+        .chunks_exact(motors.max(1))
+        .map(|a| a.iter().map(|&v| v as f64).collect())
         .collect()
 }
 
 fn planning_loop(shared: &Shared, publisher: &zenoh::pubsub::Publisher<'static>) -> Result<()> {
     let planner_config = shared.planner_config.clone();
     let period = 1.0 / shared.config.control_hz;
-    // The gait prior's legs: the quadruped's (the RobotSpec does not carry a gait yet; a model
-    // for another robot is refused by its dimensions before it gets here).
-    let quadruped = crate::robot::RobotDescription::quadruped()?;
     let deadline = Duration::from_secs_f64(period);
     let lockstep = shared.config.clock == Clock::Lockstep;
     let mut stamper = Stamper::new(format!("planner-{}", shared.config.robot));
@@ -658,7 +649,7 @@ fn planning_loop(shared: &Shared, publisher: &zenoh::pubsub::Publisher<'static>)
     let mut model_version = 0;
     let mut estimate_seen = 0;
     let mut last_planned: Option<(u64, u64)> = None;
-    let mut model_layout = StateLayout::quadruped();
+    let mut model_layout: Option<StateLayout> = None;
     // The robot's spec once the sim has answered, and whether the installed model fits it:
     // decided when either changes, not on every state.
     let (mut robot, mut spec_seen, mut misfit) = (None::<RobotShape>, 0, None::<String>);
@@ -674,13 +665,40 @@ fn planning_loop(shared: &Shared, publisher: &zenoh::pubsub::Publisher<'static>)
         match shared.config.damage_source {
             DamageSource::True => {}
             DamageSource::Estimated => {
+                let healthy = vec![1.0; state.observation.motor_count()];
                 state.observation.damage = shared
                     .estimates
                     .latest()
-                    .map_or(vec![1.0; NUM_MOTORS], |(_, vector)| vector.to_vec())
+                    .map_or(healthy, |(_, vector)| vector)
             }
-            DamageSource::None => state.observation.damage = vec![1.0; NUM_MOTORS],
+            DamageSource::None => {
+                state.observation.damage = vec![1.0; state.observation.motor_count()]
+            }
         }
+        // The robot the sim announced: its motors and gait are what the planner plans for, so
+        // nothing is planned before it is known; a new spec (another robot) starts the planner
+        // afresh with the model it has.
+        if let Some((v, shape)) = shared.robot_spec.wait_newer(spec_seen, Duration::ZERO) {
+            spec_seen = v;
+            if robot
+                .as_ref()
+                .is_some_and(|known| known.planned() != shape.planned())
+            {
+                policy = None;
+                model_seen = 0;
+            }
+            misfit = model_layout
+                .as_ref()
+                .and_then(|layout| shape.check_model(layout).err());
+            if let Some(e) = policy.as_ref().and(misfit.as_ref()) {
+                tracing::error!(error = %e, "not planning: the model does not fit the robot");
+            }
+            robot = Some(shape);
+        }
+        let Some(shape) = robot.as_ref() else {
+            shared.stats.incr("states_without_robot_spec");
+            continue;
+        };
         if let Some((v, model)) = shared.models.latest().filter(|(v, _)| *v > model_seen) {
             model_seen = v;
             // `offer_model` checked the fit; should a model still be refused here, the planner
@@ -693,7 +711,7 @@ fn planning_loop(shared: &Shared, publisher: &zenoh::pubsub::Publisher<'static>)
                         planner_config.clone(),
                         model.particles.clone(),
                         &reward,
-                        &quadruped,
+                        shape.planned(),
                         period,
                     )
                     .map(|p| {
@@ -705,10 +723,8 @@ fn planning_loop(shared: &Shared, publisher: &zenoh::pubsub::Publisher<'static>)
             match installed {
                 Ok(()) => {
                     model_version = model.version;
-                    model_layout = model.layout.clone();
-                    misfit = robot
-                        .as_ref()
-                        .and_then(|r| r.check_model(&model_layout).err());
+                    misfit = shape.check_model(&model.layout).err();
+                    model_layout = Some(model.layout.clone());
                     if let Some(e) = &misfit {
                         tracing::error!(error = %e, "not planning: the model does not fit the robot");
                     }
@@ -725,14 +741,6 @@ fn planning_loop(shared: &Shared, publisher: &zenoh::pubsub::Publisher<'static>)
         };
         // A model that does not fit the robot its sim announced plans nothing (a checkpoint
         // loaded before the spec arrived; updates are refused in `offer_model`).
-        if let Some((v, shape)) = shared.robot_spec.wait_newer(spec_seen, Duration::ZERO) {
-            spec_seen = v;
-            misfit = shape.check_model(&model_layout).err();
-            if let Some(e) = &misfit {
-                tracing::error!(error = %e, "not planning: the model does not fit the robot");
-            }
-            robot = Some(shape);
-        }
         if misfit.is_some() {
             shared.stats.incr("states_model_misfits_robot");
             continue;
@@ -803,7 +811,7 @@ fn planning_loop(shared: &Shared, publisher: &zenoh::pubsub::Publisher<'static>)
         let current = CurrentPlan {
             state_sequence: state.sequence,
             episode: state.episode,
-            actions: actions_of(&plan.sequence),
+            actions: actions_of(&plan.sequence, plan.action.len()),
             model_version,
         };
         if lockstep {
@@ -877,7 +885,7 @@ fn identify_loop(
                 continue;
             }
         };
-        let vector: [f64; NUM_MOTORS] = estimate.vector.map(|v| v as f64);
+        let vector: Vec<f64> = estimate.vector.iter().map(|&v| v as f64).collect();
         if estimate.changed || shared.estimates.latest().is_none() {
             if estimate.changed {
                 shared.stats.incr("damage_estimate_changes");
@@ -912,13 +920,13 @@ fn action_message(
     stamper: &mut Stamper,
     plan: &CurrentPlan,
     state_sequence: u64,
-    commands: [f64; NUM_MOTORS],
+    commands: Vec<f64>,
 ) -> Vec<u8> {
     proto::Action {
         header: Some(stamper.header()),
         robot_id: shared.config.robot.clone(),
         state_sequence,
-        commands: commands.to_vec(),
+        commands,
         model_version: plan.model_version,
         plan_state_sequence: plan.state_sequence,
     }
@@ -1020,7 +1028,7 @@ mod tests {
         let plan = CurrentPlan {
             state_sequence: 10,
             episode: 0,
-            actions: (0..3).map(|i| [i as f64; NUM_MOTORS]).collect(),
+            actions: (0..3).map(|i| vec![i as f64; NUM_MOTORS]).collect(),
             model_version: 1,
         };
         assert_eq!(control_decision(&plan, 10).commands[0], 0.0);

@@ -18,7 +18,7 @@ use prost::Message;
 use crate::bus::codec::{transition_of, CheckedTransition};
 use crate::bus::proto;
 use crate::model::ReplayBuffer;
-use crate::sim::{StateSet, NUM_MOTORS};
+use crate::sim::StateSet;
 
 /// Transitions per held-out unit: whole runs of 50 steps are held out, so that a validation
 /// sample's neighbours are not in the training data.
@@ -326,17 +326,23 @@ fn as_f32(values: &[f64]) -> Vec<f32> {
     values.iter().map(|&v| v as f32).collect()
 }
 
-/// Splits transitions into training and held-out replay buffers (whole 50-step chunks of an
-/// episode, one in `holdout_every`), each episode's steps in order so segments form correctly.
+/// Splits the transitions of a robot with `motors` motors into training and held-out replay
+/// buffers (whole 50-step chunks of an episode, one in `holdout_every`), each episode's steps in
+/// order so segments form correctly. Another robot's transitions (a data folder kept from another
+/// robot's run) are left out.
 pub fn replay_buffers(
     transitions: &[CheckedTransition],
     holdout_every: u64,
+    motors: usize,
 ) -> (ReplayBuffer, ReplayBuffer) {
-    let mut order: Vec<&CheckedTransition> = transitions.iter().collect();
+    let mut order: Vec<&CheckedTransition> = transitions
+        .iter()
+        .filter(|t| t.motor_count() == motors)
+        .collect();
     order.sort_by(|a, b| (&a.robot, a.episode, a.step).cmp(&(&b.robot, b.episode, b.step)));
-    let state_dim = StateSet::Paper.dim(NUM_MOTORS);
-    let mut train = ReplayBuffer::new(state_dim, NUM_MOTORS, NUM_MOTORS);
-    let mut holdout = ReplayBuffer::new(state_dim, NUM_MOTORS, NUM_MOTORS);
+    let state_dim = StateSet::Paper.dim(motors);
+    let mut train = ReplayBuffer::new(state_dim, motors, motors);
+    let mut holdout = ReplayBuffer::new(state_dim, motors, motors);
     for t in order {
         let episode_key = episode_key(&t.robot, t.episode);
         // Every holdout_every-th chunk, starting at an offset that differs between episodes.
@@ -362,6 +368,7 @@ mod tests {
     use super::*;
     use crate::bus::codec::{state_message, StateMeta};
     use crate::bus::Stamper;
+    use crate::sim::NUM_MOTORS;
     use crate::sim::{EnvConfig, RobotEnv};
 
     fn transitions(n: usize) -> Vec<proto::Transition> {
@@ -529,7 +536,12 @@ mod tests {
     fn held_out_chunks_are_disjoint_from_training() {
         let messages = transitions(200);
         let checked: Vec<_> = messages.iter().map(|m| transition_of(m).unwrap()).collect();
-        let (train, holdout) = replay_buffers(&checked, 2);
+        let (train, holdout) = replay_buffers(&checked, 2, NUM_MOTORS);
+        assert_eq!(
+            replay_buffers(&checked, 2, 12).0.len(),
+            0,
+            "another robot's transitions are left out"
+        );
         assert_eq!(train.len() + holdout.len(), 200);
         assert_eq!((train.len(), holdout.len()), (100, 100));
     }

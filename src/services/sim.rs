@@ -19,7 +19,7 @@ use crate::bus::codec::{
     FaultChange, StateMeta,
 };
 use crate::bus::{decode, keys, proto, BusConfig, BusError, ServiceStats, Stamper};
-use crate::sim::{Damage, EnvConfig, Observation, RobotEnv, SimError, NUM_MOTORS};
+use crate::sim::{Damage, EnvConfig, Observation, RobotEnv, SimError};
 
 /// How simulated time advances.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -80,9 +80,9 @@ impl Default for SimServiceConfig {
 }
 
 /// The newest action the planner sent.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, PartialEq)]
 struct PendingAction {
-    commands: [f64; NUM_MOTORS],
+    commands: Vec<f64>,
     state_sequence: u64,
 }
 
@@ -100,7 +100,7 @@ pub struct StepRecord {
     pub state: Observation,
     pub state_meta: StateMeta,
     pub state_sequence: u64,
-    pub action: [f64; NUM_MOTORS],
+    pub action: Vec<f64>,
     /// The action came from the watchdog.
     pub safe: bool,
     /// The state after the step (the terminal state when the episode ended).
@@ -215,10 +215,17 @@ impl SimCore {
     /// its safe action.
     pub fn offer_action(
         &mut self,
-        commands: [f64; NUM_MOTORS],
+        commands: Vec<f64>,
         state_sequence: u64,
         now: Instant,
     ) -> Result<bool, BusError> {
+        if commands.len() != self.env.motor_count() {
+            return Err(BusError::Dimension {
+                field: "commands",
+                got: commands.len(),
+                expected: self.env.motor_count(),
+            });
+        }
         if state_sequence > self.sequence {
             return Err(BusError::Invalid(format!(
                 "action answers state {state_sequence}, but the newest state is {}",
@@ -228,6 +235,7 @@ impl SimCore {
         if self.sequence - state_sequence > MAX_ACTION_AGE_STEPS
             || self
                 .pending
+                .as_ref()
                 .is_some_and(|p| p.state_sequence > state_sequence)
         {
             return Ok(false);
@@ -243,6 +251,7 @@ impl SimCore {
     /// Lockstep: whether the action for the current state is here.
     pub fn has_action_for_current_state(&self) -> bool {
         self.pending
+            .as_ref()
             .is_some_and(|p| p.state_sequence == self.sequence)
     }
 
@@ -263,11 +272,18 @@ impl SimCore {
         if watchdog.is_some() {
             self.watchdog_tripped = silent;
         }
-        let (action, result) = match (silent, self.pending) {
-            (false, Some(pending)) => (pending.commands, self.env.step(&pending.commands)?),
+        let stand = vec![0.0; self.env.motor_count()];
+        let (action, result) = match (silent, &self.pending) {
+            (false, Some(pending)) => {
+                let result = self.env.step(&pending.commands)?;
+                (pending.commands.clone(), result)
+            }
             _ => match self.config.safe_action {
-                SafeAction::Stand => ([0.0; NUM_MOTORS], self.env.step(&[0.0; NUM_MOTORS])?),
-                SafeAction::ZeroTorque => ([0.0; NUM_MOTORS], self.env.step_unpowered()),
+                SafeAction::Stand => {
+                    let result = self.env.step(&stand)?;
+                    (stand, result)
+                }
+                SafeAction::ZeroTorque => (stand, self.env.step_unpowered()),
             },
         };
         let state = std::mem::replace(&mut self.observation, result.observation.clone());
@@ -312,7 +328,7 @@ impl SimCore {
 /// What the bus side hands the physics thread.
 enum SimInput {
     Action {
-        commands: [f64; NUM_MOTORS],
+        commands: Vec<f64>,
         state_sequence: u64,
         received: Instant,
     },
@@ -350,6 +366,8 @@ pub fn run(config: SimServiceConfig, bus: BusConfig) -> Result<()> {
 
 async fn serve(core: SimCore, bus: BusConfig) -> Result<()> {
     let robot = core.config().robot.clone();
+    // The robot's motor count: what actions and fault commands are checked against.
+    let motors = core.env.motor_count();
     let instance = format!("sim-{robot}");
     let session = bus.open().await?;
     let stats = Arc::new(ServiceStats::new("sim", &instance, &robot));
@@ -371,7 +389,7 @@ async fn serve(core: SimCore, bus: BusConfig) -> Result<()> {
             .callback(move |sample| {
                 let checked = decode::<proto::Action>(&sample.payload().to_bytes()).and_then(|a| {
                     check_robot(&a.robot_id, &robot)?;
-                    Ok((commands_of(&a)?, a.state_sequence))
+                    Ok((commands_of(&a, motors)?, a.state_sequence))
                 });
                 match checked {
                     Ok((commands, state_sequence)) => {
@@ -402,8 +420,8 @@ async fn serve(core: SimCore, bus: BusConfig) -> Result<()> {
         );
         session
             .declare_subscriber(&fault_key)
-            .callback(
-                move |sample| match parse_fault(&sample.payload().to_bytes(), &robot) {
+            .callback(move |sample| {
+                match parse_fault(&sample.payload().to_bytes(), &robot, motors) {
                     Ok((change, sequence)) => {
                         if let Err(TrySendError::Full(_)) = inputs.try_send(SimInput::Fault {
                             change,
@@ -415,8 +433,8 @@ async fn serve(core: SimCore, bus: BusConfig) -> Result<()> {
                         }
                     }
                     Err((e, _)) => stats.reject(&key, &e),
-                },
-            )
+                }
+            })
             .await
             .map_err(|e| anyhow!("subscribing to {fault_key}: {e}"))?
     };
@@ -438,7 +456,7 @@ async fn serve(core: SimCore, bus: BusConfig) -> Result<()> {
                     .payload()
                     .map(|p| p.to_bytes().into_owned())
                     .unwrap_or_default();
-                let reply = match parse_fault(&bytes, &robot) {
+                let reply = match parse_fault(&bytes, &robot, motors) {
                     Ok((change, sequence)) => {
                         let (tx, rx) = tokio::sync::oneshot::channel();
                         match inputs.try_send(SimInput::Fault {
@@ -578,13 +596,17 @@ async fn serve(core: SimCore, bus: BusConfig) -> Result<()> {
 }
 
 /// Decodes a FaultCommand for `robot`; on error also returns the command's sequence if known.
-fn parse_fault(bytes: &[u8], robot: &str) -> Result<(FaultChange, u64), (BusError, u64)> {
+fn parse_fault(
+    bytes: &[u8],
+    robot: &str,
+    motors: usize,
+) -> Result<(FaultChange, u64), (BusError, u64)> {
     let command = decode::<proto::FaultCommand>(bytes).map_err(|e| (e, 0))?;
     let sequence = command.header.as_ref().map_or(0, |h| h.sequence);
     if !command.robot_id.is_empty() {
         check_robot(&command.robot_id, robot).map_err(|e| (e, sequence))?;
     }
-    fault_of(&command)
+    fault_of(&command, motors)
         .map(|c| (c, sequence))
         .map_err(|e| (e, sequence))
 }
@@ -824,7 +846,7 @@ impl PhysicsLoop {
             header: Some(self.damage_events.header()),
             robot_id: self.core.config().robot.clone(),
             damage: damage.health_vector(self.core.env.motor_count()),
-            faults: motor_statuses(damage),
+            faults: motor_statuses(damage, &self.core.env.robot().motor_names()),
             cause: cause.into(),
             state_sequence: self.core.sequence(),
         };
@@ -838,6 +860,7 @@ impl PhysicsLoop {
 mod tests {
     use super::*;
     use crate::sim::MotorFault;
+    use crate::sim::NUM_MOTORS;
 
     fn core(clock: Clock) -> SimCore {
         SimCore::new(SimServiceConfig {
@@ -855,12 +878,12 @@ mod tests {
         // No action yet: safe from the start, without a "tripped" event (nothing was lost).
         let first = sim.step(t0).unwrap();
         assert!(first.safe && first.watchdog.is_none());
-        let push = [0.8; NUM_MOTORS];
-        assert!(sim.offer_action(push, sim.sequence(), t0).unwrap());
+        let push = vec![0.8; NUM_MOTORS];
+        assert!(sim.offer_action(push.clone(), sim.sequence(), t0).unwrap());
         let acting = sim.step(t0 + Duration::from_millis(40)).unwrap();
         assert_eq!(
             (acting.safe, acting.action, acting.watchdog),
-            (false, push, Some(WatchdogChange::Recovered))
+            (false, push.clone(), Some(WatchdogChange::Recovered))
         );
         // Held while within the watchdog, then the stand pose.
         assert_eq!(
@@ -870,7 +893,7 @@ mod tests {
         let tripped = sim.step(t0 + Duration::from_millis(300)).unwrap();
         assert_eq!(
             (tripped.safe, tripped.action, tripped.watchdog),
-            (true, [0.0; NUM_MOTORS], Some(WatchdogChange::Tripped))
+            (true, vec![0.0; NUM_MOTORS], Some(WatchdogChange::Tripped))
         );
         assert!(sim
             .step(t0 + Duration::from_millis(340))
@@ -887,7 +910,7 @@ mod tests {
         })
         .unwrap();
         let now = Instant::now();
-        sim.offer_action([0.9; NUM_MOTORS], 0, now).unwrap();
+        sim.offer_action(vec![0.9; NUM_MOTORS], 0, now).unwrap();
         assert!(!sim.step(now).unwrap().safe);
         assert!(
             sim.env.motor_torques().iter().any(|t| t.abs() > 0.1),
@@ -902,35 +925,35 @@ mod tests {
     fn actions_for_future_states_are_refused_and_stale_ones_ignored() {
         let mut sim = core(Clock::Lockstep);
         let now = Instant::now();
-        assert!(sim.offer_action([0.1; NUM_MOTORS], 5, now).is_err());
+        assert!(sim.offer_action(vec![0.1; NUM_MOTORS], 5, now).is_err());
         sim.step(now).unwrap();
         sim.step(now).unwrap();
         assert!(!sim.has_action_for_current_state());
-        assert!(sim.offer_action([0.1; NUM_MOTORS], 2, now).unwrap());
+        assert!(sim.offer_action(vec![0.1; NUM_MOTORS], 2, now).unwrap());
         assert!(sim.has_action_for_current_state());
-        assert!(!sim.offer_action([0.2; NUM_MOTORS], 1, now).unwrap());
+        assert!(!sim.offer_action(vec![0.2; NUM_MOTORS], 1, now).unwrap());
     }
 
     #[test]
     fn actions_answering_old_states_do_not_feed_the_watchdog() {
         let mut sim = core(Clock::Realtime);
         let t0 = Instant::now();
-        assert!(sim.offer_action([0.5; NUM_MOTORS], 0, t0).unwrap());
+        assert!(sim.offer_action(vec![0.5; NUM_MOTORS], 0, t0).unwrap());
         for k in 1..=5 {
             sim.step(t0 + Duration::from_millis(40 * k)).unwrap();
         }
         // State 5 is the newest: state 2 is 3 steps old (still fresh), state 1 is 4 (stale).
         assert!(!sim
-            .offer_action([0.7; NUM_MOTORS], 1, t0 + Duration::from_millis(200))
+            .offer_action(vec![0.7; NUM_MOTORS], 1, t0 + Duration::from_millis(200))
             .unwrap());
         assert!(sim
-            .offer_action([0.6; NUM_MOTORS], 2, t0 + Duration::from_millis(200))
+            .offer_action(vec![0.6; NUM_MOTORS], 2, t0 + Duration::from_millis(200))
             .unwrap());
         // A planner that keeps replaying an old state's action: the watchdog trips all the same.
         for k in 6..=12 {
             sim.step(t0 + Duration::from_millis(40 * k)).unwrap();
             assert!(!sim
-                .offer_action([0.9; NUM_MOTORS], 2, t0 + Duration::from_millis(40 * k))
+                .offer_action(vec![0.9; NUM_MOTORS], 2, t0 + Duration::from_millis(40 * k))
                 .unwrap());
         }
         let record = sim.step(t0 + Duration::from_millis(40 * 13)).unwrap();

@@ -52,9 +52,25 @@ impl Gait {
     /// The robot's gait (its sidecar's legs) at 3 Hz, hip amplitude 0.3, knee 0.35 a quarter
     /// period ahead, for an environment with the given control period.
     pub fn for_robot(robot: &RobotDescription, control_period: f64) -> Result<Self, NoGait> {
-        if robot.gait.is_empty() {
+        Self::for_legs(
+            &robot.source_name,
+            robot.gait.clone(),
+            robot.motor_count(),
+            control_period,
+        )
+    }
+
+    /// The gait of these legs of a robot with `motors` motors (`robot` names it in the error
+    /// when there are no legs).
+    pub fn for_legs(
+        robot: &str,
+        legs: Vec<GaitLeg>,
+        motors: usize,
+        control_period: f64,
+    ) -> Result<Self, NoGait> {
+        if legs.is_empty() {
             return Err(NoGait {
-                robot: robot.source_name.clone(),
+                robot: robot.to_string(),
             });
         }
         Ok(Self {
@@ -63,8 +79,8 @@ impl Gait {
             knee_amplitude: 0.35,
             knee_phase_lead: std::f64::consts::FRAC_PI_2,
             control_period,
-            legs: robot.gait.clone(),
-            motors: robot.motor_count(),
+            legs,
+            motors,
         })
     }
 
