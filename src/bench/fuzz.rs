@@ -274,10 +274,10 @@ fn hostile_estimate(rng: &mut ChaCha8Rng) -> Vec<u8> {
 
 fn valid_estimate(stamper: &mut Stamper) -> proto::DamageEstimate {
     let estimate = DamageEstimate {
-        vector: [1.0; NUM_MOTORS],
+        vector: vec![1.0; NUM_MOTORS],
         candidate: 0,
         probabilities: vec![1.0],
-        motor_damage: [0.0; NUM_MOTORS],
+        motor_damage: vec![0.0; NUM_MOTORS],
         margin: 3.0,
         steps_since_change: 10,
         changed: false,

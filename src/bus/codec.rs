@@ -649,8 +649,15 @@ pub fn damage_estimate_message(
         header: Some(header),
         robot_id: robot.into(),
         damage: estimate.vector.iter().map(|&v| v as f64).collect(),
-        spec: Damage::from_health_vector(&estimate.vector.map(|v| v as f64)).to_string(),
-        motor_damage: estimate.motor_damage.to_vec(),
+        spec: Damage::from_health_vector(
+            &estimate
+                .vector
+                .iter()
+                .map(|&v| v as f64)
+                .collect::<Vec<_>>(),
+        )
+        .to_string(),
+        motor_damage: estimate.motor_damage.clone(),
         margin_nats: estimate.margin,
         since_change_s: meta.since_change_s,
         changed: estimate.changed,

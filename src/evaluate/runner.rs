@@ -18,7 +18,7 @@ use crate::plan::{
     SimulatorEpisode, SimulatorModel, StaticModel,
 };
 use crate::sim::{
-    Damage, DamageSets, EnvConfig, Gait, Observation, Policy, RobotEnv, TrajectoryPoint, NUM_MOTORS,
+    Damage, DamageSets, EnvConfig, Gait, Observation, Policy, RobotEnv, TrajectoryPoint,
 };
 
 /// Which controller drives the robot.
@@ -391,7 +391,7 @@ pub struct IdentificationRecord {
 /// `fault_step` and the case's damage from then on.
 struct Identified<'a> {
     policy: &'a mut MpcPolicy,
-    truth: [f32; NUM_MOTORS],
+    truth: Vec<f32>,
     fault_step: u64,
     false_alarms: u64,
     dt: f64,
@@ -422,7 +422,7 @@ impl Policy for Identified<'_> {
                 self.correct_steps += 1;
                 self.first_correct.get_or_insert(t);
             }
-            let broken = |v: &[f32; NUM_MOTORS]| v.map(|h| h < 1.0);
+            let broken = |v: &[f32]| v.iter().map(|&h| h < 1.0).collect::<Vec<_>>();
             if broken(&estimate.vector) == broken(&self.truth) {
                 self.motor_steps += 1;
                 self.first_motors.get_or_insert(t);
@@ -437,7 +437,7 @@ impl Policy for Identified<'_> {
 }
 
 impl<'a> Identified<'a> {
-    fn new(policy: &'a mut MpcPolicy, truth: [f32; NUM_MOTORS], fault_step: u64, dt: f64) -> Self {
+    fn new(policy: &'a mut MpcPolicy, truth: Vec<f32>, fault_step: u64, dt: f64) -> Self {
         Self {
             policy,
             truth,
@@ -458,10 +458,13 @@ impl<'a> Identified<'a> {
             .policy
             .last_estimate
             .as_ref()
-            .map_or([1.0; NUM_MOTORS], |e| e.vector);
+            .map_or_else(|| vec![1.0; self.truth.len()], |e| e.vector.clone());
         let steps = self.steps.saturating_sub(self.fault_step).max(1) as f64;
         // Candidate levels are f32: round them back to what the config said (0.3, not 0.30000001).
-        let held = held.map(|h| (h as f64 * 1e4).round() / 1e4);
+        let held: Vec<f64> = held
+            .iter()
+            .map(|&h| (h as f64 * 1e4).round() / 1e4)
+            .collect();
         IdentificationRecord {
             fault_at_s: self.fault_step.saturating_sub(1) as f64 * self.dt,
             false_alarms: self.false_alarms,
@@ -664,12 +667,10 @@ impl Evaluation {
                     let mut watched = Identified::new(
                         &mut policy,
                         damage
-                            .health_vector(NUM_MOTORS)
+                            .health_vector(env.motor_count())
                             .iter()
                             .map(|&h| h as f32)
-                            .collect::<Vec<_>>()
-                            .try_into()
-                            .expect("set_damage_source accepts only the quadruped's motors"),
+                            .collect(),
                         fault_step.unwrap_or(0),
                         dt,
                     );

@@ -868,3 +868,30 @@ fn a_three_legged_robot_runs_a_smoke_iteration_from_its_mjcf_alone() {
         "{error:#}"
     );
 }
+
+/// The hexapod through one smoke iteration with its own damage sets (configs/hexapod-quick.toml
+/// runs the full quick profile): the model takes its sizes (34 state, 12 actions, 12 damage).
+#[test]
+fn the_hexapod_runs_a_smoke_iteration_with_its_damage_sets() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut config = smoke();
+    config.env.asset = Some(Path::new(env!("CARGO_MANIFEST_DIR")).join("assets/hexapod.xml"));
+    config.run.iterations = 1;
+    config.damage = crate::sim::DamageSets::load(&config_path("hexapod-damage_sets.toml")).unwrap();
+    let out = dir.path().join("train");
+    train(&config, &out, false, &mut |_| ControlFlow::Continue(())).unwrap();
+    let model = crate::model::checkpoint::load(&out.join("model.safetensors")).unwrap();
+    let layout = &model.layout;
+    assert_eq!(
+        (layout.state_dim, layout.action_dim, layout.context_dim),
+        (34, 12, 12)
+    );
+    let rows = read_metrics(&out.join("metrics.csv")).unwrap();
+    assert_eq!(rows.len(), 3);
+    // The hexapod's own profile resolves (its damage file beside it, its asset under [env]).
+    let quick = ExperimentConfig::load(&config_path("hexapod-quick.toml")).unwrap();
+    assert_eq!(
+        quick.env.asset.as_deref(),
+        Some(Path::new("assets/hexapod.xml"))
+    );
+}

@@ -21,10 +21,9 @@ use std::collections::VecDeque;
 use serde::{Deserialize, Serialize};
 
 use crate::model::{FastEnsemble, ModelError};
-use crate::sim::NUM_MOTORS;
 
-/// A damage vector: 1 healthy, 0 dead or locked, k weak(k).
-pub type DamageVector = [f32; NUM_MOTORS];
+/// A damage vector: 1 healthy, 0 dead or locked, k weak(k); one entry per motor of the robot.
+pub type DamageVector = Vec<f32>;
 
 /// `[identify]`: the candidate set and the test.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -77,25 +76,27 @@ impl IdentifyConfig {
         Ok(())
     }
 
-    /// Healthy first, then each motor at 0, each motor at each weak level, then the pairs.
-    pub fn candidates(&self) -> Vec<DamageVector> {
-        let mut out = vec![[1.0; NUM_MOTORS]];
-        for motor in 0..NUM_MOTORS {
-            let mut v = [1.0; NUM_MOTORS];
+    /// For a robot with `motors` motors: healthy first, then each motor at 0, each motor at
+    /// each weak level, then the pairs.
+    pub fn candidates(&self, motors: usize) -> Vec<DamageVector> {
+        let healthy = vec![1.0; motors];
+        let mut out = vec![healthy.clone()];
+        for motor in 0..motors {
+            let mut v = healthy.clone();
             v[motor] = 0.0;
             out.push(v);
         }
         for &k in &self.weak_levels {
-            for motor in 0..NUM_MOTORS {
-                let mut v = [1.0; NUM_MOTORS];
+            for motor in 0..motors {
+                let mut v = healthy.clone();
                 v[motor] = k as f32;
                 out.push(v);
             }
         }
         if self.pairs {
-            for a in 0..NUM_MOTORS {
-                for b in a + 1..NUM_MOTORS {
-                    let mut v = [1.0; NUM_MOTORS];
+            for a in 0..motors {
+                for b in a + 1..motors {
+                    let mut v = healthy.clone();
                     v[a] = 0.0;
                     v[b] = 0.0;
                     out.push(v);
@@ -177,7 +178,7 @@ pub struct DamageEstimate {
     /// Posterior over the candidates given the window, same order.
     pub probabilities: Vec<f64>,
     /// Per motor: expected damage under the posterior (sum over candidates of P x (1 - entry)).
-    pub motor_damage: [f64; NUM_MOTORS],
+    pub motor_damage: Vec<f64>,
     /// Window log posterior of the best candidate minus that of the runner-up, nats.
     pub margin: f64,
     /// Transitions since the held estimate last changed (or since the start).
@@ -203,10 +204,14 @@ pub struct DamageEstimator {
 }
 
 impl DamageEstimator {
-    /// Starts believing `initial` (e.g. healthy); it must be among the candidates, or is added.
+    /// Starts believing `initial` (e.g. healthy; its length is the robot's motor count); it must
+    /// be among the candidates, or is added.
     pub fn new(config: IdentifyConfig, initial: DamageVector) -> Result<Self, String> {
         config.validate()?;
-        let mut candidates = config.candidates();
+        if initial.is_empty() {
+            return Err("the initial damage vector is empty: one entry per motor".into());
+        }
+        let mut candidates = config.candidates(initial.len());
         let held = match candidates.iter().position(|c| *c == initial) {
             Some(i) => i,
             None => {
@@ -228,6 +233,11 @@ impl DamageEstimator {
             held,
             steps_since_change: 0,
         })
+    }
+
+    /// The robot's motor count (every candidate's length).
+    pub fn motor_count(&self) -> usize {
+        self.candidates[0].len()
     }
 
     /// Forgets the window but keeps the held estimate (the robot was reset, not repaired).
@@ -285,14 +295,14 @@ impl DamageEstimator {
         let weights: Vec<f64> = scores.iter().map(|t| (t - max).exp()).collect();
         let sum: f64 = weights.iter().sum();
         let probabilities: Vec<f64> = weights.iter().map(|w| w / sum).collect();
-        let mut motor_damage = [0.0; NUM_MOTORS];
+        let mut motor_damage = vec![0.0; self.candidates[self.held].len()];
         for (p, candidate) in probabilities.iter().zip(&self.candidates) {
             for (m, &h) in motor_damage.iter_mut().zip(candidate) {
                 *m += p * (1.0 - h as f64);
             }
         }
         DamageEstimate {
-            vector: self.candidates[self.held],
+            vector: self.candidates[self.held].clone(),
             candidate: self.held,
             probabilities,
             motor_damage,
@@ -311,6 +321,7 @@ mod tests {
     use rand_distr::{Distribution, Normal};
 
     use super::*;
+    use crate::sim::NUM_MOTORS;
 
     /// next = state + gain * (action .* health) + noise: each motor moves its own coordinate,
     /// so the truth is known and every motor can be told apart.
@@ -328,7 +339,7 @@ mod tests {
             rng: &mut ChaCha8Rng,
         ) -> Vec<f32> {
             let n = Normal::new(0.0, self.noise).unwrap();
-            (0..NUM_MOTORS)
+            (0..health.len())
                 .map(|i| {
                     state[i]
                         + (self.gain * action[i] as f64 * health[i] as f64 + n.sample(rng)) as f32
@@ -349,7 +360,7 @@ mod tests {
             Ok(candidates
                 .iter()
                 .map(|c| {
-                    (0..NUM_MOTORS)
+                    (0..c.len())
                         .map(|i| {
                             -0.5 * (next[i] as f64
                                 - state[i] as f64
@@ -371,10 +382,10 @@ mod tests {
         steps: usize,
         rng: &mut ChaCha8Rng,
     ) -> Vec<DamageEstimate> {
-        let mut state = vec![0.0f32; NUM_MOTORS];
+        let mut state = vec![0.0f32; truth.len()];
         (0..steps)
             .map(|_| {
-                let action: Vec<f32> = (0..NUM_MOTORS).map(|_| rng.gen_range(-1.0..1.0)).collect();
+                let action: Vec<f32> = (0..truth.len()).map(|_| rng.gen_range(-1.0..1.0)).collect();
                 let next = model.step(&state, &action, truth, rng);
                 let estimate = estimator.observe(model, &state, &action, &next).unwrap();
                 state = next;
@@ -390,14 +401,20 @@ mod tests {
             noise: 0.02,
         };
         let config = IdentifyConfig::default();
-        assert_eq!(config.candidates().len(), 1 + 8 + 8 + 28);
+        assert_eq!(config.candidates(8).len(), 1 + 8 + 8 + 28);
+        assert_eq!(config.candidates(12).len(), 1 + 12 + 12 + 66);
         let mut rng = ChaCha8Rng::seed_from_u64(3);
+        let mut hexapod_motor_11 = vec![1.0; 12];
+        hexapod_motor_11[11] = 0.0;
         for truth in [
-            [1.0, 1.0, 1.0, 0.0, 1.0, 1.0, 1.0, 1.0],
-            [1.0, 0.3, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0],
-            [0.0, 1.0, 1.0, 1.0, 1.0, 0.0, 1.0, 1.0],
+            vec![1.0, 1.0, 1.0, 0.0, 1.0, 1.0, 1.0, 1.0],
+            vec![1.0, 0.3, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0],
+            vec![0.0, 1.0, 1.0, 1.0, 1.0, 0.0, 1.0, 1.0],
+            // Any robot's size: the twelfth motor of a hexapod.
+            hexapod_motor_11,
         ] {
-            let mut estimator = DamageEstimator::new(config.clone(), [1.0; NUM_MOTORS]).unwrap();
+            let mut estimator =
+                DamageEstimator::new(config.clone(), vec![1.0; truth.len()]).unwrap();
             let estimates = run(&mut estimator, &model, &truth, 25, &mut rng);
             let first = estimates
                 .iter()
@@ -427,9 +444,10 @@ mod tests {
                 );
             }
             // Healed: back to healthy.
-            let healed = run(&mut estimator, &model, &[1.0; NUM_MOTORS], 25, &mut rng);
+            let healthy = vec![1.0; truth.len()];
+            let healed = run(&mut estimator, &model, &healthy, 25, &mut rng);
             assert!(
-                healed.last().unwrap().vector == [1.0; NUM_MOTORS]
+                healed.last().unwrap().vector == healthy
                     && healed.iter().any(|e| e.changed)
             );
         }
@@ -443,9 +461,15 @@ mod tests {
         };
         let mut rng = ChaCha8Rng::seed_from_u64(5);
         let mut estimator =
-            DamageEstimator::new(IdentifyConfig::default(), [1.0; NUM_MOTORS]).unwrap();
+            DamageEstimator::new(IdentifyConfig::default(), vec![1.0; NUM_MOTORS]).unwrap();
         // 5000 transitions = 200 s at 25 Hz.
-        let estimates = run(&mut estimator, &model, &[1.0; NUM_MOTORS], 5000, &mut rng);
+        let estimates = run(
+            &mut estimator,
+            &model,
+            &vec![1.0; NUM_MOTORS],
+            5000,
+            &mut rng,
+        );
         assert!(
             estimates.iter().all(|e| !e.changed && e.candidate == 0),
             "false alarm"
@@ -498,7 +522,7 @@ mod tests {
             let gait = Gait::for_env(&env).unwrap();
             let mut observation = env.reset(11);
             let mut estimator =
-                DamageEstimator::new(IdentifyConfig::default(), [1.0; NUM_MOTORS]).unwrap();
+                DamageEstimator::new(IdentifyConfig::default(), vec![1.0; NUM_MOTORS]).unwrap();
             let mut first = None;
             for step in 0..25u64 {
                 let action: Vec<f32> = gait.action_at(step).iter().map(|&a| a as f32).collect();

@@ -11,7 +11,7 @@ use super::reward::{LeggedReward, RewardSpec};
 use crate::identify::{DamageEstimate, DamageEstimator, IdentifyConfig};
 use crate::model::FastEnsemble;
 use crate::robot::{GaitLeg, RobotDescription};
-use crate::sim::{Gait, Observation, Policy, StateSet, NUM_MOTORS};
+use crate::sim::{Gait, Observation, Policy, StateSet};
 
 /// Where the damage vector the model is conditioned on comes from.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, clap::ValueEnum)]
@@ -170,16 +170,8 @@ impl MpcPolicy {
         estimator: Option<(Arc<FastEnsemble>, IdentifyConfig)>,
     ) -> Result<(), PlanError> {
         self.identification = match (source, estimator) {
-            // The estimator's candidate vectors are the quadruped's yet (issue 18).
-            (DamageSource::Estimated, Some(_)) if self.motors != NUM_MOTORS => {
-                return Err(PlanError::Config(format!(
-                    "`damage_source = \"estimated\"`: the damage estimator knows only the \
-                     quadruped's {NUM_MOTORS} motors, this robot has {}",
-                    self.motors
-                )))
-            }
             (DamageSource::Estimated, Some((model, config))) => Some(Identification {
-                estimator: DamageEstimator::new(config, [1.0; NUM_MOTORS])
+                estimator: DamageEstimator::new(config, vec![1.0; self.motors])
                     .map_err(PlanError::Config)?,
                 model,
             }),

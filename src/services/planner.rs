@@ -37,7 +37,7 @@ use crate::model::{checkpoint, DynamicsModel, FastEnsemble, StateLayout};
 use crate::plan::{
     DamageSource, EnsembleParticles, MpcPolicy, Objective, ParticleModel, PlannerConfig, RewardSpec,
 };
-use crate::sim::{Observation, Policy, NUM_MOTORS};
+use crate::sim::{Observation, Policy};
 
 /// `[planner]` in configs/services.toml.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -848,8 +848,14 @@ fn identify_loop(
     transitions: &Receiver<(CheckedTransition, u64)>,
     publisher: &zenoh::pubsub::Publisher<'static>,
 ) -> Result<()> {
-    let mut estimator = DamageEstimator::new(shared.config.identify.clone(), [1.0; NUM_MOTORS])
+    // Checked now; made for the robot's motor count when its first transition arrives (and made
+    // again, healthy, should the robot change).
+    shared
+        .config
+        .identify
+        .validate()
         .map_err(|e| anyhow!("[planner.identify] {e}"))?;
+    let mut estimator: Option<DamageEstimator> = None;
     let mut stamper = Stamper::new(format!("planner-{}", shared.config.robot));
     let period = 1.0 / shared.config.control_hz;
     let f32s = |v: &[f64]| v.iter().map(|&x| x as f32).collect::<Vec<f32>>();
@@ -865,6 +871,15 @@ fn identify_loop(
             shared.stats.incr("transitions_without_model");
             continue;
         };
+        let motors = transition.motor_count();
+        if estimator.as_ref().is_none_or(|e| e.motor_count() != motors) {
+            estimator = Some(
+                DamageEstimator::new(shared.config.identify.clone(), vec![1.0; motors])
+                    .map_err(|e| anyhow!("[planner.identify] {e}"))?,
+            );
+            last = None;
+        }
+        let estimator = estimator.as_mut().expect("made above");
         // No transition spans a reset or a gap: the window starts again (the estimate is kept).
         if last.is_some_and(|(episode, step)| {
             episode != transition.episode || transition.step != step + 1
@@ -1028,7 +1043,9 @@ mod tests {
         let plan = CurrentPlan {
             state_sequence: 10,
             episode: 0,
-            actions: (0..3).map(|i| vec![i as f64; NUM_MOTORS]).collect(),
+            actions: (0..3)
+                .map(|i| vec![i as f64; crate::sim::NUM_MOTORS])
+                .collect(),
             model_version: 1,
         };
         assert_eq!(control_decision(&plan, 10).commands[0], 0.0);
