@@ -446,10 +446,7 @@ mod tests {
             // Healed: back to healthy.
             let healthy = vec![1.0; truth.len()];
             let healed = run(&mut estimator, &model, &healthy, 25, &mut rng);
-            assert!(
-                healed.last().unwrap().vector == healthy
-                    && healed.iter().any(|e| e.changed)
-            );
+            assert!(healed.last().unwrap().vector == healthy && healed.iter().any(|e| e.changed));
         }
     }
 
