@@ -351,16 +351,22 @@ pub fn state_message(
 /// (and no legged robot comes near it).
 pub const MAX_MOTORS: usize = 256;
 
+/// The motor count a message's damage vector gives (`what`: the message, for the error).
+fn motor_count_of(damage: &[f64], what: &str) -> Result<usize, BusError> {
+    let motors = damage.len();
+    if motors == 0 || motors > MAX_MOTORS {
+        return Err(BusError::Invalid(format!(
+            "`damage` has {motors} entries: {what} carries one per motor, 1 to {MAX_MOTORS}"
+        )));
+    }
+    Ok(motors)
+}
+
 /// The observation in a State, with every field checked. A State carries its robot's motor count
 /// (one damage number, joint angle and joint velocity per motor, every list as long); a receiver
 /// that knows its robot checks the count against it ([`Observation::motor_count`]).
 pub fn observation_of(message: &proto::State) -> Result<Observation, BusError> {
-    let motors = message.damage.len();
-    if motors == 0 || motors > MAX_MOTORS {
-        return Err(BusError::Invalid(format!(
-            "`damage` has {motors} entries: a state carries one per motor, 1 to {MAX_MOTORS}"
-        )));
-    }
+    let motors = motor_count_of(&message.damage, "a state")?;
     let ranges = StateRanges::for_motors(motors);
     let mut state = vec![0.0; ranges.joint_velocities.end];
     for (field, values, range) in [
@@ -598,12 +604,7 @@ pub fn motor_statuses(damage: &Damage, names: &[&str]) -> Vec<proto::MotorStatus
 /// The damage a DamageEvent describes, rebuilt from its fault list; its damage vector gives the
 /// robot's motor count.
 pub fn damage_of(message: &proto::DamageEvent) -> Result<Damage, BusError> {
-    let motors = message.damage.len();
-    if motors == 0 || motors > MAX_MOTORS {
-        return Err(BusError::Invalid(format!(
-            "`damage` has {motors} entries: one per motor, 1 to {MAX_MOTORS}"
-        )));
-    }
+    let motors = motor_count_of(&message.damage, "a damage event")?;
     damage_vector_of("damage", &message.damage, motors)?;
     let mut damage = Damage::none();
     for status in &message.faults {
@@ -669,12 +670,7 @@ pub fn damage_estimate_message(
 
 /// The estimated damage vector of a DamageEstimate, checked like a State's.
 pub fn estimated_damage_of(message: &proto::DamageEstimate) -> Result<Vec<f64>, BusError> {
-    let motors = message.damage.len();
-    if motors == 0 || motors > MAX_MOTORS {
-        return Err(BusError::Invalid(format!(
-            "`damage` has {motors} entries: one per motor, 1 to {MAX_MOTORS}"
-        )));
-    }
+    let motors = motor_count_of(&message.damage, "a damage estimate")?;
     damage_vector_of("damage", &message.damage, motors)
 }
 

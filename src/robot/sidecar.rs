@@ -133,6 +133,19 @@ impl RobotSidecar {
         Ok(scales)
     }
 
+    /// The index of motor `name` among `motors`, or the error naming `table` and the motors.
+    fn motor_index(&self, table: &str, name: &str, motors: &[&str]) -> Result<usize, RobotError> {
+        motors
+            .iter()
+            .position(|m| *m == name)
+            .ok_or_else(|| RobotError::UnknownMotor {
+                sidecar: self.source_name.clone(),
+                table: table.into(),
+                name: name.to_string(),
+                motors: motors.join(", "),
+            })
+    }
+
     /// The mirror map as motor indices (which motor each motor becomes), when the sidecar has one:
     /// every name a motor, no motor in two pairs.
     pub(super) fn mirror_for(&self, motors: &[&str]) -> Result<Option<Vec<usize>>, RobotError> {
@@ -143,14 +156,7 @@ impl RobotSidecar {
         let mut paired = std::collections::BTreeSet::new();
         for [left, right] in pairs {
             let mut index = |name: &String| {
-                let index = motors.iter().position(|m| m == name).ok_or_else(|| {
-                    RobotError::UnknownMotor {
-                        sidecar: self.source_name.clone(),
-                        table: "mirror".into(),
-                        name: name.clone(),
-                        motors: motors.join(", "),
-                    }
-                })?;
+                let index = self.motor_index("mirror", name, motors)?;
                 if !paired.insert(index) {
                     return Err(RobotError::Sidecar {
                         sidecar: self.source_name.clone(),
@@ -172,18 +178,10 @@ impl RobotSidecar {
         let mut used = std::collections::BTreeSet::new();
         let mut legs = Vec::with_capacity(self.gait.len());
         for leg in &self.gait {
-            let index = |name: &str| {
-                let index = motors.iter().position(|m| *m == name).ok_or_else(|| {
-                    RobotError::UnknownMotor {
-                        sidecar: self.source_name.clone(),
-                        table: "gait".into(),
-                        name: name.to_string(),
-                        motors: motors.join(", "),
-                    }
-                })?;
-                Ok::<_, RobotError>(index)
-            };
-            let (hip, knee) = (index(&leg.hip)?, index(&leg.knee)?);
+            let (hip, knee) = (
+                self.motor_index("gait", &leg.hip, motors)?,
+                self.motor_index("gait", &leg.knee, motors)?,
+            );
             for (motor, name) in [(hip, &leg.hip), (knee, &leg.knee)] {
                 if !used.insert(motor) {
                     return Err(RobotError::Sidecar {
