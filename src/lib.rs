@@ -19,3 +19,5 @@ pub mod report;
 pub mod robot;
 pub mod services;
 pub mod sim;
+#[cfg(test)]
+mod test_robots;

@@ -161,7 +161,8 @@ fn end_to_end_states_flow_actions_answer_and_a_fault_is_survived() {
         let spec = client::robot_spec(&ports.client(), "r0", Duration::from_secs(5))
             .await
             .unwrap();
-        assert_eq!(spec.motor_names, hobble::sim::MOTOR_NAMES.to_vec());
+        let quadruped = hobble::robot::RobotDescription::quadruped().unwrap();
+        assert_eq!(spec.motor_names, quadruped.motor_names());
         assert_eq!(spec.state_dim, 26);
         assert_eq!(spec.source, "the embedded assets/quadruped.xml");
         // The planner asked it too, and plans with a model that fits it.
@@ -172,7 +173,7 @@ fn end_to_end_states_flow_actions_answer_and_a_fault_is_survived() {
                 &mut [&mut planner],
                 |s| {
                     s.stats.get("planner-r0").is_some_and(|st| {
-                        st.gauges.get("robot_motors") == Some(&(hobble::sim::NUM_MOTORS as f64))
+                        st.gauges.get("robot_motors") == Some(&(quadruped.motor_count() as f64))
                     })
                 },
             )

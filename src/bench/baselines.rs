@@ -1,4 +1,5 @@
-//! The meta-learning baselines' costs inside the control loop, on the quadruped's shapes:
+//! The meta-learning baselines' costs inside the control loop, on the quadruped's shapes (or
+//! those of the robot `--asset` names):
 //! GrBAL's adaptation before every plan (inner SGD steps on the last K transitions, then the
 //! fast-path model built from the adapted weights) and ReBAL's recurrent step (the LSTM cell and
 //! head on every planner row, and on the one real transition per control step), each with the
@@ -11,6 +12,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
 
+use super::robot::BenchRobot;
 use crate::model::fast::{matmul_with, FastEnsemble};
 use crate::model::grbal::{GrbalAdapter, GrbalConfig};
 use crate::model::rebal::{FastRecurrent, RebalConfig, RecurrentModel};
@@ -22,6 +24,8 @@ use crate::plan::{
 
 #[derive(Debug, Clone, Serialize)]
 pub struct BaselineBenchReport {
+    /// The robot planned for ([`BenchRobot::name`]).
+    pub robot: String,
     pub preset: String,
     pub threads: usize,
     pub grbal_hidden: Vec<usize>,
@@ -65,23 +69,16 @@ fn timed(repeats: usize, mut f: impl FnMut() -> Result<()>) -> Result<Vec<f64>> 
     Ok(times)
 }
 
-fn standing_state() -> Vec<f32> {
-    let mut state = vec![0.0f32; 26];
-    state[2] = 0.35;
-    state[3] = 1.0;
-    state[10..18].copy_from_slice(&[0.6, -1.2, 0.6, -1.2, 0.6, -1.2, 0.6, -1.2]);
-    state
-}
-
-pub fn run(preset: &str, repeats: usize) -> Result<BaselineBenchReport> {
+pub fn run(robot: &BenchRobot, preset: &str, repeats: usize) -> Result<BaselineBenchReport> {
     let planner_config = PlannerConfig::preset(preset)
         .ok_or_else(|| anyhow::anyhow!("unknown preset `{preset}` (paper, realtime-cpu)"))?;
-    let layout = StateLayout::quadruped();
+    let layout = robot.layout.clone();
+    let motors = robot.motors;
     let reward = RewardSpec::default()
         .compile(0.04)
         .map_err(anyhow::Error::msg)?;
-    let state = standing_state();
-    let context = vec![1.0f32; 8];
+    let state = robot.standing_state.clone();
+    let context = robot.healthy();
     let mut rng = ChaCha8Rng::seed_from_u64(4);
 
     // GrBAL: the paper's 4 x 200 MLP, K transitions near the stand pose.
@@ -101,7 +98,7 @@ pub fn run(preset: &str, repeats: usize) -> Result<BaselineBenchReport> {
     };
     let states = jitter(&mut rng, k, &state);
     let next = jitter(&mut rng, k, &state);
-    let actions: Vec<f32> = (0..k * 8).map(|_| rng.gen_range(-1.0..1.0)).collect();
+    let actions: Vec<f32> = (0..k * motors).map(|_| rng.gen_range(-1.0..1.0)).collect();
     let mut adapted: Option<FastEnsemble> = None;
     let adapt_times = timed(repeats * 20, || {
         adapted = Some(adapter.adapt(&states, &actions, &next, k)?);
@@ -113,7 +110,7 @@ pub fn run(preset: &str, repeats: usize) -> Result<BaselineBenchReport> {
     let adapt_flops = 3.0 * shape.flops_per_row() * (k * grbal.inner_steps) as f64;
     let grbal_adapt_gflops = adapt_flops / (grbal_adapt_ms * 1e-3) / 1e9;
     let particles = EnsembleParticles::new(adapted.expect("adapted in the warm-up"));
-    let mut planner = CemPlanner::new(planner_config.clone(), 8, 1)?;
+    let mut planner = CemPlanner::new(planner_config.clone(), motors, 1)?;
     let grbal_replan_ms = 1e3
         * median(timed(repeats, || {
             Ok(planner
@@ -127,9 +124,12 @@ pub fn run(preset: &str, repeats: usize) -> Result<BaselineBenchReport> {
     let rows = planner_config.candidates;
     let l = recurrent.latent_dim();
     let row_states: Vec<f32> = (0..rows).flat_map(|_| state.iter().copied()).collect();
-    let row_actions: Vec<f32> = (0..rows * 8).map(|_| rng.gen_range(-1.0..1.0)).collect();
+    let row_actions: Vec<f32> = (0..rows * motors)
+        .map(|_| rng.gen_range(-1.0..1.0))
+        .collect();
     let latent: Vec<f32> = (0..rows * l).map(|_| rng.gen_range(-0.5..0.5)).collect();
-    let (mut next_states, mut next_latent) = (vec![0.0; rows * 26], vec![0.0; rows * l]);
+    let (mut next_states, mut next_latent) =
+        (vec![0.0; rows * layout.state_dim], vec![0.0; rows * l]);
     let step_times = timed(repeats * 20, || {
         Ok(recurrent.step(
             &row_states,
@@ -146,9 +146,9 @@ pub fn run(preset: &str, repeats: usize) -> Result<BaselineBenchReport> {
     let particles = std::sync::Arc::new(RecurrentParticles(recurrent));
     let mut episode = RebalEpisode::new(particles.clone());
     let observe_times = timed(repeats * 20, || {
-        Ok(episode.observe(&state, &row_actions[..8], &state)?)
+        Ok(episode.observe(&state, &row_actions[..motors], &state)?)
     })?;
-    let mut planner = CemPlanner::new(planner_config.clone(), 8, 1)?;
+    let mut planner = CemPlanner::new(planner_config.clone(), motors, 1)?;
     let start_latent = episode.latent().to_vec();
     let rebal_replan_ms = 1e3
         * median(timed(repeats, || {
@@ -158,6 +158,7 @@ pub fn run(preset: &str, repeats: usize) -> Result<BaselineBenchReport> {
         })?);
 
     Ok(BaselineBenchReport {
+        robot: robot.name.clone(),
         preset: preset.to_string(),
         threads: rayon::current_num_threads(),
         grbal_hidden: model_config.hidden.clone(),

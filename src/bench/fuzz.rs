@@ -10,9 +10,13 @@
 //!   empty, too long, another robot's id, an unknown motor or mode, an invalid quaternion) and
 //!   re-encoded: these decode, and test the checks themselves;
 //! - ModelUpdates whose checkpoint bytes are garbage or a mutated real checkpoint.
+//!
+//! Every message is sized for one robot (the shipped quadruped unless `--asset` names another):
+//! its motor count, state layout and RobotSpec.
 
 use std::collections::BTreeMap;
 use std::panic::AssertUnwindSafe;
+use std::rc::Rc;
 
 use prost::Message;
 use rand::{Rng, SeedableRng};
@@ -28,8 +32,9 @@ use crate::bus::{decode, proto, Stamper};
 use crate::identify::DamageEstimate;
 use crate::model::{checkpoint, DynamicsModel, ModelConfig, StateLayout};
 use crate::plan::PlannerConfig;
+use crate::robot::RobotDescription;
 use crate::services::planner::{model_of_update, update_is_newer};
-use crate::sim::{Observation, NUM_MOTORS};
+use crate::sim::{Observation, StateSet};
 
 /// What happened to the inputs of one message type.
 #[derive(Debug, Clone, Default, Serialize)]
@@ -44,6 +49,9 @@ pub struct TypeReport {
 
 #[derive(Debug, Clone, Serialize)]
 pub struct FuzzReport {
+    /// The robot the messages were sized for (its MJCF).
+    pub robot: String,
+    pub motors: usize,
     pub seed: u64,
     pub inputs_per_type: u64,
     pub types: BTreeMap<String, TypeReport>,
@@ -61,12 +69,27 @@ struct Target {
     name: &'static str,
     examples: Vec<Vec<u8>>,
     /// Field-level mutations: a valid message with one field made hostile, encoded.
-    hostile: fn(&mut ChaCha8Rng) -> Vec<u8>,
+    hostile: Generator,
     handle: Handler,
 }
 
 /// The decode-and-check path a service runs on a payload.
 type Handler = Box<dyn Fn(&[u8]) -> Result<(), BusError>>;
+
+/// Makes one hostile encoding.
+type Generator = Box<dyn Fn(&mut ChaCha8Rng) -> Vec<u8>>;
+
+/// The robot the messages are sized for.
+struct Fuzzed {
+    robot: RobotDescription,
+    layout: StateLayout,
+}
+
+impl Fuzzed {
+    fn motors(&self) -> usize {
+        self.robot.motor_count()
+    }
+}
 
 fn hostile_f64(rng: &mut ChaCha8Rng) -> f64 {
     const VALUES: [f64; 9] = [
@@ -108,14 +131,15 @@ fn header(stamper: &mut Stamper, rng: &mut ChaCha8Rng) -> Option<proto::Header> 
     Some(header)
 }
 
-fn observation() -> Observation {
+fn observation(robot: &Fuzzed) -> Observation {
+    let ranges = robot.robot.state_ranges();
     let mut observation = Observation {
-        state: vec![0.0; 26],
-        damage: vec![1.0; NUM_MOTORS],
+        state: vec![0.0; robot.robot.state_dim(StateSet::Paper)],
+        damage: vec![1.0; robot.motors()],
         angular_velocity: Some([0.1, -0.2, 0.05]),
     };
-    observation.state[2] = 0.3;
-    observation.state[3] = 1.0;
+    observation.state[ranges.position.start + 2] = 0.3;
+    observation.state[ranges.quaternion.start] = 1.0;
     observation
 }
 
@@ -128,13 +152,13 @@ fn meta(step: u64) -> StateMeta {
     }
 }
 
-fn valid_state(stamper: &mut Stamper) -> proto::State {
-    state_message(stamper.header(), "r0", &observation(), meta(3))
+fn valid_state(stamper: &mut Stamper, robot: &Fuzzed) -> proto::State {
+    state_message(stamper.header(), "r0", &observation(robot), meta(3))
 }
 
-fn hostile_state(rng: &mut ChaCha8Rng) -> proto::State {
+fn hostile_state(rng: &mut ChaCha8Rng, robot: &Fuzzed) -> proto::State {
     let mut stamper = Stamper::new("fuzz");
-    let mut state = valid_state(&mut stamper);
+    let mut state = valid_state(&mut stamper, robot);
     state.header = header(&mut stamper, rng);
     match rng.gen_range(0..8) {
         0 => hostile_len(rng, &mut state.position),
@@ -152,13 +176,13 @@ fn hostile_state(rng: &mut ChaCha8Rng) -> proto::State {
     state
 }
 
-fn hostile_state_bytes(rng: &mut ChaCha8Rng) -> Vec<u8> {
-    hostile_state(rng).encode_to_vec()
+fn hostile_state_bytes(rng: &mut ChaCha8Rng, robot: &Fuzzed) -> Vec<u8> {
+    hostile_state(rng, robot).encode_to_vec()
 }
 
-fn hostile_action(rng: &mut ChaCha8Rng) -> Vec<u8> {
+fn hostile_action(rng: &mut ChaCha8Rng, robot: &Fuzzed) -> Vec<u8> {
     let mut stamper = Stamper::new("fuzz");
-    let mut commands = vec![0.1; NUM_MOTORS];
+    let mut commands = vec![0.1; robot.motors()];
     hostile_len(rng, &mut commands);
     proto::Action {
         header: header(&mut stamper, rng),
@@ -171,13 +195,16 @@ fn hostile_action(rng: &mut ChaCha8Rng) -> Vec<u8> {
     .encode_to_vec()
 }
 
-fn hostile_transition(rng: &mut ChaCha8Rng) -> Vec<u8> {
+fn hostile_transition(rng: &mut ChaCha8Rng, robot: &Fuzzed) -> Vec<u8> {
     let mut stamper = Stamper::new("fuzz");
-    let mut action = vec![0.1; NUM_MOTORS];
-    let (mut state, mut next) = (valid_state(&mut stamper), valid_state(&mut stamper));
+    let mut action = vec![0.1; robot.motors()];
+    let (mut state, mut next) = (
+        valid_state(&mut stamper, robot),
+        valid_state(&mut stamper, robot),
+    );
     match rng.gen_range(0..4) {
-        0 => state = hostile_state(rng),
-        1 => next = hostile_state(rng),
+        0 => state = hostile_state(rng, robot),
+        1 => next = hostile_state(rng, robot),
         2 => next.episode = 8,
         _ => hostile_len(rng, &mut action),
     }
@@ -192,12 +219,17 @@ fn hostile_transition(rng: &mut ChaCha8Rng) -> Vec<u8> {
     .encode_to_vec()
 }
 
-fn hostile_fault(rng: &mut ChaCha8Rng) -> Vec<u8> {
+/// A motor index: mostly the robot's own, sometimes past its last motor.
+fn some_motor(rng: &mut ChaCha8Rng, robot: &Fuzzed) -> u32 {
+    rng.gen_range(0..robot.motors() as u32 + 4)
+}
+
+fn hostile_fault(rng: &mut ChaCha8Rng, robot: &Fuzzed) -> Vec<u8> {
     let mut stamper = Stamper::new("fuzz");
     proto::FaultCommand {
         header: header(&mut stamper, rng),
         robot_id: "r0".into(),
-        motor: rng.gen_bool(0.8).then(|| rng.gen_range(0..12)),
+        motor: rng.gen_bool(0.8).then(|| some_motor(rng, robot)),
         mode: rng.gen_range(-1..7),
         weak_factor: if rng.gen_bool(0.5) {
             hostile_f64(rng)
@@ -208,13 +240,13 @@ fn hostile_fault(rng: &mut ChaCha8Rng) -> Vec<u8> {
     .encode_to_vec()
 }
 
-fn hostile_damage_event(rng: &mut ChaCha8Rng) -> Vec<u8> {
+fn hostile_damage_event(rng: &mut ChaCha8Rng, robot: &Fuzzed) -> Vec<u8> {
     let mut stamper = Stamper::new("fuzz");
-    let mut damage = vec![1.0; NUM_MOTORS];
+    let mut damage = vec![1.0; robot.motors()];
     hostile_len(rng, &mut damage);
     let faults = (0..rng.gen_range(0..4))
         .map(|_| proto::MotorStatus {
-            motor: rng.gen_range(0..12),
+            motor: some_motor(rng, robot),
             name: "x".into(),
             mode: rng.gen_range(-1..7),
             weak_factor: hostile_f64(rng),
@@ -260,9 +292,9 @@ fn hostile_reward(rng: &mut ChaCha8Rng) -> Vec<u8> {
     spec.encode_to_vec()
 }
 
-fn hostile_estimate(rng: &mut ChaCha8Rng) -> Vec<u8> {
+fn hostile_estimate(rng: &mut ChaCha8Rng, robot: &Fuzzed) -> Vec<u8> {
     let mut stamper = Stamper::new("fuzz");
-    let mut message = valid_estimate(&mut stamper);
+    let mut message = valid_estimate(&mut stamper, robot);
     message.header = header(&mut stamper, rng);
     hostile_len(rng, &mut message.damage);
     if rng.gen_bool(0.5) {
@@ -272,12 +304,12 @@ fn hostile_estimate(rng: &mut ChaCha8Rng) -> Vec<u8> {
     message.encode_to_vec()
 }
 
-fn valid_estimate(stamper: &mut Stamper) -> proto::DamageEstimate {
+fn valid_estimate(stamper: &mut Stamper, robot: &Fuzzed) -> proto::DamageEstimate {
     let estimate = DamageEstimate {
-        vector: vec![1.0; NUM_MOTORS],
+        vector: vec![1.0; robot.motors()],
         candidate: 0,
         probabilities: vec![1.0],
-        motor_damage: vec![0.0; NUM_MOTORS],
+        motor_damage: vec![0.0; robot.motors()],
         margin: 3.0,
         steps_since_change: 10,
         changed: false,
@@ -291,15 +323,14 @@ fn valid_estimate(stamper: &mut Stamper) -> proto::DamageEstimate {
     damage_estimate_message(stamper.header(), "r0", &estimate, meta)
 }
 
-fn valid_robot_spec(stamper: &mut Stamper) -> proto::RobotSpec {
-    let quadruped = crate::robot::RobotDescription::quadruped().expect("the builtin quadruped");
-    robot_spec_message(stamper.header(), "r0", &quadruped)
+fn valid_robot_spec(stamper: &mut Stamper, robot: &Fuzzed) -> proto::RobotSpec {
+    robot_spec_message(stamper.header(), "r0", &robot.robot)
 }
 
-/// The quadruped's spec with its lists cut, grown or poisoned and its numbers changed.
-fn hostile_robot_spec(rng: &mut ChaCha8Rng) -> Vec<u8> {
+/// The robot's spec with its lists cut, grown or poisoned and its numbers changed.
+fn hostile_robot_spec(rng: &mut ChaCha8Rng, robot: &Fuzzed) -> Vec<u8> {
     let mut stamper = Stamper::new("fuzz");
-    let mut spec = valid_robot_spec(&mut stamper);
+    let mut spec = valid_robot_spec(&mut stamper, robot);
     spec.header = header(&mut stamper, rng);
     match rng.gen_range(0..5) {
         0 => spec
@@ -329,22 +360,19 @@ fn hostile_robot_spec(rng: &mut ChaCha8Rng) -> Vec<u8> {
 }
 
 /// A small real checkpoint (a 5-member ensemble of 8-unit layers), for model updates.
-fn small_checkpoint() -> Vec<u8> {
+fn small_checkpoint(layout: &StateLayout) -> Vec<u8> {
     let config = ModelConfig {
         ensemble_size: 5,
         hidden: vec![8, 8],
         weight_decay: vec![0.0; 3],
         ..ModelConfig::default()
     };
-    let model = DynamicsModel::new(config, StateLayout::quadruped()).expect("a valid model config");
+    let model = DynamicsModel::new(config, layout.clone()).expect("a valid model config");
     checkpoint::to_bytes(&model).expect("an in-memory checkpoint")
 }
 
-fn hostile_model_update(rng: &mut ChaCha8Rng) -> Vec<u8> {
-    thread_local! {
-        static CHECKPOINT: Vec<u8> = small_checkpoint();
-    }
-    let mut bytes = CHECKPOINT.with(|c| c.clone());
+fn hostile_model_update(rng: &mut ChaCha8Rng, checkpoint: &[u8]) -> Vec<u8> {
+    let mut bytes = checkpoint.to_vec();
     match rng.gen_range(0..3) {
         0 => bytes = (0..rng.gen_range(0..200)).map(|_| rng.gen()).collect(),
         1 => mutate(rng, &mut bytes),
@@ -411,24 +439,33 @@ fn mutate(rng: &mut ChaCha8Rng, bytes: &mut Vec<u8>) {
     }
 }
 
-fn targets() -> Vec<Target> {
+/// `generate(rng, robot)` as a [`Generator`] for `robot`.
+fn for_robot(robot: &Rc<Fuzzed>, generate: fn(&mut ChaCha8Rng, &Fuzzed) -> Vec<u8>) -> Generator {
+    let robot = Rc::clone(robot);
+    Box::new(move |rng| generate(rng, &robot))
+}
+
+fn targets(robot: &Rc<Fuzzed>) -> Vec<Target> {
     let mut stamper = Stamper::new("fuzz");
-    let state = valid_state(&mut stamper);
-    let next = valid_state(&mut stamper);
+    let state = valid_state(&mut stamper, robot);
+    let next = valid_state(&mut stamper, robot);
+    let motors = robot.motors();
     let transition = proto::Transition {
         header: Some(stamper.header()),
         robot_id: "r0".into(),
         state: Some(state.clone()),
-        action: vec![0.1; NUM_MOTORS],
+        action: vec![0.1; motors],
         next_state: Some(next),
         safe_action: false,
     };
     let planner = PlannerConfig::walking();
+    let checkpoint = small_checkpoint(&robot.layout);
+    let layout = robot.layout.clone();
     vec![
         Target {
             name: "State",
             examples: vec![state.encode_to_vec()],
-            hostile: hostile_state_bytes,
+            hostile: for_robot(robot, hostile_state_bytes),
             handle: Box::new(|b| {
                 let m: proto::State = decode(b)?;
                 crate::bus::codec::check_robot(&m.robot_id, "r0")?;
@@ -437,36 +474,39 @@ fn targets() -> Vec<Target> {
         },
         Target {
             name: "Action",
-            examples: vec![hostile_action(&mut ChaCha8Rng::seed_from_u64(1))],
-            hostile: hostile_action,
-            handle: Box::new(|b| {
+            examples: vec![hostile_action(&mut ChaCha8Rng::seed_from_u64(1), robot)],
+            hostile: for_robot(robot, hostile_action),
+            handle: Box::new(move |b| {
                 let m: proto::Action = decode(b)?;
                 crate::bus::codec::check_robot(&m.robot_id, "r0")?;
-                commands_of(&m, NUM_MOTORS).map(drop)
+                commands_of(&m, motors).map(drop)
             }),
         },
         Target {
             name: "Transition",
             examples: vec![transition.encode_to_vec()],
-            hostile: hostile_transition,
+            hostile: for_robot(robot, hostile_transition),
             handle: Box::new(|b| transition_of(&decode(b)?).map(drop)),
         },
         Target {
             name: "FaultCommand",
-            examples: vec![hostile_fault(&mut ChaCha8Rng::seed_from_u64(2))],
-            hostile: hostile_fault,
-            handle: Box::new(|b| fault_of(&decode(b)?, NUM_MOTORS).map(drop)),
+            examples: vec![hostile_fault(&mut ChaCha8Rng::seed_from_u64(2), robot)],
+            hostile: for_robot(robot, hostile_fault),
+            handle: Box::new(move |b| fault_of(&decode(b)?, motors).map(drop)),
         },
         Target {
             name: "DamageEvent",
-            examples: vec![hostile_damage_event(&mut ChaCha8Rng::seed_from_u64(3))],
-            hostile: hostile_damage_event,
+            examples: vec![hostile_damage_event(
+                &mut ChaCha8Rng::seed_from_u64(3),
+                robot,
+            )],
+            hostile: for_robot(robot, hostile_damage_event),
             handle: Box::new(|b| damage_of(&decode(b)?).map(drop)),
         },
         Target {
             name: "RewardSpec",
             examples: vec![hostile_reward(&mut ChaCha8Rng::seed_from_u64(4))],
-            hostile: hostile_reward,
+            hostile: Box::new(hostile_reward),
             handle: Box::new(|b| {
                 let spec = reward_spec_of(&decode(b)?)?;
                 // The planner compiles what it accepts: that must not panic either.
@@ -475,8 +515,8 @@ fn targets() -> Vec<Target> {
         },
         Target {
             name: "DamageEstimate",
-            examples: vec![valid_estimate(&mut stamper).encode_to_vec()],
-            hostile: hostile_estimate,
+            examples: vec![valid_estimate(&mut stamper, robot).encode_to_vec()],
+            hostile: for_robot(robot, hostile_estimate),
             handle: Box::new(|b| estimated_damage_of(&decode(b)?).map(drop)),
         },
         Target {
@@ -484,11 +524,11 @@ fn targets() -> Vec<Target> {
             examples: vec![proto::ModelUpdate {
                 header: Some(stamper.header()),
                 version: 2,
-                checkpoint: small_checkpoint(),
+                checkpoint: checkpoint.clone(),
                 ..Default::default()
             }
             .encode_to_vec()],
-            hostile: hostile_model_update,
+            hostile: Box::new(move |rng| hostile_model_update(rng, &checkpoint)),
             // The planner's two checks: the order against a held model, then the checkpoint.
             handle: Box::new(move |b| {
                 let update: proto::ModelUpdate = decode(b)?;
@@ -498,14 +538,12 @@ fn targets() -> Vec<Target> {
         },
         Target {
             name: "RobotSpec",
-            examples: vec![valid_robot_spec(&mut stamper).encode_to_vec()],
-            hostile: hostile_robot_spec,
+            examples: vec![valid_robot_spec(&mut stamper, robot).encode_to_vec()],
+            hostile: for_robot(robot, hostile_robot_spec),
             // The planner's checks: the spec, then a model against it.
-            handle: Box::new(|b| {
+            handle: Box::new(move |b| {
                 let shape = robot_spec_of(&decode(b)?)?;
-                shape
-                    .check_model(&StateLayout::quadruped())
-                    .map_err(BusError::Invalid)
+                shape.check_model(&layout).map_err(BusError::Invalid)
             }),
         },
         Target {
@@ -515,25 +553,29 @@ fn targets() -> Vec<Target> {
                 ..Default::default()
             }
             .encode_to_vec()],
-            hostile: |rng| {
+            hostile: Box::new(|rng| {
                 let mut bytes: Vec<u8> = (0..rng.gen_range(0..64)).map(|_| rng.gen()).collect();
                 mutate(rng, &mut bytes);
                 bytes
-            },
+            }),
             handle: Box::new(|b| decode::<proto::ServiceStats>(b).map(drop)),
         },
     ]
 }
 
-/// Runs `inputs_per_type` inputs through every handler.
-pub fn run(inputs_per_type: u64, seed: u64) -> FuzzReport {
+/// Runs `inputs_per_type` inputs through every handler, the messages sized for `robot`.
+pub fn run(robot: &RobotDescription, inputs_per_type: u64, seed: u64) -> FuzzReport {
     let began = std::time::Instant::now();
+    let fuzzed = Rc::new(Fuzzed {
+        robot: robot.clone(),
+        layout: robot.state_layout(StateSet::Paper),
+    });
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let mut types = BTreeMap::new();
     // Panics are caught and counted; the default hook would print each one.
     let hook = std::panic::take_hook();
     std::panic::set_hook(Box::new(|_| {}));
-    for target in targets() {
+    for target in targets(&fuzzed) {
         let mut report = TypeReport::default();
         for i in 0..inputs_per_type {
             let input = match i % 4 {
@@ -557,6 +599,8 @@ pub fn run(inputs_per_type: u64, seed: u64) -> FuzzReport {
     }
     std::panic::set_hook(hook);
     FuzzReport {
+        robot: robot.source_name.clone(),
+        motors: robot.motor_count(),
         seed,
         inputs_per_type,
         types,
@@ -566,34 +610,54 @@ pub fn run(inputs_per_type: u64, seed: u64) -> FuzzReport {
 
 #[cfg(test)]
 mod tests {
+    use crate::robot::RobotDescription;
+    use crate::sim::EnvConfig;
+
     #[test]
     fn no_bus_input_panics_a_handler_and_the_checks_past_decoding_are_reached() {
-        let report = super::run(3000, 7);
-        assert_eq!(report.panics(), 0, "{report:#?}");
-        for (name, t) in &report.types {
-            let past_decoding: u64 = t
-                .refused
-                .iter()
-                .filter(|(reason, _)| {
-                    !matches!(
-                        reason.as_str(),
-                        "malformed" | "missing_header" | "schema_version"
-                    )
-                })
-                .map(|(_, n)| n)
-                .sum();
-            assert!(t.inputs > 0, "{name}");
-            if name != "ServiceStats" {
+        let hexapod = crate::sim::env::describe(&EnvConfig {
+            asset: Some(
+                std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("assets/hexapod.xml"),
+            ),
+            ..EnvConfig::default()
+        })
+        .unwrap();
+        for robot in [RobotDescription::quadruped().unwrap(), hexapod] {
+            let report = super::run(&robot, 2000, 7);
+            assert_eq!(report.motors, robot.motor_count());
+            assert_eq!(report.panics(), 0, "{report:#?}");
+            for (name, t) in &report.types {
+                let past_decoding: u64 = t
+                    .refused
+                    .iter()
+                    .filter(|(reason, _)| {
+                        !matches!(
+                            reason.as_str(),
+                            "malformed" | "missing_header" | "schema_version"
+                        )
+                    })
+                    .map(|(_, n)| n)
+                    .sum();
+                assert!(t.inputs > 0, "{name}");
+                if name != "ServiceStats" {
+                    assert!(
+                        past_decoding + t.accepted > t.inputs / 10,
+                        "{name}: too few inputs got past decoding: {t:?}"
+                    );
+                }
+            }
+            // The valid examples (and some mutations) still pass: the handlers are not refusing
+            // everything, and a motor past the robot's last is refused as one.
+            for accepting in ["State", "ModelUpdate", "FaultCommand", "RobotSpec"] {
                 assert!(
-                    past_decoding + t.accepted > t.inputs / 10,
-                    "{name}: too few inputs got past decoding: {t:?}"
+                    report.types[accepting].accepted > 0,
+                    "{accepting}: {report:#?}"
                 );
             }
+            assert!(
+                report.types["FaultCommand"].refused.get("unknown_motor") > Some(&0),
+                "{report:#?}"
+            );
         }
-        // The valid examples (and some mutations) still pass: the handlers are not refusing everything.
-        assert!(
-            report.types["State"].accepted > 0 && report.types["ModelUpdate"].accepted > 0,
-            "{report:#?}"
-        );
     }
 }

@@ -6,5 +6,6 @@ pub mod fuzz;
 pub mod load;
 pub mod model;
 pub mod plan;
+pub mod robot;
 pub mod services;
 pub mod sim;

@@ -14,6 +14,7 @@ use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 use serde::Serialize;
 
+use super::robot::BenchRobot;
 use crate::model::ensemble::NetShape;
 use crate::model::fast::{block_rows, matmul, matmul_with};
 use crate::model::train::{GradientPath, StepRate};
@@ -21,6 +22,8 @@ use crate::model::{train, DynamicsModel, FastEnsemble, ModelConfig, ReplayBuffer
 
 #[derive(Debug, Clone, Serialize)]
 pub struct ModelBenchReport {
+    /// The robot the model is shaped for ([`BenchRobot::name`]).
+    pub robot: String,
     pub members: usize,
     pub rows_per_member: usize,
     pub hidden: Vec<usize>,
@@ -74,11 +77,11 @@ fn best_of<F: FnMut()>(repeats: usize, mut f: F) -> f64 {
         .fold(f64::INFINITY, f64::min)
 }
 
-/// Random quadruped-shaped transitions, enough for full batches.
-fn synthetic_replay(transitions: usize) -> ReplayBuffer {
-    let layout = StateLayout::quadruped();
+/// Random transitions shaped as `layout`'s robot, enough for full batches.
+fn synthetic_replay(layout: &StateLayout, transitions: usize) -> ReplayBuffer {
     let mut rng = ChaCha8Rng::seed_from_u64(0);
     let mut replay = ReplayBuffer::new(layout.state_dim, layout.action_dim, layout.context_dim);
+    let healthy = vec![1.0; layout.context_dim];
     let mut state: Vec<f32> = (0..layout.state_dim)
         .map(|_| rng.gen_range(-1.0..1.0))
         .collect();
@@ -91,7 +94,7 @@ fn synthetic_replay(transitions: usize) -> ReplayBuffer {
             .map(|s| s * 0.9 + rng.gen_range(-0.1..0.1))
             .collect();
         replay
-            .push((t / 500) as u64, &state, &action, &next, &[1.0; 8])
+            .push((t / 500) as u64, &state, &action, &next, &healthy)
             .expect("finite synthetic data");
         state = next;
     }
@@ -101,19 +104,20 @@ fn synthetic_replay(transitions: usize) -> ReplayBuffer {
 /// Training and (unless `train_only`) inference speed; `train_steps` timed steps per M = 1
 /// measurement (a quarter of them at M), long enough for a profiler with `--train-only`.
 pub fn run(
+    robot: &BenchRobot,
     rows_per_member: usize,
     repeats: usize,
     train_steps: usize,
     train_only: bool,
 ) -> Result<ModelBenchReport> {
     let config = ModelConfig::default();
-    let layout = StateLayout::quadruped();
+    let layout = robot.layout.clone();
     let shape: NetShape = DynamicsModel::net_shape(&config, &layout);
     let members = shape.members;
     let threads = rayon::current_num_threads();
 
     // (a) training.
-    let replay = synthetic_replay(4000);
+    let replay = synthetic_replay(&layout, 4000);
     let one_step = DynamicsModel::new(
         ModelConfig {
             future_steps: 1,
@@ -156,6 +160,7 @@ pub fn run(
         Some(inference(&shape, &future, rows_per_member, repeats))
     };
     Ok(ModelBenchReport {
+        robot: robot.name.clone(),
         members,
         rows_per_member,
         hidden: shape.hidden.clone(),

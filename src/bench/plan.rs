@@ -1,6 +1,7 @@
-//! Planner speed at the `paper`, `realtime-cpu` and `walking` presets with the paper's 5 x 4x200 ensemble on
-//! the quadruped: ms per replan, model rows/s, and the share of the machine's GEMM ceiling (on the
-//! same layer shapes at the preset's rows per member) reached inside the whole CEM loop.
+//! Planner speed at the `paper`, `realtime-cpu` and `walking` presets with the paper's 5 x 4x200
+//! ensemble on the quadruped (or the robot `--asset` names): ms per replan, model rows/s, and the
+//! share of the machine's GEMM ceiling (on the same layer shapes at the preset's rows per member)
+//! reached inside the whole CEM loop.
 
 use std::time::Instant;
 
@@ -8,11 +9,14 @@ use anyhow::Result;
 use serde::Serialize;
 
 use super::model::gemm_ceiling_gflops;
-use crate::model::{DynamicsModel, FastEnsemble, ModelConfig, StateLayout};
+use super::robot::BenchRobot;
+use crate::model::{DynamicsModel, FastEnsemble, ModelConfig};
 use crate::plan::{CemPlanner, EnsembleParticles, PlannerConfig, RewardSpec};
 
 #[derive(Debug, Clone, Serialize)]
 pub struct PlanBenchReport {
+    /// The robot planned for ([`BenchRobot::name`]).
+    pub robot: String,
     pub preset: String,
     pub candidates: usize,
     pub particles: usize,
@@ -36,25 +40,22 @@ pub struct PlanBenchReport {
     pub control_period_ms: f64,
 }
 
-pub fn run(preset: &str, replans: usize) -> Result<PlanBenchReport> {
+pub fn run(robot: &BenchRobot, preset: &str, replans: usize) -> Result<PlanBenchReport> {
     let config = PlannerConfig::preset(preset).ok_or_else(|| {
         anyhow::anyhow!(
             "unknown preset `{preset}` ({})",
             PlannerConfig::PRESETS.join(", ")
         )
     })?;
-    let model = DynamicsModel::new(ModelConfig::default(), StateLayout::quadruped())?;
+    let model = DynamicsModel::new(ModelConfig::default(), robot.layout.clone())?;
     let shape = DynamicsModel::net_shape(&model.config, &model.layout);
     let particles = EnsembleParticles::new(FastEnsemble::from_model(&model));
     let reward = RewardSpec::default()
         .compile(0.04)
         .map_err(anyhow::Error::msg)?;
-    let mut planner = CemPlanner::new(config.clone(), 8, shape.members)?;
-    let mut state = vec![0.0f32; 26];
-    state[2] = 0.35;
-    state[3] = 1.0;
-    state[10..18].copy_from_slice(&[0.6, -1.2, 0.6, -1.2, 0.6, -1.2, 0.6, -1.2]);
-    let context = vec![1.0f32; 8];
+    let mut planner = CemPlanner::new(config.clone(), robot.motors, shape.members)?;
+    let state = robot.standing_state.clone();
+    let context = robot.healthy();
     planner.plan(&particles, &reward, &state, &context)?; // warm-up
     let mut times = Vec::new();
     let mut rows = 0;
@@ -73,6 +74,7 @@ pub fn run(preset: &str, replans: usize) -> Result<PlanBenchReport> {
     let rows_per_member = config.candidates * config.particles / shape.members;
     let ceiling_gflops = gemm_ceiling_gflops(&shape, rows_per_member, 10);
     Ok(PlanBenchReport {
+        robot: robot.name.clone(),
         preset: preset.to_string(),
         candidates: config.candidates,
         particles: config.particles,

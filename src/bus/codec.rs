@@ -738,7 +738,7 @@ pub fn reward_spec_of(message: &proto::RewardSpec) -> Result<RewardSpec, BusErro
 mod tests {
     use super::*;
     use crate::sim::{EnvConfig, RobotEnv};
-    use crate::sim::{MOTOR_NAMES, NUM_MOTORS};
+    use crate::test_robots::{QUADRUPED_MOTORS, QUADRUPED_MOTOR_NAMES};
 
     fn header() -> proto::Header {
         Stamper::new("test").header()
@@ -820,9 +820,9 @@ mod tests {
                 assert!(observation_of(&state).is_err());
             }
             if let Ok(action) = decode::<proto::Action>(&bytes) {
-                assert!(commands_of(&action, NUM_MOTORS).is_err());
+                assert!(commands_of(&action, QUADRUPED_MOTORS).is_err());
             }
-            let _ = decode::<proto::FaultCommand>(&bytes).map(|f| fault_of(&f, NUM_MOTORS));
+            let _ = decode::<proto::FaultCommand>(&bytes).map(|f| fault_of(&f, QUADRUPED_MOTORS));
         }
         assert_eq!(decode::<proto::Action>(&[]), Err(BusError::MissingHeader));
     }
@@ -837,28 +837,28 @@ mod tests {
             weak_factor: k,
         };
         assert_eq!(
-            fault_of(&cmd(Some(3), proto::FaultMode::Dead, 0.0), NUM_MOTORS),
+            fault_of(&cmd(Some(3), proto::FaultMode::Dead, 0.0), QUADRUPED_MOTORS),
             Ok(FaultChange::Break {
                 motor: 3,
                 fault: MotorFault::Dead
             })
         );
         assert_eq!(
-            fault_of(&cmd(Some(8), proto::FaultMode::Dead, 0.0), NUM_MOTORS),
+            fault_of(&cmd(Some(8), proto::FaultMode::Dead, 0.0), QUADRUPED_MOTORS),
             Err(BusError::UnknownMotor {
                 motor: 8,
                 motors: 8
             })
         );
-        assert!(fault_of(&cmd(None, proto::FaultMode::Locked, 0.0), NUM_MOTORS).is_err());
-        assert!(fault_of(&cmd(Some(1), proto::FaultMode::Weak, 1.5), NUM_MOTORS).is_err());
+        assert!(fault_of(&cmd(None, proto::FaultMode::Locked, 0.0), QUADRUPED_MOTORS).is_err());
+        assert!(fault_of(&cmd(Some(1), proto::FaultMode::Weak, 1.5), QUADRUPED_MOTORS).is_err());
         assert!(fault_of(
             &cmd(Some(1), proto::FaultMode::Unspecified, 0.0),
-            NUM_MOTORS
+            QUADRUPED_MOTORS
         )
         .is_err());
         assert_eq!(
-            fault_of(&cmd(None, proto::FaultMode::Heal, 0.0), NUM_MOTORS),
+            fault_of(&cmd(None, proto::FaultMode::Heal, 0.0), QUADRUPED_MOTORS),
             Ok(FaultChange::Heal { motor: None })
         );
         let damaged = FaultChange::Break {
@@ -866,11 +866,11 @@ mod tests {
             fault: MotorFault::Weak(0.5),
         }
         .apply(&Damage::none());
-        assert_eq!(damaged.health_vector(NUM_MOTORS)[5], 0.5);
+        assert_eq!(damaged.health_vector(QUADRUPED_MOTORS)[5], 0.5);
         let event = proto::DamageEvent {
             header: Some(header()),
-            damage: damaged.health_vector(NUM_MOTORS),
-            faults: motor_statuses(&damaged, &MOTOR_NAMES),
+            damage: damaged.health_vector(QUADRUPED_MOTORS),
+            faults: motor_statuses(&damaged, &QUADRUPED_MOTOR_NAMES),
             ..Default::default()
         };
         assert_eq!(damage_of(&event).unwrap(), damaged);
@@ -899,9 +899,11 @@ mod tests {
     fn a_robot_spec_carries_the_robot_and_refuses_models_of_another() {
         let quadruped = RobotDescription::quadruped().unwrap();
         let shape = robot_spec_of(&robot_spec_message(header(), "r0", &quadruped)).unwrap();
-        assert_eq!(shape.motor_names, MOTOR_NAMES.to_vec());
-        assert_eq!((shape.state_dim, shape.motors()), (26, NUM_MOTORS));
-        assert!(shape.check_model(&StateLayout::quadruped()).is_ok());
+        assert_eq!(shape.motor_names, QUADRUPED_MOTOR_NAMES.to_vec());
+        assert_eq!((shape.state_dim, shape.motors()), (26, QUADRUPED_MOTORS));
+        assert!(shape
+            .check_model(&crate::test_robots::quadruped_layout())
+            .is_ok());
 
         let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("assets/hexapod.xml");
         let (model, source) = crate::sim::env::load_model(Some(&path)).unwrap();
@@ -910,7 +912,9 @@ mod tests {
         let spec = robot_spec_message(header(), "hex", &hexapod);
         let six_legs = robot_spec_of(&decode(&spec.encode_to_vec()).unwrap()).unwrap();
         assert_eq!((six_legs.state_dim, six_legs.motors()), (34, 12));
-        let error = six_legs.check_model(&StateLayout::quadruped()).unwrap_err();
+        let error = six_legs
+            .check_model(&crate::test_robots::quadruped_layout())
+            .unwrap_err();
         assert!(
             error.contains("26 state / 8 action / 8 damage") && error.contains("34 / 12 / 12"),
             "{error}"

@@ -38,6 +38,9 @@ pub enum BenchTarget {
         /// bench model --train-only --train-steps 400`).
         #[arg(long)]
         train_only: bool,
+        /// The robot's MJCF (its sidecar TOML beside it); the default is the shipped quadruped.
+        #[arg(long)]
+        asset: Option<std::path::PathBuf>,
     },
     /// CEM replan time and throughput at the paper, realtime-cpu and walking presets.
     Plan {
@@ -54,6 +57,9 @@ pub enum BenchTarget {
         /// Replans timed per preset (the real-time presets run 20x as many).
         #[arg(long, default_value_t = 5)]
         replans: usize,
+        /// The robot's MJCF (its sidecar TOML beside it); the default is the shipped quadruped.
+        #[arg(long)]
+        asset: Option<std::path::PathBuf>,
     },
     /// GrBAL's adaptation and ReBAL's recurrent step inside the control loop, with the replans
     /// they serve.
@@ -67,6 +73,9 @@ pub enum BenchTarget {
         /// Timed replans per preset (steps and adaptations: 20x as many).
         #[arg(long, default_value_t = 10)]
         repeats: usize,
+        /// The robot's MJCF (its sidecar TOML beside it); the default is the shipped quadruped.
+        #[arg(long)]
+        asset: Option<std::path::PathBuf>,
     },
     /// Every bus message type, random and mutated, through the services' decode-and-check path:
     /// no input may panic (a panic fails the command); refusals counted by reason.
@@ -79,6 +88,10 @@ pub enum BenchTarget {
         inputs: u64,
         #[arg(long, default_value_t = 0)]
         seed: u64,
+        /// The robot the messages are sized for: its MJCF (its sidecar TOML beside it); the
+        /// default is the shipped quadruped.
+        #[arg(long)]
+        asset: Option<std::path::PathBuf>,
     },
     /// The three services on loopback: state->action latency, jitter, real-time factor,
     /// lockstep speed, model-update turnaround.
@@ -135,14 +148,23 @@ pub enum BenchTarget {
 
 pub fn run(args: BenchArgs) -> Result<()> {
     match args.target {
-        BenchTarget::Fuzz { json, inputs, seed } => {
-            let report = crate::bench::fuzz::run(inputs, seed);
+        BenchTarget::Fuzz {
+            json,
+            inputs,
+            seed,
+            asset,
+        } => {
+            let robot = crate::sim::env::describe(&crate::sim::EnvConfig {
+                asset,
+                ..crate::sim::EnvConfig::default()
+            })?;
+            let report = crate::bench::fuzz::run(&robot, inputs, seed);
             if json {
                 println!("{}", serde_json::to_string(&report)?);
             } else {
                 println!(
-                    "hobble bench fuzz (seed {seed}, {inputs} inputs per type, {:.0} s)",
-                    report.seconds
+                    "hobble bench fuzz ({}, {} motors; seed {seed}, {inputs} inputs per type, {:.0} s)",
+                    report.robot, report.motors, report.seconds
                 );
                 for (name, t) in &report.types {
                     let refused: Vec<String> =
@@ -309,16 +331,19 @@ pub fn run(args: BenchArgs) -> Result<()> {
             repeats,
             train_steps,
             train_only,
+            asset,
         } => {
             if train_steps < 4 {
                 anyhow::bail!("--train-steps must be at least 4 (a quarter of them run at M > 1)");
             }
-            let r = crate::bench::model::run(rows, repeats, train_steps, train_only)?;
+            let robot = crate::bench::robot::BenchRobot::load(asset.as_deref())?;
+            let r = crate::bench::model::run(&robot, rows, repeats, train_steps, train_only)?;
             if json {
                 println!("{}", serde_json::to_string(&r)?);
             } else {
                 println!(
-                    "hobble bench model ({} members x {} rows, hidden {:?}, input {}, {} threads)",
+                    "hobble bench model ({}: {} members x {} rows, hidden {:?}, input {}, {} threads)",
+                    r.robot,
                     r.members, r.rows_per_member, r.hidden, r.input_dim, r.threads
                 );
                 let t = &r.training;
@@ -363,16 +388,18 @@ pub fn run(args: BenchArgs) -> Result<()> {
             json,
             presets,
             repeats,
+            asset,
         } => {
+            let robot = crate::bench::robot::BenchRobot::load(asset.as_deref())?;
             for preset in presets {
-                let r = crate::bench::baselines::run(&preset, repeats)?;
+                let r = crate::bench::baselines::run(&robot, &preset, repeats)?;
                 if json {
                     println!("{}", serde_json::to_string(&r)?);
                     continue;
                 }
                 println!(
-                    "hobble bench baselines --presets {} ({} threads, control period {} ms)",
-                    r.preset, r.threads, r.control_period_ms
+                    "hobble bench baselines --presets {} ({}, {} threads, control period {} ms)",
+                    r.preset, r.robot, r.threads, r.control_period_ms
                 );
                 println!(
                     "  GrBAL adaptation   {:>8.3} ms per control step ({} SGD step(s) on K = {} transitions, MLP {:?}: {:.1} GFLOP/s)",
@@ -403,20 +430,23 @@ pub fn run(args: BenchArgs) -> Result<()> {
             json,
             presets,
             replans,
+            asset,
         } => {
+            let robot = crate::bench::robot::BenchRobot::load(asset.as_deref())?;
             for preset in presets {
                 let count = if preset == "paper" {
                     replans
                 } else {
                     20 * replans
                 };
-                let r = crate::bench::plan::run(&preset, count)?;
+                let r = crate::bench::plan::run(&robot, &preset, count)?;
                 if json {
                     println!("{}", serde_json::to_string(&r)?);
                 } else {
                     println!(
-                        "hobble bench plan --preset {}: {} candidates x {} particles x horizon {} x {} iterations",
-                        r.preset, r.candidates, r.particles, r.horizon, r.iterations
+                        "hobble bench plan --preset {} ({}): {} candidates x {} particles x horizon {} x {} iterations",
+                        r.preset,
+                        r.robot, r.candidates, r.particles, r.horizon, r.iterations
                     );
                     println!("  replan            {:>8.1} ms median, {:.1} ms best, over {} replans (control period {} ms)", r.replan_ms, r.replan_ms_best, r.replans, r.control_period_ms);
                     println!(

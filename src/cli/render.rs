@@ -78,7 +78,7 @@ pub fn run(args: RenderArgs) -> Result<()> {
             damage: args.damage.clone(),
             seed: args.seed,
         };
-        physics_clips(path, &filter)?
+        physics_clips(path, &filter, scene.links().motor_count())?
     } else {
         let path = args.mcap.as_ref().context("--physics or --mcap")?;
         let (clips, refused) = mcap_clips(path, args.robot.as_deref(), &|state| {

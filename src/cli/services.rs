@@ -179,8 +179,12 @@ pub struct ModelServerArgs {
     #[arg(long)]
     pub data_dir: Option<PathBuf>,
     /// Model to serve before the first retrain.
-    #[arg(long)]
+    #[arg(long, conflicts_with = "untrained")]
     pub checkpoint: Option<PathBuf>,
+    /// Start from an untrained model of the robot (`start_untrained`): planners wait for the
+    /// first retrain.
+    #[arg(long)]
+    pub untrained: bool,
     /// The robot the models are for, as the sim's --asset (an MJCF with its sidecar beside it;
     /// default: the quadruped): the stream's sizes and what the walk judge simulates.
     #[arg(long)]
@@ -223,6 +227,10 @@ pub fn run_model_server(args: ModelServerArgs) -> Result<()> {
     }
     if args.checkpoint.is_some() {
         server.initial_checkpoint = args.checkpoint;
+        server.start_untrained = false;
+    }
+    if args.untrained {
+        server.start_untrained = true;
     }
     if args.asset.is_some() {
         server.env.asset = args.asset;
@@ -265,7 +273,8 @@ pub struct FaultArgs {
     pub bus: BusArgs,
     #[arg(long, default_value = "r0")]
     pub robot: String,
-    /// Motor index 0..7 or name (fl_hip, fl_knee, fr_hip, fr_knee, hl_hip, hl_knee, hr_hip, hr_knee).
+    /// Motor index (from 0) or name, checked against the robot's spec (the quadruped's: fl_hip,
+    /// fl_knee, fr_hip, fr_knee, hl_hip, hl_knee, hr_hip, hr_knee).
     #[arg(long)]
     pub motor: Option<String>,
     #[arg(long, value_enum)]

@@ -139,7 +139,7 @@ pub fn walk_score(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::model::{ModelConfig, StateLayout};
+    use crate::model::ModelConfig;
 
     #[test]
     fn a_model_that_walks_beats_an_untrained_one() {
@@ -154,7 +154,7 @@ mod tests {
                 ensemble_size: 5,
                 ..ModelConfig::default()
             },
-            StateLayout::quadruped(),
+            crate::test_robots::quadruped_layout(),
         )
         .unwrap();
         let config = WalkJudgeConfig {

@@ -840,6 +840,7 @@ mod tests {
         let clips = crate::render::sources::physics_clips(
             &dir.path().join("physics.csv"),
             &crate::render::sources::EpisodeFilter::default(),
+            8,
         )
         .unwrap();
         assert_eq!((clips.len(), clips[0].poses.len()), (1, 26));

@@ -146,7 +146,7 @@ fn smoke_config_runs_train_experiment_and_report() {
         .filter(|p| p.to_string_lossy().ends_with(".physics.csv"))
         .collect();
     assert!(!physics.is_empty(), "no physics.csv in {}", last.display());
-    let clips = crate::render::sources::physics_clips(&physics[0], &Default::default()).unwrap();
+    let clips = crate::render::sources::physics_clips(&physics[0], &Default::default(), 8).unwrap();
     assert_eq!(clips.len(), 1);
     assert!(
         clips[0].title.starts_with("proposed "),
@@ -669,7 +669,7 @@ fn the_damage_probe_finds_the_vector_informative_for_training_motors_and_inert_f
         collect_probe_data, damage_inputs, pooled_data, pooled_scale, probe_cases, probe_model,
         ProbeSpec,
     };
-    use crate::model::{fit, DynamicsModel, ModelConfig, StateLayout};
+    use crate::model::{fit, DynamicsModel, ModelConfig};
     use crate::sim::{DamageSets, EnvConfig, StateSet};
 
     let sets = DamageSets::load(&config_path("damage_sets.toml")).unwrap();
@@ -697,8 +697,11 @@ fn the_damage_probe_finds_the_vector_informative_for_training_motors_and_inert_f
         patience: 0,
         ..ModelConfig::default()
     };
-    let mut model =
-        DynamicsModel::new(config, StateLayout::quadruped_with(StateSet::Paper)).unwrap();
+    let mut model = DynamicsModel::new(
+        config,
+        crate::test_robots::quadruped_layout_with(StateSet::Paper),
+    )
+    .unwrap();
     fit(&mut model, &data).unwrap();
 
     let fresh = collect_probe_data(

@@ -316,12 +316,12 @@ impl DamageEstimator {
 
 #[cfg(test)]
 mod tests {
+    use crate::test_robots::QUADRUPED_MOTORS;
     use rand::{Rng, SeedableRng};
     use rand_chacha::ChaCha8Rng;
     use rand_distr::{Distribution, Normal};
 
     use super::*;
-    use crate::sim::NUM_MOTORS;
 
     /// next = state + gain * (action .* health) + noise: each motor moves its own coordinate,
     /// so the truth is known and every motor can be told apart.
@@ -458,12 +458,12 @@ mod tests {
         };
         let mut rng = ChaCha8Rng::seed_from_u64(5);
         let mut estimator =
-            DamageEstimator::new(IdentifyConfig::default(), vec![1.0; NUM_MOTORS]).unwrap();
+            DamageEstimator::new(IdentifyConfig::default(), vec![1.0; QUADRUPED_MOTORS]).unwrap();
         // 5000 transitions = 200 s at 25 Hz.
         let estimates = run(
             &mut estimator,
             &model,
-            &vec![1.0; NUM_MOTORS],
+            &vec![1.0; QUADRUPED_MOTORS],
             5000,
             &mut rng,
         );
@@ -513,13 +513,14 @@ mod tests {
         .unwrap();
         let ensemble = FastEnsemble::from_model(&model);
         let mut named = Vec::new();
-        for motor in 0..NUM_MOTORS {
+        for motor in 0..QUADRUPED_MOTORS {
             let mut env = RobotEnv::new(EnvConfig::default()).unwrap();
             env.set_damage(Damage::dead(&[motor]).unwrap()).unwrap();
             let gait = Gait::for_env(&env).unwrap();
             let mut observation = env.reset(11);
             let mut estimator =
-                DamageEstimator::new(IdentifyConfig::default(), vec![1.0; NUM_MOTORS]).unwrap();
+                DamageEstimator::new(IdentifyConfig::default(), vec![1.0; QUADRUPED_MOTORS])
+                    .unwrap();
             let mut first = None;
             for step in 0..25u64 {
                 let action: Vec<f32> = gait.action_at(step).iter().map(|&a| a as f32).collect();

@@ -772,7 +772,7 @@ mod tests {
 
     /// Random quadruped-shaped episodes (unit quaternions, damage vectors of 0s and 1s).
     fn replay(seed: u64) -> ReplayBuffer {
-        let layout = StateLayout::quadruped();
+        let layout = crate::test_robots::quadruped_layout();
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         let mut replay = ReplayBuffer::new(layout.state_dim, layout.action_dim, layout.context_dim);
         for episode in 0..3u64 {
@@ -816,7 +816,7 @@ mod tests {
             future_steps,
             ..ModelConfig::default()
         };
-        let layout = StateLayout::quadruped();
+        let layout = crate::test_robots::quadruped_layout();
         let mut model = DynamicsModel::new(config.clone(), layout.clone()).unwrap();
         let replay = replay(3);
         let mut rng = ChaCha8Rng::seed_from_u64(5);

@@ -1,11 +1,12 @@
 //! How a state vector becomes model input and how a predicted change becomes the next state.
 //!
-//! For the quadruped (26-float state, see `sim::observation`): the torso's x and y are left out of
-//! the input (walking on flat ground does not depend on where the robot is), the orientation is
-//! fed as the raw unit quaternion (4 numbers, continuous along a trajectory because MuJoCo
-//! integrates it), and every other state number is fed as is. The model predicts the change of
-//! all 26 numbers; after adding it the quaternion is renormalised to unit length. With
-//! `StateSet::AngularVelocity` the torso's angular velocity follows as 3 more inputs and outputs.
+//! For a legged robot (`robot::RobotDescription::state_layout`; the state is 10 + 2n numbers for
+//! n motors, see `sim::observation`): the torso's x and y are left out of the input (walking on
+//! flat ground does not depend on where the robot is), the orientation is fed as the raw unit
+//! quaternion (4 numbers, continuous along a trajectory because MuJoCo integrates it), and every
+//! other state number is fed as is. The model predicts the change of every state number; after
+//! adding it the quaternion is renormalised to unit length. With `StateSet::AngularVelocity` the
+//! torso's angular velocity follows as 3 more inputs and outputs.
 
 use serde::{Deserialize, Serialize};
 
@@ -25,23 +26,6 @@ pub struct StateLayout {
 }
 
 impl StateLayout {
-    /// hobble's quadruped with the paper's state: 26 state numbers, 8 motors, 8-long damage
-    /// vector.
-    pub fn quadruped() -> Self {
-        Self::quadruped_with(crate::sim::StateSet::Paper)
-    }
-
-    /// hobble's quadruped with the model state `set` (26 or 29 numbers).
-    pub fn quadruped_with(set: crate::sim::StateSet) -> Self {
-        Self {
-            state_dim: set.dim(crate::sim::NUM_MOTORS),
-            action_dim: crate::sim::NUM_MOTORS,
-            context_dim: crate::sim::NUM_MOTORS,
-            dropped_inputs: vec![0, 1],
-            quaternion: Some(3),
-        }
-    }
-
     /// A plain vector system: every state number is an input, nothing renormalised.
     pub fn plain(state_dim: usize, action_dim: usize, context_dim: usize) -> Self {
         Self {

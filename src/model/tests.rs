@@ -333,7 +333,7 @@ fn fast_path_matches_burn_on_the_quadruped_shape() {
         ensemble_size: 5,
         ..ModelConfig::default()
     };
-    let mut model = DynamicsModel::new(config, StateLayout::quadruped()).unwrap();
+    let mut model = DynamicsModel::new(config, crate::test_robots::quadruped_layout()).unwrap();
     let mut rng = ChaCha8Rng::seed_from_u64(8);
     let width = model.input_dim();
     model.input_norm = Normalizer {
@@ -428,7 +428,7 @@ fn bad_input_is_a_clear_error() {
         weight_decay: vec![0.0],
         ..ModelConfig::default()
     };
-    let err = DynamicsModel::new(bad, StateLayout::quadruped()).unwrap_err();
+    let err = DynamicsModel::new(bad, crate::test_robots::quadruped_layout()).unwrap_err();
     assert!(err.to_string().contains("weight_decay"), "{err}");
 }
 

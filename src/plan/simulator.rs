@@ -226,7 +226,8 @@ impl EpisodeModel for SimulatorEpisode {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::sim::{Damage, MotorFault, NUM_MOTORS};
+    use crate::sim::{Damage, MotorFault};
+    use crate::test_robots::QUADRUPED_MOTORS;
 
     /// The quadruped's state length.
     const STATE_DIM: usize = 26;
@@ -243,7 +244,7 @@ mod tests {
         damage.set(5, Some(MotorFault::Locked)).unwrap();
         robot.set_damage(damage).unwrap();
         for _ in 0..5 {
-            robot.step(&[0.3; NUM_MOTORS]).unwrap();
+            robot.step(&[0.3; QUADRUPED_MOTORS]).unwrap();
         }
         let model = SimulatorModel::new(&config, 2).unwrap();
         model.observe_robot(&robot);
@@ -255,7 +256,7 @@ mod tests {
         let mut latents = latent.repeat(rows);
         let l = model.latent_dim();
         for t in 0..20 {
-            let action: Vec<f32> = (0..NUM_MOTORS)
+            let action: Vec<f32> = (0..QUADRUPED_MOTORS)
                 .map(|m| ((t * 7 + m) as f32 * 0.37).sin())
                 .collect();
             let actions = action.repeat(rows);
@@ -263,7 +264,7 @@ mod tests {
             model
                 .propagate(
                     &ParticleBatch {
-                        context: &[1.0; NUM_MOTORS],
+                        context: &[1.0; QUADRUPED_MOTORS],
                         states: &states,
                         latent: &latents,
                         actions: &actions,
@@ -325,7 +326,7 @@ mod tests {
         let l = model.latent_dim();
         let states = vec![0.0; STATE_DIM];
         let latent = model.robot_state();
-        let mut actions = vec![0.0; NUM_MOTORS];
+        let mut actions = vec![0.0; QUADRUPED_MOTORS];
         let (mut next, mut next_latent) = (vec![0.0f32; STATE_DIM], vec![0.0f32; l]);
         let short = vec![0.0; l - 1];
         let mut step = |latent: &[f32], actions: &[f32], next: &mut [f32]| {

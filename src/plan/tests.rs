@@ -311,10 +311,10 @@ fn bad_configs_and_states_are_clear_errors() {
 /// planning and retraining, then the healthy robot must walk forward clearly more than random.
 #[test]
 fn learned_model_plus_cem_walks_the_real_quadruped_forward() {
-    use crate::model::{fit, DynamicsModel, FastEnsemble, ModelConfig, ReplayBuffer, StateLayout};
+    use crate::model::{fit, DynamicsModel, FastEnsemble, ModelConfig, ReplayBuffer};
     use crate::sim::{rollout, rollout_observed, EnvConfig, Policy, RandomPolicy, RobotEnv};
 
-    let layout = StateLayout::quadruped();
+    let layout = crate::test_robots::quadruped_layout();
     let mut env = RobotEnv::new(EnvConfig::default()).unwrap();
     let dt = env.control_period();
     let mut replay = ReplayBuffer::new(layout.state_dim, layout.action_dim, layout.context_dim);

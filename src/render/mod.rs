@@ -127,7 +127,7 @@ pub fn render_clips(
                 continue;
             };
             let mut tile = scene.render(pose)?;
-            caption::draw(&mut tile, &clip.title, pose);
+            caption::draw(&mut tile, &clip.title, pose, scene.links());
             frame.blit(
                 &tile,
                 (i % columns) * tile_width,

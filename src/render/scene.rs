@@ -8,8 +8,8 @@ use mujoco_rs::prelude::*;
 use mujoco_rs::renderer::MjRenderer;
 
 use super::{Image, RobotPose};
-use crate::sim::env::load_model;
-use crate::sim::{MOTOR_NAMES, NUM_MOTORS};
+use crate::robot::RobotDescription;
+use crate::sim::env::load_robot;
 
 /// Where the camera sits relative to the torso.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -42,49 +42,96 @@ impl Default for CameraView {
 const BROKEN_RGBA: [f32; 4] = [0.9, 0.08, 0.08, 1.0];
 
 /// Where each motor's hinge and link are in the robot's MJCF: what the offscreen renderer and
-/// the live viewer need to pose the robot from a bus state and to paint its broken motors.
+/// the live viewer need to pose the robot from a bus state and to paint its broken motors, and
+/// what the caption's top view needs to place the motors. Built from the robot's description, so
+/// it serves any robot hobble drives.
 #[derive(Debug, Clone)]
 pub struct RobotLinks {
-    /// Per motor: the geoms of the link it drives (the thigh for a hip, the calf and foot for a
-    /// knee) with their own colours.
-    motor_geoms: [Vec<(usize, [f32; 4])>; NUM_MOTORS],
-    /// Per motor: its hinge's address in qpos.
-    motor_qpos: [usize; NUM_MOTORS],
+    /// Per motor, in the description's (actuator) order.
+    motors: Vec<MotorLink>,
     /// The model's reference pose, for the qpos entries a state does not give.
     qpos0: Vec<f64>,
+    /// Where the joint angles lie in a state.
+    joint_angles: std::ops::Range<usize>,
+}
+
+#[derive(Debug, Clone)]
+struct MotorLink {
+    name: String,
+    /// The geoms of the link it drives (the thigh for a hip, the calf and foot for a knee) with
+    /// their own colours.
+    geoms: Vec<(usize, [f32; 4])>,
+    /// Its hinge's address in qpos.
+    qpos: usize,
+    /// Its hinge's anchor seen from above in the reference pose, relative to the torso, m: x
+    /// forward, y left.
+    top_view: [f64; 2],
 }
 
 impl RobotLinks {
-    /// `source` names the MJCF in errors.
-    pub fn of(model: &MjModel, source: &str) -> Result<Self, RenderError> {
-        let mut motor_qpos = [0; NUM_MOTORS];
-        let mut motor_geoms: [Vec<(usize, [f32; 4])>; NUM_MOTORS] = Default::default();
-        for (motor, name) in MOTOR_NAMES.iter().enumerate() {
+    /// The links of `robot`, which `model` is the compiled MJCF of.
+    pub fn of(model: &MjModel, robot: &RobotDescription) -> Result<Self, RenderError> {
+        let source = &robot.source_name;
+        let torso = model
+            .name_to_id(MjtObjBase::mjOBJ_BODY, &robot.torso)
+            .ok_or_else(|| RenderError::Robot(format!("{source} has no body `{}`", robot.torso)))?;
+        // The reference pose (every hinge at 0), for the top view: where each hinge sits in
+        // the MJCF's own layout, a leg's joints one above the other.
+        let mut reference = MjData::new(model);
+        reference.forward();
+        let torso_at = reference.xpos()[torso];
+        let mut motors = Vec::with_capacity(robot.motor_count());
+        for motor in &robot.motors {
             let joint = model
-                .name_to_id(MjtObjBase::mjOBJ_JOINT, name)
-                .ok_or_else(|| RenderError::Robot(format!("{source} has no joint `{name}`")))?;
-            motor_qpos[motor] = model.jnt_qposadr()[joint] as usize;
+                .name_to_id(MjtObjBase::mjOBJ_JOINT, &motor.joint)
+                .ok_or_else(|| {
+                    RenderError::Robot(format!("{source} has no joint `{}`", motor.joint))
+                })?;
             let body = model.jnt_bodyid()[joint];
-            motor_geoms[motor] = (0..model.ngeom() as usize)
-                .filter(|&g| model.geom_bodyid()[g] == body)
-                .map(|g| (g, model.geom_rgba()[g]))
-                .collect();
+            let anchor = reference.xanchor()[joint];
+            motors.push(MotorLink {
+                name: motor.name.clone(),
+                geoms: (0..model.ngeom() as usize)
+                    .filter(|&g| model.geom_bodyid()[g] == body)
+                    .map(|g| (g, model.geom_rgba()[g]))
+                    .collect(),
+                qpos: motor.qpos,
+                top_view: [anchor[0] - torso_at[0], anchor[1] - torso_at[1]],
+            });
         }
         Ok(Self {
-            motor_geoms,
-            motor_qpos,
+            motors,
             qpos0: model.qpos0().to_vec(),
+            joint_angles: robot.state_ranges().joint_angles,
         })
     }
 
+    /// Number of motors.
+    pub fn motor_count(&self) -> usize {
+        self.motors.len()
+    }
+
+    /// The motors' names in order.
+    pub fn motor_names(&self) -> Vec<&str> {
+        self.motors.iter().map(|m| m.name.as_str()).collect()
+    }
+
+    /// Per motor, its hinge seen from above in the reference pose (every hinge at 0) relative to
+    /// the torso, m (x forward, y left).
+    pub fn top_view(&self) -> Vec<[f64; 2]> {
+        self.motors.iter().map(|m| m.top_view).collect()
+    }
+
     /// MuJoCo's qpos for a state in hobble's observation layout (torso position, orientation
-    /// wxyz, hinge angles in motor order), as the bus carries it.
+    /// wxyz, hinge angles in motor order), as the bus carries it. A state too short to hold the
+    /// hinge angles leaves them at the reference pose.
     pub fn qpos_of_observation(&self, state: &[f64]) -> Vec<f64> {
         let mut qpos = self.qpos0.clone();
         qpos[..7].copy_from_slice(&state[..7]);
-        for motor in 0..NUM_MOTORS {
-            qpos[self.motor_qpos[motor]] =
-                state[crate::sim::StateRanges::for_motors(NUM_MOTORS).joint_angles][motor];
+        if let Some(angles) = state.get(self.joint_angles.clone()) {
+            for (motor, &angle) in self.motors.iter().zip(angles) {
+                qpos[motor.qpos] = angle;
+            }
         }
         qpos
     }
@@ -92,17 +139,19 @@ impl RobotLinks {
     /// Every link geom with its colour at `health`: its own, blended toward red as the motor
     /// weakens (red at health 0, dead or locked).
     pub fn link_colours<'a>(&'a self, health: &'a [f64]) -> impl Iterator<Item = LinkColour> + 'a {
-        self.motor_geoms
-            .iter()
-            .zip(health)
-            .flat_map(|(geoms, &health)| {
-                let broken = (1.0 - health.clamp(0.0, 1.0)) as f32;
-                geoms.iter().map(move |&(geom, own)| LinkColour {
-                    geom,
-                    rgba: std::array::from_fn(|i| own[i] + (BROKEN_RGBA[i] - own[i]) * broken),
-                    broken: broken > 0.0,
-                })
+        self.motors.iter().zip(health).flat_map(|(motor, &health)| {
+            let broken = (1.0 - health.clamp(0.0, 1.0)) as f32;
+            motor.geoms.iter().map(move |&(geom, own)| LinkColour {
+                geom,
+                rgba: std::array::from_fn(|i| own[i] + (BROKEN_RGBA[i] - own[i]) * broken),
+                broken: broken > 0.0,
             })
+        })
+    }
+
+    /// How many link geoms there are in all (the most covers the viewer draws).
+    pub fn link_count(&self) -> usize {
+        self.motors.iter().map(|m| m.geoms.len()).sum()
     }
 }
 
@@ -178,7 +227,7 @@ impl SceneRenderer {
         height: usize,
         view: CameraView,
     ) -> Result<Self, RenderError> {
-        let (model, source) = load_model(asset)?;
+        let (model, robot) = load_robot(asset)?;
         let global = &model.vis().global;
         let (max_width, max_height) = (global.offwidth as usize, global.offheight as usize);
         if width == 0 || height == 0 || width > max_width || height > max_height {
@@ -189,7 +238,7 @@ impl SceneRenderer {
                 max_height,
             });
         }
-        let links = RobotLinks::of(&model, &source)?;
+        let links = RobotLinks::of(&model, &robot)?;
         let mut camera = MjvCamera::new_free(&model);
         camera.type_ = MjtCamera::mjCAMERA_FREE as i32;
         let renderer = MjRenderer::builder()
@@ -216,6 +265,11 @@ impl SceneRenderer {
     /// ([`RobotLinks::qpos_of_observation`]).
     pub fn qpos_of_observation(&self, state: &[f64]) -> Vec<f64> {
         self.links.qpos_of_observation(state)
+    }
+
+    /// The robot's motors and links.
+    pub fn links(&self) -> &RobotLinks {
+        &self.links
     }
 
     /// Draws `pose`: the robot in it, its broken motors' links red (blended for a weak motor),

@@ -10,7 +10,7 @@ use anyhow::{bail, Context, Result};
 use super::{Clip, RobotPose};
 use crate::bus::codec::{decode, observation_of};
 use crate::bus::{keys, proto};
-use crate::sim::{Damage, NUM_MOTORS};
+use crate::sim::Damage;
 
 /// Which episodes of a physics.csv to take; `None` fields match every episode.
 #[derive(Debug, Clone, Default, PartialEq)]
@@ -21,9 +21,11 @@ pub struct EpisodeFilter {
     pub seed: Option<u64>,
 }
 
-/// Every episode of a physics.csv that `filter` matches, one clip each, in file order. Files
-/// older than the `health` columns take the case's damage for the whole episode.
-pub fn physics_clips(path: &Path, filter: &EpisodeFilter) -> Result<Vec<Clip>> {
+/// Every episode of a physics.csv that `filter` matches, one clip each, in file order, for a robot
+/// with `motors` motors (the one the file was written for: a damage case naming a motor it lacks
+/// is refused). Files older than the `health` columns take the case's damage for the whole
+/// episode.
+pub fn physics_clips(path: &Path, filter: &EpisodeFilter, motors: usize) -> Result<Vec<Clip>> {
     let mut reader =
         csv::Reader::from_path(path).with_context(|| format!("opening {}", path.display()))?;
     let headers = reader.headers()?.clone();
@@ -35,9 +37,15 @@ pub fn physics_clips(path: &Path, filter: &EpisodeFilter) -> Result<Vec<Clip>> {
     let (controller_at, damage_at, seed_at, t_at) = (controller_at?, damage_at?, seed_at?, t_at?);
     let qpos_at: Vec<usize> = (0..).map_while(|i| column(&format!("qpos{i}"))).collect();
     let velocity_at: Vec<usize> = (0..3).filter_map(|i| column(&format!("qvel{i}"))).collect();
-    let health_at: Vec<usize> = (0..NUM_MOTORS)
-        .filter_map(|i| column(&format!("health{i}")))
-        .collect();
+    let health_at: Vec<usize> = (0..).map_while(|i| column(&format!("health{i}"))).collect();
+    if !health_at.is_empty() && health_at.len() != motors {
+        bail!(
+            "{}: {} health columns, but the robot drawn has {motors} motors (render it with the \
+             --asset the run simulated)",
+            path.display(),
+            health_at.len()
+        );
+    }
     if qpos_at.len() < 7 {
         bail!(
             "{}: no qpos0.. columns (write it with `hobble evaluate --full-state`)",
@@ -70,12 +78,11 @@ pub fn physics_clips(path: &Path, filter: &EpisodeFilter) -> Result<Vec<Clip>> {
                 .parse::<u64>()
                 .with_context(|| format!("{} row {}: bad seed", path.display(), line + 2))?,
         );
-        // The renderer draws the quadruped (its motors are the damage's).
         let damage: Damage = key
             .1
             .parse()
             .map_err(anyhow::Error::from)
-            .and_then(|d: Damage| d.check_motors(NUM_MOTORS).map(|()| d).map_err(Into::into))
+            .and_then(|d: Damage| d.check_motors(motors).map(|()| d).map_err(Into::into))
             .with_context(|| format!("{} row {}: damage `{}`", path.display(), line + 2, key.1))?;
         let wanted = filter.controller.as_ref().is_none_or(|c| *c == key.0)
             && filter.damage.as_ref().is_none_or(|d| *d == damage)
@@ -83,14 +90,13 @@ pub fn physics_clips(path: &Path, filter: &EpisodeFilter) -> Result<Vec<Clip>> {
         if !wanted {
             continue;
         }
-        let health = if health_at.len() == NUM_MOTORS {
-            let mut health = vec![1.0; NUM_MOTORS];
-            for (m, &i) in health_at.iter().enumerate() {
-                health[m] = number(i)?;
-            }
-            health
+        let health = if health_at.is_empty() {
+            damage.health_vector(motors)
         } else {
-            damage.health_vector(NUM_MOTORS)
+            health_at
+                .iter()
+                .map(|&i| number(i))
+                .collect::<Result<_>>()?
         };
         let mut velocity = [0.0; 3];
         for (k, &i) in velocity_at.iter().enumerate() {
@@ -120,7 +126,7 @@ pub fn physics_clips(path: &Path, filter: &EpisodeFilter) -> Result<Vec<Clip>> {
 }
 
 /// Every robot's states in an MCAP recording (or `robot`'s alone), one clip per robot, times
-/// from the sim's clock. `qpos_of` turns a 26-value state into MuJoCo's qpos
+/// from the sim's clock. `qpos_of` turns a state into MuJoCo's qpos
 /// ([`super::SceneRenderer::qpos_of_observation`]). A state that does not decode is counted and
 /// skipped; the count is returned beside the clips.
 pub fn mcap_clips(

@@ -1,9 +1,15 @@
 use super::*;
-use crate::sim::{EnvConfig, Gait, Policy, RobotEnv, NUM_MOTORS};
+use crate::sim::{EnvConfig, Gait, Policy, RobotEnv};
+use crate::test_robots::QUADRUPED_MOTORS;
 
 /// `seconds` of the trot from a reset, one pose per control step (both ends).
 fn trot_poses(seconds: f64, health: Vec<f64>) -> Vec<RobotPose> {
-    let mut env = RobotEnv::new(EnvConfig::default()).unwrap();
+    gait_poses(EnvConfig::default(), seconds, health)
+}
+
+/// `seconds` of `config`'s robot's open-loop gait from a reset, one pose per control step.
+fn gait_poses(config: EnvConfig, seconds: f64, health: Vec<f64>) -> Vec<RobotPose> {
+    let mut env = RobotEnv::new(config).unwrap();
     let mut observation = env.reset(3);
     let mut gait = Gait::for_env(&env).unwrap();
     let steps = (seconds / env.control_period()).round() as u64;
@@ -49,7 +55,7 @@ fn two_seconds_render_to_a_gif_of_every_control_step_with_the_robot_in_view() {
     let mut scene = SceneRenderer::new(None, width, height, CameraView::default()).unwrap();
     let clip = Clip {
         title: "gait".into(),
-        poses: trot_poses(2.0, vec![1.0; NUM_MOTORS]),
+        poses: trot_poses(2.0, vec![1.0; QUADRUPED_MOTORS]),
     };
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("walk.gif");
@@ -96,7 +102,7 @@ fn two_seconds_render_to_a_gif_of_every_control_step_with_the_robot_in_view() {
 #[test]
 fn a_broken_motor_s_link_turns_red() {
     let mut scene = SceneRenderer::new(None, 320, 240, CameraView::default()).unwrap();
-    let healthy = trot_poses(0.4, vec![1.0; NUM_MOTORS]).pop().unwrap();
+    let healthy = trot_poses(0.4, vec![1.0; QUADRUPED_MOTORS]).pop().unwrap();
     let mut broken = healthy.clone();
     broken.health[2] = 0.0; // fr_hip: its thigh
     let (a, b) = (
@@ -112,12 +118,67 @@ fn a_broken_motor_s_link_turns_red() {
     assert!(reddened > 100, "{reddened} pixels turned red");
 }
 
+/// The hexapod's own links, red where its motor broke, and its own top view in the caption.
+#[test]
+fn the_hexapod_renders_with_its_own_links_and_top_view() {
+    let asset = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("assets/hexapod.xml");
+    let mut scene = SceneRenderer::new(Some(&asset), 320, 240, CameraView::default()).unwrap();
+    let links = scene.links().clone();
+    assert_eq!(links.motor_count(), 12);
+    assert_eq!(links.motor_names()[..2], ["fl_hip", "fl_knee"]);
+    let config = EnvConfig {
+        asset: Some(asset.clone()),
+        ..EnvConfig::default()
+    };
+    let healthy = gait_poses(config, 0.4, vec![1.0; 12]).pop().unwrap();
+    assert_eq!(
+        scene.qpos_of_observation(&vec![0.0; 34]).len(),
+        healthy.qpos.len()
+    );
+    let mut broken = healthy.clone();
+    broken.health[6] = 0.0; // mr_hip, the right middle hip (the camera is on the right): its thigh
+    let (a, b) = (
+        scene.render(&healthy).unwrap(),
+        scene.render(&broken).unwrap(),
+    );
+    let reddened = a
+        .rgb
+        .chunks(3)
+        .zip(b.rgb.chunks(3))
+        .filter(|(p, q)| p != q && q[0] as i32 > q[1] as i32 + 60 && q[0] as i32 > q[2] as i32 + 60)
+        .count();
+    assert!(reddened > 50, "{reddened} pixels turned red");
+    // The caption's top view: three legs a side, every dot clear of the others, the left
+    // side's hips above the right side's.
+    let view = caption::top_view_layout(&links.top_view(), 10.0);
+    assert_eq!(view.dots.len(), 12);
+    for (i, a) in view.dots.iter().enumerate() {
+        for b in &view.dots[..i] {
+            assert!(
+                f64::from(a.0 - b.0).hypot(f64::from(a.1 - b.1)) >= 12.0,
+                "{view:?}"
+            );
+        }
+    }
+    let names = links.motor_names();
+    let hip_y = |name: &str| view.dots[names.iter().position(|n| *n == name).unwrap()].1;
+    assert!(hip_y("fl_hip") < 0 && hip_y("fr_hip") > 0, "{view:?}");
+    // A caption drawn for the hexapod changes the picture and names its broken motor.
+    let mut captioned = b.clone();
+    caption::draw(&mut captioned, "hexapod", &broken, &links);
+    assert!(differing_pixels(&b, &captioned) > 500);
+    assert_eq!(
+        caption::damage_words(&broken.health, &names),
+        format!("broken: {}", names[6])
+    );
+}
+
 #[test]
 fn frames_span_the_longest_clip_and_hold_the_last_pose() {
     let pose = |t: f64| RobotPose {
         t,
         qpos: vec![t; 15],
-        health: vec![1.0; NUM_MOTORS],
+        health: vec![1.0; QUADRUPED_MOTORS],
         velocity: [0.0; 3],
     };
     let short = Clip {
@@ -213,8 +274,8 @@ fn a_hostile_physics_file_is_refused_with_its_row_and_column() {
     let header = "controller,damage,seed,t,qpos0,qpos1,qpos2,qpos3,qpos4,qpos5,qpos6";
     std::fs::write(&path, format!("{header}\ngait,none,0,0,0,0,0.3,1,0,0,0\n")).unwrap();
     assert_eq!(
-        sources::physics_clips(&path, &Default::default()).unwrap()[0].poses[0].health,
-        [1.0; NUM_MOTORS],
+        sources::physics_clips(&path, &Default::default(), 8).unwrap()[0].poses[0].health,
+        [1.0; QUADRUPED_MOTORS],
         "no health columns: the case's damage"
     );
     std::fs::write(
@@ -224,7 +285,7 @@ fn a_hostile_physics_file_is_refused_with_its_row_and_column() {
     .unwrap();
     let error = format!(
         "{:#}",
-        sources::physics_clips(&path, &Default::default()).unwrap_err()
+        sources::physics_clips(&path, &Default::default(), 8).unwrap_err()
     );
     assert!(error.contains("row 2, column qpos1"), "{error}");
     std::fs::write(
@@ -232,11 +293,35 @@ fn a_hostile_physics_file_is_refused_with_its_row_and_column() {
         format!("{header}\ngait,9:dead,0,0,0,0,0.3,1,0,0,0\n"),
     )
     .unwrap();
-    assert!(sources::physics_clips(&path, &Default::default()).is_err());
+    assert!(sources::physics_clips(&path, &Default::default(), 8).is_err());
+    // A file with the quadruped's 8 health columns is not the hexapod's.
+    std::fs::write(
+        &path,
+        format!(
+            "{header},{}\ngait,none,0,0,0,0,0.3,1,0,0,0,1,1,1,1,1,1,1,1\n",
+            (0..8)
+                .map(|i| format!("health{i}"))
+                .collect::<Vec<_>>()
+                .join(",")
+        ),
+    )
+    .unwrap();
+    assert_eq!(
+        sources::physics_clips(&path, &Default::default(), 8).unwrap()[0].poses[0].health,
+        [1.0; QUADRUPED_MOTORS]
+    );
+    let error = format!(
+        "{:#}",
+        sources::physics_clips(&path, &Default::default(), 12).unwrap_err()
+    );
+    assert!(
+        error.contains("8 health columns") && error.contains("12 motors"),
+        "{error}"
+    );
     std::fs::write(&path, "controller,damage,seed,t\n").unwrap();
     let error = format!(
         "{:#}",
-        sources::physics_clips(&path, &Default::default()).unwrap_err()
+        sources::physics_clips(&path, &Default::default(), 8).unwrap_err()
     );
     assert!(error.contains("--full-state"), "{error}");
     let filter = sources::EpisodeFilter {
@@ -244,7 +329,10 @@ fn a_hostile_physics_file_is_refused_with_its_row_and_column() {
         ..Default::default()
     };
     std::fs::write(&path, format!("{header}\ngait,none,0,0,0,0,0.3,1,0,0,0\n")).unwrap();
-    assert!(sources::physics_clips(&path, &filter).is_err(), "no seed 4");
+    assert!(
+        sources::physics_clips(&path, &filter, 8).is_err(),
+        "no seed 4"
+    );
 }
 
 /// ffprobe's codec, size and decoded frame count of a video file's first stream.
@@ -278,7 +366,7 @@ fn one_second_renders_to_mp4_and_webm_through_ffmpeg_with_every_frame() {
     let mut scene = SceneRenderer::new(None, width, height, CameraView::default()).unwrap();
     let clip = Clip {
         title: "gait".into(),
-        poses: trot_poses(1.0, vec![1.0; NUM_MOTORS]),
+        poses: trot_poses(1.0, vec![1.0; QUADRUPED_MOTORS]),
     };
     let timing = Timing {
         fps: 25.0,

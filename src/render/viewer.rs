@@ -13,7 +13,7 @@ use mujoco_rs::viewer::MjViewer;
 
 use super::scene::{put_at_rest, RobotLinks};
 use super::{CameraView, RenderError, RobotPose};
-use crate::sim::env::load_model;
+use crate::sim::env::load_robot;
 
 /// How much larger than its link a broken link's cover is drawn, so that the cover's red hides
 /// the link's own colour.
@@ -30,8 +30,8 @@ impl LiveViewer {
     /// Opens the window (on the calling thread, which must be the main thread: winit's rule).
     /// `asset`: the MJCF the sim runs (`None`: the quadruped compiled into hobble).
     pub fn open(asset: Option<&Path>, title: &str) -> Result<Self, RenderError> {
-        let (mut model, source) = load_model(asset)?;
-        let links = RobotLinks::of(&model, &source)?;
+        let (mut model, robot) = load_robot(asset)?;
+        let links = RobotLinks::of(&model, &robot)?;
         // The free camera starts at the model's centre, 1.5 extents away, and the floor makes
         // both the scene's: the robot would be a speck. Start where `hobble render` looks from,
         // on the robot at the origin.
@@ -42,7 +42,7 @@ impl LiveViewer {
         let global = &mut model.vis_mut().global;
         global.azimuth = view.azimuth as f32;
         global.elevation = view.elevation as f32;
-        let covers = links.link_colours(&[0.0; crate::sim::NUM_MOTORS]).count();
+        let covers = links.link_count();
         let viewer = MjViewer::builder()
             .window_name(title.to_string())
             .max_user_geoms(covers)

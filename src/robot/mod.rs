@@ -6,9 +6,10 @@
 //! left-right mirror.
 //!
 //! Issue 18 ("any legged robot from its MJCF"): the environment, the planner, the experiment
-//! runner and `hobble evaluate` take their sizes from this description. The bus and the services
-//! still use the quadruped's constants (`sim::NUM_MOTORS`); the tests below pin that the
-//! quadruped's description agrees with them.
+//! runner, `hobble evaluate`, the bus and the services, the renderer and the benchmarks take
+//! their sizes and indices from this description; no quadruped constant is left outside
+//! `assets/` (the unit tests' own knowledge of the quadruped, `test_robots`, is pinned against
+//! this description by the tests below).
 //!
 //! No file or bus I/O beyond reading the sidecar lives here; [`RobotDescription::from_model`] takes
 //! a compiled MuJoCo model.

@@ -1,5 +1,6 @@
 use super::*;
-use crate::sim::{EnvConfig, MOTOR_NAMES, NUM_MOTORS};
+use crate::sim::EnvConfig;
+use crate::test_robots::{QUADRUPED_MOTORS, QUADRUPED_MOTOR_NAMES};
 
 /// A one-legged robot: a free torso, a hip and a knee, two motors, a stand keyframe, a lock on
 /// the hip. `body`, `actuators` and `extra` splice in the variations the tests need.
@@ -42,15 +43,18 @@ fn describe(xml: &str, sidecar_text: &str) -> Result<RobotDescription, RobotErro
 }
 
 #[test]
-fn the_quadrupeds_description_agrees_with_the_constants_the_rest_of_hobble_still_uses() {
+fn the_quadrupeds_description_agrees_with_what_the_unit_tests_know_of_it() {
     let robot = RobotDescription::quadruped().unwrap();
     assert_eq!(robot.torso, "torso");
-    assert_eq!(robot.motor_names(), MOTOR_NAMES.to_vec());
-    assert_eq!(robot.motor_count(), NUM_MOTORS);
+    assert_eq!(robot.motor_names(), QUADRUPED_MOTOR_NAMES.to_vec());
+    assert_eq!(robot.motor_count(), QUADRUPED_MOTORS);
     assert_eq!(robot.state_dim(StateSet::Paper), 26);
     for set in [StateSet::Paper, StateSet::AngularVelocity] {
-        assert_eq!(robot.state_dim(set), set.dim(NUM_MOTORS));
-        assert_eq!(robot.state_layout(set), StateLayout::quadruped_with(set));
+        assert_eq!(robot.state_dim(set), set.dim(QUADRUPED_MOTORS));
+        assert_eq!(
+            robot.state_layout(set),
+            crate::test_robots::quadruped_layout_with(set)
+        );
     }
     // The sidecar's trot: diagonal pairs in antiphase; its mirror swaps left and right.
     let legs: Vec<(usize, usize, f64)> = robot

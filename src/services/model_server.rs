@@ -54,7 +54,12 @@ pub struct ModelServerConfig {
     /// Replay segments go to `<data_dir>/replay`, the model in service to `<data_dir>/model`.
     pub data_dir: PathBuf,
     /// The model to serve before the first retrain (ignored once `<data_dir>/model` has one).
+    /// The default is the shipped quadruped's; another robot names its own, or starts untrained.
     pub initial_checkpoint: Option<PathBuf>,
+    /// Start from an untrained `model` of the robot's layout (version 0: planners wait for the
+    /// first retrain), whatever `initial_checkpoint` says. TOML has no "none", so this is how a
+    /// config starts a robot that has no trained model yet.
+    pub start_untrained: bool,
     /// The model to start from without any checkpoint (untrained).
     pub model: ModelConfig,
     /// Transitions kept (memory and disk); the oldest segments go first.
@@ -105,6 +110,7 @@ impl Default for ModelServerConfig {
         Self {
             data_dir: "runs/model-server".into(),
             initial_checkpoint: Some("assets/models/quadruped-pe.safetensors".into()),
+            start_untrained: false,
             model: ModelConfig::default(),
             capacity: 100_000,
             segment_records: 2_000,
@@ -252,7 +258,7 @@ fn initial_model(
         return Err(anyhow!(
             "[model_server] the model to serve predicts {} state / {} action / {} damage numbers; \
              {} ({} motors) has {} / {} / {} (set `initial_checkpoint` to a model of this robot, \
-             or none to start untrained)",
+             or `start_untrained = true`, `--untrained` on the command line)",
             got.state_dim,
             got.action_dim,
             got.context_dim,
@@ -286,7 +292,11 @@ fn initial_model_of(
             .context("loading the model this server last published")?;
         return Ok((model, record));
     }
-    match &config.initial_checkpoint {
+    match config
+        .initial_checkpoint
+        .as_ref()
+        .filter(|_| !config.start_untrained)
+    {
         Some(path) => {
             let model = checkpoint::load(path)
                 .with_context(|| format!("[model_server] initial_checkpoint {}", path.display()))?;
@@ -934,6 +944,23 @@ mod tests {
         let error = format!("{:#}", initial_model(&shipped, &hexapod).unwrap_err());
         assert!(error.contains("26 state / 8 action / 8 damage"), "{error}");
         assert!(error.contains("has 34 / 12 / 12"), "{error}");
+        assert!(error.contains("start_untrained"), "{error}");
+        // A TOML config cannot say "no checkpoint"; `start_untrained` can, for any robot.
+        let untrained: ModelServerConfig = toml::from_str(&format!(
+            "data_dir = {:?}\nstart_untrained = true\n[model]\nhidden = [8]\nweight_decay = [0.0, 0.0]\n",
+            dir.path().join("hexapod")
+        ))
+        .unwrap();
+        assert!(
+            untrained.initial_checkpoint.is_some(),
+            "the default stays the quadruped's"
+        );
+        let (hexapod_model, record) = initial_model(&untrained, &hexapod).unwrap();
+        assert_eq!(record.version, 0);
+        assert_eq!(
+            hexapod_model.layout,
+            hexapod.state_layout(hexapod_model.config.state)
+        );
         assert!(fresh.epoch >= before && fresh.version == 0, "{fresh:?}");
         // A published model: the record names its epoch, and a restart serves under it.
         let model_dir = model_dir(&config);

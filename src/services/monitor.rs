@@ -451,7 +451,7 @@ mod tests {
     use super::*;
     use crate::bus::codec::{state_message, StateMeta};
     use crate::bus::Stamper;
-    use crate::sim::NUM_MOTORS;
+    use crate::test_robots::QUADRUPED_MOTORS;
     use prost::Message;
 
     #[test]
@@ -470,7 +470,7 @@ mod tests {
 
         let mut observation = Observation {
             state: vec![0.0; 26],
-            damage: vec![1.0; NUM_MOTORS],
+            damage: vec![1.0; QUADRUPED_MOTORS],
             angular_velocity: None,
         };
         observation.state[2] = 0.3;
@@ -500,7 +500,7 @@ mod tests {
         let mut monitor = MonitorState::default();
         let mut observation = Observation {
             state: vec![0.0; 26],
-            damage: vec![1.0; NUM_MOTORS],
+            damage: vec![1.0; QUADRUPED_MOTORS],
             angular_velocity: None,
         };
         observation.state[2] = 0.3;
@@ -515,14 +515,14 @@ mod tests {
         let mut stamper = Stamper::new("test");
         let state = state_message(stamper.header(), "r0", &observation, meta);
         monitor.on_state("hobble/r0/state", &state.encode_to_vec());
-        let mut damage = [1.0; NUM_MOTORS];
+        let mut damage = [1.0; QUADRUPED_MOTORS];
         damage[4] = 0.0;
         let estimate = proto::DamageEstimate {
             header: Some(stamper.header()),
             robot_id: "r0".into(),
             damage: damage.to_vec(),
             spec: "4:dead".into(),
-            motor_damage: vec![0.0; NUM_MOTORS],
+            motor_damage: vec![0.0; QUADRUPED_MOTORS],
             margin_nats: 12.4,
             since_change_s: 3.2,
             ..Default::default()
@@ -537,7 +537,7 @@ mod tests {
         );
         // An estimate with a value outside [0, 1] is refused.
         let bad = proto::DamageEstimate {
-            damage: vec![2.0; NUM_MOTORS],
+            damage: vec![2.0; QUADRUPED_MOTORS],
             ..estimate
         };
         monitor.on_estimate("hobble/r0/damage_estimate", &bad.encode_to_vec());

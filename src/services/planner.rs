@@ -1044,7 +1044,7 @@ mod tests {
             state_sequence: 10,
             episode: 0,
             actions: (0..3)
-                .map(|i| vec![i as f64; crate::sim::NUM_MOTORS])
+                .map(|i| vec![i as f64; crate::test_robots::QUADRUPED_MOTORS])
                 .collect(),
             model_version: 1,
         };
@@ -1071,7 +1071,7 @@ mod tests {
 
     #[test]
     fn a_model_update_the_planner_cannot_plan_with_is_refused() {
-        use crate::model::{ModelConfig, StateLayout};
+        use crate::model::ModelConfig;
         let update = |members: usize, version: u64| {
             let config = ModelConfig {
                 ensemble_size: members,
@@ -1079,7 +1079,7 @@ mod tests {
                 weight_decay: vec![0.0; 3],
                 ..ModelConfig::default()
             };
-            let model = DynamicsModel::new(config, StateLayout::quadruped()).unwrap();
+            let model = DynamicsModel::new(config, crate::test_robots::quadruped_layout()).unwrap();
             proto::ModelUpdate {
                 version,
                 checkpoint: checkpoint::to_bytes(&model).unwrap(),

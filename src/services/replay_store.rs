@@ -368,8 +368,8 @@ mod tests {
     use super::*;
     use crate::bus::codec::{state_message, StateMeta};
     use crate::bus::Stamper;
-    use crate::sim::NUM_MOTORS;
     use crate::sim::{EnvConfig, RobotEnv};
+    use crate::test_robots::QUADRUPED_MOTORS;
 
     fn transitions(n: usize) -> Vec<proto::Transition> {
         let mut env = RobotEnv::new(EnvConfig::default()).unwrap();
@@ -377,7 +377,7 @@ mod tests {
         let mut stamper = Stamper::new("test");
         (0..n as u64)
             .map(|step| {
-                let action = [0.3 * ((step as f64) * 0.7).sin(); NUM_MOTORS];
+                let action = [0.3 * ((step as f64) * 0.7).sin(); QUADRUPED_MOTORS];
                 let next = env.step(&action).unwrap().observation;
                 let meta = |s| StateMeta {
                     sim_time_s: 0.0,
@@ -536,7 +536,7 @@ mod tests {
     fn held_out_chunks_are_disjoint_from_training() {
         let messages = transitions(200);
         let checked: Vec<_> = messages.iter().map(|m| transition_of(m).unwrap()).collect();
-        let (train, holdout) = replay_buffers(&checked, 2, NUM_MOTORS);
+        let (train, holdout) = replay_buffers(&checked, 2, QUADRUPED_MOTORS);
         assert_eq!(
             replay_buffers(&checked, 2, 12).0.len(),
             0,

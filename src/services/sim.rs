@@ -860,7 +860,7 @@ impl PhysicsLoop {
 mod tests {
     use super::*;
     use crate::sim::MotorFault;
-    use crate::sim::NUM_MOTORS;
+    use crate::test_robots::QUADRUPED_MOTORS;
 
     fn core(clock: Clock) -> SimCore {
         SimCore::new(SimServiceConfig {
@@ -878,7 +878,7 @@ mod tests {
         // No action yet: safe from the start, without a "tripped" event (nothing was lost).
         let first = sim.step(t0).unwrap();
         assert!(first.safe && first.watchdog.is_none());
-        let push = vec![0.8; NUM_MOTORS];
+        let push = vec![0.8; QUADRUPED_MOTORS];
         assert!(sim.offer_action(push.clone(), sim.sequence(), t0).unwrap());
         let acting = sim.step(t0 + Duration::from_millis(40)).unwrap();
         assert_eq!(
@@ -893,7 +893,11 @@ mod tests {
         let tripped = sim.step(t0 + Duration::from_millis(300)).unwrap();
         assert_eq!(
             (tripped.safe, tripped.action, tripped.watchdog),
-            (true, vec![0.0; NUM_MOTORS], Some(WatchdogChange::Tripped))
+            (
+                true,
+                vec![0.0; QUADRUPED_MOTORS],
+                Some(WatchdogChange::Tripped)
+            )
         );
         assert!(sim
             .step(t0 + Duration::from_millis(340))
@@ -910,7 +914,8 @@ mod tests {
         })
         .unwrap();
         let now = Instant::now();
-        sim.offer_action(vec![0.9; NUM_MOTORS], 0, now).unwrap();
+        sim.offer_action(vec![0.9; QUADRUPED_MOTORS], 0, now)
+            .unwrap();
         assert!(!sim.step(now).unwrap().safe);
         assert!(
             sim.env.motor_torques().iter().any(|t| t.abs() > 0.1),
@@ -918,42 +923,62 @@ mod tests {
         );
         let silent = sim.step(now + Duration::from_secs(1)).unwrap();
         assert!(silent.safe);
-        assert_eq!(sim.env.motor_torques(), [0.0; NUM_MOTORS]);
+        assert_eq!(sim.env.motor_torques(), [0.0; QUADRUPED_MOTORS]);
     }
 
     #[test]
     fn actions_for_future_states_are_refused_and_stale_ones_ignored() {
         let mut sim = core(Clock::Lockstep);
         let now = Instant::now();
-        assert!(sim.offer_action(vec![0.1; NUM_MOTORS], 5, now).is_err());
+        assert!(sim
+            .offer_action(vec![0.1; QUADRUPED_MOTORS], 5, now)
+            .is_err());
         sim.step(now).unwrap();
         sim.step(now).unwrap();
         assert!(!sim.has_action_for_current_state());
-        assert!(sim.offer_action(vec![0.1; NUM_MOTORS], 2, now).unwrap());
+        assert!(sim
+            .offer_action(vec![0.1; QUADRUPED_MOTORS], 2, now)
+            .unwrap());
         assert!(sim.has_action_for_current_state());
-        assert!(!sim.offer_action(vec![0.2; NUM_MOTORS], 1, now).unwrap());
+        assert!(!sim
+            .offer_action(vec![0.2; QUADRUPED_MOTORS], 1, now)
+            .unwrap());
     }
 
     #[test]
     fn actions_answering_old_states_do_not_feed_the_watchdog() {
         let mut sim = core(Clock::Realtime);
         let t0 = Instant::now();
-        assert!(sim.offer_action(vec![0.5; NUM_MOTORS], 0, t0).unwrap());
+        assert!(sim
+            .offer_action(vec![0.5; QUADRUPED_MOTORS], 0, t0)
+            .unwrap());
         for k in 1..=5 {
             sim.step(t0 + Duration::from_millis(40 * k)).unwrap();
         }
         // State 5 is the newest: state 2 is 3 steps old (still fresh), state 1 is 4 (stale).
         assert!(!sim
-            .offer_action(vec![0.7; NUM_MOTORS], 1, t0 + Duration::from_millis(200))
+            .offer_action(
+                vec![0.7; QUADRUPED_MOTORS],
+                1,
+                t0 + Duration::from_millis(200)
+            )
             .unwrap());
         assert!(sim
-            .offer_action(vec![0.6; NUM_MOTORS], 2, t0 + Duration::from_millis(200))
+            .offer_action(
+                vec![0.6; QUADRUPED_MOTORS],
+                2,
+                t0 + Duration::from_millis(200)
+            )
             .unwrap());
         // A planner that keeps replaying an old state's action: the watchdog trips all the same.
         for k in 6..=12 {
             sim.step(t0 + Duration::from_millis(40 * k)).unwrap();
             assert!(!sim
-                .offer_action(vec![0.9; NUM_MOTORS], 2, t0 + Duration::from_millis(40 * k))
+                .offer_action(
+                    vec![0.9; QUADRUPED_MOTORS],
+                    2,
+                    t0 + Duration::from_millis(40 * k)
+                )
                 .unwrap());
         }
         let record = sim.step(t0 + Duration::from_millis(40 * 13)).unwrap();

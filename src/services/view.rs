@@ -61,6 +61,7 @@ pub fn run(bus: &BusConfig, options: &ViewOptions) -> Result<ViewReport> {
         &format!("hobble view: {}", options.robot),
     )?;
     let links = viewer.links().clone();
+    let motor_names: Vec<String> = links.motor_names().into_iter().map(String::from).collect();
     let latest = Arc::new(Mutex::new(Latest::default()));
     let key = keys::state(&options.robot);
     let (session, subscriber) = runtime.block_on(async {
@@ -109,7 +110,7 @@ pub fn run(bus: &BusConfig, options: &ViewOptions) -> Result<ViewReport> {
             shown += 1;
             if damage.as_ref() != Some(&pose.health) {
                 damage = Some(pose.health.clone());
-                tracing::info!(robot = %options.robot, "damage: {}", damage_words(&pose.health));
+                tracing::info!(robot = %options.robot, "damage: {}", damage_words(&pose.health, &motor_names.iter().map(String::as_str).collect::<Vec<_>>()));
             }
         }
         if let Err(e) = viewer.show(pose.as_ref()) {

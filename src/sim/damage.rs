@@ -8,16 +8,6 @@ use std::str::FromStr;
 
 use serde::{Deserialize, Serialize};
 
-/// Number of motors (= actuated joints) of the quadruped shipped in `assets/quadruped.xml`.
-/// Only code that is about that robot uses it (its tests, the shipped checkpoints); everything
-/// else takes the motor count from the robot it drives (`robot::RobotDescription`).
-pub const NUM_MOTORS: usize = 8;
-
-/// The shipped quadruped's motor names in actuator order (as [`NUM_MOTORS`]: its tests only).
-pub const MOTOR_NAMES: [&str; NUM_MOTORS] = [
-    "fl_hip", "fl_knee", "fr_hip", "fr_knee", "hl_hip", "hl_knee", "hr_hip", "hr_knee",
-];
-
 /// How one motor is broken.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum MotorFault {
@@ -417,7 +407,8 @@ mod tests {
             .check_motors(8)
             .unwrap_err()
             .contains("`train` case `9:dead`: unknown motor index 9"));
-        sets.check_motors(NUM_MOTORS).unwrap();
+        sets.check_motors(crate::test_robots::QUADRUPED_MOTORS)
+            .unwrap();
         let unknown_key = "train = [\"1\"]\ntest_single = []\ntest_pair = []\nextra = 1\n";
         assert!(DamageSets::from_toml(unknown_key)
             .unwrap_err()

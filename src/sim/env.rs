@@ -551,6 +551,19 @@ pub fn describe(config: &EnvConfig) -> Result<RobotDescription, SimError> {
     Ok(locate_motors(&model, &source_name, &sidecar)?.1)
 }
 
+/// The MJCF at `asset` (`None`: the embedded quadruped) compiled, with the robot it describes
+/// (its sidecar the TOML beside it): what draws the robot without simulating it.
+pub(crate) fn load_robot(asset: Option<&Path>) -> Result<(MjModel, RobotDescription), SimError> {
+    let config = EnvConfig {
+        asset: asset.map(Path::to_path_buf),
+        ..EnvConfig::default()
+    };
+    let (model, source_name) = load_model(asset)?;
+    let sidecar = load_sidecar(&config)?;
+    let robot = locate_motors(&model, &source_name, &sidecar)?.1;
+    Ok((model, robot))
+}
+
 /// The sidecar of the robot `config` simulates: the named file, the one beside the asset, or
 /// the embedded quadruped's.
 fn load_sidecar(config: &EnvConfig) -> Result<RobotSidecar, SimError> {
@@ -609,7 +622,7 @@ fn locate_motors(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::sim::{MOTOR_NAMES, NUM_MOTORS};
+    use crate::test_robots::{QUADRUPED_MOTORS, QUADRUPED_MOTOR_NAMES};
 
     /// The quadruped's joint angles in its state.
     const JOINT_POS: std::ops::Range<usize> = 10..18;
@@ -622,7 +635,11 @@ mod tests {
     fn random_actions(seed: u64, steps: usize) -> Vec<Vec<f64>> {
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         (0..steps)
-            .map(|_| (0..NUM_MOTORS).map(|_| rng.gen_range(-1.0..=1.0)).collect())
+            .map(|_| {
+                (0..QUADRUPED_MOTORS)
+                    .map(|_| rng.gen_range(-1.0..=1.0))
+                    .collect()
+            })
             .collect()
     }
 
@@ -633,8 +650,8 @@ mod tests {
         assert_eq!(env.data.model().nu(), 8);
         assert_eq!(obs.state.len(), STATE_DIM);
         assert_eq!(obs.state.len(), 26);
-        assert_eq!(obs.damage, [1.0; NUM_MOTORS]);
-        assert_eq!(env.robot().motor_names(), MOTOR_NAMES);
+        assert_eq!(obs.damage, [1.0; QUADRUPED_MOTORS]);
+        assert_eq!(env.robot().motor_names(), QUADRUPED_MOTOR_NAMES);
         assert!((env.control_period() - 0.04).abs() < 1e-12);
         // Standing upright near the stand pose, the stand keyframe's.
         assert_eq!(
@@ -653,7 +670,7 @@ mod tests {
         env.reset(3);
         let mut last = None;
         for _ in 0..100 {
-            let r = env.step(&[0.0; NUM_MOTORS]).unwrap();
+            let r = env.step(&[0.0; QUADRUPED_MOTORS]).unwrap();
             assert!(
                 !r.done,
                 "robot fell while standing: {:?}",
@@ -792,7 +809,7 @@ mod tests {
                 expected: 8
             })
         ));
-        let mut nan = [0.0; NUM_MOTORS];
+        let mut nan = [0.0; QUADRUPED_MOTORS];
         nan[4] = f64::NAN;
         let err = env.step(&nan).unwrap_err();
         assert!(matches!(err, SimError::ActionNotFinite { motor: 4, .. }));

@@ -121,7 +121,8 @@ impl Mirror {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::sim::{Damage, EnvConfig, MotorFault, RobotEnv, NUM_MOTORS};
+    use crate::sim::{Damage, EnvConfig, MotorFault, RobotEnv};
+    use crate::test_robots::QUADRUPED_MOTORS;
 
     fn quadruped() -> Mirror {
         Mirror::for_robot(&RobotDescription::quadruped().unwrap()).unwrap()
@@ -197,7 +198,7 @@ mod tests {
             let state: Vec<f32> = (0..dim).map(|i| i as f32 * 0.5 - 3.0).collect();
             assert_eq!(mirror.state(&mirror.state(&state)), state);
         }
-        let motors: Vec<f32> = (0..NUM_MOTORS).map(|i| i as f32).collect();
+        let motors: Vec<f32> = (0..QUADRUPED_MOTORS).map(|i| i as f32).collect();
         assert_eq!(mirror.motor_values(&mirror.motor_values(&motors)), motors);
         // The left front hip (0) becomes the right front hip (2), the left hind knee (5) the
         // right hind knee (7).

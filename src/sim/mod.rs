@@ -8,7 +8,7 @@ pub mod observation;
 pub mod policy;
 pub mod rollout;
 
-pub use damage::{Damage, DamageSets, MotorFault, MOTOR_NAMES, NUM_MOTORS};
+pub use damage::{Damage, DamageSets, MotorFault};
 pub use env::{EnvConfig, RobotEnv, SimError, StepInfo, StepResult, Termination};
 pub use observation::{Observation, StateRanges, StateSet};
 pub use policy::{Gait, NoGait, NoisyGait, Policy, RandomPolicy};
