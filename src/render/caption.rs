@@ -44,11 +44,10 @@ pub fn damage_words(health: &[f64], names: &[&str]) -> String {
 
 /// The caption's top view in pixels, centred on (0, 0), y down: per motor its dot and its hinge's
 /// own place (the two differ where a dot was moved off another), and the torso's box. A
-/// schematic: the hinges' spread is scaled to +-2 `unit`s fore and aft and +-1 across, each axis on
-/// its own, so a long hexapod and a short quadruped read alike. A leg's hinges lie one above the
-/// other, so each dot
-/// that would cover an earlier one moves outward, away from the body's centre line, until clear:
-/// hip at the body, knee outside it, as a leg seen from above.
+/// schematic: the hinges' spread is scaled to +-2 `unit`s fore and aft and +-1 across, each axis
+/// on its own, so a long hexapod and a short quadruped read alike. A leg's hinges lie one above
+/// the other, so each dot that would cover an earlier one moves outward, away from the body's
+/// centre line, until clear: hip at the body, knee outside it, as a leg seen from above.
 pub fn top_view_layout(points: &[[f64; 2]], unit: f64) -> TopView {
     let extent = |axis: usize| {
         points

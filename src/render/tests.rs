@@ -99,22 +99,26 @@ fn two_seconds_render_to_a_gif_of_every_control_step_with_the_robot_in_view() {
     );
 }
 
+/// Pixels that are red in `broken`'s picture and not in `healthy`'s.
+fn reddened_pixels(scene: &mut SceneRenderer, healthy: &RobotPose, broken: &RobotPose) -> usize {
+    let (a, b) = (
+        scene.render(healthy).unwrap(),
+        scene.render(broken).unwrap(),
+    );
+    a.rgb
+        .chunks(3)
+        .zip(b.rgb.chunks(3))
+        .filter(|(p, q)| p != q && q[0] as i32 > q[1] as i32 + 60 && q[0] as i32 > q[2] as i32 + 60)
+        .count()
+}
+
 #[test]
 fn a_broken_motor_s_link_turns_red() {
     let mut scene = SceneRenderer::new(None, 320, 240, CameraView::default()).unwrap();
     let healthy = trot_poses(0.4, vec![1.0; QUADRUPED_MOTORS]).pop().unwrap();
     let mut broken = healthy.clone();
     broken.health[2] = 0.0; // fr_hip: its thigh
-    let (a, b) = (
-        scene.render(&healthy).unwrap(),
-        scene.render(&broken).unwrap(),
-    );
-    let reddened = a
-        .rgb
-        .chunks(3)
-        .zip(b.rgb.chunks(3))
-        .filter(|(p, q)| p != q && q[0] as i32 > q[1] as i32 + 60 && q[0] as i32 > q[2] as i32 + 60)
-        .count();
+    let reddened = reddened_pixels(&mut scene, &healthy, &broken);
     assert!(reddened > 100, "{reddened} pixels turned red");
 }
 
@@ -137,16 +141,7 @@ fn the_hexapod_renders_with_its_own_links_and_top_view() {
     );
     let mut broken = healthy.clone();
     broken.health[6] = 0.0; // mr_hip, the right middle hip (the camera is on the right): its thigh
-    let (a, b) = (
-        scene.render(&healthy).unwrap(),
-        scene.render(&broken).unwrap(),
-    );
-    let reddened = a
-        .rgb
-        .chunks(3)
-        .zip(b.rgb.chunks(3))
-        .filter(|(p, q)| p != q && q[0] as i32 > q[1] as i32 + 60 && q[0] as i32 > q[2] as i32 + 60)
-        .count();
+    let reddened = reddened_pixels(&mut scene, &healthy, &broken);
     assert!(reddened > 50, "{reddened} pixels turned red");
     // The caption's top view: three legs a side, every dot clear of the others, the left
     // side's hips above the right side's.
@@ -164,9 +159,10 @@ fn the_hexapod_renders_with_its_own_links_and_top_view() {
     let hip_y = |name: &str| view.dots[names.iter().position(|n| *n == name).unwrap()].1;
     assert!(hip_y("fl_hip") < 0 && hip_y("fr_hip") > 0, "{view:?}");
     // A caption drawn for the hexapod changes the picture and names its broken motor.
-    let mut captioned = b.clone();
+    let picture = scene.render(&broken).unwrap();
+    let mut captioned = picture.clone();
     caption::draw(&mut captioned, "hexapod", &broken, &links);
-    assert!(differing_pixels(&b, &captioned) > 500);
+    assert!(differing_pixels(&picture, &captioned) > 500);
     assert_eq!(
         caption::damage_words(&broken.health, &names),
         format!("broken: {}", names[6])
