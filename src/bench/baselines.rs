@@ -72,8 +72,8 @@ fn timed(repeats: usize, mut f: impl FnMut() -> Result<()>) -> Result<Vec<f64>> 
 pub fn run(robot: &BenchRobot, preset: &str, repeats: usize) -> Result<BaselineBenchReport> {
     let planner_config = PlannerConfig::preset(preset)
         .ok_or_else(|| anyhow::anyhow!("unknown preset `{preset}` (paper, realtime-cpu)"))?;
-    let layout = robot.layout.clone();
-    let motors = robot.motors;
+    let layout = robot.layout();
+    let motors = robot.motors();
     let reward = RewardSpec::default()
         .compile(0.04)
         .map_err(anyhow::Error::msg)?;

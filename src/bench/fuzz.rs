@@ -23,6 +23,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
 
+use super::robot::BenchRobot;
 use crate::bus::codec::{
     commands_of, damage_estimate_message, damage_of, estimated_damage_of, fault_of, observation_of,
     reward_spec_of, robot_spec_message, robot_spec_of, state_message, transition_of, BusError,
@@ -32,7 +33,6 @@ use crate::bus::{decode, proto, Stamper};
 use crate::identify::DamageEstimate;
 use crate::model::{checkpoint, DynamicsModel, ModelConfig, StateLayout};
 use crate::plan::PlannerConfig;
-use crate::robot::RobotDescription;
 use crate::services::planner::{model_of_update, update_is_newer};
 use crate::sim::{Observation, StateSet};
 
@@ -79,18 +79,6 @@ type Handler = Box<dyn Fn(&[u8]) -> Result<(), BusError>>;
 /// Makes one hostile encoding.
 type Generator = Box<dyn Fn(&mut ChaCha8Rng) -> Vec<u8>>;
 
-/// The robot the messages are sized for.
-struct Fuzzed {
-    robot: RobotDescription,
-    layout: StateLayout,
-}
-
-impl Fuzzed {
-    fn motors(&self) -> usize {
-        self.robot.motor_count()
-    }
-}
-
 fn hostile_f64(rng: &mut ChaCha8Rng) -> f64 {
     const VALUES: [f64; 9] = [
         f64::NAN,
@@ -131,10 +119,10 @@ fn header(stamper: &mut Stamper, rng: &mut ChaCha8Rng) -> Option<proto::Header> 
     Some(header)
 }
 
-fn observation(robot: &Fuzzed) -> Observation {
-    let ranges = robot.robot.state_ranges();
+fn observation(robot: &BenchRobot) -> Observation {
+    let ranges = robot.description.state_ranges();
     let mut observation = Observation {
-        state: vec![0.0; robot.robot.state_dim(StateSet::Paper)],
+        state: vec![0.0; robot.description.state_dim(StateSet::Paper)],
         damage: vec![1.0; robot.motors()],
         angular_velocity: Some([0.1, -0.2, 0.05]),
     };
@@ -152,11 +140,11 @@ fn meta(step: u64) -> StateMeta {
     }
 }
 
-fn valid_state(stamper: &mut Stamper, robot: &Fuzzed) -> proto::State {
+fn valid_state(stamper: &mut Stamper, robot: &BenchRobot) -> proto::State {
     state_message(stamper.header(), "r0", &observation(robot), meta(3))
 }
 
-fn hostile_state(rng: &mut ChaCha8Rng, robot: &Fuzzed) -> proto::State {
+fn hostile_state(rng: &mut ChaCha8Rng, robot: &BenchRobot) -> proto::State {
     let mut stamper = Stamper::new("fuzz");
     let mut state = valid_state(&mut stamper, robot);
     state.header = header(&mut stamper, rng);
@@ -176,11 +164,11 @@ fn hostile_state(rng: &mut ChaCha8Rng, robot: &Fuzzed) -> proto::State {
     state
 }
 
-fn hostile_state_bytes(rng: &mut ChaCha8Rng, robot: &Fuzzed) -> Vec<u8> {
+fn hostile_state_bytes(rng: &mut ChaCha8Rng, robot: &BenchRobot) -> Vec<u8> {
     hostile_state(rng, robot).encode_to_vec()
 }
 
-fn hostile_action(rng: &mut ChaCha8Rng, robot: &Fuzzed) -> Vec<u8> {
+fn hostile_action(rng: &mut ChaCha8Rng, robot: &BenchRobot) -> Vec<u8> {
     let mut stamper = Stamper::new("fuzz");
     let mut commands = vec![0.1; robot.motors()];
     hostile_len(rng, &mut commands);
@@ -195,7 +183,7 @@ fn hostile_action(rng: &mut ChaCha8Rng, robot: &Fuzzed) -> Vec<u8> {
     .encode_to_vec()
 }
 
-fn hostile_transition(rng: &mut ChaCha8Rng, robot: &Fuzzed) -> Vec<u8> {
+fn hostile_transition(rng: &mut ChaCha8Rng, robot: &BenchRobot) -> Vec<u8> {
     let mut stamper = Stamper::new("fuzz");
     let mut action = vec![0.1; robot.motors()];
     let (mut state, mut next) = (
@@ -220,11 +208,11 @@ fn hostile_transition(rng: &mut ChaCha8Rng, robot: &Fuzzed) -> Vec<u8> {
 }
 
 /// A motor index: mostly the robot's own, sometimes past its last motor.
-fn some_motor(rng: &mut ChaCha8Rng, robot: &Fuzzed) -> u32 {
+fn some_motor(rng: &mut ChaCha8Rng, robot: &BenchRobot) -> u32 {
     rng.gen_range(0..robot.motors() as u32 + 4)
 }
 
-fn hostile_fault(rng: &mut ChaCha8Rng, robot: &Fuzzed) -> Vec<u8> {
+fn hostile_fault(rng: &mut ChaCha8Rng, robot: &BenchRobot) -> Vec<u8> {
     let mut stamper = Stamper::new("fuzz");
     proto::FaultCommand {
         header: header(&mut stamper, rng),
@@ -240,7 +228,7 @@ fn hostile_fault(rng: &mut ChaCha8Rng, robot: &Fuzzed) -> Vec<u8> {
     .encode_to_vec()
 }
 
-fn hostile_damage_event(rng: &mut ChaCha8Rng, robot: &Fuzzed) -> Vec<u8> {
+fn hostile_damage_event(rng: &mut ChaCha8Rng, robot: &BenchRobot) -> Vec<u8> {
     let mut stamper = Stamper::new("fuzz");
     let mut damage = vec![1.0; robot.motors()];
     hostile_len(rng, &mut damage);
@@ -292,7 +280,7 @@ fn hostile_reward(rng: &mut ChaCha8Rng) -> Vec<u8> {
     spec.encode_to_vec()
 }
 
-fn hostile_estimate(rng: &mut ChaCha8Rng, robot: &Fuzzed) -> Vec<u8> {
+fn hostile_estimate(rng: &mut ChaCha8Rng, robot: &BenchRobot) -> Vec<u8> {
     let mut stamper = Stamper::new("fuzz");
     let mut message = valid_estimate(&mut stamper, robot);
     message.header = header(&mut stamper, rng);
@@ -304,7 +292,7 @@ fn hostile_estimate(rng: &mut ChaCha8Rng, robot: &Fuzzed) -> Vec<u8> {
     message.encode_to_vec()
 }
 
-fn valid_estimate(stamper: &mut Stamper, robot: &Fuzzed) -> proto::DamageEstimate {
+fn valid_estimate(stamper: &mut Stamper, robot: &BenchRobot) -> proto::DamageEstimate {
     let estimate = DamageEstimate {
         vector: vec![1.0; robot.motors()],
         candidate: 0,
@@ -323,12 +311,12 @@ fn valid_estimate(stamper: &mut Stamper, robot: &Fuzzed) -> proto::DamageEstimat
     damage_estimate_message(stamper.header(), "r0", &estimate, meta)
 }
 
-fn valid_robot_spec(stamper: &mut Stamper, robot: &Fuzzed) -> proto::RobotSpec {
-    robot_spec_message(stamper.header(), "r0", &robot.robot)
+fn valid_robot_spec(stamper: &mut Stamper, robot: &BenchRobot) -> proto::RobotSpec {
+    robot_spec_message(stamper.header(), "r0", &robot.description)
 }
 
 /// The robot's spec with its lists cut, grown or poisoned and its numbers changed.
-fn hostile_robot_spec(rng: &mut ChaCha8Rng, robot: &Fuzzed) -> Vec<u8> {
+fn hostile_robot_spec(rng: &mut ChaCha8Rng, robot: &BenchRobot) -> Vec<u8> {
     let mut stamper = Stamper::new("fuzz");
     let mut spec = valid_robot_spec(&mut stamper, robot);
     spec.header = header(&mut stamper, rng);
@@ -440,12 +428,15 @@ fn mutate(rng: &mut ChaCha8Rng, bytes: &mut Vec<u8>) {
 }
 
 /// `generate(rng, robot)` as a [`Generator`] for `robot`.
-fn for_robot(robot: &Rc<Fuzzed>, generate: fn(&mut ChaCha8Rng, &Fuzzed) -> Vec<u8>) -> Generator {
+fn for_robot(
+    robot: &Rc<BenchRobot>,
+    generate: fn(&mut ChaCha8Rng, &BenchRobot) -> Vec<u8>,
+) -> Generator {
     let robot = Rc::clone(robot);
     Box::new(move |rng| generate(rng, &robot))
 }
 
-fn targets(robot: &Rc<Fuzzed>) -> Vec<Target> {
+fn targets(robot: &Rc<BenchRobot>) -> Vec<Target> {
     let mut stamper = Stamper::new("fuzz");
     let state = valid_state(&mut stamper, robot);
     let next = valid_state(&mut stamper, robot);
@@ -459,8 +450,8 @@ fn targets(robot: &Rc<Fuzzed>) -> Vec<Target> {
         safe_action: false,
     };
     let planner = PlannerConfig::walking();
-    let checkpoint = small_checkpoint(&robot.layout);
-    let layout = robot.layout.clone();
+    let layout = robot.layout();
+    let checkpoint = small_checkpoint(&layout);
     vec![
         Target {
             name: "State",
@@ -564,12 +555,9 @@ fn targets(robot: &Rc<Fuzzed>) -> Vec<Target> {
 }
 
 /// Runs `inputs_per_type` inputs through every handler, the messages sized for `robot`.
-pub fn run(robot: &RobotDescription, inputs_per_type: u64, seed: u64) -> FuzzReport {
+pub fn run(robot: &BenchRobot, inputs_per_type: u64, seed: u64) -> FuzzReport {
     let began = std::time::Instant::now();
-    let fuzzed = Rc::new(Fuzzed {
-        robot: robot.clone(),
-        layout: robot.state_layout(StateSet::Paper),
-    });
+    let fuzzed = Rc::new(robot.clone());
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let mut types = BTreeMap::new();
     // Panics are caught and counted; the default hook would print each one.
@@ -599,8 +587,8 @@ pub fn run(robot: &RobotDescription, inputs_per_type: u64, seed: u64) -> FuzzRep
     }
     std::panic::set_hook(hook);
     FuzzReport {
-        robot: robot.source_name.clone(),
-        motors: robot.motor_count(),
+        robot: robot.description.source_name.clone(),
+        motors: robot.motors(),
         seed,
         inputs_per_type,
         types,
@@ -610,21 +598,15 @@ pub fn run(robot: &RobotDescription, inputs_per_type: u64, seed: u64) -> FuzzRep
 
 #[cfg(test)]
 mod tests {
-    use crate::robot::RobotDescription;
-    use crate::sim::EnvConfig;
+    use super::BenchRobot;
 
     #[test]
     fn no_bus_input_panics_a_handler_and_the_checks_past_decoding_are_reached() {
-        let hexapod = crate::sim::env::describe(&EnvConfig {
-            asset: Some(
-                std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("assets/hexapod.xml"),
-            ),
-            ..EnvConfig::default()
-        })
-        .unwrap();
-        for robot in [RobotDescription::quadruped().unwrap(), hexapod] {
+        let hexapod = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("assets/hexapod.xml");
+        for asset in [None, Some(hexapod.as_path())] {
+            let robot = BenchRobot::load(asset).unwrap();
             let report = super::run(&robot, 2000, 7);
-            assert_eq!(report.motors, robot.motor_count());
+            assert_eq!(report.motors, robot.description.motor_count());
             assert_eq!(report.panics(), 0, "{report:#?}");
             for (name, t) in &report.types {
                 let past_decoding: u64 = t

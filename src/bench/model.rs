@@ -111,7 +111,7 @@ pub fn run(
     train_only: bool,
 ) -> Result<ModelBenchReport> {
     let config = ModelConfig::default();
-    let layout = robot.layout.clone();
+    let layout = robot.layout();
     let shape: NetShape = DynamicsModel::net_shape(&config, &layout);
     let members = shape.members;
     let threads = rayon::current_num_threads();

@@ -47,13 +47,13 @@ pub fn run(robot: &BenchRobot, preset: &str, replans: usize) -> Result<PlanBench
             PlannerConfig::PRESETS.join(", ")
         )
     })?;
-    let model = DynamicsModel::new(ModelConfig::default(), robot.layout.clone())?;
+    let model = DynamicsModel::new(ModelConfig::default(), robot.layout())?;
     let shape = DynamicsModel::net_shape(&model.config, &model.layout);
     let particles = EnsembleParticles::new(FastEnsemble::from_model(&model));
     let reward = RewardSpec::default()
         .compile(0.04)
         .map_err(anyhow::Error::msg)?;
-    let mut planner = CemPlanner::new(config.clone(), robot.motors, shape.members)?;
+    let mut planner = CemPlanner::new(config.clone(), robot.motors(), shape.members)?;
     let state = robot.standing_state.clone();
     let context = robot.healthy();
     planner.plan(&particles, &reward, &state, &context)?; // warm-up

@@ -7,6 +7,7 @@ use std::path::Path;
 use anyhow::{Context, Result};
 
 use crate::model::StateLayout;
+use crate::robot::RobotDescription;
 use crate::sim::{EnvConfig, RobotEnv, StateSet};
 
 /// What a benchmark needs of a robot.
@@ -14,12 +15,10 @@ use crate::sim::{EnvConfig, RobotEnv, StateSet};
 pub struct BenchRobot {
     /// Its name in reports: the MJCF's file stem.
     pub name: String,
-    /// How its paper state feeds a model.
-    pub layout: StateLayout,
+    /// What its MJCF and sidecar say of it.
+    pub description: RobotDescription,
     /// Its state standing still in the stand pose, as a planner sees it.
     pub standing_state: Vec<f32>,
-    /// Number of motors: the action's and the damage vector's length.
-    pub motors: usize,
 }
 
 impl BenchRobot {
@@ -41,15 +40,24 @@ impl BenchRobot {
             });
         Ok(Self {
             name,
-            layout: env.robot().state_layout(StateSet::Paper),
+            description: env.robot().clone(),
             standing_state: standing.state.iter().map(|&v| v as f32).collect(),
-            motors: env.motor_count(),
         })
+    }
+
+    /// How its paper state feeds a model.
+    pub fn layout(&self) -> StateLayout {
+        self.description.state_layout(StateSet::Paper)
+    }
+
+    /// Number of motors: the action's and the damage vector's length.
+    pub fn motors(&self) -> usize {
+        self.description.motor_count()
     }
 
     /// A healthy robot's damage vector.
     pub fn healthy(&self) -> Vec<f32> {
-        vec![1.0; self.motors]
+        vec![1.0; self.motors()]
     }
 }
 
@@ -60,13 +68,13 @@ mod tests {
     #[test]
     fn the_quadruped_and_the_hexapod_size_their_benchmarks() {
         let quadruped = BenchRobot::load(None).unwrap();
-        assert_eq!((quadruped.motors, quadruped.layout.state_dim), (8, 26));
+        assert_eq!((quadruped.motors(), quadruped.layout().state_dim), (8, 26));
         assert_eq!(quadruped.standing_state.len(), 26);
         // Standing: the torso above the floor, upright (w of the quaternion near 1).
         assert!(quadruped.standing_state[2] > 0.2 && quadruped.standing_state[3] > 0.99);
         let asset = Path::new(env!("CARGO_MANIFEST_DIR")).join("assets/hexapod.xml");
         let hexapod = BenchRobot::load(Some(&asset)).unwrap();
-        assert_eq!((hexapod.motors, hexapod.layout.state_dim), (12, 34));
+        assert_eq!((hexapod.motors(), hexapod.layout().state_dim), (12, 34));
         assert_eq!(
             (quadruped.name.as_str(), hexapod.name.as_str()),
             ("quadruped", "hexapod")

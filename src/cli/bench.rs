@@ -154,10 +154,7 @@ pub fn run(args: BenchArgs) -> Result<()> {
             seed,
             asset,
         } => {
-            let robot = crate::sim::env::describe(&crate::sim::EnvConfig {
-                asset,
-                ..crate::sim::EnvConfig::default()
-            })?;
+            let robot = crate::bench::robot::BenchRobot::load(asset.as_deref())?;
             let report = crate::bench::fuzz::run(&robot, inputs, seed);
             if json {
                 println!("{}", serde_json::to_string(&report)?);

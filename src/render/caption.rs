@@ -18,12 +18,9 @@ fn motor_colour(health: f64) -> RGBColor {
 
 /// The broken motors in words: `healthy`, or `broken: fl_hip; weak: hr_knee 0.50`. `names` are
 /// the motors' names in the order of `health`.
-pub fn damage_words(health: &[f64], names: &[&str]) -> String {
-    let named = || health.iter().zip(names);
-    let zero: Vec<&str> = named()
-        .filter(|(&h, _)| h <= 0.0)
-        .map(|(_, &n)| n)
-        .collect();
+pub fn damage_words(health: &[f64], names: &[impl AsRef<str>]) -> String {
+    let named = || health.iter().zip(names.iter().map(AsRef::as_ref));
+    let zero: Vec<&str> = named().filter(|(&h, _)| h <= 0.0).map(|(_, n)| n).collect();
     let weak: Vec<String> = named()
         .filter(|(&h, _)| h > 0.0 && h < 1.0)
         .map(|(h, n)| format!("{n} {h:.2}"))

@@ -110,7 +110,7 @@ pub fn run(bus: &BusConfig, options: &ViewOptions) -> Result<ViewReport> {
             shown += 1;
             if damage.as_ref() != Some(&pose.health) {
                 damage = Some(pose.health.clone());
-                tracing::info!(robot = %options.robot, "damage: {}", damage_words(&pose.health, &motor_names.iter().map(String::as_str).collect::<Vec<_>>()));
+                tracing::info!(robot = %options.robot, "damage: {}", damage_words(&pose.health, &motor_names));
             }
         }
         if let Err(e) = viewer.show(pose.as_ref()) {

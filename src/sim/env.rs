@@ -546,20 +546,22 @@ pub(crate) fn load_model(asset: Option<&Path>) -> Result<(MjModel, String), SimE
 /// The robot `config` simulates (its asset and sidecar), without making an environment: what
 /// sizes a model or a damage set for it.
 pub fn describe(config: &EnvConfig) -> Result<RobotDescription, SimError> {
-    let (model, source_name) = load_model(config.asset.as_deref())?;
-    let sidecar = load_sidecar(config)?;
-    Ok(locate_motors(&model, &source_name, &sidecar)?.1)
+    Ok(compile_robot(config)?.1)
 }
 
 /// The MJCF at `asset` (`None`: the embedded quadruped) compiled, with the robot it describes
 /// (its sidecar the TOML beside it): what draws the robot without simulating it.
 pub(crate) fn load_robot(asset: Option<&Path>) -> Result<(MjModel, RobotDescription), SimError> {
-    let config = EnvConfig {
+    compile_robot(&EnvConfig {
         asset: asset.map(Path::to_path_buf),
         ..EnvConfig::default()
-    };
-    let (model, source_name) = load_model(asset)?;
-    let sidecar = load_sidecar(&config)?;
+    })
+}
+
+/// `config`'s MJCF compiled and the robot it and its sidecar describe.
+fn compile_robot(config: &EnvConfig) -> Result<(MjModel, RobotDescription), SimError> {
+    let (model, source_name) = load_model(config.asset.as_deref())?;
+    let sidecar = load_sidecar(config)?;
     let robot = locate_motors(&model, &source_name, &sidecar)?.1;
     Ok((model, robot))
 }
