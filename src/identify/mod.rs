@@ -8,9 +8,14 @@
 //!   Gaussian mixture over its members); the window's log-likelihood is the sum over its
 //!   transitions, and the posterior over candidates is its softmax after a prior that charges
 //!   each damaged motor `damage_prior_nats` (the simpler diagnosis wins ties).
-//! - A generalised likelihood-ratio test guards the estimate: it changes only when the window's
-//!   best candidate explains the window better than the held one by `switch_nats`. That is the
-//!   change detector: a new fault, or a heal (healthy is a candidate), switches it.
+//! - A generalised likelihood-ratio test with an unknown change time guards the estimate (the
+//!   windowed form of CUSUM): each candidate is scored as "the held estimate until some step of
+//!   the window, this candidate since", at the best such step. The estimate changes when a
+//!   candidate beats the held one by `switch_nats`; the transitions before the change step then
+//!   leave the window, since they belong to the old regime. That is the change detector: a new
+//!   fault, or a heal (healthy is a candidate), switches it. Scoring the whole window instead
+//!   lets a window that straddles the fault (healthy, then dead) be explained best by an
+//!   in-between candidate: a dead motor was first named weak (results/identify/all-motors.md).
 //!
 //! The math sees no bus and no sim: [`TransitionLikelihood`] is the model, [`DamageEstimator`]
 //! the state. What the estimator cannot know: for a motor the model never saw damaged, the damage
@@ -35,8 +40,8 @@ pub struct IdentifyConfig {
     pub weak_levels: Vec<f64>,
     /// Also try every pair of motors at 0.
     pub pairs: bool,
-    /// How much better (log posterior over the window, nats) the best candidate must explain the
-    /// window than the held estimate before the estimate changes.
+    /// How much better (log posterior, nats, since the best change step in the window) a
+    /// candidate must explain the transitions than the held estimate before the estimate changes.
     pub switch_nats: f64,
     /// Log prior per damaged motor, nats: a candidate with k damaged motors starts k times this
     /// below healthy. It breaks ties toward the simpler diagnosis: a model that never saw a motor
@@ -175,7 +180,8 @@ pub struct DamageEstimate {
     pub vector: DamageVector,
     /// Index of the held estimate in the candidate set.
     pub candidate: usize,
-    /// Posterior over the candidates given the window, same order.
+    /// Posterior over the candidates given the window, same order. The window holds the
+    /// transitions since the last change step, up to `window` of them.
     pub probabilities: Vec<f64>,
     /// Per motor: expected damage under the posterior (sum over candidates of P x (1 - entry)).
     pub motor_damage: Vec<f64>,
@@ -274,8 +280,50 @@ impl DamageEstimator {
         }
     }
 
+    /// The change detector. Per candidate other than the held one: how much better, in log
+    /// posterior, "the held estimate until step `tau` of the window, this candidate from `tau`
+    /// on" explains the window than the held estimate alone, at the best `tau` (the candidate
+    /// explains at least the newest transition); and that `tau`.
+    fn change_evidence(&self) -> Vec<(f64, usize)> {
+        let held = self.held;
+        (0..self.candidates.len())
+            .map(|c| {
+                if c == held {
+                    return (0.0, 0);
+                }
+                let (mut best, mut best_tau, mut suffix) = (f64::NEG_INFINITY, 0, 0.0);
+                for (tau, lls) in self.window.iter().enumerate().rev() {
+                    suffix += lls[c] - lls[held];
+                    if suffix > best {
+                        (best, best_tau) = (suffix, tau);
+                    }
+                }
+                (best + self.prior[c] - self.prior[held], best_tau)
+            })
+            .collect()
+    }
+
     fn estimate(&mut self) -> DamageEstimate {
         self.steps_since_change += 1;
+        let evidence = self.change_evidence();
+        let (challenger, &(gain, change_at)) = evidence
+            .iter()
+            .enumerate()
+            .max_by(|a, b| a.1 .0.total_cmp(&b.1 .0))
+            .expect("at least one candidate");
+        let changed = challenger != self.held && gain > self.config.switch_nats;
+        if changed {
+            self.held = challenger;
+            self.steps_since_change = 0;
+            // The transitions before the change step were the old regime's.
+            for _ in 0..change_at {
+                let old = self
+                    .window
+                    .pop_front()
+                    .expect("change step within the window");
+                self.totals.iter_mut().zip(&old).for_each(|(t, v)| *t -= v);
+            }
+        }
         let scores: Vec<f64> = self
             .totals
             .iter()
@@ -285,12 +333,6 @@ impl DamageEstimator {
         let mut order: Vec<usize> = (0..scores.len()).collect();
         order.sort_by(|&a, &b| scores[b].total_cmp(&scores[a]));
         let (best, second) = (order[0], order.get(1).copied().unwrap_or(order[0]));
-        let changed =
-            best != self.held && scores[best] - scores[self.held] > self.config.switch_nats;
-        if changed {
-            self.held = best;
-            self.steps_since_change = 0;
-        }
         let max = scores[best];
         let weights: Vec<f64> = scores.iter().map(|t| (t - max).exp()).collect();
         let sum: f64 = weights.iter().sum();
@@ -447,6 +489,39 @@ mod tests {
             let healthy = vec![1.0; truth.len()];
             let healed = run(&mut estimator, &model, &healthy, 25, &mut rng);
             assert!(healed.last().unwrap().vector == healthy && healed.iter().any(|e| e.changed));
+        }
+    }
+
+    /// A fault after a second of healthy transitions: the window straddles it. Scored over the
+    /// whole window, "weak" (in between healthy and dead) explains the mix best: it was named
+    /// 11 transitions after the fault, and "dead" only after 24. Scored from the change step,
+    /// "dead" is named within 4 and held.
+    #[test]
+    fn a_fault_in_the_middle_of_the_window_is_named_dead_not_weak_first() {
+        let model = Linear {
+            gain: 0.2,
+            noise: 0.02,
+        };
+        let mut rng = ChaCha8Rng::seed_from_u64(7);
+        for motor in [0, 6] {
+            let healthy = vec![1.0; QUADRUPED_MOTORS];
+            let mut dead = healthy.clone();
+            dead[motor] = 0.0;
+            let mut estimator =
+                DamageEstimator::new(IdentifyConfig::default(), healthy.clone()).unwrap();
+            let before = run(&mut estimator, &model, &healthy, 40, &mut rng);
+            assert!(before.iter().all(|e| e.vector == healthy));
+            let after = run(&mut estimator, &model, &dead, 50, &mut rng);
+            let changes: Vec<(usize, &DamageVector)> = after
+                .iter()
+                .enumerate()
+                .filter(|(_, e)| e.changed)
+                .map(|(i, e)| (i, &e.vector))
+                .collect();
+            assert!(
+                changes.len() == 1 && changes[0].1 == &dead && changes[0].0 < 4,
+                "motor {motor}: changes {changes:?}"
+            );
         }
     }
 
