@@ -16,6 +16,14 @@
 //!   fault, or a heal (healthy is a candidate), switches it. Scoring the whole window instead
 //!   lets a window that straddles the fault (healthy, then dead) be explained best by an
 //!   in-between candidate: a dead motor was first named weak (results/identify/all-motors.md).
+//!   Each transition's ratio counts at most `evidence_clip_nats` toward the test, so a few badly
+//!   predicted transitions cannot switch it; the candidate that takes over is then the one of
+//!   highest (unclipped) likelihood since the change step.
+//! - The evidence for a change must span `min_change_steps` transitions (a stride of the gait),
+//!   so a misfit that follows the gait's phase is not taken for a fault.
+//! - Within a regime the estimate is refined when another candidate explains the whole window
+//!   (the regime's transitions, up to `window`) better than the held one by `switch_nats`: a
+//!   motor first taken for weak on the few transitions after the change turns out dead.
 //!
 //! The math sees no bus and no sim: [`TransitionLikelihood`] is the model, [`DamageEstimator`]
 //! the state. What the estimator cannot know: for a motor the model never saw damaged, the damage
@@ -43,6 +51,25 @@ pub struct IdentifyConfig {
     /// How much better (log posterior, nats, since the best change step in the window) a
     /// candidate must explain the transitions than the held estimate before the estimate changes.
     pub switch_nats: f64,
+    /// Bound on one transition's share of the change evidence, nats: each transition's
+    /// log-likelihood ratio (candidate against the held estimate) is clipped to +-this before
+    /// the change test sums it, so at least `switch_nats` / this transitions must agree before
+    /// the estimate changes. A learned model's ratios are heavy-tailed: unclipped, one or two
+    /// badly predicted transitions (a foot strike) switched the estimate and back, up to 50 times
+    /// in 8 s (results/identify/change-point). Which candidate then takes over is decided on the
+    /// unclipped likelihoods.
+    pub evidence_clip_nats: f64,
+    /// Fewest transitions the evidence for a change (or a refinement) must span: one stride of
+    /// the gait (the quadruped's 3 Hz trot is ~8 control steps at 25 Hz). A misfit that depends on
+    /// the gait's phase (one diagonal pair in stance) then averages out, where a fault persists;
+    /// over 4 transitions a dead motor 5 and "5 and 7 dead" took turns, 17-26 times in 8 s.
+    pub min_change_steps: usize,
+    /// Extra log prior per weak motor, nats: the model was trained on dead (0) and healthy (1)
+    /// entries only, so a weak level is an interpolation of its input, charged beyond
+    /// `damage_prior_nats` so that dead wins where the two explain the transitions alike. On the
+    /// unseen motors 0, 5, 6 dead (the mirror model, 15 trials) the exact vector was named within
+    /// 1 s in 11 trials at 0 and 14 at 5 (results/identify/change-point/variants).
+    pub weak_prior_nats: f64,
     /// Log prior per damaged motor, nats: a candidate with k damaged motors starts k times this
     /// below healthy. It breaks ties toward the simpler diagnosis: a model that never saw a motor
     /// damaged barely responds to that motor's entry, so "motor 1 dead" and "motors 1 and 3
@@ -57,6 +84,9 @@ impl Default for IdentifyConfig {
             weak_levels: vec![0.3],
             pairs: true,
             switch_nats: 10.0,
+            evidence_clip_nats: 4.0,
+            min_change_steps: 8,
+            weak_prior_nats: 5.0,
             damage_prior_nats: 5.0,
         }
     }
@@ -74,6 +104,18 @@ impl IdentifyConfig {
         }
         if !(self.switch_nats.is_finite() && self.switch_nats >= 0.0) {
             return Err("`switch_nats` must be finite and non-negative".into());
+        }
+        if self.evidence_clip_nats.is_nan() || self.evidence_clip_nats <= 0.0 {
+            return Err("`evidence_clip_nats` must be positive (inf: no clipping)".into());
+        }
+        if self.min_change_steps == 0 || self.min_change_steps > self.window {
+            return Err(format!(
+                "`min_change_steps` must be between 1 and `window` ({})",
+                self.window
+            ));
+        }
+        if !(self.weak_prior_nats.is_finite() && self.weak_prior_nats >= 0.0) {
+            return Err("`weak_prior_nats` must be finite and non-negative".into());
         }
         if !(self.damage_prior_nats.is_finite() && self.damage_prior_nats >= 0.0) {
             return Err("`damage_prior_nats` must be finite and non-negative".into());
@@ -226,9 +268,14 @@ impl DamageEstimator {
             }
         };
         let totals = vec![0.0; candidates.len()];
+        let count =
+            |c: &DamageVector, f: fn(f32) -> bool| c.iter().filter(|&&h| f(h)).count() as f64;
         let prior = candidates
             .iter()
-            .map(|c| -config.damage_prior_nats * c.iter().filter(|&&h| h < 1.0).count() as f64)
+            .map(|c| {
+                -config.damage_prior_nats * count(c, |h| h < 1.0)
+                    - config.weak_prior_nats * count(c, |h| h > 0.0 && h < 1.0)
+            })
             .collect();
         Ok(Self {
             config,
@@ -282,10 +329,12 @@ impl DamageEstimator {
 
     /// The change detector. Per candidate other than the held one: how much better, in log
     /// posterior, "the held estimate until step `tau` of the window, this candidate from `tau`
-    /// on" explains the window than the held estimate alone, at the best `tau` (the candidate
-    /// explains at least the newest transition); and that `tau`.
+    /// on" explains the window than the held estimate alone, at the best `tau`, each
+    /// transition's ratio clipped to `evidence_clip_nats`; and that `tau`. No evidence while the
+    /// best `tau` is fewer than `min_change_steps` transitions back.
     fn change_evidence(&self) -> Vec<(f64, usize)> {
-        let held = self.held;
+        let (held, clip) = (self.held, self.config.evidence_clip_nats);
+        let n = self.window.len();
         (0..self.candidates.len())
             .map(|c| {
                 if c == held {
@@ -293,14 +342,35 @@ impl DamageEstimator {
                 }
                 let (mut best, mut best_tau, mut suffix) = (f64::NEG_INFINITY, 0, 0.0);
                 for (tau, lls) in self.window.iter().enumerate().rev() {
-                    suffix += lls[c] - lls[held];
+                    suffix += (lls[c] - lls[held]).clamp(-clip, clip);
                     if suffix > best {
                         (best, best_tau) = (suffix, tau);
                     }
                 }
+                // The best change step must be far enough back: the evidence since it spans
+                // `min_change_steps` transitions.
+                if n - best_tau < self.config.min_change_steps {
+                    return (f64::NEG_INFINITY, best_tau);
+                }
                 (best + self.prior[c] - self.prior[held], best_tau)
             })
             .collect()
+    }
+
+    /// A candidate's log posterior over the window.
+    fn window_score(&self, candidate: usize) -> f64 {
+        self.totals[candidate] + self.prior[candidate]
+    }
+
+    /// The candidate of highest log posterior over the window's transitions from `tau` on.
+    fn best_since(&self, tau: usize) -> usize {
+        let mut sums = self.prior.clone();
+        for lls in self.window.iter().skip(tau) {
+            sums.iter_mut().zip(lls).for_each(|(s, v)| *s += v);
+        }
+        (0..sums.len())
+            .max_by(|&a, &b| sums[a].total_cmp(&sums[b]))
+            .expect("at least one candidate")
     }
 
     fn estimate(&mut self) -> DamageEstimate {
@@ -311,12 +381,26 @@ impl DamageEstimator {
             .enumerate()
             .max_by(|a, b| a.1 .0.total_cmp(&b.1 .0))
             .expect("at least one candidate");
-        let changed = challenger != self.held && gain > self.config.switch_nats;
+        let (chosen, regime_start) = if challenger != self.held && gain > self.config.switch_nats {
+            // A change: the candidate that best explains the transitions since the change step
+            // (unclipped) takes over, which may be the held one after all.
+            (self.best_since(change_at), change_at)
+        } else {
+            // No change: within the regime, the estimate is refined when another candidate
+            // explains the regime's transitions (the window) better by `switch_nats`, e.g. a
+            // motor first taken for weak turns out dead.
+            let best = self.best_since(0);
+            let (window, held) = (self.window_score(best), self.window_score(self.held));
+            let refined = self.window.len() >= self.config.min_change_steps
+                && window - held > self.config.switch_nats;
+            (if refined { best } else { self.held }, 0)
+        };
+        let changed = chosen != self.held;
         if changed {
-            self.held = challenger;
+            self.held = chosen;
             self.steps_since_change = 0;
             // The transitions before the change step were the old regime's.
-            for _ in 0..change_at {
+            for _ in 0..regime_start {
                 let old = self
                     .window
                     .pop_front()
@@ -495,7 +579,7 @@ mod tests {
     /// A fault after a second of healthy transitions: the window straddles it. Scored over the
     /// whole window, "weak" (in between healthy and dead) explains the mix best: it was named
     /// 11 transitions after the fault, and "dead" only after 24. Scored from the change step,
-    /// "dead" is named within 4 and held.
+    /// "dead" is named within 10 (the evidence must span `min_change_steps`, 8) and held.
     #[test]
     fn a_fault_in_the_middle_of_the_window_is_named_dead_not_weak_first() {
         let model = Linear {
@@ -519,10 +603,56 @@ mod tests {
                 .map(|(i, e)| (i, &e.vector))
                 .collect();
             assert!(
-                changes.len() == 1 && changes[0].1 == &dead && changes[0].0 < 4,
+                changes.len() == 1 && changes[0].1 == &dead && changes[0].0 < 10,
                 "motor {motor}: changes {changes:?}"
             );
         }
+    }
+
+    /// A healthy robot whose motor 3 slips for two transitions every 2 s (its action has no
+    /// effect, as if dead): each slip is strong evidence for "3 dead" (tens of nats), the 48
+    /// transitions between are against it. Unclipped, the change test takes slips for a fault;
+    /// with each transition's share clipped, it raises no alarm.
+    #[test]
+    fn two_slipped_transitions_are_not_a_fault() {
+        let model = Linear {
+            gain: 0.2,
+            noise: 0.02,
+        };
+        let healthy = vec![1.0; QUADRUPED_MOTORS];
+        let mut slipped = healthy.clone();
+        slipped[3] = 0.0;
+        let changes = |clip: f64, min_steps: usize| {
+            let mut rng = ChaCha8Rng::seed_from_u64(9);
+            let config = IdentifyConfig {
+                evidence_clip_nats: clip,
+                min_change_steps: min_steps,
+                ..IdentifyConfig::default()
+            };
+            let mut estimator = DamageEstimator::new(config, healthy.clone()).unwrap();
+            let mut changes = 0;
+            for _ in 0..10 {
+                let estimates = [
+                    run(&mut estimator, &model, &healthy, 48, &mut rng),
+                    run(&mut estimator, &model, &slipped, 2, &mut rng),
+                ];
+                changes += estimates.iter().flatten().filter(|e| e.changed).count();
+            }
+            changes
+        };
+        let defaults = IdentifyConfig::default();
+        assert!(
+            changes(f64::INFINITY, 1) >= 5,
+            "the slips are not evidence enough to test this"
+        );
+        // The clip holds alone; the stride alone does not (two strong slips outweigh six
+        // ordinary transitions).
+        assert_eq!(changes(defaults.evidence_clip_nats, 1), 0);
+        assert!(changes(f64::INFINITY, defaults.min_change_steps) > 0);
+        assert_eq!(
+            changes(defaults.evidence_clip_nats, defaults.min_change_steps),
+            0
+        );
     }
 
     #[test]
@@ -561,6 +691,26 @@ mod tests {
         .is_err());
         assert!(IdentifyConfig {
             switch_nats: f64::NAN,
+            ..IdentifyConfig::default()
+        }
+        .validate()
+        .is_err());
+        assert!(IdentifyConfig {
+            evidence_clip_nats: 0.0,
+            ..IdentifyConfig::default()
+        }
+        .validate()
+        .is_err());
+        for min_change_steps in [0, 26] {
+            assert!(IdentifyConfig {
+                min_change_steps,
+                ..IdentifyConfig::default()
+            }
+            .validate()
+            .is_err());
+        }
+        assert!(IdentifyConfig {
+            weak_prior_nats: f64::INFINITY,
             ..IdentifyConfig::default()
         }
         .validate()
@@ -625,8 +775,8 @@ mod tests {
         }
         for motor in [1, 2, 4, 7] {
             assert!(
-                named[motor].is_some_and(|n| n <= 6),
-                "training damage {motor}:dead not named within 6 transitions: {named:?}"
+                named[motor].is_some_and(|n| n <= 8),
+                "training damage {motor}:dead not named within 8 transitions: {named:?}"
             );
         }
     }
