@@ -207,6 +207,13 @@ impl TransitionLikelihood for FastEnsemble {
     }
 }
 
+/// Index of the largest value (the last of equals).
+fn argmax(values: &[f64]) -> usize {
+    (0..values.len())
+        .max_by(|&a, &b| values[a].total_cmp(&values[b]))
+        .expect("at least one candidate")
+}
+
 fn log_mean_exp(values: &[f64]) -> f64 {
     let max = values.iter().copied().fold(f64::NEG_INFINITY, f64::max);
     if !max.is_finite() {
@@ -357,9 +364,13 @@ impl DamageEstimator {
             .collect()
     }
 
-    /// A candidate's log posterior over the window.
-    fn window_score(&self, candidate: usize) -> f64 {
-        self.totals[candidate] + self.prior[candidate]
+    /// Every candidate's log posterior over the window.
+    fn window_scores(&self) -> Vec<f64> {
+        self.totals
+            .iter()
+            .zip(&self.prior)
+            .map(|(t, p)| t + p)
+            .collect()
     }
 
     /// The candidate of highest log posterior over the window's transitions from `tau` on.
@@ -368,9 +379,7 @@ impl DamageEstimator {
         for lls in self.window.iter().skip(tau) {
             sums.iter_mut().zip(lls).for_each(|(s, v)| *s += v);
         }
-        (0..sums.len())
-            .max_by(|&a, &b| sums[a].total_cmp(&sums[b]))
-            .expect("at least one candidate")
+        argmax(&sums)
     }
 
     fn estimate(&mut self) -> DamageEstimate {
@@ -389,10 +398,10 @@ impl DamageEstimator {
             // No change: within the regime, the estimate is refined when another candidate
             // explains the regime's transitions (the window) better by `switch_nats`, e.g. a
             // motor first taken for weak turns out dead.
-            let best = self.best_since(0);
-            let (window, held) = (self.window_score(best), self.window_score(self.held));
+            let scores = self.window_scores();
+            let best = argmax(&scores);
             let refined = self.window.len() >= self.config.min_change_steps
-                && window - held > self.config.switch_nats;
+                && scores[best] - scores[self.held] > self.config.switch_nats;
             (if refined { best } else { self.held }, 0)
         };
         let changed = chosen != self.held;
@@ -408,12 +417,7 @@ impl DamageEstimator {
                 self.totals.iter_mut().zip(&old).for_each(|(t, v)| *t -= v);
             }
         }
-        let scores: Vec<f64> = self
-            .totals
-            .iter()
-            .zip(&self.prior)
-            .map(|(t, p)| t + p)
-            .collect();
+        let scores = self.window_scores();
         let mut order: Vec<usize> = (0..scores.len()).collect();
         order.sort_by(|&a, &b| scores[b].total_cmp(&scores[a]));
         let (best, second) = (order[0], order.get(1).copied().unwrap_or(order[0]));
@@ -455,6 +459,13 @@ mod tests {
         gain: f64,
         noise: f64,
     }
+
+    /// The model every synthetic test draws from and scores with: each transition moves a motor's
+    /// coordinate by 0.2 x its action x its health, plus noise of sd 0.02.
+    const LINEAR: Linear = Linear {
+        gain: 0.2,
+        noise: 0.02,
+    };
 
     impl Linear {
         fn step(
@@ -522,10 +533,7 @@ mod tests {
 
     #[test]
     fn names_a_dead_motor_a_weak_one_and_a_pair_and_switches_back_after_a_heal() {
-        let model = Linear {
-            gain: 0.2,
-            noise: 0.02,
-        };
+        let model = LINEAR;
         let config = IdentifyConfig::default();
         assert_eq!(config.candidates(8).len(), 1 + 8 + 8 + 28);
         assert_eq!(config.candidates(12).len(), 1 + 12 + 12 + 66);
@@ -582,10 +590,7 @@ mod tests {
     /// "dead" is named within 10 (the evidence must span `min_change_steps`, 8) and held.
     #[test]
     fn a_fault_in_the_middle_of_the_window_is_named_dead_not_weak_first() {
-        let model = Linear {
-            gain: 0.2,
-            noise: 0.02,
-        };
+        let model = LINEAR;
         let mut rng = ChaCha8Rng::seed_from_u64(7);
         for motor in [0, 6] {
             let healthy = vec![1.0; QUADRUPED_MOTORS];
@@ -615,10 +620,7 @@ mod tests {
     /// with each transition's share clipped, it raises no alarm.
     #[test]
     fn two_slipped_transitions_are_not_a_fault() {
-        let model = Linear {
-            gain: 0.2,
-            noise: 0.02,
-        };
+        let model = LINEAR;
         let healthy = vec![1.0; QUADRUPED_MOTORS];
         let mut slipped = healthy.clone();
         slipped[3] = 0.0;
@@ -657,10 +659,7 @@ mod tests {
 
     #[test]
     fn a_healthy_robot_raises_no_alarm_and_bad_config_is_refused() {
-        let model = Linear {
-            gain: 0.2,
-            noise: 0.02,
-        };
+        let model = LINEAR;
         let mut rng = ChaCha8Rng::seed_from_u64(5);
         let mut estimator =
             DamageEstimator::new(IdentifyConfig::default(), vec![1.0; QUADRUPED_MOTORS]).unwrap();
@@ -677,50 +676,44 @@ mod tests {
             "false alarm"
         );
         assert_eq!(estimates.last().unwrap().window_fill, 25);
-        assert!(IdentifyConfig {
-            window: 0,
-            ..IdentifyConfig::default()
+        let defaults = IdentifyConfig::default;
+        let refused = [
+            IdentifyConfig {
+                window: 0,
+                ..defaults()
+            },
+            IdentifyConfig {
+                weak_levels: vec![1.5],
+                ..defaults()
+            },
+            IdentifyConfig {
+                switch_nats: f64::NAN,
+                ..defaults()
+            },
+            IdentifyConfig {
+                evidence_clip_nats: 0.0,
+                ..defaults()
+            },
+            IdentifyConfig {
+                min_change_steps: 0,
+                ..defaults()
+            },
+            IdentifyConfig {
+                min_change_steps: 26,
+                ..defaults()
+            },
+            IdentifyConfig {
+                weak_prior_nats: f64::INFINITY,
+                ..defaults()
+            },
+            IdentifyConfig {
+                damage_prior_nats: -1.0,
+                ..defaults()
+            },
+        ];
+        for config in refused {
+            assert!(config.validate().is_err(), "{config:?} accepted");
         }
-        .validate()
-        .is_err());
-        assert!(IdentifyConfig {
-            weak_levels: vec![1.5],
-            ..IdentifyConfig::default()
-        }
-        .validate()
-        .is_err());
-        assert!(IdentifyConfig {
-            switch_nats: f64::NAN,
-            ..IdentifyConfig::default()
-        }
-        .validate()
-        .is_err());
-        assert!(IdentifyConfig {
-            evidence_clip_nats: 0.0,
-            ..IdentifyConfig::default()
-        }
-        .validate()
-        .is_err());
-        for min_change_steps in [0, 26] {
-            assert!(IdentifyConfig {
-                min_change_steps,
-                ..IdentifyConfig::default()
-            }
-            .validate()
-            .is_err());
-        }
-        assert!(IdentifyConfig {
-            weak_prior_nats: f64::INFINITY,
-            ..IdentifyConfig::default()
-        }
-        .validate()
-        .is_err());
-        assert!(IdentifyConfig {
-            damage_prior_nats: -1.0,
-            ..IdentifyConfig::default()
-        }
-        .validate()
-        .is_err());
     }
 
     /// The shipped ensemble on the sim: which single dead motors it names within 1 s of trotting,
