@@ -7,7 +7,8 @@
 //! - Each new transition is scored once under every candidate (the ensemble as an equal-weight
 //!   Gaussian mixture over its members); the window's log-likelihood is the sum over its
 //!   transitions, and the posterior over candidates is its softmax after a prior that charges
-//!   each damaged motor `damage_prior_nats` (the simpler diagnosis wins ties).
+//!   each damaged motor `damage_prior_nats` (the simpler diagnosis wins ties), each one beyond
+//!   the first `extra_motor_prior_nats` more, and each weak one `weak_prior_nats` more.
 //! - A generalised likelihood-ratio test with an unknown change time guards the estimate (the
 //!   windowed form of CUSUM): each candidate is scored as "the held estimate until some step of
 //!   the window, this candidate since", at the best such step. The estimate changes when a
@@ -68,13 +69,22 @@ pub struct IdentifyConfig {
     /// entries only, so a weak level is an interpolation of its input, charged beyond
     /// `damage_prior_nats` so that dead wins where the two explain the transitions alike. On the
     /// unseen motors 0, 5, 6 dead (the mirror model, 15 trials) the exact vector was named within
-    /// 1 s in 11 trials at 0 and 14 at 5 (results/identify/change-point/variants).
+    /// 1 s in 11 trials at 0 and 14 at 5 (results/identify/change-point/variants); on all eight
+    /// dead motors (40 trials) in 36 at 5 and 40 at 10, with the extra motor prior at 7
+    /// (results/identify/priors). It works against naming a weak motor.
     pub weak_prior_nats: f64,
     /// Log prior per damaged motor, nats: a candidate with k damaged motors starts k times this
     /// below healthy. It breaks ties toward the simpler diagnosis: a model that never saw a motor
     /// damaged barely responds to that motor's entry, so "motor 1 dead" and "motors 1 and 3
     /// dead" explain a dead motor 1 equally well without it (measured on the shipped model).
     pub damage_prior_nats: f64,
+    /// Extra log prior per damaged motor beyond the first, nats: charged on top of
+    /// `damage_prior_nats`, so that a second motor must be earned without making a first one
+    /// slower to name. A fine-tuned model that saw a motor damaged only in mirror images
+    /// explains its mirror partner's damage a little too: with motor 5 dead the estimate flipped
+    /// between "5 dead" and "5 and 7 dead" on 3 of 5 seeds at 0. Raising `damage_prior_nats`
+    /// instead (to 12) delayed the naming of single motors (results/identify/priors).
+    pub extra_motor_prior_nats: f64,
 }
 
 impl Default for IdentifyConfig {
@@ -86,8 +96,9 @@ impl Default for IdentifyConfig {
             switch_nats: 10.0,
             evidence_clip_nats: 4.0,
             min_change_steps: 8,
-            weak_prior_nats: 5.0,
+            weak_prior_nats: 10.0,
             damage_prior_nats: 5.0,
+            extra_motor_prior_nats: 7.0,
         }
     }
 }
@@ -119,6 +130,9 @@ impl IdentifyConfig {
         }
         if !(self.damage_prior_nats.is_finite() && self.damage_prior_nats >= 0.0) {
             return Err("`damage_prior_nats` must be finite and non-negative".into());
+        }
+        if !(self.extra_motor_prior_nats.is_finite() && self.extra_motor_prior_nats >= 0.0) {
+            return Err("`extra_motor_prior_nats` must be finite and non-negative".into());
         }
         Ok(())
     }
@@ -280,7 +294,9 @@ impl DamageEstimator {
         let prior = candidates
             .iter()
             .map(|c| {
-                -config.damage_prior_nats * count(c, |h| h < 1.0)
+                let damaged = count(c, |h| h < 1.0);
+                -config.damage_prior_nats * damaged
+                    - config.extra_motor_prior_nats * (damaged - 1.0).max(0.0)
                     - config.weak_prior_nats * count(c, |h| h > 0.0 && h < 1.0)
             })
             .collect();
@@ -560,17 +576,32 @@ mod tests {
                 "{truth:?} named after {} transitions",
                 first + 1
             );
-            // Held from first naming to the end of the window: no flapping.
+            // Held from first naming to the end of the window: no flapping. A weak motor keeps
+            // its motor but may yield to "dead": `weak_prior_nats` (10) is not below
+            // `switch_nats` (10), so a stretch of transitions that weak and dead explain alike
+            // is enough for dead to take over (here at the 24th transition). Dead motors, the
+            // model's case, were named exactly more often so (results/identify/priors).
+            let weak = truth.iter().any(|&h| h > 0.0 && h < 1.0);
+            let broken = |v: &DamageVector| v.iter().map(|&h| h < 1.0).collect::<Vec<_>>();
+            let same = |e: &DamageEstimate| {
+                if weak {
+                    broken(&e.vector) == broken(&truth)
+                } else {
+                    e.vector == truth
+                }
+            };
             assert!(
-                estimates[first..].iter().all(|e| e.vector == truth),
-                "{truth:?} lost again"
+                estimates[first..].iter().all(same),
+                "{truth:?} lost again: {:?}",
+                estimates.iter().map(|e| e.candidate).collect::<Vec<_>>()
             );
             let last = estimates.last().unwrap();
             assert!(
                 last.probabilities[last.candidate] > 0.99 && last.margin > config.switch_nats,
                 "{last:?}"
             );
-            for (m, &h) in truth.iter().enumerate() {
+            let held = &last.vector;
+            for (m, &h) in held.iter().enumerate() {
                 assert!(
                     (last.motor_damage[m] - (1.0 - h as f64)).abs() < 0.05,
                     "motor {m}: {:?}",
@@ -624,11 +655,12 @@ mod tests {
         let healthy = vec![1.0; QUADRUPED_MOTORS];
         let mut slipped = healthy.clone();
         slipped[3] = 0.0;
-        let changes = |clip: f64, min_steps: usize| {
+        let changes = |clip: f64, min_steps: usize, weak_prior: f64| {
             let mut rng = ChaCha8Rng::seed_from_u64(9);
             let config = IdentifyConfig {
                 evidence_clip_nats: clip,
                 min_change_steps: min_steps,
+                weak_prior_nats: weak_prior,
                 ..IdentifyConfig::default()
             };
             let mut estimator = DamageEstimator::new(config, healthy.clone()).unwrap();
@@ -642,19 +674,85 @@ mod tests {
             }
             changes
         };
-        let defaults = IdentifyConfig::default();
+        let d = IdentifyConfig::default();
         assert!(
-            changes(f64::INFINITY, 1) >= 5,
+            changes(f64::INFINITY, 1, d.weak_prior_nats) >= 5,
             "the slips are not evidence enough to test this"
         );
-        // The clip holds alone; the stride alone does not (two strong slips outweigh six
-        // ordinary transitions).
-        assert_eq!(changes(defaults.evidence_clip_nats, 1), 0);
-        assert!(changes(f64::INFINITY, defaults.min_change_steps) > 0);
+        // The clip holds alone. The stride alone does not at a weak prior of 5 (two strong slips
+        // outweigh six ordinary transitions); at the default of 10 it happens to hold on these
+        // slips, but the clip is what bounds any one transition's weight.
+        assert_eq!(changes(d.evidence_clip_nats, 1, d.weak_prior_nats), 0);
+        assert!(changes(f64::INFINITY, d.min_change_steps, 5.0) > 0);
         assert_eq!(
-            changes(defaults.evidence_clip_nats, defaults.min_change_steps),
+            changes(d.evidence_clip_nats, d.min_change_steps, d.weak_prior_nats),
             0
         );
+    }
+
+    /// A model under which every transition scores each candidate by a fixed rule: the rule is
+    /// the test's truth.
+    struct Scripted(Box<dyn Fn(&DamageVector) -> f64>);
+
+    impl TransitionLikelihood for Scripted {
+        fn log_likelihoods(
+            &self,
+            _state: &[f32],
+            _action: &[f32],
+            _next: &[f32],
+            candidates: &[DamageVector],
+        ) -> Result<Vec<f64>, ModelError> {
+            Ok(candidates.iter().map(|c| (self.0)(c)).collect())
+        }
+    }
+
+    /// Motor 5 dead explains each transition 3 nats better than healthy, and "5 and 7 dead" a
+    /// little better still (the mirror model's confusion, results/identify/priors). Over the
+    /// window 0.8 nats a transition more is 20 nats: beyond `switch_nats` (10) plus one
+    /// `damage_prior_nats` (5), so the pair is named; with `extra_motor_prior_nats` 7 it is not.
+    /// A second motor that explains 1.6 nats a transition more is named despite the extra prior.
+    #[test]
+    fn a_second_motor_must_be_earned_beyond_the_extra_motor_prior() {
+        let healthy = vec![1.0; QUADRUPED_MOTORS];
+        let mut five = healthy.clone();
+        five[5] = 0.0;
+        let mut five_seven = five.clone();
+        five_seven[7] = 0.0;
+        let held = |pair_gain: f64, extra: f64| {
+            let (h, f, fs) = (healthy.clone(), five.clone(), five_seven.clone());
+            let model = Scripted(Box::new(move |c| {
+                if *c == h {
+                    0.0
+                } else if *c == f {
+                    3.0
+                } else if *c == fs {
+                    3.0 + pair_gain
+                } else {
+                    -10.0
+                }
+            }));
+            let config = IdentifyConfig {
+                extra_motor_prior_nats: extra,
+                ..IdentifyConfig::default()
+            };
+            let mut estimator = DamageEstimator::new(config, healthy.clone()).unwrap();
+            let zeros = vec![0.0; QUADRUPED_MOTORS];
+            (0..50)
+                .map(|_| {
+                    let e = estimator.observe(&model, &zeros, &zeros, &zeros).unwrap();
+                    e.vector
+                })
+                .collect::<Vec<_>>()
+        };
+        assert_eq!(held(0.8, 0.0).last(), Some(&five_seven));
+        let with_prior = held(0.8, 7.0);
+        let first = with_prior.iter().position(|v| *v != healthy).unwrap();
+        assert!(first < 10, "named after {} transitions", first + 1);
+        assert!(
+            with_prior[first..].iter().all(|v| *v == five),
+            "{with_prior:?}"
+        );
+        assert_eq!(held(1.6, 7.0).last(), Some(&five_seven));
     }
 
     #[test]
@@ -708,6 +806,10 @@ mod tests {
             },
             IdentifyConfig {
                 damage_prior_nats: -1.0,
+                ..defaults()
+            },
+            IdentifyConfig {
+                extra_motor_prior_nats: f64::NAN,
                 ..defaults()
             },
         ];
