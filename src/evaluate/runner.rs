@@ -11,7 +11,7 @@ use serde::{Deserialize, Serialize};
 use super::metrics::{Pose, WalkMetrics, WalkTracker};
 use crate::experiment::store::RunFiles;
 use crate::experiment::{Learner, Method, ResolvedConfig};
-use crate::identify::IdentifyConfig;
+use crate::identify::{same_motors_broken, IdentifyConfig};
 use crate::model::{checkpoint, FastEnsemble};
 use crate::plan::{
     DamageSource, EnsembleParticles, EpisodeModel, MpcPolicy, Objective, PlannerConfig, RewardSpec,
@@ -422,8 +422,7 @@ impl Policy for Identified<'_> {
                 self.correct_steps += 1;
                 self.first_correct.get_or_insert(t);
             }
-            let broken = |v: &[f32]| v.iter().map(|&h| h < 1.0).collect::<Vec<_>>();
-            if broken(&estimate.vector) == broken(&self.truth) {
+            if same_motors_broken(&estimate.vector, &self.truth) {
                 self.motor_steps += 1;
                 self.first_motors.get_or_insert(t);
             }

@@ -221,6 +221,12 @@ impl TransitionLikelihood for FastEnsemble {
     }
 }
 
+/// Whether two damage vectors break the same motors, at any level (dead, locked or weak): the
+/// "right motors" of the identification record.
+pub fn same_motors_broken(a: &[f32], b: &[f32]) -> bool {
+    a.len() == b.len() && a.iter().zip(b).all(|(&x, &y)| (x < 1.0) == (y < 1.0))
+}
+
 /// Index of the largest value (the last of equals).
 fn argmax(values: &[f64]) -> usize {
     (0..values.len())
@@ -582,10 +588,9 @@ mod tests {
             // is enough for dead to take over (here at the 24th transition). Dead motors, the
             // model's case, were named exactly more often so (results/identify/priors).
             let weak = truth.iter().any(|&h| h > 0.0 && h < 1.0);
-            let broken = |v: &DamageVector| v.iter().map(|&h| h < 1.0).collect::<Vec<_>>();
             let same = |e: &DamageEstimate| {
                 if weak {
-                    broken(&e.vector) == broken(&truth)
+                    same_motors_broken(&e.vector, &truth)
                 } else {
                     e.vector == truth
                 }
