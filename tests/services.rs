@@ -21,17 +21,17 @@ const CHECKPOINT: &str = concat!(
 /// The sim's control rate.
 const RATE_HZ: f64 = 25.0;
 /// Healthy, then with a dead motor: seconds watched, and the distance along +x the robot must
-/// cover in them without a fall. Measured with the shipped model on the bus, 6 runs: healthy
-/// 15.7-16.9 m in 20 s (0.8 m/s; `hobble evaluate` in lockstep walks 1.17 m/s, results/walking),
-/// then with motor 4 (hl_hip) dead 5.6-6.9 m with no fall in four, standing (-0.7 and 0.0 m, no
-/// fall) in two. The planner runs in real time, so a slower machine plans less and walks
-/// slower: on 2026-12-21, in an hour when a 12 s `hobble evaluate` episode took 21 s of wall
-/// time instead of 6.7-8.5, the healthy robot walked 12.5 and 12.9 m in the suite and 9.3 m
-/// alone (no fall), and 18.4-18.7 m once the machine was fast again. The distance measures the
-/// machine as well as the controller (to be asserted in lockstep instead); the bound stays
-/// above the open-loop trot's 9.8 m in 20 s (0.49 m/s, results/walking).
+/// cover in them without a fall, in real time. Measured with the shipped model on the bus, 6 runs:
+/// healthy 15.7-16.9 m in 20 s (0.8 m/s), then with motor 4 (hl_hip) dead 5.6-6.9 m with no fall
+/// in four, standing (-0.7 and 0.0 m, no fall) in two. The planner runs in real time, so a slower
+/// machine plans less and walks slower: on 2026-12-21, in an hour when a 12 s `hobble evaluate`
+/// episode took 21 s of wall time instead of 6.7-8.5, the healthy robot walked 12.5 and 12.9 m in
+/// the suite and 9.3 m alone (no fall), and 18.4-18.7 m once the machine was fast again. This
+/// distance measures the machine as well as the controller, so its bound is a floor below the
+/// slowest hour seen; the controller's own figures are asserted in lockstep
+/// (`in_lockstep_the_bus_robot_walks_healthy_and_with_a_dead_hip`).
 const HEALTHY_S: u64 = 20;
-const MIN_HEALTHY_M: f64 = 11.0;
+const MIN_HEALTHY_M: f64 = 8.0;
 const DAMAGED_S: u64 = 20;
 
 fn spawn(name: &str, ports: &Ports, slot: usize, dir: &Path, args: &[&str]) -> ServiceProcess {
@@ -225,10 +225,10 @@ fn end_to_end_states_flow_actions_answer_and_a_fault_is_survived() {
         println!("motor {motor} dead, {DAMAGED_S} s: {damaged:?}");
         // hl_hip, a training damage (configs/damage_sets.toml): the one dead motor the shipped
         // model walks with in `hobble evaluate` (26.8 m in 60 s, no fall, results/walking). The
-        // distance is printed, not asserted: on the bus the robot walked 5.6-6.9 m in four runs
-        // and stood (-0.7, 0.0 m) in two, so a bound would fail one run in three; the issue's
-        // "set distance with a dead motor" is not met reliably yet. The heading turns more than in
-        // lockstep (26-55° in 20 s against 10°/min).
+        // distance is printed, not asserted here: in real time the robot walked 5.6-6.9 m in
+        // four runs and stood (-0.7, 0.0 m) in two, so a bound would fail one run in three; the
+        // lockstep test asserts it (5.3-11.2 m). The heading turns more than in lockstep (26-55°
+        // in 20 s against 3.5-13.8°).
         assert!(
             damaged.falls <= 1,
             "with motor {motor} dead the robot fell {} times in {DAMAGED_S} s",
@@ -238,6 +238,168 @@ fn end_to_end_states_flow_actions_answer_and_a_fault_is_survived() {
         for s in [&mut server, &mut sim, &mut planner] {
             s.check_running().unwrap();
         }
+    });
+}
+
+/// Control steps of robot time the lockstep test watches, healthy and then with a dead motor
+/// (20 s at 25 Hz each).
+const LOCKSTEP_STEPS: usize = 500;
+/// Distance along +x the lockstep robot must cover in [`LOCKSTEP_STEPS`] without a fall, healthy
+/// and with motor 4 (hl_hip) dead. In lockstep the sim waits for the planner's answer to every
+/// state, so, unlike the real-time test above, these figures do not follow the machine's speed.
+/// Measured 2026-12-22, 5 runs (beside two `hobble evaluate` jobs at nice 10): healthy 22.8-23.5 m
+/// (1.14-1.18 m/s, as `hobble evaluate` measures, results/walking), never a fall; then hl_hip
+/// dead 10.4-11.2 m in four runs and 5.3 m in one, never a fall (heading 3.5-13.8° off +x after
+/// the 20 s). In a sixth run the watchdog stepped the sim after the planner had started acting
+/// (plans over 250 ms on the loaded machine), so safe actions are printed, not asserted.
+const LOCKSTEP_HEALTHY_M: f64 = 20.0;
+const LOCKSTEP_DAMAGED_M: f64 = 4.5;
+
+/// The states `steps` control steps long that the sim published after `after` (by sequence).
+fn steps_after(seen: &Seen, after: u64, steps: usize) -> Vec<proto::State> {
+    let mut states: Vec<proto::State> = seen
+        .states
+        .iter()
+        .map(|(_, s)| s.clone())
+        .filter(|s| s.header.as_ref().is_some_and(|h| h.sequence > after))
+        .collect();
+    states.sort_by_key(|s| s.header.as_ref().map_or(0, |h| h.sequence));
+    states.truncate(steps);
+    states
+}
+
+fn newest_sequence(seen: &Seen) -> u64 {
+    seen.states
+        .iter()
+        .filter_map(|(_, s)| s.header.as_ref().map(|h| h.sequence))
+        .max()
+        .unwrap_or(0)
+}
+
+/// The walking claim of the end-to-end test, free of the machine's speed: sim and planner in
+/// lockstep (the sim steps once the planner has answered the state), the shipped model, 20 s of
+/// robot time healthy and then 20 s with hl_hip dead, measured per episode from the States.
+#[test]
+fn in_lockstep_the_bus_robot_walks_healthy_and_with_a_dead_hip() {
+    let _serial = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
+    let dir = tempfile::tempdir().unwrap();
+    let ports = Ports::free().unwrap();
+    let lockstep = ["--clock", "lockstep"];
+    let mut sim = spawn(
+        "sim",
+        &ports,
+        SIM,
+        dir.path(),
+        &["sim", "--robot", "r0", lockstep[0], lockstep[1]],
+    );
+    let mut planner = spawn(
+        "planner",
+        &ports,
+        PLANNER,
+        dir.path(),
+        &[
+            "planner",
+            "--robot",
+            "r0",
+            "--checkpoint",
+            CHECKPOINT,
+            lockstep[0],
+            lockstep[1],
+        ],
+    );
+    runtime().block_on(async {
+        let probe = probe_once_acting(&ports, &mut [&mut sim, &mut planner], 10).await;
+        let start = newest_sequence(&probe.seen());
+        let acting_since = Instant::now();
+        let watch = |from: u64| {
+            move |s: &Seen| {
+                s.states
+                    .iter()
+                    .filter(|(_, st)| st.header.as_ref().is_some_and(|h| h.sequence > from))
+                    .count()
+                    >= LOCKSTEP_STEPS
+            }
+        };
+        let robot_time = Duration::from_secs(180);
+        probe
+            .wait_for(
+                "20 s of healthy robot time",
+                robot_time,
+                &mut [&mut sim, &mut planner],
+                watch(start),
+            )
+            .await
+            .unwrap();
+        let healthy = {
+            let seen = probe.seen();
+            let states = steps_after(&seen, start, LOCKSTEP_STEPS);
+            // The sim steps on the planner's answers; on the watchdog only when a plan took over
+            // 250 ms (a loaded machine), which is printed, not asserted.
+            let safe = seen
+                .transitions
+                .iter()
+                .filter(|(t, tr)| *t >= acting_since && tr.safe_action)
+                .count();
+            println!("lockstep: {safe} safe actions once the planner acted");
+            hobble::services::walk::walk_of(&states, 0.0)
+        };
+        println!("lockstep, healthy, {LOCKSTEP_STEPS} steps: {healthy:?}");
+        assert_eq!(healthy.falls, 0, "the healthy robot fell: {healthy:?}");
+        assert!(
+            healthy.distance_before_first_fall_m > LOCKSTEP_HEALTHY_M,
+            "the healthy robot walked {:.2} m in {LOCKSTEP_STEPS} steps",
+            healthy.distance_before_first_fall_m
+        );
+
+        let motor = 4;
+        let reply = client::inject_fault(
+            &ports.client(),
+            "r0",
+            FaultChange::Break {
+                motor,
+                fault: MotorFault::Dead,
+            },
+            Duration::from_secs(5),
+        )
+        .await
+        .unwrap();
+        assert!(reply.accepted, "fault refused: {}", reply.error);
+        let broken_at = {
+            let seen = probe.seen();
+            let first_damaged = seen
+                .states
+                .iter()
+                .filter(|(_, s)| s.damage.get(motor) == Some(&0.0))
+                .filter_map(|(_, s)| s.header.as_ref().map(|h| h.sequence))
+                .min();
+            first_damaged.unwrap_or_else(|| newest_sequence(&seen))
+        };
+        probe
+            .wait_for(
+                "20 s of robot time with the dead hip",
+                robot_time,
+                &mut [&mut sim, &mut planner],
+                watch(broken_at),
+            )
+            .await
+            .unwrap();
+        let seen = probe.seen();
+        let states = steps_after(&seen, broken_at, LOCKSTEP_STEPS);
+        assert!(
+            states.iter().all(|s| s.damage[motor] == 0.0),
+            "states after the fault must carry the damage"
+        );
+        let damaged = hobble::services::walk::walk_of(&states, 0.0);
+        println!("lockstep, motor {motor} dead, {LOCKSTEP_STEPS} steps: {damaged:?}");
+        assert_eq!(damaged.falls, 0, "with motor {motor} dead: {damaged:?}");
+        assert!(
+            damaged.distance_before_first_fall_m > LOCKSTEP_DAMAGED_M,
+            "with motor {motor} dead the robot walked {:.2} m in {LOCKSTEP_STEPS} steps",
+            damaged.distance_before_first_fall_m
+        );
+        drop(seen);
+        sim.check_running().unwrap();
+        planner.check_running().unwrap();
     });
 }
 
