@@ -2,10 +2,46 @@
 folders (no fault), every change of the estimate counted.
 
     python3 results/identify/change-point/healthy.py DIR [DIR ...]
-"""
-import json, sys
 
-eps = [e for d in sys.argv[1:] for e in json.load(open(f"{d}/summary.json"))["episodes"] if e.get("identification")]
+A run stopped before its end has no summary.json: then its log (DIR.log, the per-episode lines
+`hobble evaluate` prints as each episode ends) is read instead, every episode in it complete and
+`--log-seconds` long (default 120, the length healthy.sh and the change-point runs use).
+"""
+import json, os, re, sys
+
+args = sys.argv[1:]
+log_seconds = 120.0
+if "--log-seconds" in args:
+    i = args.index("--log-seconds")
+    log_seconds = float(args[i + 1])
+    del args[i : i + 2]
+
+
+def from_log(path):
+    """The episodes of a stopped run, from its log's `episode k/n` and `damage estimate` lines."""
+    text = re.sub(r"\x1b\[[0-9;]*m", "", open(path).read())
+    episodes = []
+    for line in text.splitlines():
+        if " episode " in line and "controller=" in line:
+            field = lambda k: re.search(rf"\b{k}=\"?([^\" ]+)", line).group(1)
+            episodes.append({"damage": field("damage"), "seconds": log_seconds, "falls": int(field("falls")),
+                             "distance_before_first_fall_m": float(field("distance_before_first_fall_m"))})
+        elif "damage estimate" in line and episodes:
+            field = lambda k: re.search(rf"\b{k}=\"?([^\" ]+)", line).group(1)
+            episodes[-1]["identification"] = {"changes": int(field("changes")),
+                                              "final_estimate": field("final_estimate"),
+                                              "correct_share": float(field("correct_share"))}
+    return [e for e in episodes if "identification" in e]
+
+
+eps = []
+for d in args:
+    if os.path.exists(f"{d}/summary.json"):
+        eps += [e for e in json.load(open(f"{d}/summary.json"))["episodes"] if e.get("identification")]
+    else:
+        stopped = from_log(f"{d}.log")
+        print(f"{d}: stopped, {len(stopped)} complete episodes read from {d}.log")
+        eps += stopped
 assert all(e["damage"] == "none" for e in eps), "healthy folders only"
 seconds = sum(e["seconds"] for e in eps)
 changes = [e["identification"]["changes"] for e in eps]
