@@ -95,6 +95,23 @@ async fn probe_once_acting(
     probe
 }
 
+/// Motor `motor` of r0 broken dead through the sim's fault queryable; the reply must accept it.
+async fn break_dead(ports: &Ports, motor: usize) -> proto::FaultReply {
+    let reply = client::inject_fault(
+        &ports.client(),
+        "r0",
+        FaultChange::Break {
+            motor,
+            fault: MotorFault::Dead,
+        },
+        Duration::from_secs(5),
+    )
+    .await
+    .unwrap();
+    assert!(reply.accepted, "fault refused: {}", reply.error);
+    reply
+}
+
 fn runtime() -> tokio::runtime::Runtime {
     tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)
@@ -187,18 +204,7 @@ fn end_to_end_states_flow_actions_answer_and_a_fault_is_survived() {
 
         // A dead motor, injected through the queryable: a reply, then a DamageEvent.
         let motor = 4;
-        let reply = client::inject_fault(
-            &ports.client(),
-            "r0",
-            FaultChange::Break {
-                motor,
-                fault: MotorFault::Dead,
-            },
-            Duration::from_secs(5),
-        )
-        .await
-        .unwrap();
-        assert!(reply.accepted, "fault refused: {}", reply.error);
+        let reply = break_dead(&ports, motor).await;
         assert_eq!(reply.damage[motor], 0.0);
         probe
             .wait_for(
@@ -255,15 +261,22 @@ const LOCKSTEP_STEPS: usize = 500;
 const LOCKSTEP_HEALTHY_M: f64 = 20.0;
 const LOCKSTEP_DAMAGED_M: f64 = 4.5;
 
-/// The states `steps` control steps long that the sim published after `after` (by sequence).
-fn steps_after(seen: &Seen, after: u64, steps: usize) -> Vec<proto::State> {
-    let mut states: Vec<proto::State> = seen
-        .states
+fn sequence_of(state: &proto::State) -> Option<u64> {
+    state.header.as_ref().map(|h| h.sequence)
+}
+
+/// The states the sim published after sequence number `after`, in arrival order.
+fn states_after(seen: &Seen, after: u64) -> impl Iterator<Item = &proto::State> {
+    seen.states
         .iter()
-        .map(|(_, s)| s.clone())
-        .filter(|s| s.header.as_ref().is_some_and(|h| h.sequence > after))
-        .collect();
-    states.sort_by_key(|s| s.header.as_ref().map_or(0, |h| h.sequence));
+        .map(|(_, s)| s)
+        .filter(move |s| sequence_of(s).is_some_and(|q| q > after))
+}
+
+/// The first `steps` control steps the sim published after `after`, in publication order.
+fn steps_after(seen: &Seen, after: u64, steps: usize) -> Vec<proto::State> {
+    let mut states: Vec<proto::State> = states_after(seen, after).cloned().collect();
+    states.sort_by_key(|s| sequence_of(s).unwrap_or(0));
     states.truncate(steps);
     states
 }
@@ -271,7 +284,7 @@ fn steps_after(seen: &Seen, after: u64, steps: usize) -> Vec<proto::State> {
 fn newest_sequence(seen: &Seen) -> u64 {
     seen.states
         .iter()
-        .filter_map(|(_, s)| s.header.as_ref().map(|h| h.sequence))
+        .filter_map(|(_, s)| sequence_of(s))
         .max()
         .unwrap_or(0)
 }
@@ -284,13 +297,12 @@ fn in_lockstep_the_bus_robot_walks_healthy_and_with_a_dead_hip() {
     let _serial = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
     let dir = tempfile::tempdir().unwrap();
     let ports = Ports::free().unwrap();
-    let lockstep = ["--clock", "lockstep"];
     let mut sim = spawn(
         "sim",
         &ports,
         SIM,
         dir.path(),
-        &["sim", "--robot", "r0", lockstep[0], lockstep[1]],
+        &["sim", "--robot", "r0", "--clock", "lockstep"],
     );
     let mut planner = spawn(
         "planner",
@@ -303,23 +315,15 @@ fn in_lockstep_the_bus_robot_walks_healthy_and_with_a_dead_hip() {
             "r0",
             "--checkpoint",
             CHECKPOINT,
-            lockstep[0],
-            lockstep[1],
+            "--clock",
+            "lockstep",
         ],
     );
     runtime().block_on(async {
         let probe = probe_once_acting(&ports, &mut [&mut sim, &mut planner], 10).await;
         let start = newest_sequence(&probe.seen());
         let acting_since = Instant::now();
-        let watch = |from: u64| {
-            move |s: &Seen| {
-                s.states
-                    .iter()
-                    .filter(|(_, st)| st.header.as_ref().is_some_and(|h| h.sequence > from))
-                    .count()
-                    >= LOCKSTEP_STEPS
-            }
-        };
+        let watch = |from: u64| move |s: &Seen| states_after(s, from).count() >= LOCKSTEP_STEPS;
         let robot_time = Duration::from_secs(180);
         probe
             .wait_for(
@@ -352,25 +356,14 @@ fn in_lockstep_the_bus_robot_walks_healthy_and_with_a_dead_hip() {
         );
 
         let motor = 4;
-        let reply = client::inject_fault(
-            &ports.client(),
-            "r0",
-            FaultChange::Break {
-                motor,
-                fault: MotorFault::Dead,
-            },
-            Duration::from_secs(5),
-        )
-        .await
-        .unwrap();
-        assert!(reply.accepted, "fault refused: {}", reply.error);
+        break_dead(&ports, motor).await;
         let broken_at = {
             let seen = probe.seen();
             let first_damaged = seen
                 .states
                 .iter()
                 .filter(|(_, s)| s.damage.get(motor) == Some(&0.0))
-                .filter_map(|(_, s)| s.header.as_ref().map(|h| h.sequence))
+                .filter_map(|(_, s)| sequence_of(s))
                 .min();
             first_damaged.unwrap_or_else(|| newest_sequence(&seen))
         };
@@ -1142,18 +1135,7 @@ fn a_recording_of_the_bus_reads_back_in_rust_and_python_and_replays_whole() {
     );
     runtime().block_on(async {
         let _probe = probe_once_acting(&ports, &mut [&mut sim, &mut planner], 25).await;
-        let reply = client::inject_fault(
-            &ports.client(),
-            "r0",
-            FaultChange::Break {
-                motor: 4,
-                fault: MotorFault::Dead,
-            },
-            Duration::from_secs(5),
-        )
-        .await
-        .unwrap();
-        assert!(reply.accepted, "{}", reply.error);
+        break_dead(&ports, 4).await;
     });
     recorder.wait_for_exit(Duration::from_secs(30)).unwrap();
     drop((sim, planner));

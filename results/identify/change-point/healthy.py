@@ -17,20 +17,23 @@ if "--log-seconds" in args:
     del args[i : i + 2]
 
 
+def field(line, key):
+    """The value of `key=value` (or `key="value"`) in a log line."""
+    return re.search(rf"\b{key}=\"?([^\" ]+)", line).group(1)
+
+
 def from_log(path):
     """The episodes of a stopped run, from its log's `episode k/n` and `damage estimate` lines."""
     text = re.sub(r"\x1b\[[0-9;]*m", "", open(path).read())
     episodes = []
     for line in text.splitlines():
         if " episode " in line and "controller=" in line:
-            field = lambda k: re.search(rf"\b{k}=\"?([^\" ]+)", line).group(1)
-            episodes.append({"damage": field("damage"), "seconds": log_seconds, "falls": int(field("falls")),
-                             "distance_before_first_fall_m": float(field("distance_before_first_fall_m"))})
+            episodes.append({"damage": field(line, "damage"), "seconds": log_seconds, "falls": int(field(line, "falls")),
+                             "distance_before_first_fall_m": float(field(line, "distance_before_first_fall_m"))})
         elif "damage estimate" in line and episodes:
-            field = lambda k: re.search(rf"\b{k}=\"?([^\" ]+)", line).group(1)
-            episodes[-1]["identification"] = {"changes": int(field("changes")),
-                                              "final_estimate": field("final_estimate"),
-                                              "correct_share": float(field("correct_share"))}
+            episodes[-1]["identification"] = {"changes": int(field(line, "changes")),
+                                              "final_estimate": field(line, "final_estimate"),
+                                              "correct_share": float(field(line, "correct_share"))}
     return [e for e in episodes if "identification" in e]
 
 
