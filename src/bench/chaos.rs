@@ -28,6 +28,7 @@ use serde::Serialize;
 use crate::bus::codec::unix_ns;
 use crate::bus::proto;
 use crate::services::launch::{Ports, Probe, Seen, ServiceProcess, MODEL_SERVER, PLANNER, SIM};
+use crate::sim::observation::{heading_of, tilt_of};
 
 /// The bounds.
 pub const WATCHDOG_BOUND_MS: f64 = 300.0;
@@ -73,6 +74,9 @@ pub struct ChaosReport {
     pub walk_again_s: Vec<f64>,
     pub falls_while_recovering: Vec<u32>,
     pub version_at_return: Vec<u64>,
+    /// Each planner return in detail: what the robot was doing when the new planner took over,
+    /// and what the sim applied until it walked again. What tells a slow return's cause.
+    pub returns: Vec<PlannerReturn>,
     /// Sim killed -> the planner's last action, per kill.
     pub actions_after_sim_death_ms: Vec<f64>,
     /// Per model-server kill: transitions it had acknowledged (last stats before the kill) and
@@ -99,6 +103,32 @@ pub struct ChaosReport {
     pub slow_recoveries: u32,
     /// Every other bound that did not hold, in words.
     pub violations: Vec<String>,
+}
+
+/// One planner return: from its first action to walking again (or the end of the wait).
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct PlannerReturn {
+    /// Planner killed -> the new planner's first action, s.
+    pub planner_absent_s: f64,
+    /// The first action -> walking again, s; infinite if it did not.
+    pub walk_again_s: f64,
+    /// Episodes that ended between the kill and walking again.
+    pub falls: u32,
+    /// The torso at the first action: its heading off +x, its tilt, its height, its speed
+    /// along +x, and the episode's step.
+    pub heading_at_return_deg: f64,
+    pub tilt_at_return_deg: f64,
+    pub height_at_return_m: f64,
+    pub forward_speed_at_return: f64,
+    pub episode_step_at_return: u64,
+    /// The torso's heading off +x when it walked again (or at the end of the wait).
+    pub heading_when_walking_deg: f64,
+    /// From the first action to walking again: transitions the sim applied, and how many of
+    /// them were its safe action (an action too stale to apply, or none in time).
+    pub transitions: u32,
+    pub safe_actions: u32,
+    /// Actions the new planner published in that time.
+    pub actions: u32,
 }
 
 impl ChaosReport {
@@ -379,6 +409,16 @@ async fn kill_planner(
             .find(|(t, _)| *t >= returned)
             .map_or(0, |(_, a)| a.model_version);
         report.version_at_return.push(version);
+        report.returns.push(describe_return(
+            &seen,
+            returned,
+            until,
+            returned.duration_since(killed).as_secs_f64(),
+            walked_at.map_or(f64::INFINITY, |at| {
+                at.duration_since(returned).as_secs_f64()
+            }),
+            episodes.len().saturating_sub(1) as u32,
+        ));
     }
     match walked_at {
         Some(at) => {
@@ -399,6 +439,57 @@ async fn kill_planner(
         }
     }
     Ok(())
+}
+
+/// What the probe saw of the robot from the planner's first action (`returned`) to `until`.
+fn describe_return(
+    seen: &Seen,
+    returned: Instant,
+    until: Instant,
+    planner_absent_s: f64,
+    walk_again_s: f64,
+    falls: u32,
+) -> PlannerReturn {
+    let within = |t: &Instant| *t >= returned && *t <= until;
+    let pose = |state: &proto::State| {
+        let q = &state.orientation_wxyz;
+        let orientation = (q.len() == 4).then(|| {
+            nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(
+                q[0], q[1], q[2], q[3],
+            ))
+        });
+        (
+            orientation.map_or(f64::NAN, |o| heading_of(&o).to_degrees()),
+            orientation.map_or(f64::NAN, |o| tilt_of(&o).to_degrees()),
+        )
+    };
+    let mut record = PlannerReturn {
+        planner_absent_s,
+        walk_again_s,
+        falls,
+        heading_at_return_deg: f64::NAN,
+        tilt_at_return_deg: f64::NAN,
+        height_at_return_m: f64::NAN,
+        forward_speed_at_return: f64::NAN,
+        heading_when_walking_deg: f64::NAN,
+        ..PlannerReturn::default()
+    };
+    let mut states = seen.states.iter().filter(|(t, _)| within(t));
+    if let Some((_, first)) = states.next() {
+        (record.heading_at_return_deg, record.tilt_at_return_deg) = pose(first);
+        record.height_at_return_m = first.position.get(2).copied().unwrap_or(f64::NAN);
+        record.forward_speed_at_return = first.linear_velocity.first().copied().unwrap_or(f64::NAN);
+        record.episode_step_at_return = first.episode_step;
+    }
+    if let Some((_, last)) = states.last() {
+        record.heading_when_walking_deg = pose(last).0;
+    }
+    for (_, transition) in seen.transitions.iter().filter(|(t, _)| within(t)) {
+        record.transitions += 1;
+        record.safe_actions += u32::from(transition.safe_action);
+    }
+    record.actions = seen.actions.iter().filter(|(t, _)| within(t)).count() as u32;
+    record
 }
 
 fn stamp_of(action: &proto::Action) -> i64 {

@@ -490,6 +490,27 @@ fn print_chaos(r: &crate::bench::chaos::ChaosReport) {
         r.walk_again_s.len() as u32 - r.slow_recoveries,
         r.walk_again_s.len()
     );
+    for slow in r
+        .returns
+        .iter()
+        .filter(|back| back.walk_again_s > WALK_AGAIN_BOUND_S)
+    {
+        println!(
+            "    slow return          {:.2} s after {:.1} s away: {} falls; at the return heading {:+.0} deg, tilt {:.0} deg, height {:.2} m, {:+.2} m/s, step {}; heading {:+.0} deg at the end; {} of {} transitions safe, {} actions",
+            slow.walk_again_s,
+            slow.planner_absent_s,
+            slow.falls,
+            slow.heading_at_return_deg,
+            slow.tilt_at_return_deg,
+            slow.height_at_return_m,
+            slow.forward_speed_at_return,
+            slow.episode_step_at_return,
+            slow.heading_when_walking_deg,
+            slow.safe_actions,
+            slow.transitions,
+            slow.actions
+        );
+    }
     println!(
         "  sim dead              the planner's last action worst {:.0} ms after (bound {STOP_COMMANDING_BOUND_MS})",
         r.worst_actions_after_sim_death_ms()
