@@ -14,7 +14,9 @@
 //!   refs [18, 19] use on real quadrupeds). The search then starts from a gait that walks instead
 //!   of from the stand pose, and the model only has to tell which corrections help.
 //! - **termination**: a particle whose predicted state the reward calls terminal (a fall) takes a
-//!   penalty once and earns nothing afterwards, as mbrl-lib's termination functions do.
+//!   penalty once and earns nothing afterwards, as mbrl-lib's termination functions do. A robot
+//!   that is already down (tilted or low, short of the sim's reset) is charged only for falling
+//!   again once up, so that the plan to get up still sees the whole horizon.
 //! - a **modulated prior** (`prior = "modulated-trot"`): besides the per-step residuals, each
 //!   candidate carries a gait modulation held over the whole horizon, a scale and an offset per
 //!   joint (`action = prior * (1 + scale) + offset + residual`), as a policy modulating a
@@ -62,6 +64,12 @@ impl ActionPrior {
 /// Bounds of a gait modulation's scale (times the prior) and offset (action units).
 const GAIT_SCALE_BOUND: f32 = 1.0;
 const GAIT_OFFSET_BOUND: f32 = 0.5;
+
+/// A particle's standing in a rollout (see `plan`): still upright, fallen (charged once, earns
+/// nothing after), or down from the start (not yet up, not charged).
+const ALIVE: f32 = 1.0;
+const FALLEN: f32 = 0.0;
+const DOWN: f32 = 2.0;
 
 /// How particles are bound to ensemble members.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -481,9 +489,15 @@ impl CemPlanner {
         let mut next_latents = vec![0.0f32; rows * l_dim];
         let mut actions = vec![0.0f32; rows * a_dim];
         let mut rewards = vec![0.0f32; rows];
-        // 1 while a particle has not fallen (f32 so that TS1 can move it with the states).
-        let mut alive = vec![1.0f32; rows];
-        let mut next_alive = vec![1.0f32; rows];
+        // Per particle: ALIVE, FALLEN (charged, earns nothing more) or DOWN (f32 so that TS1 can
+        // move it with the states). A robot already in the fall region, tilted or low but short
+        // of the sim's reset (a watchdog stop at speed, a dead knee), starts every particle DOWN:
+        // one is charged only for falling again after it has got up. Charged for staying down,
+        // every particle would end at its first step with the same penalty, and the plan would
+        // look one step ahead exactly when the robot most needs the horizon.
+        let start = if reward.terminal(state) { DOWN } else { ALIVE };
+        let mut alive = vec![start; rows];
+        let mut next_alive = vec![start; rows];
         let penalty = reward.termination_penalty();
         // Row r holds a particle of candidate `candidate_of[r]`: member-major, then candidate, then slot.
         let slots = p / b;
@@ -538,7 +552,7 @@ impl CemPlanner {
                 }
             }
             returns.iter_mut().for_each(|r| *r = 0.0);
-            alive.iter_mut().for_each(|a| *a = 1.0);
+            alive.iter_mut().for_each(|a| *a = start);
             for t in 0..h {
                 let step_prior = prior.get(t * a_dim..(t + 1) * a_dim);
                 for (r, a) in actions.chunks_exact_mut(a_dim).enumerate() {
@@ -570,13 +584,18 @@ impl CemPlanner {
                     .zip(alive.iter_mut())
                     .enumerate()
                 {
-                    if *alive == 0.0 {
+                    if *alive == FALLEN {
                         continue;
                     }
                     *total += gained;
-                    if reward.terminal(&next[r * s_dim..(r + 1) * s_dim]) {
+                    let down = reward.terminal(&next[r * s_dim..(r + 1) * s_dim]);
+                    if *alive == DOWN {
+                        if !down {
+                            *alive = ALIVE;
+                        }
+                    } else if down {
                         *total -= penalty;
-                        *alive = 0.0;
+                        *alive = FALLEN;
                     }
                 }
                 std::mem::swap(&mut states, &mut next);

@@ -722,6 +722,83 @@ fn predicted_falls_are_charged_once_and_end_the_particle() {
     assert!(!off.terminal(&fallen), "no penalty: no termination");
 }
 
+/// A torso on the ground that rises 0.07 m a step while action 2 pushes past 0.35, and moves with
+/// action 0 only once it is up (at the reward's fall height, 0.15 m, or higher).
+struct ProneWalker;
+
+impl ParticleModel for ProneWalker {
+    fn state_dim(&self) -> usize {
+        26
+    }
+    fn action_dim(&self) -> usize {
+        8
+    }
+    fn members(&self) -> usize {
+        2
+    }
+    fn propagate(
+        &self,
+        batch: &ParticleBatch<'_>,
+        out: &mut ParticleStep<'_>,
+    ) -> Result<(), ModelError> {
+        out.next.copy_from_slice(batch.states);
+        for (n, a) in out
+            .next
+            .chunks_exact_mut(26)
+            .zip(batch.actions.chunks_exact(8))
+        {
+            if a[2] > 0.35 {
+                n[2] = (n[2] + 0.07).min(0.3);
+            }
+            if n[2] >= 0.15 {
+                n[0] += 0.04 * a[0];
+            }
+        }
+        Ok(())
+    }
+}
+
+#[test]
+fn a_robot_that_is_down_plans_to_get_up_over_the_whole_horizon() {
+    // Two steps of pushing get the torso from 0.02 m past the fall height. Were staying down
+    // charged, every particle would end at the first step with the same penalty: the plan
+    // would be blind to what getting up earns, and its first action arbitrary.
+    let mut state = upright_state();
+    state[2] = 0.02;
+    let reward = RewardSpec {
+        fall_penalty: 10.0,
+        ..RewardSpec::default()
+    }
+    .compile(0.04)
+    .unwrap();
+    assert!(reward.terminal(&state), "the start is in the fall region");
+    for propagation in [Propagation::TsInf, Propagation::Ts1] {
+        let mut planner = CemPlanner::new(
+            PlannerConfig {
+                propagation,
+                ..small(8, 8, 5)
+            },
+            8,
+            2,
+        )
+        .unwrap();
+        let plan = planner
+            .plan(&ProneWalker, &reward, &state, &[1.0; 8])
+            .unwrap();
+        assert!(
+            plan.action[2] > 0.35,
+            "{propagation:?}: the first action does not push up ({})",
+            plan.action[2]
+        );
+        // Not charged for the steps spent down: the return is what walking earns once up.
+        assert!(
+            plan.best_score > 0.0,
+            "{propagation:?}: best score {}",
+            plan.best_score
+        );
+    }
+}
+
 #[test]
 fn a_prior_centres_the_search_and_the_plan_returns_prior_plus_residual() {
     // The reward wants action 0 at 0.7; the search is too narrow to get there from 0 alone.
