@@ -256,8 +256,9 @@ const LOCKSTEP_STEPS: usize = 500;
 /// Measured 2026-12-22, 5 runs (beside two `hobble evaluate` jobs at nice 10): healthy 22.8-23.5 m
 /// (1.14-1.18 m/s, as `hobble evaluate` measures, results/walking), never a fall; then hl_hip
 /// dead 10.4-11.2 m in four runs and 5.3 m in one, never a fall (heading 3.5-13.8° off +x after
-/// the 20 s). In a sixth run the watchdog stepped the sim after the planner had started acting
-/// (plans over 250 ms on the loaded machine), so safe actions are printed, not asserted.
+/// the 20 s). In a sixth run the sim stepped on its safe action after the planner had started
+/// acting (plans over the then 250 ms wait on the loaded machine); the sim now waits up to
+/// `lockstep_wait_ms` (1 s) in lockstep, and safe actions are still printed, not asserted.
 const LOCKSTEP_HEALTHY_M: f64 = 20.0;
 const LOCKSTEP_DAMAGED_M: f64 = 4.5;
 

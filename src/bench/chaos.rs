@@ -97,9 +97,9 @@ pub struct ChaosReport {
     pub model_updates: u64,
     pub final_server_version: f64,
     pub final_planner_version: f64,
-    /// Returns after which walking again took longer than [`WALK_AGAIN_BOUND_S`] (measured: 6
-    /// of 74 planner returns over three runs, 2.1-3.6 s, some with no fall and the served
-    /// weights unchanged; not explained yet).
+    /// Returns after which walking again took longer than [`WALK_AGAIN_BOUND_S`]. With a 250 ms
+    /// watchdog: 6 of 74 over three runs, each with the robot tipped 50-65 degrees by the held
+    /// last action (`returns`); with 100 ms, none in 64 (results/reliability/README.md).
     pub slow_recoveries: u32,
     /// Every other bound that did not hold, in words.
     pub violations: Vec<String>,

@@ -19,7 +19,7 @@ use crate::bus::codec::{
     FaultChange, StateMeta,
 };
 use crate::bus::{decode, keys, proto, BusConfig, BusError, ServiceStats, Stamper};
-use crate::sim::{Damage, EnvConfig, Observation, RobotEnv, SimError};
+use crate::sim::{Damage, EnvConfig, Gait, Observation, Policy, RobotEnv, SimError};
 
 /// How simulated time advances.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -36,8 +36,14 @@ pub enum Clock {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum SafeAction {
-    /// Servo to the stand pose (action 0).
+    /// Servo to the stand pose (action 0) at once.
     Stand,
+    /// Bring the walk to a stop: the open-loop trot at the episode's phase (the planner's prior,
+    /// without its corrections), its swing shrinking linearly to the stand pose over
+    /// `safe_stop_ms`. Stopped at once from a full walk, the stand pose tips the robot over in a
+    /// third of the planner's deaths (results/reliability). Before the first action, and for a
+    /// robot without a gait, it is `stand`.
+    WindDown,
     /// All motors off.
     ZeroTorque,
 }
@@ -49,9 +55,18 @@ pub struct SimServiceConfig {
     /// Robot id: the `<robot>` of its keys.
     pub robot: String,
     pub clock: Clock,
-    /// Without an action for this long the sim applies `safe_action` (and says so).
+    /// Without an action for this long the sim applies `safe_action` (and says so). Until then
+    /// it holds the last action, frozen mid-stride: at 250 ms the robot walking 1.2 m/s tipped
+    /// past 45 degrees in 9-13 of ~45 planner deaths, at 100 ms in 2 of 48
+    /// (results/reliability/README.md).
     pub watchdog_ms: u64,
+    /// Lockstep: how long the sim waits for the action answering its state before it steps
+    /// anyway (on the safe action). Longer than the watchdog, so that a slow plan on a loaded
+    /// machine is waited for, not replaced.
+    pub lockstep_wait_ms: u64,
     pub safe_action: SafeAction,
+    /// `wind_down`: how long the trot takes to shrink to the stand pose, ms.
+    pub safe_stop_ms: u64,
     /// Damage at start, in the spec syntax (`none`, `3`, `3:dead,5:locked,1:weak=0.5`).
     pub initial_damage: String,
     /// Episode length in control steps (0: episodes end only when the robot falls).
@@ -68,8 +83,10 @@ impl Default for SimServiceConfig {
         Self {
             robot: "r0".into(),
             clock: Clock::Realtime,
-            watchdog_ms: 250,
-            safe_action: SafeAction::Stand,
+            watchdog_ms: 100,
+            lockstep_wait_ms: 1000,
+            safe_action: SafeAction::WindDown,
+            safe_stop_ms: 1000,
             initial_damage: "none".into(),
             episode_steps: 0,
             publish_transitions: true,
@@ -126,6 +143,10 @@ pub struct SimCore {
     pending: Option<PendingAction>,
     last_action_at: Option<Instant>,
     watchdog_tripped: bool,
+    /// The open-loop trot `SafeAction::WindDown` winds down (none for a robot without a gait).
+    gait: Option<Gait>,
+    /// The sequence at which the watchdog last tripped while the robot was acting.
+    wind_down_from: Option<u64>,
 }
 
 impl SimCore {
@@ -133,6 +154,9 @@ impl SimCore {
         keys::validate_name("robot id", &config.robot).map_err(|e| anyhow!("[sim] robot: {e}"))?;
         if config.watchdog_ms == 0 {
             return Err(anyhow!("[sim] watchdog_ms must be positive"));
+        }
+        if config.lockstep_wait_ms == 0 {
+            return Err(anyhow!("[sim] lockstep_wait_ms must be positive"));
         }
         let damage: Damage = config
             .initial_damage
@@ -142,6 +166,7 @@ impl SimCore {
         env.set_damage(damage)
             .with_context(|| format!("[sim] initial_damage `{}`", config.initial_damage))?;
         let observation = env.reset(config.seed);
+        let gait = Gait::for_robot(env.robot(), env.control_period()).ok();
         Ok(Self {
             env,
             config,
@@ -153,6 +178,8 @@ impl SimCore {
             pending: None,
             last_action_at: None,
             watchdog_tripped: true,
+            gait,
+            wind_down_from: None,
         })
     }
 
@@ -184,6 +211,11 @@ impl SimCore {
 
     pub fn watchdog(&self) -> Duration {
         Duration::from_millis(self.config.watchdog_ms)
+    }
+
+    /// Lockstep: the longest wait for the action answering the current state.
+    pub fn lockstep_wait(&self) -> Duration {
+        Duration::from_millis(self.config.lockstep_wait_ms)
     }
 
     pub fn observation(&self) -> &Observation {
@@ -260,6 +292,28 @@ impl SimCore {
             .is_none_or(|t| now.duration_since(t) > self.watchdog())
     }
 
+    /// `SafeAction::WindDown`'s command now: the trot scaled by the share of `safe_stop_ms` left
+    /// since the watchdog tripped, the stand pose after it (or without a trip or a gait).
+    fn wind_down_action(&mut self) -> Vec<f64> {
+        let period = self.env.control_period();
+        let stop_s = self.config.safe_stop_ms as f64 / 1e3;
+        match (&mut self.gait, self.wind_down_from) {
+            (Some(gait), Some(from)) => {
+                let elapsed = (self.sequence - from) as f64 * period;
+                let left = if stop_s > 0.0 {
+                    (1.0 - elapsed / stop_s).max(0.0)
+                } else {
+                    0.0
+                };
+                gait.act(&self.observation, self.episode_step)
+                    .into_iter()
+                    .map(|a| a * left)
+                    .collect()
+            }
+            _ => vec![0.0; self.env.motor_count()],
+        }
+    }
+
     /// Advances one control step with the newest action, or the safe action when the planner
     /// has been silent for longer than the watchdog.
     pub fn step(&mut self, now: Instant) -> Result<StepRecord, SimError> {
@@ -272,6 +326,11 @@ impl SimCore {
         if watchdog.is_some() {
             self.watchdog_tripped = silent;
         }
+        self.wind_down_from = match watchdog {
+            Some(WatchdogChange::Tripped) => Some(self.sequence),
+            _ if !silent => None,
+            _ => self.wind_down_from,
+        };
         let stand = vec![0.0; self.env.motor_count()];
         let (action, result) = match (silent, &self.pending) {
             (false, Some(pending)) => {
@@ -284,6 +343,11 @@ impl SimCore {
                     (stand, result)
                 }
                 SafeAction::ZeroTorque => (stand, self.env.step_unpowered()),
+                SafeAction::WindDown => {
+                    let action = self.wind_down_action();
+                    let result = self.env.step(&action)?;
+                    (action, result)
+                }
             },
         };
         let state = std::mem::replace(&mut self.observation, result.observation.clone());
@@ -662,13 +726,13 @@ fn physics_loop(
     let period = sim.core.control_period();
     let lockstep = sim.core.config().clock == Clock::Lockstep;
     let mut next_tick = Instant::now() + period;
-    // Lockstep: when the current state went out; the watchdog counts from there.
+    // Lockstep: when the current state went out; the wait for its action counts from there.
     let mut published_at = Instant::now();
     while !stop.load(Ordering::Relaxed) {
         let now = Instant::now();
         let due = if lockstep {
             sim.core.has_action_for_current_state()
-                || now.duration_since(published_at) > sim.core.watchdog()
+                || now.duration_since(published_at) > sim.core.lockstep_wait()
         } else {
             now >= next_tick
         };
@@ -687,7 +751,7 @@ fn physics_loop(
             continue;
         }
         let wait = if lockstep {
-            (published_at + sim.core.watchdog()).saturating_duration_since(now)
+            (published_at + sim.core.lockstep_wait()).saturating_duration_since(now)
         } else {
             next_tick.saturating_duration_since(now)
         };
@@ -866,9 +930,64 @@ mod tests {
         SimCore::new(SimServiceConfig {
             clock,
             watchdog_ms: 100,
+            safe_action: SafeAction::Stand,
             ..SimServiceConfig::default()
         })
         .unwrap()
+    }
+
+    #[test]
+    fn the_wind_down_shrinks_the_trot_to_the_stand_pose_after_a_trip() {
+        let mut sim = SimCore::new(SimServiceConfig {
+            watchdog_ms: 100,
+            safe_stop_ms: 400,
+            ..SimServiceConfig::default()
+        })
+        .unwrap();
+        assert_eq!(
+            sim.config().safe_action,
+            SafeAction::WindDown,
+            "the default"
+        );
+        let stand = vec![0.0; QUADRUPED_MOTORS];
+        let t0 = Instant::now();
+        // Before any action the robot stands: there is no walk to wind down.
+        assert_eq!(sim.step(t0).unwrap().action, stand);
+        sim.offer_action(vec![0.5; QUADRUPED_MOTORS], sim.sequence(), t0)
+            .unwrap();
+        assert!(!sim.step(t0).unwrap().safe);
+        // Silent: the trot of the episode's phase, scaled by the share of the 400 ms left (10
+        // control periods of 40 ms), then the stand pose.
+        let mut trot = Gait::for_robot(sim.robot(), sim.env.control_period()).unwrap();
+        let mut applied = Vec::new();
+        for k in 0..14u64 {
+            let step = sim.episode_step;
+            let expected = trot.act(sim.observation(), step);
+            let record = sim.step(t0 + Duration::from_millis(200 + 40 * k)).unwrap();
+            assert!(record.safe);
+            let left = (1.0 - k as f64 / 10.0).max(0.0);
+            for (a, e) in record.action.iter().zip(&expected) {
+                assert!(
+                    (a - e * left).abs() < 1e-12,
+                    "step {k}: {a} against {}",
+                    e * left
+                );
+            }
+            applied.push(record.action);
+        }
+        assert!(applied[0].iter().any(|a| a.abs() > 0.1), "it trots first");
+        assert!(applied[10..].iter().all(|a| *a == stand), "then stands");
+        // A new action ends the wind-down; the next trip starts another from the full trot.
+        let now = t0 + Duration::from_millis(800);
+        sim.offer_action(vec![0.5; QUADRUPED_MOTORS], sim.sequence(), now)
+            .unwrap();
+        assert!(!sim.step(now).unwrap().safe);
+        let step = sim.episode_step;
+        let expected = trot.act(sim.observation(), step);
+        assert_eq!(
+            sim.step(now + Duration::from_millis(200)).unwrap().action,
+            expected
+        );
     }
 
     #[test]
