@@ -481,7 +481,7 @@ fn describe_return(
         record.forward_speed_at_return = first.linear_velocity.first().copied().unwrap_or(f64::NAN);
         record.episode_step_at_return = first.episode_step;
     }
-    if let Some((_, last)) = states.last() {
+    if let Some((_, last)) = states.next_back() {
         record.heading_when_walking_deg = pose(last).0;
     }
     for (_, transition) in seen.transitions.iter().filter(|(t, _)| within(t)) {
