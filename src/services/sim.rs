@@ -40,9 +40,11 @@ pub enum SafeAction {
     Stand,
     /// Bring the walk to a stop: the open-loop trot at the episode's phase (the planner's prior,
     /// without its corrections), its swing shrinking linearly to the stand pose over
-    /// `safe_stop_ms`. Stopped at once from a full walk, the stand pose tips the robot over in a
-    /// third of the planner's deaths (results/reliability). Before the first action, and for a
-    /// robot without a gait, it is `stand`.
+    /// `safe_stop_ms`: a gentler stop than the stand pose at once. On its own it changed little
+    /// (9 of 46 planner deaths tipped the robot past 45 degrees, against 13 of 44 with `stand`,
+    /// results/reliability); the tipping came from the held action before the trip, which the
+    /// shorter watchdog cut. Before the first action, and for a robot without a gait, it is
+    /// `stand`.
     WindDown,
     /// All motors off.
     ZeroTorque,
