@@ -79,9 +79,14 @@ pub struct WalkScore {
 }
 
 impl WalkScore {
-    /// At least as good as `other`: the model-server's publishing rule.
+    /// At least as good as `other`, the model-server's publishing rule: no more falls, and a
+    /// score at least as high. Falls come first because a fall costs a deployed robot far more
+    /// than the `fall_cost_m` a score can trade it for: on 2026-12-22 a candidate that fell once
+    /// in the judge's 20 s (score 12.4 m against the served model's 11.4 m, no fall) was
+    /// published by the score alone, and the robot on the bus then fell twice in 90 s where the
+    /// served model had walked 4.5 minutes without a fall.
     pub fn at_least(&self, other: &WalkScore) -> bool {
-        self.score >= other.score
+        self.falls <= other.falls && self.score >= other.score
     }
 }
 
@@ -140,6 +145,33 @@ pub fn walk_score(
 mod tests {
     use super::*;
     use crate::model::ModelConfig;
+
+    fn scored(distance_m: f64, falls: f64) -> WalkScore {
+        let fall_cost_m = WalkJudgeConfig::default().fall_cost_m;
+        WalkScore {
+            score: distance_m - fall_cost_m * falls,
+            falls,
+            distance_m,
+            episodes: Vec::new(),
+        }
+    }
+
+    #[test]
+    fn a_candidate_that_falls_more_is_refused_however_far_it_walks() {
+        // The case seen on the bus: farther by more than the fall's cost, but it fell.
+        let served = scored(11.36, 0.0);
+        let candidate = scored(13.44, 0.5);
+        assert!(candidate.score > served.score);
+        assert!(!candidate.at_least(&served));
+        // Fewer falls and a higher score wins; equal falls is decided by the score.
+        assert!(scored(17.1, 0.0).at_least(&scored(13.4, 0.5)));
+        assert!(scored(12.0, 0.5).at_least(&scored(11.0, 0.5)));
+        assert!(!scored(10.0, 0.5).at_least(&scored(11.0, 0.5)));
+        // Fewer falls but less progress than the fall cost makes up: the score still decides.
+        assert!(!scored(5.0, 0.0).at_least(&scored(11.0, 0.5)));
+        // Equal is at least as good (the same model again).
+        assert!(served.at_least(&served.clone()));
+    }
 
     #[test]
     fn a_model_that_walks_beats_an_untrained_one() {

@@ -37,7 +37,8 @@ use crate::sim::{Damage, EnvConfig, StateSet};
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "snake_case")]
 pub enum Judge {
-    /// It walks at least as well under the stream's current damage (`[model_server.walk_judge]`).
+    /// It walks at least as well under the stream's current damage (`[model_server.walk_judge]`):
+    /// no more falls, and a score at least as high (`WalkScore::at_least`).
     Walk,
     /// Its open-loop error over `judge_horizon` held-out steps beats the served model's. Cheap,
     /// but a better predictor can walk worse (results/adaptation-rollout-judge).
