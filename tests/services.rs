@@ -167,6 +167,10 @@ fn end_to_end_states_flow_actions_answer_and_a_fault_is_survived() {
                 .iter()
                 .all(|(_, a)| a.model_version == 1 && a.commands.len() == 8));
             assert!(observation_of(&seen.states.last().unwrap().1).is_ok());
+            println!(
+                "healthy, {HEALTHY_S} s: {}",
+                control_loop_report(&seen, window)
+            );
             seen.walk_since(window)
         };
         println!("healthy, {HEALTHY_S} s: {healthy:?}");
@@ -228,6 +232,10 @@ fn end_to_end_states_flow_actions_answer_and_a_fault_is_survived() {
             "states after the fault must carry the damage"
         );
         let damaged = seen.walk_since(after_fault);
+        println!(
+            "motor {motor} dead, {DAMAGED_S} s: {}",
+            control_loop_report(&seen, after_fault)
+        );
         println!("motor {motor} dead, {DAMAGED_S} s: {damaged:?}");
         // hl_hip, a training damage (configs/damage_sets.toml): the one dead motor the shipped
         // model walks with in `hobble evaluate` (26.8 m in 60 s, no fall, results/walking). The
@@ -245,6 +253,34 @@ fn end_to_end_states_flow_actions_answer_and_a_fault_is_survived() {
             s.check_running().unwrap();
         }
     });
+}
+
+/// What a real-time walk's control loop did since `since`, for a failure's diagnosis: the sim's
+/// safe actions (each a watchdog that tripped) and the planner's missed deadlines and ticks
+/// without a fresh plan.
+fn control_loop_report(seen: &Seen, since: Instant) -> String {
+    let safe = seen
+        .transitions
+        .iter()
+        .filter(|(at, t)| *at >= since && t.safe_action)
+        .count();
+    let counter = |instance: &str, name: &str| {
+        seen.stats
+            .get(instance)
+            .and_then(|s| s.counters.get(name).copied())
+            .unwrap_or(0)
+    };
+    format!(
+        "{safe} safe actions; since start: sim watchdog_trips {}, planner plans {}, \
+         deadline_misses {}, ticks_on_older_plan {}, ticks_beyond_horizon {}, \
+         ticks_on_stale_state {}",
+        counter("sim-r0", "watchdog_trips"),
+        counter("planner-r0", "plans"),
+        counter("planner-r0", "deadline_misses"),
+        counter("planner-r0", "ticks_on_older_plan"),
+        counter("planner-r0", "ticks_beyond_horizon"),
+        counter("planner-r0", "ticks_on_stale_state"),
+    )
 }
 
 /// Control steps of robot time the lockstep test watches, healthy and then with a dead motor
@@ -812,6 +848,14 @@ fn the_model_server_retrains_online_the_planner_swaps_and_a_restart_loses_nothin
             )
         };
         assert!(version >= 2.0 && stored >= 250.0);
+        // The judge's margins, for a diagnosis when it refuses every retrain in a run.
+        for line in server
+            .log_text()
+            .lines()
+            .filter(|l| l.contains("retrained"))
+        {
+            println!("{line}");
+        }
 
         // A hard kill, then a restart on the same folder: every stored transition and the version are back.
         drop(server);

@@ -21,8 +21,9 @@ pub struct BusConfig {
     pub zenoh_config: Option<PathBuf>,
     /// Endpoints to listen on (replace the file's), e.g. `tcp/127.0.0.1:7447`.
     pub listen: Vec<String>,
-    /// Endpoints to connect to (replace the file's). This process's own listen endpoints are
-    /// dropped from the list, so one list can serve every service.
+    /// Endpoints to connect to (replace the file's). One list can serve every service: this
+    /// process's own listen endpoints are dropped from it, and so are the endpoints on the host of
+    /// one of them at a higher port, whose process dials this one ([`dialled_endpoints`]).
     pub connect: Vec<String>,
     /// The credentials file (`user:password` lines, mode 0600; `deploy/setup` writes
     /// `deploy/credentials`): when set, the session authenticates as `role` and enforces the
@@ -67,10 +68,7 @@ impl BusConfig {
         } else {
             self.connect.clone()
         };
-        let connect: Vec<String> = connect
-            .into_iter()
-            .filter(|e| !listen.contains(e))
-            .collect();
+        let connect = dialled_endpoints(&listen, connect);
         for (key, list) in [
             ("listen/endpoints", &listen),
             ("connect/endpoints", &connect),
@@ -81,6 +79,15 @@ impl BusConfig {
                     &serde_json::to_string(list).expect("strings serialise"),
                 )
                 .map_err(|e| anyhow!("zenoh config `{key}` = {list:?}: {e}"))?;
+        }
+        if self.zenoh_config.is_none() && !listen.is_empty() {
+            // A process that listens dials only its list: had it also dialled a peer it learned
+            // of by gossip, it would race that peer's dial of it, and under authentication the
+            // loser's connector is refused and retries for good (see `dialled_endpoints`).
+            // Processes that only connect (monitors, probes) still find peers by gossip.
+            config
+                .insert_json5("scouting/gossip/autoconnect", "[]")
+                .map_err(|e| anyhow!("zenoh config `scouting/gossip/autoconnect`: {e}"))?;
         }
         if let Some(dir) = &self.tls {
             apply_tls(&mut config, dir)?;
@@ -103,6 +110,41 @@ impl BusConfig {
             .await
             .map_err(|e| anyhow!("opening the zenoh session: {e}"))
     }
+}
+
+/// The endpoints of `connect` this process dials itself, given where it listens: not its own,
+/// and not those on the host (and scheme) of one of its listen endpoints at a higher port. So of
+/// two peers that each list the other, only the one on the higher port dials, and every pair of
+/// peers has one transport, opened by one side. With both sides dialling, the second dial
+/// meets a transport already open the other way; under usrpwd authentication zenoh refuses it
+/// ("Received a close message (reason INVALID) in response to an OpenSyn"), and the connector
+/// retried and logged that error every few seconds for as long as the services ran (150 lines
+/// per service in 10 minutes of `deploy/run`). The side that dialled also re-dials when the
+/// other restarts, which a refused connector does not do.
+pub fn dialled_endpoints(listen: &[String], connect: Vec<String>) -> Vec<String> {
+    let listening: Vec<(&str, &str, u16)> =
+        listen.iter().filter_map(|e| endpoint_parts(e)).collect();
+    connect
+        .into_iter()
+        .filter(|endpoint| !listen.contains(endpoint))
+        .filter(|endpoint| {
+            let Some((scheme, host, port)) = endpoint_parts(endpoint) else {
+                return true;
+            };
+            !listening
+                .iter()
+                .any(|&(s, h, own)| s == scheme && h == host && port > own)
+        })
+        .collect()
+}
+
+/// `(scheme, host, port)` of `tcp/127.0.0.1:7447` (or `tls/[::1]:7447?...`); `None` when the
+/// endpoint has no numeric port.
+fn endpoint_parts(endpoint: &str) -> Option<(&str, &str, u16)> {
+    let address = endpoint.split(['?', '#']).next()?;
+    let (scheme, rest) = address.split_once('/')?;
+    let (host, port) = rest.rsplit_once(':')?;
+    Some((scheme, host, port.parse().ok()?))
 }
 
 /// The TLS files of `dir` (`deploy/make-tls`), each checked to exist, as zenoh's
@@ -178,6 +220,47 @@ mod tests {
     use super::*;
     use std::path::Path;
     use std::sync::{Arc, Mutex};
+
+    fn endpoints(list: &[&str]) -> Vec<String> {
+        list.iter().map(|e| e.to_string()).collect()
+    }
+
+    #[test]
+    fn of_two_peers_that_list_each_other_only_the_higher_port_dials() {
+        let deploy = endpoints(&[
+            "tcp/127.0.0.1:7447",
+            "tcp/127.0.0.1:7448",
+            "tcp/127.0.0.1:7449",
+        ]);
+        let dialled = |listen: &str| dialled_endpoints(&endpoints(&[listen]), deploy.clone());
+        // deploy/up's three: the model-server only listens, the sim dials it, the planner both.
+        assert!(dialled("tcp/127.0.0.1:7447").is_empty());
+        assert_eq!(dialled("tcp/127.0.0.1:7448"), deploy[..1]);
+        assert_eq!(dialled("tcp/127.0.0.1:7449"), deploy[..2]);
+        // A second robot's sim on 7450 dials all three; a process that only connects, too.
+        assert_eq!(dialled("tcp/127.0.0.1:7450"), deploy);
+        assert_eq!(dialled_endpoints(&[], deploy.clone()), deploy);
+        // Another host or scheme is never the other side of a pair: kept (a router elsewhere).
+        assert_eq!(
+            dialled_endpoints(
+                &endpoints(&["tcp/0.0.0.0:7440"]),
+                endpoints(&["tcp/router.lan:7447", "tls/127.0.0.1:7447"])
+            ),
+            endpoints(&["tcp/router.lan:7447", "tls/127.0.0.1:7447"])
+        );
+        // Metadata after the address, IPv6 and an endpoint without a port.
+        assert_eq!(
+            dialled_endpoints(
+                &endpoints(&["tcp/[::1]:7448"]),
+                endpoints(&[
+                    "tcp/[::1]:7449?iface=lo",
+                    "tcp/[::1]:7447",
+                    "unixsock-stream//tmp/bus"
+                ])
+            ),
+            endpoints(&["tcp/[::1]:7447", "unixsock-stream//tmp/bus"])
+        );
+    }
 
     fn make_tls(dir: &Path) {
         let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("deploy/make-tls");
