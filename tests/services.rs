@@ -770,7 +770,11 @@ fn the_model_server_retrains_online_the_planner_swaps_and_a_restart_loses_nothin
     let data = dir.path().join("model-server");
     let ports = Ports::free().unwrap();
     // The rollout judge: cheap, and it publishes here, which is what the swap and restart need;
-    // the walk judge (the services' default) has its own test below.
+    // the walk judge (the services' default) has its own test below. At the model's own
+    // learning rate (1e-3) a 3-epoch fine-tune on 200-1200 transitions predicted the held-out
+    // stream worse than the served model (15-step MSE 8.7-278 against 3.7-12.7, 2026-12-22), so
+    // the judge refused retrains for 70 s and in one suite run for all of the 120 s; at 1e-4 the
+    // first one, on 200 transitions, was better (2.8 against 9.7, 2.1 against 8.1).
     let server_args = [
         "model-server",
         "--data-dir",
@@ -783,6 +787,8 @@ fn the_model_server_retrains_online_the_planner_swaps_and_a_restart_loses_nothin
         "250",
         "--epochs",
         "3",
+        "--learning-rate",
+        "1e-4",
         "--judge",
         "rollout",
     ];

@@ -198,6 +198,9 @@ pub struct ModelServerArgs {
     /// Epochs per retrain.
     #[arg(long)]
     pub epochs: Option<usize>,
+    /// Adam's learning rate per fine-tune (default: the served model's own).
+    #[arg(long)]
+    pub learning_rate: Option<f64>,
     /// What a retrained model must beat to be published.
     #[arg(long, value_enum)]
     pub judge: Option<services::model_server::Judge>,
@@ -243,6 +246,9 @@ pub fn run_model_server(args: ModelServerArgs) -> Result<()> {
     }
     if let Some(n) = args.epochs {
         server.epochs = n;
+    }
+    if args.learning_rate.is_some() {
+        server.learning_rate = args.learning_rate;
     }
     if let Some(judge) = args.judge {
         server.judge = judge;

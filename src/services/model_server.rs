@@ -80,6 +80,12 @@ pub struct ModelServerConfig {
     /// publishes the served weights as each new version: the update path exercised with the
     /// model unchanged (`hobble bench chaos`).
     pub epochs: usize,
+    /// Adam's learning rate in a fine-tune (replaces the served model's own; unset: keep it,
+    /// 1e-3 for the shipped checkpoint). Each fine-tune starts Adam afresh, and Adam's first
+    /// steps move every weight by about the learning rate whatever its gradient's size: with a
+    /// few hundred transitions (a handful of steps) that perturbation is most of what a
+    /// fine-tune does.
+    pub learning_rate: Option<f64>,
     /// Threads for training: leave cores to the sim and the planner.
     pub train_threads: usize,
     /// Steps of the held-out open-loop rollout error (the walking planner's horizon): reported
@@ -120,6 +126,7 @@ impl Default for ModelServerConfig {
             min_transitions: 500,
             holdout_every: 5,
             epochs: 5,
+            learning_rate: None,
             train_threads: 1,
             judge_horizon: 15,
             judge: Judge::Walk,
@@ -156,6 +163,14 @@ impl ModelServerConfig {
         }
         if !(self.retrain_every_s.is_finite() && self.retrain_every_s > 0.0) {
             return Err(anyhow!("[model_server] retrain_every_s must be positive"));
+        }
+        if self
+            .learning_rate
+            .is_some_and(|rate| !(rate.is_finite() && rate > 0.0))
+        {
+            return Err(anyhow!(
+                "[model_server] learning_rate must be a positive number"
+            ));
         }
         if !(self.prior_per_new.is_finite() && self.prior_per_new >= 0.0) {
             return Err(anyhow!(
@@ -731,6 +746,9 @@ impl Server {
             (0, 0.0)
         } else {
             candidate.config.epochs = self.config.epochs;
+            if let Some(rate) = self.config.learning_rate {
+                candidate.config.learning_rate = rate;
+            }
             let report = if version == 0 {
                 fit(&mut candidate, &train)
             } else {
