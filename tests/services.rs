@@ -256,8 +256,8 @@ fn end_to_end_states_flow_actions_answer_and_a_fault_is_survived() {
 }
 
 /// What a real-time walk's control loop did since `since`, for a failure's diagnosis: the sim's
-/// safe actions (each a watchdog that tripped) and the planner's missed deadlines and ticks
-/// without a fresh plan.
+/// safe actions (each a watchdog that tripped), the planner's missed deadlines, and its ticks
+/// that waited for their state's plan or went out on an older one.
 fn control_loop_report(seen: &Seen, since: Instant) -> String {
     let safe = seen
         .transitions
@@ -272,11 +272,12 @@ fn control_loop_report(seen: &Seen, since: Instant) -> String {
     };
     format!(
         "{safe} safe actions; since start: sim watchdog_trips {}, planner plans {}, \
-         deadline_misses {}, ticks_on_older_plan {}, ticks_beyond_horizon {}, \
-         ticks_on_stale_state {}",
+         deadline_misses {}, ticks_waited_for_plan {}, ticks_on_older_plan {}, \
+         ticks_beyond_horizon {}, ticks_on_stale_state {}",
         counter("sim-r0", "watchdog_trips"),
         counter("planner-r0", "plans"),
         counter("planner-r0", "deadline_misses"),
+        counter("planner-r0", "ticks_waited_for_plan"),
         counter("planner-r0", "ticks_on_older_plan"),
         counter("planner-r0", "ticks_beyond_horizon"),
         counter("planner-r0", "ticks_on_stale_state"),

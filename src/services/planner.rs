@@ -65,6 +65,13 @@ pub struct PlannerServiceConfig {
     /// state is usually done (the loop keeps its fixed rate and re-aligns its phase when the sim's
     /// clock drifts). Negative: free-running, no alignment.
     pub control_phase_ms: f64,
+    /// A tick whose state's own plan is not done yet waits up to this long for it, then sends
+    /// the previous plan's next action. The sim applies the action answering a state at its next
+    /// step, one period after the state, so a plan done within that period acts exactly as in
+    /// lockstep; without the wait a plan that missed the tick by a few milliseconds (the walking
+    /// preset's p50 is ~30 ms against a 20 ms phase) gave way to one planned a period earlier.
+    /// `control_phase_ms` + this should leave a few ms of the period for delivery. 0: no wait.
+    pub plan_wait_ms: f64,
     /// The damage vector the model is conditioned on: the sim's, from each State (`true`, the
     /// paper); the planner's own estimate from the robot's transitions (`estimated`); or always
     /// healthy (`none`).
@@ -86,6 +93,7 @@ impl Default for PlannerServiceConfig {
             model_query_period_s: 1.0,
             plan_delay_ms: 0,
             control_phase_ms: 20.0,
+            plan_wait_ms: 14.0,
             damage_source: DamageSource::True,
             identify: IdentifyConfig::default(),
         }
@@ -117,6 +125,14 @@ impl PlannerServiceConfig {
         {
             return Err(anyhow!(
                 "[planner] control_phase_ms must be finite and shorter than a control period"
+            ));
+        }
+        if !(self.plan_wait_ms.is_finite()
+            && self.plan_wait_ms >= 0.0
+            && (self.control_phase_ms.max(0.0) + self.plan_wait_ms) * self.control_hz < 1000.0)
+        {
+            return Err(anyhow!(
+                "[planner] plan_wait_ms must be non-negative, and with control_phase_ms shorter than a control period"
             ));
         }
         self.identify
@@ -955,6 +971,28 @@ fn count_published(shared: &Shared, result: zenoh::Result<()>) {
     }
 }
 
+/// The plan started on `state`, if it is done within `plan_wait_ms` of this tick and no newer
+/// state arrives meanwhile.
+async fn wait_for_plan_of(shared: &Shared, state: &ReceivedState) -> Option<CurrentPlan> {
+    let until = Instant::now() + Duration::from_secs_f64(shared.config.plan_wait_ms / 1e3);
+    while Instant::now() < until {
+        tokio::time::sleep(Duration::from_millis(1)).await;
+        if shared
+            .states
+            .latest()
+            .is_some_and(|(_, newest)| newest.sequence != state.sequence)
+        {
+            return None;
+        }
+        if let Some((_, plan)) = shared.plans.latest() {
+            if plan.episode == state.episode && plan.state_sequence == state.sequence {
+                return Some(plan);
+            }
+        }
+    }
+    None
+}
+
 async fn control_loop(shared: Arc<Shared>, publisher: Arc<zenoh::pubsub::Publisher<'static>>) {
     let period = Duration::from_secs_f64(1.0 / shared.config.control_hz);
     let mut tick = tokio::time::interval(period);
@@ -1014,6 +1052,13 @@ async fn control_loop(shared: Arc<Shared>, publisher: Arc<zenoh::pubsub::Publish
                 tick = tokio::time::interval_at(next.into(), period);
                 tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
                 shared.stats.incr("phase_adjustments");
+            }
+        }
+        let mut plan = plan;
+        if plan.state_sequence < state.sequence && shared.config.plan_wait_ms > 0.0 {
+            if let Some(fresh) = wait_for_plan_of(&shared, &state).await {
+                plan = fresh;
+                shared.stats.incr("ticks_waited_for_plan");
             }
         }
         let decision = control_decision(&plan, state.sequence);
