@@ -264,12 +264,7 @@ fn control_loop_report(seen: &Seen, since: Instant) -> String {
         .iter()
         .filter(|(at, t)| *at >= since && t.safe_action)
         .count();
-    let counter = |instance: &str, name: &str| {
-        seen.stats
-            .get(instance)
-            .and_then(|s| s.counters.get(name).copied())
-            .unwrap_or(0)
-    };
+    let counter = |instance: &str, name: &str| seen.counter(instance, name);
     format!(
         "{safe} safe actions; since start: sim watchdog_trips {}, planner plans {}, \
          deadline_misses {}, ticks_waited_for_plan {}, ticks_on_older_plan {}, \
@@ -946,7 +941,7 @@ fn the_walk_judge_publishes_a_retrained_model_only_if_it_walks_as_well() {
     );
     runtime().block_on(async {
         let probe = Probe::open(&ports.client()).await.unwrap();
-        let counter = |s: &Seen, name: &str| s.stats.get("model-server").map_or(0, |st| st.counters.get(name).copied().unwrap_or(0));
+        let counter = |s: &Seen, name: &str| s.counter("model-server", name);
         let gauge = |s: &Seen, name: &str| s.stats.get("model-server").and_then(|st| st.gauges.get(name).copied());
         // 250 transitions (10 s), a fine-tune, then both models walk 2 x 3 s under motor 6 dead,
         // and the verdict: published (version 2) or rejected.
@@ -1087,11 +1082,7 @@ fn an_estimating_planner_names_the_dead_motor_from_the_transitions_and_follows_a
         }
         // The planner's stats (published once a second) count it: every transition scored and
         // published, none dropped, three changes (2:dead, healthy, 1:dead).
-        let counter = |s: &Seen, name: &str| {
-            s.stats
-                .get("planner-r0")
-                .map_or(0, |st| st.counters.get(name).copied().unwrap_or(0))
-        };
+        let counter = |s: &Seen, name: &str| s.counter("planner-r0", name);
         probe
             .wait_for(
                 "the planner's estimate counters",

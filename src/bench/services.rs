@@ -149,12 +149,7 @@ pub fn run(
         let arrivals: Vec<Instant> = actions.iter().map(|(t, _)| *t).collect();
         let jitter = interval_jitter_ms(&arrivals, period_ms);
         let planner_stats = seen.stats.get("planner-r0");
-        let counter = |name: &str| {
-            planner_stats
-                .and_then(|s| s.counters.get(name))
-                .copied()
-                .unwrap_or(0)
-        };
+        let counter = |name: &str| seen.counter("planner-r0", name);
         Ok::<_, anyhow::Error>(ServicesBenchReport {
             seconds,
             control_period_ms: period_ms,

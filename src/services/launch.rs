@@ -243,6 +243,15 @@ impl TransitionSeen {
 }
 
 impl Seen {
+    /// Counter `name` in the newest ServiceStats of `instance` (e.g. "planner-r0"); 0 before
+    /// any stats, or when the counter has not moved yet.
+    pub fn counter(&self, instance: &str, name: &str) -> u64 {
+        self.stats
+            .get(instance)
+            .and_then(|s| s.counters.get(name).copied())
+            .unwrap_or(0)
+    }
+
     pub fn states_since(&self, since: Instant) -> impl Iterator<Item = &proto::State> {
         self.states
             .iter()
