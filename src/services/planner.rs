@@ -61,9 +61,9 @@ pub struct PlannerServiceConfig {
     pub model_query_period_s: f64,
     /// Adds this much to every plan: makes the planner artificially slow (tests, benchmarks).
     pub plan_delay_ms: u64,
-    /// The control loop ticks this long after a state arrives, so that the plan started on that
-    /// state is usually done (the loop keeps its fixed rate and re-aligns its phase when the sim's
-    /// clock drifts). Negative: free-running, no alignment.
+    /// The control loop ticks this long after a state arrives (the loop keeps its fixed rate and
+    /// re-aligns its phase when the sim's clock drifts); a plan started on that state and not
+    /// done by then is waited for up to `plan_wait_ms`. Negative: free-running, no alignment.
     pub control_phase_ms: f64,
     /// A tick whose state's own plan is not done yet waits up to this long for it, then sends
     /// the previous plan's next action. The sim applies the action answering a state at its next
