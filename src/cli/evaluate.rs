@@ -2,6 +2,7 @@ use std::path::PathBuf;
 
 use anyhow::{Context, Result};
 
+use crate::evaluate::plan_quality::{self, QualityOptions};
 use crate::evaluate::{
     summarise, table, ControllerKind, EvaluateSpec, Evaluation, EvaluationSummary,
 };
@@ -23,7 +24,7 @@ pub struct EvaluateArgs {
     pub run: Option<PathBuf>,
     #[arg(long, requires = "run")]
     pub iteration: Option<usize>,
-    /// Planner preset: walking, walking-modulated, realtime-cpu, paper.
+    /// Planner preset: walking, walking-icem, walking-modulated, realtime-cpu, paper.
     #[arg(long)]
     pub preset: Option<String>,
     /// Planner key to replace, as TOML: `--planner horizon=20 --planner prior='"none"'`.
@@ -216,6 +217,80 @@ pub fn run(args: EvaluateArgs) -> Result<()> {
     println!(
         "written to {} (episodes.csv, summary.json, paths.png)",
         args.out.display()
+    );
+    Ok(())
+}
+
+#[derive(Debug, clap::Args)]
+pub struct PlanQualityArgs {
+    /// The evaluation whose model, reward, cases and controller (the source of the states) are
+    /// used; its --seeds' first seed walks each case.
+    #[command(flatten)]
+    pub evaluation: EvaluateArgs,
+    /// Planner presets compared (comma list).
+    #[arg(long, default_value = "walking,walking-icem")]
+    pub presets: String,
+    /// Multiples of each preset's candidate count (comma list).
+    #[arg(long, default_value = "0.25,0.5,1,2")]
+    pub scales: String,
+    /// States per damage case.
+    #[arg(long, default_value_t = 40)]
+    pub states: usize,
+    /// Control steps between two states.
+    #[arg(long, default_value_t = 5)]
+    pub stride: usize,
+    /// Fresh particles scoring each plan.
+    #[arg(long, default_value_t = 100)]
+    pub audit_particles: usize,
+}
+
+pub fn run_plan_quality(args: PlanQualityArgs) -> Result<()> {
+    let spec = spec_of(&args.evaluation)?;
+    let scales = args
+        .scales
+        .split(',')
+        .filter(|s| !s.trim().is_empty())
+        .map(|s| {
+            s.trim()
+                .parse::<f64>()
+                .with_context(|| format!("--scales: `{s}` is not a number"))
+        })
+        .collect::<Result<Vec<_>>>()?;
+    let options = QualityOptions {
+        presets: args
+            .presets
+            .split(',')
+            .map(|s| s.trim().to_string())
+            .filter(|s| !s.is_empty())
+            .collect(),
+        scales,
+        states: args.states,
+        stride: args.stride,
+        audit_particles: args.audit_particles,
+    };
+    let records = plan_quality::run(&spec, &options, &mut |damage, records| {
+        let mean = |preset: &str, scale: f64| {
+            let chosen: Vec<f32> = records
+                .iter()
+                .filter(|r| r.preset == preset && r.scale == scale)
+                .map(|r| r.expected_return)
+                .collect();
+            chosen.iter().sum::<f32>() / chosen.len().max(1) as f32
+        };
+        let line: Vec<String> = options
+            .presets
+            .iter()
+            .flat_map(|p| options.scales.iter().map(move |&s| (p.clone(), s)))
+            .map(|(p, s)| format!("{p} x{s}: {:.2}", mean(&p, s)))
+            .collect();
+        tracing::info!(damage, "expected returns: {}", line.join(", "));
+    })?;
+    let out = &args.evaluation.out;
+    let summaries = plan_quality::write(out, &spec, &options, &records)?;
+    println!("{}", plan_quality::table(&summaries));
+    println!(
+        "written to {} (plan-quality.csv, plan-quality.json, plan-quality.md)",
+        out.display()
     );
     Ok(())
 }

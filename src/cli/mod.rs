@@ -34,6 +34,10 @@ pub enum Command {
     /// Measure walking: a controller on damage cases x seeds, falls and distance per episode,
     /// the open-loop trot beside it (episodes.csv, summary.json, paths.png, a table).
     Evaluate(evaluate::EvaluateArgs),
+    /// Quality per compute of planner presets: from the states an evaluation's controller meets,
+    /// each preset (at several candidate counts) plans once, and the model scores its plan with
+    /// fresh particles (plan-quality.csv/json/md, a table).
+    PlanQuality(evaluate::PlanQualityArgs),
     /// Run one episode with a fixed controller and write trajectory.csv + summary.json.
     Rollout(rollout::RolloutArgs),
     /// What hobble reads from a robot's MJCF and sidecar TOML (torso, motors, state layout), or
@@ -79,6 +83,7 @@ pub enum Command {
 pub fn run(cli: Cli) -> Result<()> {
     match cli.command {
         Command::Evaluate(args) => evaluate::run(args),
+        Command::PlanQuality(args) => evaluate::run_plan_quality(args),
         Command::Rollout(args) => rollout::run(args),
         Command::Robot(args) => robot::run(args),
         Command::DamageProbe(args) => damage_probe::run(args),

@@ -132,7 +132,7 @@ pub struct PlannerArgs {
     pub robot: Option<String>,
     #[arg(long, value_enum)]
     pub clock: Option<ClockArg>,
-    /// CEM preset: walking, walking-modulated, realtime-cpu, paper.
+    /// CEM preset: walking, walking-icem, walking-modulated, realtime-cpu, paper.
     #[arg(long)]
     pub preset: Option<String>,
     /// The damage vector the model sees: the sim's truth, the planner's estimate from the

@@ -5,10 +5,13 @@
 //!   distance before the first fall and in total, speed, heading and lateral drift);
 //! - [`runner`]: the evaluation spec, the controllers (`mpc`, `gait`, `stand`) and the episodes;
 //! - [`summary`]: statistics over seeds, CSV/JSON/PNG and the printed table;
-//! - [`judge`]: which of two models walks better under a damage (the model-server's gate).
+//! - [`judge`]: which of two models walks better under a damage (the model-server's gate);
+//! - [`plan_quality`]: how good a plan each planner configuration finds from the same states,
+//!   against the model rows it spends (`hobble plan-quality`).
 
 pub mod judge;
 pub mod metrics;
+pub mod plan_quality;
 pub mod runner;
 pub mod summary;
 

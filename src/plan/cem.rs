@@ -26,6 +26,17 @@
 //!   search for the gait goes on across replans while the damage vector stays the same. With the
 //!   shipped model it walks worse than `walking`, healthy most of all: the carried modulation
 //!   integrates the model's errors (results/walking-probes). An option, not the recipe.
+//!
+//! And **iCEM** (Pinneri et al. 2020, "Sample-efficient Cross-Entropy Method for Real-time
+//! Planning"), four options, each off at its neutral value (`walking-icem` turns them on):
+//! colored noise along the horizon (`noise_beta`, `plan::colored_noise`), a share of the elites
+//! carried into the next iteration and, shifted, into the next plan (`keep_elites`), fewer
+//! candidates in later iterations (`population_decay`), and the best candidate seen executed
+//! instead of the final mean (`execute_best`, with the mean itself a candidate of the last
+//! iteration). Two differences from the paper's algorithm, both to keep the model rows of a plan
+//! what `rows_per_plan` says: carried elites and the mean take candidate slots instead of being
+//! added to them, and a shifted elite's new last step is the prior (residual 0), as the shifted
+//! mean's is, not a fresh sample.
 
 use std::time::Instant;
 
@@ -35,6 +46,7 @@ use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, StandardNormal};
 use serde::{Deserialize, Serialize};
 
+use super::colored_noise::ColoredNoise;
 use super::particles::{ParticleBatch, ParticleModel, ParticleStep};
 use super::reward::Reward;
 use crate::model::ModelError;
@@ -60,6 +72,10 @@ impl ActionPrior {
         matches!(self, Self::Trot | Self::ModulatedTrot)
     }
 }
+
+/// Past this exponent colored noise over a horizon is a constant offset and a slope; iCEM's
+/// largest is 3.5.
+const MAX_NOISE_BETA: f64 = 6.0;
 
 /// Bounds of a gait modulation's scale (times the prior) and offset (action units).
 const GAIT_SCALE_BOUND: f32 = 1.0;
@@ -124,6 +140,22 @@ pub struct PlannerConfig {
     /// risk-averse: with 5 members and 0.2, a candidate on which one member predicts a fall
     /// scores as that fall, so the search stays where the members agree the robot stands.
     pub score_quantile: f64,
+    /// iCEM: the exponent of the residuals' noise spectrum along the horizon, power ~ 1 / f^beta
+    /// (`plan::colored_noise`): 0 samples every step independently (PETS, the paper); 1 is pink
+    /// noise, 2 red (the slow components carry most of the variance). A gait modulation's values
+    /// have no time axis and stay white.
+    pub noise_beta: f64,
+    /// iCEM: this share of each iteration's elites is carried into the next iteration's
+    /// candidates (evaluated again, with new noise), and the last iteration's, shifted a step,
+    /// into the next plan's first. 0: none (CEM).
+    pub keep_elites: f64,
+    /// iCEM: iteration i samples `max(candidates / population_decay^i, 2 x elites)` candidates,
+    /// the elite count being that of `candidates`. 1: `candidates` every iteration (CEM).
+    pub population_decay: f64,
+    /// iCEM: the plan executes the best-scored candidate seen in any iteration, and the final
+    /// iteration evaluates the mean as one of its candidates; false: it executes the final mean
+    /// (CEM). The next plan starts from the shifted mean either way.
+    pub execute_best: bool,
     pub seed: u64,
 }
 
@@ -153,6 +185,10 @@ impl PlannerConfig {
             gait_std: 0.2,
             gait_momentum: 0.8,
             score_quantile: 1.0,
+            noise_beta: 0.0,
+            keep_elites: 0.0,
+            population_decay: 1.0,
+            execute_best: false,
             seed: 0,
         }
     }
@@ -192,8 +228,29 @@ impl PlannerConfig {
         }
     }
 
-    pub const PRESETS: [&'static str; 4] =
-        ["paper", "realtime-cpu", "walking", "walking-modulated"];
+    /// `walking` planned by iCEM at the same model rows per plan (15,000): 82, 66 and 52
+    /// candidates in three iterations instead of 100 in two, red noise (beta 2) along the
+    /// horizon, 30% of the elites kept, the best candidate executed. The paper's decay (1.25) and
+    /// kept share (0.3); its beta ranges 2-3.5 over its tasks.
+    pub fn walking_icem() -> Self {
+        Self {
+            candidates: 82,
+            iterations: 3,
+            noise_beta: 2.0,
+            keep_elites: 0.3,
+            population_decay: 1.25,
+            execute_best: true,
+            ..Self::walking()
+        }
+    }
+
+    pub const PRESETS: [&'static str; 5] = [
+        "paper",
+        "realtime-cpu",
+        "walking",
+        "walking-modulated",
+        "walking-icem",
+    ];
 
     pub fn preset(name: &str) -> Option<Self> {
         match name {
@@ -201,6 +258,7 @@ impl PlannerConfig {
             "realtime-cpu" => Some(Self::realtime_cpu()),
             "walking" => Some(Self::walking()),
             "walking-modulated" => Some(Self::walking_modulated()),
+            "walking-icem" => Some(Self::walking_icem()),
             _ => None,
         }
     }
@@ -232,9 +290,21 @@ impl PlannerConfig {
         ((self.candidates as f64 * self.elite_fraction).round() as usize).clamp(1, self.candidates)
     }
 
+    /// Candidates sampled in iteration `iteration` (from 0): `candidates` shrunk by
+    /// `population_decay` per iteration, never below twice the elites (nor above `candidates`).
+    pub fn candidates_at(&self, iteration: usize) -> usize {
+        let floor = (2 * self.elites()).min(self.candidates);
+        let decayed = self.candidates as f64 / self.population_decay.powi(iteration as i32);
+        (decayed.round() as usize).clamp(floor, self.candidates)
+    }
+
     /// Model rows (one member, one particle, one step) per plan at the full iteration budget.
     pub fn rows_per_plan(&self) -> usize {
-        self.candidates * self.particles * self.horizon * self.iterations
+        (0..self.iterations)
+            .map(|i| self.candidates_at(i))
+            .sum::<usize>()
+            * self.particles
+            * self.horizon
     }
 
     /// Checks the config against an ensemble of `members`; the error names the key.
@@ -279,6 +349,15 @@ impl PlannerConfig {
         }
         if !(0.0..1.0).contains(&self.gait_momentum) {
             return Err("`gait_momentum` must be in [0, 1)".into());
+        }
+        if !(0.0..=MAX_NOISE_BETA).contains(&self.noise_beta) {
+            return Err(format!("`noise_beta` must be in [0, {MAX_NOISE_BETA}]"));
+        }
+        if !(0.0..=1.0).contains(&self.keep_elites) {
+            return Err("`keep_elites` must be in [0, 1]".into());
+        }
+        if !(self.population_decay.is_finite() && self.population_decay >= 1.0) {
+            return Err("`population_decay` must be finite and at least 1".into());
         }
         Ok(())
     }
@@ -328,6 +407,8 @@ pub struct CemPlanner {
     mean: Vec<f32>,
     /// `modulated-trot`: the carried gait modulation, [scales (A), offsets (A)].
     gait: Vec<f32>,
+    /// iCEM (`keep_elites`): the previous plan's kept elites, shifted, [k, gait + H x A].
+    kept: Vec<f32>,
     rng: ChaCha8Rng,
 }
 
@@ -350,6 +431,7 @@ impl CemPlanner {
         Ok(Self {
             mean: vec![0.0; config.horizon * action_dim],
             gait,
+            kept: Vec::new(),
             config,
             action_dim,
             rng,
@@ -365,11 +447,20 @@ impl CemPlanner {
     /// [`Self::forget_gait`].
     pub fn reset(&mut self) {
         self.mean.iter_mut().for_each(|m| *m = 0.0);
+        self.kept.clear();
     }
 
-    /// Back to the unmodulated prior (e.g. when the damage vector changes).
+    /// Back to the unmodulated prior (e.g. when the damage vector changes); kept elites, found
+    /// for the old condition, are dropped too.
     pub fn forget_gait(&mut self) {
         self.gait.iter_mut().for_each(|g| *g = 0.0);
+        self.kept.clear();
+    }
+
+    /// The elites carried into the next plan (`keep_elites`), shifted, back to back.
+    #[cfg(test)]
+    pub(crate) fn kept_elites(&self) -> &[f32] {
+        &self.kept
     }
 
     /// The carried gait modulation (`modulated-trot`), scales then offsets; empty otherwise.
@@ -380,11 +471,11 @@ impl CemPlanner {
     /// Shifts the warm start by `steps` control steps beyond the one `plan` already shifts: for a
     /// plan that starts later than one step after the previous one (asynchronous planning).
     pub fn advance_warm_start(&mut self, steps: usize) {
-        let a = self.action_dim;
-        let len = self.mean.len();
-        let shift = (steps * a).min(len);
-        self.mean.copy_within(shift.., 0);
-        self.mean[len - shift..].iter_mut().for_each(|m| *m = 0.0);
+        shift_residuals(&mut self.mean, steps * self.action_dim);
+        let (g, dim) = (self.gait.len(), self.gait.len() + self.mean.len());
+        for candidate in self.kept.chunks_exact_mut(dim) {
+            shift_residuals(&mut candidate[g..], steps * self.action_dim);
+        }
     }
 
     /// Plans from `state` with the damage vector `context`, for a feed-forward model.
@@ -429,15 +520,7 @@ impl CemPlanner {
         let cfg = self.config.clone();
         cfg.validate(model.members()).map_err(PlanError::Config)?;
         let (s_dim, a_dim, l_dim) = (model.state_dim(), self.action_dim, model.latent_dim());
-        if state.len() != s_dim {
-            return Err(PlanError::StateDimension {
-                got: state.len(),
-                expected: s_dim,
-            });
-        }
-        if let Some(i) = state.iter().position(|v| !v.is_finite()) {
-            return Err(PlanError::StateNotFinite(i));
-        }
+        check_state(state, s_dim)?;
         if latent.len() != l_dim {
             return Err(PlanError::Model(ModelError::Dimension {
                 what: "recurrent state",
@@ -479,6 +562,17 @@ impl CemPlanner {
             j => (-1.0 - prior_at(j - g), 1.0 - prior_at(j - g)),
         };
         let elites = cfg.elites();
+        // iCEM's options (all neutral in CEM): colored noise, kept elites, the best executed.
+        let colored = (cfg.noise_beta > 0.0).then(|| ColoredNoise::new(h, cfg.noise_beta));
+        let keep = ((cfg.keep_elites * elites as f64).round() as usize).min(elites);
+        // The candidates carried into the coming iteration: the previous plan's kept elites,
+        // shifted (already, at its end), then each iteration's best `keep`.
+        let mut carried: Vec<f32> = std::mem::take(&mut self.kept);
+        if carried.len() % dim != 0 {
+            carried.clear();
+        }
+        carried.truncate(keep * dim);
+        let mut best: Vec<f32> = Vec::new();
 
         let mut candidates = vec![0.0f32; n * dim];
         let mut scores = vec![0.0f32; n];
@@ -499,9 +593,10 @@ impl CemPlanner {
         let mut alive = vec![start; rows];
         let mut next_alive = vec![start; rows];
         let penalty = reward.termination_penalty();
-        // Row r holds a particle of candidate `candidate_of[r]`: member-major, then candidate, then slot.
+        // Row r holds a particle of candidate `candidate_of[r]`: member-major, then candidate,
+        // then slot (refilled per iteration: the candidate count may shrink).
         let slots = p / b;
-        let candidate_of: Vec<usize> = (0..rows).map(|r| (r % per_member) / slots).collect();
+        let mut candidate_of: Vec<usize> = (0..rows).map(|r| (r % per_member) / slots).collect();
         let mut plan = Plan {
             action: Vec::new(),
             sequence: Vec::new(),
@@ -525,13 +620,30 @@ impl CemPlanner {
             0
         });
 
-        for _ in 0..cfg.iterations {
-            // Sample candidates from the truncated normal, variance capped by the bounds.
+        for iteration in 0..cfg.iterations {
+            // This iteration's candidates (all of them in CEM), rows and layout.
+            let n = cfg.candidates_at(iteration);
+            let (rows, per_member) = (n * p, n * slots);
+            if candidate_of.len() != rows {
+                candidate_of.clear();
+                candidate_of.extend((0..rows).map(|r| (r % per_member) / slots));
+            }
+            // Carried elites first, then (iCEM's last iteration) the mean, then samples.
+            let mut fixed = carried.len() / dim;
+            candidates[..carried.len()].copy_from_slice(&carried);
+            if cfg.execute_best && iteration + 1 == cfg.iterations && fixed < n {
+                candidates[fixed * dim..(fixed + 1) * dim].copy_from_slice(&mean);
+                fixed += 1;
+            }
+            // Sample candidates from the truncated normal, variance capped by the bounds (with
+            // colored noise: the residuals' noise along the horizon, clamped to the bounds).
             for (j, (m, v)) in mean.iter().zip(&var).enumerate() {
+                if colored.is_some() && j >= g {
+                    continue;
+                }
                 let (low, high) = bounds(j);
-                let to_bound = (m - low).min(high - m).max(0.0);
-                let sd = v.min((to_bound / 2.0).powi(2)).sqrt();
-                for c in 0..n {
+                let sd = capped_sd(*m, *v, low, high);
+                for c in fixed..n {
                     let z = loop {
                         let z: f32 = StandardNormal.sample(&mut self.rng);
                         if z.abs() <= 2.0 {
@@ -541,13 +653,27 @@ impl CemPlanner {
                     candidates[c * dim + j] = (m + sd * z).clamp(low, high);
                 }
             }
+            if let Some(noise) = &colored {
+                for c in fixed..n {
+                    let residuals = &mut candidates[c * dim + g..(c + 1) * dim];
+                    for joint in 0..a_dim {
+                        noise.sample_into(&mut self.rng, &mut residuals[joint..], a_dim);
+                    }
+                    for (k, z) in residuals.iter_mut().enumerate() {
+                        let j = g + k;
+                        let (low, high) = bounds(j);
+                        let sd = capped_sd(mean[j], var[j], low, high);
+                        *z = (mean[j] + sd * *z).clamp(low, high);
+                    }
+                }
+            }
 
             // Roll every candidate's particles through the model.
-            for row in states.chunks_exact_mut(s_dim) {
+            for row in states[..rows * s_dim].chunks_exact_mut(s_dim) {
                 row.copy_from_slice(state);
             }
             if l_dim > 0 {
-                for row in latents.chunks_exact_mut(l_dim) {
+                for row in latents[..rows * l_dim].chunks_exact_mut(l_dim) {
                     row.copy_from_slice(latent);
                 }
             }
@@ -555,7 +681,7 @@ impl CemPlanner {
             alive.iter_mut().for_each(|a| *a = start);
             for t in 0..h {
                 let step_prior = prior.get(t * a_dim..(t + 1) * a_dim);
-                for (r, a) in actions.chunks_exact_mut(a_dim).enumerate() {
+                for (r, a) in actions[..rows * a_dim].chunks_exact_mut(a_dim).enumerate() {
                     let candidate = &candidates[candidate_of[r] * dim..(candidate_of[r] + 1) * dim];
                     let (gait, residuals) = candidate.split_at(g);
                     compose(step_prior, gait, &residuals[t * a_dim..(t + 1) * a_dim], a);
@@ -563,41 +689,34 @@ impl CemPlanner {
                 let seed = cfg.sample_noise.then(|| self.rng.gen::<u64>());
                 let batch = ParticleBatch {
                     context,
-                    states: &states,
-                    latent: &latents,
-                    actions: &actions,
+                    states: &states[..rows * s_dim],
+                    latent: &latents[..rows * l_dim],
+                    actions: &actions[..rows * a_dim],
                     rows_per_member: per_member,
                     noise_seed: seed,
                 };
                 model.propagate(
                     &batch,
                     &mut ParticleStep {
-                        next: &mut next,
-                        next_latent: &mut next_latents,
+                        next: &mut next[..rows * s_dim],
+                        next_latent: &mut next_latents[..rows * l_dim],
                     },
                 )?;
                 rewards.iter_mut().for_each(|r| *r = 0.0);
-                reward.accumulate(&states, &actions, &next, &mut rewards);
-                for (r, ((total, gained), alive)) in returns
-                    .iter_mut()
-                    .zip(&rewards)
-                    .zip(alive.iter_mut())
-                    .enumerate()
-                {
-                    if *alive == FALLEN {
-                        continue;
-                    }
-                    *total += gained;
-                    let down = reward.terminal(&next[r * s_dim..(r + 1) * s_dim]);
-                    if *alive == DOWN {
-                        if !down {
-                            *alive = ALIVE;
-                        }
-                    } else if down {
-                        *total -= penalty;
-                        *alive = FALLEN;
-                    }
-                }
+                reward.accumulate(
+                    &states[..rows * s_dim],
+                    &actions[..rows * a_dim],
+                    &next[..rows * s_dim],
+                    &mut rewards[..rows],
+                );
+                settle(
+                    &mut returns[..rows],
+                    &rewards[..rows],
+                    &mut alive[..rows],
+                    &next[..rows * s_dim],
+                    reward,
+                    penalty,
+                );
                 std::mem::swap(&mut states, &mut next);
                 std::mem::swap(&mut latents, &mut next_latents);
                 if cfg.propagation == Propagation::Ts1 && t + 1 < h {
@@ -614,16 +733,17 @@ impl CemPlanner {
             }
 
             // Score = mean over particles of the summed reward; non-finite scores never win.
+            let scores = &mut scores[..n];
             scores.iter_mut().for_each(|s| *s = 0.0);
             if worst_particles == p {
-                for (r, total) in returns.iter().enumerate() {
+                for (r, total) in returns[..rows].iter().enumerate() {
                     scores[candidate_of[r]] += total / p as f32;
                 }
             } else {
                 // CVaR: each candidate's p returns side by side, the worst ones averaged; a
                 // non-finite return makes the score non-finite (invalid), as in the mean.
                 filled.iter_mut().for_each(|f| *f = 0);
-                for (r, &total) in returns.iter().enumerate() {
+                for (r, &total) in returns[..rows].iter().enumerate() {
                     let c = candidate_of[r];
                     by_candidate[c * p + filled[c]] = total;
                     filled[c] += 1;
@@ -655,6 +775,10 @@ impl CemPlanner {
                     plan.invalid_scores += 1;
                 }
             }
+            if order.len() != n {
+                order.clear();
+                order.extend(0..n);
+            }
             order.sort_unstable_by(|&x, &y| scores[y].total_cmp(&scores[x]));
             let valid = order
                 .iter()
@@ -666,8 +790,16 @@ impl CemPlanner {
                 plan.elite_scores.push(f32::NEG_INFINITY);
                 continue;
             }
+            if best.is_empty() || scores[order[0]] > plan.best_score {
+                best.clear();
+                best.extend_from_slice(&candidates[order[0] * dim..(order[0] + 1) * dim]);
+            }
             plan.best_score = plan.best_score.max(scores[order[0]]);
             let elite = &order[..valid];
+            carried.clear();
+            for &c in elite.iter().take(keep) {
+                carried.extend_from_slice(&candidates[c * dim..(c + 1) * dim]);
+            }
             plan.elite_scores
                 .push(elite.iter().map(|&c| scores[c]).sum::<f32>() / valid as f32);
             let alpha = cfg.alpha as f32;
@@ -686,12 +818,18 @@ impl CemPlanner {
             }
         }
 
+        // What runs: the final mean (CEM) or the best candidate seen (iCEM).
+        let executed: &[f32] = if cfg.execute_best && best.len() == dim {
+            &best
+        } else {
+            &mean
+        };
         // The carried modulation moves a step towards this plan's; it is the one executed.
         let momentum = cfg.gait_momentum as f32;
-        for (carried, planned) in self.gait.iter_mut().zip(&mean[..g]) {
+        for (carried, planned) in self.gait.iter_mut().zip(&executed[..g]) {
             *carried = momentum * *carried + (1.0 - momentum) * planned;
         }
-        let residuals = &mean[g..];
+        let residuals = &executed[g..];
         plan.sequence = vec![0.0; seq_len];
         for (t, step) in plan.sequence.chunks_exact_mut(a_dim).enumerate() {
             compose(
@@ -703,14 +841,147 @@ impl CemPlanner {
         }
         plan.action = plan.sequence[..a_dim].to_vec();
         plan.gait_modulation = self.gait.clone();
-        // Warm start: shift by one step, the new last step at the centre of the range.
-        self.mean[..seq_len - a_dim].copy_from_slice(&residuals[a_dim..]);
-        self.mean[seq_len - a_dim..]
-            .iter_mut()
-            .for_each(|m| *m = 0.0);
+        // Warm start: the mean shifted by one step, the new last step at the centre of the range;
+        // the kept elites likewise.
+        self.mean.copy_from_slice(&mean[g..]);
+        shift_residuals(&mut self.mean, a_dim);
+        for candidate in carried.chunks_exact_mut(dim) {
+            shift_residuals(&mut candidate[g..], a_dim);
+        }
+        self.kept = carried;
         plan.seconds = began.elapsed().as_secs_f64();
         Ok(plan)
     }
+}
+
+/// A state to plan from: the model's length, every value finite.
+fn check_state(state: &[f32], s_dim: usize) -> Result<(), PlanError> {
+    if state.len() != s_dim {
+        return Err(PlanError::StateDimension {
+            got: state.len(),
+            expected: s_dim,
+        });
+    }
+    match state.iter().position(|v| !v.is_finite()) {
+        Some(i) => Err(PlanError::StateNotFinite(i)),
+        None => Ok(()),
+    }
+}
+
+/// Adds one step's rewards to the particles' returns, as a plan scores them: a particle that has
+/// fallen earns nothing more; one that falls now is charged `penalty` once; one that started
+/// down is charged only once it has got up and falls again. `next`: the step's predicted states.
+fn settle(
+    returns: &mut [f32],
+    rewards: &[f32],
+    alive: &mut [f32],
+    next: &[f32],
+    reward: &dyn Reward,
+    penalty: f32,
+) {
+    let s_dim = next.len() / returns.len().max(1);
+    for (r, ((total, gained), alive)) in returns
+        .iter_mut()
+        .zip(rewards)
+        .zip(alive.iter_mut())
+        .enumerate()
+    {
+        if *alive == FALLEN {
+            continue;
+        }
+        *total += gained;
+        let down = reward.terminal(&next[r * s_dim..(r + 1) * s_dim]);
+        if *alive == DOWN {
+            if !down {
+                *alive = ALIVE;
+            }
+        } else if down {
+            *total -= penalty;
+            *alive = FALLEN;
+        }
+    }
+}
+
+/// What one action sequence (`[H, A]`, the actions themselves) is worth to `model` from
+/// `state`: its return averaged over `particles` fresh particles (at least one per member, bound
+/// to members as TS-inf, each member's Gaussian sampled when the model is stochastic), scored as
+/// a plan scores a candidate (rewards, falls charged once). A planner's own best score is a
+/// maximum over noisy evaluations and so biased upwards; this is the unbiased figure to compare
+/// planners by. Feed-forward models only.
+pub fn expected_return(
+    model: &dyn ParticleModel,
+    reward: &dyn Reward,
+    state: &[f32],
+    context: &[f32],
+    sequence: &[f32],
+    particles: usize,
+    seed: u64,
+) -> Result<f32, PlanError> {
+    let (s_dim, a_dim, b) = (model.state_dim(), model.action_dim(), model.members());
+    check_state(state, s_dim)?;
+    if model.latent_dim() > 0 {
+        return Err(PlanError::Config(
+            "expected_return: the model carries a recurrent state; only feed-forward models are scored".into(),
+        ));
+    }
+    if a_dim == 0 || sequence.is_empty() || !sequence.len().is_multiple_of(a_dim) {
+        return Err(PlanError::PriorLength {
+            got: sequence.len(),
+            expected: a_dim,
+        });
+    }
+    let per_member = particles.div_ceil(b.max(1)).max(1);
+    let rows = per_member * b;
+    let mut states: Vec<f32> = state.repeat(rows);
+    let mut next = vec![0.0f32; rows * s_dim];
+    let mut actions = vec![0.0f32; rows * a_dim];
+    let mut rewards = vec![0.0f32; rows];
+    let mut returns = vec![0.0f32; rows];
+    let start = if reward.terminal(state) { DOWN } else { ALIVE };
+    let mut alive = vec![start; rows];
+    let penalty = reward.termination_penalty();
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    for step in sequence.chunks_exact(a_dim) {
+        for action in actions.chunks_exact_mut(a_dim) {
+            action.copy_from_slice(step);
+        }
+        let batch = ParticleBatch {
+            context,
+            states: &states,
+            latent: &[],
+            actions: &actions,
+            rows_per_member: per_member,
+            noise_seed: Some(rng.gen::<u64>()),
+        };
+        model.propagate(
+            &batch,
+            &mut ParticleStep {
+                next: &mut next,
+                next_latent: &mut [],
+            },
+        )?;
+        rewards.iter_mut().for_each(|r| *r = 0.0);
+        reward.accumulate(&states, &actions, &next, &mut rewards);
+        settle(&mut returns, &rewards, &mut alive, &next, reward, penalty);
+        std::mem::swap(&mut states, &mut next);
+    }
+    Ok(returns.iter().sum::<f32>() / rows as f32)
+}
+
+/// The standard deviation of a sample around `mean` of variance `var`, capped so that two of them
+/// stay inside [low, high] (PETS's truncated normal).
+fn capped_sd(mean: f32, var: f32, low: f32, high: f32) -> f32 {
+    let to_bound = (mean - low).min(high - mean).max(0.0);
+    var.min((to_bound / 2.0).powi(2)).sqrt()
+}
+
+/// Moves a residual sequence `shift` values earlier (whole steps), filling the end with 0 (the
+/// prior, or the centre of the range without one).
+fn shift_residuals(sequence: &mut [f32], shift: usize) {
+    let len = sequence.len();
+    let shift = shift.min(len);
+    sequence.copy_within(shift.., 0);
+    sequence[len - shift..].iter_mut().for_each(|m| *m = 0.0);
 }
 
 /// One step's action from its prior (none: zeros), the gait modulation ([scales | offsets], or

@@ -5,18 +5,23 @@
 //! - [`adaptive`]: models that adapt along an episode (GrBAL, ReBAL) behind one trait;
 //! - [`reward`]: reward specs and their compiled, batched form;
 //! - [`simulator`]: the simulator itself as the model (perfect dynamics, a probe of the planner);
-//! - [`cem`]: the Cross-Entropy Method planner (TS-inf / TS1 particles, warm start);
+//! - [`cem`]: the Cross-Entropy Method planner (TS-inf / TS1 particles, warm start; iCEM's
+//!   options);
+//! - [`colored_noise`]: power-law noise along the horizon, iCEM's sampler;
 //! - [`mpc`]: the planner as a `sim::Policy`.
 
 pub mod adaptive;
 pub mod cem;
+pub mod colored_noise;
 pub mod mpc;
 pub mod particles;
 pub mod reward;
 pub mod simulator;
 
 pub use adaptive::{EpisodeModel, GrbalEpisode, RebalEpisode, RecurrentParticles, StaticModel};
-pub use cem::{ActionPrior, CemPlanner, Plan, PlanError, PlannerConfig, Propagation};
+pub use cem::{
+    expected_return, ActionPrior, CemPlanner, Plan, PlanError, PlannerConfig, Propagation,
+};
 pub use mpc::{DamageSource, MpcPolicy, PlannedRobot};
 pub use particles::{EnsembleParticles, ParticleBatch, ParticleModel, ParticleStep};
 pub use reward::{LeggedReward, Objective, Reward, RewardSpec};

@@ -1231,3 +1231,268 @@ fn a_model_of_the_extended_state_plans_from_the_observed_angular_velocity() {
         "the push follows the spin's sign: {forward} and {backward}"
     );
 }
+
+/// The double integrator's summed velocity reward of `sequence` from rest (what `Velocity`
+/// scores on `DoubleIntegrator`).
+fn double_integrator_return(sequence: &[f32], dt: f32) -> f32 {
+    let (mut x, mut v, mut total) = (0.0f32, 0.0f32, 0.0f32);
+    for a in sequence {
+        v += dt * a;
+        let x_next = x + dt * v;
+        total += (x_next - x) / dt;
+        x = x_next;
+    }
+    total
+}
+
+/// iCEM's options on top of `base`, the paper's values (noise exponent 2).
+fn icem(base: PlannerConfig) -> PlannerConfig {
+    PlannerConfig {
+        noise_beta: 2.0,
+        keep_elites: 0.3,
+        population_decay: 1.25,
+        execute_best: true,
+        ..base
+    }
+}
+
+#[test]
+fn the_icem_preset_spends_the_walking_presets_model_rows() {
+    let (walking, preset) = (PlannerConfig::walking(), PlannerConfig::walking_icem());
+    assert_eq!(
+        (0..3).map(|i| preset.candidates_at(i)).collect::<Vec<_>>(),
+        vec![82, 66, 52]
+    );
+    assert_eq!(preset.rows_per_plan(), walking.rows_per_plan());
+    assert_eq!(walking.rows_per_plan(), 100 * 5 * 15 * 2);
+    // Never below twice the elites.
+    let steep = PlannerConfig {
+        population_decay: 4.0,
+        ..preset.clone()
+    };
+    assert_eq!(steep.candidates_at(2), 2 * steep.elites());
+    // What a plan evaluates is what `rows_per_plan` says.
+    let model = DoubleIntegrator { dt: 0.1 };
+    let config = PlannerConfig {
+        min_std: 0.0,
+        ..icem(small(10, 4, 3))
+    };
+    let plan = CemPlanner::new(config.clone(), 1, 2)
+        .unwrap()
+        .plan(&model, &Velocity { dt: 0.1 }, &[0.0, 0.0], &[])
+        .unwrap();
+    assert_eq!(plan.iterations, 4);
+    assert_eq!(plan.model_rows, config.rows_per_plan());
+    assert!(config.rows_per_plan() < small(10, 4, 3).rows_per_plan());
+    for (key, bad) in [
+        (
+            "noise_beta",
+            PlannerConfig {
+                noise_beta: -1.0,
+                ..config.clone()
+            },
+        ),
+        (
+            "noise_beta",
+            PlannerConfig {
+                noise_beta: f64::NAN,
+                ..config.clone()
+            },
+        ),
+        (
+            "keep_elites",
+            PlannerConfig {
+                keep_elites: 1.5,
+                ..config.clone()
+            },
+        ),
+        (
+            "population_decay",
+            PlannerConfig {
+                population_decay: 0.5,
+                ..config.clone()
+            },
+        ),
+    ] {
+        let error = bad.validate(2).unwrap_err();
+        assert!(error.contains(key), "{key}: {error}");
+    }
+}
+
+#[test]
+fn executing_the_best_candidate_runs_the_sequence_that_scored_best() {
+    // A deterministic model: the executed sequence's return is its score.
+    let model = DoubleIntegrator { dt: 0.1 };
+    let reward = Velocity { dt: 0.1 };
+    for seed in 0..4 {
+        let plan = CemPlanner::new(icem(small(10, 3, seed)), 1, 2)
+            .unwrap()
+            .plan(&model, &reward, &[0.0, 0.0], &[])
+            .unwrap();
+        let executed = double_integrator_return(&plan.sequence, 0.1);
+        assert!(
+            (executed - plan.best_score).abs() < 1e-4,
+            "seed {seed}: executed {executed}, best score {}",
+            plan.best_score
+        );
+    }
+}
+
+#[test]
+fn colored_noise_samples_smoother_sequences() {
+    // One iteration, one elite, a reward that scores nothing: the plan is (0.9 times) one sampled
+    // candidate, so its roughness is the sampler's.
+    let model = ToyWalker {
+        members: 1,
+        dt: 0.04,
+        nan_above: None,
+    };
+    struct Nothing;
+    impl Reward for Nothing {
+        fn accumulate(&self, _: &[f32], _: &[f32], _: &[f32], _: &mut [f32]) {}
+    }
+    let roughness = |beta: f64| {
+        (0..8)
+            .map(|seed| {
+                let config = PlannerConfig {
+                    horizon: 30,
+                    candidates: 10,
+                    particles: 1,
+                    iterations: 1,
+                    elite_fraction: 0.01,
+                    noise_beta: beta,
+                    seed,
+                    ..PlannerConfig::paper()
+                };
+                let plan = CemPlanner::new(config, 8, 1)
+                    .unwrap()
+                    .plan(&model, &Nothing, &[0.0; 26], &[])
+                    .unwrap();
+                let steps: Vec<&[f32]> = plan.sequence.chunks_exact(8).collect();
+                let jumps: f32 = steps
+                    .windows(2)
+                    .flat_map(|w| w[0].iter().zip(w[1]).map(|(a, b)| (a - b).powi(2)))
+                    .sum();
+                let spread: f32 = plan.sequence.iter().map(|a| a * a).sum();
+                jumps / spread
+            })
+            .sum::<f32>()
+            / 8.0
+    };
+    let (white, red) = (roughness(0.0), roughness(2.0));
+    // White noise: E(a_t - a_t+1)^2 = 2 E a^2; red noise moves far less from step to step.
+    assert!((1.6..2.4).contains(&white), "white roughness {white}");
+    assert!(
+        red < 0.25 * white,
+        "red roughness {red} against white {white}"
+    );
+}
+
+#[test]
+fn icem_plans_better_than_cem_at_equal_model_rows() {
+    // The double integrator's optimum, full thrust throughout, is a constant sequence: what red
+    // noise samples. At a small budget (~1,200 rows) iCEM's executed plan earns more on average.
+    let model = DoubleIntegrator { dt: 0.1 };
+    let reward = Velocity { dt: 0.1 };
+    let cem = PlannerConfig {
+        candidates: 20,
+        min_std: 0.0,
+        ..small(10, 3, 0)
+    };
+    let icem = PlannerConfig {
+        candidates: 25,
+        ..icem(cem.clone())
+    };
+    assert!(icem.rows_per_plan().abs_diff(cem.rows_per_plan()) <= cem.rows_per_plan() / 20);
+    let mean_return = |config: &PlannerConfig| {
+        (0..16)
+            .map(|seed| {
+                let plan = CemPlanner::new(
+                    PlannerConfig {
+                        seed,
+                        ..config.clone()
+                    },
+                    1,
+                    2,
+                )
+                .unwrap()
+                .plan(&model, &reward, &[0.0, 0.0], &[])
+                .unwrap();
+                double_integrator_return(&plan.sequence, 0.1)
+            })
+            .sum::<f32>()
+            / 16.0
+    };
+    let optimum = analytic_optimum(10, 0.1);
+    let (c, i) = (mean_return(&cem), mean_return(&icem));
+    println!("optimum {optimum}, CEM {c}, iCEM {i}");
+    // Measured: CEM 2.18, iCEM 3.83 of 5.5.
+    assert!(
+        i > c + 0.2 * optimum,
+        "iCEM {i} against CEM {c} (optimum {optimum})"
+    );
+}
+
+#[test]
+fn kept_elites_are_carried_shifted_into_the_next_plan_and_a_reset_drops_them() {
+    let model = DoubleIntegrator { dt: 0.1 };
+    let reward = Velocity { dt: 0.1 };
+    // 100 candidates, 20 elites, half of them kept: 10 sequences of 10 steps.
+    let mut planner = CemPlanner::new(
+        PlannerConfig {
+            keep_elites: 0.5,
+            ..small(10, 3, 5)
+        },
+        1,
+        2,
+    )
+    .unwrap();
+    assert!(planner.kept_elites().is_empty());
+    planner.plan(&model, &reward, &[0.0, 0.0], &[]).unwrap();
+    let kept = planner.kept_elites().to_vec();
+    assert_eq!(kept.len(), 10 * 10);
+    for elite in kept.chunks_exact(10) {
+        assert_eq!(elite[9], 0.0, "shifted: the new last step is the centre");
+        // Elites that push (the early steps, which count most), shifted.
+        assert!(elite[..5].iter().sum::<f32>() / 5.0 > 0.2, "{elite:?}");
+    }
+    // Shifting the warm start shifts them too.
+    planner.advance_warm_start(2);
+    for (before, after) in kept
+        .chunks_exact(10)
+        .zip(planner.kept_elites().chunks_exact(10))
+    {
+        assert_eq!(&after[..7], &before[2..9]);
+        assert!(after[7..].iter().all(|&a| a == 0.0));
+    }
+    // Without keeping, nothing is carried; a reset forgets them.
+    planner.reset();
+    assert!(planner.kept_elites().is_empty());
+    let mut none = CemPlanner::new(small(10, 3, 5), 1, 2).unwrap();
+    none.plan(&model, &reward, &[0.0, 0.0], &[]).unwrap();
+    assert!(none.kept_elites().is_empty());
+}
+
+#[test]
+fn expected_return_scores_a_sequence_as_a_plan_scores_it() {
+    let model = DoubleIntegrator { dt: 0.1 };
+    let reward = Velocity { dt: 0.1 };
+    let sequence: Vec<f32> = (0..10).map(|t| (t as f32 / 3.0).sin()).collect();
+    let scored = expected_return(&model, &reward, &[0.0, 0.0], &[], &sequence, 6, 0).unwrap();
+    let exact = double_integrator_return(&sequence, 0.1);
+    assert!((scored - exact).abs() < 1e-5, "{scored} against {exact}");
+    // A deterministic plan's best score is its sequence's return.
+    let plan = CemPlanner::new(icem(small(10, 2, 1)), 1, 2)
+        .unwrap()
+        .plan(&model, &reward, &[0.0, 0.0], &[])
+        .unwrap();
+    let scored = expected_return(&model, &reward, &[0.0, 0.0], &[], &plan.sequence, 2, 0).unwrap();
+    assert!((scored - plan.best_score).abs() < 1e-4);
+    for bad in [
+        expected_return(&model, &reward, &[0.0], &[], &sequence, 2, 0),
+        expected_return(&model, &reward, &[f32::NAN, 0.0], &[], &sequence, 2, 0),
+        expected_return(&model, &reward, &[0.0, 0.0], &[], &[], 2, 0),
+    ] {
+        assert!(bad.is_err());
+    }
+}
