@@ -54,7 +54,8 @@ pub enum Command {
     Train(train::TrainArgs),
     /// Every method x seed of a config, each a training run.
     Experiment(train::ExperimentArgs),
-    /// Curves, trajectories, t-tests and summary.md for an experiment folder.
+    /// Curves, trajectories, t-tests and summary.md for an experiment folder; an evaluation or
+    /// plan-quality folder redrawn from its files.
     Report(train::ReportArgs),
     /// Service: one simulated robot on the bus (states, transitions, damage events, faults).
     Sim(services::SimArgs),

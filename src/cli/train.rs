@@ -39,7 +39,7 @@ pub struct ExperimentArgs {
 
 #[derive(Debug, clap::Args)]
 pub struct ReportArgs {
-    /// A folder written by `hobble experiment` or `hobble evaluate`.
+    /// A folder written by `hobble experiment`, `hobble evaluate` or `hobble plan-quality`.
     pub dir: PathBuf,
     /// Another experiment folder of the same recipe: its runs of methods DIR lacks join the
     /// tables and tests (e.g. `--include results/standard` beside a method run on its own).
@@ -130,13 +130,17 @@ pub fn run_experiment(args: ExperimentArgs) -> Result<()> {
 }
 
 pub fn run_report(args: ReportArgs) -> Result<()> {
-    let files = if crate::evaluate::summary::is_evaluation(&args.dir) {
-        if !args.include.is_empty() {
-            anyhow::bail!(
-                "--include joins experiment folders; {} is an evaluation",
-                args.dir.display()
-            );
-        }
+    let plan_quality = crate::evaluate::plan_quality::is_plan_quality(&args.dir);
+    let evaluation = crate::evaluate::summary::is_evaluation(&args.dir);
+    if (plan_quality || evaluation) && !args.include.is_empty() {
+        anyhow::bail!(
+            "--include joins experiment folders; {} is an evaluation",
+            args.dir.display()
+        );
+    }
+    let files = if plan_quality {
+        crate::evaluate::plan_quality::redraw(&args.dir)?
+    } else if evaluation {
         crate::evaluate::summary::redraw(&args.dir)?
     } else {
         crate::report::experiment::write_report_including(&args.dir, &args.include)?.files

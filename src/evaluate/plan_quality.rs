@@ -17,6 +17,7 @@ use serde::{Deserialize, Serialize};
 
 use super::runner::{load_model, run_episode, splitmix, ControllerKind, EvaluateSpec};
 use crate::plan::{expected_return, DamageSource, MpcPolicy, PlannerConfig};
+use crate::report::plot::{plot_curves, CurveSeries};
 use crate::sim::{Observation, Policy, RobotEnv, StateSet};
 
 /// What to compare, and from how many states.
@@ -314,8 +315,20 @@ pub fn table(summaries: &[QualitySummary]) -> String {
     out
 }
 
-/// Writes plan-quality.csv (every record), plan-quality.json (spec, options, summaries) and
-/// plan-quality.md (the table) into `dir`.
+/// plan-quality.json: what was compared, and the summaries.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+struct QualityFile {
+    spec: EvaluateSpec,
+    options: QualityOptions,
+    summaries: Vec<QualitySummary>,
+}
+
+const RECORDS: &str = "plan-quality.csv";
+const SUMMARY: &str = "plan-quality.json";
+
+/// Writes plan-quality.csv (every record), then the files [`redraw`] makes from it:
+/// plan-quality.json (spec, options, summaries), plan-quality.md (the table) and
+/// plan-quality.png (expected return against model rows per preset, all cases pooled).
 pub fn write(
     dir: &Path,
     spec: &EvaluateSpec,
@@ -323,27 +336,90 @@ pub fn write(
     records: &[QualityRecord],
 ) -> Result<Vec<QualitySummary>> {
     std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
-    let mut csv = csv::Writer::from_path(dir.join("plan-quality.csv"))
-        .with_context(|| format!("writing {}", dir.join("plan-quality.csv").display()))?;
+    let mut csv = csv::Writer::from_path(dir.join(RECORDS))
+        .with_context(|| format!("writing {}", dir.join(RECORDS).display()))?;
     for record in records {
         csv.serialize(record)?;
     }
     csv.flush()?;
-    let summaries = summarise(records, options);
-    #[derive(Serialize)]
-    struct File<'a> {
-        spec: &'a EvaluateSpec,
-        options: &'a QualityOptions,
-        summaries: &'a [QualitySummary],
-    }
-    let json = serde_json::to_string_pretty(&File {
-        spec,
-        options,
-        summaries: &summaries,
-    })?;
-    crate::atomic_file::write(&dir.join("plan-quality.json"), json.as_bytes())?;
-    crate::atomic_file::write(&dir.join("plan-quality.md"), table(&summaries).as_bytes())?;
-    Ok(summaries)
+    let file = QualityFile {
+        spec: spec.clone(),
+        options: options.clone(),
+        summaries: Vec::new(),
+    };
+    write_derived(dir, file, records)
+}
+
+/// Whether `dir` holds a `hobble plan-quality` output.
+pub fn is_plan_quality(dir: &Path) -> bool {
+    dir.join(RECORDS).is_file() && dir.join(SUMMARY).is_file()
+}
+
+/// `hobble report DIR` on a plan-quality folder: the summaries, table and figure again from
+/// plan-quality.csv and the spec and options in plan-quality.json. Returns the files written.
+pub fn redraw(dir: &Path) -> Result<Vec<String>> {
+    let path = dir.join(SUMMARY);
+    let text =
+        std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
+    let file: QualityFile = serde_json::from_str(&text)
+        .with_context(|| format!("{} is not a plan-quality summary", path.display()))?;
+    let mut reader = csv::Reader::from_path(dir.join(RECORDS))
+        .with_context(|| format!("reading {}", dir.join(RECORDS).display()))?;
+    let records = reader
+        .deserialize()
+        .collect::<Result<Vec<QualityRecord>, _>>()
+        .with_context(|| format!("reading {}", dir.join(RECORDS).display()))?;
+    write_derived(dir, file, &records)?;
+    Ok(vec![
+        SUMMARY.into(),
+        "plan-quality.md".into(),
+        "plan-quality.png".into(),
+    ])
+}
+
+fn write_derived(
+    dir: &Path,
+    mut file: QualityFile,
+    records: &[QualityRecord],
+) -> Result<Vec<QualitySummary>> {
+    file.summaries = summarise(records, &file.options);
+    let json = serde_json::to_string_pretty(&file)?;
+    crate::atomic_file::write(&dir.join(SUMMARY), json.as_bytes())?;
+    crate::atomic_file::write(
+        &dir.join("plan-quality.md"),
+        table(&file.summaries).as_bytes(),
+    )?;
+    // One curve per preset over its scales: the pooled mean, a band of one standard error.
+    let series: Vec<CurveSeries> = file
+        .options
+        .presets
+        .iter()
+        .map(|preset| {
+            let pooled: Vec<&QualitySummary> = file
+                .summaries
+                .iter()
+                .filter(|s| &s.preset == preset && s.damage == "all")
+                .collect();
+            CurveSeries {
+                label: preset.clone(),
+                x: pooled
+                    .iter()
+                    .map(|s| s.rows_per_plan as f64 / 1e3)
+                    .collect(),
+                mean: pooled.iter().map(|s| s.expected_return_mean).collect(),
+                std: pooled.iter().map(|s| s.expected_return_se).collect(),
+            }
+        })
+        .collect();
+    plot_curves(
+        &dir.join("plan-quality.png"),
+        "The model's expected return of the executed plan (all cases, ± se)",
+        "model rows per plan (thousands)",
+        "expected return",
+        &series,
+    )
+    .with_context(|| format!("drawing {}", dir.join("plan-quality.png").display()))?;
+    Ok(file.summaries)
 }
 
 #[cfg(test)]
@@ -431,6 +507,19 @@ mod tests {
             record("b", 1.0, "0", 100.0),
         ];
         let summaries = summarise(&records, &options);
+        // Written and redrawn from the files alone: the same summaries, and a figure.
+        let dir = tempfile::tempdir().unwrap();
+        let written = write(dir.path(), &EvaluateSpec::default(), &options, &records).unwrap();
+        assert_eq!(written, summaries);
+        std::fs::remove_file(dir.path().join("plan-quality.png")).unwrap();
+        std::fs::write(dir.path().join("plan-quality.md"), "stale").unwrap();
+        assert!(is_plan_quality(dir.path()));
+        redraw(dir.path()).unwrap();
+        assert!(dir.path().join("plan-quality.png").is_file());
+        assert_eq!(
+            std::fs::read_to_string(dir.path().join("plan-quality.md")).unwrap(),
+            table(&summaries)
+        );
         let pick = |damage: &str| summaries.iter().find(|s| s.damage == damage).unwrap();
         assert_eq!(summaries.len(), 3);
         assert_eq!(pick("none").expected_return_mean, 2.0);

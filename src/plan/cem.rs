@@ -568,7 +568,7 @@ impl CemPlanner {
         // The candidates carried into the coming iteration: the previous plan's kept elites,
         // shifted (already, at its end), then each iteration's best `keep`.
         let mut carried: Vec<f32> = std::mem::take(&mut self.kept);
-        if carried.len() % dim != 0 {
+        if !carried.len().is_multiple_of(dim) {
             carried.clear();
         }
         carried.truncate(keep * dim);

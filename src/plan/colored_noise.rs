@@ -198,7 +198,7 @@ mod tests {
     fn a_column_is_written_with_its_stride_and_one_step_is_white() {
         let noise = ColoredNoise::new(4, 2.0);
         let mut rng = ChaCha8Rng::seed_from_u64(1);
-        let mut grid = vec![f32::NAN; 4 * 3];
+        let mut grid = [f32::NAN; 4 * 3];
         noise.sample_into(&mut rng, &mut grid[1..], 3);
         for (i, v) in grid.iter().enumerate() {
             assert_eq!(v.is_nan(), i % 3 != 1, "entry {i}: {v}");
