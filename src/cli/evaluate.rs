@@ -228,11 +228,11 @@ pub struct PlanQualityArgs {
     #[command(flatten)]
     pub evaluation: EvaluateArgs,
     /// Planner presets compared (comma list).
-    #[arg(long, default_value = "walking,walking-icem")]
-    pub presets: String,
+    #[arg(long, value_delimiter = ',', default_value = "walking,walking-icem")]
+    pub presets: Vec<String>,
     /// Multiples of each preset's candidate count (comma list).
-    #[arg(long, default_value = "0.25,0.5,1,2")]
-    pub scales: String,
+    #[arg(long, value_delimiter = ',', default_value = "0.25,0.5,1,2")]
+    pub scales: Vec<f64>,
     /// States per damage case.
     #[arg(long, default_value_t = 40)]
     pub states: usize,
@@ -246,42 +246,18 @@ pub struct PlanQualityArgs {
 
 pub fn run_plan_quality(args: PlanQualityArgs) -> Result<()> {
     let spec = spec_of(&args.evaluation)?;
-    let scales = args
-        .scales
-        .split(',')
-        .filter(|s| !s.trim().is_empty())
-        .map(|s| {
-            s.trim()
-                .parse::<f64>()
-                .with_context(|| format!("--scales: `{s}` is not a number"))
-        })
-        .collect::<Result<Vec<_>>>()?;
     let options = QualityOptions {
-        presets: args
-            .presets
-            .split(',')
-            .map(|s| s.trim().to_string())
-            .filter(|s| !s.is_empty())
-            .collect(),
-        scales,
+        presets: args.presets,
+        scales: args.scales,
         states: args.states,
         stride: args.stride,
         audit_particles: args.audit_particles,
     };
     let records = plan_quality::run(&spec, &options, &mut |damage, records| {
-        let mean = |preset: &str, scale: f64| {
-            let chosen: Vec<f32> = records
-                .iter()
-                .filter(|r| r.preset == preset && r.scale == scale)
-                .map(|r| r.expected_return)
-                .collect();
-            chosen.iter().sum::<f32>() / chosen.len().max(1) as f32
-        };
-        let line: Vec<String> = options
-            .presets
+        let line: Vec<String> = plan_quality::summarise(records, &options)
             .iter()
-            .flat_map(|p| options.scales.iter().map(move |&s| (p.clone(), s)))
-            .map(|(p, s)| format!("{p} x{s}: {:.2}", mean(&p, s)))
+            .filter(|s| s.damage == damage)
+            .map(|s| format!("{} x{}: {:.2}", s.preset, s.scale, s.expected_return_mean))
             .collect();
         tracing::info!(damage, "expected returns: {}", line.join(", "));
     })?;

@@ -545,7 +545,6 @@ impl CemPlanner {
         let identical =
             cfg.propagation == Propagation::TsInf && !(cfg.sample_noise && model.stochastic());
         let p = if identical { b } else { cfg.particles };
-        let per_member = n * p / b;
         let rows = n * p;
         let seq_len = h * a_dim;
         // A candidate is [gait modulation (g values, modulated-trot only) | residuals (H x A)].
@@ -594,9 +593,9 @@ impl CemPlanner {
         let mut next_alive = vec![start; rows];
         let penalty = reward.termination_penalty();
         // Row r holds a particle of candidate `candidate_of[r]`: member-major, then candidate,
-        // then slot (refilled per iteration: the candidate count may shrink).
+        // then slot (filled per iteration: the candidate count may shrink).
         let slots = p / b;
-        let mut candidate_of: Vec<usize> = (0..rows).map(|r| (r % per_member) / slots).collect();
+        let mut candidate_of: Vec<usize> = Vec::with_capacity(rows);
         let mut plan = Plan {
             action: Vec::new(),
             sequence: Vec::new(),

@@ -90,42 +90,28 @@ impl ColoredNoise {
             out[0] = StandardNormal.sample(rng);
             return;
         }
-        // Coefficients (real, imaginary) per bin; the DC bin (and an even length's Nyquist bin)
-        // is real, its real part sqrt(2) larger so that it carries its share of the variance.
-        let mut real = [0.0f32; 64];
-        let mut imag = [0.0f32; 64];
-        let mut heap_real;
-        let mut heap_imag;
-        let (real, imag): (&mut [f32], &mut [f32]) = if bins <= 64 {
-            (&mut real[..bins], &mut imag[..bins])
-        } else {
-            heap_real = vec![0.0f32; bins];
-            heap_imag = vec![0.0f32; bins];
-            (&mut heap_real, &mut heap_imag)
-        };
+        // Bin by bin, in order: its Gaussian coefficients, then its share of every step of the
+        // inverse DFT. The DC bin (and an even length's Nyquist bin) is real, its real part
+        // sqrt(2) larger so that it carries its share of the variance; the complex bins count
+        // twice (their mirror images).
+        let nyquist = n.is_multiple_of(2).then_some(bins - 1);
         for k in 0..bins {
             let (re, im): (f32, f32) = (StandardNormal.sample(rng), StandardNormal.sample(rng));
-            real[k] = re * self.scales[k];
-            imag[k] = im * self.scales[k];
-        }
-        let nyquist = n.is_multiple_of(2).then_some(bins - 1);
-        imag[0] = 0.0;
-        real[0] *= std::f32::consts::SQRT_2;
-        if let Some(last) = nyquist {
-            imag[last] = 0.0;
-            real[last] *= std::f32::consts::SQRT_2;
-        }
-        for t in 0..n {
-            let (cos, sin) = (
-                &self.cos[t * bins..(t + 1) * bins],
-                &self.sin[t * bins..(t + 1) * bins],
-            );
-            let mut y = real[0];
-            for k in 1..bins {
-                let term = real[k] * cos[k] - imag[k] * sin[k];
-                y += if Some(k) == nyquist { term } else { 2.0 * term };
+            let (mut real, mut imag) = (re * self.scales[k], im * self.scales[k]);
+            let one_sided = k == 0 || Some(k) == nyquist;
+            if one_sided {
+                imag = 0.0;
+                real *= std::f32::consts::SQRT_2;
             }
-            out[t * stride] = y;
+            for t in 0..n {
+                let y = &mut out[t * stride];
+                if k == 0 {
+                    *y = real;
+                    continue;
+                }
+                let term = real * self.cos[t * bins + k] - imag * self.sin[t * bins + k];
+                *y += if one_sided { term } else { 2.0 * term };
+            }
         }
     }
 }
