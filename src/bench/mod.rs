@@ -5,6 +5,7 @@ pub mod chaos;
 pub mod fuzz;
 pub mod load;
 pub mod model;
+pub mod peak;
 pub mod plan;
 pub mod robot;
 pub mod services;

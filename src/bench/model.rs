@@ -14,6 +14,7 @@ use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 use serde::Serialize;
 
+use super::peak::{fp32_fma_peak, FmaPeak};
 use super::robot::BenchRobot;
 use crate::model::ensemble::NetShape;
 use crate::model::fast::{block_rows, matmul, matmul_with};
@@ -32,6 +33,8 @@ pub struct ModelBenchReport {
     pub training: TrainingBench,
     /// Inference and the GEMM ceiling; absent with `--train-only`.
     pub inference: Option<InferenceBench>,
+    /// The machine's fp32 FMA peak on all threads: no GEMM can beat it.
+    pub fma_peak: FmaPeak,
     pub threads: usize,
 }
 
@@ -168,8 +171,14 @@ pub fn run(
         flops_per_row: shape.flops_per_row(),
         training,
         inference,
+        fma_peak: fma_peak(),
         threads,
     })
+}
+
+/// The FMA peak as every bench reports it: best of 5 passes of ~0.1 s.
+pub fn fma_peak() -> FmaPeak {
+    fp32_fma_peak(20_000_000, 5)
 }
 
 fn inference(

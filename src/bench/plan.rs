@@ -1,14 +1,14 @@
 //! Planner speed at the `paper`, `realtime-cpu` and `walking` presets with the paper's 5 x 4x200
 //! ensemble on the quadruped (or the robot `--asset` names): ms per replan, model rows/s, and the
 //! share of the machine's GEMM ceiling (on the same layer shapes at the preset's rows per member)
-//! reached inside the whole CEM loop.
+//! reached inside the whole CEM loop, and of the machine's fp32 FMA peak (`bench::peak`).
 
 use std::time::Instant;
 
 use anyhow::Result;
 use serde::Serialize;
 
-use super::model::gemm_ceiling_gflops;
+use super::model::{fma_peak, gemm_ceiling_gflops};
 use super::robot::BenchRobot;
 use crate::model::{DynamicsModel, FastEnsemble, ModelConfig};
 use crate::plan::{CemPlanner, EnsembleParticles, PlannerConfig, RewardSpec};
@@ -36,6 +36,12 @@ pub struct PlanBenchReport {
     pub ceiling_gflops: f64,
     pub fraction_of_ceiling: f64,
     pub fraction_of_ceiling_best_replan: f64,
+    /// The machine's fp32 FMA peak on all threads (`bench::peak`), above any GEMM.
+    pub fma_peak_gflops: f64,
+    /// The widest FMA the peak ran: avx512f, avx2+fma or scalar.
+    pub fma_peak_instruction_set: String,
+    /// The fastest replan's GFLOP/s over the FMA peak.
+    pub fraction_of_fma_peak_best_replan: f64,
     /// The control period the realtime preset must fit, ms.
     pub control_period_ms: f64,
 }
@@ -73,6 +79,7 @@ pub fn run(robot: &BenchRobot, preset: &str, replans: usize) -> Result<PlanBench
     let gflops_best_replan = rows_per_plan / times[0] * shape.flops_per_row() / 1e9;
     let rows_per_member = config.candidates * config.particles / shape.members;
     let ceiling_gflops = gemm_ceiling_gflops(&shape, rows_per_member, 10);
+    let peak = fma_peak();
     Ok(PlanBenchReport {
         robot: robot.name.clone(),
         preset: preset.to_string(),
@@ -89,6 +96,9 @@ pub fn run(robot: &BenchRobot, preset: &str, replans: usize) -> Result<PlanBench
         ceiling_gflops,
         fraction_of_ceiling: gflops / ceiling_gflops,
         fraction_of_ceiling_best_replan: gflops_best_replan / ceiling_gflops,
+        fma_peak_gflops: peak.gflops,
+        fma_peak_instruction_set: peak.instruction_set.to_string(),
+        fraction_of_fma_peak_best_replan: gflops_best_replan / peak.gflops,
         control_period_ms: 40.0,
     })
 }

@@ -378,6 +378,19 @@ pub fn run(args: BenchArgs) -> Result<()> {
                         100.0 * i.infer_fraction_of_ceiling
                     );
                 }
+                let peak = &r.fma_peak;
+                println!(
+                    "  fp32 FMA peak ({}, {} threads) {:>6.1} GFLOP/s: training M = 1 at {:.1} %{}",
+                    peak.instruction_set,
+                    peak.threads,
+                    peak.gflops,
+                    100.0 * t.plain_one_step_gflops / peak.gflops,
+                    r.inference.as_ref().map_or(String::new(), |i| format!(
+                        ", inference at {:.1} %, the GEMM ceiling at {:.1} %",
+                        100.0 * i.infer_gflops / peak.gflops,
+                        100.0 * i.ceiling_gflops / peak.gflops
+                    ))
+                );
             }
             Ok(())
         }
@@ -456,6 +469,12 @@ pub fn run(args: BenchArgs) -> Result<()> {
                         r.ceiling_gflops,
                         100.0 * r.fraction_of_ceiling,
                         100.0 * r.fraction_of_ceiling_best_replan
+                    );
+                    println!(
+                        "  fp32 FMA peak     {:>8.1} GFLOP/s ({}) -> {:.1} % in the fastest replan",
+                        r.fma_peak_gflops,
+                        r.fma_peak_instruction_set,
+                        100.0 * r.fraction_of_fma_peak_best_replan
                     );
                 }
             }
