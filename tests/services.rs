@@ -291,8 +291,17 @@ const LOCKSTEP_STEPS: usize = 500;
 /// the 20 s). In a sixth run the sim stepped on its safe action after the planner had started
 /// acting (plans over the then 250 ms wait on the loaded machine); the sim now waits up to
 /// `lockstep_wait_ms` (1 s) in lockstep, and safe actions are still printed, not asserted.
+///
+/// The damaged walk is not free of the wall clock: the fault lands at whatever control step the
+/// test's put reaches the sim, so at a random phase of the stride, and what the robot does next
+/// depends on that phase. `hobble evaluate` measured it in process (results/fault-mid-walk, the
+/// fault at a random 20-21 s into a healthy walk, 20 phases): 10.39 ± 1.65 m in the ~20 s after
+/// it, 4.70 m at the least, no fall. Before the planner dropped its warm start on a damage
+/// change, 1 of 10 fault times left the robot crouched for the rest of the episode (-0.53 m in
+/// 25 s): the failure a fresh clone's suite once caught here (1.05 m). The bound is the issue's
+/// dead-motor speed, 0.15 m/s, over the 20 s: below the least walk measured, above any stand.
 const LOCKSTEP_HEALTHY_M: f64 = 20.0;
-const LOCKSTEP_DAMAGED_M: f64 = 4.5;
+const LOCKSTEP_DAMAGED_M: f64 = 3.0;
 
 fn sequence_of(state: &proto::State) -> Option<u64> {
     state.header.as_ref().map(|h| h.sequence)

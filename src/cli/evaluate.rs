@@ -192,6 +192,16 @@ pub fn run(args: EvaluateArgs) -> Result<()> {
             wall_s = format!("{:.1}", record.wall_seconds),
             "episode {done}/{total}"
         );
+        if let (Some(at), Some(after)) = (record.fault_at_s, &record.after_fault) {
+            tracing::info!(
+                fault_at_s = format!("{at:.2}"),
+                falls = after.falls,
+                distance_before_first_fall_m = format!("{:.2}", after.distance_before_first_fall_m),
+                speed_m_s = format!("{:.3}", after.mean_speed_m_s),
+                heading_drift_deg = format!("{:.1}", after.heading_drift_deg),
+                "from the fault on"
+            );
+        }
         if let Some(id) = &record.identification {
             tracing::info!(
                 fault_at_s = format!("{:.2}", id.fault_at_s),

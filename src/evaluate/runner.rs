@@ -305,6 +305,13 @@ pub struct EpisodeRecord {
     pub seed: u64,
     #[serde(flatten)]
     pub metrics: WalkMetrics,
+    /// With `fault_after_s`: when the motors broke, s into the episode.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub fault_at_s: Option<f64>,
+    /// With `fault_after_s`: the walk from the fault to the episode's end alone (the whole
+    /// episode's figures above include the healthy walk before it).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub after_fault: Option<WalkMetrics>,
     /// Plans that failed (the robot held the stand pose for that step).
     pub failed_plans: u64,
     /// Wall seconds the episode took.
@@ -515,6 +522,33 @@ pub fn run_episode_with(
     heading_deg: f64,
     before_step: &mut dyn FnMut(u64, &mut RobotEnv),
 ) -> Result<(WalkMetrics, Vec<TrajectoryPoint>)> {
+    let run =
+        run_episode_measured_from(env, policy, seconds, seed, heading_deg, None, before_step)?;
+    Ok((run.metrics, run.path))
+}
+
+/// One episode's figures: the whole episode's, and with a fault mid-episode those from the fault
+/// on alone.
+#[derive(Debug, Clone)]
+pub struct EpisodeRun {
+    pub metrics: WalkMetrics,
+    /// Measured from control step `measure_from` on: the robot's walk after a fault, which the
+    /// whole episode's figures mix with the healthy walk before it.
+    pub after: Option<WalkMetrics>,
+    pub path: Vec<TrajectoryPoint>,
+}
+
+/// [`run_episode_with`], also measuring from control step `measure_from` (1-based, the step
+/// whose `before_step` breaks the motors) to the end, as a second, separate walk.
+pub fn run_episode_measured_from(
+    env: &mut RobotEnv,
+    policy: &mut dyn Policy,
+    seconds: f64,
+    seed: u64,
+    heading_deg: f64,
+    measure_from: Option<u64>,
+    before_step: &mut dyn FnMut(u64, &mut RobotEnv),
+) -> Result<EpisodeRun> {
     let dt = env.control_period();
     let steps = (seconds / dt).round() as u64;
     let mut tracker = WalkTracker::new(heading_deg);
@@ -536,13 +570,21 @@ pub fn run_episode_with(
     };
     let mut path = vec![point(0.0, &observation, 0.0)];
     let mut since_reset = 0u64;
+    let mut after: Option<WalkTracker> = None;
     for step in 1..=steps {
         before_step(step, env);
+        if Some(step) == measure_from {
+            let mut from_here = WalkTracker::new(heading_deg);
+            from_here.observe((step - 1) as f64 * dt, pose(&observation), false);
+            after = Some(from_here);
+        }
         let action = policy.act(&observation, since_reset);
         let result = env.step(&action)?;
-        tracker.clamped(result.info.clamped_actions as u64);
         let t = step as f64 * dt;
-        tracker.observe(t, pose(&result.observation), result.done);
+        for tracker in std::iter::once(&mut tracker).chain(after.as_mut()) {
+            tracker.clamped(result.info.clamped_actions as u64);
+            tracker.observe(t, pose(&result.observation), result.done);
+        }
         // Up to and with the first fall.
         if tracker.falls() == 0 || (result.done && tracker.falls() == 1) {
             path.push(point(t, &result.observation, result.reward));
@@ -553,13 +595,19 @@ pub fn run_episode_with(
             observation = env.reset(reset_seed);
             policy.reset(reset_seed);
             since_reset = 0;
-            tracker.observe(t, pose(&observation), false);
+            for tracker in std::iter::once(&mut tracker).chain(after.as_mut()) {
+                tracker.observe(t, pose(&observation), false);
+            }
         } else {
             observation = result.observation;
             since_reset += 1;
         }
     }
-    Ok((tracker.metrics(), path))
+    Ok(EpisodeRun {
+        metrics: tracker.metrics(),
+        after: after.map(|tracker| tracker.metrics()),
+        path,
+    })
 }
 
 /// Everything an evaluation needs, loaded once.
@@ -646,7 +694,7 @@ impl Evaluation {
             }
         };
         let mut identification = None;
-        let (metrics, path, failed_plans) = match controller {
+        let (run, failed_plans) = match controller {
             ControllerKind::Mpc => {
                 let (factory, _) = self
                     .model
@@ -662,7 +710,7 @@ impl Evaluation {
                         .clone()
                         .map(|m| (m, self.spec.identify.clone())),
                 )?;
-                let (metrics, path) = if self.spec.damage_source == DamageSource::Estimated {
+                let run = if self.spec.damage_source == DamageSource::Estimated {
                     let mut watched = Identified::new(
                         &mut policy,
                         damage
@@ -673,27 +721,29 @@ impl Evaluation {
                         fault_step.unwrap_or(0),
                         dt,
                     );
-                    let out = run_episode_with(
+                    let out = run_episode_measured_from(
                         &mut env,
                         &mut watched,
                         self.spec.seconds,
                         episode_seed,
                         heading,
+                        fault_step,
                         &mut break_motors,
                     )?;
                     identification = Some(watched.record());
                     out
                 } else {
-                    run_episode_with(
+                    run_episode_measured_from(
                         &mut env,
                         &mut policy,
                         self.spec.seconds,
                         episode_seed,
                         heading,
+                        fault_step,
                         &mut break_motors,
                     )?
                 };
-                (metrics, path, policy.failed_plans)
+                (run, policy.failed_plans)
             }
             ControllerKind::Oracle | ControllerKind::OracleObserved => {
                 let mut model = SimulatorModel::new(&self.spec.env, rayon::current_num_threads())?;
@@ -714,38 +764,41 @@ impl Evaluation {
                     break_motors(step, env);
                     model.observe_robot(env);
                 };
-                let (metrics, path) = run_episode_with(
+                let run = run_episode_measured_from(
                     &mut env,
                     &mut policy,
                     self.spec.seconds,
                     episode_seed,
                     heading,
+                    fault_step,
                     &mut before_step,
                 )?;
-                (metrics, path, policy.failed_plans)
+                (run, policy.failed_plans)
             }
             ControllerKind::Gait => {
                 let mut gait = Gait::for_env(&env)?;
-                let (metrics, path) = run_episode_with(
+                let run = run_episode_measured_from(
                     &mut env,
                     &mut gait,
                     self.spec.seconds,
                     episode_seed,
                     heading,
+                    fault_step,
                     &mut break_motors,
                 )?;
-                (metrics, path, 0)
+                (run, 0)
             }
             ControllerKind::Stand => {
-                let (metrics, path) = run_episode_with(
+                let run = run_episode_measured_from(
                     &mut env,
                     &mut Stand,
                     self.spec.seconds,
                     episode_seed,
                     heading,
+                    fault_step,
                     &mut break_motors,
                 )?;
-                (metrics, path, 0)
+                (run, 0)
             }
         };
         if full_state {
@@ -758,11 +811,13 @@ impl Evaluation {
             damage: damage.to_string(),
             split: split.clone(),
             seed,
-            metrics,
+            metrics: run.metrics,
+            fault_at_s: fault_step.map(|step| (step - 1) as f64 * dt),
+            after_fault: run.after,
             failed_plans,
             wall_seconds: began.elapsed().as_secs_f64(),
             identification,
-            path,
+            path: run.path,
         })
     }
 
@@ -786,19 +841,42 @@ impl Evaluation {
 mod tests {
     use super::*;
 
+    /// The trot with the front right hip dead, for `seconds`, alone.
+    fn trot_with_dead_fr_hip(seconds: f64) -> EvaluateSpec {
+        EvaluateSpec {
+            controller: ControllerKind::Gait,
+            damage: vec![Damage::dead(&[2]).unwrap()],
+            seeds: vec![0],
+            seconds,
+            with_gait: false,
+            ..EvaluateSpec::default()
+        }
+    }
+
+    /// `record` written as `hobble evaluate` writes it, into a new folder.
+    fn written(
+        spec: &EvaluateSpec,
+        record: EpisodeRecord,
+    ) -> (tempfile::TempDir, crate::evaluate::EvaluationSummary) {
+        let dir = tempfile::tempdir().unwrap();
+        let summary = crate::evaluate::EvaluationSummary {
+            model: None,
+            cases: crate::evaluate::summarise(std::slice::from_ref(&record)),
+            spec: spec.clone(),
+            episodes: vec![record],
+        };
+        crate::evaluate::summary::write(dir.path(), &summary).unwrap();
+        (dir, summary)
+    }
+
     /// `full_state` keeps the physics before every control step and after the last: the torso's
     /// position in it is the path's, and a fresh robot put in a kept state and stepped with the
     /// trot's action lands on the next kept state.
     #[test]
     fn full_state_keeps_every_step_s_physics() {
         let spec = EvaluateSpec {
-            controller: ControllerKind::Gait,
-            damage: vec![Damage::dead(&[2]).unwrap()],
-            seeds: vec![0],
-            seconds: 1.0,
-            with_gait: false,
             full_state: true,
-            ..EvaluateSpec::default()
+            ..trot_with_dead_fr_hip(1.0)
         };
         let evaluation = Evaluation::new(spec).unwrap();
         let record = evaluation.episode(ControllerKind::Gait, 0, 0).unwrap();
@@ -821,14 +899,7 @@ mod tests {
             assert!((a - b).abs() < 1e-9, "{a} vs {b}");
         }
 
-        let dir = tempfile::tempdir().unwrap();
-        let summary = crate::evaluate::EvaluationSummary {
-            model: None,
-            cases: crate::evaluate::summarise(std::slice::from_ref(&record)),
-            spec: evaluation.spec.clone(),
-            episodes: vec![record],
-        };
-        crate::evaluate::summary::write(dir.path(), &summary).unwrap();
+        let (dir, summary) = written(&evaluation.spec, record);
         let text = std::fs::read_to_string(dir.path().join("physics.csv")).unwrap();
         let mut lines = text.lines();
         let header: Vec<&str> = lines.next().unwrap().split(',').collect();
@@ -858,5 +929,64 @@ mod tests {
         let motor_2: Vec<f64> = record.physics.iter().map(|p| p.health[2]).collect();
         assert_eq!(motor_2[..10], [1.0; 10], "healthy until 0.4 s");
         assert!(motor_2[10..].iter().all(|&h| h == 0.0), "dead from 0.4 s");
+    }
+
+    /// With a fault mid-episode the walk after it is measured apart: from the robot's pose at the
+    /// fault, for the rest of the episode; the whole episode's distance is the walk before plus
+    /// the walk after. Episodes without a fault have no after-fault figures.
+    #[test]
+    fn a_fault_mid_episode_is_measured_from_the_fault_on() {
+        let spec = EvaluateSpec {
+            fault_after_s: Some([1.0, 1.0]),
+            ..trot_with_dead_fr_hip(3.0)
+        };
+        let evaluation = Evaluation::new(spec).unwrap();
+        let record = evaluation.episode(ControllerKind::Gait, 0, 0).unwrap();
+        assert_eq!(record.fault_at_s, Some(1.0));
+        let after = record.after_fault.clone().expect("a fault mid-episode");
+        assert_eq!(record.metrics.falls, 0, "the trot does not fall in 3 s");
+        assert!((after.seconds - 2.0).abs() < 1e-9, "{}", after.seconds);
+        let x = |t: f64| {
+            record
+                .path
+                .iter()
+                .find(|p| (p.t - t).abs() < 1e-9)
+                .expect("a point at every control step")
+                .x
+        };
+        assert!((after.distance_before_first_fall_m - (x(3.0) - x(1.0))).abs() < 1e-9);
+        let before = x(1.0) - x(0.0);
+        assert!(
+            (record.metrics.distance_total_m - before - after.distance_total_m).abs() < 1e-9,
+            "whole {} = before {before} + after {}",
+            record.metrics.distance_total_m,
+            after.distance_total_m
+        );
+        assert!(
+            before.abs() > 0.05,
+            "the trot moved before the fault: {before}"
+        );
+
+        let (dir, summary) = written(&evaluation.spec, record);
+        let case = summary.cases[0].after_fault.as_ref().expect("summarised");
+        assert_eq!(case.episodes_without_fall, 1);
+        let table = std::fs::read_to_string(dir.path().join("table.md")).unwrap();
+        assert!(table.contains("From the fault on"), "{table}");
+        let csv = std::fs::read_to_string(dir.path().join("episodes.csv")).unwrap();
+        let header: Vec<&str> = csv.lines().next().unwrap().split(',').collect();
+        let row: Vec<&str> = csv.lines().nth(1).unwrap().split(',').collect();
+        let column = |name: &str| row[header.iter().position(|h| *h == name).unwrap()];
+        assert_eq!(column("fault_at_s"), "1.0");
+        assert_eq!(column("after_fault_falls"), "0");
+
+        let healthy = EvaluateSpec {
+            fault_after_s: None,
+            ..evaluation.spec.clone()
+        };
+        let record = Evaluation::new(healthy)
+            .unwrap()
+            .episode(ControllerKind::Gait, 0, 0)
+            .unwrap();
+        assert!(record.fault_at_s.is_none() && record.after_fault.is_none());
     }
 }

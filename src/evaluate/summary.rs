@@ -6,6 +6,7 @@ use std::path::Path;
 use anyhow::{Context, Result};
 use serde::{Deserialize, Serialize};
 
+use super::metrics::WalkMetrics;
 use super::runner::{EpisodeRecord, EvaluateSpec, PhysicsPoint};
 use crate::atomic_file;
 use crate::report::plot::{plot_ground_panels, PathSeries};
@@ -54,6 +55,22 @@ pub struct CaseSummary {
     pub abs_heading_drift_deg_per_min: Spread,
     pub lateral_drift_m: Spread,
     pub clamped_actions: Spread,
+    /// With `fault_after_s`: the walk from the fault on, over the same seeds.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub after_fault: Option<AfterFaultSummary>,
+}
+
+/// One case's walk after a mid-episode fault, over its seeds.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct AfterFaultSummary {
+    /// Time from the fault to the episode's end, s.
+    pub seconds: Spread,
+    /// Episodes that did not fall after the fault.
+    pub episodes_without_fall: usize,
+    pub falls_per_minute: Spread,
+    pub distance_before_first_fall_m: Spread,
+    pub mean_speed_m_s: Spread,
+    pub abs_heading_drift_deg_per_min: Spread,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -98,9 +115,29 @@ pub fn summarise(records: &[EpisodeRecord]) -> Vec<CaseSummary> {
                 abs_heading_drift_deg_per_min: spread(&|e| e.metrics.heading_drift_deg_per_min),
                 lateral_drift_m: spread(&|e| e.metrics.lateral_drift_m),
                 clamped_actions: spread(&|e| e.metrics.clamped_actions as f64),
+                after_fault: after_fault_summary(&episodes),
             }
         })
         .collect()
+}
+
+/// The after-fault figures of a case whose every episode has them.
+fn after_fault_summary(episodes: &[&EpisodeRecord]) -> Option<AfterFaultSummary> {
+    let after: Vec<_> = episodes
+        .iter()
+        .map(|e| e.after_fault.as_ref())
+        .collect::<Option<_>>()?;
+    let spread = |f: &dyn Fn(&WalkMetrics) -> f64| {
+        Spread::of(&after.iter().map(|m| f(m)).collect::<Vec<_>>())
+    };
+    Some(AfterFaultSummary {
+        seconds: spread(&|m| m.seconds),
+        episodes_without_fall: after.iter().filter(|m| m.falls == 0).count(),
+        falls_per_minute: spread(&|m| m.falls_per_minute),
+        distance_before_first_fall_m: spread(&|m| m.distance_before_first_fall_m),
+        mean_speed_m_s: spread(&|m| m.mean_speed_m_s),
+        abs_heading_drift_deg_per_min: spread(&|m| m.heading_drift_deg_per_min),
+    })
 }
 
 /// A Markdown table: one row per controller and case, mean ± sd over seeds (min-max for falls).
@@ -128,6 +165,32 @@ pub fn table(cases: &[CaseSummary]) -> String {
             pm(&c.lateral_drift_m, 2),
         ));
     }
+    let faulted: Vec<_> = cases
+        .iter()
+        .filter_map(|c| c.after_fault.as_ref().map(|a| (c, a)))
+        .collect();
+    if !faulted.is_empty() {
+        out.push_str(
+            "\nFrom the fault on (the whole-episode figures above include the walk before it):\n\n| controller | damage | split | s after the fault | no-fall eps | falls/min | dist. before 1st fall m | speed m/s | |drift| °/min |\n|---|---|---|---|---|---|---|---|---|\n",
+        );
+        for (c, a) in faulted {
+            out.push_str(&format!(
+                "| {} | {} | {} | {} | {}/{} | {:.1} ({:.1}-{:.1}) | {} | {} | {} |\n",
+                c.controller,
+                c.damage,
+                c.split,
+                pm(&a.seconds, 1),
+                a.episodes_without_fall,
+                c.episodes,
+                a.falls_per_minute.mean,
+                a.falls_per_minute.min,
+                a.falls_per_minute.max,
+                pm(&a.distance_before_first_fall_m, 2),
+                pm(&a.mean_speed_m_s, 3),
+                pm(&a.abs_heading_drift_deg_per_min, 1),
+            ));
+        }
+    }
     out
 }
 
@@ -141,6 +204,7 @@ pub fn write(dir: &Path, summary: &EvaluationSummary) -> Result<()> {
     let mut csv = csv::Writer::from_writer(Vec::new());
     for record in &summary.episodes {
         let m = &record.metrics;
+        let after = record.after_fault.as_ref();
         csv.serialize(EpisodeRow {
             controller: &record.controller,
             damage: &record.damage,
@@ -159,6 +223,12 @@ pub fn write(dir: &Path, summary: &EvaluationSummary) -> Result<()> {
             clamped_actions: m.clamped_actions,
             failed_plans: record.failed_plans,
             wall_seconds: record.wall_seconds,
+            fault_at_s: record.fault_at_s,
+            after_fault_falls: after.map(|a| a.falls),
+            after_fault_time_to_first_fall_s: after.and_then(|a| a.time_to_first_fall_s),
+            after_fault_distance_before_first_fall_m: after.map(|a| a.distance_before_first_fall_m),
+            after_fault_mean_speed_m_s: after.map(|a| a.mean_speed_m_s),
+            after_fault_heading_drift_deg_per_min: after.map(|a| a.heading_drift_deg_per_min),
         })?;
     }
     atomic_file::write(&dir.join("episodes.csv"), &csv.into_inner()?)?;
@@ -342,6 +412,13 @@ struct EpisodeRow<'a> {
     clamped_actions: u64,
     failed_plans: u64,
     wall_seconds: f64,
+    // Empty without `fault_after_s`; the after-fault times count from the fault.
+    fault_at_s: Option<f64>,
+    after_fault_falls: Option<u32>,
+    after_fault_time_to_first_fall_s: Option<f64>,
+    after_fault_distance_before_first_fall_m: Option<f64>,
+    after_fault_mean_speed_m_s: Option<f64>,
+    after_fault_heading_drift_deg_per_min: Option<f64>,
 }
 
 /// One panel per controller: each case's path up to its first fall, for the first seed.

@@ -73,8 +73,9 @@ pub struct MpcPolicy {
     gait: Option<Gait>,
     /// The prior of the plan being made, [H, A] (reused buffer).
     prior: Vec<f32>,
-    /// The damage vector the last plan was conditioned on: when it changes, the carried gait
-    /// modulation (`modulated-trot`) is dropped, since it answered another condition.
+    /// The damage vector the last plan was conditioned on: when it changes, the warm start and
+    /// the carried gait modulation (`modulated-trot`) are dropped, since they answered another
+    /// condition.
     last_context: Vec<f32>,
     /// The last plan's statistics.
     pub last_plan: Option<Plan>,
@@ -233,6 +234,11 @@ impl MpcPolicy {
             }
         }
         if context != self.last_context {
+            // The warm start, the carried gait modulation and the kept elites were all found for
+            // the old condition. After a fault mid-stride the old warm start can hold the search
+            // in a crouch the robot never leaves (results/fault-mid-walk: hl_hip dead, 1 of 10
+            // fault times stood still for 25 s with it, none without it).
+            self.planner.reset();
             self.planner.forget_gait();
             self.last_context.clone_from(&context);
         }

@@ -612,6 +612,61 @@ fn the_policy_tells_an_episode_model_every_transition_and_the_start_of_each_epis
     );
 }
 
+/// A new damage vector drops the warm start, as a new reward does: the plan after a fault is
+/// the one a planner with no warm start makes, not a refinement of the healthy robot's plan.
+#[test]
+fn a_damage_change_drops_the_warm_start() {
+    use crate::sim::{Observation, Policy};
+    let policy = || {
+        MpcPolicy::new(
+            small(6, 2, 11),
+            Arc::new(ToyWalker {
+                members: 2,
+                dt: 0.04,
+                nan_above: None,
+            }),
+            &RewardSpec::default(),
+            &crate::robot::RobotDescription::quadruped().unwrap(),
+            0.04,
+        )
+        .unwrap()
+    };
+    let mut observation = Observation {
+        state: vec![0.0; 26],
+        damage: vec![1.0; 8],
+        angular_velocity: None,
+    };
+    observation.state[3] = 1.0;
+    let (mut changed, mut reset_by_hand) = (policy(), policy());
+    for step in 0..3 {
+        observation.state[0] = 0.1 * step as f64;
+        let a = changed.act(&observation, step);
+        assert_eq!(
+            a,
+            reset_by_hand.act(&observation, step),
+            "same seed, same plans"
+        );
+    }
+    // The warm start matters here: the next healthy plan differs from a cold one.
+    let (mut warm, mut cold) = (policy(), policy());
+    for step in 0..3 {
+        observation.state[0] = 0.1 * step as f64;
+        warm.act(&observation, step);
+        cold.act(&observation, step);
+    }
+    cold.set_reward(&RewardSpec::default()).unwrap();
+    observation.state[0] = 0.3;
+    assert_ne!(warm.act(&observation, 3), cold.act(&observation, 3));
+
+    observation.damage[4] = 0.0;
+    reset_by_hand.set_reward(&RewardSpec::default()).unwrap();
+    assert_eq!(
+        changed.act(&observation, 3),
+        reset_by_hand.act(&observation, 3),
+        "the first plan under the new damage starts cold"
+    );
+}
+
 /// [`ToyWalker`] whose torso drops to the ground (a fall) when action 0 exceeds `fall_above`.
 struct FallingWalker {
     fall_above: f32,
