@@ -104,7 +104,9 @@ mod x86 {
                 _mm256_add_ps,
                 iterations
             );
-            _mm256_cvtss_f32(total)
+            let mut lanes = [0.0f32; 8];
+            _mm256_storeu_ps(lanes.as_mut_ptr(), total);
+            lanes.iter().sum()
         }
         // SAFETY: `kernel` hands this out only where avx2 and fma were detected.
         unsafe { run(iterations) }
