@@ -146,17 +146,17 @@ pub fn table(cases: &[CaseSummary]) -> String {
         "| controller | damage | split | no-fall eps | falls/min | first fall s | dist. before 1st fall m | speed m/s | heading drift ° | |drift| °/min | lateral m |\n|---|---|---|---|---|---|---|---|---|---|---|\n",
     );
     let pm = |s: &Spread, digits: usize| format!("{:.*} ± {:.*}", digits, s.mean, digits, s.sd);
+    // Falls per minute: the mean and the range over seeds.
+    let falls = |s: &Spread| format!("{:.1} ({:.1}-{:.1})", s.mean, s.min, s.max);
     for c in cases {
         out.push_str(&format!(
-            "| {} | {} | {} | {}/{} | {:.1} ({:.1}-{:.1}) | {} | {} | {} | {} | {} | {} |\n",
+            "| {} | {} | {} | {}/{} | {} | {} | {} | {} | {} | {} | {} |\n",
             c.controller,
             c.damage,
             c.split,
             c.episodes_without_fall,
             c.episodes,
-            c.falls_per_minute.mean,
-            c.falls_per_minute.min,
-            c.falls_per_minute.max,
+            falls(&c.falls_per_minute),
             pm(&c.time_to_first_fall_s, 1),
             pm(&c.distance_before_first_fall_m, 2),
             pm(&c.mean_speed_m_s, 3),
@@ -175,16 +175,14 @@ pub fn table(cases: &[CaseSummary]) -> String {
         );
         for (c, a) in faulted {
             out.push_str(&format!(
-                "| {} | {} | {} | {} | {}/{} | {:.1} ({:.1}-{:.1}) | {} | {} | {} |\n",
+                "| {} | {} | {} | {} | {}/{} | {} | {} | {} | {} |\n",
                 c.controller,
                 c.damage,
                 c.split,
                 pm(&a.seconds, 1),
                 a.episodes_without_fall,
                 c.episodes,
-                a.falls_per_minute.mean,
-                a.falls_per_minute.min,
-                a.falls_per_minute.max,
+                falls(&a.falls_per_minute),
                 pm(&a.distance_before_first_fall_m, 2),
                 pm(&a.mean_speed_m_s, 3),
                 pm(&a.abs_heading_drift_deg_per_min, 1),
