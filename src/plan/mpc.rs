@@ -237,7 +237,8 @@ impl MpcPolicy {
             // The warm start, the carried gait modulation and the kept elites were all found for
             // the old condition. After a fault mid-stride the old warm start can hold the search
             // in a crouch the robot never leaves (results/fault-mid-walk: hl_hip dead, 1 of 10
-            // fault times stood still for 25 s with it, none without it).
+            // fault times stood still for 25 s with it). Dropping it does not prevent the other
+            // stall measured there, a dead thigh come to rest on its joint limit.
             self.planner.reset();
             self.planner.forget_gait();
             self.last_context.clone_from(&context);

@@ -77,12 +77,17 @@ impl Default for RewardSpec {
 impl RewardSpec {
     /// The walking recipe (the services' default, `hobble evaluate`'s and the shipped model's):
     /// `objective` plus an upright posture, the commanded heading, and predicted falls charged.
+    /// The torso is held at the walking height (0.34-0.35 m healthy) firmly enough that sinking
+    /// 6 cm costs twice what a step of forward speed earns: a robot that settles onto a dead leg
+    /// lets that thigh swing onto its joint limit, and there it stalls for good
+    /// (results/fault-mid-walk, hl_hip dead mid-walk: with 0.3 m at 20 one of 10 fault times
+    /// stalled; at 0.34 m and 300 none of 30, each walking 1.5-2.5 m farther on average).
     pub fn walking(objective: Objective) -> Self {
         Self {
             objective,
             tilt_cost: 1.0,
-            height_target: Some(0.3),
-            height_cost: 20.0,
+            height_target: Some(0.34),
+            height_cost: 300.0,
             heading_cost: 10.0,
             fall_penalty: 20.0,
             ..Self::default()
