@@ -357,7 +357,7 @@ fn trace_of(states: &[proto::State], every: usize) -> String {
 const THIGH_RANGE: (f64, f64) = (-0.7, 1.9);
 
 /// The share of `states` whose joint `motor` sat within 0.1 rad of a thigh's joint limit. A dead
-/// hip that walks on hangs at 0.8-1.2 rad; one pinned on a limit is the stall of
+/// hip that walks on hangs at 0.67-1.31 rad; one pinned on a limit is the stall of
 /// results/fault-mid-walk/README.md ("The dead thigh on its joint limit").
 fn share_at_thigh_limit<'a>(
     states: impl IntoIterator<Item = &'a proto::State>,
