@@ -240,10 +240,11 @@ fn end_to_end_states_flow_actions_answer_and_a_fault_is_survived() {
         println!(
             "motor {motor} dead, {DAMAGED_S} s: {damaged:?}; its thigh on a joint limit in {:.0}% \
              of the states",
-            100.0 * share_at_thigh_limit(seen.states_since(after_fault), motor)
+            100.0 * share_at_joint_limit(seen.states_since(after_fault), motor)
         );
         // hl_hip, a training damage (configs/damage_sets.toml): the one dead motor the shipped
-        // model walks with in `hobble evaluate` (26.8 m in 60 s, no fall, results/walking). The
+        // model walks with in `hobble evaluate` (33.49 ± 0.79 m in 60 s, no fall, 5 seeds,
+        // results/walking-height-300). The
         // distance is printed, not asserted: in real time the robot walked 5.6-6.9 m in four
         // runs and stood (-0.7, 0.0 m) in two. A dead thigh swings freely, and where it comes to
         // rest on a joint limit the robot stalls (results/fault-mid-walk, "The dead thigh on its
@@ -353,17 +354,19 @@ fn trace_of(states: &[proto::State], every: usize) -> String {
         .join(" | ")
 }
 
-/// The thighs' joint range, rad (assets/quadruped.xml, class `thigh`).
-const THIGH_RANGE: (f64, f64) = (-0.7, 1.9);
-
-/// The share of `states` whose joint `motor` sat within 0.1 rad of a thigh's joint limit. A dead
-/// hip that walks on hangs at 0.67-1.31 rad; one pinned on a limit is the stall of
+/// The share of `states` whose joint `motor` of the quadruped sat within 0.1 rad of its joint
+/// limit (the range the MJCF gives, as the robot description reads it). A dead hip that walks on
+/// hangs at 0.67-1.31 rad, inside the thigh's -0.7..1.9; one pinned on a limit is the stall of
 /// results/fault-mid-walk/README.md ("The dead thigh on its joint limit").
-fn share_at_thigh_limit<'a>(
+fn share_at_joint_limit<'a>(
     states: impl IntoIterator<Item = &'a proto::State>,
     motor: usize,
 ) -> f64 {
-    let at_limit = |q: f64| (q - THIGH_RANGE.0).abs().min((q - THIGH_RANGE.1).abs()) < 0.1;
+    let quadruped = hobble::robot::RobotDescription::quadruped().unwrap();
+    let (low, high) = quadruped.motors[motor]
+        .range
+        .expect("the quadruped's joints are limited");
+    let at_limit = |q: f64| (q - low).abs().min((q - high).abs()) < 0.1;
     let (mut pinned, mut all) = (0usize, 0usize);
     for state in states {
         all += 1;

@@ -3,9 +3,9 @@
     python3 results/fault-mid-walk/dead_thigh.py RUN_DIR [RUN_DIR ...]
 
 A dead motor gives no torque, so its thigh swings where gravity and the ground put it. While the
-robot walks on, the dead hl_hip hangs forward of the stand pose (about 0.8-1.2 rad); in the stalls
-it rests on one of its joint limits (-0.7 or 1.9 rad, assets/quadruped.xml) and the robot goes
-nowhere. Per episode this prints, from the fault on: the first time the thigh sat within
+robot walks on, the dead hl_hip hangs forward of the stand pose (0.67-1.31 rad in dead-thigh); in
+the stalls it rests on one of its joint limits (-0.7 or 1.9 rad, assets/quadruped.xml) and the
+robot goes nowhere. Per episode this prints, from the fault on: the first time the thigh sat within
 `PINNED_RAD` of a limit for a whole `WINDOW_S` window, the share of such windows, and the speed
 over the pinned and over the free windows. It writes RUN_DIR/dead_thigh.csv, one row per window.
 """
