@@ -1,6 +1,6 @@
 """Walking with the estimated damage against the true vector, case by case on the seeds both ran.
 
-    python3 results/identify/walking_estimated.py results/identify/walking-estimated results/walking
+    python3 results/identify/walking_estimated.py results/identify/walking-estimated results/walking-height-20
 """
 import json
 import sys

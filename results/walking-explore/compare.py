@@ -1,6 +1,6 @@
 """Two `hobble evaluate` folders of the same spec, case by case on the seeds both ran.
 
-    python3 results/walking-explore/compare.py results/walking results/walking-explore > results/walking-explore/compare.md
+    python3 results/walking-explore/compare.py results/walking-12k results/walking-height-20 > results/walking-explore/compare.md
 """
 import json, statistics, sys
 
