@@ -43,13 +43,17 @@ for (controller, damage), c in cases.items():
 def mean_distance(split, single_dead_only=True):
     rows = [c for (ctl, dmg), c in cases.items() if ctl == "mpc" and c["split"] == split
             and (not single_dead_only or ("," not in dmg and "locked" not in dmg))]
-    return sum(c["distance_total_m"]["mean"] for c in rows) / len(rows), len(rows)
+    return (sum(c["distance_total_m"]["mean"] for c in rows) / len(rows) if rows else None), len(rows)
 
 unseen, _ = mean_distance("test_single")
 train, _ = mean_distance("train")
 train_rows = [c for (ctl, dmg), c in cases.items() if ctl == "mpc" and c["split"] == "train" and dmg != "none"]
-train_damaged = sum(c["distance_total_m"]["mean"] for c in train_rows) / len(train_rows)
 print()
+if unseen is None or not train_rows:
+    # A subset of the cases (a probe): the ratio needs unseen single dead motors and training damages.
+    print("the paper's ratio: not computed (these cases lack unseen single dead motors or training damages)")
+    sys.exit(0)
+train_damaged = sum(c["distance_total_m"]["mean"] for c in train_rows) / len(train_rows)
 print(f"unseen single dead motors' mean distance {unseen:.2f} m vs training damages' {train:.2f} m: "
       f"{100 * unseen / train:.0f}% (target ≥ 87.5%)")
 print(f"(training damages without the healthy robot: {train_damaged:.2f} m, ratio {100 * unseen / train_damaged:.0f}%)")
