@@ -14,19 +14,19 @@ for folder in folders:
     summary = json.load(open(f"{folder}/summary.json"))
     rewards.append(summary["spec"]["reward"])
     eps = [e for e in summary["episodes"] if e["controller"] == "mpc"]
-    runs.append((folder, summary["spec"]["seconds"], eps))
+    runs.append((summary["spec"]["seconds"], eps))
 differ = [k for k in rewards[0] if any(r.get(k) != rewards[0][k] for r in rewards)]
 label = lambda r: ", ".join(f"{k} {r[k]:g}" for k in differ) or "same reward"
-seconds = {s for _, s, _ in runs}
+seconds = {s for s, _ in runs}
 if len(seconds) != 1:
     sys.exit(f"probe_table: episodes of different lengths {sorted(seconds)}")
-cases = list(dict.fromkeys(e["damage"] for _, _, eps in runs for e in eps))
+cases = list(dict.fromkeys(e["damage"] for _, eps in runs for e in eps))
 print(f"{seconds.pop():g} s episodes; per cell, seed by seed: falls / speed m/s / |drift| °/min.\n")
 print("| damage | " + " | ".join(label(r) for r in rewards) + " |")
 print("|---|" + "---|" * len(runs))
 for damage in cases:
     cells = []
-    for _, _, eps in runs:
+    for _, eps in runs:
         mine = sorted((e for e in eps if e["damage"] == damage), key=lambda e: e["seed"])
         cells.append(
             " / ".join(
