@@ -29,9 +29,13 @@ const RATE_HZ: f64 = 25.0;
 /// the suite and 9.3 m alone (no fall), and 18.4-18.7 m once the machine was fast again. This
 /// distance measures the machine as well as the controller, so its bound is a floor below the
 /// slowest hour seen; the controller's own figures are asserted in lockstep
-/// (`in_lockstep_the_bus_robot_walks_healthy_and_with_a_locked_hip`).
+/// (`in_lockstep_the_bus_robot_walks_healthy_and_with_a_locked_hip`). Those runs held the heading
+/// at 10; at 100 (`RewardSpec::walking` since) `hobble evaluate` walks 0.82 m/s instead of 1.17,
+/// and the suite here walked 13.06 m healthy, then 7.14 m with hl_hip dead (no fall), with one of
+/// the two cores busy with another process. The floor scales with it: 0.7 of the earlier 8 m,
+/// rounded down.
 const HEALTHY_S: u64 = 20;
-const MIN_HEALTHY_M: f64 = 8.0;
+const MIN_HEALTHY_M: f64 = 5.5;
 const DAMAGED_S: u64 = 20;
 
 fn spawn(name: &str, ports: &Ports, slot: usize, dir: &Path, args: &[&str]) -> ServiceProcess {
@@ -292,8 +296,9 @@ const LOCKSTEP_STEPS: usize = 500;
 /// Distance along +x the lockstep robot must cover in [`LOCKSTEP_STEPS`] without a fall, healthy
 /// and with motor 4 (hl_hip) locked mid-walk. In lockstep the sim waits for the planner's answer
 /// to every state, so, unlike the real-time test above, these figures do not follow the machine's
-/// speed. Healthy, this machine walked 23.59 m (with the earlier reward 23.50 m in two runs, the
-/// same to the digit; CI 23.37 m, its CPU running other kernels); `hobble evaluate` 1.17 m/s.
+/// speed. Healthy, this machine walked 15.97 m with the heading held at 100 (`RewardSpec::walking`;
+/// `hobble evaluate` 0.82 m/s); at 10 it walked 23.59 m (with the reward before that 23.50 m in two
+/// runs, the same to the digit; CI 23.37 m, its CPU running other kernels).
 /// Safe actions are printed, not asserted: on a loaded machine a plan may outlast the sim's
 /// `lockstep_wait_ms` (1 s).
 ///
@@ -301,7 +306,8 @@ const LOCKSTEP_STEPS: usize = 500;
 /// test's put reaches the sim, so at a random phase of the stride. Locked mid-walk, `hobble
 /// evaluate` measured (results/fault-mid-walk/locked-as-the-bus-test, the fault at a random
 /// 20-21 s into a healthy walk, 10 fault times): 12.44 ± 2.10 m in the 20 s after it, 9.04 m at
-/// the least, no fall; on the bus here 14.02 m.
+/// the least, no fall; on the bus here 14.02 m, and 10.26 m (no fall) with the heading held at
+/// 100.
 /// The bound is the dead-motor speed, 0.15 m/s, over the 20 s.
 ///
 /// The hip is locked, not dead: a dead thigh swings freely, and where it comes to rest on a joint
@@ -311,7 +317,7 @@ const LOCKSTEP_STEPS: usize = 500;
 /// (11.85 ± 0.44 m in the 20 s after a fault at 20-21 s), but a stall at 1 in 30 or fewer is
 /// beyond what a suite can measure; the real-time test breaks the hip dead and prints the share
 /// of states with the thigh on a limit.
-const LOCKSTEP_HEALTHY_M: f64 = 20.0;
+const LOCKSTEP_HEALTHY_M: f64 = 14.0;
 const LOCKSTEP_DAMAGED_M: f64 = 3.0;
 
 fn sequence_of(state: &proto::State) -> Option<u64> {

@@ -82,13 +82,18 @@ impl RewardSpec {
     /// lets that thigh swing onto its joint limit, and there it stalls for good
     /// (results/fault-mid-walk, hl_hip dead mid-walk: with 0.3 m at 20 one of 10 fault times
     /// stalled; at 0.34 m and 300 none of 30, each walking 1.5-2.5 m farther on average).
+    /// The heading is held at 100: at 10 a dead fr_hip turns the robot 127°/min, a locked
+    /// fr_knee 56 and a dead hr_hip keeps it turning on the spot; at 100 they drift 17, 2 and
+    /// 1°/min and meet the walking targets (12 of the 19 cases instead of 8). The price is speed
+    /// on the straight walks: healthy 0.82 m/s instead of 1.17 (results/walking against
+    /// results/walking-heading-10, the same cases and seeds).
     pub fn walking(objective: Objective) -> Self {
         Self {
             objective,
             tilt_cost: 1.0,
             height_target: Some(0.34),
             height_cost: 300.0,
-            heading_cost: 10.0,
+            heading_cost: 100.0,
             fall_penalty: 20.0,
             ..Self::default()
         }
