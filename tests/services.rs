@@ -31,9 +31,9 @@ const RATE_HZ: f64 = 25.0;
 /// slowest hour seen; the controller's own figures are asserted in lockstep
 /// (`in_lockstep_the_bus_robot_walks_healthy_and_with_a_locked_hip`). Those runs held the heading
 /// at 10; at 100 (`RewardSpec::walking` since) `hobble evaluate` walks 0.82 m/s instead of 1.17,
-/// and the suite here walked 13.06 m healthy, then 7.14 m with hl_hip dead (no fall), with one of
-/// the two cores busy with another process. The floor scales with it: 0.7 of the earlier 8 m,
-/// rounded down.
+/// and this test walked 15.52 m healthy, then 8.53 m with hl_hip dead (no fall); 13.06 and 7.14 m
+/// with one of the two cores busy with another process. The floor scales with the speed: 0.7 of
+/// the earlier 8 m, rounded down.
 const HEALTHY_S: u64 = 20;
 const MIN_HEALTHY_M: f64 = 5.5;
 const DAMAGED_S: u64 = 20;
