@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # The heading-cost probe of results/walking-heading: the cases that turn (0 and 2 dead, 3 locked),
-# seeds 0 and 1, 30 s, no trot, under heading_cost 10 (the default), 30 and 100. About 7 minutes on
-# 2 cores.
+# seeds 0 and 1, 30 s, no trot, under heading_cost 10 (the default when it ran), 30 and 100 (the
+# default since). About 7 minutes on 2 cores.
 #
 #   results/walking-heading/probe.sh [OUT]       # OUT defaults to runs/walking-heading-probe
 #   python3 results/walking-crouch/probe_table.py OUT/heading-{10,30,100} > results/walking-heading/probe.md

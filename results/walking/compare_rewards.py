@@ -4,8 +4,9 @@ each episode the same random seed in both folders).
     python3 results/walking/compare_rewards.py results/walking-heading-10 results/walking > results/walking/compare-heading-10.md
 
 Per case: falls per minute, distance along +x before the first fall, mean speed and |heading
-drift| per minute (of the first upright stretch), each as the mean over seeds in A and in B, then the paired difference B - A of the distance (mean ± sd over
-seeds, the paired t statistic, and in how many seeds B went farther).
+drift| per minute (of the first upright stretch), each as the mean over seeds in A and in B, then
+the paired difference B - A of the distance (mean ± sd over seeds, the paired t statistic, and in
+how many seeds B went farther).
 """
 import json, math, statistics, sys
 
