@@ -230,36 +230,58 @@ fn end_to_end_states_flow_actions_answer_and_a_fault_is_survived() {
             .unwrap();
         let after_fault = Instant::now();
         tokio::time::sleep(Duration::from_secs(DAMAGED_S)).await;
-        let seen = probe.seen();
-        assert!(
-            seen.states_since(after_fault)
-                .all(|s| s.damage[motor] == 0.0),
-            "states after the fault must carry the damage"
-        );
-        let damaged = seen.walk_since(after_fault);
-        println!(
-            "motor {motor} dead, {DAMAGED_S} s: {}",
-            control_loop_report(&seen, after_fault)
-        );
-        println!(
+        let dead_knee_reward = |s: &Seen| {
+            s.stats
+                .get("planner-r0")
+                .and_then(|st| st.gauges.get("reward_dead_knee").copied())
+        };
+        {
+            let seen = probe.seen();
+            assert!(
+                seen.states_since(after_fault)
+                    .all(|s| s.damage[motor] == 0.0),
+                "states after the fault must carry the damage"
+            );
+            let damaged = seen.walk_since(after_fault);
+            println!(
+                "motor {motor} dead, {DAMAGED_S} s: {}",
+                control_loop_report(&seen, after_fault)
+            );
+            println!(
             "motor {motor} dead, {DAMAGED_S} s: {damaged:?}; its thigh on a joint limit in {:.0}% \
              of the states",
             100.0 * share_at_joint_limit(seen.states_since(after_fault), motor)
         );
-        // hl_hip, a training damage (configs/damage_sets.toml): the one dead motor the shipped
-        // model walks with in `hobble evaluate` (33.49 ± 0.79 m in 60 s, no fall, 5 seeds,
-        // results/walking-height-300). The
-        // distance is printed, not asserted: in real time the robot walked 5.6-6.9 m in four
-        // runs and stood (-0.7, 0.0 m) in two. A dead thigh swings freely, and where it comes to
-        // rest on a joint limit the robot stalls (results/fault-mid-walk, "The dead thigh on its
-        // joint limit"), at a fault phase and time no test controls; the share printed above
-        // says whether it did. The lockstep test asserts walking with the hip locked instead.
-        assert!(
-            damaged.falls <= 1,
-            "with motor {motor} dead the robot fell {} times in {DAMAGED_S} s",
-            damaged.falls
-        );
-        drop(seen);
+            // hl_hip, a training damage (configs/damage_sets.toml): the one dead motor the shipped
+            // model walks with in `hobble evaluate` (33.49 ± 0.79 m in 60 s, no fall, 5 seeds,
+            // results/walking-height-300). The
+            // distance is printed, not asserted: in real time the robot walked 5.6-6.9 m in four
+            // runs and stood (-0.7, 0.0 m) in two. A dead thigh swings freely, and where it comes to
+            // rest on a joint limit the robot stalls (results/fault-mid-walk, "The dead thigh on its
+            // joint limit"), at a fault phase and time no test controls; the share printed above
+            // says whether it did. The lockstep test asserts walking with the hip locked instead.
+            assert!(
+                damaged.falls <= 1,
+                "with motor {motor} dead the robot fell {} times in {DAMAGED_S} s",
+                damaged.falls
+            );
+            // The planner reads each damage event's fault kinds: a dead hip leaves the walking
+            // reward as it is, a dead knee puts the reward's dead-knee keys in force (the torso
+            // crouched, results/walking-dead-knee), a locked knee takes them out again.
+            assert_eq!(dead_knee_reward(&seen), Some(0.0), "hl_hip is no knee");
+        }
+        for (fault, in_force) in [(MotorFault::Dead, 1.0), (MotorFault::Locked, 0.0)] {
+            break_motor(&ports, 3, fault).await;
+            probe
+                .wait_for(
+                    "the planner's reward to follow fr_knee's fault",
+                    Duration::from_secs(5),
+                    &mut [&mut planner],
+                    |s| dead_knee_reward(s) == Some(in_force),
+                )
+                .await
+                .unwrap();
+        }
         for s in [&mut server, &mut sim, &mut planner] {
             s.check_running().unwrap();
         }

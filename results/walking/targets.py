@@ -1,6 +1,10 @@
 """The issue-12 targets, case by case, from a `hobble evaluate` folder's summary.json.
 
     python3 results/walking/targets.py results/walking > results/walking/targets.md
+    python3 results/walking/targets.py results/walking results/walking-dead-knee/default
+
+With several folders, a later folder's cases replace the earlier ones' of the same controller and
+damage (cases rerun under another spec), in the first folder's order.
 
 Per case (mean over seeds unless said): episodes without a fall; falls per minute (mean, worst
 seed); distance along +x before the first fall (mean ± sd); mean speed (all segments); |heading
@@ -15,8 +19,10 @@ segments) over the training damages'.
 """
 import json, sys
 
-d = json.load(open(f"{sys.argv[1]}/summary.json"))
-cases = {(c["controller"], c["damage"]): c for c in d["cases"]}
+cases = {}
+for folder in sys.argv[1:]:
+    d = json.load(open(f"{folder}/summary.json"))
+    cases.update({(c["controller"], c["damage"]): c for c in d["cases"]})
 print("| damage | split | mpc: no-fall eps | falls/min mean (max) | dist. before 1st fall m | speed m/s "
       "| \\|heading drift\\| °/min mean (max) | trot: dist. before 1st fall m | trot speed m/s | targets met |")
 print("|---|---|---|---|---|---|---|---|---|---|")

@@ -274,6 +274,8 @@ fn hostile_reward(rng: &mut ChaCha8Rng) -> Vec<u8> {
         fall_penalty: pick(),
         fall_height: Some(pick()),
         fall_tilt_deg: Some(pick()),
+        dead_knee_height_target: Some(pick()),
+        dead_knee_heading_cost: Some(pick()),
     };
     spec.header = header(&mut stamper, rng);
     spec.objective = rng.gen_range(-1..6);

@@ -11,7 +11,7 @@ use super::proto;
 use super::SCHEMA_VERSION;
 use crate::identify::DamageEstimate;
 use crate::model::StateLayout;
-use crate::plan::reward::{Objective, RewardSpec};
+use crate::plan::reward::{DeadKneeReward, Objective, RewardSpec};
 use crate::plan::PlannedRobot;
 use crate::robot::{GaitLeg, RobotDescription, StateRanges};
 use crate::sim::observation::{LIN_VEL, POS, QUAT};
@@ -698,6 +698,8 @@ pub fn reward_message(header: proto::Header, robot: &str, spec: &RewardSpec) -> 
         fall_penalty: spec.fall_penalty,
         fall_height: Some(spec.fall_height),
         fall_tilt_deg: Some(spec.fall_tilt_deg),
+        dead_knee_height_target: spec.dead_knee.as_ref().and_then(|d| d.height_target),
+        dead_knee_heading_cost: spec.dead_knee.as_ref().and_then(|d| d.heading_cost),
     }
 }
 
@@ -725,6 +727,16 @@ pub fn reward_spec_of(message: &proto::RewardSpec) -> Result<RewardSpec, BusErro
         tilt_cost: message.tilt_cost,
         height_target: message.height_target,
         height_cost: message.height_cost,
+        dead_knee: match (
+            message.dead_knee_height_target,
+            message.dead_knee_heading_cost,
+        ) {
+            (None, None) => None,
+            (height_target, heading_cost) => Some(DeadKneeReward {
+                height_target,
+                heading_cost,
+            }),
+        },
         heading_cost: message.heading_cost,
         fall_penalty: message.fall_penalty,
         fall_height: message.fall_height.unwrap_or(defaults.fall_height),
@@ -886,6 +898,34 @@ mod tests {
             reward_spec_of(&reward_message(header(), "r0", &spec)).unwrap(),
             spec
         );
+        let walking = RewardSpec::walking(Objective::ForwardVelocity);
+        assert!(walking.dead_knee.is_some());
+        for dead_knee in [
+            walking.dead_knee.clone(),
+            Some(DeadKneeReward {
+                heading_cost: Some(3.0),
+                ..DeadKneeReward::default()
+            }),
+            None,
+        ] {
+            let spec = RewardSpec {
+                dead_knee,
+                ..walking.clone()
+            };
+            assert_eq!(
+                reward_spec_of(&reward_message(header(), "r0", &spec)).unwrap(),
+                spec
+            );
+        }
+        let mut message = reward_message(header(), "r0", &walking);
+        message.dead_knee_height_target = Some(f64::NAN);
+        assert!(reward_spec_of(&message)
+            .unwrap_err()
+            .to_string()
+            .contains("dead_knee.height_target"));
+        message.dead_knee_height_target = None;
+        message.dead_knee_heading_cost = Some(-1.0);
+        assert!(reward_spec_of(&message).is_err());
         let mut bad = reward_message(header(), "r0", &spec);
         bad.heading_deg = f64::NAN;
         assert!(reward_spec_of(&bad).is_err());

@@ -383,6 +383,12 @@ pub struct RewardArgs {
     pub height_target: Option<f64>,
     #[arg(long)]
     pub height_cost: Option<f64>,
+    /// Torso height to hold instead while a knee motor is dead (not locked), m.
+    #[arg(long)]
+    pub dead_knee_height_target: Option<f64>,
+    /// Heading penalty weight instead while a knee motor is dead.
+    #[arg(long)]
+    pub dead_knee_heading_cost: Option<f64>,
     /// Penalty weight times (1 - cos(yaw - heading)).
     #[arg(long)]
     pub heading_cost: Option<f64>,
@@ -408,6 +414,10 @@ pub fn run_reward(args: RewardArgs) -> Result<()> {
     spec.tilt_cost = args.tilt_cost.unwrap_or(spec.tilt_cost);
     spec.height_target = args.height_target.or(spec.height_target);
     spec.height_cost = args.height_cost.unwrap_or(spec.height_cost);
+    if let Some(dead_knee) = spec.dead_knee.as_mut() {
+        dead_knee.height_target = args.dead_knee_height_target.or(dead_knee.height_target);
+        dead_knee.heading_cost = args.dead_knee_heading_cost.or(dead_knee.heading_cost);
+    }
     spec.heading_cost = args.heading_cost.unwrap_or(spec.heading_cost);
     spec.fall_penalty = args.fall_penalty.unwrap_or(spec.fall_penalty);
     services::runtime()?.block_on(client::set_reward(

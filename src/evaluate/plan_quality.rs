@@ -187,8 +187,9 @@ pub fn run(
             spec.reward.heading_deg(),
         )?;
         let taken = std::mem::take(&mut recorder.taken);
-        let reward = spec
-            .reward
+        // The reward as the walking planner held it under this damage (a dead knee's keys).
+        let in_force = source.reward_in_force();
+        let reward = in_force
             .compile(dt)
             .map_err(anyhow::Error::msg)
             .context("the evaluation's reward")?;
@@ -208,6 +209,7 @@ pub fn run(
                     let (candidates, iterations) = (config.candidates, config.iterations);
                     let mut policy =
                         MpcPolicy::adaptive(config, factory(), &spec.reward, env.robot(), dt)?;
+                    policy.damage_changed(&case.damage);
                     let plan = policy.plan(observation, *step)?;
                     let value = expected_return(
                         audit,

@@ -555,6 +555,10 @@ pub fn run_episode_measured_from(
     let mut resets = 0u64;
     let mut observation = env.reset(seed);
     policy.reset(seed);
+    // The policy hears of the damage as a planner hears the sim's damage events: at the start
+    // and whenever `before_step` changes it.
+    let mut damage = env.damage().clone();
+    policy.damage_changed(&damage);
     let pose = |o: &Observation| Pose {
         x: o.state[0],
         y: o.state[1],
@@ -573,6 +577,10 @@ pub fn run_episode_measured_from(
     let mut after: Option<WalkTracker> = None;
     for step in 1..=steps {
         before_step(step, env);
+        if *env.damage() != damage {
+            damage = env.damage().clone();
+            policy.damage_changed(&damage);
+        }
         if Some(step) == measure_from {
             let mut from_here = WalkTracker::new(heading_deg);
             from_here.observe((step - 1) as f64 * dt, pose(&observation), false);
@@ -988,5 +996,44 @@ mod tests {
             .episode(ControllerKind::Gait, 0, 0)
             .unwrap();
         assert!(record.fault_at_s.is_none() && record.after_fault.is_none());
+    }
+
+    /// The episode tells the policy the robot's damage, fault kinds included, as the sim's
+    /// damage events tell a planner: at the start, and at each change made before a step.
+    #[test]
+    fn the_policy_hears_the_damage_at_the_start_and_at_each_change() {
+        struct Listening(Vec<(u64, String)>, u64);
+        impl Policy for Listening {
+            fn act(&mut self, _: &Observation, _: u64) -> Vec<f64> {
+                self.1 += 1;
+                vec![0.0; 8]
+            }
+            fn damage_changed(&mut self, damage: &Damage) {
+                self.0.push((self.1, damage.to_string()));
+            }
+        }
+        let mut env = RobotEnv::new(EnvConfig::default()).unwrap();
+        env.set_damage("5:locked".parse().unwrap()).unwrap();
+        let mut policy = Listening(Vec::new(), 0);
+        run_episode_with(
+            &mut env,
+            &mut policy,
+            0.4,
+            3,
+            0.0,
+            &mut |step, env| match step {
+                4 => env.set_damage("3".parse().unwrap()).unwrap(),
+                6 => env.set_damage("3".parse().unwrap()).unwrap(), // the same: no news
+                8 => env.set_damage(Damage::none()).unwrap(),
+                _ => {}
+            },
+        )
+        .unwrap();
+        let heard: Vec<(u64, &str)> = policy.0.iter().map(|(t, d)| (*t, d.as_str())).collect();
+        assert_eq!(
+            heard,
+            [(0, "5:locked"), (3, "3:dead"), (7, "none")],
+            "(steps acted before, damage)"
+        );
     }
 }

@@ -24,7 +24,7 @@ pub use cem::{
 };
 pub use mpc::{DamageSource, MpcPolicy, PlannedRobot};
 pub use particles::{EnsembleParticles, ParticleBatch, ParticleModel, ParticleStep};
-pub use reward::{LeggedReward, Objective, Reward, RewardSpec};
+pub use reward::{DeadKneeReward, LeggedReward, Objective, Reward, RewardSpec};
 pub use simulator::{SimulatorEpisode, SimulatorModel};
 
 #[cfg(test)]

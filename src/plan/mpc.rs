@@ -11,7 +11,7 @@ use super::reward::{LeggedReward, RewardSpec};
 use crate::identify::{DamageEstimate, DamageEstimator, IdentifyConfig};
 use crate::model::FastEnsemble;
 use crate::robot::{GaitLeg, RobotDescription};
-use crate::sim::{Gait, Observation, Policy, StateSet};
+use crate::sim::{Damage, Gait, MotorFault, Observation, Policy, StateSet};
 
 /// Where the damage vector the model is conditioned on comes from.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, clap::ValueEnum)]
@@ -67,7 +67,13 @@ pub struct MpcPolicy {
     /// The last acted-on state and the action returned for it, until the next observation
     /// completes the transition.
     pending: Option<(Vec<f32>, Vec<f32>)>,
+    /// The reward as set, and compiled as in force for the damage ([`RewardSpec::in_force`]).
+    reward_spec: RewardSpec,
     reward: LeggedReward,
+    /// The legs' knee motors (the robot's gait legs), and whether one of them is dead: a dead
+    /// knee changes the reward in force (`RewardSpec::dead_knee`).
+    knees: Vec<usize>,
+    dead_knee: bool,
     control_period: f64,
     /// The feed-forward gait the candidates are residuals around (`prior = "trot"`).
     gait: Option<Gait>,
@@ -143,14 +149,21 @@ impl MpcPolicy {
         };
         let motors = robot.motors;
         let planner = CemPlanner::new(config, action_dim, members)?;
-        let reward = reward.compile(control_period).map_err(PlanError::Config)?;
+        let reward_spec = reward.clone();
+        let reward = reward
+            .in_force(false)
+            .compile(control_period)
+            .map_err(PlanError::Config)?;
         Ok(Self {
             planner,
             model,
             state_set: StateSet::of_dim(state_dim, motors).unwrap_or_default(),
             motors,
             pending: None,
+            reward_spec,
             reward,
+            knees: robot.gait.iter().map(|leg| leg.knee).collect(),
+            dead_knee: false,
             control_period,
             gait,
             prior: Vec::new(),
@@ -185,6 +198,12 @@ impl MpcPolicy {
         };
         self.damage_source = source;
         self.last_estimate = None;
+        if source != DamageSource::True && self.dead_knee {
+            // Only the sim's damage has fault kinds (`damage_changed`).
+            self.dead_knee = false;
+            let spec = self.reward_spec.clone();
+            self.set_reward(&spec)?;
+        }
         Ok(())
     }
 
@@ -192,10 +211,23 @@ impl MpcPolicy {
     /// reward and would only slow the search for the new one.
     pub fn set_reward(&mut self, spec: &RewardSpec) -> Result<(), PlanError> {
         self.reward = spec
+            .in_force(self.dead_knee)
             .compile(self.control_period)
             .map_err(PlanError::Config)?;
+        self.reward_spec = spec.clone();
         self.planner.reset();
         Ok(())
+    }
+
+    /// The reward the planner scores with now: the one set, as in force for the damage.
+    pub fn reward_in_force(&self) -> RewardSpec {
+        self.reward_spec.in_force(self.dead_knee)
+    }
+
+    /// Whether the reward's `dead_knee` keys are in force (a gait leg's knee is dead and the
+    /// reward has them).
+    pub fn dead_knee_reward_in_force(&self) -> bool {
+        self.dead_knee && self.reward_spec.dead_knee.is_some()
     }
 
     /// Replaces the model (e.g. after retraining); the warm start is kept.
@@ -299,6 +331,41 @@ impl Policy for MpcPolicy {
             .ok()
             .map(|state| (state, action.iter().map(|&v| v as f32).collect()));
         action
+    }
+
+    /// With the sim's damage (`DamageSource::True`), a dead knee puts the reward's `dead_knee`
+    /// keys in force, and a healed or locked one takes them out. An estimated
+    /// damage vector has no fault kinds, and `None` tells the planner nothing: both keep the
+    /// reward as set.
+    fn damage_changed(&mut self, damage: &Damage) {
+        if self.damage_source != DamageSource::True {
+            return;
+        }
+        let dead_knee = self
+            .knees
+            .iter()
+            .any(|&knee| damage.fault(knee) == Some(MotorFault::Dead));
+        if dead_knee != self.dead_knee {
+            self.dead_knee = dead_knee;
+            let spec = self.reward_spec.clone();
+            match self.set_reward(&spec) {
+                Ok(()) if spec.dead_knee.is_some() => {
+                    let in_force = self.reward_in_force();
+                    tracing::info!(
+                        dead_knee,
+                        height_target = ?in_force.height_target,
+                        heading_cost = in_force.heading_cost,
+                        "the reward in force follows the damage"
+                    );
+                }
+                Ok(()) => {}
+                // Unreachable: the spec compiled when it was set, and its dead-knee keys were
+                // validated with it.
+                Err(error) => {
+                    tracing::warn!(%error, "the reward for the new damage did not compile")
+                }
+            }
+        }
     }
 
     fn reset(&mut self, _seed: u64) {

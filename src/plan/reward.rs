@@ -33,6 +33,15 @@ pub enum Objective {
     TargetSpeed { speed: f64, heading_deg: f64 },
 }
 
+/// What a dead knee changes in a [`RewardSpec`]: each key set replaces the spec's.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct DeadKneeReward {
+    /// Torso height to hold, m (at the spec's `height_cost`).
+    pub height_target: Option<f64>,
+    pub heading_cost: Option<f64>,
+}
+
 /// A reward: one objective plus optional penalties. Defaults: forward velocity, no penalties, no
 /// termination (the paper's reward).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -46,6 +55,13 @@ pub struct RewardSpec {
     /// Torso height to hold, m; penalised as height_cost * (z - height)^2 when set.
     pub height_target: Option<f64>,
     pub height_cost: f64,
+    /// Keys replaced while a leg's knee motor is dead (not locked): a knee that folds cannot
+    /// hold its leg's length, and the robot with one walks only crouched and free to yaw within
+    /// its stride (results/walking-dead-knee). `None`: the reward does not follow the damage.
+    /// Applied by [`RewardSpec::in_force`] where the fault's kind is known (the sim's damage
+    /// events, or the damage an evaluation sets); the damage vector says 0 for dead and locked
+    /// alike.
+    pub dead_knee: Option<DeadKneeReward>,
     /// Weight of the heading penalty, times (1 - cos(yaw - objective heading)): keeps the torso
     /// pointing where it should walk (a dead motor turns the trot off course).
     pub heading_cost: f64,
@@ -66,6 +82,7 @@ impl Default for RewardSpec {
             tilt_cost: 0.0,
             height_target: None,
             height_cost: 0.0,
+            dead_knee: None,
             heading_cost: 0.0,
             fall_penalty: 0.0,
             fall_height: 0.15,
@@ -87,12 +104,20 @@ impl RewardSpec {
     /// 1°/min and meet the walking targets (12 of the 19 cases instead of 8). The price is speed
     /// on the straight walks: healthy 0.82 m/s instead of 1.17 (results/walking against
     /// results/walking-heading-10, the same cases and seeds).
+    /// A dead knee walks only crouched, at 0.28 m, and with the heading held at 10: so held, a
+    /// dead fr_knee walks 0.149 m/s and a dead hr_knee 0.136, neither falling; at 0.34 m and 100
+    /// both stand, and at 0.28 m and 100 too (results/walking-dead-knee). A locked knee keeps its
+    /// leg's length and walks best at the default height.
     pub fn walking(objective: Objective) -> Self {
         Self {
             objective,
             tilt_cost: 1.0,
             height_target: Some(0.34),
             height_cost: 300.0,
+            dead_knee: Some(DeadKneeReward {
+                height_target: Some(0.28),
+                heading_cost: Some(10.0),
+            }),
             heading_cost: 100.0,
             fall_penalty: 20.0,
             ..Self::default()
@@ -139,10 +164,31 @@ impl RewardSpec {
         if let Some(h) = self.height_target {
             finite("height_target", h)?;
         }
+        let dead_knee = self.dead_knee.clone().unwrap_or_default();
+        if let Some(h) = dead_knee.height_target {
+            finite("dead_knee.height_target", h)?;
+        }
+        if let Some(weight) = dead_knee.heading_cost {
+            finite("dead_knee.heading_cost", weight)?;
+            if weight < 0.0 {
+                return Err("`dead_knee.heading_cost` must not be negative".into());
+            }
+        }
         if !(self.fall_tilt_deg > 0.0 && self.fall_tilt_deg <= 180.0) {
             return Err("`fall_tilt_deg` must lie in (0, 180]".into());
         }
         Ok(())
+    }
+
+    /// The spec the planner scores with while the robot has (`dead_knee`) or has not a dead
+    /// knee: in the first case with the keys [`Self::dead_knee`] sets replaced.
+    pub fn in_force(&self, dead_knee: bool) -> RewardSpec {
+        let mut spec = self.clone();
+        if let (true, Some(replaced)) = (dead_knee, &self.dead_knee) {
+            spec.height_target = replaced.height_target.or(spec.height_target);
+            spec.heading_cost = replaced.heading_cost.unwrap_or(spec.heading_cost);
+        }
+        spec
     }
 
     /// The commanded heading, degrees counter-clockwise from +x.
@@ -368,6 +414,14 @@ mod tests {
         };
         let text = toml::to_string(&spec).unwrap();
         assert_eq!(toml::from_str::<RewardSpec>(&text).unwrap(), spec);
+        let walking = RewardSpec::walking(Objective::ForwardVelocity);
+        let text = toml::to_string(&walking).unwrap();
+        assert_eq!(toml::from_str::<RewardSpec>(&text).unwrap(), walking);
+        let inline = "height_target = 0.34\ndead_knee = { height_target = 0.28 }";
+        let parsed: RewardSpec = toml::from_str(inline).unwrap();
+        assert_eq!(parsed.in_force(true).height_target, Some(0.28));
+        assert_eq!(parsed.in_force(false).height_target, Some(0.34));
+        assert!(toml::from_str::<RewardSpec>("dead_knee = { crouch = 1 }").is_err());
         let bad = RewardSpec {
             control_cost: -1.0,
             ..RewardSpec::default()

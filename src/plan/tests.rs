@@ -1551,3 +1551,75 @@ fn expected_return_scores_a_sequence_as_a_plan_scores_it() {
         assert!(bad.is_err());
     }
 }
+
+#[test]
+fn a_dead_knee_puts_its_keys_in_force_and_a_locked_knee_or_a_blind_planner_does_not() {
+    use crate::sim::{Damage, Policy};
+    let spec = RewardSpec::walking(Objective::ForwardVelocity);
+    let quadruped = crate::robot::RobotDescription::quadruped().unwrap();
+    let toy = || {
+        Arc::new(ToyWalker {
+            members: 2,
+            dt: 0.04,
+            nan_above: None,
+        })
+    };
+    let mut mpc = MpcPolicy::new(small(6, 2, 11), toy(), &spec, &quadruped, 0.04).unwrap();
+    let height = |mpc: &MpcPolicy| mpc.reward_in_force().height_target;
+    let heading = |mpc: &MpcPolicy| mpc.reward_in_force().heading_cost;
+    let damage = |text: &str| text.parse::<Damage>().unwrap();
+    assert_eq!(height(&mpc), Some(0.34), "healthy: the walking height");
+    // The quadruped's knees are its odd motors (fl, fr, hl, hr).
+    for (case, dead_knee) in [
+        ("3", true),
+        ("3:locked", false),
+        ("2", false),
+        ("2,7", true),
+        ("1:weak=0.5", false),
+        ("none", false),
+    ] {
+        mpc.damage_changed(&damage(case));
+        let expected = if dead_knee {
+            (0.28, 10.0)
+        } else {
+            (0.34, 100.0)
+        };
+        assert_eq!(
+            (height(&mpc), heading(&mpc)),
+            (Some(expected.0), expected.1),
+            "damage {case}"
+        );
+    }
+    // A reward set while a knee is dead is in force with the dead knee's keys, those it leaves
+    // unset kept; without them the damage changes nothing.
+    mpc.damage_changed(&damage("5"));
+    let crouch_only = RewardSpec {
+        heading_cost: 30.0,
+        dead_knee: Some(DeadKneeReward {
+            height_target: Some(0.3),
+            heading_cost: None,
+        }),
+        ..spec.clone()
+    };
+    mpc.set_reward(&crouch_only).unwrap();
+    assert_eq!((height(&mpc), heading(&mpc)), (Some(0.3), 30.0));
+    let unchanged = RewardSpec {
+        dead_knee: None,
+        ..spec.clone()
+    };
+    mpc.set_reward(&unchanged).unwrap();
+    assert_eq!((height(&mpc), heading(&mpc)), (Some(0.34), 100.0));
+    // A planner told nothing of the damage (`None`; an estimated vector has no fault kinds
+    // either) does not read the sim's.
+    let mut blind = MpcPolicy::new(small(6, 2, 11), toy(), &spec, &quadruped, 0.04).unwrap();
+    blind.damage_changed(&damage("3"));
+    assert_eq!(height(&blind), Some(0.28));
+    blind.set_damage_source(DamageSource::None, None).unwrap();
+    assert_eq!(
+        height(&blind),
+        Some(0.34),
+        "switching the source forgets it"
+    );
+    blind.damage_changed(&damage("7"));
+    assert_eq!(height(&blind), Some(0.34));
+}

@@ -37,7 +37,7 @@ use crate::model::{checkpoint, DynamicsModel, FastEnsemble, StateLayout};
 use crate::plan::{
     DamageSource, EnsembleParticles, MpcPolicy, Objective, ParticleModel, PlannerConfig, RewardSpec,
 };
-use crate::sim::{Observation, Policy};
+use crate::sim::{Damage, Observation, Policy};
 
 /// `[planner]` in configs/services.toml.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -302,8 +302,9 @@ struct Shared {
     states: Mailbox<ReceivedState>,
     models: Mailbox<VersionedModel>,
     rewards: Mailbox<RewardSpec>,
-    /// Bumped when the damage changes: the warm start belongs to the old robot.
-    damage_changes: Mailbox<()>,
+    /// The sim's damage, with its faults' kinds, put when it changes: the warm start belongs to
+    /// the old robot, and a dead knee changes the reward in force (`RewardSpec::in_force`).
+    damage_changes: Mailbox<Damage>,
     /// `estimated`: the estimator's held damage vector, put when it changes.
     estimates: Mailbox<Vec<f64>>,
     plans: Mailbox<CurrentPlan>,
@@ -415,7 +416,7 @@ async fn serve(
                 check_robot(&message.robot_id, &robot)?;
                 let damage = damage_of(&message)?;
                 tracing::info!(damage = %damage, cause = message.cause, "damage event");
-                shared.damage_changes.put(());
+                shared.damage_changes.put(damage);
                 Ok(())
             }),
         )
@@ -730,7 +731,11 @@ fn planning_loop(shared: &Shared, publisher: &zenoh::pubsub::Publisher<'static>)
                         shape.planned(),
                         period,
                     )
-                    .map(|p| {
+                    .map(|mut p| {
+                        // A planner made after a damage event plans for that damage too.
+                        if let Some((_, damage)) = shared.damage_changes.latest() {
+                            p.damage_changed(&damage);
+                        }
                         policy = Some(p);
                         reward_seen = shared.rewards.latest().map_or(0, |(v, _)| v);
                     })
@@ -774,13 +779,18 @@ fn planning_loop(shared: &Shared, publisher: &zenoh::pubsub::Publisher<'static>)
             }
             _ => {}
         }
-        if let Some((v, ())) = shared
+        if let Some((v, damage)) = shared
             .damage_changes
             .latest()
             .filter(|(v, _)| *v > damage_seen)
         {
             damage_seen = v;
+            policy.damage_changed(&damage);
             policy.reset(state.episode);
+            shared.stats.set(
+                "reward_dead_knee",
+                f64::from(u8::from(policy.dead_knee_reward_in_force())),
+            );
         }
         if let Some((v, _)) = shared
             .estimates

@@ -5,6 +5,7 @@
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
+use super::damage::Damage;
 use super::observation::Observation;
 use crate::robot::{GaitLeg, RobotDescription};
 
@@ -15,6 +16,11 @@ pub trait Policy {
 
     /// Called at the start of each episode.
     fn reset(&mut self, _seed: u64) {}
+
+    /// The robot's damage with each fault's kind, at the start and whenever it changes (an
+    /// evaluation's case, the sim's damage events). The observation's damage vector says 0 for a
+    /// dead motor and a locked one alike; this tells them apart. The default ignores it.
+    fn damage_changed(&mut self, _damage: &Damage) {}
 }
 
 /// The open-loop gait: each leg's hip follows a sine and its knee the same sine a quarter period
