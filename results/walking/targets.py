@@ -1,7 +1,7 @@
 """The issue-12 targets, case by case, from a `hobble evaluate` folder's summary.json.
 
     python3 results/walking/targets.py results/walking > results/walking/targets.md
-    python3 results/walking/targets.py results/walking results/walking-dead-knee/default
+    python3 results/walking/targets.py results/walking results/walking-dead-knee/heading-5
 
 With several folders, a later folder's cases replace the earlier ones' of the same controller and
 damage (cases rerun under another spec), in the first folder's order.

@@ -104,11 +104,12 @@ impl RewardSpec {
     /// 1°/min and meet the walking targets (12 of the 19 cases instead of 8). The price is speed
     /// on the straight walks: healthy 0.82 m/s instead of 1.17 (results/walking against
     /// results/walking-heading-10, the same cases and seeds).
-    /// Of the rewards tried, a dead knee walks only crouched at 0.28 m with the heading at 10:
-    /// so, a dead fr_knee walks 0.149 m/s and a dead hr_knee 0.136, neither falling; at 0.34 m
-    /// and 100 both stand, and at 0.28 m and 100 the fr_knee stands and the hr_knee creeps at
-    /// 0.05 m/s (results/walking-dead-knee). A locked knee keeps its leg's length and walks best
-    /// at the default height (results/walking-crouch).
+    /// Of the rewards tried, a dead knee walks only crouched at 0.28 m with the heading held
+    /// loosely: at 5 a dead fr_knee walks 0.171 m/s and a dead hr_knee 0.152, neither falling
+    /// (at 10 0.149 and 0.136; at 3 they drift more, at 30 they slow); at 0.34 m and 100 both
+    /// stand, and at 0.28 m and 100 the fr_knee stands and the hr_knee creeps at 0.05 m/s
+    /// (results/walking-dead-knee). A locked knee keeps its leg's length and walks best at the
+    /// default height (results/walking-crouch).
     pub fn walking(objective: Objective) -> Self {
         Self {
             objective,
@@ -117,7 +118,7 @@ impl RewardSpec {
             height_cost: 300.0,
             dead_knee: Some(DeadKneeReward {
                 height_target: Some(0.28),
-                heading_cost: Some(10.0),
+                heading_cost: Some(5.0),
             }),
             heading_cost: 100.0,
             fall_penalty: 20.0,

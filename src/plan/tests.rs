@@ -1580,7 +1580,7 @@ fn a_dead_knee_puts_its_keys_in_force_and_a_locked_knee_or_a_blind_planner_does_
     ] {
         mpc.damage_changed(&damage(case));
         let expected = if dead_knee {
-            (0.28, 10.0)
+            (0.28, 5.0)
         } else {
             (0.34, 100.0)
         };
