@@ -200,11 +200,16 @@ impl MpcPolicy {
         self.last_estimate = None;
         if source != DamageSource::True && self.dead_knee {
             // Only the sim's damage has fault kinds (`damage_changed`).
-            self.dead_knee = false;
-            let spec = self.reward_spec.clone();
-            self.set_reward(&spec)?;
+            self.set_dead_knee(false)?;
         }
         Ok(())
+    }
+
+    /// Records whether a knee is dead and recompiles the reward set as in force for it.
+    fn set_dead_knee(&mut self, dead_knee: bool) -> Result<(), PlanError> {
+        self.dead_knee = dead_knee;
+        let spec = self.reward_spec.clone();
+        self.set_reward(&spec)
     }
 
     /// Takes effect at the next plan. The warm start is dropped: it was optimised for the old
@@ -346,10 +351,8 @@ impl Policy for MpcPolicy {
             .iter()
             .any(|&knee| damage.fault(knee) == Some(MotorFault::Dead));
         if dead_knee != self.dead_knee {
-            self.dead_knee = dead_knee;
-            let spec = self.reward_spec.clone();
-            match self.set_reward(&spec) {
-                Ok(()) if spec.dead_knee.is_some() => {
+            match self.set_dead_knee(dead_knee) {
+                Ok(()) if self.reward_spec.dead_knee.is_some() => {
                     let in_force = self.reward_in_force();
                     tracing::info!(
                         dead_knee,

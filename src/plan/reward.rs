@@ -150,6 +150,8 @@ impl RewardSpec {
                 finite("heading_deg", *heading_deg)?;
             }
         }
+        let dead_knee = self.dead_knee.as_ref();
+        let dead_knee_heading = dead_knee.and_then(|d| d.heading_cost);
         for (name, weight) in [
             ("control_cost", self.control_cost),
             ("tilt_cost", self.tilt_cost),
@@ -157,23 +159,24 @@ impl RewardSpec {
             ("heading_cost", self.heading_cost),
             ("fall_penalty", self.fall_penalty),
             ("fall_height", self.fall_height),
-        ] {
+        ]
+        .into_iter()
+        .chain(dead_knee_heading.map(|w| ("dead_knee.heading_cost", w)))
+        {
             finite(name, weight)?;
             if weight < 0.0 {
                 return Err(format!("`{name}` must not be negative"));
             }
         }
-        if let Some(h) = self.height_target {
-            finite("height_target", h)?;
-        }
-        let dead_knee = self.dead_knee.clone().unwrap_or_default();
-        if let Some(h) = dead_knee.height_target {
-            finite("dead_knee.height_target", h)?;
-        }
-        if let Some(weight) = dead_knee.heading_cost {
-            finite("dead_knee.heading_cost", weight)?;
-            if weight < 0.0 {
-                return Err("`dead_knee.heading_cost` must not be negative".into());
+        for (name, height) in [
+            ("height_target", self.height_target),
+            (
+                "dead_knee.height_target",
+                dead_knee.and_then(|d| d.height_target),
+            ),
+        ] {
+            if let Some(h) = height {
+                finite(name, h)?;
             }
         }
         if !(self.fall_tilt_deg > 0.0 && self.fall_tilt_deg <= 180.0) {

@@ -701,8 +701,10 @@ fn planning_loop(shared: &Shared, publisher: &zenoh::pubsub::Publisher<'static>)
                 .as_ref()
                 .is_some_and(|known| known.planned() != shape.planned())
             {
+                // A fresh planner has seen no model and no damage event yet.
                 policy = None;
                 model_seen = 0;
+                damage_seen = 0;
             }
             misfit = model_layout
                 .as_ref()
@@ -731,11 +733,7 @@ fn planning_loop(shared: &Shared, publisher: &zenoh::pubsub::Publisher<'static>)
                         shape.planned(),
                         period,
                     )
-                    .map(|mut p| {
-                        // A planner made after a damage event plans for that damage too.
-                        if let Some((_, damage)) = shared.damage_changes.latest() {
-                            p.damage_changed(&damage);
-                        }
+                    .map(|p| {
                         policy = Some(p);
                         reward_seen = shared.rewards.latest().map_or(0, |(v, _)| v);
                     })
