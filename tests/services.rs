@@ -282,6 +282,48 @@ fn end_to_end_states_flow_actions_answer_and_a_fault_is_survived() {
                 .await
                 .unwrap();
         }
+        // The model's frame follows the set of dead motors (`mirror_when_dead`, the shipped
+        // [[0], [1], [5], [6]]): hl_hip dead is planned as is, fl_knee alone through the mirror
+        // (the planner learns the robot's mirror from the sim's RobotSpec).
+        let mirrored = |s: &Seen| {
+            s.stats
+                .get("planner-r0")
+                .and_then(|st| st.gauges.get("model_mirrored").copied())
+        };
+        assert_eq!(mirrored(&probe.seen()), Some(0.0), "hl_hip dead: as is");
+        for (change, expected, what) in [
+            (FaultChange::Heal { motor: None }, 0.0, "healed"),
+            (
+                FaultChange::Break {
+                    motor: 1,
+                    fault: MotorFault::Dead,
+                },
+                1.0,
+                "fl_knee dead",
+            ),
+            (
+                FaultChange::Break {
+                    motor: 6,
+                    fault: MotorFault::Dead,
+                },
+                0.0,
+                "fl_knee and hr_hip dead",
+            ),
+        ] {
+            let reply = client::inject_fault(&ports.client(), "r0", change, Duration::from_secs(5))
+                .await
+                .unwrap();
+            assert!(reply.accepted, "{what}: {}", reply.error);
+            probe
+                .wait_for(
+                    &format!("the model's frame, {what}"),
+                    Duration::from_secs(5),
+                    &mut [&mut planner],
+                    |s| mirrored(s) == Some(expected),
+                )
+                .await
+                .unwrap();
+        }
         for s in [&mut server, &mut sim, &mut planner] {
             s.check_running().unwrap();
         }

@@ -3,12 +3,21 @@
 the wall time, row by row (controller, damage, seed in the same order).
 
     python3 results/walking-dead-knee/same_episodes.py A B
+    python3 results/walking-dead-knee/same_episodes.py --subset A B   # B's episodes, found in A
 """
 import csv
 import sys
 
-a, b = (list(csv.DictReader(open(f"{d}/episodes.csv"))) for d in sys.argv[1:3])
+subset = sys.argv[1] == "--subset"
+a, b = (list(csv.DictReader(open(f"{d}/episodes.csv"))) for d in sys.argv[1 + subset:3 + subset])
 ignored = {"wall_seconds"}
+if subset:
+    key = lambda r: (r["controller"], r["damage"], r["seed"])
+    in_a = {key(r): r for r in a}
+    missing = [key(r) for r in b if key(r) not in in_a]
+    if missing:
+        sys.exit(f"not in A: {missing}")
+    a = [in_a[key(r)] for r in b]
 if len(a) != len(b):
     sys.exit(f"{len(a)} episodes against {len(b)}")
 differ = 0

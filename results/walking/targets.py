@@ -4,7 +4,9 @@
     python3 results/walking/targets.py results/walking results/walking-dead-knee/heading-5
 
 With several folders, a later folder's cases replace the earlier ones' of the same controller and
-damage (cases rerun under another spec), in the first folder's order.
+damage (cases rerun under another spec), in the first folder's order. `--only "0:dead;1:dead"`
+before a folder takes only those damages from it (a folder that also holds a probe of another
+case).
 
 Per case (mean over seeds unless said): episodes without a fall; falls per minute (mean, worst
 seed); distance along +x before the first fall (mean ± sd); mean speed (all segments); |heading
@@ -20,9 +22,15 @@ segments) over the training damages'.
 import json, sys
 
 cases = {}
-for folder in sys.argv[1:]:
+args, only = sys.argv[1:], None
+while args:
+    if args[0] == "--only":
+        only, args = set(args[1].split(";")), args[2:]
+        continue
+    folder, args = args[0], args[1:]
     d = json.load(open(f"{folder}/summary.json"))
-    cases.update({(c["controller"], c["damage"]): c for c in d["cases"]})
+    cases.update({(c["controller"], c["damage"]): c for c in d["cases"] if only is None or c["damage"] in only})
+    only = None
 print("| damage | split | mpc: no-fall eps | falls/min mean (max) | dist. before 1st fall m | speed m/s "
       "| \\|heading drift\\| °/min mean (max) | trot: dist. before 1st fall m | trot speed m/s | targets met |")
 print("|---|---|---|---|---|---|---|---|---|---|")

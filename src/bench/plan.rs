@@ -11,13 +11,17 @@ use serde::Serialize;
 use super::model::{fma_peak, gemm_ceiling_gflops};
 use super::robot::BenchRobot;
 use crate::model::{DynamicsModel, FastEnsemble, ModelConfig};
-use crate::plan::{CemPlanner, EnsembleParticles, PlannerConfig, RewardSpec};
+use crate::plan::mirror_frame::Mirrored;
+use crate::plan::{CemPlanner, EnsembleParticles, ParticleModel, PlannerConfig, RewardSpec};
 
 #[derive(Debug, Clone, Serialize)]
 pub struct PlanBenchReport {
     /// The robot planned for ([`BenchRobot::name`]).
     pub robot: String,
     pub preset: String,
+    /// `robot`, or `mirror`: the model consulted through the robot's mirror
+    /// (`plan::mirror_frame`, the path `mirror_when_dead` takes).
+    pub frame: String,
     pub candidates: usize,
     pub particles: usize,
     pub horizon: usize,
@@ -46,7 +50,12 @@ pub struct PlanBenchReport {
     pub control_period_ms: f64,
 }
 
-pub fn run(robot: &BenchRobot, preset: &str, replans: usize) -> Result<PlanBenchReport> {
+pub fn run(
+    robot: &BenchRobot,
+    preset: &str,
+    replans: usize,
+    through_mirror: bool,
+) -> Result<PlanBenchReport> {
     let config = PlannerConfig::preset(preset).ok_or_else(|| {
         anyhow::anyhow!(
             "unknown preset `{preset}` ({})",
@@ -56,18 +65,31 @@ pub fn run(robot: &BenchRobot, preset: &str, replans: usize) -> Result<PlanBench
     let model = DynamicsModel::new(ModelConfig::default(), robot.layout())?;
     let shape = DynamicsModel::net_shape(&model.config, &model.layout);
     let particles = EnsembleParticles::new(FastEnsemble::from_model(&model));
+    let mirror = if through_mirror {
+        Some(crate::sim::mirror::Mirror::for_robot(&robot.description)?)
+    } else {
+        None
+    };
+    let mirrored = match &mirror {
+        Some(mirror) => Some(Mirrored::new(&particles, mirror)?),
+        None => None,
+    };
+    let particles: &dyn ParticleModel = match &mirrored {
+        Some(mirrored) => mirrored,
+        None => &particles,
+    };
     let reward = RewardSpec::default()
         .compile(0.04)
         .map_err(anyhow::Error::msg)?;
     let mut planner = CemPlanner::new(config.clone(), robot.motors(), shape.members)?;
     let state = robot.standing_state.clone();
     let context = robot.healthy();
-    planner.plan(&particles, &reward, &state, &context)?; // warm-up
+    planner.plan(particles, &reward, &state, &context)?; // warm-up
     let mut times = Vec::new();
     let mut rows = 0;
     for _ in 0..replans.max(1) {
         let began = Instant::now();
-        let plan = planner.plan(&particles, &reward, &state, &context)?;
+        let plan = planner.plan(particles, &reward, &state, &context)?;
         times.push(began.elapsed().as_secs_f64());
         rows += plan.model_rows;
     }
@@ -83,6 +105,7 @@ pub fn run(robot: &BenchRobot, preset: &str, replans: usize) -> Result<PlanBench
     Ok(PlanBenchReport {
         robot: robot.name.clone(),
         preset: preset.to_string(),
+        frame: if through_mirror { "mirror" } else { "robot" }.to_string(),
         candidates: config.candidates,
         particles: config.particles,
         horizon: config.horizon,

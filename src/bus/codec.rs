@@ -14,6 +14,7 @@ use crate::model::StateLayout;
 use crate::plan::reward::{DeadKneeReward, Objective, RewardSpec};
 use crate::plan::PlannedRobot;
 use crate::robot::{GaitLeg, RobotDescription, StateRanges};
+use crate::sim::mirror::Mirror;
 use crate::sim::observation::{LIN_VEL, POS, QUAT};
 use crate::sim::{Damage, MotorFault, Observation, StateSet};
 
@@ -195,6 +196,12 @@ pub fn robot_spec_message(
                 phase: leg.phase,
             })
             .collect(),
+        mirror: description
+            .mirror
+            .iter()
+            .flatten()
+            .map(|&m| m as u32)
+            .collect(),
     }
 }
 
@@ -209,6 +216,8 @@ pub struct RobotShape {
     pub state_dim: usize,
     /// The open-loop gait's legs (the planner's `trot` prior); empty: none.
     pub gait: Vec<GaitLeg>,
+    /// Which motor each motor becomes in the left-right mirror image; `None`: no mirror.
+    pub mirror: Option<Vec<usize>>,
 }
 
 impl RobotShape {
@@ -222,6 +231,7 @@ impl RobotShape {
             name: format!("robot `{}` ({})", self.robot_id, self.source),
             motors: self.motors(),
             gait: self.gait.clone(),
+            mirror: self.mirror.clone(),
         }
     }
 
@@ -303,12 +313,28 @@ pub fn robot_spec_of(message: &proto::RobotSpec) -> Result<RobotShape, BusError>
             phase: leg.phase,
         });
     }
+    let mirror = if message.mirror.is_empty() {
+        None
+    } else {
+        let map: Vec<usize> = message.mirror.iter().map(|&m| m as usize).collect();
+        Mirror::of_motors(map.clone())
+            .map_err(|why| BusError::Invalid(format!("`mirror`: {why}")))?;
+        if map.len() != motors {
+            return Err(BusError::Dimension {
+                field: "mirror",
+                got: map.len(),
+                expected: motors,
+            });
+        }
+        Some(map)
+    };
     Ok(RobotShape {
         robot_id: message.robot_id.clone(),
         source: message.source.clone(),
         motor_names: names.clone(),
         state_dim,
         gait,
+        mirror,
     })
 }
 
@@ -941,6 +967,11 @@ mod tests {
         let shape = robot_spec_of(&robot_spec_message(header(), "r0", &quadruped)).unwrap();
         assert_eq!(shape.motor_names, QUADRUPED_MOTOR_NAMES.to_vec());
         assert_eq!((shape.state_dim, shape.motors()), (26, QUADRUPED_MOTORS));
+        assert_eq!(
+            shape.mirror, quadruped.mirror,
+            "the mirror reaches the planners"
+        );
+        assert_eq!(shape.planned().mirror, quadruped.mirror);
         assert!(shape
             .check_model(&crate::test_robots::quadruped_layout())
             .is_ok());
@@ -972,5 +1003,12 @@ mod tests {
         assert!(refused(&|m| m.stand_pose.pop().map(drop).unwrap_or(())).contains("stand_pose"));
         assert!(refused(&|m| m.stand_pose[2] = f64::NAN).contains("stand_pose[2]"));
         assert!(refused(&|m| m.action_scale[5] = 0.0).contains("action_scale[5]"));
+        // A mirror swaps motors in pairs, one entry per motor (none: no mirror).
+        assert!(refused(&|m| m.mirror[0] = 1).contains("motor 0 becomes 1, which becomes 3"));
+        assert!(refused(&|m| m.mirror[7] = 8).contains("not one of the 8 motors"));
+        assert!(refused(&|m| m.mirror = vec![1, 0]).contains("mirror"));
+        let mut no_mirror = robot_spec_message(header(), "r0", &quadruped);
+        no_mirror.mirror.clear();
+        assert_eq!(robot_spec_of(&no_mirror).unwrap().mirror, None);
     }
 }

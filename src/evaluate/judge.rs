@@ -25,8 +25,10 @@ pub struct WalkJudgeConfig {
     pub seeds: Vec<u64>,
     /// Planner preset (`PlannerConfig::PRESETS`) ...
     pub planner_preset: String,
-    /// ... with these keys replaced.
+    /// ... with these keys replaced ...
     pub planner: Option<toml::Table>,
+    /// ... and its `mirror_when_dead` this (the planner service's key of that name).
+    pub mirror_when_dead: Vec<Vec<usize>>,
     pub reward: RewardSpec,
     /// Metres of progress one fall costs in the score.
     pub fall_cost_m: f64,
@@ -39,6 +41,7 @@ impl Default for WalkJudgeConfig {
             seeds: vec![0, 1],
             planner_preset: "walking".into(),
             planner: None,
+            mirror_when_dead: crate::plan::mirror_frame::shipped_quadruped_mirror_when_dead(),
             reward: RewardSpec::walking(Objective::ForwardVelocity),
             fall_cost_m: 2.0,
         }
@@ -61,7 +64,9 @@ impl WalkJudgeConfig {
     }
 
     pub fn planner_config(&self) -> Result<PlannerConfig, String> {
-        PlannerConfig::resolve(Some(&self.planner_preset), self.planner.as_ref())
+        let mut config = PlannerConfig::resolve(Some(&self.planner_preset), self.planner.as_ref())?;
+        config.mirror_when_dead.clone_from(&self.mirror_when_dead);
+        Ok(config)
     }
 }
 

@@ -156,6 +156,13 @@ pub struct PlannerConfig {
     /// iteration evaluates the mean as one of its candidates; false: it executes the final mean
     /// (CEM). The next plan starts from the shifted mean either way.
     pub execute_best: bool,
+    /// Damages (each a set of motor indices) under which the model is consulted through the
+    /// robot's left-right mirror (`plan::mirror_frame`): while exactly the motors of one set are
+    /// dead, the model predicts the mirror image, where each dead motor is its mirror partner.
+    /// For a model that knows a damage's mirror image better than the damage itself
+    /// (results/walking-mirror-frame); needs a robot with a mirror, a feed-forward model and the
+    /// sim's damage (`damage_source = "true"`). Empty (the default, the paper): never.
+    pub mirror_when_dead: Vec<Vec<usize>>,
     pub seed: u64,
 }
 
@@ -189,6 +196,7 @@ impl PlannerConfig {
             keep_elites: 0.0,
             population_decay: 1.0,
             execute_best: false,
+            mirror_when_dead: Vec::new(),
             seed: 0,
         }
     }

@@ -8,11 +8,13 @@
 //! - [`cem`]: the Cross-Entropy Method planner (TS-inf / TS1 particles, warm start; iCEM's
 //!   options);
 //! - [`colored_noise`]: power-law noise along the horizon, iCEM's sampler;
+//! - [`mirror_frame`]: a model consulted through the robot's left-right mirror;
 //! - [`mpc`]: the planner as a `sim::Policy`.
 
 pub mod adaptive;
 pub mod cem;
 pub mod colored_noise;
+pub mod mirror_frame;
 pub mod mpc;
 pub mod particles;
 pub mod reward;

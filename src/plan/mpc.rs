@@ -6,11 +6,13 @@ use serde::{Deserialize, Serialize};
 
 use super::adaptive::{EpisodeModel, StaticModel};
 use super::cem::{CemPlanner, Plan, PlanError, PlannerConfig};
+use super::mirror_frame::Mirrored;
 use super::particles::ParticleModel;
 use super::reward::{LeggedReward, RewardSpec};
 use crate::identify::{DamageEstimate, DamageEstimator, IdentifyConfig};
 use crate::model::FastEnsemble;
 use crate::robot::{GaitLeg, RobotDescription};
+use crate::sim::mirror::Mirror;
 use crate::sim::{Damage, Gait, MotorFault, Observation, Policy, StateSet};
 
 /// Where the damage vector the model is conditioned on comes from.
@@ -35,6 +37,9 @@ pub struct PlannedRobot {
     pub name: String,
     pub motors: usize,
     pub gait: Vec<GaitLeg>,
+    /// The robot's left-right mirror (which motor each motor becomes), when it has one
+    /// (`mirror_when_dead` needs it).
+    pub mirror: Option<Vec<usize>>,
 }
 
 impl From<&RobotDescription> for PlannedRobot {
@@ -43,6 +48,7 @@ impl From<&RobotDescription> for PlannedRobot {
             name: robot.source_name.clone(),
             motors: robot.motor_count(),
             gait: robot.gait.clone(),
+            mirror: robot.mirror.clone(),
         }
     }
 }
@@ -77,6 +83,10 @@ pub struct MpcPolicy {
     control_period: f64,
     /// The feed-forward gait the candidates are residuals around (`prior = "trot"`).
     gait: Option<Gait>,
+    /// The mirror the model is consulted through while one of `mirror_when_dead`'s motors is
+    /// dead (`None` when that list is empty), and whether one is now.
+    mirror: Option<Mirror>,
+    consults_mirror: bool,
     /// The prior of the plan being made, [H, A] (reused buffer).
     prior: Vec<f32>,
     /// The damage vector the last plan was conditioned on: when it changes, the warm start and
@@ -147,6 +157,35 @@ impl MpcPolicy {
         } else {
             None
         };
+        let mirror = if config.mirror_when_dead.is_empty() {
+            None
+        } else {
+            if let Some(&motor) = config
+                .mirror_when_dead
+                .iter()
+                .flatten()
+                .find(|&&m| m >= robot.motors)
+            {
+                return Err(PlanError::Config(format!(
+                    "`mirror_when_dead` names motor {motor}; {} has {} motors",
+                    robot.name, robot.motors
+                )));
+            }
+            if config.mirror_when_dead.iter().any(Vec::is_empty) {
+                return Err(PlanError::Config(
+                    "`mirror_when_dead`: an empty set of motors (the healthy robot is its own mirror image)".into(),
+                ));
+            }
+            let map = robot.mirror.clone().ok_or_else(|| {
+                PlanError::Config(format!(
+                    "`mirror_when_dead`: {} has no mirror (its sidecar lists no `mirror` pairs)",
+                    robot.name
+                ))
+            })?;
+            let mirror = Mirror::of_motors(map).map_err(PlanError::Config)?;
+            Mirrored::new(model.current()?.0, &mirror)?;
+            Some(mirror)
+        };
         let motors = robot.motors;
         let planner = CemPlanner::new(config, action_dim, members)?;
         let reward_spec = reward.clone();
@@ -166,6 +205,8 @@ impl MpcPolicy {
             dead_knee: false,
             control_period,
             gait,
+            mirror,
+            consults_mirror: false,
             prior: Vec::new(),
             last_context: Vec::new(),
             last_plan: None,
@@ -198,9 +239,12 @@ impl MpcPolicy {
         };
         self.damage_source = source;
         self.last_estimate = None;
-        if source != DamageSource::True && self.dead_knee {
+        if source != DamageSource::True {
             // Only the sim's damage has fault kinds (`damage_changed`).
-            self.set_dead_knee(false)?;
+            self.consults_mirror = false;
+            if self.dead_knee {
+                self.set_dead_knee(false)?;
+            }
         }
         Ok(())
     }
@@ -233,6 +277,12 @@ impl MpcPolicy {
     /// reward has them).
     pub fn dead_knee_reward_in_force(&self) -> bool {
         self.dead_knee && self.reward_spec.dead_knee.is_some()
+    }
+
+    /// Whether the model is consulted through the robot's mirror now: the dead motors are one
+    /// of the planner's `mirror_when_dead` sets.
+    pub fn consults_mirror(&self) -> bool {
+        self.consults_mirror
     }
 
     /// Replaces the model (e.g. after retraining); the warm start is kept.
@@ -281,8 +331,20 @@ impl MpcPolicy {
             self.last_context.clone_from(&context);
         }
         let (model, latent) = self.model.current()?;
-        self.planner
-            .plan_around(model, &self.reward, &state, latent, &context, &self.prior)
+        match self.mirror.as_ref().filter(|_| self.consults_mirror) {
+            None => {
+                self.planner
+                    .plan_around(model, &self.reward, &state, latent, &context, &self.prior)
+            }
+            Some(mirror) => self.planner.plan_around(
+                &Mirrored::new(model, mirror)?,
+                &self.reward,
+                &state,
+                latent,
+                &context,
+                &self.prior,
+            ),
+        }
     }
 
     /// The state the model sees in `observation`.
@@ -339,12 +401,29 @@ impl Policy for MpcPolicy {
     }
 
     /// With the sim's damage (`DamageSource::True`), a dead knee puts the reward's `dead_knee`
-    /// keys in force, and a healed or locked one takes them out. An estimated
-    /// damage vector has no fault kinds, and `None` tells the planner nothing: both keep the
-    /// reward as set.
+    /// keys in force, and a healed or locked one takes them out; dead motors that are one of the
+    /// planner's `mirror_when_dead` sets have the model consulted through the mirror. An estimated damage vector
+    /// has no fault kinds, and `None` tells the planner nothing: both keep the reward as set and
+    /// the model in the robot's frame.
     fn damage_changed(&mut self, damage: &Damage) {
         if self.damage_source != DamageSource::True {
             return;
+        }
+        let dead: Vec<usize> = (0..self.motors)
+            .filter(|&motor| damage.fault(motor) == Some(MotorFault::Dead))
+            .collect();
+        let consults_mirror = self.mirror.is_some()
+            && self.planner.config().mirror_when_dead.iter().any(|set| {
+                let mut set = set.clone();
+                set.sort_unstable();
+                set.dedup();
+                set == dead
+            });
+        if consults_mirror != self.consults_mirror {
+            self.consults_mirror = consults_mirror;
+            // The warm start was planned with the other frame's predictions.
+            self.planner.reset();
+            tracing::info!(consults_mirror, "the model's frame follows the damage");
         }
         let dead_knee = self
             .knees

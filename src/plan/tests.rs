@@ -1623,3 +1623,136 @@ fn a_dead_knee_puts_its_keys_in_force_and_a_locked_knee_or_a_blind_planner_does_
     blind.damage_changed(&damage("7"));
     assert_eq!(height(&blind), Some(0.34));
 }
+
+/// A point-mass quadruped that walks only with its fr_hip (motor 2) dead: then action 2 is its x
+/// velocity and action 3 its y velocity; under any other damage nothing moves.
+struct WalksOnlyWithFrHipDead;
+
+impl ParticleModel for WalksOnlyWithFrHipDead {
+    fn state_dim(&self) -> usize {
+        26
+    }
+    fn action_dim(&self) -> usize {
+        8
+    }
+    fn members(&self) -> usize {
+        2
+    }
+    fn propagate(
+        &self,
+        batch: &ParticleBatch<'_>,
+        out: &mut ParticleStep<'_>,
+    ) -> Result<(), ModelError> {
+        out.next.copy_from_slice(batch.states);
+        if batch.context[2] == 0.0 {
+            for (n, a) in out
+                .next
+                .chunks_exact_mut(26)
+                .zip(batch.actions.chunks_exact(8))
+            {
+                n[0] += 0.04 * a[2];
+                n[1] += 0.04 * a[3];
+            }
+        }
+        Ok(())
+    }
+}
+
+/// With `mirror_when_dead`, a dead fl_hip is planned with what the model knows of a dead fr_hip,
+/// reflected: the fl_hip's mirror partner's action drives x, and the +y the model predicts is the
+/// robot's -y. The frame follows the set of dead motors: a locked fl_hip, another dead motor
+/// beside it or healing puts the robot's frame back.
+#[test]
+fn a_dead_motor_of_mirror_when_dead_is_planned_with_its_mirror_partners_knowledge() {
+    use crate::sim::{Damage, Observation, Policy};
+    let quadruped = crate::robot::RobotDescription::quadruped().unwrap();
+    let config = PlannerConfig {
+        mirror_when_dead: vec![vec![0], vec![5, 3]],
+        ..small(8, 10, 3)
+    };
+    let mut mpc = MpcPolicy::new(
+        config.clone(),
+        Arc::new(WalksOnlyWithFrHipDead),
+        &RewardSpec::heading(0.0),
+        &quadruped,
+        0.04,
+    )
+    .unwrap();
+    let mut observation = Observation {
+        state: vec![0.0; 26],
+        damage: vec![1.0; 8],
+        angular_velocity: None,
+    };
+    observation.state[2] = 0.35;
+    observation.state[3] = 1.0;
+    observation.damage[0] = 0.0;
+    let damage = |text: &str| text.parse::<Damage>().unwrap();
+
+    // In the robot's frame the model knows nothing of a dead fl_hip: every candidate stands, and
+    // the plan is CEM's noise around zero.
+    let mut robot_frame = MpcPolicy::new(
+        config.clone(),
+        Arc::new(WalksOnlyWithFrHipDead),
+        &RewardSpec::heading(0.0),
+        &quadruped,
+        0.04,
+    )
+    .unwrap();
+    let unknowing = robot_frame.act(&observation, 0);
+    assert!(!robot_frame.consults_mirror());
+    assert!(unknowing[0].abs() < 0.3, "{unknowing:?}");
+
+    mpc.damage_changed(&damage("0"));
+    assert!(mpc.consults_mirror());
+    let forward = mpc.act(&observation, 1);
+    assert!(
+        forward[0] > 0.5,
+        "the fl_hip's action drives x: {forward:?}"
+    );
+    mpc.set_reward(&RewardSpec::heading(90.0)).unwrap();
+    let left = mpc.act(&observation, 1);
+    assert!(left[1] < -0.5, "+y is the mirror image's -y: {left:?}");
+    assert_eq!(mpc.failed_plans, 0);
+
+    for (case, mirrored) in [
+        ("0:locked", false),
+        ("0,5", false),
+        ("1", false),
+        ("3,5", true),
+        ("0,3:locked,5:locked", true),
+        ("0:weak=0.5", false),
+        ("none", false),
+    ] {
+        mpc.damage_changed(&damage(case));
+        assert_eq!(mpc.consults_mirror(), mirrored, "damage {case}");
+    }
+
+    // A robot without a mirror, or a motor it does not have, is refused by name.
+    let refused = |config: PlannerConfig, robot: PlannedRobot| {
+        MpcPolicy::new(
+            config,
+            Arc::new(WalksOnlyWithFrHipDead),
+            &RewardSpec::heading(0.0),
+            robot,
+            0.04,
+        )
+        .err()
+        .unwrap()
+        .to_string()
+    };
+    let without_mirror = PlannedRobot {
+        mirror: None,
+        ..PlannedRobot::from(&quadruped)
+    };
+    assert!(refused(config.clone(), without_mirror).contains("has no mirror"));
+    let ninth = PlannerConfig {
+        mirror_when_dead: vec![vec![1, 8]],
+        ..config.clone()
+    };
+    assert!(refused(ninth, PlannedRobot::from(&quadruped)).contains("motor 8"));
+    let healthy = PlannerConfig {
+        mirror_when_dead: vec![vec![]],
+        ..config
+    };
+    assert!(refused(healthy, PlannedRobot::from(&quadruped)).contains("empty set"));
+}

@@ -49,6 +49,11 @@ pub struct PlannerServiceConfig {
     pub preset: String,
     /// Keys of the preset to replace (candidates, particles, horizon, iterations, ...).
     pub overrides: Option<toml::Table>,
+    /// The damages (sets of motor indices) under which the model is consulted through the
+    /// robot's mirror (`PlannerConfig::mirror_when_dead`; replaces the preset's and the
+    /// overrides'). Default: the shipped quadruped checkpoint's
+    /// (`plan::mirror_frame::shipped_quadruped_mirror_when_dead`); `[]` for another model.
+    pub mirror_when_dead: Vec<Vec<usize>>,
     /// Control loop rate, Hz (the sim's control period is 0.04 s: 25 Hz).
     pub control_hz: f64,
     /// Must match the sim's clock.
@@ -86,6 +91,7 @@ impl Default for PlannerServiceConfig {
             robot: "r0".into(),
             preset: "walking".into(),
             overrides: None,
+            mirror_when_dead: crate::plan::mirror_frame::shipped_quadruped_mirror_when_dead(),
             control_hz: 25.0,
             clock: Clock::Realtime,
             reward: RewardSpec::walking(Objective::ForwardVelocity),
@@ -102,8 +108,10 @@ impl Default for PlannerServiceConfig {
 
 impl PlannerServiceConfig {
     pub fn planner_config(&self) -> Result<PlannerConfig> {
-        PlannerConfig::resolve(Some(&self.preset), self.overrides.as_ref())
-            .map_err(|e| anyhow!("[planner] {e}"))
+        let mut config = PlannerConfig::resolve(Some(&self.preset), self.overrides.as_ref())
+            .map_err(|e| anyhow!("[planner] {e}"))?;
+        config.mirror_when_dead.clone_from(&self.mirror_when_dead);
+        Ok(config)
     }
 
     fn validate(&self) -> Result<()> {
@@ -788,6 +796,10 @@ fn planning_loop(shared: &Shared, publisher: &zenoh::pubsub::Publisher<'static>)
             shared.stats.set(
                 "reward_dead_knee",
                 f64::from(u8::from(policy.dead_knee_reward_in_force())),
+            );
+            shared.stats.set(
+                "model_mirrored",
+                f64::from(u8::from(policy.consults_mirror())),
             );
         }
         if let Some((v, _)) = shared

@@ -1,13 +1,3 @@
-//! The quadruped's left-right mirror symmetry. Every joint pitches about the body's y axis and
-//! assets/quadruped.xml is symmetric about the body's x-z plane, so reflecting a transition across
-//! that plane gives another transition the physics allows: y, roll and yaw change sign, the left
-//! and right legs trade places, and every joint angle keeps its value. Training on mirror images
-//! shows the model each damage of the training set on the other side of the body too.
-//!
-//! The training set (`configs/damage_sets.toml`: motors 1, 2, 4, 7) mirrors onto exactly the
-//! unseen single motors (3, 0, 6, 5): with mirror images, no single motor is unseen any more, and
-//! a result measured with them tests the symmetry, not the paper's generalisation.
-
 //! A robot's left-right mirror symmetry. When every joint pitches about the body's y axis and
 //! the MJCF is symmetric about the body's x-z plane (as assets/quadruped.xml and
 //! assets/hexapod.xml are), reflecting a transition across that plane gives another transition the
@@ -34,9 +24,9 @@ pub struct NoMirror {
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct Mirror {
     motor: Vec<usize>,
-    /// Each motor's joint angle in MuJoCo's qpos, and its velocity in qvel.
-    qpos: Vec<usize>,
-    dof: Vec<usize>,
+    /// Each motor's joint angle in MuJoCo's qpos, and its velocity in qvel (known when made
+    /// from the robot's description; `physics_state` needs them).
+    joints: Option<(Vec<usize>, Vec<usize>)>,
 }
 
 impl Mirror {
@@ -47,8 +37,32 @@ impl Mirror {
         })?;
         Ok(Self {
             motor,
-            qpos: robot.motors.iter().map(|m| m.qpos).collect(),
-            dof: robot.motors.iter().map(|m| m.dof).collect(),
+            joints: Some((
+                robot.motors.iter().map(|m| m.qpos).collect(),
+                robot.motors.iter().map(|m| m.dof).collect(),
+            )),
+        })
+    }
+
+    /// The mirror of a robot known by its motor map alone (a RobotSpec's `mirror`): enough for
+    /// model states, actions and damage vectors. The map must swap motors in pairs: each motor
+    /// becomes a motor, and that one becomes it again.
+    pub fn of_motors(motor: Vec<usize>) -> Result<Self, String> {
+        let motors = motor.len();
+        if let Some((index, to)) = motor.iter().enumerate().find(|(_, &to)| to >= motors) {
+            return Err(format!(
+                "motor {index} becomes {to}, which is not one of the {motors} motors"
+            ));
+        }
+        if let Some((index, to)) = motor.iter().enumerate().find(|(i, &to)| motor[to] != *i) {
+            return Err(format!(
+                "motor {index} becomes {to}, which becomes {}, not {index}: a mirror swaps motors in pairs",
+                motor[*to]
+            ));
+        }
+        Ok(Self {
+            motor,
+            joints: None,
         })
     }
 
@@ -68,13 +82,31 @@ impl Mirror {
         self.motor.iter().map(|&m| values[m]).collect()
     }
 
+    /// [`Self::motor_values`] written into `out` (as long as `values`).
+    pub fn motor_values_into<T: Copy>(&self, values: &[T], out: &mut [T]) {
+        assert_eq!(values.len(), self.motor.len(), "one value per motor");
+        assert_eq!(out.len(), values.len(), "one value per motor");
+        for (o, &m) in out.iter_mut().zip(&self.motor) {
+            *o = values[m];
+        }
+    }
+
     /// The mirror image of a model state (layout: `sim::observation`): the paper's values, or
     /// with the torso's angular velocity appended.
     pub fn state<T: Copy + std::ops::Neg<Output = T>>(&self, state: &[T]) -> Vec<T> {
+        let mut out = state.to_vec();
+        self.state_into(state, &mut out);
+        out
+    }
+
+    /// [`Self::state`] written into `out` (as long as `state`): the planner mirrors every
+    /// particle at every step, without an allocation per row.
+    pub fn state_into<T: Copy + std::ops::Neg<Output = T>>(&self, state: &[T], out: &mut [T]) {
         let n = self.motor.len();
         let set = StateSet::of_dim(state.len(), n).expect("a full model state");
+        assert_eq!(out.len(), state.len(), "a state's length");
         let ranges = StateRanges::for_motors(n);
-        let mut out = state.to_vec();
+        out.copy_from_slice(state);
         out[POS.start + 1] = -state[POS.start + 1];
         // Under a reflection the rotation axis, a pseudovector, becomes (-x, y, -z): roll and yaw
         // reverse, pitch stays.
@@ -91,14 +123,17 @@ impl Mirror {
             out[angles + motor] = state[angles + from];
             out[velocities + motor] = state[velocities + from];
         }
-        out
     }
 
     /// MuJoCo's full (qpos, qvel) of the mirror image: the free joint's position and orientation
     /// as in [`Self::state`], its angular velocity (a pseudovector) as (-x, y, -z), hinges
     /// swapped. The free joint comes first (`robot::RobotDescription` requires one torso, and
-    /// every other joint is a motor's).
+    /// every other joint is a motor's). Needs a mirror made [`Self::for_robot`].
     pub fn physics_state(&self, qpos: &[f64], qvel: &[f64]) -> (Vec<f64>, Vec<f64>) {
+        let (joint_qpos, joint_dof) = self
+            .joints
+            .as_ref()
+            .expect("the physics state's mirror needs the joints: Mirror::for_robot");
         let n = self.motor.len();
         assert_eq!(qpos.len(), 7 + n);
         assert_eq!(qvel.len(), 6 + n);
@@ -111,8 +146,8 @@ impl Mirror {
         v[3] = -qvel[3];
         v[5] = -qvel[5];
         for (motor, &from) in self.motor.iter().enumerate() {
-            q[self.qpos[motor]] = qpos[self.qpos[from]];
-            v[self.dof[motor]] = qvel[self.dof[from]];
+            q[joint_qpos[motor]] = qpos[joint_qpos[from]];
+            v[joint_dof[motor]] = qvel[joint_dof[from]];
         }
         (q, v)
     }

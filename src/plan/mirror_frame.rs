@@ -1,0 +1,297 @@
+//! A model consulted through the robot's left-right mirror (`sim::mirror`). The physics is
+//! symmetric, so "the mirror image of what the model predicts for the mirror image" is as valid a
+//! prediction as the model's own; a learned model is not symmetric, though, and it can know a
+//! damage's mirror image better than the damage itself (results/walking-mirror-frame). The
+//! planner keeps planning real actions for real states with the real reward: only the model's
+//! inputs and outputs cross the mirror.
+
+use super::particles::{ParticleBatch, ParticleModel, ParticleStep};
+use crate::model::ModelError;
+use crate::sim::mirror::Mirror;
+use crate::sim::StateSet;
+
+/// The damages under which the services and `hobble evaluate`'s walking recipe consult the
+/// shipped quadruped checkpoint (assets/models/quadruped-pe.safetensors) through the mirror: a
+/// dead fl_hip, fl_knee, hl_knee or hr_hip, the four single dead motors whose mirror image it walks
+/// better than the motor itself (results/walking-mirror-frame). Motor indices of the quadruped;
+/// another robot or model needs its own list (or none).
+pub fn shipped_quadruped_mirror_when_dead() -> Vec<Vec<usize>> {
+    vec![vec![0], vec![1], vec![5], vec![6]]
+}
+
+/// `inner` seen through `mirror`: states, actions and the damage vector go in mirrored, and the
+/// predicted next states come back mirrored (the mirror is its own inverse).
+pub struct Mirrored<'a> {
+    inner: &'a dyn ParticleModel,
+    mirror: &'a Mirror,
+}
+
+impl<'a> Mirrored<'a> {
+    /// Refuses a model whose state or action is not the mirror's robot's, and a recurrent one,
+    /// whose carried state was built from unmirrored transitions.
+    pub fn new(inner: &'a dyn ParticleModel, mirror: &'a Mirror) -> Result<Self, ModelError> {
+        let motors = mirror.motor_count();
+        if inner.action_dim() != motors {
+            return Err(ModelError::Dimension {
+                what: "mirrored model's actions",
+                got: inner.action_dim(),
+                expected: motors,
+            });
+        }
+        if StateSet::of_dim(inner.state_dim(), motors).is_none() {
+            return Err(ModelError::Dimension {
+                what: "mirrored model's state",
+                got: inner.state_dim(),
+                expected: StateSet::Paper.dim(motors),
+            });
+        }
+        if inner.latent_dim() != 0 {
+            return Err(ModelError::Dimension {
+                what: "mirrored model's recurrent state",
+                got: inner.latent_dim(),
+                expected: 0,
+            });
+        }
+        Ok(Self { inner, mirror })
+    }
+}
+
+/// Each `width`-long row of `rows` through `image` (which writes a row's image into its second
+/// argument), or which length is wrong.
+fn mirrored_rows(
+    rows: &[f32],
+    width: usize,
+    what: &'static str,
+    image: impl Fn(&[f32], &mut [f32]),
+) -> Result<Vec<f32>, ModelError> {
+    if !rows.len().is_multiple_of(width) {
+        return Err(ModelError::Dimension {
+            what,
+            got: rows.len(),
+            expected: rows.len() / width * width,
+        });
+    }
+    let mut out = vec![0.0; rows.len()];
+    for (row, image_row) in rows.chunks_exact(width).zip(out.chunks_exact_mut(width)) {
+        image(row, image_row);
+    }
+    Ok(out)
+}
+
+impl ParticleModel for Mirrored<'_> {
+    fn state_dim(&self) -> usize {
+        self.inner.state_dim()
+    }
+
+    fn action_dim(&self) -> usize {
+        self.inner.action_dim()
+    }
+
+    fn members(&self) -> usize {
+        self.inner.members()
+    }
+
+    fn stochastic(&self) -> bool {
+        self.inner.stochastic()
+    }
+
+    fn propagate(
+        &self,
+        batch: &ParticleBatch<'_>,
+        out: &mut ParticleStep<'_>,
+    ) -> Result<(), ModelError> {
+        let (s, a) = (self.state_dim(), self.action_dim());
+        let states = mirrored_rows(batch.states, s, "particle states", |row, out| {
+            self.mirror.state_into(row, out)
+        })?;
+        let actions = mirrored_rows(batch.actions, a, "particle actions", |row, out| {
+            self.mirror.motor_values_into(row, out)
+        })?;
+        // A model that takes no damage vector is handed an empty one.
+        let context = if batch.context.len() == a {
+            self.mirror.motor_values(batch.context)
+        } else {
+            batch.context.to_vec()
+        };
+        let mut next = vec![0.0; out.next.len()];
+        self.inner.propagate(
+            &ParticleBatch {
+                context: &context,
+                states: &states,
+                actions: &actions,
+                ..*batch
+            },
+            &mut ParticleStep {
+                next: &mut next,
+                next_latent: out.next_latent,
+            },
+        )?;
+        for (dst, row) in out.next.chunks_exact_mut(s).zip(next.chunks_exact(s)) {
+            self.mirror.state_into(row, dst);
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::robot::RobotDescription;
+    use crate::sim::observation::POS;
+    use crate::sim::StateRanges;
+    use crate::test_robots::QUADRUPED_MOTORS;
+
+    const STATE: usize = 26;
+
+    /// A model that knows one damage: with motor 0 (fl_hip) dead the torso drifts left (+y) by
+    /// 1 cm a step; otherwise it stays. Each joint angle moves by its motor's action.
+    struct KnowsOneSide;
+
+    impl ParticleModel for KnowsOneSide {
+        fn state_dim(&self) -> usize {
+            STATE
+        }
+        fn action_dim(&self) -> usize {
+            QUADRUPED_MOTORS
+        }
+        fn members(&self) -> usize {
+            1
+        }
+        fn propagate(
+            &self,
+            batch: &ParticleBatch<'_>,
+            out: &mut ParticleStep<'_>,
+        ) -> Result<(), ModelError> {
+            let angles = StateRanges::for_motors(QUADRUPED_MOTORS).joint_angles.start;
+            out.next.copy_from_slice(batch.states);
+            for (next, action) in out
+                .next
+                .chunks_exact_mut(STATE)
+                .zip(batch.actions.chunks_exact(QUADRUPED_MOTORS))
+            {
+                if batch.context[0] == 0.0 {
+                    next[POS.start + 1] += 0.01;
+                }
+                for (motor, a) in action.iter().enumerate() {
+                    next[angles + motor] += a;
+                }
+            }
+            Ok(())
+        }
+    }
+
+    fn quadruped_mirror() -> Mirror {
+        Mirror::for_robot(&RobotDescription::quadruped().unwrap()).unwrap()
+    }
+
+    fn step(model: &dyn ParticleModel, damage: &[f32], actions: &[f32]) -> Vec<f32> {
+        let mut state = vec![0.0; STATE];
+        state[POS.start + 2] = 0.34;
+        state[3] = 1.0; // the identity quaternion
+        let mut next = vec![0.0; STATE];
+        model
+            .propagate(
+                &ParticleBatch {
+                    context: damage,
+                    states: &state,
+                    latent: &[],
+                    actions,
+                    rows_per_member: 1,
+                    noise_seed: None,
+                },
+                &mut ParticleStep {
+                    next: &mut next,
+                    next_latent: &mut [],
+                },
+            )
+            .unwrap();
+        next
+    }
+
+    /// Through the mirror, what the model knows of the left front hip answers for the right one,
+    /// reflected: a dead fr_hip drifts right, and the fr_hip's action moves the fr_hip's joint.
+    #[test]
+    fn the_mirror_answers_for_the_other_side_reflected() {
+        let mirror = quadruped_mirror();
+        let mirrored = Mirrored::new(&KnowsOneSide, &mirror).unwrap();
+        let angles = StateRanges::for_motors(QUADRUPED_MOTORS).joint_angles.start;
+        let mut fr_hip_dead = vec![1.0; QUADRUPED_MOTORS];
+        fr_hip_dead[2] = 0.0;
+        let mut fr_hip_action = vec![0.0; QUADRUPED_MOTORS];
+        fr_hip_action[2] = 0.5;
+
+        let next = step(&mirrored, &fr_hip_dead, &fr_hip_action);
+        assert!(
+            (next[POS.start + 1] + 0.01).abs() < 1e-6,
+            "drifts right: {next:?}"
+        );
+        assert_eq!(next[angles + 2], 0.5);
+        assert_eq!(next[angles], 0.0);
+        // The model itself knows nothing of the fr_hip; through the mirror it knows nothing of the
+        // fl_hip.
+        assert_eq!(
+            step(&KnowsOneSide, &fr_hip_dead, &fr_hip_action)[POS.start + 1],
+            0.0
+        );
+        let mut fl_hip_dead = vec![1.0; QUADRUPED_MOTORS];
+        fl_hip_dead[0] = 0.0;
+        assert_eq!(
+            step(&mirrored, &fl_hip_dead, &fr_hip_action)[POS.start + 1],
+            0.0
+        );
+        // Twice through the mirror is the model itself.
+        let twice = Mirrored::new(&mirrored, &mirror).unwrap();
+        assert_eq!(
+            step(&twice, &fl_hip_dead, &fr_hip_action),
+            step(&KnowsOneSide, &fl_hip_dead, &fr_hip_action)
+        );
+    }
+
+    /// A recurrent model's carried state was built from unmirrored transitions, and a model of
+    /// another robot cannot be mirrored with this one's map.
+    #[test]
+    fn a_recurrent_or_mismatched_model_is_refused() {
+        struct Recurrent;
+        impl ParticleModel for Recurrent {
+            fn state_dim(&self) -> usize {
+                STATE
+            }
+            fn action_dim(&self) -> usize {
+                QUADRUPED_MOTORS
+            }
+            fn members(&self) -> usize {
+                1
+            }
+            fn latent_dim(&self) -> usize {
+                4
+            }
+            fn propagate(
+                &self,
+                _: &ParticleBatch<'_>,
+                _: &mut ParticleStep<'_>,
+            ) -> Result<(), ModelError> {
+                unreachable!()
+            }
+        }
+        let mirror = quadruped_mirror();
+        let refused =
+            |model: &dyn ParticleModel| Mirrored::new(model, &mirror).err().unwrap().to_string();
+        assert!(
+            refused(&Recurrent).contains("recurrent"),
+            "{}",
+            refused(&Recurrent)
+        );
+        let asset = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("assets/hexapod.xml");
+        let env = crate::sim::RobotEnv::new(crate::sim::EnvConfig {
+            asset: Some(asset),
+            ..crate::sim::EnvConfig::default()
+        })
+        .unwrap();
+        let hexapod = Mirror::for_robot(env.robot()).unwrap();
+        let message = Mirrored::new(&KnowsOneSide, &hexapod)
+            .err()
+            .unwrap()
+            .to_string();
+        assert!(message.contains("actions"), "{message}");
+    }
+}
