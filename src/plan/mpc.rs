@@ -83,8 +83,8 @@ pub struct MpcPolicy {
     control_period: f64,
     /// The feed-forward gait the candidates are residuals around (`prior = "trot"`).
     gait: Option<Gait>,
-    /// The mirror the model is consulted through while one of `mirror_when_dead`'s motors is
-    /// dead (`None` when that list is empty), and whether one is now.
+    /// The mirror the model is consulted through while the dead motors are one of the planner's
+    /// `mirror_when_dead` sets (`None` when that list is empty), and whether they are now.
     mirror: Option<Mirror>,
     consults_mirror: bool,
     /// The prior of the plan being made, [H, A] (reused buffer).
@@ -402,9 +402,9 @@ impl Policy for MpcPolicy {
 
     /// With the sim's damage (`DamageSource::True`), a dead knee puts the reward's `dead_knee`
     /// keys in force, and a healed or locked one takes them out; dead motors that are one of the
-    /// planner's `mirror_when_dead` sets have the model consulted through the mirror. An estimated damage vector
-    /// has no fault kinds, and `None` tells the planner nothing: both keep the reward as set and
-    /// the model in the robot's frame.
+    /// planner's `mirror_when_dead` sets have the model consulted through the mirror. An
+    /// estimated damage vector has no fault kinds, and `None` tells the planner nothing: both
+    /// keep the reward as set and the model in the robot's frame.
     fn damage_changed(&mut self, damage: &Damage) {
         if self.damage_source != DamageSource::True {
             return;
