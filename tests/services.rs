@@ -230,11 +230,12 @@ fn end_to_end_states_flow_actions_answer_and_a_fault_is_survived() {
             .unwrap();
         let after_fault = Instant::now();
         tokio::time::sleep(Duration::from_secs(DAMAGED_S)).await;
-        let dead_knee_reward = |s: &Seen| {
+        let planner_gauge = |s: &Seen, name: &str| {
             s.stats
                 .get("planner-r0")
-                .and_then(|st| st.gauges.get("reward_dead_knee").copied())
+                .and_then(|st| st.gauges.get(name).copied())
         };
+        let dead_knee_reward = |s: &Seen| planner_gauge(s, "reward_dead_knee");
         {
             let seen = probe.seen();
             assert!(
@@ -285,11 +286,7 @@ fn end_to_end_states_flow_actions_answer_and_a_fault_is_survived() {
         // The model's frame follows the set of dead motors (`mirror_when_dead`, the shipped
         // [[0], [1], [5], [6]]): hl_hip dead is planned as is, fl_knee alone through the mirror
         // (the planner learns the robot's mirror from the sim's RobotSpec).
-        let mirrored = |s: &Seen| {
-            s.stats
-                .get("planner-r0")
-                .and_then(|st| st.gauges.get("model_mirrored").copied())
-        };
+        let mirrored = |s: &Seen| planner_gauge(s, "model_mirrored");
         assert_eq!(mirrored(&probe.seen()), Some(0.0), "hl_hip dead: as is");
         for (change, expected, what) in [
             (FaultChange::Heal { motor: None }, 0.0, "healed"),

@@ -14,14 +14,32 @@ use crate::model::{DynamicsModel, FastEnsemble, ModelConfig};
 use crate::plan::mirror_frame::Mirrored;
 use crate::plan::{CemPlanner, EnsembleParticles, ParticleModel, PlannerConfig, RewardSpec};
 
+/// The frame the bench's planner consults its model in.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub enum Frame {
+    /// The robot's own.
+    Robot,
+    /// Through the robot's mirror (`plan::mirror_frame`, the path `mirror_when_dead` takes).
+    Mirror,
+}
+
+impl Frame {
+    /// As `--frames` and the JSON report spell it.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Robot => "robot",
+            Self::Mirror => "mirror",
+        }
+    }
+}
+
 #[derive(Debug, Clone, Serialize)]
 pub struct PlanBenchReport {
     /// The robot planned for ([`BenchRobot::name`]).
     pub robot: String,
     pub preset: String,
-    /// `robot`, or `mirror`: the model consulted through the robot's mirror
-    /// (`plan::mirror_frame`, the path `mirror_when_dead` takes).
-    pub frame: String,
+    pub frame: Frame,
     pub candidates: usize,
     pub particles: usize,
     pub horizon: usize,
@@ -54,7 +72,7 @@ pub fn run(
     robot: &BenchRobot,
     preset: &str,
     replans: usize,
-    through_mirror: bool,
+    frame: Frame,
 ) -> Result<PlanBenchReport> {
     let config = PlannerConfig::preset(preset).ok_or_else(|| {
         anyhow::anyhow!(
@@ -65,7 +83,7 @@ pub fn run(
     let model = DynamicsModel::new(ModelConfig::default(), robot.layout())?;
     let shape = DynamicsModel::net_shape(&model.config, &model.layout);
     let particles = EnsembleParticles::new(FastEnsemble::from_model(&model));
-    let mirror = if through_mirror {
+    let mirror = if frame == Frame::Mirror {
         Some(crate::sim::mirror::Mirror::for_robot(&robot.description)?)
     } else {
         None
@@ -105,7 +123,7 @@ pub fn run(
     Ok(PlanBenchReport {
         robot: robot.name.clone(),
         preset: preset.to_string(),
-        frame: if through_mirror { "mirror" } else { "robot" }.to_string(),
+        frame,
         candidates: config.candidates,
         particles: config.particles,
         horizon: config.horizon,

@@ -63,7 +63,7 @@ pub enum BenchTarget {
         /// Frames to plan in, each preset in turn: `robot`, and `mirror` (the model consulted
         /// through the robot's mirror, `mirror_when_dead`'s path).
         #[arg(long, value_delimiter = ',', default_value = "robot")]
-        frames: Vec<String>,
+        frames: Vec<crate::bench::plan::Frame>,
         /// Times the presets x frames sequence runs: 2 with two frames is A B A B per preset.
         #[arg(long, default_value_t = 1)]
         rounds: usize,
@@ -452,33 +452,25 @@ pub fn run(args: BenchArgs) -> Result<()> {
             rounds,
         } => {
             let robot = crate::bench::robot::BenchRobot::load(asset.as_deref())?;
-            if let Some(frame) = frames
-                .iter()
-                .find(|f| !["robot", "mirror"].contains(&f.as_str()))
-            {
-                anyhow::bail!("--frames: `{frame}` is neither `robot` nor `mirror`");
-            }
             let runs = (0..rounds.max(1)).flat_map(|_| {
-                presets.iter().flat_map(|preset| {
-                    frames
-                        .iter()
-                        .map(move |frame| (preset.clone(), frame == "mirror"))
-                })
+                presets
+                    .iter()
+                    .flat_map(|preset| frames.iter().map(move |&frame| (preset.clone(), frame)))
             });
-            for (preset, through_mirror) in runs.collect::<Vec<_>>() {
+            for (preset, frame) in runs.collect::<Vec<_>>() {
                 let count = if preset == "paper" {
                     replans
                 } else {
                     20 * replans
                 };
-                let r = crate::bench::plan::run(&robot, &preset, count, through_mirror)?;
+                let r = crate::bench::plan::run(&robot, &preset, count, frame)?;
                 if json {
                     println!("{}", serde_json::to_string(&r)?);
                 } else {
                     println!(
                         "hobble bench plan --preset {} ({}, {} frame): {} candidates x {} particles x horizon {} x {} iterations",
                         r.preset,
-                        r.robot, r.frame, r.candidates, r.particles, r.horizon, r.iterations
+                        r.robot, r.frame.name(), r.candidates, r.particles, r.horizon, r.iterations
                     );
                     println!("  replan            {:>8.1} ms median, {:.1} ms best, over {} replans (control period {} ms)", r.replan_ms, r.replan_ms_best, r.replans, r.control_period_ms);
                     println!(

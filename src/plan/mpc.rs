@@ -59,6 +59,15 @@ struct Identification {
     model: Arc<FastEnsemble>,
 }
 
+/// The robot's mirror the model is consulted through (`plan::mirror_frame`), the damages under
+/// which it is (each the sorted set of dead motors, from `mirror_when_dead`), and whether it is
+/// now.
+struct MirrorFrame {
+    mirror: Mirror,
+    damages: Vec<Vec<usize>>,
+    consulted: bool,
+}
+
 /// Model-predictive control with CEM. The model sees the damage vector from each observation
 /// and, as a [`Policy`], every transition of the episode (an adaptive model adapts on them); the
 /// reward can be swapped between two plans.
@@ -83,10 +92,8 @@ pub struct MpcPolicy {
     control_period: f64,
     /// The feed-forward gait the candidates are residuals around (`prior = "trot"`).
     gait: Option<Gait>,
-    /// The mirror the model is consulted through while the dead motors are one of the planner's
-    /// `mirror_when_dead` sets (`None` when that list is empty), and whether they are now.
-    mirror: Option<Mirror>,
-    consults_mirror: bool,
+    /// `None` when the planner's `mirror_when_dead` is empty.
+    mirror_frame: Option<MirrorFrame>,
     /// The prior of the plan being made, [H, A] (reused buffer).
     prior: Vec<f32>,
     /// The damage vector the last plan was conditioned on: when it changes, the warm start and
@@ -157,7 +164,7 @@ impl MpcPolicy {
         } else {
             None
         };
-        let mirror = if config.mirror_when_dead.is_empty() {
+        let mirror_frame = if config.mirror_when_dead.is_empty() {
             None
         } else {
             if let Some(&motor) = config
@@ -184,7 +191,21 @@ impl MpcPolicy {
             })?;
             let mirror = Mirror::of_motors(map).map_err(PlanError::Config)?;
             Mirrored::new(model.current()?.0, &mirror)?;
-            Some(mirror)
+            let damages = config
+                .mirror_when_dead
+                .iter()
+                .map(|set| {
+                    let mut set = set.clone();
+                    set.sort_unstable();
+                    set.dedup();
+                    set
+                })
+                .collect();
+            Some(MirrorFrame {
+                mirror,
+                damages,
+                consulted: false,
+            })
         };
         let motors = robot.motors;
         let planner = CemPlanner::new(config, action_dim, members)?;
@@ -205,8 +226,7 @@ impl MpcPolicy {
             dead_knee: false,
             control_period,
             gait,
-            mirror,
-            consults_mirror: false,
+            mirror_frame,
             prior: Vec::new(),
             last_context: Vec::new(),
             last_plan: None,
@@ -241,7 +261,9 @@ impl MpcPolicy {
         self.last_estimate = None;
         if source != DamageSource::True {
             // Only the sim's damage has fault kinds (`damage_changed`).
-            self.consults_mirror = false;
+            if let Some(frame) = &mut self.mirror_frame {
+                frame.consulted = false;
+            }
             if self.dead_knee {
                 self.set_dead_knee(false)?;
             }
@@ -282,7 +304,7 @@ impl MpcPolicy {
     /// Whether the model is consulted through the robot's mirror now: the dead motors are one
     /// of the planner's `mirror_when_dead` sets.
     pub fn consults_mirror(&self) -> bool {
-        self.consults_mirror
+        self.mirror_frame.as_ref().is_some_and(|f| f.consulted)
     }
 
     /// Replaces the model (e.g. after retraining); the warm start is kept.
@@ -331,13 +353,13 @@ impl MpcPolicy {
             self.last_context.clone_from(&context);
         }
         let (model, latent) = self.model.current()?;
-        match self.mirror.as_ref().filter(|_| self.consults_mirror) {
+        match self.mirror_frame.as_ref().filter(|f| f.consulted) {
             None => {
                 self.planner
                     .plan_around(model, &self.reward, &state, latent, &context, &self.prior)
             }
-            Some(mirror) => self.planner.plan_around(
-                &Mirrored::new(model, mirror)?,
+            Some(frame) => self.planner.plan_around(
+                &Mirrored::new(model, &frame.mirror)?,
                 &self.reward,
                 &state,
                 latent,
@@ -409,21 +431,17 @@ impl Policy for MpcPolicy {
         if self.damage_source != DamageSource::True {
             return;
         }
-        let dead: Vec<usize> = (0..self.motors)
-            .filter(|&motor| damage.fault(motor) == Some(MotorFault::Dead))
-            .collect();
-        let consults_mirror = self.mirror.is_some()
-            && self.planner.config().mirror_when_dead.iter().any(|set| {
-                let mut set = set.clone();
-                set.sort_unstable();
-                set.dedup();
-                set == dead
-            });
-        if consults_mirror != self.consults_mirror {
-            self.consults_mirror = consults_mirror;
-            // The warm start was planned with the other frame's predictions.
-            self.planner.reset();
-            tracing::info!(consults_mirror, "the model's frame follows the damage");
+        if let Some(frame) = &mut self.mirror_frame {
+            let dead: Vec<usize> = (0..self.motors)
+                .filter(|&motor| damage.fault(motor) == Some(MotorFault::Dead))
+                .collect();
+            let consults_mirror = frame.damages.contains(&dead);
+            if consults_mirror != frame.consulted {
+                frame.consulted = consults_mirror;
+                // The warm start was planned with the other frame's predictions.
+                self.planner.reset();
+                tracing::info!(consults_mirror, "the model's frame follows the damage");
+            }
         }
         let dead_knee = self
             .knees
