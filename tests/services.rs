@@ -266,10 +266,16 @@ fn end_to_end_states_flow_actions_answer_and_a_fault_is_survived() {
                 "with motor {motor} dead the robot fell {} times in {DAMAGED_S} s",
                 damaged.falls
             );
-            // The planner reads each damage event's fault kinds: a dead hip leaves the walking
-            // reward as it is, a dead knee puts the reward's dead-knee keys in force (the torso
-            // crouched, results/walking-dead-knee), a locked knee takes them out again.
+            // The planner reads each damage event's fault kinds: a dead hip puts the reward's
+            // dead-hip keys in force (a predicted tilt of 30° a fall, results/walking-dead-hip),
+            // a dead knee its dead-knee keys (the torso crouched, results/walking-dead-knee), a
+            // locked knee takes them out again.
             assert_eq!(dead_knee_reward(&seen), Some(0.0), "hl_hip is no knee");
+            assert_eq!(
+                planner_gauge(&seen, "reward_dead_hip"),
+                Some(1.0),
+                "hl_hip is a hip"
+            );
         }
         for (fault, in_force) in [(MotorFault::Dead, 1.0), (MotorFault::Locked, 0.0)] {
             break_motor(&ports, 3, fault).await;

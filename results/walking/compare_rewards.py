@@ -22,7 +22,9 @@ a_dir, b_dir = sys.argv[1], sys.argv[2]
 if a_seconds != b_seconds:
     sys.exit(f"compare_rewards: episodes of {a_seconds} s and {b_seconds} s do not pair")
 seeds = sorted({s for (_, s) in a} & {s for (_, s) in b})
-cases = list(dict.fromkeys(d for (d, _) in b))
+# The cases both folders ran (B's order); the others are named below the table.
+cases = list(dict.fromkeys(d for (d, _) in b if any((d, s) in a for s in seeds)))
+only_b = sorted({d for (d, _) in b} - set(cases))
 print(f"A = {a_dir}, B = {b_dir}; seeds {seeds}, {a_seconds:g} s episodes; means over seeds.\n")
 print("| damage | falls/min A | B | m before 1st fall A | B | speed m/s A | B | \\|drift\\| °/min A | B "
       "| distance B - A, m | t | B farther |")
@@ -42,3 +44,5 @@ for damage in cases:
         f"| {drift(0):.0f} | {drift(1):.0f} "
         f"| {statistics.mean(diffs):+.1f} ± {sd:.1f} | {t:+.2f} | {farther}/{len(diffs)} |"
     )
+if only_b:
+    print(f"\nNot in A: {', '.join(only_b)}.")

@@ -276,6 +276,10 @@ fn hostile_reward(rng: &mut ChaCha8Rng) -> Vec<u8> {
         fall_tilt_deg: Some(pick()),
         dead_knee_height_target: Some(pick()),
         dead_knee_heading_cost: Some(pick()),
+        dead_knee_fall_tilt_deg: Some(pick()),
+        dead_hip_height_target: Some(pick()),
+        dead_hip_heading_cost: Some(pick()),
+        dead_hip_fall_tilt_deg: Some(pick()),
     };
     spec.header = header(&mut stamper, rng);
     spec.objective = rng.gen_range(-1..6);

@@ -11,7 +11,7 @@ use super::proto;
 use super::SCHEMA_VERSION;
 use crate::identify::DamageEstimate;
 use crate::model::StateLayout;
-use crate::plan::reward::{DeadKneeReward, Objective, RewardSpec};
+use crate::plan::reward::{DeadJointReward, Objective, RewardSpec};
 use crate::plan::PlannedRobot;
 use crate::robot::{GaitLeg, RobotDescription, StateRanges};
 use crate::sim::mirror::Mirror;
@@ -726,7 +726,25 @@ pub fn reward_message(header: proto::Header, robot: &str, spec: &RewardSpec) -> 
         fall_tilt_deg: Some(spec.fall_tilt_deg),
         dead_knee_height_target: spec.dead_knee.as_ref().and_then(|d| d.height_target),
         dead_knee_heading_cost: spec.dead_knee.as_ref().and_then(|d| d.heading_cost),
+        dead_knee_fall_tilt_deg: spec.dead_knee.as_ref().and_then(|d| d.fall_tilt_deg),
+        dead_hip_height_target: spec.dead_hip.as_ref().and_then(|d| d.height_target),
+        dead_hip_heading_cost: spec.dead_hip.as_ref().and_then(|d| d.heading_cost),
+        dead_hip_fall_tilt_deg: spec.dead_hip.as_ref().and_then(|d| d.fall_tilt_deg),
     }
+}
+
+/// A dead joint's keys as the message carries them: `None` when none is set.
+fn dead_joint_keys(
+    height_target: Option<f64>,
+    heading_cost: Option<f64>,
+    fall_tilt_deg: Option<f64>,
+) -> Option<DeadJointReward> {
+    let keys = DeadJointReward {
+        height_target,
+        heading_cost,
+        fall_tilt_deg,
+    };
+    (keys != DeadJointReward::default()).then_some(keys)
 }
 
 pub fn reward_spec_of(message: &proto::RewardSpec) -> Result<RewardSpec, BusError> {
@@ -753,16 +771,16 @@ pub fn reward_spec_of(message: &proto::RewardSpec) -> Result<RewardSpec, BusErro
         tilt_cost: message.tilt_cost,
         height_target: message.height_target,
         height_cost: message.height_cost,
-        dead_knee: match (
+        dead_knee: dead_joint_keys(
             message.dead_knee_height_target,
             message.dead_knee_heading_cost,
-        ) {
-            (None, None) => None,
-            (height_target, heading_cost) => Some(DeadKneeReward {
-                height_target,
-                heading_cost,
-            }),
-        },
+            message.dead_knee_fall_tilt_deg,
+        ),
+        dead_hip: dead_joint_keys(
+            message.dead_hip_height_target,
+            message.dead_hip_heading_cost,
+            message.dead_hip_fall_tilt_deg,
+        ),
         heading_cost: message.heading_cost,
         fall_penalty: message.fall_penalty,
         fall_height: message.fall_height.unwrap_or(defaults.fall_height),
@@ -925,17 +943,21 @@ mod tests {
             spec
         );
         let walking = RewardSpec::walking(Objective::ForwardVelocity);
-        assert!(walking.dead_knee.is_some());
-        for dead_knee in [
-            walking.dead_knee.clone(),
-            Some(DeadKneeReward {
-                heading_cost: Some(3.0),
-                ..DeadKneeReward::default()
-            }),
-            None,
+        assert!(walking.dead_knee.is_some() && walking.dead_hip.is_some());
+        let tilted = Some(DeadJointReward {
+            heading_cost: Some(3.0),
+            fall_tilt_deg: Some(25.0),
+            ..DeadJointReward::default()
+        });
+        for (dead_knee, dead_hip) in [
+            (walking.dead_knee.clone(), walking.dead_hip.clone()),
+            (tilted.clone(), None),
+            (None, tilted),
+            (None, None),
         ] {
             let spec = RewardSpec {
                 dead_knee,
+                dead_hip,
                 ..walking.clone()
             };
             assert_eq!(
@@ -952,6 +974,12 @@ mod tests {
         message.dead_knee_height_target = None;
         message.dead_knee_heading_cost = Some(-1.0);
         assert!(reward_spec_of(&message).is_err());
+        message.dead_knee_heading_cost = None;
+        message.dead_hip_fall_tilt_deg = Some(f64::NAN);
+        assert!(reward_spec_of(&message)
+            .unwrap_err()
+            .to_string()
+            .contains("dead_hip.fall_tilt_deg"));
         let mut bad = reward_message(header(), "r0", &spec);
         bad.heading_deg = f64::NAN;
         assert!(reward_spec_of(&bad).is_err());

@@ -389,6 +389,10 @@ pub struct RewardArgs {
     /// Heading penalty weight instead while a knee motor is dead.
     #[arg(long)]
     pub dead_knee_heading_cost: Option<f64>,
+    /// Tilt beyond which a predicted state counts as a fall instead while a hip motor is dead
+    /// (not locked), degrees.
+    #[arg(long)]
+    pub dead_hip_fall_tilt_deg: Option<f64>,
     /// Penalty weight times (1 - cos(yaw - heading)).
     #[arg(long)]
     pub heading_cost: Option<f64>,
@@ -417,6 +421,9 @@ pub fn run_reward(args: RewardArgs) -> Result<()> {
     if let Some(dead_knee) = spec.dead_knee.as_mut() {
         dead_knee.height_target = args.dead_knee_height_target.or(dead_knee.height_target);
         dead_knee.heading_cost = args.dead_knee_heading_cost.or(dead_knee.heading_cost);
+    }
+    if let Some(dead_hip) = spec.dead_hip.as_mut() {
+        dead_hip.fall_tilt_deg = args.dead_hip_fall_tilt_deg.or(dead_hip.fall_tilt_deg);
     }
     spec.heading_cost = args.heading_cost.unwrap_or(spec.heading_cost);
     spec.fall_penalty = args.fall_penalty.unwrap_or(spec.fall_penalty);

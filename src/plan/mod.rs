@@ -26,7 +26,7 @@ pub use cem::{
 };
 pub use mpc::{DamageSource, MpcPolicy, PlannedRobot};
 pub use particles::{EnsembleParticles, ParticleBatch, ParticleModel, ParticleStep};
-pub use reward::{DeadKneeReward, LeggedReward, Objective, Reward, RewardSpec};
+pub use reward::{DeadJointReward, DeadJoints, LeggedReward, Objective, Reward, RewardSpec};
 pub use simulator::{SimulatorEpisode, SimulatorModel};
 
 #[cfg(test)]

@@ -8,7 +8,7 @@ use super::adaptive::{EpisodeModel, StaticModel};
 use super::cem::{CemPlanner, Plan, PlanError, PlannerConfig};
 use super::mirror_frame::Mirrored;
 use super::particles::ParticleModel;
-use super::reward::{LeggedReward, RewardSpec};
+use super::reward::{DeadJoints, LeggedReward, RewardSpec};
 use crate::identify::{DamageEstimate, DamageEstimator, IdentifyConfig};
 use crate::model::FastEnsemble;
 use crate::robot::{GaitLeg, RobotDescription};
@@ -85,10 +85,11 @@ pub struct MpcPolicy {
     /// The reward as set, and compiled as in force for the damage ([`RewardSpec::in_force`]).
     reward_spec: RewardSpec,
     reward: LeggedReward,
-    /// The legs' knee motors (the robot's gait legs), and whether one of them is dead: a dead
-    /// knee changes the reward in force (`RewardSpec::dead_knee`).
+    /// The gait legs' knee and hip motors, and which kinds of them are dead: a dead knee or hip
+    /// changes the reward in force (`RewardSpec::dead_knee`, `RewardSpec::dead_hip`).
     knees: Vec<usize>,
-    dead_knee: bool,
+    hips: Vec<usize>,
+    dead: DeadJoints,
     control_period: f64,
     /// The feed-forward gait the candidates are residuals around (`prior = "trot"`).
     gait: Option<Gait>,
@@ -211,7 +212,7 @@ impl MpcPolicy {
         let planner = CemPlanner::new(config, action_dim, members)?;
         let reward_spec = reward.clone();
         let reward = reward
-            .in_force(false)
+            .in_force(DeadJoints::default())
             .compile(control_period)
             .map_err(PlanError::Config)?;
         Ok(Self {
@@ -223,7 +224,8 @@ impl MpcPolicy {
             reward_spec,
             reward,
             knees: robot.gait.iter().map(|leg| leg.knee).collect(),
-            dead_knee: false,
+            hips: robot.gait.iter().map(|leg| leg.hip).collect(),
+            dead: DeadJoints::default(),
             control_period,
             gait,
             mirror_frame,
@@ -264,16 +266,16 @@ impl MpcPolicy {
             if let Some(frame) = &mut self.mirror_frame {
                 frame.consulted = false;
             }
-            if self.dead_knee {
-                self.set_dead_knee(false)?;
+            if self.dead != DeadJoints::default() {
+                self.set_dead_joints(DeadJoints::default())?;
             }
         }
         Ok(())
     }
 
-    /// Records whether a knee is dead and recompiles the reward set as in force for it.
-    fn set_dead_knee(&mut self, dead_knee: bool) -> Result<(), PlanError> {
-        self.dead_knee = dead_knee;
+    /// Records which joints are dead and recompiles the reward set as in force for them.
+    fn set_dead_joints(&mut self, dead: DeadJoints) -> Result<(), PlanError> {
+        self.dead = dead;
         let spec = self.reward_spec.clone();
         self.set_reward(&spec)
     }
@@ -282,7 +284,7 @@ impl MpcPolicy {
     /// reward and would only slow the search for the new one.
     pub fn set_reward(&mut self, spec: &RewardSpec) -> Result<(), PlanError> {
         self.reward = spec
-            .in_force(self.dead_knee)
+            .in_force(self.dead)
             .compile(self.control_period)
             .map_err(PlanError::Config)?;
         self.reward_spec = spec.clone();
@@ -292,13 +294,19 @@ impl MpcPolicy {
 
     /// The reward the planner scores with now: the one set, as in force for the damage.
     pub fn reward_in_force(&self) -> RewardSpec {
-        self.reward_spec.in_force(self.dead_knee)
+        self.reward_spec.in_force(self.dead)
     }
 
     /// Whether the reward's `dead_knee` keys are in force (a gait leg's knee is dead and the
     /// reward has them).
     pub fn dead_knee_reward_in_force(&self) -> bool {
-        self.dead_knee && self.reward_spec.dead_knee.is_some()
+        self.dead.knee && self.reward_spec.dead_knee.is_some()
+    }
+
+    /// Whether the reward's `dead_hip` keys are in force (a gait leg's hip is dead and the
+    /// reward has them).
+    pub fn dead_hip_reward_in_force(&self) -> bool {
+        self.dead.hip && self.reward_spec.dead_hip.is_some()
     }
 
     /// Whether the model is consulted through the robot's mirror now: the dead motors are one
@@ -423,7 +431,8 @@ impl Policy for MpcPolicy {
     }
 
     /// With the sim's damage (`DamageSource::True`), a dead knee puts the reward's `dead_knee`
-    /// keys in force, and a healed or locked one takes them out; dead motors that are one of the
+    /// keys in force, and a healed or locked one takes them out (a dead hip its `dead_hip`
+    /// keys likewise); dead motors that are one of the
     /// planner's `mirror_when_dead` sets have the model consulted through the mirror. An
     /// estimated damage vector has no fault kinds, and `None` tells the planner nothing: both
     /// keep the reward as set and the model in the robot's frame.
@@ -443,23 +452,32 @@ impl Policy for MpcPolicy {
                 tracing::info!(consults_mirror, "the model's frame follows the damage");
             }
         }
-        let dead_knee = self
-            .knees
-            .iter()
-            .any(|&knee| damage.fault(knee) == Some(MotorFault::Dead));
-        if dead_knee != self.dead_knee {
-            match self.set_dead_knee(dead_knee) {
-                Ok(()) if self.reward_spec.dead_knee.is_some() => {
+        let any_dead = |motors: &[usize]| {
+            motors
+                .iter()
+                .any(|&m| damage.fault(m) == Some(MotorFault::Dead))
+        };
+        let dead = DeadJoints {
+            knee: any_dead(&self.knees),
+            hip: any_dead(&self.hips),
+        };
+        if dead != self.dead {
+            let before = self.reward_in_force();
+            match self.set_dead_joints(dead) {
+                Ok(()) => {
                     let in_force = self.reward_in_force();
-                    tracing::info!(
-                        dead_knee,
-                        height_target = ?in_force.height_target,
-                        heading_cost = in_force.heading_cost,
-                        "the reward in force follows the damage"
-                    );
+                    if in_force != before {
+                        tracing::info!(
+                            dead_knee = dead.knee,
+                            dead_hip = dead.hip,
+                            height_target = ?in_force.height_target,
+                            heading_cost = in_force.heading_cost,
+                            fall_tilt_deg = in_force.fall_tilt_deg,
+                            "the reward in force follows the damage"
+                        );
+                    }
                 }
-                Ok(()) => {}
-                // Unreachable: the spec compiled when it was set, and its dead-knee keys were
+                // Unreachable: the spec compiled when it was set, and its dead-joint keys were
                 // validated with it.
                 Err(error) => {
                     tracing::warn!(%error, "the reward for the new damage did not compile")

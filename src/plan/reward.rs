@@ -33,13 +33,24 @@ pub enum Objective {
     TargetSpeed { speed: f64, heading_deg: f64 },
 }
 
-/// What a dead knee changes in a [`RewardSpec`]: each key set replaces the spec's.
+/// What a dead joint (a gait leg's knee, or its hip) changes in a [`RewardSpec`]: each key set
+/// replaces the spec's.
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
-pub struct DeadKneeReward {
+pub struct DeadJointReward {
     /// Torso height to hold, m (at the spec's `height_cost`).
     pub height_target: Option<f64>,
     pub heading_cost: Option<f64>,
+    /// Tilt beyond which a predicted state is a fall, degrees.
+    pub fall_tilt_deg: Option<f64>,
+}
+
+/// Which of a gait leg's joints are dead, as far as the reward follows the damage
+/// ([`RewardSpec::in_force`]).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct DeadJoints {
+    pub knee: bool,
+    pub hip: bool,
 }
 
 /// A reward: one objective plus optional penalties. Defaults: forward velocity, no penalties, no
@@ -61,7 +72,12 @@ pub struct RewardSpec {
     /// Applied by [`RewardSpec::in_force`] where the fault's kind is known (the sim's damage
     /// events, or the damage an evaluation sets); the damage vector says 0 for dead and locked
     /// alike.
-    pub dead_knee: Option<DeadKneeReward>,
+    pub dead_knee: Option<DeadJointReward>,
+    /// Keys replaced while a leg's hip motor is dead (not locked): the thigh swings freely under
+    /// the torso, which rolls further before it can recover, so the planner counts a prediction
+    /// tilted 30° as a fall instead of 45° (results/walking-dead-hip). Applied as `dead_knee` is;
+    /// with a dead knee too, the knee's keys win where both set one.
+    pub dead_hip: Option<DeadJointReward>,
     /// Weight of the heading penalty, times (1 - cos(yaw - objective heading)): keeps the torso
     /// pointing where it should walk (a dead motor turns the trot off course).
     pub heading_cost: f64,
@@ -83,6 +99,7 @@ impl Default for RewardSpec {
             height_target: None,
             height_cost: 0.0,
             dead_knee: None,
+            dead_hip: None,
             heading_cost: 0.0,
             fall_penalty: 0.0,
             fall_height: 0.15,
@@ -109,16 +126,24 @@ impl RewardSpec {
     /// (at 10 0.149 and 0.136; at 3 they drift more, at 30 they slow); at 0.34 m and 100 both
     /// stand, and at 0.28 m and 100 the fr_knee stands and the hr_knee creeps at 0.05 m/s
     /// (results/walking-dead-knee). A locked knee keeps its leg's length and walks best at the
-    /// default height (results/walking-crouch).
+    /// default height (results/walking-crouch). With a dead hip a predicted tilt of 30° counts as
+    /// a fall: the dead front hips fell 2 times in 20 episodes of 60 s instead of 15 (a fall
+    /// penalty of 100 or a risk-averse score helped less), the hind hips walk as before
+    /// (results/walking-dead-hip).
     pub fn walking(objective: Objective) -> Self {
         Self {
             objective,
             tilt_cost: 1.0,
             height_target: Some(0.34),
             height_cost: 300.0,
-            dead_knee: Some(DeadKneeReward {
+            dead_knee: Some(DeadJointReward {
                 height_target: Some(0.28),
                 heading_cost: Some(5.0),
+                ..DeadJointReward::default()
+            }),
+            dead_hip: Some(DeadJointReward {
+                fall_tilt_deg: Some(30.0),
+                ..DeadJointReward::default()
             }),
             heading_cost: 100.0,
             fall_penalty: 20.0,
@@ -142,6 +167,20 @@ impl RewardSpec {
                 Err(format!("`{name}` must be finite"))
             }
         };
+        let non_negative = |name: &str, v: f64| {
+            finite(name, v)?;
+            if v < 0.0 {
+                return Err(format!("`{name}` must not be negative"));
+            }
+            Ok(())
+        };
+        let fall_tilt = |name: &str, degrees: f64| {
+            if degrees > 0.0 && degrees <= 180.0 {
+                Ok(())
+            } else {
+                Err(format!("`{name}` must lie in (0, 180]"))
+            }
+        };
         match &self.objective {
             Objective::ForwardVelocity => {}
             Objective::HeadingVelocity { heading_deg } => finite("heading_deg", *heading_deg)?,
@@ -150,8 +189,6 @@ impl RewardSpec {
                 finite("heading_deg", *heading_deg)?;
             }
         }
-        let dead_knee = self.dead_knee.as_ref();
-        let dead_knee_heading = dead_knee.and_then(|d| d.heading_cost);
         for (name, weight) in [
             ("control_cost", self.control_cost),
             ("tilt_cost", self.tilt_cost),
@@ -159,39 +196,39 @@ impl RewardSpec {
             ("heading_cost", self.heading_cost),
             ("fall_penalty", self.fall_penalty),
             ("fall_height", self.fall_height),
-        ]
-        .into_iter()
-        .chain(dead_knee_heading.map(|w| ("dead_knee.heading_cost", w)))
-        {
-            finite(name, weight)?;
-            if weight < 0.0 {
-                return Err(format!("`{name}` must not be negative"));
-            }
-        }
-        for (name, height) in [
-            ("height_target", self.height_target),
-            (
-                "dead_knee.height_target",
-                dead_knee.and_then(|d| d.height_target),
-            ),
         ] {
-            if let Some(h) = height {
-                finite(name, h)?;
-            }
+            non_negative(name, weight)?;
         }
-        if !(self.fall_tilt_deg > 0.0 && self.fall_tilt_deg <= 180.0) {
-            return Err("`fall_tilt_deg` must lie in (0, 180]".into());
+        if let Some(h) = self.height_target {
+            finite("height_target", h)?;
+        }
+        fall_tilt("fall_tilt_deg", self.fall_tilt_deg)?;
+        for (joint, keys) in [("dead_knee", &self.dead_knee), ("dead_hip", &self.dead_hip)] {
+            let Some(keys) = keys else { continue };
+            if let Some(w) = keys.heading_cost {
+                non_negative(&format!("{joint}.heading_cost"), w)?;
+            }
+            if let Some(h) = keys.height_target {
+                finite(&format!("{joint}.height_target"), h)?;
+            }
+            if let Some(tilt) = keys.fall_tilt_deg {
+                fall_tilt(&format!("{joint}.fall_tilt_deg"), tilt)?;
+            }
         }
         Ok(())
     }
 
-    /// The spec the planner scores with while the robot has (`dead_knee`) or has not a dead
-    /// knee: in the first case with the keys [`Self::dead_knee`] sets replaced.
-    pub fn in_force(&self, dead_knee: bool) -> RewardSpec {
+    /// The spec the planner scores with while the robot's gait legs have the joints `dead`:
+    /// with the keys [`Self::dead_hip`] sets replaced while a hip is dead, then those
+    /// [`Self::dead_knee`] sets while a knee is.
+    pub fn in_force(&self, dead: DeadJoints) -> RewardSpec {
         let mut spec = self.clone();
-        if let (true, Some(replaced)) = (dead_knee, &self.dead_knee) {
-            spec.height_target = replaced.height_target.or(spec.height_target);
-            spec.heading_cost = replaced.heading_cost.unwrap_or(spec.heading_cost);
+        for (is_dead, keys) in [(dead.hip, &self.dead_hip), (dead.knee, &self.dead_knee)] {
+            if let (true, Some(replaced)) = (is_dead, keys) {
+                spec.height_target = replaced.height_target.or(spec.height_target);
+                spec.heading_cost = replaced.heading_cost.unwrap_or(spec.heading_cost);
+                spec.fall_tilt_deg = replaced.fall_tilt_deg.unwrap_or(spec.fall_tilt_deg);
+            }
         }
         spec
     }
@@ -424,8 +461,53 @@ mod tests {
         assert_eq!(toml::from_str::<RewardSpec>(&text).unwrap(), walking);
         let inline = "height_target = 0.34\ndead_knee = { height_target = 0.28 }";
         let parsed: RewardSpec = toml::from_str(inline).unwrap();
-        assert_eq!(parsed.in_force(true).height_target, Some(0.28));
-        assert_eq!(parsed.in_force(false).height_target, Some(0.34));
+        let knee = DeadJoints {
+            knee: true,
+            hip: false,
+        };
+        assert_eq!(parsed.in_force(knee).height_target, Some(0.28));
+        assert_eq!(
+            parsed.in_force(DeadJoints::default()).height_target,
+            Some(0.34)
+        );
+        // With a hip and a knee dead both sets apply, the knee's winning where both set a key.
+        let both = RewardSpec {
+            dead_hip: Some(DeadJointReward {
+                height_target: Some(0.30),
+                fall_tilt_deg: Some(30.0),
+                ..DeadJointReward::default()
+            }),
+            ..parsed.clone()
+        };
+        let hip = DeadJoints {
+            knee: false,
+            hip: true,
+        };
+        let in_force = both.in_force(DeadJoints {
+            knee: true,
+            hip: true,
+        });
+        assert_eq!(
+            (in_force.height_target, in_force.fall_tilt_deg),
+            (Some(0.28), 30.0)
+        );
+        let in_force = both.in_force(hip);
+        assert_eq!(
+            (in_force.height_target, in_force.fall_tilt_deg),
+            (Some(0.30), 30.0)
+        );
+        assert_eq!(both.in_force(knee).fall_tilt_deg, 45.0);
+        let tilted = RewardSpec {
+            dead_hip: Some(DeadJointReward {
+                fall_tilt_deg: Some(0.0),
+                ..DeadJointReward::default()
+            }),
+            ..RewardSpec::default()
+        };
+        assert!(tilted
+            .compile(0.04)
+            .unwrap_err()
+            .contains("dead_hip.fall_tilt_deg"));
         assert!(toml::from_str::<RewardSpec>("dead_knee = { crouch = 1 }").is_err());
         let bad = RewardSpec {
             control_cost: -1.0,

@@ -1553,7 +1553,7 @@ fn expected_return_scores_a_sequence_as_a_plan_scores_it() {
 }
 
 #[test]
-fn a_dead_knee_puts_its_keys_in_force_and_a_locked_knee_or_a_blind_planner_does_not() {
+fn a_dead_knee_or_hip_puts_its_keys_in_force_and_a_locked_one_or_a_blind_planner_does_not() {
     use crate::sim::{Damage, Policy};
     let spec = RewardSpec::walking(Objective::ForwardVelocity);
     let quadruped = crate::robot::RobotDescription::quadruped().unwrap();
@@ -1567,37 +1567,43 @@ fn a_dead_knee_puts_its_keys_in_force_and_a_locked_knee_or_a_blind_planner_does_
     let mut mpc = MpcPolicy::new(small(6, 2, 11), toy(), &spec, &quadruped, 0.04).unwrap();
     let height = |mpc: &MpcPolicy| mpc.reward_in_force().height_target;
     let heading = |mpc: &MpcPolicy| mpc.reward_in_force().heading_cost;
+    let fall_tilt = |mpc: &MpcPolicy| mpc.reward_in_force().fall_tilt_deg;
     let damage = |text: &str| text.parse::<Damage>().unwrap();
     assert_eq!(height(&mpc), Some(0.34), "healthy: the walking height");
-    // The quadruped's knees are its odd motors (fl, fr, hl, hr).
-    for (case, dead_knee) in [
-        ("3", true),
-        ("3:locked", false),
-        ("2", false),
-        ("2,7", true),
-        ("1:weak=0.5", false),
-        ("none", false),
+    // The quadruped's knees are its odd motors (fl, fr, hl, hr), its hips the even ones.
+    for (case, dead_knee, dead_hip) in [
+        ("3", true, false),
+        ("3:locked", false, false),
+        ("2", false, true),
+        ("2:locked", false, false),
+        ("2,7", true, true),
+        ("6", false, true),
+        ("1:weak=0.5", false, false),
+        ("none", false, false),
     ] {
         mpc.damage_changed(&damage(case));
-        let expected = if dead_knee {
+        let (expected_height, expected_heading) = if dead_knee {
             (0.28, 5.0)
         } else {
             (0.34, 100.0)
         };
+        let expected_tilt = if dead_hip { 30.0 } else { 45.0 };
         assert_eq!(
-            (height(&mpc), heading(&mpc)),
-            (Some(expected.0), expected.1),
+            (height(&mpc), heading(&mpc), fall_tilt(&mpc)),
+            (Some(expected_height), expected_heading, expected_tilt),
             "damage {case}"
         );
+        assert_eq!(mpc.dead_knee_reward_in_force(), dead_knee, "damage {case}");
+        assert_eq!(mpc.dead_hip_reward_in_force(), dead_hip, "damage {case}");
     }
     // A reward set while a knee is dead is in force with the dead knee's keys, those it leaves
     // unset kept; without them the damage changes nothing.
     mpc.damage_changed(&damage("5"));
     let crouch_only = RewardSpec {
         heading_cost: 30.0,
-        dead_knee: Some(DeadKneeReward {
+        dead_knee: Some(DeadJointReward {
             height_target: Some(0.3),
-            heading_cost: None,
+            ..DeadJointReward::default()
         }),
         ..spec.clone()
     };
@@ -1609,6 +1615,15 @@ fn a_dead_knee_puts_its_keys_in_force_and_a_locked_knee_or_a_blind_planner_does_
     };
     mpc.set_reward(&unchanged).unwrap();
     assert_eq!((height(&mpc), heading(&mpc)), (Some(0.34), 100.0));
+    mpc.damage_changed(&damage("4"));
+    assert_eq!(fall_tilt(&mpc), 30.0);
+    let upright_only = RewardSpec {
+        dead_hip: None,
+        ..spec.clone()
+    };
+    mpc.set_reward(&upright_only).unwrap();
+    assert!(!mpc.dead_hip_reward_in_force());
+    assert_eq!(fall_tilt(&mpc), 45.0);
     // A planner told nothing of the damage (`None`; an estimated vector has no fault kinds
     // either) does not read the sim's.
     let mut blind = MpcPolicy::new(small(6, 2, 11), toy(), &spec, &quadruped, 0.04).unwrap();

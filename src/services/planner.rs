@@ -798,6 +798,10 @@ fn planning_loop(shared: &Shared, publisher: &zenoh::pubsub::Publisher<'static>)
                 f64::from(u8::from(policy.dead_knee_reward_in_force())),
             );
             shared.stats.set(
+                "reward_dead_hip",
+                f64::from(u8::from(policy.dead_hip_reward_in_force())),
+            );
+            shared.stats.set(
                 "model_mirrored",
                 f64::from(u8::from(policy.consults_mirror())),
             );
