@@ -73,10 +73,10 @@ pub struct RewardSpec {
     /// events, or the damage an evaluation sets); the damage vector says 0 for dead and locked
     /// alike.
     pub dead_knee: Option<DeadJointReward>,
-    /// Keys replaced while a leg's hip motor is dead (not locked): the thigh swings freely under
-    /// the torso, which rolls further before it can recover, so the planner counts a prediction
-    /// tilted 30° as a fall instead of 45° (results/walking-dead-hip). Applied as `dead_knee` is;
-    /// with a dead knee too, the knee's keys win where both set one.
+    /// Keys replaced while a leg's hip motor is dead (not locked): the walking recipe counts a
+    /// prediction tilted 30° as a fall instead of 45°, under which the dead front hips fall far
+    /// less (results/walking-dead-hip). Applied as `dead_knee` is; with a dead knee too, the
+    /// knee's keys win where both set one.
     pub dead_hip: Option<DeadJointReward>,
     /// Weight of the heading penalty, times (1 - cos(yaw - objective heading)): keeps the torso
     /// pointing where it should walk (a dead motor turns the trot off course).
