@@ -5,6 +5,7 @@ end the simulated seconds, falls, the distance along +x before the first fall an
 reset is not counted as walking), the speed, the heading drift and the mean torso height.
 
     PYTHONPATH=target/tmp/python-mcap python3 results/walking-dead-knee/bus_walk.py FILE.mcap ...
+    ... bus_walk.py --motor 0 FILE.mcap ...     # another motor's fault (results/walking-dead-hip)
 """
 import math
 import sys
@@ -12,7 +13,10 @@ import sys
 from mcap.reader import make_reader
 from mcap_protobuf.decoder import DecoderFactory
 
+args = sys.argv[1:]
 MOTOR = 3
+if args[:1] == ["--motor"]:
+    MOTOR, args = int(args[1]), args[2:]
 
 
 def yaw(q):
@@ -22,7 +26,7 @@ def yaw(q):
 
 print("| file | fault at sim s | sim s after | falls | m before 1st fall | m in all | m/s | heading drift °/min | mean torso height m |")
 print("|---|---|---|---|---|---|---|---|---|")
-for path in sys.argv[1:]:
+for path in args:
     states = []
     with open(path, "rb") as f:
         reader = make_reader(f, decoder_factories=[DecoderFactory()])
