@@ -33,7 +33,11 @@ const RATE_HZ: f64 = 25.0;
 /// at 10; at 100 (`RewardSpec::walking` since) `hobble evaluate` walks 0.82 m/s instead of 1.17,
 /// and this test walked 15.52 m healthy, then 8.53 m with hl_hip dead (no fall); 13.06 and 7.14 m
 /// with one of the two cores busy with another process. The floor scales with the speed: 0.7 of
-/// the earlier 8 m, rounded down.
+/// the earlier 8 m, rounded down. With the model shipped since 2026-12-24 (the pair fine-tune,
+/// configs/walking-model-pairs.toml; `hobble evaluate` 1.0 m/s healthy): 15.82 m healthy in the
+/// whole suite, then with hl_hip dead 0.06 m, no fall, turning on the spot with the thigh on its
+/// joint limit in 92% of the states (the stall below); alone 16.52 m, then 8.66 m (no fall, 0% on
+/// the limit).
 const HEALTHY_S: u64 = 20;
 const MIN_HEALTHY_M: f64 = 5.5;
 const DAMAGED_S: u64 = 20;
@@ -253,10 +257,9 @@ fn end_to_end_states_flow_actions_answer_and_a_fault_is_survived() {
              of the states",
             100.0 * share_at_joint_limit(seen.states_since(after_fault), motor)
         );
-            // hl_hip, a training damage (configs/damage_sets.toml): the one dead motor the shipped
-            // model walks with in `hobble evaluate` (33.49 ± 0.79 m in 60 s, no fall, 5 seeds,
-            // results/walking-height-300). The
-            // distance is printed, not asserted: in real time the robot walked 5.6-6.9 m in four
+            // hl_hip, a training damage (configs/damage_sets.toml): the shipped model walks it
+            // 34.6 ± 0.5 m in 60 s in `hobble evaluate`, no fall, 5 seeds
+            // (results/walking-shipped-pairs). The distance is printed, not asserted: in real time the robot walked 5.6-6.9 m in four
             // runs and stood (-0.7, 0.0 m) in two. A dead thigh swings freely, and where it comes to
             // rest on a joint limit the robot stalls (results/fault-mid-walk, "The dead thigh on its
             // joint limit"), at a fault phase and time no test controls; the share printed above
@@ -290,8 +293,8 @@ fn end_to_end_states_flow_actions_answer_and_a_fault_is_survived() {
                 .unwrap();
         }
         // The model's frame follows the set of dead motors (`mirror_when_dead`, the shipped
-        // [[0], [1], [5], [6]]): hl_hip dead is planned as is, fl_knee alone through the mirror
-        // (the planner learns the robot's mirror from the sim's RobotSpec).
+        // [[0], [1], [5], [6], [0, 5]]): hl_hip dead is planned as is, fl_knee alone through the
+        // mirror (the planner learns the robot's mirror from the sim's RobotSpec).
         let mirrored = |s: &Seen| planner_gauge(s, "model_mirrored");
         assert_eq!(mirrored(&probe.seen()), Some(0.0), "hl_hip dead: as is");
         for (change, expected, what) in [
@@ -365,7 +368,9 @@ const LOCKSTEP_STEPS: usize = 500;
 /// to every state, so, unlike the real-time test above, these figures do not follow the machine's
 /// speed. Healthy, this machine walked 15.97 m with the heading held at 100 (`RewardSpec::walking`;
 /// `hobble evaluate` 0.82 m/s); at 10 it walked 23.59 m (with the reward before that 23.50 m in two
-/// runs, the same to the digit; CI 23.37 m, its CPU running other kernels).
+/// runs, the same to the digit; CI 23.37 m, its CPU running other kernels). With the model shipped
+/// since 2026-12-24 (`hobble evaluate` 1.0 m/s): 20.19 m healthy, then 9.37 m with the hip locked
+/// (10.26 m before), no fall; the healthy bound is 0.9 of that, rounded down.
 /// Safe actions are printed, not asserted: on a loaded machine a plan may outlast the sim's
 /// `lockstep_wait_ms` (1 s).
 ///
@@ -384,7 +389,7 @@ const LOCKSTEP_STEPS: usize = 500;
 /// (11.85 ± 0.44 m in the 20 s after a fault at 20-21 s), but a stall at 1 in 30 or fewer is
 /// beyond what a suite can measure; the real-time test breaks the hip dead and prints the share
 /// of states with the thigh on a limit.
-const LOCKSTEP_HEALTHY_M: f64 = 14.0;
+const LOCKSTEP_HEALTHY_M: f64 = 18.0;
 const LOCKSTEP_DAMAGED_M: f64 = 3.0;
 
 fn sequence_of(state: &proto::State) -> Option<u64> {

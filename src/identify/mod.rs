@@ -824,11 +824,13 @@ mod tests {
     }
 
     /// The shipped ensemble on the sim: which single dead motors it names within 1 s of trotting,
-    /// from a healthy start. Measured with the shipped model (46k transitions,
-    /// results/walking-explore): the four training damages 1, 2, 4 and 7 after 2, 3, 3 and 3
-    /// transitions; the unseen motors 0, 3, 5 and 6 not (the model ignores their entries: their
-    /// window log-likelihood equals healthy's to 0.1 nats). The previous model (12k transitions,
-    /// assets/models/quadruped-pe-12k.safetensors) needed 9, 6 and 15 and missed 4.
+    /// from a healthy start. Measured on 2026-12-24 with the shipped model (results/walking-pairs)
+    /// and with the one shipped before it (assets/models/quadruped-pe-explore.safetensors), alike:
+    /// the four training damages 1, 2, 4 and 7 after 8 transitions each, the least the default
+    /// `min_change_steps` allows; the unseen motors 0, 3, 5 and 6 not (the model ignores their
+    /// entries: their window log-likelihood equals healthy's to 0.1 nats). Before
+    /// `min_change_steps`, the 46k model named them after 2-3 transitions, and the 12k model
+    /// (assets/models/quadruped-pe-12k.safetensors) needed 9, 6 and 15 and missed 4.
     #[test]
     fn the_shipped_ensemble_names_training_damages_from_the_sim() {
         use crate::sim::{Damage, EnvConfig, Gait, RobotEnv};
