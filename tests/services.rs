@@ -259,11 +259,13 @@ fn end_to_end_states_flow_actions_answer_and_a_fault_is_survived() {
         );
             // hl_hip, a training damage (configs/damage_sets.toml): the shipped model walks it
             // 34.6 ± 0.5 m in 60 s in `hobble evaluate`, no fall, 5 seeds
-            // (results/walking-shipped-pairs). The distance is printed, not asserted: in real time the robot walked 5.6-6.9 m in four
-            // runs and stood (-0.7, 0.0 m) in two. A dead thigh swings freely, and where it comes to
-            // rest on a joint limit the robot stalls (results/fault-mid-walk, "The dead thigh on its
-            // joint limit"), at a fault phase and time no test controls; the share printed above
-            // says whether it did. The lockstep test asserts walking with the hip locked instead.
+            // (results/walking-shipped-pairs). The distance is printed, not asserted: in real time
+            // the robot walked 5.6-6.9 m in four runs and stood (-0.7, 0.0 m) in two (the model
+            // before; with this one 8.66 m, and a stall at 0.06 m, above). A dead thigh swings
+            // freely, and where it comes to rest on a joint limit the robot stalls
+            // (results/fault-mid-walk, "The dead thigh on its joint limit"), at a fault phase and
+            // time no test controls; the share printed above says whether it did. The lockstep
+            // test asserts walking with the hip locked instead.
             assert!(
                 damaged.falls <= 1,
                 "with motor {motor} dead the robot fell {} times in {DAMAGED_S} s",

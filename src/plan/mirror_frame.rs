@@ -15,8 +15,8 @@ use crate::sim::StateSet;
 /// dead fl_hip, fl_knee, hl_knee or hr_hip, the four single dead motors whose mirror image the
 /// checkpoint shipped before walked better than the motor itself (results/walking-mirror-frame),
 /// and the unseen pair fl_hip + hl_knee, whose mirror image fr_hip + hr_knee the shipped one was
-/// fine-tuned on (results/walking-pairs, results/walking-both). Motor indices of the quadruped;
-/// another robot or model needs its own list (or none).
+/// fine-tuned on (results/walking-pairs, results/walking-shipped-pairs). Motor indices of the
+/// quadruped; another robot or model needs its own list (or none).
 pub fn shipped_quadruped_mirror_when_dead() -> Vec<Vec<usize>> {
     vec![vec![0], vec![1], vec![5], vec![6], vec![0, 5]]
 }
