@@ -1098,15 +1098,38 @@ fn the_walk_judge_publishes_a_retrained_model_only_if_it_walks_as_well() {
         dir.path(),
         &["sim", "--robot", "r0", "--damage", "6"],
     );
+    // The planner explores for 2 s (50 plans) after the damage it learns of.
+    let planner_config = dir.path().join("planner.toml");
+    std::fs::write(&planner_config, "[planner.explore]\nseconds = 2.0\n").unwrap();
     let mut planner = spawn(
         "planner",
         &ports,
         PLANNER,
         dir.path(),
-        &["planner", "--robot", "r0"],
+        &[
+            "planner",
+            "--robot",
+            "r0",
+            "--config",
+            planner_config.to_str().unwrap(),
+        ],
     );
     runtime().block_on(async {
         let probe = Probe::open(&ports.client()).await.unwrap();
+        // The planner started after the sim's startup damage event; the sim's repeat of it still
+        // tells the planner the damage and its kind: 6 dead is consulted through the mirror, and
+        // the new damage is explored for exactly its 2 s.
+        let planner_stat = |s: &Seen, name: &str| {
+            let stats = s.stats.get("planner-r0")?;
+            stats.gauges.get(name).copied().or_else(|| stats.counters.get(name).map(|&c| c as f64))
+        };
+        probe
+            .wait_for("the planner's mirror and exploration under 6:dead", Duration::from_secs(60), &mut [&mut server, &mut sim, &mut planner], |s| {
+                planner_stat(s, "model_mirrored") == Some(1.0) && planner_stat(s, "plans").unwrap_or(0.0) > 100.0
+            })
+            .await
+            .unwrap();
+        assert_eq!(planner_stat(&probe.seen(), "explored_plans"), Some(50.0));
         let counter = |s: &Seen, name: &str| s.counter("model-server", name);
         let gauge = |s: &Seen, name: &str| s.stats.get("model-server").and_then(|st| st.gauges.get(name).copied());
         // 250 transitions (10 s), a fine-tune, then both models walk 2 x 3 s under motor 6 dead,

@@ -8,6 +8,7 @@
 
 pub mod client;
 pub mod config;
+pub mod explore;
 pub mod launch;
 pub mod mailbox;
 pub mod model_server;

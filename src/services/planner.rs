@@ -24,6 +24,7 @@ use serde::{Deserialize, Serialize};
 use zenoh::Wait;
 
 use super::client::query_robot_spec;
+use super::explore::{ExploreConfig, FaultExploration};
 use super::mailbox::Mailbox;
 use super::sim::Clock;
 use super::{announce, runtime, shutdown_signal, spawn_worker, worker_result};
@@ -83,6 +84,10 @@ pub struct PlannerServiceConfig {
     pub damage_source: DamageSource,
     /// `estimated`: the estimator's candidates and change test.
     pub identify: IdentifyConfig,
+    /// After each new damage the sim reports, add smooth noise to the commands for a while, so
+    /// that the model-server's stream shows the damaged robot's response around the plan
+    /// (`services::explore`). Off by default (`seconds = 0`).
+    pub explore: ExploreConfig,
 }
 
 impl Default for PlannerServiceConfig {
@@ -102,6 +107,7 @@ impl Default for PlannerServiceConfig {
             plan_wait_ms: 14.0,
             damage_source: DamageSource::True,
             identify: IdentifyConfig::default(),
+            explore: ExploreConfig::default(),
         }
     }
 }
@@ -146,6 +152,9 @@ impl PlannerServiceConfig {
         self.identify
             .validate()
             .map_err(|e| anyhow!("[planner.identify] {e}"))?;
+        self.explore
+            .validate()
+            .map_err(|e| anyhow!("[planner.explore] {e}"))?;
         self.planner_config()?;
         Ok(())
     }
@@ -423,7 +432,11 @@ async fn serve(
                 let message: proto::DamageEvent = decode(bytes)?;
                 check_robot(&message.robot_id, &robot)?;
                 let damage = damage_of(&message)?;
-                tracing::info!(damage = %damage, cause = message.cause, "damage event");
+                if message.cause == "periodic" {
+                    tracing::debug!(damage = %damage, "damage event repeated");
+                } else {
+                    tracing::info!(damage = %damage, cause = message.cause, "damage event");
+                }
                 shared.damage_changes.put(damage);
                 Ok(())
             }),
@@ -675,6 +688,9 @@ fn planning_loop(shared: &Shared, publisher: &zenoh::pubsub::Publisher<'static>)
     let mut estimate_seen = 0;
     let mut last_planned: Option<(u64, u64)> = None;
     let mut model_layout: Option<StateLayout> = None;
+    let mut damage_in_force: Option<Damage> = None;
+    let mut exploration =
+        FaultExploration::new(shared.config.explore.clone(), shared.config.control_hz);
     // The robot's spec once the sim has answered, and whether the installed model fits it:
     // decided when either changes, not on every state.
     let (mut robot, mut spec_seen, mut misfit) = (None::<RobotShape>, 0, None::<String>);
@@ -785,14 +801,21 @@ fn planning_loop(shared: &Shared, publisher: &zenoh::pubsub::Publisher<'static>)
             }
             _ => {}
         }
+        // The sim repeats its damage event every second: only a damage other than the one in
+        // force (or the first one since this policy began) changes anything.
         if let Some((v, damage)) = shared
             .damage_changes
             .latest()
             .filter(|(v, _)| *v > damage_seen)
+            .filter(|(_, damage)| damage_seen == 0 || damage_in_force.as_ref() != Some(damage))
         {
             damage_seen = v;
+            damage_in_force = Some(damage.clone());
             policy.damage_changed(&damage);
             policy.reset(state.episode);
+            if exploration.damage_changed(&damage, state.observation.motor_count()) {
+                tracing::info!(damage = %damage, seconds = shared.config.explore.seconds, std = shared.config.explore.std, "exploring around the plan under the new damage");
+            }
             shared.stats.set(
                 "reward_dead_knee",
                 f64::from(u8::from(policy.dead_knee_reward_in_force())),
@@ -848,12 +871,19 @@ fn planning_loop(shared: &Shared, publisher: &zenoh::pubsub::Publisher<'static>)
                     .set(&format!("{name}_p99"), p.quantile(0.99).unwrap_or(0.0));
             }
         }
-        let current = CurrentPlan {
+        let mut current = CurrentPlan {
             state_sequence: state.sequence,
             episode: state.episode,
             actions: actions_of(&plan.sequence, plan.action.len()),
             model_version,
         };
+        // The plan's warm start keeps the unperturbed sequence; only the commands explore.
+        if exploration.perturb(&mut current.actions) {
+            shared.stats.incr("explored_plans");
+            if !exploration.exploring() {
+                tracing::info!("exploration after the fault done");
+            }
+        }
         if lockstep {
             let decision = control_decision(&current, state.sequence);
             count_published(

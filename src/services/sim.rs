@@ -704,6 +704,9 @@ struct PhysicsLoop {
     started: Instant,
 }
 
+/// The damage event is repeated this often, in control steps (1 s at the quadruped's 25 Hz).
+const DAMAGE_REPEAT_STEPS: u64 = 25;
+
 fn physics_loop(
     core: SimCore,
     inputs: Receiver<SimInput>,
@@ -884,6 +887,11 @@ impl PhysicsLoop {
             );
         }
         self.publish_state();
+        // The startup event goes out before a planner that starts after the sim has subscribed;
+        // the repeat tells it which motors are dead or locked (a dead knee changes its reward).
+        if self.core.sequence().is_multiple_of(DAMAGE_REPEAT_STEPS) {
+            self.publish_damage("periodic");
+        }
         let sim_time = self.core.meta().sim_time_s;
         stats.set("sim_time_s", sim_time);
         stats.set(

@@ -11,5 +11,5 @@ pub mod rollout;
 pub use damage::{Damage, DamageSets, MotorFault};
 pub use env::{EnvConfig, RobotEnv, SimError, StepInfo, StepResult, Termination};
 pub use observation::{Observation, StateRanges, StateSet};
-pub use policy::{Gait, NoGait, NoisyGait, Policy, RandomPolicy};
+pub use policy::{Gait, NoGait, NoisyGait, Policy, RandomPolicy, SmoothNoise};
 pub use rollout::{rollout, rollout_observed, RolloutSummary, Trajectory, TrajectoryPoint};

@@ -114,54 +114,82 @@ impl Policy for Gait {
     }
 }
 
-/// The gait plus smooth Gaussian noise on every joint target (an AR(1) process, colored noise as
-/// in iCEM): exploration around a gait that walks, so that a model trained on it sees walking,
-/// turning and stumbling under each damage, not only a robot flailing on the spot.
+/// Smooth Gaussian noise, one number per motor: a stationary AR(1) process (colored noise as in
+/// iCEM) with a given standard deviation and step-to-step correlation. The exploration around
+/// the trot (`NoisyGait`) and the planner service's exploration after a fault share it.
+#[derive(Debug, Clone)]
+pub struct SmoothNoise {
+    /// Stationary standard deviation, in action units.
+    std: f64,
+    /// Correlation from one control step to the next, in [0, 1).
+    correlation: f64,
+    values: Vec<f64>,
+    rng: ChaCha8Rng,
+}
+
+impl SmoothNoise {
+    /// `len` numbers, all starting at 0.
+    pub fn new(len: usize, std: f64, correlation: f64, seed: u64) -> Self {
+        Self {
+            values: vec![0.0; len],
+            std,
+            correlation: correlation.clamp(0.0, 0.999),
+            rng: ChaCha8Rng::seed_from_u64(seed),
+        }
+    }
+
+    /// Reseeds and draws the values from the stationary distribution.
+    pub fn restart(&mut self, seed: u64) {
+        self.rng = ChaCha8Rng::seed_from_u64(seed);
+        for v in &mut self.values {
+            let z: f64 =
+                rand_distr::Distribution::sample(&rand_distr::StandardNormal, &mut self.rng);
+            *v = self.std * z;
+        }
+    }
+
+    /// Advances one control step and returns the new values.
+    pub fn step(&mut self) -> &[f64] {
+        let innovation = (1.0 - self.correlation * self.correlation).sqrt() * self.std;
+        for v in &mut self.values {
+            let z: f64 =
+                rand_distr::Distribution::sample(&rand_distr::StandardNormal, &mut self.rng);
+            *v = self.correlation * *v + innovation * z;
+        }
+        &self.values
+    }
+}
+
+/// The gait plus smooth Gaussian noise on every joint target (`SmoothNoise`): exploration around
+/// a gait that walks, so that a model trained on it sees walking, turning and stumbling under
+/// each damage, not only a robot flailing on the spot.
 #[derive(Debug, Clone)]
 pub struct NoisyGait {
     gait: Gait,
-    /// Stationary standard deviation of the noise, in action units.
-    std: f64,
-    /// Correlation of the noise from one control step to the next, in [0, 1).
-    correlation: f64,
-    noise: Vec<f64>,
-    rng: ChaCha8Rng,
+    noise: SmoothNoise,
 }
 
 impl NoisyGait {
     pub fn new(gait: Gait, std: f64, correlation: f64, seed: u64) -> Self {
         Self {
-            noise: vec![0.0; gait.motors],
+            noise: SmoothNoise::new(gait.motors, std, correlation, seed),
             gait,
-            std,
-            correlation: correlation.clamp(0.0, 0.999),
-            rng: ChaCha8Rng::seed_from_u64(seed),
         }
     }
 }
 
 impl Policy for NoisyGait {
     fn act(&mut self, _observation: &Observation, step: u64) -> Vec<f64> {
-        let innovation = (1.0 - self.correlation * self.correlation).sqrt() * self.std;
         let gait = self.gait.action_at(step);
-        (0..gait.len())
-            .map(|i| {
-                let z: f64 =
-                    rand_distr::Distribution::sample(&rand_distr::StandardNormal, &mut self.rng);
-                self.noise[i] = self.correlation * self.noise[i] + innovation * z;
-                (gait[i] + self.noise[i]).clamp(-1.0, 1.0)
-            })
+        let noise = self.noise.step();
+        gait.iter()
+            .zip(noise)
+            .map(|(g, n)| (g + n).clamp(-1.0, 1.0))
             .collect()
     }
 
     fn reset(&mut self, seed: u64) {
-        self.rng = ChaCha8Rng::seed_from_u64(seed ^ 0x7e07_a01c);
-        // Start from the stationary distribution.
-        for n in &mut self.noise {
-            let z: f64 =
-                rand_distr::Distribution::sample(&rand_distr::StandardNormal, &mut self.rng);
-            *n = self.std * z;
-        }
+        self.noise.restart(seed ^ 0x7e07_a01c);
     }
 }
 
