@@ -234,11 +234,7 @@ fn end_to_end_states_flow_actions_answer_and_a_fault_is_survived() {
             .unwrap();
         let after_fault = Instant::now();
         tokio::time::sleep(Duration::from_secs(DAMAGED_S)).await;
-        let planner_gauge = |s: &Seen, name: &str| {
-            s.stats
-                .get("planner-r0")
-                .and_then(|st| st.gauges.get(name).copied())
-        };
+        let planner_gauge = |s: &Seen, name: &str| s.gauge("planner-r0", name);
         let dead_knee_reward = |s: &Seen| planner_gauge(s, "reward_dead_knee");
         {
             let seen = probe.seen();
@@ -1119,19 +1115,15 @@ fn the_walk_judge_publishes_a_retrained_model_only_if_it_walks_as_well() {
         // The planner started after the sim's startup damage event; the sim's repeat of it still
         // tells the planner the damage and its kind: 6 dead is consulted through the mirror, and
         // the new damage is explored for exactly its 2 s.
-        let planner_stat = |s: &Seen, name: &str| {
-            let stats = s.stats.get("planner-r0")?;
-            stats.gauges.get(name).copied().or_else(|| stats.counters.get(name).map(|&c| c as f64))
-        };
         probe
             .wait_for("the planner's mirror and exploration under 6:dead", Duration::from_secs(60), &mut [&mut server, &mut sim, &mut planner], |s| {
-                planner_stat(s, "model_mirrored") == Some(1.0) && planner_stat(s, "plans").unwrap_or(0.0) > 100.0
+                s.gauge("planner-r0", "model_mirrored") == Some(1.0) && s.counter("planner-r0", "plans") > 100
             })
             .await
             .unwrap();
-        assert_eq!(planner_stat(&probe.seen(), "explored_plans"), Some(50.0));
+        assert_eq!(probe.seen().counter("planner-r0", "explored_plans"), 50);
         let counter = |s: &Seen, name: &str| s.counter("model-server", name);
-        let gauge = |s: &Seen, name: &str| s.stats.get("model-server").and_then(|st| st.gauges.get(name).copied());
+        let gauge = |s: &Seen, name: &str| s.gauge("model-server", name);
         // 250 transitions (10 s), a fine-tune, then both models walk 2 x 3 s under motor 6 dead,
         // and the verdict: published (version 2) or rejected.
         let decided = |s: &Seen| counter(s, "updates_rejected") >= 1 || gauge(s, "model_version").unwrap_or(0.0) >= 2.0;

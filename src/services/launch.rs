@@ -252,6 +252,13 @@ impl Seen {
             .unwrap_or(0)
     }
 
+    /// Gauge `name` in the newest ServiceStats of `instance`; None before it is first set.
+    pub fn gauge(&self, instance: &str, name: &str) -> Option<f64> {
+        self.stats
+            .get(instance)
+            .and_then(|s| s.gauges.get(name).copied())
+    }
+
     pub fn states_since(&self, since: Instant) -> impl Iterator<Item = &proto::State> {
         self.states
             .iter()

@@ -729,6 +729,7 @@ fn planning_loop(shared: &Shared, publisher: &zenoh::pubsub::Publisher<'static>)
                 policy = None;
                 model_seen = 0;
                 damage_seen = 0;
+                damage_in_force = None;
             }
             misfit = model_layout
                 .as_ref()
@@ -801,33 +802,34 @@ fn planning_loop(shared: &Shared, publisher: &zenoh::pubsub::Publisher<'static>)
             }
             _ => {}
         }
-        // The sim repeats its damage event every second: only a damage other than the one in
-        // force (or the first one since this policy began) changes anything.
         if let Some((v, damage)) = shared
             .damage_changes
             .latest()
             .filter(|(v, _)| *v > damage_seen)
-            .filter(|(_, damage)| damage_seen == 0 || damage_in_force.as_ref() != Some(damage))
         {
             damage_seen = v;
-            damage_in_force = Some(damage.clone());
-            policy.damage_changed(&damage);
-            policy.reset(state.episode);
-            if exploration.damage_changed(&damage, state.observation.motor_count()) {
-                tracing::info!(damage = %damage, seconds = shared.config.explore.seconds, std = shared.config.explore.std, "exploring around the plan under the new damage");
+            // The sim repeats its damage event every second: only a damage other than the one
+            // in force changes anything.
+            if damage_in_force.as_ref() != Some(&damage) {
+                policy.damage_changed(&damage);
+                policy.reset(state.episode);
+                if exploration.damage_changed(&damage, state.observation.motor_count()) {
+                    tracing::info!(damage = %damage, seconds = shared.config.explore.seconds, std = shared.config.explore.std, "exploring around the plan under the new damage");
+                }
+                shared.stats.set(
+                    "reward_dead_knee",
+                    f64::from(u8::from(policy.dead_knee_reward_in_force())),
+                );
+                shared.stats.set(
+                    "reward_dead_hip",
+                    f64::from(u8::from(policy.dead_hip_reward_in_force())),
+                );
+                shared.stats.set(
+                    "model_mirrored",
+                    f64::from(u8::from(policy.consults_mirror())),
+                );
+                damage_in_force = Some(damage);
             }
-            shared.stats.set(
-                "reward_dead_knee",
-                f64::from(u8::from(policy.dead_knee_reward_in_force())),
-            );
-            shared.stats.set(
-                "reward_dead_hip",
-                f64::from(u8::from(policy.dead_hip_reward_in_force())),
-            );
-            shared.stats.set(
-                "model_mirrored",
-                f64::from(u8::from(policy.consults_mirror())),
-            );
         }
         if let Some((v, _)) = shared
             .estimates
