@@ -209,6 +209,45 @@ pub fn add_regularisers(net: &PlainNet, grads: &mut PlainNet, decay: &[f64], pen
     }
 }
 
+/// Adds the gradient of an L2 pull towards `start`, `anchor ||theta - theta_start||^2 / 2` over
+/// every parameter (L2-SP, Li et al. 2018): a fine-tune may fit new data only as far as it pays
+/// for leaving the weights it started from.
+pub fn add_anchor(net: &PlainNet, grads: &mut PlainNet, start: &PlainNet, anchor: f32) {
+    for ((g, w), w0) in arrays_mut(grads)
+        .into_iter()
+        .zip(arrays(net))
+        .zip(arrays(start))
+    {
+        for ((g, w), w0) in g.iter_mut().zip(w).zip(w0) {
+            *g += anchor * (w - w0);
+        }
+    }
+}
+
+/// Zeroes every gradient where `mask` is 0, so that Adam leaves those parameters exactly as they
+/// are (its moments stay 0 and so does its step).
+pub fn mask_gradients(grads: &mut PlainNet, mask: &PlainNet) {
+    for (g, m) in arrays_mut(grads).into_iter().zip(arrays(mask)) {
+        g.iter_mut().zip(m).for_each(|(g, m)| *g *= m);
+    }
+}
+
+/// A mask of `net`'s shape that is 1 only on the first layer's weights from inputs
+/// `rows` (every member, every output), 0 on every other weight, bias and bound.
+pub fn first_layer_rows_mask(net: &PlainNet, rows: std::ops::Range<usize>) -> PlainNet {
+    let mut mask = zeros_like(net);
+    if let Some(first) = mask.layers.first_mut() {
+        let (input, output) = (first.input, first.output);
+        for member in 0..net.members {
+            for row in rows.clone() {
+                let at = (member * input + row) * output;
+                first.weights[at..at + output].fill(1.0);
+            }
+        }
+    }
+    mask
+}
+
 fn add_into(into: &mut [f32], from: &[f32]) {
     into.iter_mut().zip(from).for_each(|(a, b)| *a += b);
 }

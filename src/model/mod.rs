@@ -38,7 +38,7 @@ pub use fast::FastEnsemble;
 pub use layout::StateLayout;
 pub use normalizer::Normalizer;
 pub use replay::{ReplayBuffer, ReplayError, Segment};
-pub use train::{fine_tune, fit, TrainReport};
+pub use train::{fine_tune, fine_tune_with, fit, FineTuneOptions, TrainReport, Trainable};
 
 #[cfg(test)]
 mod adaptive_tests;

@@ -522,3 +522,210 @@ fn the_hand_written_gradient_path_follows_burns_loss_curve() {
         );
     }
 }
+
+/// Three damage regimes of a 1-D system with a 2-number damage vector: healthy `[1, 1]`
+/// (s' = 0.8 s + a), `[0, 1]` (s' = 0.8 s - a) and the one a fine-tune must learn, `[1, 0]`
+/// (s' = 0.8 s + 0.3 a + 0.4).
+fn damage_regime_replay(damages: &[[f32; 2]], episodes: usize, seed: u64) -> ReplayBuffer {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let mut replay = ReplayBuffer::new(1, 1, 2);
+    for episode in 0..episodes {
+        let damage = damages[episode % damages.len()];
+        let mut s = [rng.gen_range(-1.0f32..1.0)];
+        for _ in 0..50 {
+            let a: f32 = rng.gen_range(-1.0..1.0);
+            let next = [match damage {
+                [1.0, 1.0] => 0.8 * s[0] + a,
+                [0.0, 1.0] => 0.8 * s[0] - a,
+                _ => 0.8 * s[0] + 0.3 * a + 0.4,
+            }];
+            replay
+                .push(episode as u64, &s, &[a], &next, &damage)
+                .unwrap();
+            s = next;
+        }
+    }
+    replay
+}
+
+/// Mean squared one-step error of the members' mean predictions on every transition of `replay`.
+fn one_step_mse(model: &DynamicsModel, replay: &ReplayBuffer) -> f64 {
+    let members = model.members();
+    let (mut states, mut contexts, mut actions, mut targets) = (vec![], vec![], vec![], vec![]);
+    for (index, segment) in replay.segments().iter().enumerate() {
+        for step in 0..segment.len(replay.action_dim) {
+            states.extend_from_slice(replay.state(index, step));
+            contexts.extend_from_slice(replay.context(index));
+            actions.extend_from_slice(replay.action(index, step));
+            targets.push(replay.state(index, step + 1)[0]);
+        }
+    }
+    let rows = targets.len();
+    let tile = |v: &[f32]| v.repeat(members);
+    let prediction = model
+        .predict(&tile(&states), &tile(&contexts), &tile(&actions), rows)
+        .unwrap();
+    let squared: f64 = prediction
+        .mean_next
+        .iter()
+        .enumerate()
+        .map(|(i, p)| f64::from(p - targets[i % rows]).powi(2))
+        .sum();
+    squared / (members * rows) as f64
+}
+
+/// Euclidean distance between two networks' parameters (weights and biases).
+fn weight_distance(a: &DynamicsModel, b: &DynamicsModel) -> f64 {
+    let (a, b) = (fast::PlainNet::of(&a.net), fast::PlainNet::of(&b.net));
+    a.layers
+        .iter()
+        .zip(&b.layers)
+        .flat_map(|(x, y)| {
+            x.weights
+                .iter()
+                .zip(&y.weights)
+                .chain(x.biases.iter().zip(&y.biases))
+        })
+        .map(|(x, y)| f64::from(x - y).powi(2))
+        .sum::<f64>()
+        .sqrt()
+}
+
+/// A model trained on the two known regimes, for the fine-tunes below.
+fn two_regime_model() -> DynamicsModel {
+    let mut model =
+        DynamicsModel::new(small_config(2, 1, true, 25), StateLayout::plain(1, 1, 2)).unwrap();
+    fit(
+        &mut model,
+        &damage_regime_replay(&[[1.0, 1.0], [0.0, 1.0]], 40, 1),
+    )
+    .unwrap();
+    model
+}
+
+#[test]
+fn a_damage_inputs_fine_tune_changes_only_the_damage_weights_and_fits_the_new_damage() {
+    let served = two_regime_model();
+    let new_damage = damage_regime_replay(&[[1.0, 0.0]], 8, 2);
+    let held_out = damage_regime_replay(&[[1.0, 0.0]], 4, 3);
+    let mut tuned = served.clone();
+    tuned.config.epochs = 10;
+    tuned.config.learning_rate = 1e-2;
+    let options = FineTuneOptions {
+        trainable: Trainable::DamageInputs,
+        anchor: 0.0,
+    };
+    fine_tune_with(&mut tuned, &new_damage, &options).unwrap();
+    let (before, after) = (
+        fast::PlainNet::of(&served.net),
+        fast::PlainNet::of(&tuned.net),
+    );
+    // Input rows: the one kept state number, then the 2 damage numbers, then the action.
+    let first = (&before.layers[0], &after.layers[0]);
+    let (input, output) = (first.0.input, first.0.output);
+    for member in 0..before.members {
+        for row in 0..input {
+            let at = (member * input + row) * output;
+            let (was, is) = (
+                &first.0.weights[at..at + output],
+                &first.1.weights[at..at + output],
+            );
+            if (1..3).contains(&row) {
+                assert_ne!(was, is, "member {member}'s damage row {row} did not train");
+            } else {
+                assert_eq!(was, is, "member {member}'s input row {row} changed");
+            }
+        }
+    }
+    assert_eq!(first.0.biases, first.1.biases);
+    assert_eq!(before.layers[1..], after.layers[1..]);
+    assert_eq!(before.bounds, after.bounds);
+    let (mse_before, mse_after) = (
+        one_step_mse(&served, &held_out),
+        one_step_mse(&tuned, &held_out),
+    );
+    eprintln!(
+        "new damage's held-out MSE: served {mse_before:.4}, damage-input fine-tune {mse_after:.4}"
+    );
+    assert!(
+        mse_after < 0.5 * mse_before,
+        "held-out MSE {mse_before} -> {mse_after}"
+    );
+}
+
+/// The pull must be strong next to the NLL's gradients to restrain Adam, whose steps move every
+/// weight by about the learning rate: on this system an anchor of 1 changes the distance by 1%,
+/// 100 by 23%, 1e4 by 79% (measured when this test was written).
+#[test]
+fn an_anchored_fine_tune_stays_nearer_the_served_weights_and_forgets_less() {
+    let served = two_regime_model();
+    let new_damage = damage_regime_replay(&[[1.0, 0.0]], 8, 2);
+    let new_held_out = damage_regime_replay(&[[1.0, 0.0]], 4, 3);
+    let known = damage_regime_replay(&[[1.0, 1.0], [0.0, 1.0]], 4, 3);
+    let mut runs = Vec::new();
+    for anchor in [0.0, 1e4] {
+        let mut tuned = served.clone();
+        tuned.config.epochs = 10;
+        let options = FineTuneOptions {
+            trainable: Trainable::All,
+            anchor,
+        };
+        fine_tune_with(&mut tuned, &new_damage, &options).unwrap();
+        runs.push((
+            weight_distance(&served, &tuned),
+            one_step_mse(&tuned, &known),
+            one_step_mse(&tuned, &new_held_out),
+        ));
+    }
+    let served_new = one_step_mse(&served, &new_held_out);
+    eprintln!(
+        "(distance from the served weights, known damages' MSE, new damage's MSE): served (0, {:.4}, {served_new:.4}), free {:?}, anchored {:?}",
+        one_step_mse(&served, &known),
+        runs[0],
+        runs[1]
+    );
+    let (free, anchored) = (runs[0], runs[1]);
+    assert!(
+        anchored.0 < 0.4 * free.0,
+        "anchored distance {} vs free {}",
+        anchored.0,
+        free.0
+    );
+    assert!(
+        anchored.1 < 0.4 * free.1,
+        "known damages' MSE: anchored {} vs free {}",
+        anchored.1,
+        free.1
+    );
+    assert!(
+        anchored.2 < 0.5 * served_new,
+        "the anchored fine-tune must still learn the new damage: {served_new} -> {}",
+        anchored.2
+    );
+}
+
+#[test]
+fn a_bad_fine_tune_setting_is_a_clear_error() {
+    let replay = damage_regime_replay(&[[1.0, 0.0]], 4, 2);
+    let mut model =
+        DynamicsModel::new(small_config(2, 1, true, 1), StateLayout::plain(1, 1, 2)).unwrap();
+    for anchor in [f64::NAN, -1.0, f64::INFINITY] {
+        let options = FineTuneOptions {
+            trainable: Trainable::All,
+            anchor,
+        };
+        let err = fine_tune_with(&mut model, &replay, &options).unwrap_err();
+        assert!(
+            matches!(&err, ModelError::Config(m) if m.contains("anchor")),
+            "{err}"
+        );
+    }
+    let mut blind =
+        DynamicsModel::new(small_config(2, 1, false, 1), StateLayout::plain(1, 1, 2)).unwrap();
+    let options = FineTuneOptions {
+        trainable: Trainable::DamageInputs,
+        anchor: 0.0,
+    };
+    let err = fine_tune_with(&mut blind, &replay, &options).unwrap_err();
+    assert!(err.to_string().contains("use_damage"), "{err}");
+}

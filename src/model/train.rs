@@ -37,6 +37,41 @@ const CHUNK_STEPS: usize = 50;
 /// Windows per validation forward pass.
 const EVAL_BATCH: usize = 1024;
 
+/// Which parameters a fine-tune may change.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Trainable {
+    /// Every weight, bias and log-variance bound (the default).
+    #[default]
+    All,
+    /// Only the first layer's weights from the damage inputs: under one damage the damage vector
+    /// is a constant, so this learns a per-unit shift of the first layer for that damage and
+    /// nothing else (8 x 200 weights per member of the shipped ensemble's ~99,000), leaving what
+    /// the weights encode about states and actions as it was.
+    DamageInputs,
+}
+
+/// How a fine-tune is held to the model it starts from.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct FineTuneOptions {
+    pub trainable: Trainable,
+    /// Strength of the L2 pull towards the starting weights, `anchor ||theta - theta_0||^2 / 2`
+    /// added to the loss (L2-SP, Li et al. 2018); 0 (default) adds none.
+    pub anchor: f64,
+}
+
+impl FineTuneOptions {
+    pub fn validate(&self) -> Result<(), String> {
+        if !(self.anchor.is_finite() && self.anchor >= 0.0) {
+            return Err(format!(
+                "`anchor` must be a finite number >= 0, not {}",
+                self.anchor
+            ));
+        }
+        Ok(())
+    }
+}
+
 /// What one `fit` did.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct TrainReport {
@@ -408,7 +443,57 @@ enum Trainer {
         net: PlainNet,
         adam: PlainAdam,
         constants: LossConstants,
+        hold: Option<Hold>,
     },
+}
+
+/// A fine-tune's constraints on the plain path, from [`FineTuneOptions`].
+struct Hold {
+    /// The weights the fine-tune started from, and the pull towards them (0: none).
+    start: PlainNet,
+    anchor: f32,
+    /// 1 where a parameter may change, 0 where it stays; `None`: all may.
+    trainable: Option<PlainNet>,
+}
+
+impl Hold {
+    fn new(model: &DynamicsModel, options: &FineTuneOptions) -> Result<Option<Self>, ModelError> {
+        options.validate().map_err(ModelError::Config)?;
+        if *options == FineTuneOptions::default() {
+            return Ok(None);
+        }
+        let start = PlainNet::of(&model.net);
+        let trainable = match options.trainable {
+            Trainable::All => None,
+            Trainable::DamageInputs => {
+                if !model.config.use_damage {
+                    return Err(ModelError::Config(
+                        "`trainable = \"damage_inputs\"` needs a model that sees the damage \
+                         (`use_damage = true`)"
+                            .into(),
+                    ));
+                }
+                // The input is laid out as kept state numbers, then the damage, then the action.
+                let first = model.layout.kept_inputs().len();
+                let rows = first..first + model.layout.context_dim;
+                Some(backprop::first_layer_rows_mask(&start, rows))
+            }
+        };
+        Ok(Some(Self {
+            start,
+            anchor: options.anchor as f32,
+            trainable,
+        }))
+    }
+
+    fn apply(&self, net: &PlainNet, grads: &mut PlainNet) {
+        if self.anchor > 0.0 {
+            backprop::add_anchor(net, grads, &self.start, self.anchor);
+        }
+        if let Some(mask) = &self.trainable {
+            backprop::mask_gradients(grads, mask);
+        }
+    }
 }
 
 /// A batch gathered for one of the paths.
@@ -424,9 +509,12 @@ impl Trainer {
         model: &DynamicsModel,
         input_norm: &Normalizer,
         target_norm: &Normalizer,
+        hold: Option<Hold>,
     ) -> Self {
         match path {
             GradientPath::Burn => {
+                // Only `fine_tune_with` holds a fit, and it always takes the plain path.
+                assert!(hold.is_none(), "a held fine-tune runs on the plain path");
                 let device = cpu_device().autodiff();
                 Trainer::Burn {
                     ctx: LossContext::new(&model.layout, input_norm, target_norm, &device),
@@ -446,6 +534,7 @@ impl Trainer {
                         input_norm,
                         target_norm,
                     ),
+                    hold,
                 }
             }
         }
@@ -510,6 +599,7 @@ impl Trainer {
                     mut net,
                     mut adam,
                     constants,
+                    hold,
                 },
                 GatheredBatch::Plain(batch),
             ) => {
@@ -520,12 +610,16 @@ impl Trainer {
                     &config.weight_decay,
                     config.logvar_bound_penalty,
                 );
+                if let Some(hold) = &hold {
+                    hold.apply(&net, &mut grads);
+                }
                 adam.step(config.learning_rate, &mut net, &grads);
                 (
                     Trainer::Plain {
                         net,
                         adam,
                         constants,
+                        hold,
                     },
                     value,
                 )
@@ -612,7 +706,7 @@ pub fn gradient_step_rate(
     }
     let steps = steps.max(1);
     let (input_norm, target_norm) = fit_normalizers(model, replay);
-    let mut trainer = Trainer::new(path, model, &input_norm, &target_norm);
+    let mut trainer = Trainer::new(path, model, &input_norm, &target_norm, None);
     let picks_for = |k: usize| -> Vec<&[WindowStart]> {
         (0..config.members())
             .map(|b| {
@@ -646,7 +740,7 @@ pub fn gradient_step_rate(
 /// Trains `model` on everything in `replay`, continuing from its current weights; refits the
 /// normalisers first. Keeps the weights of the best validation epoch.
 pub fn fit(model: &mut DynamicsModel, replay: &ReplayBuffer) -> Result<TrainReport, ModelError> {
-    fit_with(model, replay, true, GradientPath::Plain)
+    fit_with(model, replay, true, GradientPath::Plain, None)
 }
 
 /// [`fit`] on a chosen gradient path (the tests and benches compare the two).
@@ -655,7 +749,7 @@ pub fn fit_on(
     replay: &ReplayBuffer,
     path: GradientPath,
 ) -> Result<TrainReport, ModelError> {
-    fit_with(model, replay, true, path)
+    fit_with(model, replay, true, path, None)
 }
 
 /// Like [`fit`], but keeps the model's normalisers: for fine-tuning a trained model on a little
@@ -665,7 +759,17 @@ pub fn fine_tune(
     model: &mut DynamicsModel,
     replay: &ReplayBuffer,
 ) -> Result<TrainReport, ModelError> {
-    fit_with(model, replay, false, GradientPath::Plain)
+    fine_tune_with(model, replay, &FineTuneOptions::default())
+}
+
+/// [`fine_tune`] with some parameters frozen and/or the weights pulled towards where they started.
+pub fn fine_tune_with(
+    model: &mut DynamicsModel,
+    replay: &ReplayBuffer,
+    options: &FineTuneOptions,
+) -> Result<TrainReport, ModelError> {
+    let hold = Hold::new(model, options)?;
+    fit_with(model, replay, false, GradientPath::Plain, hold)
 }
 
 fn fit_with(
@@ -673,6 +777,7 @@ fn fit_with(
     replay: &ReplayBuffer,
     refit_normalizers: bool,
     path: GradientPath,
+    hold: Option<Hold>,
 ) -> Result<TrainReport, ModelError> {
     let began = Instant::now();
     let config = model.config.clone();
@@ -720,7 +825,7 @@ fn fit_with(
         })
         .collect();
 
-    let mut trainer = Trainer::new(path, model, &input_norm, &target_norm);
+    let mut trainer = Trainer::new(path, model, &input_norm, &target_norm, hold);
     let mut report = TrainReport {
         epochs_run: 0,
         best_epoch: 0,

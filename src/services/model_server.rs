@@ -29,7 +29,10 @@ use crate::bus::{decode, keys, proto, BusConfig, BusError, Percentiles, ServiceS
 use crate::evaluate::{walk_score, WalkJudgeConfig, WalkScore};
 use crate::experiment::store::load_replay;
 use crate::model::evaluate::{delta_scale, holdout_error, rollout_error};
-use crate::model::{checkpoint, fine_tune, fit, DynamicsModel, ModelConfig, ReplayBuffer};
+use crate::model::{
+    checkpoint, fine_tune_with, fit, DynamicsModel, FineTuneOptions, ModelConfig, ReplayBuffer,
+    Trainable,
+};
 use crate::robot::RobotDescription;
 use crate::sim::{Damage, EnvConfig, StateSet};
 
@@ -86,6 +89,15 @@ pub struct ModelServerConfig {
     /// few hundred transitions (a handful of steps) that perturbation is most of what a
     /// fine-tune does.
     pub learning_rate: Option<f64>,
+    /// What a fine-tune may change: `all` (default) or `damage_inputs`, the first layer's
+    /// weights from the damage vector alone (a per-damage shift of the first layer; the rest of
+    /// the served model stays exactly as it is).
+    pub trainable: Trainable,
+    /// Pull of a fine-tune's weights towards the served model's, `anchor ||theta - theta_served||^2
+    /// / 2` added to the loss (L2-SP); 0 (default): none. The NLL's gradients are large: on the
+    /// shipped model 10 restrains a fine-tune little and 1e4 keeps its walk
+    /// (results/adaptation-hold).
+    pub anchor: f64,
     /// Threads for training: leave cores to the sim and the planner.
     pub train_threads: usize,
     /// Steps of the held-out open-loop rollout error (the walking planner's horizon): reported
@@ -127,6 +139,8 @@ impl Default for ModelServerConfig {
             holdout_every: 5,
             epochs: 5,
             learning_rate: None,
+            trainable: Trainable::All,
+            anchor: 0.0,
             train_threads: 1,
             judge_horizon: 15,
             judge: Judge::Walk,
@@ -140,6 +154,13 @@ impl Default for ModelServerConfig {
 }
 
 impl ModelServerConfig {
+    fn fine_tune_options(&self) -> FineTuneOptions {
+        FineTuneOptions {
+            trainable: self.trainable,
+            anchor: self.anchor,
+        }
+    }
+
     fn validate(&self) -> Result<()> {
         let positive = [
             ("capacity", self.capacity),
@@ -172,6 +193,9 @@ impl ModelServerConfig {
                 "[model_server] learning_rate must be a positive number"
             ));
         }
+        self.fine_tune_options()
+            .validate()
+            .map_err(|e| anyhow!("[model_server] {e}"))?;
         if !(self.prior_per_new.is_finite() && self.prior_per_new >= 0.0) {
             return Err(anyhow!(
                 "[model_server] prior_per_new must be a finite number >= 0, not {}",
@@ -752,7 +776,7 @@ impl Server {
             let report = if version == 0 {
                 fit(&mut candidate, &train)
             } else {
-                fine_tune(&mut candidate, &train)
+                fine_tune_with(&mut candidate, &train, &self.config.fine_tune_options())
             }
             .context("fitting")?;
             (report.epochs_run, report.wall_seconds)
@@ -927,6 +951,30 @@ mod tests {
         assert_eq!(ingest_latency_ms(1_000_000, 3_500_000), 2.5);
         assert_eq!(ingest_latency_ms(i64::MIN, 0), i64::MAX as f64 / 1e6);
         assert_eq!(ingest_latency_ms(i64::MAX, -1), i64::MIN as f64 / 1e6);
+    }
+
+    #[test]
+    fn the_fine_tune_settings_parse_and_bad_ones_are_named() {
+        let held: ModelServerConfig =
+            toml::from_str("trainable = \"damage_inputs\"\nanchor = 10.0\n").unwrap();
+        held.validate().unwrap();
+        assert_eq!(
+            held.fine_tune_options(),
+            FineTuneOptions {
+                trainable: Trainable::DamageInputs,
+                anchor: 10.0
+            }
+        );
+        let error = toml::from_str::<ModelServerConfig>("trainable = \"first_layer\"\n")
+            .unwrap_err()
+            .to_string();
+        assert!(error.contains("damage_inputs"), "{error}");
+        let negative = ModelServerConfig {
+            anchor: -1.0,
+            ..ModelServerConfig::default()
+        };
+        let error = negative.validate().unwrap_err().to_string();
+        assert!(error.contains("[model_server] `anchor`"), "{error}");
     }
 
     #[test]
