@@ -548,30 +548,10 @@ fn damage_regime_replay(damages: &[[f32; 2]], episodes: usize, seed: u64) -> Rep
     replay
 }
 
-/// Mean squared one-step error of the members' mean predictions on every transition of `replay`.
+/// One-step error of the ensemble's mean prediction on every transition of `replay` (the
+/// model-server's held-out measure, in the state's own units).
 fn one_step_mse(model: &DynamicsModel, replay: &ReplayBuffer) -> f64 {
-    let members = model.members();
-    let (mut states, mut contexts, mut actions, mut targets) = (vec![], vec![], vec![], vec![]);
-    for (index, segment) in replay.segments().iter().enumerate() {
-        for step in 0..segment.len(replay.action_dim) {
-            states.extend_from_slice(replay.state(index, step));
-            contexts.extend_from_slice(replay.context(index));
-            actions.extend_from_slice(replay.action(index, step));
-            targets.push(replay.state(index, step + 1)[0]);
-        }
-    }
-    let rows = targets.len();
-    let tile = |v: &[f32]| v.repeat(members);
-    let prediction = model
-        .predict(&tile(&states), &tile(&contexts), &tile(&actions), rows)
-        .unwrap();
-    let squared: f64 = prediction
-        .mean_next
-        .iter()
-        .enumerate()
-        .map(|(i, p)| f64::from(p - targets[i % rows]).powi(2))
-        .sum();
-    squared / (members * rows) as f64
+    evaluate::holdout_error(model, replay, &[1.0]).unwrap().mse
 }
 
 /// Euclidean distance between two networks' parameters (weights and biases).
