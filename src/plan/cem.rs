@@ -119,6 +119,11 @@ pub struct PlannerConfig {
     pub propagation: Propagation,
     /// Sample each member's predicted Gaussian (true, PETS) or propagate means only.
     pub sample_noise: bool,
+    /// With `sample_noise`: each sample deviates from the member's mean by this times the
+    /// predicted standard deviation, in [0, 1]. 1 is PETS (the paper); 0 is the same as
+    /// `sample_noise = false`. Between them the particles still spread, so a fall that one noisy
+    /// rollout predicts still lowers the score, but less of the return is noise the elites chase.
+    pub noise_scale: f64,
     /// Start each plan from the previous plan's mean shifted by one step.
     pub warm_start: bool,
     /// Plan joint targets (`none`) or residuals around the trot (`trot`).
@@ -186,6 +191,7 @@ impl PlannerConfig {
             min_std: 0.01,
             propagation: Propagation::TsInf,
             sample_noise: true,
+            noise_scale: 1.0,
             warm_start: true,
             prior: ActionPrior::None,
             residual_cost: 0.0,
@@ -306,6 +312,11 @@ impl PlannerConfig {
         (decayed.round() as usize).clamp(floor, self.candidates)
     }
 
+    /// Whether rollouts sample the members' Gaussians at all.
+    pub fn samples_noise(&self) -> bool {
+        self.sample_noise && self.noise_scale > 0.0
+    }
+
     /// Model rows (one member, one particle, one step) per plan at the full iteration budget.
     pub fn rows_per_plan(&self) -> usize {
         (0..self.iterations)
@@ -360,6 +371,9 @@ impl PlannerConfig {
         }
         if !(0.0..=MAX_NOISE_BETA).contains(&self.noise_beta) {
             return Err(format!("`noise_beta` must be in [0, {MAX_NOISE_BETA}]"));
+        }
+        if !(0.0..=1.0).contains(&self.noise_scale) {
+            return Err("`noise_scale` must be in [0, 1]".into());
         }
         if !(0.0..=1.0).contains(&self.keep_elites) {
             return Err("`keep_elites` must be in [0, 1]".into());
@@ -551,7 +565,7 @@ impl CemPlanner {
         // Without noise, TS-inf particles bound to one member follow the same path: one of them
         // stands for all (the score, a mean over particles, is unchanged).
         let identical =
-            cfg.propagation == Propagation::TsInf && !(cfg.sample_noise && model.stochastic());
+            cfg.propagation == Propagation::TsInf && !(cfg.samples_noise() && model.stochastic());
         let p = if identical { b } else { cfg.particles };
         let rows = n * p;
         let seq_len = h * a_dim;
@@ -693,7 +707,7 @@ impl CemPlanner {
                     let (gait, residuals) = candidate.split_at(g);
                     compose(step_prior, gait, &residuals[t * a_dim..(t + 1) * a_dim], a);
                 }
-                let seed = cfg.sample_noise.then(|| self.rng.gen::<u64>());
+                let seed = cfg.samples_noise().then(|| self.rng.gen::<u64>());
                 let batch = ParticleBatch {
                     context,
                     states: &states[..rows * s_dim],
@@ -701,6 +715,7 @@ impl CemPlanner {
                     actions: &actions[..rows * a_dim],
                     rows_per_member: per_member,
                     noise_seed: seed,
+                    noise_scale: cfg.noise_scale as f32,
                 };
                 model.propagate(
                     &batch,
@@ -959,6 +974,7 @@ pub fn expected_return(
             actions: &actions,
             rows_per_member: per_member,
             noise_seed: Some(rng.gen::<u64>()),
+            noise_scale: 1.0,
         };
         model.propagate(
             &batch,

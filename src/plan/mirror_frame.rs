@@ -200,6 +200,7 @@ mod tests {
                     actions,
                     rows_per_member: 1,
                     noise_seed: None,
+                    noise_scale: 1.0,
                 },
                 &mut ParticleStep {
                     next: &mut next,

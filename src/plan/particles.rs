@@ -29,6 +29,9 @@ pub struct ParticleBatch<'a> {
     /// Some: sample the next state from each member's predicted Gaussian (aleatoric noise, as
     /// PETS), seeded; None: the predicted mean.
     pub noise_seed: Option<u64>,
+    /// With a `noise_seed`: the sampled deviation is this times the predicted standard deviation
+    /// (1: the member's Gaussian, as PETS; between 0 and 1, a narrower one).
+    pub noise_scale: f32,
 }
 
 /// Where one step's results go, shaped as the batch's `states` and `latent`.
@@ -112,6 +115,7 @@ impl ParticleModel for EnsembleParticles {
             actions,
             rows_per_member,
             noise_seed,
+            noise_scale,
             ..
         } = *batch;
         let next = &mut *out.next;
@@ -174,7 +178,7 @@ impl ParticleModel for EnsembleParticles {
                         let mut delta = out[j];
                         if let Some(rng) = rng.as_mut() {
                             let z: f32 = StandardNormal.sample(rng);
-                            delta += fast_exp(0.5 * out[s + j]) * z;
+                            delta += noise_scale * fast_exp(0.5 * out[s + j]) * z;
                         }
                         out_state[j] = state[j] + delta;
                     }
@@ -182,5 +186,72 @@ impl ParticleModel for EnsembleParticles {
                 }
             });
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::model::{DynamicsModel, ModelConfig, StateLayout};
+
+    /// With one seed, the sampled deviation from each member's mean is `noise_scale` times the
+    /// full Gaussian's: a scale of 0.5 halves it, and 0 is the mean itself.
+    #[test]
+    fn noise_scale_shrinks_the_sampled_deviation_in_proportion() {
+        let config = ModelConfig {
+            ensemble_size: 2,
+            hidden: vec![16, 16],
+            weight_decay: vec![1e-4; 3],
+            seed: 3,
+            ..ModelConfig::default()
+        };
+        let model = DynamicsModel::new(config, StateLayout::plain(3, 2, 0)).unwrap();
+        let particles = EnsembleParticles::new(FastEnsemble::from_model(&model));
+        let rows_per_member = 4;
+        let rows = 2 * rows_per_member;
+        let states: Vec<f32> = (0..rows * 3).map(|i| (i as f32 * 0.37).sin()).collect();
+        let actions: Vec<f32> = (0..rows * 2).map(|i| (i as f32 * 0.61).cos()).collect();
+        let step = |noise_seed: Option<u64>, noise_scale: f32| {
+            let mut next = vec![0.0; rows * 3];
+            particles
+                .propagate(
+                    &ParticleBatch {
+                        context: &[],
+                        states: &states,
+                        latent: &[],
+                        actions: &actions,
+                        rows_per_member,
+                        noise_seed,
+                        noise_scale,
+                    },
+                    &mut ParticleStep {
+                        next: &mut next,
+                        next_latent: &mut [],
+                    },
+                )
+                .unwrap();
+            next
+        };
+        let mean = step(None, 1.0);
+        let full = step(Some(11), 1.0);
+        let half = step(Some(11), 0.5);
+        let none = step(Some(11), 0.0);
+        let spread = full
+            .iter()
+            .zip(&mean)
+            .map(|(f, m)| (f - m).abs())
+            .fold(0.0f32, f32::max);
+        assert!(
+            spread > 1e-2,
+            "the full Gaussian barely moved a row: {spread}"
+        );
+        for j in 0..rows * 3 {
+            let (full_dev, half_dev) = (full[j] - mean[j], half[j] - mean[j]);
+            assert!(
+                (half_dev - 0.5 * full_dev).abs() <= 1e-5 * (1.0 + full_dev.abs()),
+                "value {j}: half-scale deviation {half_dev}, full {full_dev}"
+            );
+            assert_eq!(none[j], mean[j], "value {j}: a zero scale is not the mean");
+        }
     }
 }

@@ -270,6 +270,7 @@ mod tests {
                         actions: &actions,
                         rows_per_member: rows,
                         noise_seed: None,
+                        noise_scale: 1.0,
                     },
                     &mut ParticleStep {
                         next: &mut next,
@@ -338,6 +339,7 @@ mod tests {
                     actions,
                     rows_per_member: 1,
                     noise_seed: None,
+                    noise_scale: 1.0,
                 },
                 &mut ParticleStep {
                     next,

@@ -1355,6 +1355,20 @@ fn the_icem_preset_spends_the_walking_presets_model_rows() {
             },
         ),
         (
+            "noise_scale",
+            PlannerConfig {
+                noise_scale: 1.5,
+                ..config.clone()
+            },
+        ),
+        (
+            "noise_scale",
+            PlannerConfig {
+                noise_scale: f64::NAN,
+                ..config.clone()
+            },
+        ),
+        (
             "keep_elites",
             PlannerConfig {
                 keep_elites: 1.5,
