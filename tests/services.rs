@@ -37,7 +37,9 @@ const RATE_HZ: f64 = 25.0;
 /// configs/walking-model-pairs.toml; `hobble evaluate` 1.0 m/s healthy): 15.82 m healthy in the
 /// whole suite, then with hl_hip dead 0.06 m, no fall, turning on the spot with the thigh on its
 /// joint limit in 92% of the states (the stall below); alone 16.52 m, then 8.66 m (no fall, 0% on
-/// the limit).
+/// the limit). With the walking recipe since 2026-12-24 (half the sampled noise, 0.8 m/s held), in
+/// the whole suite: 18.39 m healthy, then 12.20 m with hl_hip dead, no fall. The floor stays a
+/// floor below the slowest hour seen.
 const HEALTHY_S: u64 = 20;
 const MIN_HEALTHY_M: f64 = 5.5;
 const DAMAGED_S: u64 = 20;
@@ -368,7 +370,10 @@ const LOCKSTEP_STEPS: usize = 500;
 /// `hobble evaluate` 0.82 m/s); at 10 it walked 23.59 m (with the reward before that 23.50 m in two
 /// runs, the same to the digit; CI 23.37 m, its CPU running other kernels). With the model shipped
 /// since 2026-12-24 (`hobble evaluate` 1.0 m/s): 20.19 m healthy, then 9.37 m with the hip locked
-/// (10.26 m before), no fall; the healthy bound is 0.9 of that, rounded down.
+/// (10.26 m before), no fall. With the walking recipe since 2026-12-24 (half the sampled noise,
+/// 0.8 m/s held: `PlannerConfig::walking`, `Objective::walking`; `hobble evaluate` 0.97 m/s):
+/// 19.12 and 19.21 m healthy in two runs, then 9.98 and 8.41 m with the hip locked, no fall (0
+/// safe actions); the healthy bound is 0.9 of that, rounded down.
 /// Safe actions are printed, not asserted: on a loaded machine a plan may outlast the sim's
 /// `lockstep_wait_ms` (1 s).
 ///
@@ -387,7 +392,7 @@ const LOCKSTEP_STEPS: usize = 500;
 /// (11.85 ± 0.44 m in the 20 s after a fault at 20-21 s), but a stall at 1 in 30 or fewer is
 /// beyond what a suite can measure; the real-time test breaks the hip dead and prints the share
 /// of states with the thigh on a limit.
-const LOCKSTEP_HEALTHY_M: f64 = 18.0;
+const LOCKSTEP_HEALTHY_M: f64 = 17.0;
 const LOCKSTEP_DAMAGED_M: f64 = 3.0;
 
 fn sequence_of(state: &proto::State) -> Option<u64> {

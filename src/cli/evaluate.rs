@@ -24,7 +24,8 @@ pub struct EvaluateArgs {
     pub run: Option<PathBuf>,
     #[arg(long, requires = "run")]
     pub iteration: Option<usize>,
-    /// Planner preset: walking, walking-icem, walking-modulated, realtime-cpu, paper.
+    /// Planner preset: walking, walking-sampled, walking-icem, walking-modulated, realtime-cpu,
+    /// paper.
     #[arg(long)]
     pub preset: Option<String>,
     /// Planner key to replace, as TOML: `--planner horizon=20 --planner prior='"none"'`.

@@ -10,7 +10,7 @@ use crate::bus::access::Role;
 use crate::bus::codec::FaultChange;
 use crate::bus::BusConfig;
 use crate::plan::reward::Objective;
-use crate::plan::RewardSpec;
+use crate::plan::{RewardSpec, WALKING_SPEED_M_S};
 use crate::services::config::ServicesConfig;
 use crate::services::sim::Clock;
 use crate::services::{self, client, monitor};
@@ -132,7 +132,7 @@ pub struct PlannerArgs {
     pub robot: Option<String>,
     #[arg(long, value_enum)]
     pub clock: Option<ClockArg>,
-    /// CEM preset: walking, walking-icem, walking-modulated, realtime-cpu, paper.
+    /// CEM preset: walking, walking-sampled, walking-icem, walking-modulated, realtime-cpu, paper.
     #[arg(long)]
     pub preset: Option<String>,
     /// The damage vector the model sees: the sim's truth, the planner's estimate from the
@@ -368,9 +368,13 @@ pub struct RewardArgs {
     /// Walk along this heading, degrees counter-clockwise from +x.
     #[arg(long)]
     pub heading: Option<f64>,
-    /// Hold this speed (m/s) along --heading (default 0°) instead of maximising it.
-    #[arg(long)]
+    /// Hold this speed (m/s) along --heading (default 0°); default: the walking recipe's 0.8.
+    #[arg(long, conflicts_with = "fastest")]
     pub speed: Option<f64>,
+    /// Maximise the speed along --heading instead of holding one (the paper's reward; with the
+    /// walking planner it walks faster and falls more under damage, results/walking-noise-scale).
+    #[arg(long)]
+    pub fastest: bool,
     /// Penalty weights and fall limits; each left out keeps the walking recipe's value
     /// (`RewardSpec::walking`, documented in configs/services.toml).
     #[arg(long)]
@@ -405,13 +409,26 @@ pub struct RewardArgs {
 
 pub fn run_reward(args: RewardArgs) -> Result<()> {
     let (_, bus) = args.bus.load(Role::Operator)?;
-    let objective = match (args.speed, args.heading) {
-        (Some(speed), heading) => Objective::TargetSpeed {
-            speed,
+    let spec = reward_spec_of(&args);
+    services::runtime()?.block_on(client::set_reward(
+        &bus,
+        &args.robot,
+        &spec,
+        Duration::from_secs_f64(args.timeout_s),
+    ))?;
+    println!("robot {}: reward set to {:?}", args.robot, spec);
+    Ok(())
+}
+
+/// The walking reward with the flags' objective and each weight given replaced.
+fn reward_spec_of(args: &RewardArgs) -> RewardSpec {
+    let objective = match (args.fastest, args.heading) {
+        (true, Some(heading_deg)) => Objective::HeadingVelocity { heading_deg },
+        (true, None) => Objective::ForwardVelocity,
+        (false, heading) => Objective::TargetSpeed {
+            speed: args.speed.unwrap_or(WALKING_SPEED_M_S),
             heading_deg: heading.unwrap_or(0.0),
         },
-        (None, Some(heading_deg)) => Objective::HeadingVelocity { heading_deg },
-        (None, None) => Objective::ForwardVelocity,
     };
     let mut spec = RewardSpec::walking(objective);
     spec.control_cost = args.control_cost.unwrap_or(spec.control_cost);
@@ -427,14 +444,7 @@ pub fn run_reward(args: RewardArgs) -> Result<()> {
     }
     spec.heading_cost = args.heading_cost.unwrap_or(spec.heading_cost);
     spec.fall_penalty = args.fall_penalty.unwrap_or(spec.fall_penalty);
-    services::runtime()?.block_on(client::set_reward(
-        &bus,
-        &args.robot,
-        &spec,
-        Duration::from_secs_f64(args.timeout_s),
-    ))?;
-    println!("robot {}: reward set to {:?}", args.robot, spec);
-    Ok(())
+    spec
 }
 
 #[derive(Debug, clap::Args)]
@@ -588,4 +598,39 @@ pub fn run_replay(args: ReplayArgs) -> Result<()> {
         println!("  {key}: {n}");
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use clap::Parser;
+
+    fn objective(flags: &[&str]) -> Result<Objective, clap::Error> {
+        let cli = crate::cli::Cli::try_parse_from(["hobble", "reward"].iter().chain(flags))?;
+        match cli.command {
+            crate::cli::Command::Reward(args) => Ok(reward_spec_of(&args).objective),
+            other => panic!("parsed as {other:?}"),
+        }
+    }
+
+    /// The operator's reward keeps the walking recipe's speed unless told otherwise: a new
+    /// heading alone is 0.8 m/s along it, and `--fastest` is the paper's objective.
+    #[test]
+    fn the_reward_flags_hold_the_walking_speed_unless_told_to_go_fastest() {
+        let target = |speed, heading_deg| Objective::TargetSpeed { speed, heading_deg };
+        assert_eq!(objective(&[]).unwrap(), target(0.8, 0.0));
+        assert_eq!(objective(&[]).unwrap(), Objective::walking());
+        assert_eq!(objective(&["--heading", "90"]).unwrap(), target(0.8, 90.0));
+        assert_eq!(objective(&["--speed", "0.4"]).unwrap(), target(0.4, 0.0));
+        assert_eq!(
+            objective(&["--fastest", "--heading", "90"]).unwrap(),
+            Objective::HeadingVelocity { heading_deg: 90.0 }
+        );
+        assert_eq!(
+            objective(&["--fastest"]).unwrap(),
+            Objective::ForwardVelocity
+        );
+        let both = objective(&["--fastest", "--speed", "0.4"]).unwrap_err();
+        assert_eq!(both.kind(), clap::error::ErrorKind::ArgumentConflict);
+    }
 }

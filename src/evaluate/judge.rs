@@ -42,7 +42,7 @@ impl Default for WalkJudgeConfig {
             planner_preset: "walking".into(),
             planner: None,
             mirror_when_dead: crate::plan::mirror_frame::shipped_quadruped_mirror_when_dead(),
-            reward: RewardSpec::walking(Objective::ForwardVelocity),
+            reward: RewardSpec::walking(Objective::walking()),
             fall_cost_m: 2.0,
         }
     }

@@ -39,7 +39,8 @@ pub struct QualityOptions {
 impl Default for QualityOptions {
     fn default() -> Self {
         Self {
-            presets: vec!["walking".into(), "walking-icem".into()],
+            // Like for like: iCEM's preset is `walking-sampled` planned by iCEM.
+            presets: vec!["walking-sampled".into(), "walking-icem".into()],
             scales: vec![0.25, 0.5, 1.0, 2.0],
             states: 40,
             stride: 5,

@@ -70,7 +70,7 @@ pub struct EvaluateSpec {
     pub planner_preset: String,
     /// ... with these keys replaced.
     pub planner: Option<toml::Table>,
-    /// Default: the walking recipe (`RewardSpec::walking`, forward along +x).
+    /// Default: the walking recipe (`RewardSpec::walking`, 0.8 m/s along +x).
     pub reward: RewardSpec,
     /// Damage cases in the spec syntax (`none`, `3`, `0,5`, `3:locked`) ...
     pub damage: Vec<Damage>,
@@ -109,7 +109,7 @@ impl Default for EvaluateSpec {
             iteration: None,
             planner_preset: "walking".into(),
             planner: None,
-            reward: RewardSpec::walking(Objective::ForwardVelocity),
+            reward: RewardSpec::walking(Objective::walking()),
             damage: Vec::new(),
             splits: Vec::new(),
             damage_sets: "configs/damage_sets.toml".into(),

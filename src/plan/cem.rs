@@ -47,7 +47,7 @@ use rand_distr::{Distribution, StandardNormal};
 use serde::{Deserialize, Serialize};
 
 use super::colored_noise::ColoredNoise;
-use super::particles::{ParticleBatch, ParticleModel, ParticleStep};
+use super::particles::{Noise, ParticleBatch, ParticleModel, ParticleStep};
 use super::reward::Reward;
 use crate::model::ModelError;
 
@@ -219,9 +219,24 @@ impl PlannerConfig {
         }
     }
 
-    /// The services' walking recipe: residuals around the trot, a 0.6 s horizon, sized like
-    /// `realtime-cpu` to plan inside the 40 ms control period on 2 cores (BENCHMARKS.md).
+    /// The services' walking recipe: `walking-sampled` with each particle sampled at half its
+    /// member's predicted standard deviation. With the walking reward's 0.8 m/s speed target
+    /// (`Objective::walking`), 14 of the 16 single dead or locked motors walk farther on each of
+    /// 5 seeds than `walking-sampled` with the speed maximised, the dead knees 0.27-0.35 m/s
+    /// against 0.19-0.21; the locked fl_knee falls twice in 5 minutes
+    /// (results/walking-shipped-speed). At this noise with the speed maximised a locked fr_knee
+    /// fell 1-4 times a minute (results/walking-noise-scale).
     pub fn walking() -> Self {
+        Self {
+            noise_scale: 0.5,
+            ..Self::walking_sampled()
+        }
+    }
+
+    /// The walking recipe shipped until 2026-12-24: residuals around the trot, a 0.6 s horizon,
+    /// sized like `realtime-cpu` to plan inside the 40 ms control period on 2 cores
+    /// (BENCHMARKS.md), each particle sampled from its member's full predicted Gaussian (PETS).
+    pub fn walking_sampled() -> Self {
         Self {
             horizon: 15,
             candidates: 100,
@@ -233,16 +248,16 @@ impl PlannerConfig {
         }
     }
 
-    /// `walking` with the trot's per-joint scale and offset searched too (`modulated-trot`), at
-    /// the same model budget.
+    /// `walking-sampled` with the trot's per-joint scale and offset searched too
+    /// (`modulated-trot`), at the same model budget.
     pub fn walking_modulated() -> Self {
         Self {
             prior: ActionPrior::ModulatedTrot,
-            ..Self::walking()
+            ..Self::walking_sampled()
         }
     }
 
-    /// `walking` planned by iCEM at the same model rows per plan (15,000): 82, 66 and 52
+    /// `walking-sampled` planned by iCEM at the same model rows per plan (15,000): 82, 66 and 52
     /// candidates in three iterations instead of 100 in two, red noise (beta 2) along the
     /// horizon, 30% of the elites kept, the best candidate executed. The paper's decay (1.25) and
     /// kept share (0.3); its beta ranges 2-3.5 over its tasks.
@@ -254,14 +269,15 @@ impl PlannerConfig {
             keep_elites: 0.3,
             population_decay: 1.25,
             execute_best: true,
-            ..Self::walking()
+            ..Self::walking_sampled()
         }
     }
 
-    pub const PRESETS: [&'static str; 5] = [
+    pub const PRESETS: [&'static str; 6] = [
         "paper",
         "realtime-cpu",
         "walking",
+        "walking-sampled",
         "walking-modulated",
         "walking-icem",
     ];
@@ -271,6 +287,7 @@ impl PlannerConfig {
             "paper" => Some(Self::paper()),
             "realtime-cpu" => Some(Self::realtime_cpu()),
             "walking" => Some(Self::walking()),
+            "walking-sampled" => Some(Self::walking_sampled()),
             "walking-modulated" => Some(Self::walking_modulated()),
             "walking-icem" => Some(Self::walking_icem()),
             _ => None,
@@ -707,15 +724,17 @@ impl CemPlanner {
                     let (gait, residuals) = candidate.split_at(g);
                     compose(step_prior, gait, &residuals[t * a_dim..(t + 1) * a_dim], a);
                 }
-                let seed = cfg.samples_noise().then(|| self.rng.gen::<u64>());
+                let noise = cfg.samples_noise().then(|| Noise {
+                    seed: self.rng.gen::<u64>(),
+                    scale: cfg.noise_scale as f32,
+                });
                 let batch = ParticleBatch {
                     context,
                     states: &states[..rows * s_dim],
                     latent: &latents[..rows * l_dim],
                     actions: &actions[..rows * a_dim],
                     rows_per_member: per_member,
-                    noise_seed: seed,
-                    noise_scale: cfg.noise_scale as f32,
+                    noise,
                 };
                 model.propagate(
                     &batch,
@@ -973,8 +992,7 @@ pub fn expected_return(
             latent: &[],
             actions: &actions,
             rows_per_member: per_member,
-            noise_seed: Some(rng.gen::<u64>()),
-            noise_scale: 1.0,
+            noise: Some(Noise::full(rng.gen::<u64>())),
         };
         model.propagate(
             &batch,

@@ -199,8 +199,7 @@ mod tests {
                     latent: &[],
                     actions,
                     rows_per_member: 1,
-                    noise_seed: None,
-                    noise_scale: 1.0,
+                    noise: None,
                 },
                 &mut ParticleStep {
                     next: &mut next,

@@ -25,8 +25,10 @@ pub use cem::{
     expected_return, ActionPrior, CemPlanner, Plan, PlanError, PlannerConfig, Propagation,
 };
 pub use mpc::{DamageSource, MpcPolicy, PlannedRobot};
-pub use particles::{EnsembleParticles, ParticleBatch, ParticleModel, ParticleStep};
-pub use reward::{DeadJointReward, DeadJoints, LeggedReward, Objective, Reward, RewardSpec};
+pub use particles::{EnsembleParticles, Noise, ParticleBatch, ParticleModel, ParticleStep};
+pub use reward::{
+    DeadJointReward, DeadJoints, LeggedReward, Objective, Reward, RewardSpec, WALKING_SPEED_M_S,
+};
 pub use simulator::{SimulatorEpisode, SimulatorModel};
 
 #[cfg(test)]

@@ -26,12 +26,25 @@ pub struct ParticleBatch<'a> {
     pub actions: &'a [f32],
     /// Rows `[b * rows_per_member, (b + 1) * rows_per_member)` go through member `b`.
     pub rows_per_member: usize,
-    /// Some: sample the next state from each member's predicted Gaussian (aleatoric noise, as
-    /// PETS), seeded; None: the predicted mean.
-    pub noise_seed: Option<u64>,
-    /// With a `noise_seed`: the sampled deviation is this times the predicted standard deviation
-    /// (1: the member's Gaussian, as PETS; between 0 and 1, a narrower one).
-    pub noise_scale: f32,
+    /// Some: sample the next state around each member's predicted mean (aleatoric noise, as
+    /// PETS); None: the predicted mean.
+    pub noise: Option<Noise>,
+}
+
+/// How a [`ParticleBatch`] samples its next states.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Noise {
+    pub seed: u64,
+    /// The sampled deviation is this times the predicted standard deviation (1: the member's
+    /// Gaussian, as PETS; between 0 and 1, a narrower one).
+    pub scale: f32,
+}
+
+impl Noise {
+    /// The member's own Gaussian, as PETS samples it.
+    pub fn full(seed: u64) -> Self {
+        Self { seed, scale: 1.0 }
+    }
 }
 
 /// Where one step's results go, shaped as the batch's `states` and `latent`.
@@ -53,7 +66,7 @@ pub trait ParticleModel: Sync {
     fn latent_dim(&self) -> usize {
         0
     }
-    /// Whether a `noise_seed` makes rows of the same member differ. When it does not, particles
+    /// Whether `noise` makes rows of the same member differ. When it does not, particles
     /// bound to one member are identical and the planner evaluates each only once.
     fn stochastic(&self) -> bool {
         true
@@ -114,8 +127,7 @@ impl ParticleModel for EnsembleParticles {
             states,
             actions,
             rows_per_member,
-            noise_seed,
-            noise_scale,
+            noise,
             ..
         } = *batch;
         let next = &mut *out.next;
@@ -159,14 +171,15 @@ impl ParticleModel for EnsembleParticles {
         self.model
             .write_inputs(states, contexts, actions, rows, inputs);
         self.model.forward(inputs, rows_per_member, outputs)?;
-        let sample = noise_seed.filter(|_| self.model.probabilistic());
+        let sample = noise.filter(|_| self.model.probabilistic());
+        let noise_scale = sample.map_or(0.0, |noise| noise.scale);
         let outputs = &*outputs;
         next.par_chunks_mut(NOISE_CHUNK_ROWS * s)
             .enumerate()
             .for_each(|(chunk, next_chunk)| {
-                let mut rng = sample.map(|seed| {
+                let mut rng = sample.map(|noise| {
                     Xoshiro256PlusPlus::seed_from_u64(
-                        seed ^ (chunk as u64).wrapping_mul(0x9e37_79b9_7f4a_7c15),
+                        noise.seed ^ (chunk as u64).wrapping_mul(0x9e37_79b9_7f4a_7c15),
                     )
                 });
                 let first = chunk * NOISE_CHUNK_ROWS;
@@ -211,7 +224,7 @@ mod tests {
         let rows = 2 * rows_per_member;
         let states: Vec<f32> = (0..rows * 3).map(|i| (i as f32 * 0.37).sin()).collect();
         let actions: Vec<f32> = (0..rows * 2).map(|i| (i as f32 * 0.61).cos()).collect();
-        let step = |noise_seed: Option<u64>, noise_scale: f32| {
+        let step = |noise: Option<Noise>| {
             let mut next = vec![0.0; rows * 3];
             particles
                 .propagate(
@@ -221,8 +234,7 @@ mod tests {
                         latent: &[],
                         actions: &actions,
                         rows_per_member,
-                        noise_seed,
-                        noise_scale,
+                        noise,
                     },
                     &mut ParticleStep {
                         next: &mut next,
@@ -232,10 +244,16 @@ mod tests {
                 .unwrap();
             next
         };
-        let mean = step(None, 1.0);
-        let full = step(Some(11), 1.0);
-        let half = step(Some(11), 0.5);
-        let none = step(Some(11), 0.0);
+        let mean = step(None);
+        let full = step(Some(Noise::full(11)));
+        let half = step(Some(Noise {
+            seed: 11,
+            scale: 0.5,
+        }));
+        let none = step(Some(Noise {
+            seed: 11,
+            scale: 0.0,
+        }));
         let spread = full
             .iter()
             .zip(&mean)

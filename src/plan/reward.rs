@@ -33,6 +33,23 @@ pub enum Objective {
     TargetSpeed { speed: f64, heading_deg: f64 },
 }
 
+impl Objective {
+    /// The walking recipe's objective: hold 0.8 m/s along +x. Planned at half the sampled
+    /// noise (`PlannerConfig::walking`), maximising the speed instead walked faster where it
+    /// stayed up and fell 1-4 times a minute with a locked fr_knee (results/walking-noise-scale);
+    /// holding 0.8 m/s, 2 of 95 episodes of 60 s fell, both with the fl_knee locked
+    /// (results/walking-shipped-speed).
+    pub fn walking() -> Self {
+        Objective::TargetSpeed {
+            speed: WALKING_SPEED_M_S,
+            heading_deg: 0.0,
+        }
+    }
+}
+
+/// The speed the walking recipe holds, m/s ([`Objective::walking`]).
+pub const WALKING_SPEED_M_S: f64 = 0.8;
+
 /// What a dead joint (a gait leg's knee, or its hip) changes in a [`RewardSpec`]: each key set
 /// replaces the spec's.
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]

@@ -269,8 +269,7 @@ mod tests {
                         latent: &latents,
                         actions: &actions,
                         rows_per_member: rows,
-                        noise_seed: None,
-                        noise_scale: 1.0,
+                        noise: None,
                     },
                     &mut ParticleStep {
                         next: &mut next,
@@ -338,8 +337,7 @@ mod tests {
                     latent,
                     actions,
                     rows_per_member: 1,
-                    noise_seed: None,
-                    noise_scale: 1.0,
+                    noise: None,
                 },
                 &mut ParticleStep {
                     next,

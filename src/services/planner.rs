@@ -99,7 +99,7 @@ impl Default for PlannerServiceConfig {
             mirror_when_dead: crate::plan::mirror_frame::shipped_quadruped_mirror_when_dead(),
             control_hz: 25.0,
             clock: Clock::Realtime,
-            reward: RewardSpec::walking(Objective::ForwardVelocity),
+            reward: RewardSpec::walking(Objective::walking()),
             checkpoint: None,
             model_query_period_s: 1.0,
             plan_delay_ms: 0,
