@@ -8,7 +8,7 @@ use serde::{Deserialize, Serialize};
 use super::method::Method;
 use crate::model::grbal::GrbalConfig;
 use crate::model::rebal::RebalConfig;
-use crate::model::ModelConfig;
+use crate::model::{FineTuneOptions, ModelConfig};
 use crate::plan::{PlannerConfig, RewardSpec};
 use crate::sim::{Damage, DamageSets, EnvConfig};
 
@@ -57,6 +57,13 @@ pub struct RunConfig {
     /// A checkpoint of this run's model config to start from (fine-tuning); iteration 0's
     /// planning robots then plan with it instead of exploring.
     pub initial_checkpoint: Option<PathBuf>,
+    /// Retrain as the model-server does (`model::fine_tune_with`): keep `initial_checkpoint`'s
+    /// input and target normalisers instead of refitting them to each iteration's data, and
+    /// optionally train only some weights (`trainable`) or pull them towards where they started
+    /// (`anchor`). Absent (default): every iteration refits the normalisers (`model::fit`), which
+    /// shifts every input the starting weights were trained on. Needs `initial_checkpoint` and
+    /// an ensemble method. Example: `fine_tune = { trainable = "all", anchor = 0.0 }`.
+    pub fine_tune: Option<FineTuneOptions>,
     /// Fit on every transition and its left-right mirror image (`sim::mirror`). The training
     /// set's motors mirror onto the unseen ones, so a model fitted this way has seen every single
     /// motor damaged: label its results as such.
@@ -106,6 +113,7 @@ impl Default for RunConfig {
             teacher_robots: 0,
             initial_replay: None,
             initial_checkpoint: None,
+            fine_tune: None,
             mirror_augmentation: false,
             full_state: FullState::Last,
         }
@@ -283,6 +291,24 @@ impl ResolvedConfig {
         }
         if r.path_length == 0 || r.eval_path_length == 0 {
             return Err("`run.path_length` and `run.eval_path_length` must be at least 1".into());
+        }
+        if let Some(fine_tune) = &r.fine_tune {
+            fine_tune
+                .validate()
+                .map_err(|e| format!("`run.fine_tune`: {e}"))?;
+            if r.initial_checkpoint.is_none() {
+                return Err(
+                    "`run.fine_tune` keeps the normalisers of `run.initial_checkpoint`, \
+                     which is not set"
+                        .into(),
+                );
+            }
+            if !self.method.fine_tunes() {
+                return Err(format!(
+                    "`run.fine_tune` is built for the ensemble methods, not `{}`",
+                    self.method
+                ));
+            }
         }
         if self.experiment.methods.is_empty() || self.experiment.seeds.is_empty() {
             return Err("`experiment.methods` and `experiment.seeds` must not be empty".into());

@@ -11,8 +11,8 @@ use serde::{Deserialize, Serialize};
 use crate::model::grbal::{self, GrbalAdapter, GrbalConfig};
 use crate::model::rebal::{self, FastRecurrent, RebalConfig, RecurrentModel};
 use crate::model::{
-    checkpoint, fit, DynamicsModel, FastEnsemble, ModelConfig, ModelError, ModelKind, ReplayBuffer,
-    StateLayout,
+    checkpoint, fine_tune_with, fit, DynamicsModel, FastEnsemble, FineTuneOptions, ModelConfig,
+    ModelError, ModelKind, ReplayBuffer, StateLayout,
 };
 use crate::plan::{
     DamageSource, EnsembleParticles, EpisodeModel, GrbalEpisode, RebalEpisode, RecurrentParticles,
@@ -82,6 +82,12 @@ impl Method {
     /// `run.mirror_augmentation` asks of any method).
     pub fn fits_mirror_images(self) -> bool {
         self == Method::ProposedMirror
+    }
+
+    /// Whether this method's learner can fine-tune with its normalisers kept
+    /// (`run.fine_tune`): the ensemble methods; GrBAL and ReBAL train otherwise.
+    pub fn fine_tunes(self) -> bool {
+        !matches!(self, Method::Grbal | Method::Rebal)
     }
 
     /// The damages this method's collecting robots draw from: the training set, and for the
@@ -225,6 +231,17 @@ pub struct FitSummary {
 /// A method's model side: trained on the replay set, consulted by the planner.
 pub trait Learner: Send {
     fn fit(&mut self, replay: &ReplayBuffer) -> Result<FitSummary, ModelError>;
+    /// Like `fit`, but keeps the model's normalisers and holds it as `options` say
+    /// (`run.fine_tune`). Only the methods of [`Method::fine_tunes`] implement it.
+    fn fine_tune(
+        &mut self,
+        _replay: &ReplayBuffer,
+        _options: &FineTuneOptions,
+    ) -> Result<FitSummary, ModelError> {
+        Err(ModelError::Config(
+            "this method's learner cannot fine-tune with kept normalisers".into(),
+        ))
+    }
     /// The model as the planner sees it over one episode, with the current weights.
     fn episode_model(&self) -> Box<dyn EpisodeModel>;
     fn save(&self, path: &Path) -> Result<(), ModelError>;
@@ -248,15 +265,26 @@ struct EnsembleLearner {
     model: DynamicsModel,
 }
 
+fn ensemble_fit_summary(report: crate::model::TrainReport) -> FitSummary {
+    FitSummary {
+        validation_nll: report.validation_nll,
+        validation_mse: report.validation_mse,
+        epochs: report.epochs_run,
+        seconds: report.wall_seconds,
+    }
+}
+
 impl Learner for EnsembleLearner {
     fn fit(&mut self, replay: &ReplayBuffer) -> Result<FitSummary, ModelError> {
-        let report = fit(&mut self.model, replay)?;
-        Ok(FitSummary {
-            validation_nll: report.validation_nll,
-            validation_mse: report.validation_mse,
-            epochs: report.epochs_run,
-            seconds: report.wall_seconds,
-        })
+        fit(&mut self.model, replay).map(ensemble_fit_summary)
+    }
+
+    fn fine_tune(
+        &mut self,
+        replay: &ReplayBuffer,
+        options: &FineTuneOptions,
+    ) -> Result<FitSummary, ModelError> {
+        fine_tune_with(&mut self.model, replay, options).map(ensemble_fit_summary)
     }
 
     fn episode_model(&self) -> Box<dyn EpisodeModel> {

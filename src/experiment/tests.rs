@@ -419,6 +419,58 @@ fn a_fine_tune_starts_from_a_run_and_adds_teacher_episodes() {
     );
 }
 
+/// `run.fine_tune` retrains as the model-server does: the starting checkpoint's normalisers stay
+/// while its weights move; without it, the normalisers are refitted to the run's data.
+#[test]
+fn run_fine_tune_keeps_the_initial_checkpoint_s_normalisers() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut config = smoke();
+    config.run.iterations = 1;
+    let first = dir.path().join("first");
+    train(&config, &first, false, &mut |_| ControlFlow::Continue(())).unwrap();
+    let start = crate::model::checkpoint::load(&first.join("model.safetensors")).unwrap();
+
+    // The second run collects new data on top of the first's, so refitted statistics differ.
+    config.run.initial_replay = Some(first.join("replay.safetensors"));
+    config.run.initial_checkpoint = Some(first.join("model.safetensors"));
+    config.run.seed = 1;
+    let weights = |m: &crate::model::DynamicsModel| {
+        m.net
+            .weights
+            .iter()
+            .map(|w| crate::model::ensemble::tensor_values(&w.val()).0)
+            .collect::<Vec<_>>()
+    };
+    let mut outcome = Vec::new();
+    for fine_tune in [None, Some(crate::model::FineTuneOptions::default())] {
+        config.run.fine_tune = fine_tune;
+        let out = dir
+            .path()
+            .join(format!("fine-tune-{}", fine_tune.is_some()));
+        train(&config, &out, false, &mut |_| ControlFlow::Continue(())).unwrap();
+        let after = crate::model::checkpoint::load(&out.join("model.safetensors")).unwrap();
+        assert!(weights(&after) != weights(&start), "the weights must train");
+        outcome.push((
+            after.input_norm == start.input_norm,
+            after.target_norm == start.target_norm,
+        ));
+    }
+    assert_eq!(
+        outcome,
+        [(false, false), (true, true)],
+        "(input, target) normalisers unchanged: refit, then fine-tune"
+    );
+
+    // It needs a checkpoint whose normalisers it keeps, and an ensemble method.
+    config.run.initial_checkpoint = None;
+    let error = config.validate().unwrap_err();
+    assert!(error.contains("initial_checkpoint"), "{error}");
+    config.run.initial_checkpoint = Some(first.join("model.safetensors"));
+    config.method = Method::Grbal;
+    let error = config.validate().unwrap_err();
+    assert!(error.contains("grbal"), "{error}");
+}
+
 #[test]
 fn mirror_augmentation_adds_each_segment_s_mirror_image() {
     let mirror = crate::sim::mirror::Mirror::for_robot(

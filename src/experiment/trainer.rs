@@ -246,9 +246,11 @@ pub fn train(
         } else {
             &replay
         };
-        let fit = learner
-            .fit(fit_data)
-            .with_context(|| format!("retraining in iteration {iteration}"))?;
+        let fit = match &config.run.fine_tune {
+            Some(options) => learner.fine_tune(fit_data, options),
+            None => learner.fit(fit_data),
+        }
+        .with_context(|| format!("retraining in iteration {iteration}"))?;
         // Evaluate.
         let last = iteration + 1 == config.run.iterations;
         let mut new_rows = Vec::new();

@@ -53,6 +53,7 @@ pub enum Trainable {
 
 /// How a fine-tune is held to the model it starts from.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
 pub struct FineTuneOptions {
     pub trainable: Trainable,
     /// Strength of the L2 pull towards the starting weights, `anchor ||theta - theta_0||^2 / 2`
