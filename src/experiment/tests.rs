@@ -430,10 +430,10 @@ fn run_fine_tune_keeps_the_initial_checkpoint_s_normalisers() {
     train(&config, &first, false, &mut |_| ControlFlow::Continue(())).unwrap();
     let start = crate::model::checkpoint::load(&first.join("model.safetensors")).unwrap();
 
-    // The second run collects new data on top of the first's, so refitted statistics differ.
+    // The second run's robots plan with the checkpoint (the first's explored), so its data on top
+    // of the first's have other statistics.
     config.run.initial_replay = Some(first.join("replay.safetensors"));
     config.run.initial_checkpoint = Some(first.join("model.safetensors"));
-    config.run.seed = 1;
     let weights = |m: &crate::model::DynamicsModel| {
         m.net
             .weights
