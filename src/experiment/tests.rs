@@ -16,6 +16,26 @@ fn smoke() -> ResolvedConfig {
     ExperimentConfig::load(&config_path("smoke.toml")).unwrap()
 }
 
+/// Every ensemble member's weights, as plain values, to compare two models.
+fn weight_values(model: &crate::model::DynamicsModel) -> Vec<Vec<f32>> {
+    model
+        .net
+        .weights
+        .iter()
+        .map(|w| crate::model::ensemble::tensor_values(&w.val()).0)
+        .collect()
+}
+
+/// The smoke config cut to one iteration, trained into `dir/first`: the run a fine-tune starts
+/// from. Returns the config (to change for the fine-tune) and the run's folder.
+fn one_iteration_run(dir: &Path) -> (ResolvedConfig, PathBuf) {
+    let mut config = smoke();
+    config.run.iterations = 1;
+    let first = dir.join("first");
+    train(&config, &first, false, &mut |_| ControlFlow::Continue(())).unwrap();
+    (config, first)
+}
+
 #[test]
 fn smoke_config_runs_train_experiment_and_report() {
     let dir = tempfile::tempdir().unwrap();
@@ -352,15 +372,8 @@ fn resume_after_an_interruption_gives_the_uninterrupted_results() {
     );
     let wa = crate::model::checkpoint::load(&whole.join("model.safetensors")).unwrap();
     let wb = crate::model::checkpoint::load(&parts.join("model.safetensors")).unwrap();
-    let values = |m: &crate::model::DynamicsModel| {
-        m.net
-            .weights
-            .iter()
-            .map(|w| crate::model::ensemble::tensor_values(&w.val()).0)
-            .collect::<Vec<_>>()
-    };
     assert!(
-        values(&wa) == values(&wb),
+        weight_values(&wa) == weight_values(&wb),
         "final weights differ after resume"
     );
 }
@@ -370,10 +383,7 @@ fn resume_after_an_interruption_gives_the_uninterrupted_results() {
 #[test]
 fn a_fine_tune_starts_from_a_run_and_adds_teacher_episodes() {
     let dir = tempfile::tempdir().unwrap();
-    let mut config = smoke();
-    config.run.iterations = 1;
-    let first = dir.path().join("first");
-    train(&config, &first, false, &mut |_| ControlFlow::Continue(())).unwrap();
+    let (mut config, first) = one_iteration_run(dir.path());
     let before = store::load_replay(&first.join("replay.safetensors"), usize::MAX).unwrap();
 
     config.run.teacher_robots = 2;
@@ -424,23 +434,13 @@ fn a_fine_tune_starts_from_a_run_and_adds_teacher_episodes() {
 #[test]
 fn run_fine_tune_keeps_the_initial_checkpoint_s_normalisers() {
     let dir = tempfile::tempdir().unwrap();
-    let mut config = smoke();
-    config.run.iterations = 1;
-    let first = dir.path().join("first");
-    train(&config, &first, false, &mut |_| ControlFlow::Continue(())).unwrap();
+    let (mut config, first) = one_iteration_run(dir.path());
     let start = crate::model::checkpoint::load(&first.join("model.safetensors")).unwrap();
 
     // The second run's robots plan with the checkpoint (the first's explored), so its data on top
     // of the first's have other statistics.
     config.run.initial_replay = Some(first.join("replay.safetensors"));
     config.run.initial_checkpoint = Some(first.join("model.safetensors"));
-    let weights = |m: &crate::model::DynamicsModel| {
-        m.net
-            .weights
-            .iter()
-            .map(|w| crate::model::ensemble::tensor_values(&w.val()).0)
-            .collect::<Vec<_>>()
-    };
     let mut outcome = Vec::new();
     for fine_tune in [None, Some(crate::model::FineTuneOptions::default())] {
         config.run.fine_tune = fine_tune;
@@ -449,7 +449,10 @@ fn run_fine_tune_keeps_the_initial_checkpoint_s_normalisers() {
             .join(format!("fine-tune-{}", fine_tune.is_some()));
         train(&config, &out, false, &mut |_| ControlFlow::Continue(())).unwrap();
         let after = crate::model::checkpoint::load(&out.join("model.safetensors")).unwrap();
-        assert!(weights(&after) != weights(&start), "the weights must train");
+        assert!(
+            weight_values(&after) != weight_values(&start),
+            "the weights must train"
+        );
         outcome.push((
             after.input_norm == start.input_norm,
             after.target_norm == start.target_norm,
