@@ -2,6 +2,7 @@ use std::path::PathBuf;
 
 use anyhow::{Context, Result};
 
+use crate::evaluate::objective_mismatch::{self, MismatchOptions};
 use crate::evaluate::plan_quality::{self, QualityOptions};
 use crate::evaluate::{
     summarise, table, ControllerKind, EvaluateSpec, Evaluation, EvaluationSummary,
@@ -277,6 +278,71 @@ pub fn run_plan_quality(args: PlanQualityArgs) -> Result<()> {
     println!("{}", plan_quality::table(&summaries));
     println!(
         "written to {} (plan-quality.csv, plan-quality.json, plan-quality.md)",
+        out.display()
+    );
+    Ok(())
+}
+
+#[derive(Debug, clap::Args)]
+pub struct ObjectiveMismatchArgs {
+    /// The evaluation whose model, planner, reward and cases are used; its --seeds' first seed
+    /// walks each case (its --controller is not: see --source).
+    #[command(flatten)]
+    pub evaluation: EvaluateArgs,
+    /// The controller whose walk gives the states: `oracle` (the planner on the simulator) or
+    /// `mpc` (the learned model's planner).
+    #[arg(long, value_enum, default_value = "oracle")]
+    pub source: ControllerKind,
+    /// The first state this far into the walk, s (both planners' warm starts settled).
+    #[arg(long, default_value_t = 1.0)]
+    pub from_s: f64,
+    /// States per damage case.
+    #[arg(long, default_value_t = 40)]
+    pub states: usize,
+    /// Control steps between two states.
+    #[arg(long, default_value_t = 5)]
+    pub stride: usize,
+    /// Fresh particles the learned model scores each sequence with.
+    #[arg(long, default_value_t = 100)]
+    pub audit_particles: usize,
+}
+
+pub fn run_objective_mismatch(args: ObjectiveMismatchArgs) -> Result<()> {
+    let spec = spec_of(&args.evaluation)?;
+    let options = MismatchOptions {
+        source: args.source,
+        from_s: args.from_s,
+        states: args.states,
+        stride: args.stride,
+        audit_particles: args.audit_particles,
+    };
+    let records = objective_mismatch::run(&spec, &options, &mut |damage, records| {
+        for summary in objective_mismatch::summarise(records) {
+            let both = |plan: &str| {
+                format!(
+                    "{:.2} by the model, {:.2} by the simulator ({:.3} m, {:.3} m)",
+                    summary.of(&format!("{plan}_by_model")).mean,
+                    summary.of(&format!("{plan}_by_simulator")).mean,
+                    summary.of(&format!("{plan}_m_by_model")).mean,
+                    summary.of(&format!("{plan}_m_by_simulator")).mean,
+                )
+            };
+            tracing::info!(
+                damage,
+                states = summary.states,
+                model_plan = both("model_plan"),
+                simulator_plan = both("simulator_plan"),
+                ranked_against_the_physics =
+                    format!("{:.0}%", 100.0 * summary.ranked_against_the_physics),
+                "objective mismatch"
+            );
+        }
+    })?;
+    let out = &args.evaluation.out;
+    let summaries = objective_mismatch::write(out, &spec, &options, &records)?;
+    println!("{}", objective_mismatch::table(&summaries));
+    println!(
+        "written to {} (objective-mismatch.csv, objective-mismatch.json, objective-mismatch.md, a PNG per case)",
         out.display()
     );
     Ok(())

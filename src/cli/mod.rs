@@ -38,6 +38,10 @@ pub enum Command {
     /// each preset (at several candidate counts) plans once, and the model scores its plan with
     /// fresh particles (plan-quality.csv/json/md, a table).
     PlanQuality(evaluate::PlanQualityArgs),
+    /// Search or model? From the states of a walk (the planner on the simulator, by default),
+    /// the learned model's plan, the simulator's plan and the trot, each scored by the learned
+    /// model and by the simulator (objective-mismatch.csv/json/md, a table).
+    ObjectiveMismatch(evaluate::ObjectiveMismatchArgs),
     /// Run one episode with a fixed controller and write trajectory.csv + summary.json.
     Rollout(rollout::RolloutArgs),
     /// What hobble reads from a robot's MJCF and sidecar TOML (torso, motors, state layout), or
@@ -54,8 +58,8 @@ pub enum Command {
     Train(train::TrainArgs),
     /// Every method x seed of a config, each a training run.
     Experiment(train::ExperimentArgs),
-    /// Curves, trajectories, t-tests and summary.md for an experiment folder; an evaluation or
-    /// plan-quality folder redrawn from its files.
+    /// Curves, trajectories, t-tests and summary.md for an experiment folder; an evaluation,
+    /// plan-quality or objective-mismatch folder redrawn from its files.
     Report(train::ReportArgs),
     /// Service: one simulated robot on the bus (states, transitions, damage events, faults).
     Sim(services::SimArgs),
@@ -85,6 +89,7 @@ pub fn run(cli: Cli) -> Result<()> {
     match cli.command {
         Command::Evaluate(args) => evaluate::run(args),
         Command::PlanQuality(args) => evaluate::run_plan_quality(args),
+        Command::ObjectiveMismatch(args) => evaluate::run_objective_mismatch(args),
         Command::Rollout(args) => rollout::run(args),
         Command::Robot(args) => robot::run(args),
         Command::DamageProbe(args) => damage_probe::run(args),

@@ -131,8 +131,9 @@ pub fn run_experiment(args: ExperimentArgs) -> Result<()> {
 
 pub fn run_report(args: ReportArgs) -> Result<()> {
     let plan_quality = crate::evaluate::plan_quality::is_plan_quality(&args.dir);
+    let mismatch = crate::evaluate::objective_mismatch::is_objective_mismatch(&args.dir);
     let evaluation = crate::evaluate::summary::is_evaluation(&args.dir);
-    if (plan_quality || evaluation) && !args.include.is_empty() {
+    if (plan_quality || mismatch || evaluation) && !args.include.is_empty() {
         anyhow::bail!(
             "--include joins experiment folders; {} is an evaluation",
             args.dir.display()
@@ -140,6 +141,8 @@ pub fn run_report(args: ReportArgs) -> Result<()> {
     }
     let files = if plan_quality {
         crate::evaluate::plan_quality::redraw(&args.dir)?
+    } else if mismatch {
+        crate::evaluate::objective_mismatch::redraw(&args.dir)?
     } else if evaluation {
         crate::evaluate::summary::redraw(&args.dir)?
     } else {

@@ -7,10 +7,13 @@
 //! - [`summary`]: statistics over seeds, CSV/JSON/PNG and the printed table;
 //! - [`judge`]: which of two models walks better under a damage (the model-server's gate);
 //! - [`plan_quality`]: how good a plan each planner configuration finds from the same states,
-//!   against the model rows it spends (`hobble plan-quality`).
+//!   against the model rows it spends (`hobble plan-quality`);
+//! - [`objective_mismatch`]: whether the learned model ranks plans as the physics does, from the
+//!   states of a walk (`hobble objective-mismatch`).
 
 pub mod judge;
 pub mod metrics;
+pub mod objective_mismatch;
 pub mod plan_quality;
 pub mod runner;
 pub mod summary;

@@ -211,6 +211,13 @@ pub fn run(
                     let mut policy =
                         MpcPolicy::adaptive(config, factory(), &spec.reward, env.robot(), dt)?;
                     policy.damage_changed(&case.damage);
+                    if policy.consults_mirror() {
+                        // The audit scores in the robot's frame: it would score a mirrored
+                        // plan with the model of another damage.
+                        bail!(
+                            "plan-quality does not score plans through the mirror: damage case `{label}` is in the planner's `mirror_when_dead`"
+                        );
+                    }
                     let plan = policy.plan(observation, *step)?;
                     let value = expected_return(
                         audit,
@@ -481,7 +488,8 @@ mod tests {
         let dt = RobotEnv::new(spec.env.clone()).unwrap().control_period();
         let times: Vec<f64> = records.iter().step_by(2).take(3).map(|r| r.t).collect();
         assert_eq!(times, [0.0, 2.0 * dt, 4.0 * dt]);
-        // The states come from the mpc controller, the damage the model sees is the truth.
+        // The states come from the mpc controller, the damage the model sees is the truth, and
+        // the model is consulted in the robot's frame.
         for refused in [
             EvaluateSpec {
                 controller: ControllerKind::Gait,
@@ -489,6 +497,11 @@ mod tests {
             },
             EvaluateSpec {
                 damage_source: DamageSource::None,
+                ..spec.clone()
+            },
+            // Its audit would score a mirrored plan in the robot's frame.
+            EvaluateSpec {
+                planner: Some(toml::from_str("mirror_when_dead = [[0]]").unwrap()),
                 ..spec.clone()
             },
         ] {

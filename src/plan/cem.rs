@@ -948,7 +948,8 @@ fn settle(
 /// to members as TS-inf, each member's Gaussian sampled when the model is stochastic), scored as
 /// a plan scores a candidate (rewards, falls charged once). A planner's own best score is a
 /// maximum over noisy evaluations and so biased upwards; this is the unbiased figure to compare
-/// planners by. Feed-forward models only.
+/// planners by. Feed-forward models, each member's full Gaussian; [`expected_return_from`] for
+/// the rest.
 pub fn expected_return(
     model: &dyn ParticleModel,
     reward: &dyn Reward,
@@ -958,12 +959,50 @@ pub fn expected_return(
     particles: usize,
     seed: u64,
 ) -> Result<f32, PlanError> {
-    let (s_dim, a_dim, b) = (model.state_dim(), model.action_dim(), model.members());
+    let start = ScoredStart {
+        state,
+        latent: &[],
+        context,
+    };
+    expected_return_from(model, reward, &start, sequence, particles, Some(1.0), seed)
+}
+
+/// Where [`expected_return_from`] starts a scored sequence.
+#[derive(Debug, Clone, Copy)]
+pub struct ScoredStart<'a> {
+    pub state: &'a [f32],
+    /// The model's recurrent state (`latent_dim` values; empty for a feed-forward model): the
+    /// simulator's physics state, for one.
+    pub latent: &'a [f32],
+    /// The damage vector the model is conditioned on.
+    pub context: &'a [f32],
+}
+
+/// [`expected_return`] from a start that may carry a recurrent state, with each sampled deviation
+/// `noise_scale` times the member's predicted standard deviation (as a planner's
+/// `noise_scale`; `None`: the members' means).
+pub fn expected_return_from(
+    model: &dyn ParticleModel,
+    reward: &dyn Reward,
+    start: &ScoredStart<'_>,
+    sequence: &[f32],
+    particles: usize,
+    noise_scale: Option<f32>,
+    seed: u64,
+) -> Result<f32, PlanError> {
+    let (s_dim, a_dim, l_dim, b) = (
+        model.state_dim(),
+        model.action_dim(),
+        model.latent_dim(),
+        model.members(),
+    );
+    let (state, context) = (start.state, start.context);
     check_state(state, s_dim)?;
-    if model.latent_dim() > 0 {
-        return Err(PlanError::Config(
-            "expected_return: the model carries a recurrent state; only feed-forward models are scored".into(),
-        ));
+    if start.latent.len() != l_dim {
+        return Err(PlanError::Config(format!(
+            "expected_return: a recurrent state of {} values; the model carries {l_dim}",
+            start.latent.len()
+        )));
     }
     if a_dim == 0 || sequence.is_empty() || !sequence.len().is_multiple_of(a_dim) {
         return Err(PlanError::PriorLength {
@@ -975,6 +1014,8 @@ pub fn expected_return(
     let rows = per_member * b;
     let mut states: Vec<f32> = state.repeat(rows);
     let mut next = vec![0.0f32; rows * s_dim];
+    let mut latents: Vec<f32> = start.latent.repeat(rows);
+    let mut next_latents = vec![0.0f32; rows * l_dim];
     let mut actions = vec![0.0f32; rows * a_dim];
     let mut rewards = vec![0.0f32; rows];
     let mut returns = vec![0.0f32; rows];
@@ -986,25 +1027,30 @@ pub fn expected_return(
         for action in actions.chunks_exact_mut(a_dim) {
             action.copy_from_slice(step);
         }
+        let noise_seed = rng.gen::<u64>();
         let batch = ParticleBatch {
             context,
             states: &states,
-            latent: &[],
+            latent: &latents,
             actions: &actions,
             rows_per_member: per_member,
-            noise: Some(Noise::full(rng.gen::<u64>())),
+            noise: noise_scale.filter(|&scale| scale > 0.0).map(|scale| Noise {
+                seed: noise_seed,
+                scale,
+            }),
         };
         model.propagate(
             &batch,
             &mut ParticleStep {
                 next: &mut next,
-                next_latent: &mut [],
+                next_latent: &mut next_latents,
             },
         )?;
         rewards.iter_mut().for_each(|r| *r = 0.0);
         reward.accumulate(&states, &actions, &next, &mut rewards);
         settle(&mut returns, &rewards, &mut alive, &next, reward, penalty);
         std::mem::swap(&mut states, &mut next);
+        std::mem::swap(&mut latents, &mut next_latents);
     }
     Ok(returns.iter().sum::<f32>() / rows as f32)
 }

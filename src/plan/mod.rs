@@ -22,7 +22,8 @@ pub mod simulator;
 
 pub use adaptive::{EpisodeModel, GrbalEpisode, RebalEpisode, RecurrentParticles, StaticModel};
 pub use cem::{
-    expected_return, ActionPrior, CemPlanner, Plan, PlanError, PlannerConfig, Propagation,
+    expected_return, expected_return_from, ActionPrior, CemPlanner, Plan, PlanError, PlannerConfig,
+    Propagation, ScoredStart,
 };
 pub use mpc::{DamageSource, MpcPolicy, PlannedRobot};
 pub use particles::{EnsembleParticles, Noise, ParticleBatch, ParticleModel, ParticleStep};

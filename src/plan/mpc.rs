@@ -5,10 +5,10 @@ use std::sync::Arc;
 use serde::{Deserialize, Serialize};
 
 use super::adaptive::{EpisodeModel, StaticModel};
-use super::cem::{CemPlanner, Plan, PlanError, PlannerConfig};
+use super::cem::{expected_return_from, CemPlanner, Plan, PlanError, PlannerConfig, ScoredStart};
 use super::mirror_frame::Mirrored;
 use super::particles::ParticleModel;
-use super::reward::{DeadJoints, LeggedReward, RewardSpec};
+use super::reward::{DeadJoints, LeggedReward, Reward, RewardSpec};
 use crate::identify::{DamageEstimate, DamageEstimator, IdentifyConfig};
 use crate::model::FastEnsemble;
 use crate::robot::{GaitLeg, RobotDescription};
@@ -335,14 +335,7 @@ impl MpcPolicy {
     /// phase).
     pub fn plan(&mut self, observation: &Observation, step: u64) -> Result<Plan, PlanError> {
         let state = self.model_state(observation)?;
-        let context: Vec<f32> = match self.damage_source {
-            DamageSource::True => observation.damage.iter().map(|&v| v as f32).collect(),
-            DamageSource::Estimated => self
-                .last_estimate
-                .as_ref()
-                .map_or(vec![1.0; self.motors], |e| e.vector.to_vec()),
-            DamageSource::None => vec![1.0; self.motors],
-        };
+        let context = self.context(observation);
         self.prior.clear();
         if let Some(gait) = &self.gait {
             for k in 0..self.planner.config().horizon as u64 {
@@ -374,6 +367,104 @@ impl MpcPolicy {
                 &context,
                 &self.prior,
             ),
+        }
+    }
+
+    /// What this policy's model expects of `sequence` (`[H, A]`, the actions themselves) from
+    /// `observation`, scored as its planner scores a candidate: the reward in force, the model
+    /// through the mirror when consulted, its recurrent state (the simulator's physics state, for
+    /// one), the damage vector it plans with and the planner's sampled noise; over `particles`
+    /// fresh particles ([`expected_return_from`]).
+    pub fn expected_return(
+        &mut self,
+        observation: &Observation,
+        sequence: &[f32],
+        particles: usize,
+        seed: u64,
+    ) -> Result<f32, PlanError> {
+        self.score(None, observation, sequence, particles, seed)
+    }
+
+    /// [`Self::expected_return`] under another `reward` (e.g. the distance covered alone).
+    pub fn expected_return_under(
+        &mut self,
+        reward: &dyn Reward,
+        observation: &Observation,
+        sequence: &[f32],
+        particles: usize,
+        seed: u64,
+    ) -> Result<f32, PlanError> {
+        self.score(Some(reward), observation, sequence, particles, seed)
+    }
+
+    /// The reward the planner scores with now, compiled.
+    pub fn reward(&self) -> &LeggedReward {
+        &self.reward
+    }
+
+    fn score(
+        &mut self,
+        reward: Option<&dyn Reward>,
+        observation: &Observation,
+        sequence: &[f32],
+        particles: usize,
+        seed: u64,
+    ) -> Result<f32, PlanError> {
+        let state = self.model_state(observation)?;
+        let context = self.context(observation);
+        let config = self.planner.config();
+        let noise_scale = config.samples_noise().then_some(config.noise_scale as f32);
+        let reward = reward.unwrap_or(&self.reward);
+        let (model, latent) = self.model.current()?;
+        let start = ScoredStart {
+            state: &state,
+            latent,
+            context: &context,
+        };
+        match self.mirror_frame.as_ref().filter(|f| f.consulted) {
+            None => expected_return_from(
+                model,
+                reward,
+                &start,
+                sequence,
+                particles,
+                noise_scale,
+                seed,
+            ),
+            Some(frame) => expected_return_from(
+                &Mirrored::new(model, &frame.mirror)?,
+                reward,
+                &start,
+                sequence,
+                particles,
+                noise_scale,
+                seed,
+            ),
+        }
+    }
+
+    /// The open-loop trot's actions over the planner's horizon from gait phase `step` (`[H, A]`,
+    /// the plan's prior); `None` without a trot prior.
+    pub fn trot_sequence(&self, step: u64) -> Option<Vec<f32>> {
+        let gait = self.gait.as_ref()?;
+        Some(
+            (0..self.planner.config().horizon as u64)
+                .flat_map(|k| gait.action_at(step + k))
+                // As the planner composes a zero residual with its prior.
+                .map(|a| (a as f32).clamp(-1.0, 1.0))
+                .collect(),
+        )
+    }
+
+    /// The damage vector the model is conditioned on for `observation`.
+    fn context(&self, observation: &Observation) -> Vec<f32> {
+        match self.damage_source {
+            DamageSource::True => observation.damage.iter().map(|&v| v as f32).collect(),
+            DamageSource::Estimated => self
+                .last_estimate
+                .as_ref()
+                .map_or(vec![1.0; self.motors], |e| e.vector.to_vec()),
+            DamageSource::None => vec![1.0; self.motors],
         }
     }
 

@@ -315,6 +315,65 @@ mod tests {
         assert_eq!(&hidden[15 + 6..], &full[15 + 6..]);
     }
 
+    /// A sequence scored on the simulator model from the robot's state is worth what the same
+    /// actions earn the robot itself: the true return `hobble objective-mismatch` compares the
+    /// learned model's scores against.
+    #[test]
+    fn a_sequence_scored_on_the_simulator_earns_its_true_return() {
+        use crate::plan::cem::{expected_return_from, ScoredStart};
+        use crate::plan::reward::{Objective, Reward, RewardSpec};
+        let config = EnvConfig::default();
+        let mut robot = RobotEnv::new(config.clone()).unwrap();
+        robot.reset(5);
+        let mut damage = Damage::none();
+        damage.set(3, Some(MotorFault::Dead)).unwrap();
+        robot.set_damage(damage).unwrap();
+        let reward = RewardSpec::walking(Objective::walking())
+            .compile(robot.control_period())
+            .unwrap();
+        let model = SimulatorModel::new(&config, 1).unwrap();
+        model.observe_robot(&robot);
+        let latent = model.robot_state();
+        let mut state: Vec<f32> = robot.observe().state.iter().map(|&v| v as f32).collect();
+        let sequence: Vec<f32> = (0..12 * QUADRUPED_MOTORS)
+            .map(|i| (i as f32 * 0.29).sin() * 0.5)
+            .collect();
+        let start = ScoredStart {
+            state: &state.clone(),
+            latent: &latent,
+            context: &robot
+                .observe()
+                .damage
+                .iter()
+                .map(|&v| v as f32)
+                .collect::<Vec<_>>(),
+        };
+        let scored = expected_return_from(&model, &reward, &start, &sequence, 1, None, 0).unwrap();
+        let mut truth = 0.0f32;
+        for action in sequence.chunks_exact(QUADRUPED_MOTORS) {
+            let next: Vec<f32> = robot
+                .step(&action.iter().map(|&v| v as f64).collect::<Vec<_>>())
+                .unwrap()
+                .observation
+                .state
+                .iter()
+                .map(|&v| v as f32)
+                .collect();
+            let mut gained = [0.0f32];
+            reward.accumulate(&state, action, &next, &mut gained);
+            assert!(
+                !reward.terminal(&next),
+                "the robot fell: pick other actions"
+            );
+            truth += gained[0];
+            state = next;
+        }
+        assert!(
+            (scored - truth).abs() < 1e-3 * truth.abs().max(1.0),
+            "{scored} against {truth}"
+        );
+    }
+
     fn model_state_of(robot: &RobotEnv) -> Vec<f32> {
         let (qpos, qvel) = robot.physics_state();
         qpos.iter().chain(&qvel).map(|&v| v as f32).collect()
