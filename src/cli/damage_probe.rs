@@ -2,7 +2,7 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context, Result};
 
-use crate::atomic_file;
+use crate::evaluate::csv_rows;
 use crate::experiment::damage_probe::{
     collect_probe_data, damage_inputs, pooled_scale, probe_cases, probe_model, split_gains,
     DamageInput, ProbeRow, ProbeSpec,
@@ -103,9 +103,9 @@ pub fn run(args: DamageProbeArgs) -> Result<()> {
     let gains = split_gains(&rows);
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("creating {}", args.out.display()))?;
-    write_csv(&args.out.join("probe.csv"), &rows)?;
-    write_csv(&args.out.join("gains.csv"), &gains)?;
-    write_csv(&args.out.join("damage_inputs.csv"), &inputs)?;
+    csv_rows::write(&args.out.join("probe.csv"), &rows)?;
+    csv_rows::write(&args.out.join("gains.csv"), &gains)?;
+    csv_rows::write(&args.out.join("damage_inputs.csv"), &inputs)?;
 
     println!(
         "One-step and {}-step MSE (pooled std units) with the true and the all-healthy damage \
@@ -159,13 +159,4 @@ pub fn run(args: DamageProbeArgs) -> Result<()> {
     }
     println!("Wrote {}", args.out.display());
     Ok(())
-}
-
-fn write_csv<T: serde::Serialize>(path: &Path, rows: &[T]) -> Result<()> {
-    let mut writer = csv::Writer::from_writer(Vec::new());
-    for row in rows {
-        writer.serialize(row)?;
-    }
-    let bytes = writer.into_inner().context("finishing the CSV")?;
-    atomic_file::write(path, &bytes).with_context(|| format!("writing {}", path.display()))
 }

@@ -233,6 +233,20 @@ pub fn run(args: EvaluateArgs) -> Result<()> {
     Ok(())
 }
 
+/// Which states of a walk the plan analyses take, and how a plan is scored from each.
+#[derive(Debug, clap::Args)]
+pub struct SampledStates {
+    /// States per damage case.
+    #[arg(long, default_value_t = 40)]
+    pub states: usize,
+    /// Control steps between two states.
+    #[arg(long, default_value_t = 5)]
+    pub stride: usize,
+    /// Fresh particles the learned model scores each plan with.
+    #[arg(long, default_value_t = 100)]
+    pub audit_particles: usize,
+}
+
 #[derive(Debug, clap::Args)]
 pub struct PlanQualityArgs {
     /// The evaluation whose model, reward, cases and controller (the source of the states) are
@@ -245,15 +259,8 @@ pub struct PlanQualityArgs {
     /// Multiples of each preset's candidate count (comma list).
     #[arg(long, value_delimiter = ',', default_value = "0.25,0.5,1,2")]
     pub scales: Vec<f64>,
-    /// States per damage case.
-    #[arg(long, default_value_t = 40)]
-    pub states: usize,
-    /// Control steps between two states.
-    #[arg(long, default_value_t = 5)]
-    pub stride: usize,
-    /// Fresh particles scoring each plan.
-    #[arg(long, default_value_t = 100)]
-    pub audit_particles: usize,
+    #[command(flatten)]
+    pub sampled: SampledStates,
 }
 
 pub fn run_plan_quality(args: PlanQualityArgs) -> Result<()> {
@@ -261,9 +268,9 @@ pub fn run_plan_quality(args: PlanQualityArgs) -> Result<()> {
     let options = QualityOptions {
         presets: args.presets,
         scales: args.scales,
-        states: args.states,
-        stride: args.stride,
-        audit_particles: args.audit_particles,
+        states: args.sampled.states,
+        stride: args.sampled.stride,
+        audit_particles: args.sampled.audit_particles,
     };
     let records = plan_quality::run(&spec, &options, &mut |damage, records| {
         let line: Vec<String> = plan_quality::summarise(records, &options)
@@ -296,15 +303,8 @@ pub struct ObjectiveMismatchArgs {
     /// The first state this far into the walk, s (both planners' warm starts settled).
     #[arg(long, default_value_t = 1.0)]
     pub from_s: f64,
-    /// States per damage case.
-    #[arg(long, default_value_t = 40)]
-    pub states: usize,
-    /// Control steps between two states.
-    #[arg(long, default_value_t = 5)]
-    pub stride: usize,
-    /// Fresh particles the learned model scores each sequence with.
-    #[arg(long, default_value_t = 100)]
-    pub audit_particles: usize,
+    #[command(flatten)]
+    pub sampled: SampledStates,
 }
 
 pub fn run_objective_mismatch(args: ObjectiveMismatchArgs) -> Result<()> {
@@ -312,9 +312,9 @@ pub fn run_objective_mismatch(args: ObjectiveMismatchArgs) -> Result<()> {
     let options = MismatchOptions {
         source: args.source,
         from_s: args.from_s,
-        states: args.states,
-        stride: args.stride,
-        audit_particles: args.audit_particles,
+        states: args.sampled.states,
+        stride: args.sampled.stride,
+        audit_particles: args.sampled.audit_particles,
     };
     let records = objective_mismatch::run(&spec, &options, &mut |damage, records| {
         for summary in objective_mismatch::summarise(records) {

@@ -5,12 +5,14 @@
 //!   distance before the first fall and in total, speed, heading and lateral drift);
 //! - [`runner`]: the evaluation spec, the controllers (`mpc`, `gait`, `stand`) and the episodes;
 //! - [`summary`]: statistics over seeds, CSV/JSON/PNG and the printed table;
+//! - [`csv_rows`]: records to and from CSV, for the analyses' files and their redraw;
 //! - [`judge`]: which of two models walks better under a damage (the model-server's gate);
 //! - [`plan_quality`]: how good a plan each planner configuration finds from the same states,
 //!   against the model rows it spends (`hobble plan-quality`);
 //! - [`objective_mismatch`]: whether the learned model ranks plans as the physics does, from the
 //!   states of a walk (`hobble objective-mismatch`).
 
+pub mod csv_rows;
 pub mod judge;
 pub mod metrics;
 pub mod objective_mismatch;

@@ -579,12 +579,7 @@ pub fn write(
     records: &[MismatchRecord],
 ) -> Result<Vec<MismatchSummary>> {
     std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
-    let mut csv = csv::Writer::from_path(dir.join(RECORDS))
-        .with_context(|| format!("writing {}", dir.join(RECORDS).display()))?;
-    for record in records {
-        csv.serialize(record)?;
-    }
-    csv.flush()?;
+    super::csv_rows::write(&dir.join(RECORDS), records)?;
     let file = MismatchFile {
         spec: spec.clone(),
         options: options.clone(),
@@ -606,12 +601,7 @@ pub fn redraw(dir: &std::path::Path) -> Result<Vec<String>> {
         std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
     let file: MismatchFile = serde_json::from_str(&text)
         .with_context(|| format!("{} is not an objective-mismatch summary", path.display()))?;
-    let mut reader = csv::Reader::from_path(dir.join(RECORDS))
-        .with_context(|| format!("reading {}", dir.join(RECORDS).display()))?;
-    let records = reader
-        .deserialize()
-        .collect::<Result<Vec<MismatchRecord>, _>>()
-        .with_context(|| format!("reading {}", dir.join(RECORDS).display()))?;
+    let records: Vec<MismatchRecord> = super::csv_rows::read(&dir.join(RECORDS))?;
     let (_, figures) = write_derived(dir, file, &records)?;
     Ok([SUMMARY.to_string(), TABLE.to_string()]
         .into_iter()

@@ -346,12 +346,7 @@ pub fn write(
     records: &[QualityRecord],
 ) -> Result<Vec<QualitySummary>> {
     std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
-    let mut csv = csv::Writer::from_path(dir.join(RECORDS))
-        .with_context(|| format!("writing {}", dir.join(RECORDS).display()))?;
-    for record in records {
-        csv.serialize(record)?;
-    }
-    csv.flush()?;
+    super::csv_rows::write(&dir.join(RECORDS), records)?;
     let file = QualityFile {
         spec: spec.clone(),
         options: options.clone(),
@@ -373,12 +368,7 @@ pub fn redraw(dir: &Path) -> Result<Vec<String>> {
         std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
     let file: QualityFile = serde_json::from_str(&text)
         .with_context(|| format!("{} is not a plan-quality summary", path.display()))?;
-    let mut reader = csv::Reader::from_path(dir.join(RECORDS))
-        .with_context(|| format!("reading {}", dir.join(RECORDS).display()))?;
-    let records = reader
-        .deserialize()
-        .collect::<Result<Vec<QualityRecord>, _>>()
-        .with_context(|| format!("reading {}", dir.join(RECORDS).display()))?;
+    let records: Vec<QualityRecord> = super::csv_rows::read(&dir.join(RECORDS))?;
     write_derived(dir, file, &records)?;
     Ok(vec![
         SUMMARY.into(),

@@ -68,6 +68,19 @@ struct MirrorFrame {
     consulted: bool,
 }
 
+/// The model as the planner consults it: through the mirror while `frame` is consulted (the
+/// wrapper kept in `slot`), else itself.
+fn consulted<'a>(
+    model: &'a dyn ParticleModel,
+    frame: Option<&'a MirrorFrame>,
+    slot: &'a mut Option<Mirrored<'a>>,
+) -> Result<&'a dyn ParticleModel, PlanError> {
+    match frame.filter(|f| f.consulted) {
+        None => Ok(model),
+        Some(frame) => Ok(slot.insert(Mirrored::new(model, &frame.mirror)?)),
+    }
+}
+
 /// Model-predictive control with CEM. The model sees the damage vector from each observation
 /// and, as a [`Policy`], every transition of the episode (an adaptive model adapts on them); the
 /// reward can be swapped between two plans.
@@ -354,20 +367,10 @@ impl MpcPolicy {
             self.last_context.clone_from(&context);
         }
         let (model, latent) = self.model.current()?;
-        match self.mirror_frame.as_ref().filter(|f| f.consulted) {
-            None => {
-                self.planner
-                    .plan_around(model, &self.reward, &state, latent, &context, &self.prior)
-            }
-            Some(frame) => self.planner.plan_around(
-                &Mirrored::new(model, &frame.mirror)?,
-                &self.reward,
-                &state,
-                latent,
-                &context,
-                &self.prior,
-            ),
-        }
+        let mut mirrored = None;
+        let model = consulted(model, self.mirror_frame.as_ref(), &mut mirrored)?;
+        self.planner
+            .plan_around(model, &self.reward, &state, latent, &context, &self.prior)
     }
 
     /// What this policy's model expects of `sequence` (`[H, A]`, the actions themselves) from
@@ -421,26 +424,17 @@ impl MpcPolicy {
             latent,
             context: &context,
         };
-        match self.mirror_frame.as_ref().filter(|f| f.consulted) {
-            None => expected_return_from(
-                model,
-                reward,
-                &start,
-                sequence,
-                particles,
-                noise_scale,
-                seed,
-            ),
-            Some(frame) => expected_return_from(
-                &Mirrored::new(model, &frame.mirror)?,
-                reward,
-                &start,
-                sequence,
-                particles,
-                noise_scale,
-                seed,
-            ),
-        }
+        let mut mirrored = None;
+        let model = consulted(model, self.mirror_frame.as_ref(), &mut mirrored)?;
+        expected_return_from(
+            model,
+            reward,
+            &start,
+            sequence,
+            particles,
+            noise_scale,
+            seed,
+        )
     }
 
     /// The open-loop trot's actions over the planner's horizon from gait phase `step` (`[H, A]`,
