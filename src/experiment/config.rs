@@ -54,8 +54,10 @@ pub struct RunConfig {
     /// A replay snapshot (e.g. `assets/replay/walking-46k.safetensors`) whose transitions the
     /// run starts with, before iteration 0's.
     pub initial_replay: Option<PathBuf>,
-    /// A checkpoint of this run's model config to start from (fine-tuning); iteration 0's
-    /// planning robots then plan with it instead of exploring.
+    /// A checkpoint to start from (fine-tuning); iteration 0's planning robots then plan with
+    /// it instead of exploring. Its network must be this run's (`model` keys `kind`,
+    /// `ensemble_size`, `hidden`, `use_damage`, `state`); the run's other `model` keys, e.g.
+    /// `future_steps` or `learning_rate`, then train it.
     pub initial_checkpoint: Option<PathBuf>,
     /// Retrain as the model-server does (`model::fine_tune_with`): keep `initial_checkpoint`'s
     /// input and target normalisers instead of refitting them to each iteration's data, and

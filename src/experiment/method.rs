@@ -253,10 +253,19 @@ pub trait Learner: Send {
     }
 }
 
-fn config_mismatch(path: &Path) -> ModelError {
+/// `keys`: the model config's keys that differ, where known.
+fn config_mismatch(path: &Path, keys: &[&str]) -> ModelError {
+    let message = if keys.is_empty() {
+        "its model config or state layout differs from this run's".into()
+    } else {
+        format!(
+            "its model config differs from this run's in `{}`",
+            keys.join("`, `")
+        )
+    };
     ModelError::Checkpoint {
         path: path.display().to_string(),
-        message: "its model config differs from this run's".into(),
+        message,
     }
 }
 
@@ -308,10 +317,14 @@ impl Learner for EnsembleLearner {
 }
 
 fn load_matching(current: &DynamicsModel, path: &Path) -> Result<DynamicsModel, ModelError> {
-    let loaded = checkpoint::load(path)?;
-    if loaded.config != current.config || loaded.layout != current.layout {
-        return Err(config_mismatch(path));
+    let mut loaded = checkpoint::load(path)?;
+    let differs = current.config.architecture_differences(&loaded.config);
+    if !differs.is_empty() || loaded.layout != current.layout {
+        return Err(config_mismatch(path, &differs));
     }
+    // The checkpoint's weights, trained from here on with this run's settings (another M of the
+    // future-trajectory loss, learning rate or epochs): none of those shapes the weights.
+    loaded.config = current.config.clone();
     Ok(loaded)
 }
 
@@ -388,7 +401,7 @@ impl Learner for RebalLearner {
     fn load(&mut self, path: &Path) -> Result<(), ModelError> {
         let loaded = RecurrentModel::load(path)?;
         if loaded.config != self.model.config || loaded.layout != self.model.layout {
-            return Err(config_mismatch(path));
+            return Err(config_mismatch(path, &[]));
         }
         self.model = loaded;
         Ok(())

@@ -415,7 +415,19 @@ fn a_fine_tune_starts_from_a_run_and_adds_teacher_episodes() {
     // The run's first segments are the initial replay's, unchanged.
     assert_eq!(after.segments()[0].states, before.segments()[0].states);
 
-    // A checkpoint of another model config is refused with its path named.
+    // The run's training keys may differ from the checkpoint's: they train its weights.
+    config.run.teacher_robots = 0;
+    config.model.future_steps += 1;
+    config.model.epochs += 1;
+    let retrained = dir.path().join("retrained");
+    train(&config, &retrained, false, &mut |_| {
+        ControlFlow::Continue(())
+    })
+    .unwrap();
+    let saved = crate::model::checkpoint::load(&retrained.join("model.safetensors")).unwrap();
+    assert_eq!(saved.config, config.model, "trained with the run's keys");
+
+    // A checkpoint of another network is refused, its path and the key named.
     config.model.hidden = vec![8];
     config.model.weight_decay = vec![1e-4, 1e-4];
     config.run.initial_replay = None;
@@ -423,9 +435,10 @@ fn a_fine_tune_starts_from_a_run_and_adds_teacher_episodes() {
         ControlFlow::Continue(())
     })
     .unwrap_err();
+    let message = format!("{error:#}");
     assert!(
-        format!("{error:#}").contains("initial_checkpoint"),
-        "{error:#}"
+        message.contains("initial_checkpoint") && message.contains("`hidden`"),
+        "{message}"
     );
 }
 

@@ -89,6 +89,23 @@ impl ModelConfig {
         self.kind == ModelKind::Pe
     }
 
+    /// The keys a checkpoint's weights depend on where `other` differs: the network's shape and
+    /// what it reads and predicts. The rest (the loss's M, the optimiser, batches, weight decay,
+    /// validation, early stopping, where the log-variance bounds start, the seed) say only how
+    /// the weights are trained, so a fine-tune from a checkpoint may change them.
+    pub fn architecture_differences(&self, other: &ModelConfig) -> Vec<&'static str> {
+        [
+            ("kind", self.kind != other.kind),
+            ("ensemble_size", self.members() != other.members()),
+            ("hidden", self.hidden != other.hidden),
+            ("use_damage", self.use_damage != other.use_damage),
+            ("state", self.state != other.state),
+        ]
+        .into_iter()
+        .filter_map(|(key, differs)| differs.then_some(key))
+        .collect()
+    }
+
     /// Checks every key; the error names the key.
     pub fn validate(&self) -> Result<(), String> {
         let positive = [
