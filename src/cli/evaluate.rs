@@ -1,6 +1,6 @@
 use std::path::PathBuf;
 
-use anyhow::{Context, Result};
+use anyhow::{bail, Context, Result};
 
 use crate::evaluate::objective_mismatch::{self, MismatchOptions};
 use crate::evaluate::plan_quality::{self, QualityOptions};
@@ -43,7 +43,7 @@ pub struct EvaluateArgs {
     pub splits: Option<String>,
     #[arg(long)]
     pub damage_sets: Option<PathBuf>,
-    /// Seeds: a count (`5` = 0..4) or a comma list (`0,3,7`).
+    /// Seeds: a count (`5` = 0..4) or a comma list (`0,3,7`; `3,` for seed 3 alone).
     #[arg(long)]
     pub seeds: Option<String>,
     /// Episode length, s.
@@ -88,6 +88,11 @@ fn seeds_of(text: &str) -> Result<Vec<u64>> {
         .trim()
         .parse()
         .with_context(|| format!("--seeds `{text}`: a count or a comma list"))?;
+    if count == 0 {
+        // `--seeds 0` reads as "seed 0" but counts no seeds; the commands that use only the first
+        // seed would quietly fall back to seed 0 and the others refuse an empty list.
+        bail!("--seeds `{text}` is a count of no seeds: a count N means seeds 0..N-1; for seed 0 alone write `0,`");
+    }
     Ok((0..count).collect())
 }
 
@@ -346,4 +351,20 @@ pub fn run_objective_mismatch(args: ObjectiveMismatchArgs) -> Result<()> {
         out.display()
     );
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::seeds_of;
+
+    #[test]
+    fn seeds_are_a_count_or_a_comma_list_and_a_count_of_none_is_refused() {
+        assert_eq!(seeds_of("3").unwrap(), vec![0, 1, 2]);
+        assert_eq!(seeds_of("7,").unwrap(), vec![7]);
+        assert_eq!(seeds_of("0, 3,9").unwrap(), vec![0, 3, 9]);
+        let none = format!("{:#}", seeds_of("0").unwrap_err());
+        assert!(none.contains("`0,`"), "{none}");
+        let garbage = format!("{:#}", seeds_of("x").unwrap_err());
+        assert!(garbage.contains("a count or a comma list"), "{garbage}");
+    }
 }
