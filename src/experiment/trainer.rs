@@ -24,6 +24,7 @@ use crate::atomic_file;
 use crate::evaluate::{physics_csv, run_episode, run_episode_keeping_physics, PhysicsEpisode};
 use crate::identify::IdentifyConfig;
 use crate::model::ReplayBuffer;
+use crate::plan::mirror_frame::mirrored_segment;
 use crate::plan::{DamageSource, MpcPolicy, SimulatorEpisode, SimulatorModel};
 use crate::sim::mirror::Mirror;
 use crate::sim::{
@@ -479,19 +480,14 @@ pub(crate) fn with_mirror_images(replay: &ReplayBuffer, mirror: &Mirror) -> Resu
     }
     let mut out = replay.clone();
     for segment in replay.segments() {
-        let context = mirror.motor_values(&segment.context);
-        let states: Vec<Vec<f32>> = segment
-            .states
-            .chunks_exact(s)
-            .map(|state| mirror.state(state))
-            .collect();
-        for (t, action) in segment.actions.chunks_exact(a).enumerate() {
+        let image = mirrored_segment(segment, mirror, s, a, segment.episode | (1 << 63));
+        for (t, action) in image.actions.chunks_exact(a).enumerate() {
             out.push(
-                segment.episode | (1 << 63),
-                &states[t],
-                &mirror.motor_values(action),
-                &states[t + 1],
-                &context,
+                image.episode,
+                &image.states[t * s..(t + 1) * s],
+                action,
+                &image.states[(t + 1) * s..(t + 2) * s],
+                &image.context,
             )?;
         }
     }

@@ -112,6 +112,25 @@ impl ReplayBuffer {
         Ok(())
     }
 
+    /// Appends a whole segment as it is (not merged with the last one), checked as `push`
+    /// checks a transition.
+    pub fn push_segment(&mut self, segment: Segment) -> Result<(), ReplayError> {
+        let len = segment.len(self.action_dim);
+        check("segment actions", &segment.actions, len * self.action_dim)?;
+        check(
+            "segment states",
+            &segment.states,
+            (len + 1) * self.state_dim,
+        )?;
+        check("segment context", &segment.context, self.context_dim)?;
+        if len == 0 {
+            return Ok(());
+        }
+        self.transitions += len;
+        self.segments.push(segment);
+        Ok(())
+    }
+
     /// Transitions stored.
     pub fn len(&self) -> usize {
         self.transitions

@@ -6,9 +6,9 @@
 //! inputs and outputs cross the mirror.
 
 use super::particles::{ParticleBatch, ParticleModel, ParticleStep};
-use crate::model::ModelError;
+use crate::model::{ModelError, ReplayBuffer, ReplayError, Segment};
 use crate::sim::mirror::Mirror;
-use crate::sim::StateSet;
+use crate::sim::{Damage, MotorFault, StateSet};
 
 /// The damages under which the services and `hobble evaluate`'s walking recipe consult the
 /// shipped quadruped checkpoint (assets/models/quadruped-pe.safetensors) through the mirror: a
@@ -19,6 +19,79 @@ use crate::sim::StateSet;
 /// quadruped; another robot or model needs its own list (or none).
 pub fn shipped_quadruped_mirror_when_dead() -> Vec<Vec<usize>> {
     vec![vec![0], vec![1], vec![5], vec![6], vec![0, 5]]
+}
+
+/// A segment's mirror image (states, actions and damage vector mirrored together), under
+/// `episode`. `state_dim` and `action_dim` are its replay's.
+pub fn mirrored_segment(
+    segment: &Segment,
+    mirror: &Mirror,
+    state_dim: usize,
+    action_dim: usize,
+    episode: u64,
+) -> Segment {
+    Segment {
+        episode,
+        states: segment
+            .states
+            .chunks_exact(state_dim)
+            .flat_map(|state| mirror.state(state))
+            .collect(),
+        actions: segment
+            .actions
+            .chunks_exact(action_dim)
+            .flat_map(|action| mirror.motor_values(action))
+            .collect(),
+        context: mirror.motor_values(&segment.context),
+    }
+}
+
+/// Whether a planner with these `mirror_when_dead` sets consults the model through the mirror
+/// under `damage`: its dead motors (not locked or weak ones) are exactly one of the sets.
+pub fn consults_mirror(damage: &Damage, motors: usize, mirror_when_dead: &[Vec<usize>]) -> bool {
+    let dead: Vec<usize> = (0..motors)
+        .filter(|&motor| damage.fault(motor) == Some(MotorFault::Dead))
+        .collect();
+    mirror_when_dead.iter().any(|set| {
+        let mut set = set.clone();
+        set.sort_unstable();
+        set.dedup();
+        set == dead
+    })
+}
+
+/// The transitions as a planner consults the model on them: every segment whose damage vector
+/// `mirrored` picks (the planner consults the model through the mirror under it) replaced by
+/// its mirror image (same episode), the rest as they are. Such a planner never asks the model
+/// about those damages in the robot's own frame, so a fine-tune that fits the robot's own
+/// transitions there teaches the model what is never asked and moves what is asked only through
+/// shared weights; this one fits what is asked. A damage vector cannot tell a locked motor from
+/// a dead one (both read 0): `mirrored` is where the fault's kind is looked up. Also returns how
+/// many transitions were mirrored.
+pub fn in_planner_frame(
+    replay: &ReplayBuffer,
+    mirror: &Mirror,
+    mirrored: impl Fn(&[f32]) -> bool,
+) -> Result<(ReplayBuffer, usize), ReplayError> {
+    let (s, a, c) = (replay.state_dim, replay.action_dim, replay.context_dim);
+    if a != mirror.motor_count() || c != a {
+        return Err(ReplayError::Dimension {
+            what: "replay's actions and damage vectors (the mirror's motors)",
+            got: if a != mirror.motor_count() { a } else { c },
+            expected: mirror.motor_count(),
+        });
+    }
+    let mut out = ReplayBuffer::new(s, a, c);
+    let mut count = 0;
+    for segment in replay.segments() {
+        if mirrored(&segment.context) {
+            count += segment.len(a);
+            out.push_segment(mirrored_segment(segment, mirror, s, a, segment.episode))?;
+        } else {
+            out.push_segment(segment.clone())?;
+        }
+    }
+    Ok((out, count))
 }
 
 /// `inner` seen through `mirror`: states, actions and the damage vector go in mirrored, and the
@@ -295,5 +368,88 @@ mod tests {
             .unwrap()
             .to_string();
         assert!(message.contains("actions"), "{message}");
+    }
+
+    /// A fine-tune in the planner's frame fits the stream under a mirrored damage as its mirror
+    /// image, and every other damage's stream as recorded.
+    #[test]
+    fn only_the_stream_under_a_mirrored_damage_is_fitted_as_its_mirror_image() {
+        let mirror = quadruped_mirror();
+        let state = |t: f32| -> Vec<f32> {
+            let mut s: Vec<f32> = (0..STATE).map(|i| t + i as f32 * 0.01).collect();
+            s[POS.start + 1] = 0.1 + t; // y: its sign tells the frame
+            s
+        };
+        let action: Vec<f32> = (0..QUADRUPED_MOTORS).map(|m| m as f32 * 0.1).collect();
+        let damage = |dead: &[usize]| -> Vec<f32> {
+            let mut d = vec![1.0; QUADRUPED_MOTORS];
+            for &m in dead {
+                d[m] = 0.0;
+            }
+            d
+        };
+        let mut replay = ReplayBuffer::new(STATE, QUADRUPED_MOTORS, QUADRUPED_MOTORS);
+        // Episode 0 healthy, 1 with fl_hip (0) dead, 2 with fr_hip (2) dead, 3 with hl_knee +
+        // fl_hip (5, 0) dead: two steps each.
+        for (episode, dead) in [(0, vec![]), (1, vec![0]), (2, vec![2]), (3, vec![5, 0])] {
+            for t in 0..2 {
+                let t = t as f32;
+                replay
+                    .push(episode, &state(t), &action, &state(t + 1.0), &damage(&dead))
+                    .unwrap();
+            }
+        }
+        let sets = vec![vec![0], vec![5, 0]];
+        // Read as the damage vector says: a 0 is a dead motor.
+        let as_dead = |context: &[f32]| {
+            let health: Vec<f64> = context.iter().map(|&h| f64::from(h)).collect();
+            consults_mirror(
+                &Damage::from_health_vector(&health),
+                QUADRUPED_MOTORS,
+                &sets,
+            )
+        };
+        let (fitted, mirrored) = in_planner_frame(&replay, &mirror, as_dead).unwrap();
+        assert_eq!(mirrored, 4, "the two mirrored episodes' transitions");
+        assert_eq!(fitted.len(), replay.len());
+        assert_eq!(fitted.segments().len(), 4);
+        for (original, fitted) in replay.segments().iter().zip(fitted.segments()) {
+            assert_eq!(fitted.episode, original.episode);
+            let expected = if [1, 3].contains(&original.episode) {
+                mirrored_segment(original, &mirror, STATE, QUADRUPED_MOTORS, original.episode)
+            } else {
+                original.clone()
+            };
+            assert_eq!(fitted, &expected, "episode {}", original.episode);
+        }
+        // The dead fl_hip is fitted as a dead fr_hip, on the other side of the body.
+        let image = &fitted.segments()[1];
+        assert_eq!(image.context, damage(&[2]));
+        assert!(image.states[POS.start + 1] < 0.0);
+        assert_eq!(
+            &image.actions[..QUADRUPED_MOTORS],
+            mirror.motor_values(&action).as_slice()
+        );
+        // No mirrored damage: the stream as recorded.
+        assert_eq!(
+            in_planner_frame(&replay, &mirror, |_| false).unwrap().0,
+            replay
+        );
+        // A locked fl_hip is not consulted through the mirror; a dead one is.
+        let locked: Damage = "0:locked".parse().unwrap();
+        assert!(!consults_mirror(&locked, QUADRUPED_MOTORS, &sets));
+        assert!(consults_mirror(
+            &"0:dead".parse().unwrap(),
+            QUADRUPED_MOTORS,
+            &sets
+        ));
+        assert!(!consults_mirror(
+            &"0:dead,2:dead".parse().unwrap(),
+            QUADRUPED_MOTORS,
+            &sets
+        ));
+        // Another robot's mirror does not fit the quadruped's stream.
+        let hexapod = Mirror::of_motors((0..12).map(|m| m ^ 1).collect()).unwrap();
+        assert!(in_planner_frame(&replay, &hexapod, as_dead).is_err());
     }
 }

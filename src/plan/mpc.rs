@@ -6,7 +6,7 @@ use serde::{Deserialize, Serialize};
 
 use super::adaptive::{EpisodeModel, StaticModel};
 use super::cem::{expected_return_from, CemPlanner, Plan, PlanError, PlannerConfig, ScoredStart};
-use super::mirror_frame::Mirrored;
+use super::mirror_frame::{self, Mirrored};
 use super::particles::ParticleModel;
 use super::reward::{DeadJoints, LeggedReward, Reward, RewardSpec};
 use crate::identify::{DamageEstimate, DamageEstimator, IdentifyConfig};
@@ -526,10 +526,8 @@ impl Policy for MpcPolicy {
             return;
         }
         if let Some(frame) = &mut self.mirror_frame {
-            let dead: Vec<usize> = (0..self.motors)
-                .filter(|&motor| damage.fault(motor) == Some(MotorFault::Dead))
-                .collect();
-            let consults_mirror = frame.damages.contains(&dead);
+            let consults_mirror =
+                mirror_frame::consults_mirror(damage, self.motors, &frame.damages);
             if consults_mirror != frame.consulted {
                 frame.consulted = consults_mirror;
                 // The warm start was planned with the other frame's predictions.

@@ -8,6 +8,7 @@
 //! lock; the training thread works on a snapshot. Versions are strictly increasing and survive a
 //! restart (`<data_dir>/model/current.json`).
 
+use std::collections::HashMap;
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::mpsc::{sync_channel, Receiver, RecvTimeoutError, TrySendError};
@@ -24,7 +25,7 @@ use zenoh::Wait;
 use super::replay_store::{replay_buffers, ReplayStore};
 use super::{announce, runtime, shutdown_signal, spawn_worker, worker_result};
 use crate::atomic_file;
-use crate::bus::codec::{transition_of, CheckedTransition};
+use crate::bus::codec::{damage_of, transition_of, CheckedTransition};
 use crate::bus::{decode, keys, proto, BusConfig, BusError, Percentiles, ServiceStats, Stamper};
 use crate::evaluate::{walk_score, WalkJudgeConfig, WalkScore};
 use crate::experiment::store::load_replay;
@@ -33,7 +34,9 @@ use crate::model::{
     checkpoint, fine_tune_with, fit, DynamicsModel, FineTuneOptions, ModelConfig, ReplayBuffer,
     Trainable,
 };
+use crate::plan::mirror_frame::{consults_mirror, in_planner_frame};
 use crate::robot::RobotDescription;
+use crate::sim::mirror::Mirror;
 use crate::sim::{Damage, EnvConfig, StateSet};
 
 /// What decides whether a retrained model replaces the one in service.
@@ -49,6 +52,20 @@ pub enum Judge {
     /// Every retrained model is published. For chaos and soak runs (`hobble bench chaos`), where
     /// a steady stream of new versions is what is tested; never a deployment's choice.
     Always,
+}
+
+/// In which frame a fine-tune fits the stream's transitions.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum FitFrame {
+    /// As the planner consults the model: transitions under a damage of
+    /// `walk_judge.mirror_when_dead` (the planner's list) are fitted as their mirror images
+    /// (`plan::mirror_frame::in_planner_frame`), since that planner asks the model only about
+    /// the mirror image there.
+    Planner,
+    /// As the robot recorded them, whatever frame the planner consults the model in (how every
+    /// fine-tune before 2026-12-25 fitted).
+    Robot,
 }
 
 /// `[model_server]` in configs/services.toml.
@@ -107,6 +124,9 @@ pub struct ModelServerConfig {
     pub judge: Judge,
     /// How `judge = "walk"` walks both models.
     pub walk_judge: WalkJudgeConfig,
+    /// The frame a fine-tune fits the stream in (default `planner`). The held-out errors are
+    /// taken in the same frame; the prior replay is fitted as it was recorded.
+    pub fit_frame: FitFrame,
     /// The robot the models are for, as the sim's `[sim] env` names it (its MJCF and sidecar;
     /// default: the quadruped): the stream's sizes, an untrained model's layout, what the walk
     /// judge simulates. A checkpoint or a transition of another robot is refused.
@@ -145,6 +165,7 @@ impl Default for ModelServerConfig {
             judge_horizon: 15,
             judge: Judge::Walk,
             walk_judge: WalkJudgeConfig::default(),
+            fit_frame: FitFrame::Planner,
             env: EnvConfig::default(),
             keep_candidates: false,
             prior_replay: None,
@@ -239,14 +260,20 @@ struct Server {
     stats: Arc<ServiceStats>,
     /// Transitions received since the last retrain began.
     new_transitions: Mutex<(usize, Instant)>,
-    /// The damage vector of the latest transition: what the walk judge walks under.
-    latest_damage: Mutex<Option<Vec<f64>>>,
-    /// The served model's walk under a damage vector, until either changes: (version, damage, score).
-    served_walk: Mutex<Option<(u64, Vec<f64>, WalkScore)>>,
+    /// The robot and damage vector of the latest transition: what the walk judge walks under.
+    latest_damage: Mutex<Option<(String, Vec<f64>)>>,
+    /// Each robot's damage as its sim's latest DamageEvent names it, with the faults' kinds: a
+    /// damage vector reads a locked motor as dead.
+    announced_damage: Mutex<HashMap<String, Damage>>,
+    /// The served model's walk under a damage, until either changes: (version, damage, score).
+    served_walk: Mutex<Option<(u64, Damage, WalkScore)>>,
     /// Retrains done, published or not (names the kept candidates).
     attempts: Mutex<u64>,
     /// `prior_replay`, loaded once.
     prior: Option<ReplayBuffer>,
+    /// The robot's mirror, with `fit_frame = "planner"` and a planner that consults the model
+    /// through it under some damages.
+    planner_mirror: Option<Mirror>,
     stop: AtomicBool,
 }
 
@@ -406,6 +433,52 @@ fn checked_transition(
     Ok((message, checked))
 }
 
+/// Robots whose announced damage the model-server keeps: a bus of more sims than this is not
+/// one deployment, and the map must not grow without bound on hostile input.
+const MAX_ANNOUNCING_ROBOTS: usize = 64;
+
+/// A sim's DamageEvent on `key`, checked: the robot it names is the key's, the damage is the
+/// robot's size, and its faults are known modes of known motors.
+fn checked_damage_event(
+    key: &str,
+    payload: &[u8],
+    motors: usize,
+) -> Result<(String, Damage), BusError> {
+    let message = decode::<proto::DamageEvent>(payload)?;
+    if keys::robot_of(key) != Some(message.robot_id.as_str()) {
+        return Err(BusError::WrongRobot {
+            got: message.robot_id.clone(),
+            expected: keys::robot_of(key).unwrap_or("?").into(),
+        });
+    }
+    if message.damage.len() != motors {
+        return Err(BusError::Dimension {
+            field: "damage",
+            got: message.damage.len(),
+            expected: motors,
+        });
+    }
+    let damage = damage_of(&message)?;
+    Ok((message.robot_id, damage))
+}
+
+/// The damage a damage vector stands for: a sim's announced damage while it has this vector (so a
+/// locked motor reads locked), `robot`'s alone when named, else any robot's; otherwise as the
+/// vector reads (`Damage::from_health_vector`: a 0 is a dead motor).
+fn damage_read(
+    announced: &HashMap<String, Damage>,
+    robot: Option<&str>,
+    vector: &[f64],
+    motors: usize,
+) -> Damage {
+    let matches = |damage: &&Damage| damage.health_vector(motors) == vector;
+    match robot {
+        Some(robot) => announced.get(robot).filter(matches).cloned(),
+        None => announced.values().find(matches).cloned(),
+    }
+    .unwrap_or_else(|| Damage::from_health_vector(vector))
+}
+
 /// Adds the transitions of MCAP recordings (`hobble record`) to the replay set, as if they had
 /// just arrived on the bus: training on yesterday's data. Returns (added, refused).
 fn import_recordings(
@@ -451,6 +524,7 @@ pub fn run(config: ModelServerConfig, bus: BusConfig, recordings: &[PathBuf]) ->
     let robot = crate::sim::env::describe(&config.env).context("[model_server] env: the robot")?;
     let (model, record) = initial_model(&config, &robot)?;
     let prior = load_prior(&config, robot.motor_count())?;
+    let planner_mirror = planner_mirror(&config, &robot)?;
     let (mut store, recovery) = ReplayStore::open(
         &config.data_dir.join("replay"),
         config.segment_records,
@@ -471,7 +545,27 @@ pub fn run(config: ModelServerConfig, bus: BusConfig, recordings: &[PathBuf]) ->
         import_refused,
         "replay set and model loaded"
     );
-    runtime()?.block_on(serve(config, bus, model, record, store, prior))
+    runtime()?.block_on(serve(
+        config,
+        bus,
+        model,
+        record,
+        store,
+        prior,
+        planner_mirror,
+    ))
+}
+
+/// The mirror a fine-tune fits the stream through (`FitFrame::Planner`): none when the planner
+/// never consults the model through one.
+fn planner_mirror(config: &ModelServerConfig, robot: &RobotDescription) -> Result<Option<Mirror>> {
+    if config.fit_frame != FitFrame::Planner || config.walk_judge.mirror_when_dead.is_empty() {
+        return Ok(None);
+    }
+    Mirror::for_robot(robot).map(Some).with_context(|| {
+        "[model_server] fit_frame = \"planner\" with a non-empty walk_judge.mirror_when_dead \
+         needs the robot's mirror (set fit_frame = \"robot\", or mirror_when_dead = [])"
+    })
 }
 
 async fn serve(
@@ -481,6 +575,7 @@ async fn serve(
     record: ServedRecord,
     store: ReplayStore,
     prior: Option<ReplayBuffer>,
+    planner_mirror: Option<Mirror>,
 ) -> Result<()> {
     let session = bus.open().await?;
     // The robot's motor count (`initial_model` checked the model against the robot).
@@ -502,9 +597,11 @@ async fn serve(
         stats: stats.clone(),
         new_transitions: Mutex::new((0, Instant::now())),
         latest_damage: Mutex::new(None),
+        announced_damage: Mutex::new(HashMap::new()),
         served_walk: Mutex::new(None),
         attempts: Mutex::new(0),
         prior,
+        planner_mirror,
         stop: AtomicBool::new(false),
     });
 
@@ -536,6 +633,33 @@ async fn serve(
             })
             .await
             .map_err(|e| anyhow!("subscribing to {}: {e}", keys::ALL_TRANSITIONS))?
+    };
+    // The sims' damage events: the kinds of their faults, which the stream's damage vectors do
+    // not carry (the walk judge walks a locked motor locked, not dead).
+    let damage_events = {
+        let server = server.clone();
+        session
+            .declare_subscriber(keys::ALL_DAMAGE)
+            .callback(move |sample| {
+                let key = sample.key_expr().as_str();
+                match checked_damage_event(key, &sample.payload().to_bytes(), motors) {
+                    Ok((robot, damage)) => {
+                        let mut announced = server
+                            .announced_damage
+                            .lock()
+                            .unwrap_or_else(|p| p.into_inner());
+                        if announced.len() < MAX_ANNOUNCING_ROBOTS || announced.contains_key(&robot)
+                        {
+                            announced.insert(robot, damage);
+                        } else {
+                            server.stats.incr("damage_events_dropped");
+                        }
+                    }
+                    Err(e) => server.stats.reject(key, &e),
+                }
+            })
+            .await
+            .map_err(|e| anyhow!("subscribing to {}: {e}", keys::ALL_DAMAGE))?
     };
     let latest = session
         .declare_queryable(keys::MODEL_LATEST)
@@ -589,6 +713,7 @@ async fn serve(
     // No more transitions come in; those queued are written before the process ends.
     drop(trainer);
     drop(transitions);
+    drop(damage_events);
     server.stop.store(true, Ordering::Relaxed);
     let _ = tokio::task::spawn_blocking(move || writer.join()).await;
     session
@@ -644,7 +769,7 @@ impl Server {
     }
 
     fn ingest(&self, message: &proto::Transition, transition: CheckedTransition) {
-        let damage = transition.next.damage.clone();
+        let damage = (transition.robot.clone(), transition.next.damage.clone());
         let mut store = self.store.lock().unwrap_or_else(|p| p.into_inner());
         match store.append(message, transition) {
             Ok(()) => self.stats.incr("transitions_stored"),
@@ -723,11 +848,24 @@ impl Server {
             .lock()
             .unwrap_or_else(|p| p.into_inner())
             .snapshot();
-        let (mut train, holdout) =
+        let (mut train, mut holdout) =
             replay_buffers(&snapshot, self.config.holdout_every, self.motors);
         if holdout.is_empty() {
             tracing::info!("no held-out chunk yet: waiting for more data before retraining");
             return Ok(None);
+        }
+        let mut mirrored = 0;
+        if let Some(mirror) = &self.planner_mirror {
+            // The segments carry no robot id: each vector is read with any robot's kinds.
+            let sets = &self.config.walk_judge.mirror_when_dead;
+            let consulted_mirrored = |context: &[f32]| {
+                let vector: Vec<f64> = context.iter().map(|&h| f64::from(h)).collect();
+                consults_mirror(&self.damage_read(None, &vector), self.motors, sets)
+            };
+            (train, mirrored) = in_planner_frame(&train, mirror, consulted_mirrored)
+                .context("the stream in the planner's frame")?;
+            (holdout, _) = in_planner_frame(&holdout, mirror, consulted_mirrored)
+                .context("the held-out stream in the planner's frame")?;
         }
         let (mut candidate, version) = {
             let served = self.served.lock().unwrap_or_else(|p| p.into_inner());
@@ -749,18 +887,18 @@ impl Server {
         let before = holdout_error(&candidate, &holdout, &scale)?;
         // The judge needs held-out segments at least one horizon long; shorter ones judge one step.
         let rollout_before = rollout_error(&candidate, &holdout, &scale, horizon).ok();
-        let damage = self
+        let judged_damage = match self
             .latest_damage
             .lock()
             .unwrap_or_else(|p| p.into_inner())
             .clone()
-            .unwrap_or_else(|| vec![1.0; self.motors]);
-        let judged_damage = Damage::from_health_vector(&damage);
+        {
+            Some((robot, vector)) => self.damage_read(Some(&robot), &vector),
+            None => Damage::none(),
+        };
         // An untrained model (version 0) has nothing to defend: any trained one replaces it.
         let walk_before = match (self.config.judge, version) {
-            (Judge::Walk, 1..) => {
-                Some(self.served_walk(&candidate, version, damage.clone(), &judged_damage)?)
-            }
+            (Judge::Walk, 1..) => Some(self.served_walk(&candidate, version, &judged_damage)?),
             _ => None,
         };
         // A trained model keeps its input statistics; an untrained one (version 0) gets them from the data.
@@ -825,7 +963,7 @@ impl Server {
         }
         let damage_spec = judged_damage.to_string();
         tracing::info!(
-            attempt, train = train.len(), stream = stream_transitions, prior = train.len() - stream_transitions, holdout = holdout.len(), epochs = epochs_run, mse_before = before.mse, mse_after = after.mse,
+            attempt, train = train.len(), stream = stream_transitions, mirrored, prior = train.len() - stream_transitions, holdout = holdout.len(), epochs = epochs_run, mse_before = before.mse, mse_after = after.mse,
             rollout_mse_before = judged_before, rollout_mse_after = judged_after, horizon,
             walk_before = walk_before.as_ref().map(|w| w.score), walk_after = walk_after.as_ref().map(|w| w.score),
             falls_before = walk_before.as_ref().map(|w| w.falls), falls_after = walk_after.as_ref().map(|w| w.falls),
@@ -878,7 +1016,7 @@ impl Server {
         self.persist(&candidate, &record)?;
         if let Some(walk) = walk_after {
             *self.served_walk.lock().unwrap_or_else(|p| p.into_inner()) =
-                Some((version, damage, walk));
+                Some((version, judged_damage, walk));
         }
         *self.served.lock().unwrap_or_else(|p| p.into_inner()) = Served {
             model: candidate,
@@ -894,7 +1032,6 @@ impl Server {
         &self,
         served: &DynamicsModel,
         version: u64,
-        damage: Vec<f64>,
         judged_damage: &Damage,
     ) -> Result<WalkScore> {
         if let Some((v, d, score)) = self
@@ -903,7 +1040,7 @@ impl Server {
             .unwrap_or_else(|p| p.into_inner())
             .as_ref()
         {
-            if *v == version && *d == damage {
+            if *v == version && d == judged_damage {
                 return Ok(score.clone());
             }
         }
@@ -916,8 +1053,21 @@ impl Server {
         .context("walking the served model")?;
         self.stats.set("served_walk_score", score.score);
         *self.served_walk.lock().unwrap_or_else(|p| p.into_inner()) =
-            Some((version, damage, score.clone()));
+            Some((version, judged_damage.clone(), score.clone()));
         Ok(score)
+    }
+
+    /// See [`damage_read`], with the damages announced so far.
+    fn damage_read(&self, robot: Option<&str>, vector: &[f64]) -> Damage {
+        damage_read(
+            &self
+                .announced_damage
+                .lock()
+                .unwrap_or_else(|p| p.into_inner()),
+            robot,
+            vector,
+            self.motors,
+        )
     }
 
     /// The versioned checkpoint first, then the record naming it (each written atomically): a
@@ -975,6 +1125,79 @@ mod tests {
         };
         let error = negative.validate().unwrap_err().to_string();
         assert!(error.contains("[model_server] `anchor`"), "{error}");
+    }
+
+    /// A sim's damage event names the kinds the stream's vectors cannot: a locked motor is read
+    /// locked while the robot's vector is the announced one, and dead otherwise. A hostile event
+    /// is refused with its reason.
+    #[test]
+    fn an_announced_lock_is_read_as_a_lock_and_a_hostile_damage_event_is_refused() {
+        let motors = 8;
+        let locked: Damage = "1:locked".parse().unwrap();
+        let mut announced = HashMap::new();
+        announced.insert("r0".to_string(), locked.clone());
+        let vector = locked.health_vector(motors);
+        assert_eq!(damage_read(&announced, Some("r0"), &vector, motors), locked);
+        assert_eq!(damage_read(&announced, None, &vector, motors), locked);
+        let dead: Damage = "1:dead".parse().unwrap();
+        assert_eq!(damage_read(&announced, Some("r1"), &vector, motors), dead);
+        let other = "2:dead".parse::<Damage>().unwrap().health_vector(motors);
+        assert_eq!(
+            damage_read(&announced, Some("r0"), &other, motors),
+            "2:dead".parse().unwrap()
+        );
+
+        let event = |robot: &str, damage: &Damage, motors: usize| {
+            proto::DamageEvent {
+                header: Some(Stamper::new("sim-r0").header()),
+                robot_id: robot.into(),
+                damage: damage.health_vector(motors),
+                faults: crate::bus::codec::motor_statuses(
+                    damage,
+                    &["m0", "m1", "m2", "m3", "m4", "m5", "m6", "m7", "m8", "m9"][..motors],
+                ),
+                ..Default::default()
+            }
+            .encode_to_vec()
+        };
+        let key = keys::damage("r0");
+        assert_eq!(
+            checked_damage_event(&key, &event("r0", &locked, motors), motors).unwrap(),
+            ("r0".to_string(), locked.clone())
+        );
+        let refused = |payload: &[u8]| {
+            checked_damage_event(&key, payload, motors)
+                .unwrap_err()
+                .to_string()
+        };
+        assert!(refused(&event("r1", &locked, motors)).contains("r1"));
+        assert!(refused(&event("r0", &locked, 10)).contains("10"));
+        assert!(!refused(&[0xff, 0xff, 0xff]).is_empty());
+    }
+
+    /// The stream is fitted in the planner's frame by default, through the robot's mirror;
+    /// `robot` fits it as recorded, and a robot without a mirror is refused with what to change.
+    #[test]
+    fn the_fit_frame_follows_the_planner_s_mirror_and_a_robot_without_one_is_named() {
+        let quadruped = RobotDescription::quadruped().unwrap();
+        let default = ModelServerConfig::default();
+        assert_eq!(default.fit_frame, FitFrame::Planner);
+        assert!(planner_mirror(&default, &quadruped).unwrap().is_some());
+        let robot: ModelServerConfig = toml::from_str("fit_frame = \"robot\"\n").unwrap();
+        assert!(planner_mirror(&robot, &quadruped).unwrap().is_none());
+        let never_mirrored: ModelServerConfig =
+            toml::from_str("[walk_judge]\nmirror_when_dead = []\n").unwrap();
+        assert!(planner_mirror(&never_mirrored, &quadruped)
+            .unwrap()
+            .is_none());
+        let mut no_mirror = quadruped.clone();
+        no_mirror.mirror = None;
+        let error = format!("{:#}", planner_mirror(&default, &no_mirror).unwrap_err());
+        assert!(error.contains("fit_frame = \"robot\""), "{error}");
+        let error = toml::from_str::<ModelServerConfig>("fit_frame = \"mirror\"\n")
+            .unwrap_err()
+            .to_string();
+        assert!(error.contains("planner"), "{error}");
     }
 
     #[test]
