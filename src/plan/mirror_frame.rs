@@ -81,6 +81,13 @@ pub fn in_planner_frame(
             expected: mirror.motor_count(),
         });
     }
+    if StateSet::of_dim(s, a).is_none() {
+        return Err(ReplayError::Dimension {
+            what: "replay's states (a model state of the mirror's robot)",
+            got: s,
+            expected: StateSet::Paper.dim(a),
+        });
+    }
     let mut out = ReplayBuffer::new(s, a, c);
     let mut count = 0;
     for segment in replay.segments() {
@@ -451,5 +458,8 @@ mod tests {
         // Another robot's mirror does not fit the quadruped's stream.
         let hexapod = Mirror::of_motors((0..12).map(|m| m ^ 1).collect()).unwrap();
         assert!(in_planner_frame(&replay, &hexapod, as_dead).is_err());
+        // Nor does a replay whose states are not a model state.
+        let short = ReplayBuffer::new(STATE - 1, QUADRUPED_MOTORS, QUADRUPED_MOTORS);
+        assert!(in_planner_frame(&short, &mirror, as_dead).is_err());
     }
 }
