@@ -568,6 +568,26 @@ fn planner_mirror(config: &ModelServerConfig, robot: &RobotDescription) -> Resul
     })
 }
 
+/// A subscriber on `key_expr` whose callback hands each sample's key and payload to `handle`;
+/// what `handle` refuses is counted under the sample's key and the reason (`ServiceStats::reject`).
+async fn subscribe_checked(
+    session: &zenoh::Session,
+    key_expr: &'static str,
+    stats: Arc<ServiceStats>,
+    handle: impl Fn(&str, &[u8]) -> Result<(), BusError> + Send + Sync + 'static,
+) -> Result<zenoh::pubsub::Subscriber<()>> {
+    session
+        .declare_subscriber(key_expr)
+        .callback(move |sample| {
+            let key = sample.key_expr().as_str();
+            if let Err(e) = handle(key, &sample.payload().to_bytes()) {
+                stats.reject(key, &e);
+            }
+        })
+        .await
+        .map_err(|e| anyhow!("subscribing to {key_expr}: {e}"))
+}
+
 async fn serve(
     config: ModelServerConfig,
     bus: BusConfig,
@@ -618,48 +638,43 @@ async fn serve(
     };
     let transitions = {
         let server = server.clone();
-        session
-            .declare_subscriber(keys::ALL_TRANSITIONS)
-            .callback(move |sample| {
-                let key = sample.key_expr().as_str();
-                match checked_transition(key, &sample.payload().to_bytes(), motors) {
-                    Ok(received) => {
-                        if let Err(TrySendError::Full(_)) = queue.try_send(received) {
-                            server.stats.incr("transitions_dropped");
-                        }
-                    }
-                    Err(e) => server.stats.reject(key, &e),
+        subscribe_checked(
+            &session,
+            keys::ALL_TRANSITIONS,
+            stats.clone(),
+            move |key, bytes| {
+                let received = checked_transition(key, bytes, motors)?;
+                if let Err(TrySendError::Full(_)) = queue.try_send(received) {
+                    server.stats.incr("transitions_dropped");
                 }
-            })
-            .await
-            .map_err(|e| anyhow!("subscribing to {}: {e}", keys::ALL_TRANSITIONS))?
+                Ok(())
+            },
+        )
+        .await?
     };
     // The sims' damage events: the kinds of their faults, which the stream's damage vectors do
     // not carry (the walk judge walks a locked motor locked, not dead).
     let damage_events = {
         let server = server.clone();
-        session
-            .declare_subscriber(keys::ALL_DAMAGE)
-            .callback(move |sample| {
-                let key = sample.key_expr().as_str();
-                match checked_damage_event(key, &sample.payload().to_bytes(), motors) {
-                    Ok((robot, damage)) => {
-                        let mut announced = server
-                            .announced_damage
-                            .lock()
-                            .unwrap_or_else(|p| p.into_inner());
-                        if announced.len() < MAX_ANNOUNCING_ROBOTS || announced.contains_key(&robot)
-                        {
-                            announced.insert(robot, damage);
-                        } else {
-                            server.stats.incr("damage_events_dropped");
-                        }
-                    }
-                    Err(e) => server.stats.reject(key, &e),
+        subscribe_checked(
+            &session,
+            keys::ALL_DAMAGE,
+            stats.clone(),
+            move |key, bytes| {
+                let (robot, damage) = checked_damage_event(key, bytes, motors)?;
+                let mut announced = server
+                    .announced_damage
+                    .lock()
+                    .unwrap_or_else(|p| p.into_inner());
+                if announced.len() < MAX_ANNOUNCING_ROBOTS || announced.contains_key(&robot) {
+                    announced.insert(robot, damage);
+                } else {
+                    server.stats.incr("damage_events_dropped");
                 }
-            })
-            .await
-            .map_err(|e| anyhow!("subscribing to {}: {e}", keys::ALL_DAMAGE))?
+                Ok(())
+            },
+        )
+        .await?
     };
     let latest = session
         .declare_queryable(keys::MODEL_LATEST)
